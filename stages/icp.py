@@ -1,0 +1,493 @@
+"""Generic ICP machinery (DESIGN.md §2.2; Rusinkiewicz & Levoy 2001).
+
+Building blocks of the three-stage landmark ICP (:mod:`stages.landmarks`):
+mesh checks, vertex normals and boundary vertices, 4x4 homogeneous transforms,
+a k-d-tree-indexed target surface with robust correspondences (distance,
+normal-angle and boundary rejection), point-to-plane similarity and affine
+solvers (the affine one batched over groups of points, with Tikhonov
+regularisation towards the identity), and an ICP loop.
+
+Conventions: points are ``(n, 3)`` float in mm; a transform ``T`` is a
+``(4, 4)`` homogeneous matrix acting on column vectors, ``x' = T[:3, :3] x + T[:3, 3]``.
+The source (moving) points are matched to their nearest *vertex* of the target;
+the error is measured along the target vertex normal (point-to-plane).
+"""
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "check_mesh", "vertex_normals", "boundary_vertices", "apply_transform",
+    "transform_normals", "similarity_matrix", "rotation_from_vector",
+    "decompose_similarity", "Target", "build_target", "Matches", "match",
+    "solve_similarity", "solve_affine", "IcpResult", "icp",
+]
+
+
+# --------------------------------------------------------------------------- mesh
+def check_mesh(vertices, faces, min_vertices=3):
+    """Validate a mesh and return it as ``(float64 (n, 3), int64 (m, 3))``.
+
+    Raises ``ValueError`` for wrong shapes/dtypes, non-finite coordinates or
+    face indices out of range. Inputs are not modified (copies only if needed).
+    """
+    v = np.asarray(vertices)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (n, 3), got {v.shape}")
+    if not np.issubdtype(v.dtype, np.number) or np.iscomplexobj(v):
+        raise ValueError(f"vertices must be real numbers, got dtype {v.dtype}")
+    if f.size == 0:
+        f = f.reshape(0, 3)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"faces must have shape (m, 3), got {f.shape}")
+    if f.size and not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"faces must be integer vertex indices, got dtype {f.dtype}")
+    v = v.astype(np.float64, copy=False)
+    f = f.astype(np.int64, copy=False)
+    if len(v) < min_vertices:
+        raise ValueError(f"need at least {min_vertices} vertices, got {len(v)}")
+    if not np.isfinite(v).all():
+        raise ValueError("vertices contain NaN or Inf")
+    if f.size and (f.min() < 0 or f.max() >= len(v)):
+        raise ValueError(f"face indices out of range [0, {len(v)})")
+    return v, f
+
+
+def vertex_normals(vertices, faces):
+    """Area-weighted unit vertex normals.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+    faces : (m, 3) int
+
+    Returns
+    -------
+    (n, 3) float
+        Unit normals (right-hand rule of the face winding); vertices in no
+        (non-degenerate) face get a zero vector.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    tri = v[f]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # |fn| = 2 area
+    idx = f.ravel()
+    vn = np.empty_like(v)
+    for c in range(3):
+        vn[:, c] = np.bincount(idx, weights=np.repeat(fn[:, c], 3), minlength=len(v))
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    return np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
+
+
+def boundary_vertices(faces, n_vertices):
+    """Vertices on the mesh border or on a hole rim.
+
+    A vertex is on the boundary when it belongs to an edge used by exactly one
+    face (also edges used by more than two faces are counted: non-manifold).
+
+    Returns
+    -------
+    (n_vertices,) bool
+    """
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    out = np.zeros(int(n_vertices), dtype=bool)
+    if len(f) == 0:
+        return out
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e.sort(axis=1)
+    key = e[:, 0] * np.int64(n_vertices) + e[:, 1]
+    key.sort()
+    # run lengths of equal keys
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    counts = np.diff(np.r_[starts, len(key)])
+    bad = key[starts[counts != 2]]
+    out[bad // n_vertices] = True
+    out[bad % n_vertices] = True
+    return out
+
+
+# ---------------------------------------------------------------------- transforms
+def apply_transform(T, points):
+    """``(n, 3)`` points mapped by the ``(4, 4)`` transform ``T``."""
+    T = np.asarray(T, dtype=np.float64)
+    return np.asarray(points, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+def transform_normals(T, normals):
+    """Unit normals ``(n, 3)`` mapped by ``T`` (inverse transpose of its linear part)."""
+    M = np.linalg.inv(np.asarray(T, dtype=np.float64)[:3, :3]).T
+    n = np.asarray(normals, dtype=np.float64) @ M.T
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+
+
+def similarity_matrix(scale=1.0, rotation=None, translation=None):
+    """``(4, 4)`` matrix of ``x -> scale * R x + t``."""
+    T = np.eye(4)
+    T[:3, :3] = scale * (np.eye(3) if rotation is None else np.asarray(rotation, float))
+    if translation is not None:
+        T[:3, 3] = translation
+    return T
+
+
+def rotation_from_vector(omega):
+    """Rotation matrix ``(3, 3)`` of the rotation vector ``omega`` (axis * angle, rad; Rodrigues)."""
+    w = np.asarray(omega, dtype=np.float64)
+    theta = np.linalg.norm(w)
+    if theta < 1e-12:
+        K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+        return np.eye(3) + K
+    k = w / theta
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K)
+
+
+def decompose_similarity(T):
+    """Split a (near-)similarity ``T`` into ``(scale, R (3, 3), t (3,))``.
+
+    ``R`` is the closest rotation to the linear part (polar decomposition) and
+    ``scale`` the mean singular value.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    U, s, Vt = np.linalg.svd(T[:3, :3])
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return float(s.mean()), U @ D @ Vt, T[:3, 3].copy()
+
+
+# ------------------------------------------------------------------ correspondences
+@dataclass(frozen=True, eq=False)
+class Target:
+    """A target surface indexed for nearest-vertex queries.
+
+    Attributes
+    ----------
+    vertices : (n, 3) float, mm
+    normals : (n, 3) float, unit (zero where undefined)
+    boundary : (n,) bool, vertices on a border or hole rim
+    tree : scipy.spatial.cKDTree over ``vertices``
+    """
+
+    vertices: np.ndarray
+    normals: np.ndarray
+    boundary: np.ndarray
+    tree: cKDTree
+
+    def flipped(self):
+        """The same target with every normal reversed."""
+        return Target(self.vertices, -self.normals, self.boundary, self.tree)
+
+
+def build_target(vertices, faces, normals=None):
+    """Index a mesh as an ICP :class:`Target` (normals, boundary, k-d tree)."""
+    v, f = check_mesh(vertices, faces)
+    n = vertex_normals(v, f) if normals is None else np.asarray(normals, dtype=np.float64)
+    if n.shape != v.shape:
+        raise ValueError(f"normals must have shape {v.shape}, got {n.shape}")
+    b = boundary_vertices(f, len(v))
+    b |= ~(np.abs(n).sum(1) > 0)  # vertices without a normal are never matched
+    return Target(v, n, b, cKDTree(v, balanced_tree=False, compact_nodes=False))
+
+
+@dataclass(frozen=True, eq=False)
+class Matches:
+    """Correspondences of source points to target vertices.
+
+    Attributes
+    ----------
+    index : (k,) int, target vertex of each source point (``len(target)`` if none)
+    distance : (k,) float, Euclidean distance to it, mm (inf if none)
+    inlier : (k,) bool, accepted pairs
+    residual : (k,) float, signed point-to-plane distance (source - target)·n_target, mm
+    """
+
+    index: np.ndarray
+    distance: np.ndarray
+    inlier: np.ndarray
+    residual: np.ndarray
+
+    @property
+    def inlier_fraction(self):
+        return float(self.inlier.mean()) if len(self.inlier) else 0.0
+
+
+def match(target, points, normals=None, *, max_distance=np.inf, k_median=3.0,
+          min_cutoff=1.0, max_angle_deg=45.0, reject_boundary=True, unsigned=False):
+    """Nearest-vertex correspondences with robust rejection.
+
+    Parameters
+    ----------
+    target : Target
+    points : (k, 3) float
+        Source points (already moved by the current transform), mm.
+    normals : (k, 3) float, optional
+        Source unit normals; pairs whose normals differ by more than
+        ``max_angle_deg`` are rejected (``unsigned``: compare ``|cos|``).
+    max_distance : float
+        Absolute cut-off, mm.
+    k_median, min_cutoff : float
+        Pairs farther than ``max(k_median * median distance, min_cutoff)`` are
+        rejected (median over the pairs that passed the other tests).
+    reject_boundary : bool
+        Reject pairs whose target vertex is on a border/hole rim.
+
+    Returns
+    -------
+    Matches
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    ub = max_distance if np.isfinite(max_distance) else np.inf
+    d, j = target.tree.query(pts, k=1, distance_upper_bound=ub)
+    ok = np.isfinite(d)
+    jj = np.where(ok, j, 0)
+    if reject_boundary:
+        ok &= ~target.boundary[jj]
+    tn = target.normals[jj]
+    if normals is not None:
+        c = np.einsum("ij,ij->i", np.asarray(normals, dtype=np.float64), tn)
+        if unsigned:
+            c = np.abs(c)
+        ok &= c >= np.cos(np.deg2rad(max_angle_deg))
+    if ok.any() and np.isfinite(k_median):
+        cut = max(k_median * float(np.median(d[ok])), min_cutoff)
+        ok &= d <= cut
+    res = np.einsum("ij,ij->i", pts - target.vertices[jj], tn)
+    res[~np.isfinite(d)] = np.inf
+    return Matches(j, d, ok, res)
+
+
+# -------------------------------------------------------------------------- solvers
+def solve_similarity(src, dst, dst_normals, weights=None, *, scale=True):
+    """One linearised point-to-plane similarity step.
+
+    Minimises ``sum w ((s R x + t - q) · n)^2`` for small rotation, log-scale
+    and translation about the weighted centroid of ``src`` (7 or 6 unknowns).
+
+    Parameters
+    ----------
+    src, dst, dst_normals : (k, 3) float
+        Paired source points, target points and target unit normals.
+    weights : (k,) float, optional
+    scale : bool
+        Estimate the scale (similarity) or keep it (rigid).
+
+    Returns
+    -------
+    (4, 4) float
+        The increment, to be left-multiplied onto the current transform.
+    """
+    src = np.asarray(src, float)
+    dst = np.asarray(dst, float)
+    n = np.asarray(dst_normals, float)
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, float)
+    if len(src) < (7 if scale else 6):
+        raise ValueError(f"need at least {7 if scale else 6} pairs, got {len(src)}")
+    c = (w[:, None] * src).sum(0) / w.sum()
+    p = src - c
+    J = np.concatenate([np.cross(p, n), n, np.einsum("ij,ij->i", p, n)[:, None]], axis=1)
+    if not scale:
+        J = J[:, :6]
+    b = -np.einsum("ij,ij->i", src - dst, n)
+    A = (J * w[:, None]).T @ J
+    rhs = (J * w[:, None]).T @ b
+    A[np.diag_indices_from(A)] += 1e-9 * np.trace(A) / len(A) + 1e-12
+    x = np.linalg.solve(A, rhs)
+    R = rotation_from_vector(x[:3])
+    s = np.exp(x[6]) if scale else 1.0
+    T = np.eye(4)
+    T[:3, :3] = s * R
+    T[:3, 3] = c + x[3:6] - s * R @ c
+    return T
+
+
+def solve_affine(src, dst, dst_normals, weights=None, *, groups=None, n_groups=None,
+                 centres=None, radius=None, regularization=0.0, point_weight=0.0):
+    """Point-to-plane affine fit of one or many groups of points (batched).
+
+    Per group ``g`` solves for the affine ``y = x + B (x - c_g) + t`` (12 unknowns
+    ``theta = [B * h | t]``, ``h`` the group radius) minimising::
+
+        sum_k w_k [ ((y_k - q_k) · n_k)^2 + mu |y_k - q_k|^2 ] / sum_k w_k
+            + lambda * |theta|^2
+
+    i.e. point-to-plane error, an optional point-to-point term (weight ``mu``)
+    and Tikhonov regularisation of the difference from the identity (DESIGN.md
+    §2.2: local affines regularised towards the global transform).
+
+    Parameters
+    ----------
+    src, dst, dst_normals : (k, 3) float
+        Paired points (source already moved by the current transform).
+    weights : (k,) float, optional
+        0 for rejected pairs.
+    groups : (k,) int, optional
+        Group of each pair, **sorted ascending** (default: one group).
+    n_groups : int, optional
+    centres : (G, 3) float, optional
+        ``c_g`` (default: the weighted centroid of the group's sources).
+    radius : float or (G,) float, optional
+        ``h`` in mm (default: RMS distance of the group's sources to ``c_g``).
+    regularization : float
+        ``lambda`` (dimensionless; an offset of 1 mm costs like 1 mm of RMS error
+        squared times ``lambda``).
+    point_weight : float
+        ``mu``.
+
+    Returns
+    -------
+    (G, 4, 4) float
+        The affine of each group (identity for a group without weight).
+    """
+    src = np.asarray(src, float)
+    dst = np.asarray(dst, float)
+    n = np.asarray(dst_normals, float)
+    k = len(src)
+    w = np.ones(k) if weights is None else np.asarray(weights, float)
+    if groups is None:
+        groups = np.zeros(k, dtype=np.int64)
+        n_groups = 1
+    groups = np.asarray(groups, dtype=np.int64)
+    if n_groups is None:
+        n_groups = int(groups.max()) + 1 if k else 0
+    if k and np.any(np.diff(groups) < 0):
+        raise ValueError("groups must be sorted ascending")
+    G = n_groups
+    wsum = np.bincount(groups, weights=w, minlength=G)
+    safe = np.where(wsum > 0, wsum, 1.0)
+    if centres is None:
+        centres = np.stack([np.bincount(groups, weights=w * src[:, a], minlength=G)
+                            for a in range(3)], 1) / safe[:, None]
+    centres = np.asarray(centres, float).reshape(G, 3)
+    u = src - centres[groups]
+    if radius is None:
+        radius = np.sqrt(np.bincount(groups, weights=w * (u * u).sum(1), minlength=G) / safe)
+        radius = np.where(radius > 0, radius, 1.0)
+    h = np.broadcast_to(np.asarray(radius, float), (G,))
+    ut = np.concatenate([u / h[groups, None], np.ones((k, 1))], axis=1)  # (k, 4)
+    wn = w / safe[groups]
+    g = (n[:, :, None] * ut[:, None, :]).reshape(k, 12)                # kron(n, ut)
+    r0 = np.einsum("ij,ij->i", src - dst, n)
+    starts = np.searchsorted(groups, np.arange(G))
+    present = np.bincount(groups, minlength=G) > 0
+
+    def gsum(a):
+        out = np.zeros((G,) + a.shape[1:])
+        if k:
+            red = np.add.reduceat(a, np.minimum(starts, k - 1), axis=0)
+            out[present] = red[present]
+        return out
+
+    A = gsum(wn[:, None, None] * g[:, :, None] * g[:, None, :])
+    b = gsum(-(wn * r0)[:, None] * g)
+    if point_weight:
+        U = gsum(wn[:, None, None] * ut[:, :, None] * ut[:, None, :])   # (G, 4, 4)
+        A += point_weight * np.einsum("ab,gij->gaibj", np.eye(3), U).reshape(G, 12, 12)
+        e = dst - src                                                    # (k, 3)
+        b += point_weight * gsum((wn[:, None, None] * e[:, :, None] * ut[:, None, :])
+                                 .reshape(k, 12))
+    A[:, np.arange(12), np.arange(12)] += regularization + 1e-9
+    theta = np.zeros((G, 12))
+    ok = wsum > 0
+    if ok.any():
+        theta[ok] = np.linalg.solve(A[ok], b[ok][:, :, None])[:, :, 0]
+    M = theta.reshape(G, 3, 4)
+    B = M[:, :, :3] / h[:, None, None]
+    t = M[:, :, 3]
+    T = np.tile(np.eye(4), (G, 1, 1))
+    T[:, :3, :3] += B
+    T[:, :3, 3] = t - np.einsum("gij,gj->gi", B, centres)
+    return T
+
+
+# ------------------------------------------------------------------------ ICP loop
+@dataclass(frozen=True, eq=False)
+class IcpResult:
+    """Outcome of :func:`icp`.
+
+    Attributes
+    ----------
+    transform : (4, 4) float, source -> target
+    rms : float, RMS point-to-plane residual of the final inliers, mm
+    trimmed : float, mean of the smallest ``trim`` fraction of distances, mm
+        (unmatched/rejected points count as ``max_distance``)
+    inlier_fraction : float
+    n_iterations : int
+    matches : Matches (at the final transform)
+    """
+
+    transform: np.ndarray
+    rms: float
+    trimmed: float
+    inlier_fraction: float
+    n_iterations: int
+    matches: Matches
+
+
+def _trimmed(m, trim, cap):
+    d = np.where(m.inlier, np.minimum(m.distance, cap), cap)
+    kk = max(1, int(round(trim * len(d))))
+    return float(np.partition(d, kk - 1)[:kk].mean())
+
+
+def icp(source, source_normals, target, T0=None, *, model="similarity", n_iter=30,
+        tol=1e-3, max_distance=np.inf, k_median=3.0, min_cutoff=1.0,
+        max_angle_deg=45.0, reject_boundary=True, unsigned=False, trim=0.8,
+        min_pairs=12):
+    """Iterative closest points, source -> target, point-to-plane.
+
+    Parameters
+    ----------
+    source : (k, 3) float
+        Points to move, mm.
+    source_normals : (k, 3) float or None
+        Their unit normals (for normal rejection; moved with the transform).
+    target : Target
+    T0 : (4, 4) float, optional
+        Start transform (identity).
+    model : {'rigid', 'similarity', 'affine'}
+    n_iter : int
+        Maximum number of iterations (the loop is bounded).
+    tol : float
+        Stop when no source point moved more than ``tol`` mm in an iteration.
+    max_distance, k_median, min_cutoff, max_angle_deg, reject_boundary, unsigned :
+        Rejection rules, see :func:`match`.
+    trim : float
+        Fraction of points in the trimmed residual.
+    min_pairs : int
+        Stop (keep the current transform) when fewer inliers remain.
+
+    Returns
+    -------
+    IcpResult
+    """
+    if model not in ("rigid", "similarity", "affine"):
+        raise ValueError(f"unknown ICP model {model!r}")
+    src = np.asarray(source, float)
+    T = np.eye(4) if T0 is None else np.array(T0, dtype=float)
+    opts = dict(max_distance=max_distance, k_median=k_median, min_cutoff=min_cutoff,
+                max_angle_deg=max_angle_deg, reject_boundary=reject_boundary,
+                unsigned=unsigned)
+    it = 0
+    for it in range(1, n_iter + 1):
+        x = apply_transform(T, src)
+        nx = None if source_normals is None else transform_normals(T, source_normals)
+        m = match(target, x, nx, **opts)
+        if m.inlier.sum() < min_pairs:
+            break
+        i = m.inlier
+        q, qn = target.vertices[m.index[i]], target.normals[m.index[i]]
+        if model == "affine":
+            D = solve_affine(x[i], q, qn)[0]
+        else:
+            D = solve_similarity(x[i], q, qn, scale=(model == "similarity"))
+        T = D @ T
+        step = np.abs(apply_transform(D, x) - x).max()
+        if step < tol:
+            break
+    x = apply_transform(T, src)
+    nx = None if source_normals is None else transform_normals(T, source_normals)
+    m = match(target, x, nx, **opts)
+    rms = float(np.sqrt(np.mean(m.residual[m.inlier] ** 2))) if m.inlier.any() else np.inf
+    cap = max_distance if np.isfinite(max_distance) else 10.0
+    return IcpResult(T, rms, _trimmed(m, trim, cap), m.inlier_fraction, it, m)
