@@ -1,0 +1,227 @@
+"""The build catalog (``catalog.yaml``): datasets, store, scheduler and the
+parameters of every stage, the model and the quality checks.
+
+:func:`load_catalog` reads and validates it; relative paths are resolved against
+the catalog's folder. Any problem is one clear :class:`InputError`."""
+import glob
+import os
+
+from stages.errors import InputError
+
+from .io import MESH_SUFFIXES, UNITS_TO_MM
+from .store import SCAN_ID_RE, is_url
+
+SECTIONS = ("database", "reference", "store", "scheduler", "stages", "model", "quality")
+STAGES = ("cleanup", "landmarks", "warp", "resample")
+SCHEDULERS = ("synchronous", "threads", "processes", "distributed")
+DEFAULT_CATALOG = "catalog.yaml"
+
+
+class Catalog(dict):
+    """A validated catalog: a dict of its sections, plus ``path`` (the file, or
+    None) and ``folder`` (what relative paths were resolved against)."""
+
+    def __init__(self, data, path=None, folder=None):
+        super().__init__(data)
+        self.path = path
+        self.folder = folder
+
+    def __reduce__(self):
+        return (Catalog, (dict(self), self.path, self.folder))
+
+
+def _err(where, msg):
+    return InputError(f"catalog {where}: {msg}")
+
+
+def _resolve(folder, p):
+    if p is None or is_url(p):
+        return p
+    p = os.path.expanduser(str(p))
+    return os.path.normpath(p if os.path.isabs(p) else os.path.join(folder, p))
+
+
+def load_catalog(path=None, overrides=None):
+    """Read and validate a catalog file; ``path=None`` -> ``./catalog.yaml``.
+
+    ``overrides`` (dict of section -> value, e.g. ``{"store": url}``) replace the
+    file's values before validation; relative override paths are resolved
+    against the current directory, not the catalog's."""
+    import yaml
+
+    path = os.fspath(path) if path is not None else DEFAULT_CATALOG
+    if not os.path.isfile(path):
+        raise InputError(f"no catalog file {path!r}")
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = yaml.safe_load(fh)
+    except yaml.YAMLError as exc:
+        first = str(exc).replace("\n", " ")
+        raise InputError(f"catalog {path!r} is not valid YAML: {first}")
+    except OSError as exc:
+        raise InputError(f"cannot read catalog {path!r}: {exc.strerror}")
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise InputError(f"catalog {path!r} must be a mapping of sections, not "
+                         f"{type(data).__name__}")
+    return validate(data, folder=os.path.dirname(os.path.abspath(path)), path=path,
+                    overrides=overrides)
+
+
+def validate(data, folder=".", path=None, overrides=None):
+    """Validate a catalog mapping, resolve its paths; returns a :class:`Catalog`."""
+    where = repr(path) if path else "(mapping)"
+    unknown = set(data) - set(SECTIONS)
+    if unknown:
+        raise _err(where, f"unknown section(s) {', '.join(sorted(map(str, unknown)))} "
+                          f"(known: {', '.join(SECTIONS)})")
+    folder = os.path.abspath(folder)
+    cwd = os.getcwd()
+    out = {k: data.get(k) for k in SECTIONS}
+
+    db = dict(out["database"] or {})
+    ov = dict(overrides or {})
+    if ov.get("scans") is not None:
+        db["scans"] = _resolve(cwd, ov.pop("scans"))
+        db["_scans_overridden"] = True
+    else:
+        ov.pop("scans", None)
+    bad = set(db) - {"scans", "truth", "units", "synthesize_if_missing", "_scans_overridden"}
+    if bad:
+        raise _err(where, f"unknown database key(s) {', '.join(sorted(bad))}")
+    if not isinstance(db.get("scans"), str) or not db["scans"]:
+        raise _err(where, "database.scans must be a folder or glob of scan files")
+    if not db.get("_scans_overridden"):
+        db["scans"] = _resolve(folder, db["scans"])
+    db.pop("_scans_overridden", None)
+    db["truth"] = _resolve(folder, db.get("truth")) if db.get("truth") else None
+    db["units"] = db.get("units", "mm")
+    if db["units"] not in UNITS_TO_MM:
+        raise _err(where, f"database.units must be one of {', '.join(UNITS_TO_MM)}, "
+                          f"not {db['units']!r}")
+    syn = db.get("synthesize_if_missing")
+    if syn is not None:
+        if not isinstance(syn, dict):
+            raise _err(where, "database.synthesize_if_missing must be a mapping")
+        syn = dict(syn)
+        bad = set(syn) - {"out", "n", "profile", "seed"}
+        if bad:
+            raise _err(where, f"unknown synthesize_if_missing key(s) {', '.join(sorted(bad))}")
+        if not isinstance(syn.get("out"), str):
+            raise _err(where, "database.synthesize_if_missing.out must be a folder")
+        syn["out"] = _resolve(folder, syn["out"])
+        for key, default in (("n", 50), ("seed", 0)):
+            v = syn.get(key, default)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (1 if key == "n" else 0):
+                raise _err(where, f"database.synthesize_if_missing.{key} must be an integer "
+                                  f"{'>= 1' if key == 'n' else '>= 0'}, not {v!r}")
+            syn[key] = v
+        syn["profile"] = syn.get("profile", "realistic")
+        if not isinstance(syn["profile"], str):
+            raise _err(where, "database.synthesize_if_missing.profile must be a string")
+        db["synthesize_if_missing"] = syn
+    out["database"] = db
+
+    ref = out["reference"] if out["reference"] is not None else "builtin"
+    if ref != "builtin":
+        raise _err(where, f"reference must be 'builtin' (the shipped ICT template), not {ref!r}")
+    out["reference"] = ref
+
+    store = ov.pop("store", None)
+    if store is not None:
+        out["store"] = store if is_url(store) else _resolve(cwd, store)
+    else:
+        store = out["store"] if out["store"] is not None else "store/mfm.zarr"
+        if not isinstance(store, str) or not store:
+            raise _err(where, "store must be a path or an fsspec URL")
+        out["store"] = _resolve(folder, store)
+
+    sch = dict(out["scheduler"] or {})
+    bad = set(sch) - {"kind", "workers"}
+    if bad:
+        raise _err(where, f"unknown scheduler key(s) {', '.join(sorted(bad))}")
+    if ov.get("scheduler") is not None:
+        sch["kind"] = ov.pop("scheduler")
+    if ov.get("workers") is not None:
+        sch["workers"] = ov.pop("workers")
+    ov.pop("scheduler", None), ov.pop("workers", None)
+    sch["kind"] = sch.get("kind") or "distributed"
+    if sch["kind"] not in SCHEDULERS and not str(sch["kind"]).startswith("tcp://"):
+        raise _err(where, f"scheduler.kind must be one of {', '.join(SCHEDULERS)} or "
+                          f"tcp://HOST:PORT, not {sch['kind']!r}")
+    w = sch.get("workers")
+    if w is not None and (isinstance(w, bool) or not isinstance(w, int) or w < 1):
+        raise _err(where, f"scheduler.workers must be null or an integer >= 1, not {w!r}")
+    sch["workers"] = w
+    out["scheduler"] = sch
+
+    stages = out["stages"] if out["stages"] is not None else {}
+    if not isinstance(stages, dict):
+        raise _err(where, "stages must be a mapping of stage name -> parameters")
+    bad = set(stages) - set(STAGES)
+    if bad:
+        raise _err(where, f"unknown stage(s) {', '.join(sorted(bad))} (stages: "
+                          f"{', '.join(STAGES)})")
+    stages = {s: dict(stages.get(s) or {}) for s in STAGES}
+    for s, p in stages.items():
+        if not isinstance(p, dict):
+            raise _err(where, f"stages.{s} must be a mapping of parameters")
+    out["stages"] = stages
+    try:
+        registration_params(stages)
+    except InputError as exc:
+        raise _err(where, str(exc))
+
+    for sec in ("model", "quality"):
+        v = out[sec] if out[sec] is not None else {}
+        if not isinstance(v, dict):
+            raise _err(where, f"{sec} must be a mapping")
+        out[sec] = dict(v)
+    if ov:
+        raise InputError(f"unknown catalog override(s) {', '.join(sorted(ov))}")
+    return Catalog(out, path=path, folder=folder)
+
+
+def registration_params(stages):
+    """The four stage parameter objects from ``catalog['stages']`` (InputError if bad).
+
+    Returns a dict stage -> params object (``stages.register.RegistrationParams``
+    when it is available)."""
+    try:
+        from stages.register import RegistrationParams
+    except ImportError:  # registration code not landed yet: keep the raw dicts
+        return {s: dict(stages.get(s) or {}) for s in STAGES}
+    try:
+        rp = RegistrationParams.from_dict(stages)
+    except (ValueError, TypeError) as exc:
+        raise InputError(f"bad stage parameters: {exc}")
+    return {s: getattr(rp, s) for s in STAGES}
+
+
+def find_scans(catalog):
+    """Scan files of the catalog: a sorted list of ``(scan_id, path, problem)``.
+
+    ``scans`` is a folder (its mesh files) or a glob. ``problem`` is None, or a
+    (reason, message) pair for a file that cannot be a scan: a bad id, or a
+    second file with an id already taken (``duplicate_id``)."""
+    pattern = catalog["database"]["scans"]
+    if os.path.isdir(pattern):
+        paths = [os.path.join(pattern, f) for f in os.listdir(pattern)
+                 if f.lower().endswith(MESH_SUFFIXES)]
+    else:
+        paths = glob.glob(pattern, recursive=True)
+    paths = sorted(p for p in paths if os.path.isfile(p))
+    seen, out = {}, []
+    for p in paths:
+        sid = os.path.splitext(os.path.basename(p))[0]
+        problem = None
+        if not SCAN_ID_RE.match(sid) or sid in (".", ".."):
+            problem = ("bad_id", f"file stem {sid!r} is not a scan id "
+                                 "(letters, digits and ._- only)")
+        elif sid in seen:
+            problem = ("duplicate_id", f"scan id {sid!r} is already taken by {seen[sid]}")
+        else:
+            seen[sid] = p
+        out.append((sid, os.path.abspath(p), problem))
+    return out
