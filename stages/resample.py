@@ -1,0 +1,467 @@
+"""Resampling the warped scan in the reference topology by normal ray casting
+(DESIGN.md §2.4, paper §2 step 3).
+
+For every reference vertex p with unit normal n, the line p + t·n,
+t ∈ [−t_max, t_max], is intersected with the **warped** scan; the hit with the
+smallest |t| whose triangle normal agrees with n (angle ≤ ``max_angle``) is
+kept, as (triangle, barycentric coordinates). The same triangle and
+coordinates applied to the **unwarped** scan give the registered vertex in the
+scan's own frame. Vertices without an acceptable hit are *missing*.
+
+Ray engine: trimesh + Embree (embreex). Embree works in float32 and can miss a
+ray that passes exactly through an edge or a vertex; every hit is therefore
+re-intersected in float64 (Möller–Trumbore on the hit triangle), and rays
+without a hit are re-cast from slightly jittered origins and finally tested
+exactly against the triangles around the nearest scan vertices.
+
+``method="refined"`` (not in the paper) first moves the reference towards the
+warped scan by a few rounds of smooth non-rigid ICP — a radial-basis
+displacement field on well-spread reference nodes, fitted by regularised least
+squares to point-to-plane closest points (distance, normal and boundary
+rejection) — and casts the rays from the moved reference along its moved
+normals. This corrects the tangential error a 68-landmark TPS leaves between
+the landmarks (cheeks, forehead, nose flanks).
+"""
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+
+from stages.errors import ScanError
+
+VERSION = "1"
+
+METHODS = ("paper", "refined")
+
+
+@dataclass(frozen=True)
+class ResampleParams:
+    """Parameters of the resample stage.
+
+    Attributes
+    ----------
+    t_max : float
+        Largest |t| (mm) of an accepted hit along the reference normal.
+    max_angle : float
+        Largest angle (degrees) between the hit triangle's normal and the
+        reference normal.
+    method : str
+        ``paper`` (rays from the reference itself) or ``refined`` (rays from the
+        reference after a smooth non-rigid ICP onto the warped scan).
+    refine_iterations : int
+        Rounds of the non-rigid ICP (``refined`` only).
+    refine_nodes : int
+        Number of RBF nodes of the displacement field (``refined`` only).
+    refine_sigma : float
+        Width (mm) of the Gaussian RBF of the displacement field.
+    refine_smooth : float
+        Ridge regularisation of the RBF weights (relative to the data weight).
+    refine_max_distance : float
+        Pairs farther apart than this (mm) are rejected during refinement.
+    """
+
+    t_max: float = 10.0
+    max_angle: float = 60.0
+    method: str = "refined"
+    refine_iterations: int = 4
+    refine_nodes: int = 400
+    refine_sigma: float = 12.0
+    refine_smooth: float = 0.05
+    refine_max_distance: float = 6.0
+
+    def __post_init__(self):
+        if not (np.isfinite(self.t_max) and self.t_max > 0):
+            raise ValueError(f"ResampleParams.t_max must be > 0, got {self.t_max!r}")
+        if not (0 < self.max_angle <= 180):
+            raise ValueError(f"ResampleParams.max_angle must be in (0, 180], got {self.max_angle!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"ResampleParams.method must be one of {METHODS}, got {self.method!r}")
+        if self.refine_iterations < 0 or self.refine_nodes < 4:
+            raise ValueError("ResampleParams.refine_iterations must be >= 0 and refine_nodes >= 4")
+        if not (self.refine_sigma > 0 and self.refine_smooth >= 0 and self.refine_max_distance > 0):
+            raise ValueError("ResampleParams.refine_sigma and refine_max_distance must be > 0, "
+                             "refine_smooth >= 0")
+
+    def to_dict(self):
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d):
+        d = dict(d or {})
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown ResampleParams parameter(s): {', '.join(sorted(unknown))}")
+        return cls(**d)
+
+
+@dataclass(frozen=True, eq=False)
+class ResampleResult:
+    """Result of :func:`resample` (V = number of reference vertices).
+
+    Attributes
+    ----------
+    registered : (V, 3) float
+        Registered vertices in the scan's own frame (mm): the hit's triangle and
+        barycentrics applied to the unwarped scan; missing vertices from
+        ``fill`` (or NaN).
+    valid : (V,) bool
+        Vertices with an accepted hit.
+    triangle : (V,) int
+        Hit triangle of the scan (-1 when missing).
+    barycentric : (V, 3) float
+        Barycentric coordinates in ``triangle`` (0 when missing).
+    distance : (V,) float
+        Signed ray parameter t (mm) of the hit along the reference normal, in
+        the warped frame (NaN when missing).
+    origins : (V, 3) float
+        Ray origins (the reference, or the refined reference), warped frame, mm.
+    """
+
+    registered: np.ndarray
+    valid: np.ndarray
+    triangle: np.ndarray
+    barycentric: np.ndarray
+    distance: np.ndarray
+    origins: np.ndarray
+
+    @property
+    def coverage(self):
+        """Fraction of valid vertices."""
+        return float(self.valid.mean())
+
+
+# ----------------------------------------------------------------------------- geometry helpers
+
+def face_normals(vertices, faces):
+    """Unit face normals (m, 3) and areas (m,) (mm²); zero normal for degenerate faces."""
+    tri = vertices[faces]
+    cr = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(cr, axis=1)
+    out = np.zeros_like(cr)
+    ok = norm > 0
+    out[ok] = cr[ok] / norm[ok, None]
+    return out, 0.5 * norm
+
+
+def vertex_normals(vertices, faces, fnormals=None, areas=None):
+    """Area-weighted unit vertex normals (n, 3)."""
+    if fnormals is None:
+        fnormals, areas = face_normals(vertices, faces)
+    acc = np.zeros((len(vertices), 3))
+    w = fnormals * areas[:, None]
+    for c in range(3):  # bincount is much faster than np.add.at
+        acc[:, c] = (np.bincount(faces[:, 0], w[:, c], len(vertices))
+                     + np.bincount(faces[:, 1], w[:, c], len(vertices))
+                     + np.bincount(faces[:, 2], w[:, c], len(vertices)))
+    n = np.linalg.norm(acc, axis=1)
+    ok = n > 0
+    acc[ok] /= n[ok, None]
+    return acc
+
+
+def boundary_vertices(n_vertices, faces):
+    """(n,) bool: vertices on a mesh border (an edge used by exactly one face)."""
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    key = e[:, 0].astype(np.int64) * n_vertices + e[:, 1]
+    key.sort()
+    if len(key) == 0:
+        return np.zeros(n_vertices, bool)
+    # an edge key occurring once is a border edge
+    first = np.r_[True, key[1:] != key[:-1]]
+    starts = np.flatnonzero(first)
+    counts = np.diff(np.r_[starts, len(key)])
+    single = key[starts[counts == 1]]
+    out = np.zeros(n_vertices, bool)
+    out[single // n_vertices] = True
+    out[single % n_vertices] = True
+    return out
+
+
+def _line_triangle(origins, dirs, tri):
+    """Exact (float64) line/triangle intersection, Möller–Trumbore, vectorised.
+
+    origins, dirs : (k, 3); tri : (k, 3, 3). Returns t (k,), barycentric (k, 3)
+    (weights of the three corners) and ok (k,) (non-parallel and inside within 1e-9).
+    """
+    e1 = tri[:, 1] - tri[:, 0]
+    e2 = tri[:, 2] - tri[:, 0]
+    pv = np.cross(dirs, e2)
+    det = np.einsum("ij,ij->i", e1, pv)
+    good = np.abs(det) > 1e-12
+    inv = np.where(good, 1.0 / np.where(good, det, 1.0), 0.0)
+    tv = origins - tri[:, 0]
+    u = np.einsum("ij,ij->i", tv, pv) * inv
+    qv = np.cross(tv, e1)
+    v = np.einsum("ij,ij->i", dirs, qv) * inv
+    t = np.einsum("ij,ij->i", e2, qv) * inv
+    bary = np.stack([1.0 - u - v, u, v], axis=1)
+    eps = 1e-9
+    ok = good & (bary >= -eps).all(1)
+    bary = np.clip(bary, 0.0, None)
+    s = bary.sum(1, keepdims=True)
+    bary = np.where(s > 0, bary / np.where(s > 0, s, 1.0), bary)
+    return t, bary, ok
+
+
+# ----------------------------------------------------------------------------- ray casting
+
+def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, intersector=None,
+                 tree=None, fnormals=None):
+    """Nearest acceptable hit of the lines origins + t·normals, |t| ≤ t_max (DESIGN.md §2.4).
+
+    Parameters
+    ----------
+    mesh_vertices : (n, 3) float
+        The mesh to hit (the warped scan), mm.
+    faces : (m, 3) int
+    origins, normals : (V, 3) float
+        Line origins (mm) and unit directions.
+    t_max : float
+        mm.
+    max_angle : float
+        Degrees; the hit triangle's oriented normal must be within this of n.
+    intersector, tree, fnormals : optional
+        A prebuilt trimesh RayMeshIntersector, scipy cKDTree of mesh_vertices,
+        and oriented unit face normals (m, 3), to reuse between calls.
+
+    Returns
+    -------
+    triangle : (V,) int (-1 = no hit), barycentric (V, 3), t (V,) float (NaN = no hit)
+    """
+    import trimesh
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+    from scipy.spatial import cKDTree
+
+    V = len(origins)
+    if fnormals is None:
+        fnormals, _ = face_normals(mesh_vertices, faces)
+    if intersector is None:
+        intersector = RayMeshIntersector(trimesh.Trimesh(mesh_vertices, faces, process=False))
+    cos_min = np.cos(np.deg2rad(max_angle))
+    tri_all = mesh_vertices[faces]
+
+    best_t = np.full(V, np.inf)
+    best_f = np.full(V, -1, np.int64)
+    best_b = np.zeros((V, 3))
+
+    def consider(ray_idx, face_idx):
+        """Exact re-intersection of candidate (ray, face) pairs; keep the best."""
+        if len(ray_idx) == 0:
+            return
+        o, d = origins[ray_idx], normals[ray_idx]
+        t, b, ok = _line_triangle(o, d, tri_all[face_idx])
+        cosang = np.einsum("ij,ij->i", fnormals[face_idx], d)
+        ok &= (np.abs(t) <= t_max) & (cosang >= cos_min)
+        ray_idx, face_idx, t, b = ray_idx[ok], face_idx[ok], t[ok], b[ok]
+        if len(ray_idx) == 0:
+            return
+        order = np.lexsort((np.abs(t), ray_idx))  # per ray, smallest |t| first
+        ray_idx, face_idx, t, b = ray_idx[order], face_idx[order], t[order], b[order]
+        first = np.r_[True, ray_idx[1:] != ray_idx[:-1]]
+        r, f, t, b = ray_idx[first], face_idx[first], t[first], b[first]
+        better = np.abs(t) < np.abs(best_t[r])
+        r, f, t, b = r[better], f[better], t[better], b[better]
+        best_t[r], best_f[r], best_b[r] = t, f, b
+
+    def embree(ray_idx, jitter=0.0, seed=0):
+        o = origins[ray_idx] - t_max * normals[ray_idx]
+        if jitter:
+            rng = np.random.default_rng(seed)
+            o = o + rng.normal(scale=jitter, size=o.shape)
+        fi, ri = intersector.intersects_id(o, normals[ray_idx], multiple_hits=True,
+                                           return_locations=False)
+        return ray_idx[np.asarray(ri, np.int64)], np.asarray(fi, np.int64)
+
+    all_rays = np.arange(V)
+    consider(*embree(all_rays))
+    # rays embree may have missed at an edge/vertex: jittered re-casts, then exact tests
+    for k, jit in enumerate((1e-4, 1e-3)):
+        miss = np.flatnonzero(best_f < 0)
+        if len(miss) == 0:
+            break
+        consider(*embree(miss, jit, seed=k))
+    miss = np.flatnonzero(best_f < 0)
+    if len(miss):
+        if tree is None:
+            tree = cKDTree(mesh_vertices)
+        # triangles around the scan vertices nearest to the origin
+        dist, nv = tree.query(origins[miss], k=4, distance_upper_bound=t_max)
+        order = np.argsort(faces.ravel(), kind="stable")
+        fidx = order // 3
+        starts = np.searchsorted(faces.ravel()[order], np.arange(len(mesh_vertices) + 1))
+        rays, fcs = [], []
+        for j in range(nv.shape[1]):
+            ok = np.isfinite(dist[:, j])
+            vv = nv[ok, j]
+            cnt = starts[vv + 1] - starts[vv]
+            rep = np.repeat(miss[ok], cnt)
+            pos = np.repeat(starts[vv] - np.r_[0, np.cumsum(cnt)[:-1]], cnt) + np.arange(cnt.sum())
+            rays.append(rep)
+            fcs.append(fidx[pos])
+        if rays:
+            consider(np.concatenate(rays), np.concatenate(fcs))
+    best_t[best_f < 0] = np.nan
+    return best_f, best_b, best_t
+
+
+# ----------------------------------------------------------------------------- refinement
+
+def _farthest_points(points, k, seed_index=0):
+    """Indices (k,) of a farthest-point sample of (n, 3) points."""
+    k = min(k, len(points))
+    idx = np.empty(k, np.int64)
+    idx[0] = seed_index
+    d = np.linalg.norm(points - points[seed_index], axis=1)
+    for i in range(1, k):
+        idx[i] = int(np.argmax(d))
+        np.minimum(d, np.linalg.norm(points - points[idx[i]], axis=1), out=d)
+    return idx
+
+
+def refine_reference(reference_vertices, reference_faces, scan_vertices, scan_faces, params,
+                     tree=None):
+    """Smooth non-rigid ICP of the reference onto the (warped) scan.
+
+    The displacement field is d(x) = Σ_k c_k exp(−||x − x_k||² / 2σ²) on
+    ``params.refine_nodes`` farthest-point nodes x_k of the reference, fitted
+    each round by ridge-regularised least squares to point-to-plane targets:
+    each moved reference vertex goes to its projection on the tangent plane of
+    the nearest scan vertex, pairs rejected by distance (> refine_max_distance
+    and > 3 × median), normal (> 60°) and the scan border.
+
+    Parameters
+    ----------
+    reference_vertices : (V, 3) float, mm
+    reference_faces : (F, 3) int
+    scan_vertices : (n, 3) float, mm (warped frame)
+    scan_faces : (m, 3) int
+    params : ResampleParams
+
+    Returns
+    -------
+    moved : (V, 3) float
+        The refined reference, mm.
+    normals : (V, 3) float
+        Its unit vertex normals.
+    """
+    from scipy.spatial import cKDTree
+    from scipy.linalg import cho_factor, cho_solve
+
+    X = reference_vertices
+    if tree is None:
+        tree = cKDTree(scan_vertices)
+    snormals = vertex_normals(scan_vertices, scan_faces)
+    border = boundary_vertices(len(scan_vertices), scan_faces)
+    # orientation of the scan's normals relative to the reference's
+    nodes = X[_farthest_points(X, params.refine_nodes)]
+    s2 = 2.0 * params.refine_sigma ** 2
+    d2 = ((X[:, None, :] - nodes[None, :, :]) ** 2).sum(-1)
+    Phi = np.exp(-d2 / s2)                                   # (V, K)
+    Knn = np.exp(-((nodes[:, None] - nodes[None]) ** 2).sum(-1) / s2)
+    coef = np.zeros((len(nodes), 3))
+    moved = X.copy()
+    mnormals = vertex_normals(moved, reference_faces)
+    cos_min = np.cos(np.deg2rad(60.0))
+    sign = None
+    for it in range(params.refine_iterations):
+        dist, nn = tree.query(moved, k=1)
+        sn = snormals[nn]
+        if sign is None:
+            sign = 1.0 if np.median(np.einsum("ij,ij->i", sn, mnormals)) >= 0 else -1.0
+        sn = sn * sign
+        ok = (~border[nn]) & (np.einsum("ij,ij->i", sn, mnormals) >= cos_min)
+        lim = min(params.refine_max_distance, 3.0 * max(np.median(dist[ok]) if ok.any() else 0, 0.5))
+        ok &= dist <= lim
+        if ok.sum() < 3 * len(nodes) // 4:
+            break
+        # point-to-plane target: projection of the moved vertex on the scan's tangent plane
+        off = np.einsum("ij,ij->i", scan_vertices[nn] - moved, sn)
+        target = moved + off[:, None] * sn                   # (V, 3)
+        A = Phi[ok]
+        w = float(ok.sum())
+        lhs = A.T @ A + params.refine_smooth * w / len(nodes) * Knn
+        lhs[np.diag_indices_from(lhs)] += 1e-8 * w
+        rhs = A.T @ (target[ok] - X[ok])
+        coef = cho_solve(cho_factor(lhs), rhs)
+        moved = X + Phi @ coef
+        mnormals = vertex_normals(moved, reference_faces)
+    return moved, mnormals
+
+
+# ----------------------------------------------------------------------------- the stage
+
+def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(), fill=None):
+    """Resample the scan in the reference topology (DESIGN.md §2.4).
+
+    Parameters
+    ----------
+    warped_vertices : (n, 3) float
+        The scan after the warp (reference frame), mm.
+    faces : (m, 3) int
+        The scan's triangles.
+    vertices : (n, 3) float
+        The unwarped scan (scan frame), mm.
+    reference : stages.reference.Reference
+    params : ResampleParams
+    fill : (V, 3) float, optional
+        Positions (scan frame, mm) for missing vertices (e.g. the reference
+        carried back by the inverse warp); NaN if not given.
+
+    Returns
+    -------
+    ResampleResult
+
+    Raises
+    ------
+    ScanError
+        Stage ``resample``: ``no_faces`` (nothing to hit), ``too_little_data``
+        (fewer than 5% of the reference vertices found a hit).
+    """
+    import trimesh
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+    from scipy.spatial import cKDTree
+
+    W = np.asarray(warped_vertices, dtype=np.float64)
+    S = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces)
+    if W.ndim != 2 or W.shape[1] != 3 or S.shape != W.shape:
+        raise ValueError(f"warped_vertices {W.shape} and vertices {S.shape} must both be (n, 3)")
+    if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
+        raise ScanError("resample", "no_faces", "the scan has no triangles to cast rays on")
+    if F.min() < 0 or F.max() >= len(W):
+        raise ValueError("faces index out of range")
+    F = F.astype(np.int64)
+    V = reference.n_vertices
+    if fill is not None:
+        fill = np.asarray(fill, dtype=np.float64)
+        if fill.shape != (V, 3):
+            raise ValueError(f"fill must have shape ({V}, 3), got {fill.shape}")
+
+    fn, _ = face_normals(W, F)
+    intersector = RayMeshIntersector(trimesh.Trimesh(W, F, process=False))
+    tree = cKDTree(W)
+    ref_v = np.asarray(reference.vertices, dtype=np.float64)
+    ref_n = np.asarray(reference.normals, dtype=np.float64)
+    # the scan's triangle winding may be either way round: orient by the nearest hits
+    fi, ri = intersector.intersects_id(ref_v - params.t_max * ref_n, ref_n,
+                                       multiple_hits=False, return_locations=False)
+    if len(fi) and np.median(np.einsum("ij,ij->i", fn[fi], ref_n[ri])) < 0:
+        fn = -fn
+
+    origins, dirs = ref_v, ref_n
+    if params.method == "refined" and params.refine_iterations > 0:
+        if np.median(tree.query(ref_v, k=1)[0]) < params.t_max:
+            origins, dirs = refine_reference(ref_v, np.asarray(reference.faces, np.int64), W,
+                                             F, params, tree=tree)
+    tri, bary, t = cast_normals(W, F, origins, dirs, params.t_max, params.max_angle,
+                                intersector=intersector, tree=tree, fnormals=fn)
+    valid = tri >= 0
+    if valid.mean() < 0.05:
+        raise ScanError("resample", "too_little_data",
+                        f"only {int(valid.sum())} of {V} reference vertices hit the warped scan "
+                        f"within {params.t_max:g} mm")
+    registered = np.full((V, 3), np.nan)
+    registered[valid] = np.einsum("ij,ijk->ik", bary[valid], S[F[tri[valid]]])
+    if fill is not None:
+        registered[~valid] = fill[~valid]
+    return ResampleResult(registered=registered, valid=valid, triangle=tri, barycentric=bary,
+                          distance=t, origins=origins)
