@@ -1,0 +1,251 @@
+"""Per-scan quality-control signals and the rules that flag a scan (DESIGN.md §2.6).
+
+Pure functions on arrays (mm). The signals come from what the registration
+stages already produced (cleanup removals, landmark residuals, resampling hits)
+plus two checks of their own: a double-surface detector (rays cast along the
+registered face's normals that meet the scan twice with the same facing) and a
+size check (similarity scale of the registered face against the reference).
+The model's χ² outlier test lives with the model, not here.
+"""
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+# reason codes written to a scan's ``flags`` (one per rule)
+REASONS = {
+    "low_coverage": "fraction of valid reference vertices below min_coverage",
+    "landmark_residual": "median or worst landmark residual above its bound",
+    "registration_residual": "median registered-to-scan distance above its bound",
+    "double_surface": "rays along the face normals meet the scan twice (two copies of the face)",
+    "scale": "registered face much smaller or larger than the reference (wrong units?)",
+    "cleanup_removed": "cleanup removed too large a share of the scan",
+}
+
+
+@dataclass(frozen=True)
+class QualityThresholds:
+    """Bounds beyond which a registered scan is ``flagged`` (catalog ``quality:``).
+
+    Lengths in mm, fractions in [0, 1], scale as a ratio to the reference.
+    """
+
+    min_coverage: float = 0.5
+    max_landmark_median: float = 2.0
+    max_landmark_worst: float = 8.0
+    max_registration_residual: float = 2.0
+    max_double_surface: float = 0.15
+    min_scale: float = 0.75
+    max_scale: float = 1.33
+    max_cleanup_removed: float = 0.5
+    # parameters of the double-surface rays
+    ray_reach: float = 80.0
+    ray_gap: float = 5.0
+    ray_max_angle: float = 45.0
+    ray_frontal: float = 0.7
+    ray_samples: int = 1500
+
+    @classmethod
+    def from_mapping(cls, mapping):
+        """Thresholds from a dict (the catalog's ``quality:`` section); unknown keys raise ValueError."""
+        mapping = dict(mapping or {})
+        known = {f.name: f for f in fields(cls)}
+        bad = sorted(set(mapping) - set(known))
+        if bad:
+            raise ValueError(f"unknown quality threshold(s): {', '.join(bad)} "
+                             f"(known: {', '.join(known)})")
+        out = {}
+        for k, v in mapping.items():
+            typ = int if known[k].type in (int, "int") else float
+            try:
+                out[k] = typ(v)
+            except (TypeError, ValueError):
+                raise ValueError(f"quality threshold {k} must be a number, got {v!r}")
+        return cls(**out)
+
+
+def vertex_normals(vertices, faces):
+    """Unit area-weighted vertex normals.
+
+    vertices (n, 3) float, faces (m, 3) int -> (n, 3) float (zero for isolated vertices).
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+
+
+def double_surface_fraction(points, normals, scan_vertices, scan_faces, reach=80.0, gap=5.0,
+                            max_angle=45.0, samples=1500, frontal=0.7, seed=0):
+    """Fraction of face points whose normal line meets the scan a second time with the same facing.
+
+    For each point x with unit normal n, the segment x + t n, t in [-reach, reach], is
+    intersected with the scan; a hit counts as a second surface when |t| > ``gap`` and the
+    hit triangle's normal is within ``max_angle`` degrees of n. A single face scan is met
+    once along the normal; a scan holding two copies of the face some cm apart is met twice.
+    Only frontal points are tested (n · mean normal > ``frontal``): lines through the sides
+    of the nose or the lips may cross the face itself twice.
+
+    Parameters
+    ----------
+    points, normals : (k, 3) float
+        Registered face points (scan frame, mm) and their unit normals (out of the face).
+    scan_vertices : (n, 3) float, scan_faces : (m, 3) int
+        The cleaned scan (same frame, mm).
+    reach, gap : float
+        Ray half-length and the minimum distance of a second hit, mm.
+    max_angle : float
+        Largest angle (degrees) between n and a hit's normal to count as the same facing.
+    samples : int
+        At most this many points are tested (a fixed random subset, ``seed``).
+
+    Returns
+    -------
+    float in [0, 1] (0.0 when no points or no scan faces).
+    """
+    import trimesh
+
+    p = np.asarray(points, dtype=np.float64)
+    n = np.asarray(normals, dtype=np.float64)
+    ok = np.isfinite(p).all(1) & np.isfinite(n).all(1) & (np.linalg.norm(n, axis=1) > 0.5)
+    p, n = p[ok], n[ok]
+    faces = np.asarray(scan_faces, dtype=np.int64)
+    if len(p) == 0 or len(faces) == 0:
+        return 0.0
+    forward = n.mean(0)
+    forward /= max(np.linalg.norm(forward), 1e-12)
+    keep = n @ forward > frontal
+    p, n = p[keep], n[keep]
+    if len(p) == 0:
+        return 0.0
+    if len(p) > samples:
+        idx = np.random.default_rng(seed).choice(len(p), samples, replace=False)
+        p, n = p[idx], n[idx]
+    mesh = trimesh.Trimesh(np.asarray(scan_vertices, dtype=np.float64), faces, process=False)
+    origins = p - reach * n
+    loc, ray_idx, tri_idx = mesh.ray.intersects_location(origins, n, multiple_hits=True)
+    if len(ray_idx) == 0:
+        return 0.0
+    t = np.einsum("ij,ij->i", loc - p[ray_idx], n[ray_idx])
+    facing = np.einsum("ij,ij->i", mesh.face_normals[tri_idx], n[ray_idx])
+    second = (np.abs(t) > gap) & (np.abs(t) <= reach) & (facing >= np.cos(np.radians(max_angle)))
+    return float(np.unique(ray_idx[second]).size / len(p))
+
+
+def similarity_scale(points, reference_points):
+    """Size of ``points`` relative to ``reference_points`` (RMS distance to the centroid ratio).
+
+    points, reference_points : (k, 3) float, corresponding rows -> float (nan when k < 3).
+    """
+    a = np.asarray(points, dtype=np.float64)
+    b = np.asarray(reference_points, dtype=np.float64)
+    if len(a) < 3:
+        return float("nan")
+    ra = np.sqrt(((a - a.mean(0)) ** 2).sum(1).mean())
+    rb = np.sqrt(((b - b.mean(0)) ** 2).sum(1).mean())
+    return float(ra / rb) if rb > 0 else float("nan")
+
+
+def quality_signals(*, reference_vertices, reference_faces, registered, valid, distance=None,
+                    landmark_residual=None, removed=None, n_input_vertices=None,
+                    scan_vertices=None, scan_faces=None, thresholds=None):
+    """The QC signals of one registered scan.
+
+    Parameters
+    ----------
+    reference_vertices : (V, 3) float, reference_faces : (F, 3) int
+        The reference template (mm).
+    registered : (V, 3) float
+        Registered face in the scan's frame (mm); rows of invalid vertices are ignored.
+    valid : (V,) bool
+        Reference vertices that found the scan (resampling, §2.4).
+    distance : (V,) float, optional
+        |t| of each resampling hit (mm): the registration residual, warped reference to scan.
+    landmark_residual : (L,) float, optional
+        Per-landmark ICP residual (mm, §2.2).
+    removed : dict[str, int], optional
+        Cleanup removal counts (§2.1); vertex counts are summed over keys naming vertices.
+    n_input_vertices : int, optional
+        Vertices of the raw scan (for the removed share).
+    scan_vertices : (n, 3) float, scan_faces : (m, 3) int, optional
+        Cleaned scan, for the double-surface test.
+    thresholds : QualityThresholds, optional
+        Only the ray parameters are used here.
+
+    Returns
+    -------
+    dict of plain floats/ints: coverage, landmark_median, landmark_worst, landmark_worst_index,
+    registration_residual, registration_p95, double_surface, scale, cleanup_removed,
+    cleanup_removed_fraction (nan where an input is missing).
+    """
+    th = thresholds or QualityThresholds()
+    nan = float("nan")
+    ref = np.asarray(reference_vertices, dtype=np.float64)
+    reg = np.asarray(registered, dtype=np.float64)
+    val = np.asarray(valid, dtype=bool) & np.isfinite(reg).all(1)
+    out = {"coverage": float(val.mean()) if len(val) else 0.0}
+
+    if landmark_residual is not None and len(landmark_residual):
+        r = np.asarray(landmark_residual, dtype=np.float64)
+        fin = np.where(np.isfinite(r), r, np.inf)
+        out["landmark_median"] = float(np.median(fin))
+        out["landmark_worst"] = float(fin.max())
+        out["landmark_worst_index"] = int(fin.argmax())
+    else:
+        out.update(landmark_median=nan, landmark_worst=nan, landmark_worst_index=-1)
+
+    if distance is not None and val.any():
+        d = np.abs(np.asarray(distance, dtype=np.float64)[val])
+        d = d[np.isfinite(d)]
+        out["registration_residual"] = float(np.median(d)) if len(d) else nan
+        out["registration_p95"] = float(np.percentile(d, 95)) if len(d) else nan
+    else:
+        out.update(registration_residual=nan, registration_p95=nan)
+
+    out["scale"] = similarity_scale(reg[val], ref[val]) if val.sum() >= 3 else nan
+
+    if scan_vertices is not None and scan_faces is not None and val.sum() >= 3:
+        normals = vertex_normals(reg, reference_faces)
+        out["double_surface"] = double_surface_fraction(
+            reg[val], normals[val], scan_vertices, scan_faces, reach=th.ray_reach,
+            gap=th.ray_gap, max_angle=th.ray_max_angle, samples=th.ray_samples,
+            frontal=th.ray_frontal)
+    else:
+        out["double_surface"] = nan
+
+    if removed:
+        total = int(sum(int(v) for k, v in removed.items() if "vert" in k.lower()) or
+                    sum(int(v) for v in removed.values()))
+        out["cleanup_removed"] = total
+        out["cleanup_removed_fraction"] = (float(total / n_input_vertices)
+                                           if n_input_vertices else nan)
+    else:
+        out.update(cleanup_removed=0 if removed is not None else -1,
+                   cleanup_removed_fraction=0.0 if removed is not None else nan)
+    return out
+
+
+def flag_reasons(signals, thresholds):
+    """Reason codes (keys of ``REASONS``) of the rules a scan's signals break; [] when none.
+
+    A missing (nan) signal breaks no rule.
+    """
+    s, t = signals, thresholds
+    g = lambda k: float(s.get(k, float("nan")))  # noqa: E731
+    reasons = []
+    if g("coverage") < t.min_coverage:
+        reasons.append("low_coverage")
+    if g("landmark_median") > t.max_landmark_median or g("landmark_worst") > t.max_landmark_worst:
+        reasons.append("landmark_residual")
+    if g("registration_residual") > t.max_registration_residual:
+        reasons.append("registration_residual")
+    if g("double_surface") > t.max_double_surface:
+        reasons.append("double_surface")
+    if g("scale") < t.min_scale or g("scale") > t.max_scale:
+        reasons.append("scale")
+    if g("cleanup_removed_fraction") > t.max_cleanup_removed:
+        reasons.append("cleanup_removed")
+    return reasons

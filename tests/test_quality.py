@@ -1,0 +1,115 @@
+"""QC signals and flag rules (stages/quality.py) on constructed inputs."""
+import numpy as np
+import pytest
+
+from pipeline.reference import load_reference
+from stages.quality import (REASONS, QualityThresholds, double_surface_fraction, flag_reasons,
+                            quality_signals, similarity_scale, vertex_normals)
+
+
+@pytest.fixture(scope="module")
+def ref():
+    return load_reference()
+
+
+def _rotation(yaw_deg):
+    a = np.radians(yaw_deg)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+def _scan_of(ref, rng, noise=0.2):
+    """A 'scan': the reference face, posed, with range noise and a hole."""
+    R, t = _rotation(25.0), np.array([5.0, -30.0, 400.0])
+    v = ref.vertices @ R.T + t + rng.normal(0, noise, ref.vertices.shape)
+    return v, np.asarray(ref.faces), R, t
+
+
+def test_clean_registered_scan_is_not_flagged(ref):
+    rng = np.random.default_rng(0)
+    v, f, R, t = _scan_of(ref, rng)
+    valid = np.ones(ref.n_vertices, bool)
+    valid[rng.choice(ref.n_vertices, 500, replace=False)] = False
+    s = quality_signals(reference_vertices=ref.vertices, reference_faces=ref.faces,
+                        registered=v, valid=valid, distance=np.abs(rng.normal(0, 0.3, len(v))),
+                        landmark_residual=np.abs(rng.normal(0, 0.5, 68)),
+                        removed={"duplicate_vertices": 3, "small_component_vertices": 40},
+                        n_input_vertices=len(v) + 43, scan_vertices=v, scan_faces=f)
+    assert s["coverage"] == pytest.approx(1 - 500 / ref.n_vertices)
+    assert s["scale"] == pytest.approx(1.0, abs=0.01)
+    assert s["cleanup_removed"] == 43
+    assert s["double_surface"] < 0.05
+    assert 0 <= s["landmark_worst_index"] < 68
+    assert flag_reasons(s, QualityThresholds()) == []
+
+
+def test_double_surface_scan_is_flagged(ref):
+    """Two copies of the face 40 mm apart (misaligned views) vs the single face."""
+    rng = np.random.default_rng(1)
+    v, f, R, t = _scan_of(ref, rng)
+    n = vertex_normals(v, f)
+    single = double_surface_fraction(v, n, v, f)
+    fractions = []
+    for d in ([0, 0, 40.0], [40.0, 0, 0], [0, 40.0, 0], rng.normal(size=3)):
+        d = 40.0 * np.asarray(d) / np.linalg.norm(d)
+        v2, f2 = np.vstack([v, v + R @ d]), np.vstack([f, f + len(v)])
+        fractions.append(double_surface_fraction(v, n, v2, f2))
+    th = QualityThresholds()
+    assert single < 0.05
+    assert min(fractions) > th.max_double_surface, fractions
+    valid = np.ones(len(v), bool)
+    s = quality_signals(reference_vertices=ref.vertices, reference_faces=ref.faces,
+                        registered=v, valid=valid, scan_vertices=np.vstack([v, v + R @ [0, 0, 40.0]]),
+                        scan_faces=np.vstack([f, f + len(v)]))
+    assert flag_reasons(s, th) == ["double_surface"]
+
+
+def test_scale_signal_catches_wrong_units(ref):
+    v = ref.vertices / 1000.0  # a scan in metres read as mm, registered onto itself
+    assert similarity_scale(v, ref.vertices) == pytest.approx(1e-3)
+    s = quality_signals(reference_vertices=ref.vertices, reference_faces=ref.faces,
+                        registered=v, valid=np.ones(len(v), bool))
+    assert "scale" in flag_reasons(s, QualityThresholds())
+
+
+def test_flag_rules_on_constructed_signals():
+    th = QualityThresholds()
+    good = dict(coverage=0.9, landmark_median=0.8, landmark_worst=3.0, registration_residual=0.4,
+                double_surface=0.01, scale=1.05, cleanup_removed_fraction=0.02)
+    assert flag_reasons(good, th) == []
+    cases = {
+        "low_coverage": dict(coverage=0.1),
+        "landmark_residual": dict(landmark_worst=th.max_landmark_worst + 1),
+        "registration_residual": dict(registration_residual=th.max_registration_residual * 3),
+        "double_surface": dict(double_surface=0.6),
+        "scale": dict(scale=0.001),
+        "cleanup_removed": dict(cleanup_removed_fraction=0.9),
+    }
+    assert set(cases) == set(REASONS)
+    for reason, change in cases.items():
+        assert flag_reasons({**good, **change}, th) == [reason]
+    assert flag_reasons({**good, "landmark_median": th.max_landmark_median * 2},
+                        th) == ["landmark_residual"]
+    # a missing signal (nan) breaks no rule; several broken rules give several reasons
+    assert flag_reasons({k: float("nan") for k in good}, th) == []
+    both = flag_reasons({**good, "coverage": 0.05, "scale": 5.0}, th)
+    assert both == ["low_coverage", "scale"]
+
+
+def test_thresholds_from_catalog_mapping():
+    th = QualityThresholds.from_mapping({"min_coverage": "0.7", "ray_samples": 200})
+    assert th.min_coverage == 0.7 and th.ray_samples == 200 and isinstance(th.ray_samples, int)
+    assert QualityThresholds.from_mapping(None) == QualityThresholds()
+    with pytest.raises(ValueError, match="unknown quality threshold"):
+        QualityThresholds.from_mapping({"min_coverge": 0.5})
+    with pytest.raises(ValueError, match="must be a number"):
+        QualityThresholds.from_mapping({"min_coverage": "high"})
+
+
+def test_inputs_not_mutated(ref):
+    v = ref.vertices.copy()
+    v.setflags(write=False)
+    valid = np.ones(len(v), bool)
+    valid.setflags(write=False)
+    s = quality_signals(reference_vertices=ref.vertices, reference_faces=ref.faces, registered=v,
+                        valid=valid, scan_vertices=v, scan_faces=ref.faces)
+    assert s["coverage"] == 1.0 and np.isnan(s["landmark_median"])
