@@ -1,0 +1,314 @@
+"""Synthetic scans with exact ground truth, and databases of them on disk.
+
+A scan is made as in DESIGN.md §3: identity w ~ N(0, I_100), optional mild
+expression, a random pose, a virtual range scan of the posed ICT face/head/neck
+surface (:mod:`data_synth.scanner`), then defects (:mod:`data_synth.defects`).
+Everything is drawn from ``numpy.random.default_rng(seed)``: the same seed and
+profile give the same scan, bit for bit.
+"""
+import io
+import json
+import os
+import zipfile
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import defects as D
+from .face import N_REF, apply_pose, load_ict, neutral_face, pose_matrix
+from .scanner import range_scan
+
+COVER_DISTANCE = 1.5   # mm: a reference vertex is covered when scan surface is this close
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Parameters of a scan profile (angles in degrees, lengths in mm)."""
+
+    name: str
+    yaw: float = 0.0
+    pitch: float = 0.0
+    roll: float = 0.0
+    scale: float = 0.0                 # scale drawn from 1 +- scale
+    translation: float = 0.0           # each axis uniform in +- translation
+    noise: float = 0.2                 # range noise sigma along the ray
+    target_points: int = 35000         # ray hits wanted before defects
+    holes: tuple = (0, 0)              # number of hole blobs, inclusive range
+    hole_radius: tuple = (4.0, 12.0)
+    dropout: dict = field(default_factory=dict)   # dark area -> probability
+    spikes: float = 0.0                # fraction of vertices
+    spike_length: tuple = (3.0, 10.0)
+    fragments: tuple = (0, 0)
+    fragment_size: tuple = (4, 10)     # grid vertices per side
+    expression_prob: float = 0.0
+    expression_count: tuple = (1, 3)
+    expression_weight: tuple = (0.1, 0.5)
+    missing: tuple = (0.0, 0.0)        # fraction of face hits missing in total (occlusion tops up)
+
+
+PROFILES = {
+    "clean": Profile("clean", noise=0.1, target_points=35000),
+    "realistic": Profile(
+        "realistic", yaw=30, pitch=15, roll=10, translation=500, noise=0.2,
+        target_points=36500, holes=(2, 5), dropout=dict(eye=0.6, brow=0.4, nostril=0.5),
+        spikes=0.005, fragments=(1, 3), expression_prob=0.4),
+    "hard": Profile(
+        "hard", yaw=45, pitch=20, roll=20, scale=0.15, translation=500, noise=0.3,
+        target_points=40000, holes=(3, 6), hole_radius=(6.0, 16.0),
+        dropout=dict(eye=0.9, brow=0.7, nostril=0.8), spikes=0.02, spike_length=(3.0, 25.0),
+        fragments=(2, 5), fragment_size=(5, 14), expression_prob=0.5,
+        expression_weight=(0.1, 0.6), missing=(0.1, 0.28)),
+}
+
+
+@dataclass
+class Scan:
+    """One synthetic scan.
+
+    Attributes
+    ----------
+    vertices : (n, 3) float64
+        Scan vertices in the scanner frame, mm (float32-representable, so a
+        PLY round trip is exact).
+    faces : (m, 3) int64
+    truth : dict
+        ``reference_vertices`` (6706, 3) true places of the reference vertices
+        in the scan frame; ``landmarks`` (68, 3); ``covered`` (6706,) bool
+        (scan surface within 1.5 mm, spikes and fragments excluded);
+        ``identity`` (100,); ``expression`` (53,); ``pose`` (4, 4) neutral
+        frame -> scan frame (x' = s R x + t); ``units`` ``'mm'``;
+        ``vertex_kind`` (n,) int8 (0 surface, 1 spike, 2 fragment);
+        ``viewpoint`` (3,) the scanner position; ``defects`` JSON string.
+    meta : dict
+        ``profile``, ``seed``, ``n_vertices``, ``n_faces``, ``defects`` (one-line summary).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    truth: dict
+    meta: dict
+
+
+def _profile(profile):
+    if isinstance(profile, Profile):
+        return profile
+    try:
+        return PROFILES[profile]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown profile {profile!r} (use one of {', '.join(PROFILES)})")
+
+
+def make_scan(seed: int, profile: str = "realistic") -> Scan:
+    """Make one synthetic scan with its ground truth.
+
+    Parameters
+    ----------
+    seed : int
+        Non-negative; the same (seed, profile) gives the same scan.
+    profile : {'clean', 'realistic', 'hard'} or Profile
+
+    Returns
+    -------
+    Scan
+    """
+    spec = _profile(profile)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    rng = np.random.default_rng(int(seed))
+    ict = load_ict()
+    src_faces = ict["faces"]
+
+    identity = rng.standard_normal(100)
+    expression = np.zeros(53)
+    if rng.random() < spec.expression_prob:
+        k = int(rng.integers(spec.expression_count[0], spec.expression_count[1] + 1))
+        ids = rng.choice(53, size=k, replace=False)
+        expression[ids] = rng.uniform(*spec.expression_weight, size=k)
+
+    yaw, pitch, roll = (rng.uniform(-a, a) if a else 0.0
+                        for a in (spec.yaw, spec.pitch, spec.roll))
+    scale = 1.0 + (rng.uniform(-spec.scale, spec.scale) if spec.scale else 0.0)
+    t = rng.uniform(-spec.translation, spec.translation, 3) if spec.translation else np.zeros(3)
+    pose = pose_matrix(yaw, pitch, roll, scale, t)
+    posed = apply_pose(pose, neutral_face(identity, expression))
+    viewpoint = t + [rng.uniform(-20, 20), rng.uniform(-20, 20), rng.uniform(700, 900)]
+
+    raw = range_scan(posed, src_faces, viewpoint, target_points=spec.target_points)
+    n = len(raw.points)
+    lateral = float(np.median(raw.ranges) * raw.spacing)
+    nearest_src = src_faces[raw.triangle, raw.barycentric.argmax(1)]
+    face_hit = nearest_src < N_REF
+    record = []
+
+    # --- missing data: dark-area drop-outs, hole blobs, occlusion (hard) ---
+    remove, rec = D.dark_dropouts(raw, src_faces, spec.dropout, rng)
+    record += rec
+    nh = int(rng.integers(spec.holes[0], spec.holes[1] + 1))
+    hole, rec = D.hole_blobs(raw.points, np.flatnonzero(face_hit & ~remove), nh, rng,
+                             radius_range=tuple(r * scale for r in spec.hole_radius))
+    remove |= hole
+    record += rec
+    if spec.missing[1] > 0:
+        occ, rec = D.occlusion(raw.points, face_hit, remove, rng.uniform(*spec.missing), rng)
+        remove |= occ
+        record.append(rec)
+
+    faces = raw.faces[~remove[raw.faces].any(1)]
+    used = np.zeros(n, bool)
+    used[faces.ravel()] = True
+    remap = np.cumsum(used) - 1
+    faces = remap[faces]
+    pts, dirs = raw.points[used], raw.directions[used]
+    face_frac_missing = 1.0 - (face_hit & used).sum() / max(face_hit.sum(), 1)
+
+    # --- range noise, spikes ---
+    pts = pts + dirs * rng.normal(0.0, spec.noise, (len(pts), 1))
+    kind = np.zeros(len(pts), np.int8)
+    if spec.spikes > 0:
+        si, off = D.spikes(len(pts), spec.spikes, spec.spike_length, rng)
+        pts[si] += dirs[si] * off[:, None]
+        kind[si] = D.SPIKE
+        record.append(dict(kind="spikes", count=int(len(si)),
+                           length_mm=[float(spec.spike_length[0]), float(spec.spike_length[1])]))
+
+    # --- floating fragments ---
+    nf = int(rng.integers(spec.fragments[0], spec.fragments[1] + 1))
+    if nf:
+        fv, ff, rec = D.fragments(pts, nf, lateral, rng, size_range=spec.fragment_size)
+        faces = np.concatenate([faces, ff + len(pts)])
+        pts = np.concatenate([pts, fv])
+        kind = np.concatenate([kind, np.full(len(fv), D.FRAGMENT, np.int8)])
+        record += rec
+
+    vertices = pts.astype(np.float32).astype(np.float64)
+    faces = faces.astype(np.int64)
+
+    ref = posed[:N_REF]
+    real = faces[(kind[faces] == D.SURFACE).all(1)]
+    covered = D.surface_distance(ref, vertices, real) <= COVER_DISTANCE
+    record.append(dict(kind="noise", sigma_mm=spec.noise))
+    summary = _summary(record, expression, face_frac_missing)
+    truth = dict(
+        reference_vertices=ref, landmarks=ref[ict["landmarks"]], covered=covered,
+        identity=identity, expression=expression, pose=pose, units="mm",
+        vertex_kind=kind, viewpoint=np.asarray(viewpoint, np.float64),
+        defects=json.dumps(record, sort_keys=True),
+    )
+    meta = dict(profile=spec.name, seed=int(seed), n_vertices=int(len(vertices)),
+                n_faces=int(len(faces)), defects=summary,
+                pose=dict(yaw=round(yaw, 3), pitch=round(pitch, 3), roll=round(roll, 3),
+                          scale=round(scale, 4)))
+    return Scan(vertices=vertices, faces=faces, truth=truth, meta=meta)
+
+
+def _summary(record, expression, missing):
+    count = {}
+    for r in record:
+        count[r["kind"]] = count.get(r["kind"], 0) + 1
+    parts = [f"holes={count.get('hole', 0)}"]
+    drop = [r["area"] for r in record if r["kind"] == "dropout"]
+    parts.append("dropouts=" + ("+".join(drop) if drop else "none"))
+    sp = [r["count"] for r in record if r["kind"] == "spikes"]
+    parts.append(f"spikes={sp[0] if sp else 0}")
+    parts.append(f"fragments={count.get('fragment', 0)}")
+    if count.get("occlusion"):
+        parts.append("occlusion=yes")
+    parts.append(f"face_missing={missing:.3f}")
+    parts.append(f"expression={int(np.count_nonzero(expression))}")
+    parts.append(f"noise={[r['sigma_mm'] for r in record if r['kind'] == 'noise'][0]}")
+    return ";".join(parts)
+
+
+def scan_seed(seed, index):
+    """Seed of scan ``index`` of a database made with ``seed`` (independent of n)."""
+    ss = np.random.SeedSequence([int(seed), int(index)])
+    return int(ss.generate_state(1, np.uint32)[0])
+
+
+def scan_id(profile, seed, index):
+    """Database scan id, e.g. ``realistic-0-0007``."""
+    return f"{profile}-{int(seed)}-{int(index):04d}"
+
+
+def save_npz(path, arrays):
+    """Write a compressed ``.npz`` whose bytes depend only on ``arrays`` (fixed zip timestamps)."""
+    tmp = f"{os.fspath(path)}.tmp{os.getpid()}"
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for key in sorted(arrays):
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.asarray(arrays[key]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            zf.writestr(info, buf.getvalue())
+    os.replace(tmp, path)
+
+
+def _write_one(args):
+    out, profile, seed, index = args
+    from pipeline.io import write_ply
+
+    sid = scan_id(profile, seed, index)
+    s = make_scan(scan_seed(seed, index), profile)
+    write_ply(os.path.join(out, "scans", f"{sid}.ply"), s.vertices, s.faces,
+              comment=f"mfm data_synth {sid} profile={profile} units=mm")
+    save_npz(os.path.join(out, "truth", f"{sid}.npz"), s.truth)
+    return dict(scan_id=sid, file=f"scans/{sid}.ply", truth=f"truth/{sid}.npz",
+                profile=profile, seed=s.meta["seed"], defects=s.meta["defects"],
+                n_vertices=s.meta["n_vertices"], n_faces=s.meta["n_faces"])
+
+
+def write_database(out, n, seed=0, profile="realistic", progress=True, workers=1):
+    """Write ``n`` synthetic scans with their truth and a manifest.
+
+    Writes ``OUT/scans/<scan_id>.ply`` (binary PLY, mm), ``OUT/truth/<scan_id>.npz``
+    (the :class:`Scan` truth dict) and ``OUT/manifest.csv``. Scan i depends only
+    on (seed, i, profile), not on n.
+
+    Parameters
+    ----------
+    out : str or PathLike
+    n : int
+        Number of scans, >= 1.
+    seed : int
+    profile : {'clean', 'realistic', 'hard'}
+    progress : bool
+        Show a progress bar on stderr.
+    workers : int
+        Processes; 1 = in this process.
+
+    Returns
+    -------
+    pandas.DataFrame
+        The manifest: scan_id, file, truth, profile, seed (per scan: pass it to
+        :func:`make_scan`), defects, n_vertices, n_faces.
+    """
+    import pandas as pd
+    from tqdm import tqdm
+
+    _profile(profile)
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n must be an integer >= 1, got {n!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    out = os.fspath(out)
+    for sub in ("scans", "truth"):
+        os.makedirs(os.path.join(out, sub), exist_ok=True)
+    jobs = [(out, profile, int(seed), i) for i in range(int(n))]
+    bar = tqdm(total=len(jobs), desc=f"synth {profile}", unit="scan", disable=not progress)
+    rows = []
+    if workers and workers > 1 and len(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+            for row in ex.map(_write_one, jobs, chunksize=4):
+                rows.append(row)
+                bar.update()
+    else:
+        for job in jobs:
+            rows.append(_write_one(job))
+            bar.update()
+    bar.close()
+    manifest = pd.DataFrame(rows)
+    manifest.to_csv(os.path.join(out, "manifest.csv"), index=False)
+    return manifest
