@@ -21,6 +21,10 @@ REASONS = {
     "cleanup_removed": "cleanup removed too large a share of the scan",
 }
 
+# cleanup removal kinds that count vertices (stages.cleanup.CleanupResult.removed)
+REMOVED_VERTEX_KINDS = ("duplicate_vertices", "unreferenced_vertices", "small_components",
+                        "spikes")
+
 
 @dataclass(frozen=True)
 class QualityThresholds:
@@ -131,6 +135,10 @@ def double_surface_fraction(points, normals, scan_vertices, scan_faces, reach=80
         return 0.0
     t = np.einsum("ij,ij->i", loc - p[ray_idx], n[ray_idx])
     facing = np.einsum("ij,ij->i", mesh.face_normals[tri_idx], n[ray_idx])
+    # the scan's winding may be either way round: orient it by the hits next to the points
+    near = np.abs(t) < gap
+    if near.any() and np.median(facing[near]) < 0:
+        facing = -facing
     second = (np.abs(t) > gap) & (np.abs(t) <= reach) & (facing >= np.cos(np.radians(max_angle)))
     return float(np.unique(ray_idx[second]).size / len(p))
 
@@ -167,7 +175,7 @@ def quality_signals(*, reference_vertices, reference_faces, registered, valid, d
     landmark_residual : (L,) float, optional
         Per-landmark ICP residual (mm, §2.2).
     removed : dict[str, int], optional
-        Cleanup removal counts (§2.1); vertex counts are summed over keys naming vertices.
+        Cleanup removal counts (§2.1); the kinds in ``REMOVED_VERTEX_KINDS`` are summed.
     n_input_vertices : int, optional
         Vertices of the raw scan (for the removed share).
     scan_vertices : (n, 3) float, scan_faces : (m, 3) int, optional
@@ -217,8 +225,7 @@ def quality_signals(*, reference_vertices, reference_faces, registered, valid, d
         out["double_surface"] = nan
 
     if removed:
-        total = int(sum(int(v) for k, v in removed.items() if "vert" in k.lower()) or
-                    sum(int(v) for v in removed.values()))
+        total = int(sum(int(removed.get(k, 0)) for k in REMOVED_VERTEX_KINDS))
         out["cleanup_removed"] = total
         out["cleanup_removed_fraction"] = (float(total / n_input_vertices)
                                            if n_input_vertices else nan)

@@ -32,7 +32,8 @@ def test_clean_registered_scan_is_not_flagged(ref):
     s = quality_signals(reference_vertices=ref.vertices, reference_faces=ref.faces,
                         registered=v, valid=valid, distance=np.abs(rng.normal(0, 0.3, len(v))),
                         landmark_residual=np.abs(rng.normal(0, 0.5, 68)),
-                        removed={"duplicate_vertices": 3, "small_component_vertices": 40},
+                        removed={"duplicate_vertices": 3, "small_components": 40,
+                                 "null_faces": 7},
                         n_input_vertices=len(v) + 43, scan_vertices=v, scan_faces=f)
     assert s["coverage"] == pytest.approx(1 - 500 / ref.n_vertices)
     assert s["scale"] == pytest.approx(1.0, abs=0.01)
@@ -53,6 +54,9 @@ def test_double_surface_scan_is_flagged(ref):
         d = 40.0 * np.asarray(d) / np.linalg.norm(d)
         v2, f2 = np.vstack([v, v + R @ d]), np.vstack([f, f + len(v)])
         fractions.append(double_surface_fraction(v, n, v2, f2))
+    # the scan's triangles may be wound the other way round: same answer
+    v2, f2 = np.vstack([v, v + R @ [0, 0, 40.0]]), np.vstack([f, f + len(v)])
+    assert double_surface_fraction(v, n, v2, f2[:, ::-1]) == pytest.approx(fractions[0])
     th = QualityThresholds()
     assert single < 0.05
     assert min(fractions) > th.max_double_surface, fractions
