@@ -1,0 +1,75 @@
+"""``mfm synth``: write a synthetic scan database with exact ground truth."""
+import os
+import time
+
+import click
+
+from stages.errors import InputError
+
+PROFILE_NAMES = ("clean", "realistic", "hard")
+
+
+def _check_out(out):
+    """Create OUT/scans and OUT/truth or raise InputError (one line)."""
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise InputError(f"OUT {out!r} exists and is not a folder")
+    try:
+        for sub in ("scans", "truth"):
+            os.makedirs(os.path.join(out, sub), exist_ok=True)
+        probe = os.path.join(out, f".mfm-write-test-{os.getpid()}")
+        with open(probe, "wb"):
+            pass
+        os.remove(probe)
+    except OSError as exc:
+        raise InputError(f"cannot write to OUT {out!r}: {exc.strerror or exc}")
+
+
+@click.command(name="synth")
+@click.argument("out", type=str)
+@click.option("--n", "n", type=int, default=20, show_default=True, help="Number of scans (>= 1).")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Database seed (>= 0); scan i depends only on (seed, i, profile).")
+@click.option("--profile", default="realistic", show_default=True,
+              help="clean (frontal, noise only) | realistic (~35k points, holes, drop-outs, "
+                   "spikes, fragments, pose, mild expressions) | hard (large pose, scale, "
+                   "up to 30% of the face missing, heavy spikes).")
+@click.option("--preview", "preview", type=click.Path(dir_okay=False), default=None,
+              help="Also write a PNG of the first few scans with their true landmarks.")
+@click.option("--workers", type=int, default=1, show_default=True,
+              help="Processes to use (1 = this process).")
+@click.option("--progress/--no-progress", default=True, show_default=True,
+              help="Show a progress bar on stderr.")
+def command(out, n, seed, profile, preview, workers, progress):
+    """Write a synthetic scan database to OUT: OUT/scans/<id>.ply (binary PLY, mm),
+    OUT/truth/<id>.npz (true reference vertices, landmarks, coverage, identity,
+    expression, pose, defects) and OUT/manifest.csv.
+
+    Scans come from a virtual range scanner (a grid of rays cast at the posed ICT
+    face/head/neck surface), so their topology is unrelated to the reference."""
+    import data_synth
+
+    if profile not in PROFILE_NAMES:
+        raise InputError(f"unknown profile {profile!r} (use one of {', '.join(PROFILE_NAMES)})")
+    if n < 1:
+        raise InputError(f"--n must be at least 1, got {n}")
+    if seed < 0:
+        raise InputError(f"--seed must be >= 0, got {seed}")
+    if workers < 1:
+        raise InputError(f"--workers must be at least 1, got {workers}")
+    if preview:
+        pdir = os.path.dirname(os.path.abspath(preview))
+        if not os.path.isdir(pdir) or not os.access(pdir, os.W_OK):
+            raise InputError(f"cannot write the preview {preview!r}: folder missing or not writable")
+    _check_out(out)
+    t0 = time.perf_counter()
+    manifest = data_synth.write_database(out, n, seed=seed, profile=profile,
+                                         progress=progress, workers=workers)
+    dt = time.perf_counter() - t0
+    click.echo(f"wrote {len(manifest)} {profile} scans to {out} "
+               f"({manifest.n_vertices.mean():.0f} points/scan, {dt:.1f} s); "
+               f"manifest: {os.path.join(out, 'manifest.csv')}")
+    if preview:
+        scans = [data_synth.make_scan(int(s), profile) for s in manifest.seed[:6]]
+        data_synth.render_preview(scans, preview, titles=[
+            f"{sid}  {sc.meta['n_vertices']} pts" for sid, sc in zip(manifest.scan_id, scans)])
+        click.echo(f"preview: {preview}")
