@@ -1,0 +1,393 @@
+"""The build: a Dask graph of per-(scan, stage) tasks over the database, every
+output in the Zarr store, resumable by fingerprints, fault-isolated per scan.
+
+The stage table :data:`STAGES` says, per stage, what it reads from the store, the
+pure function it calls (in ``stages/``) and what it writes. A task gets only the
+scan id, the file path, the build context (store URL, parameters) and its
+upstream tasks' small result dicts (status and content hashes): arrays travel
+through the store, never through the scheduler.
+"""
+import dataclasses
+import os
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+
+from stages.errors import InputError, MfmError, ScanError
+
+from . import fingerprint as fp
+from . import store as st
+from .catalog import STAGES as STAGE_NAMES, find_scans, registration_params
+
+
+# ----------------------------------------------------------------------------- context
+
+@dataclass(frozen=True)
+class BuildContext:
+    """What every task needs, small and picklable (no arrays)."""
+
+    store: str
+    units: str = "mm"
+    stages: dict = field(default_factory=dict)   # stage -> plain parameter dict
+    storage_options: dict = None
+
+    def params(self, stage):
+        """The stage's parameter object (from ``stages.register`` when available)."""
+        return _params_cached(self._key())[stage]
+
+    def _key(self):
+        return fp.canonical_json(self.stages)
+
+
+@lru_cache(maxsize=8)
+def _params_cached(key):
+    import json
+    return registration_params(json.loads(key))
+
+
+@lru_cache(maxsize=8)
+def _open_cached(url, options_json):
+    import json
+    return st.open_store(url, mode="a", storage_options=json.loads(options_json))
+
+
+def task_store(ctx):
+    """The store opened in this process (cached per process)."""
+    return _open_cached(ctx.store, fp.canonical_json(ctx.storage_options))
+
+
+@lru_cache(maxsize=1)
+def reference_hash():
+    """Content hash of the shipped reference (what the stages see of it)."""
+    from .reference import data_path
+
+    with data_path("reference.npz").open("rb") as fh:
+        return fp.hash_bytes(fh.read())
+
+
+# ----------------------------------------------------------------------------- adapters
+
+def _params_dict(p):
+    if hasattr(p, "to_dict"):
+        return p.to_dict()
+    if dataclasses.is_dataclass(p):
+        return dataclasses.asdict(p)
+    return dict(p)
+
+
+def _split(result, prefix=""):
+    """Arrays and JSON attrs of a stage's result dataclass (nested TPS etc. flattened)."""
+    arrays, attrs = {}, {}
+    for f in dataclasses.fields(result):
+        v = getattr(result, f.name)
+        name = prefix + f.name
+        if isinstance(v, np.ndarray):
+            arrays[name] = v
+        elif dataclasses.is_dataclass(v) and not isinstance(v, type):
+            a, b = _split(v, prefix=name + "_")
+            arrays.update(a)
+            attrs.update(b)
+        elif isinstance(v, (np.generic, int, float, str, bool, dict, list, tuple)) or v is None:
+            attrs[name] = v
+    return arrays, attrs
+
+
+def _run_cleanup(ctx, scan_id, path, inputs):
+    from stages import cleanup as C
+    from .io import read_mesh
+
+    t0 = time.perf_counter()
+    vertices, faces = read_mesh(path, units=ctx.units)
+    t_read = time.perf_counter() - t0
+    res = C.cleanup(vertices, faces, ctx.params("cleanup"))
+    arrays, attrs = _split(res)
+    attrs.update(read_seconds=t_read, n_vertices_read=len(vertices), n_faces_read=len(faces))
+    return arrays, attrs
+
+
+def _run_landmarks(ctx, scan_id, path, inputs):
+    from stages import landmarks as L
+    from .reference import load_reference
+
+    c = inputs["cleanup"]
+    res = L.find_landmarks(c["vertices"], c["faces"], load_reference(), ctx.params("landmarks"))
+    return _split(res)
+
+
+def _run_warp(ctx, scan_id, path, inputs):
+    from stages import warp as W
+    from .reference import load_reference
+
+    ref = load_reference()
+    lm = inputs["landmarks"]
+    res = W.warp(inputs["cleanup"]["vertices"], lm["landmarks"], ref.landmark_points,
+                 ctx.params("warp"), confidence=lm.get("confidence"))
+    arrays, attrs = _split(res)
+    arrays["fill"] = res.to_scan(np.asarray(ref.vertices, np.float64))
+    return arrays, attrs
+
+
+def _run_resample(ctx, scan_id, path, inputs):
+    from stages import resample as R
+    from stages.warp import TPS, apply_tps
+    from .reference import load_reference
+
+    c, w = inputs["cleanup"], inputs["warp"]
+    params = ctx.params("resample")
+    res = R.resample(w["vertices"], c["faces"], c["vertices"], load_reference(), params,
+                     fill=w["fill"])
+    arrays, attrs = _split(res)
+    miss = ~res.valid
+    if getattr(params, "method", None) == "refined" and miss.any():
+        # as stages.register.register: missing vertices from the refined reference
+        # position carried back into the scan frame by the inverse warp
+        inverse = TPS(w["inverse_centers"], w["inverse_weights"], w["inverse_affine"])
+        arrays["registered"] = res.registered.copy()
+        arrays["registered"][miss] = apply_tps(inverse, res.origins[miss])
+    if not np.isfinite(arrays["registered"]).all():
+        raise ScanError("resample", "degenerate", "the registration has non-finite vertices")
+    attrs["coverage"] = float(np.mean(res.valid))
+    return arrays, attrs
+
+
+def _version(module):
+    def get():
+        import importlib
+        return str(importlib.import_module(module).VERSION)
+    return get
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One row of the stage table: name, inputs (upstream stage -> array names),
+    the adapter ``run(ctx, scan_id, path, inputs) -> (arrays, attrs)``, the code
+    version, and whether the reference is an input."""
+
+    name: str
+    reads: dict
+    run: object
+    version: object
+    uses_reference: bool = True
+
+
+STAGES = (
+    Stage("cleanup", {}, _run_cleanup, _version("stages.cleanup"), uses_reference=False),
+    Stage("landmarks", {"cleanup": ("vertices", "faces")}, _run_landmarks,
+          _version("stages.landmarks")),
+    Stage("warp", {"cleanup": ("vertices",), "landmarks": ("landmarks", "confidence")},
+          _run_warp, _version("stages.warp")),
+    Stage("resample", {"cleanup": ("vertices", "faces"),
+                       "warp": ("vertices", "fill", "inverse_centers", "inverse_weights",
+                                "inverse_affine")},
+          _run_resample, _version("stages.resample")),
+)
+STAGE_INDEX = {s.name: s for s in STAGES}
+assert tuple(s.name for s in STAGES) == STAGE_NAMES
+
+
+# ----------------------------------------------------------------------------- the task
+
+def run_task(ctx, scan_id, path, stage, upstream):
+    """Run (or skip) one (scan, stage); never raises for a bad scan.
+
+    ``upstream``: stage -> result dict of the tasks this one reads from. Returns
+    a small dict: scan, stage, status (``done``/``skipped``/``failed``/
+    ``blocked``), output_hash, seconds, fingerprint, reason."""
+    spec = STAGE_INDEX[stage]
+    out = dict(scan=scan_id, stage=stage, status="blocked", output_hash=None,
+               seconds=0.0, fingerprint=None, reason=None)
+    if any(u is None or u.get("status") not in ("done", "skipped") for u in upstream.values()):
+        return out
+    root = task_store(ctx)
+    try:
+        params = _params_dict(ctx.params(stage))
+        if spec.name == "cleanup":
+            inputs = {"file": fp.hash_file(path), "units": ctx.units}
+        else:
+            inputs = {u: upstream[u]["output_hash"] for u in spec.reads}
+        if spec.uses_reference:
+            inputs["reference"] = reference_hash()
+        key = fp.stage_fingerprint(stage, spec.version(), params, inputs)
+    except Exception as exc:     # unreadable file, bad parameter, missing stage code
+        fail = st.record_failure(root, scan_id, stage, exc)
+        out.update(status="failed", reason=fail["reason"])
+        return out
+    out["fingerprint"] = key
+    attrs = st.stage_attrs(root, scan_id, stage)
+    if attrs is not None and attrs.get("fingerprint") == key:
+        out.update(status="skipped", output_hash=attrs["output_hash"],
+                   seconds=attrs.get("seconds", 0.0))
+        return out
+    failure = st.scan_failure(root, scan_id)
+    if failure is not None and failure.get("task") == stage:
+        if failure.get("fingerprint") == key and failure.get("reason") != "exception":
+            out.update(status="failed", reason=failure["reason"], cached=True)
+            return out
+        st.clear_failure(root, scan_id)
+    t0 = time.perf_counter()
+    try:
+        data = {u: st.read_stage(root, scan_id, u, names)[0] for u, names in spec.reads.items()}
+        arrays, extra = spec.run(ctx, scan_id, path, data)
+        seconds = time.perf_counter() - t0
+        meta = dict(extra, version=spec.version(), params=params, inputs=inputs,
+                    seconds=seconds, output_hash=fp.hash_arrays(arrays))
+        if stage == "cleanup":
+            st.update_scan_attrs(root, scan_id, source=path, file_hash=inputs["file"])
+        st.write_stage(root, scan_id, stage, arrays, meta, key)
+    except Exception as exc:
+        for later in STAGES[[s.name for s in STAGES].index(stage):]:
+            st.remove_stage(root, scan_id, later.name)
+        fail = st.record_failure(root, scan_id, stage, exc, fingerprint=key)
+        out.update(status="failed", reason=fail["reason"], seconds=time.perf_counter() - t0)
+        return out
+    out.update(status="done", output_hash=meta["output_hash"], seconds=seconds)
+    return out
+
+
+# ----------------------------------------------------------------------------- the graph
+
+def build_graph(ctx, scans, token):
+    """Dask delayed objects of every (scan, stage) task.
+
+    ``scans``: list of (scan_id, path). Returns ``{(scan_id, stage): Delayed}``;
+    keys are ``<stage>-<scan_id>-<token>`` so two builds never share a key."""
+    from dask import delayed
+
+    tasks = {}
+    for sid, path in scans:
+        for spec in STAGES:
+            up = {u: tasks[(sid, u)] for u in spec.reads}
+            tasks[(sid, spec.name)] = delayed(run_task, pure=False)(
+                ctx, sid, path, spec.name, up, dask_key_name=f"{spec.name}-{sid}-{token}")
+    return tasks
+
+
+@dataclass
+class BuildResult:
+    """Summary of one build (returned by :func:`build`)."""
+
+    ok: list
+    failed: dict               # scan_id -> reason
+    flagged: list
+    executed: Counter          # stage -> number of (scan, stage) tasks that ran
+    skipped: Counter
+    removed: list
+    rejected: list
+    seconds: float
+    tasks: dict                # (scan_id, stage) -> task result
+    model: object = None
+    report: object = None
+    hook_errors: list = field(default_factory=list)
+
+    def summary(self):
+        """``48 ok, 2 failed, 0 flagged in 31.2 s``."""
+        n_ok = len([s for s in self.ok if s not in set(self.flagged)])
+        return (f"{n_ok} ok, {len(self.failed) + len(self.rejected)} failed, "
+                f"{len(self.flagged)} flagged in {self.seconds:.1f} s")
+
+
+def prepare_database(catalog, echo=print):
+    """Scans of the catalog; writes the synthetic database first when the
+    catalog asks for it and no scan is there."""
+    scans = find_scans(catalog)
+    syn = catalog["database"].get("synthesize_if_missing")
+    if not scans and syn:
+        try:
+            from data_synth import write_database
+        except ImportError as exc:
+            raise InputError(f"no scans match {catalog['database']['scans']!r} and the "
+                             f"synthetic data generator is not available ({exc})")
+        echo(f"mfm build: no scans at {catalog['database']['scans']}; writing {syn['n']} "
+             f"synthetic {syn['profile']} scans to {syn['out']}")
+        write_database(syn["out"], syn["n"], seed=syn["seed"], profile=syn["profile"],
+                       progress=True)
+        scans = find_scans(catalog)
+    if not scans:
+        raise InputError(f"no scan files match {catalog['database']['scans']!r}")
+    return scans
+
+
+def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
+          model=True, storage_options=None):
+    """Build the catalog's database into its store; returns a :class:`BuildResult`.
+
+    ``client``: an existing ``distributed.Client`` to use instead of the
+    catalog's scheduler. ``progress``: None = bar on a TTY, plain lines otherwise;
+    False = silent."""
+    from . import scheduler as sch
+
+    t0 = time.perf_counter()
+    found = prepare_database(catalog, echo=echo)
+    url = catalog["store"]
+    kind = catalog["scheduler"]["kind"]
+    if client is None and url.startswith("memory://") and kind not in ("synchronous", "threads"):
+        raise InputError(f"a memory:// store lives in one process: use --scheduler "
+                         f"synchronous or threads, not {kind}")
+    root = st.open_store(url, mode="a", storage_options=storage_options)
+    scans = [(sid, p) for sid, p, problem in found if problem is None]
+    rejected = [dict(scan_id=sid, path=p, stage="read", reason=problem[0], message=problem[1])
+                for sid, p, problem in found if problem is not None]
+    ids = {sid for sid, _ in scans}
+    removed = [s for s in st.list_scans(root) if s not in ids]
+    for s in removed:
+        st.remove_scan(root, s)
+    from . import __version__ as code_version
+    root.attrs.update(st._jsonable(dict(
+        code_version=code_version, catalog_path=catalog.path,
+        catalog={k: v for k, v in catalog.items()}, rejected=rejected,
+        scans=sorted(ids))))
+
+    ctx = BuildContext(store=url, units=catalog["database"]["units"],
+                       stages=catalog["stages"], storage_options=storage_options)
+    token = fp.hash_bytes(f"{time.time_ns()}-{os.getpid()}".encode())[:10]
+    tasks = build_graph(ctx, scans, token)
+    with sch.Runner(kind, catalog["scheduler"]["workers"], client=client, echo=echo,
+                    progress=progress) as runner:
+        results = runner.run(tasks)
+        ok, failed = [], {}
+        for sid, _ in scans:
+            last = results[(sid, STAGES[-1].name)]
+            if last["status"] in ("done", "skipped"):
+                ok.append(sid)
+            else:
+                bad = next((results[(sid, s.name)] for s in STAGES
+                            if results[(sid, s.name)]["status"] == "failed"), None)
+                failed[sid] = bad["reason"] if bad else "unknown"
+        executed = Counter(r["stage"] for r in results.values() if r["status"] in ("done", "failed")
+                           and not r.get("cached"))
+        skipped = Counter(r["stage"] for r in results.values() if r["status"] == "skipped")
+        res = BuildResult(ok=ok, failed=failed, flagged=[], executed=executed, skipped=skipped,
+                          removed=removed, rejected=rejected, seconds=0.0, tasks=results)
+        if model:
+            res.model = _hook("pipeline.modelbuild", "build_model", res, echo,
+                              root, catalog, sorted(ok), runner.client)
+    if not no_report:
+        out = catalog["quality"].get("report") or os.path.join(catalog.folder or ".",
+                                                                "report.html")
+        res.report = _hook("pipeline.report", "write_report", res, echo, root, catalog, out)
+    res.flagged = sorted(s for s in ok if st.scan_attrs(root, s).get("flags"))
+    res.seconds = time.perf_counter() - t0
+    return res
+
+
+def _hook(module, name, res, echo, *args):
+    """Call ``module.name(*args)`` if that module exists; errors become one line."""
+    import importlib
+
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name == module:
+            return None
+        raise
+    try:
+        return getattr(mod, name)(*args)
+    except MfmError as exc:
+        res.hook_errors.append(f"{module}.{name}: {exc}")
+    except Exception as exc:
+        res.hook_errors.append(f"{module}.{name}: {type(exc).__name__}: {exc}")
+    echo(f"mfm build: {res.hook_errors[-1]}")
+    return None
