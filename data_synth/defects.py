@@ -17,8 +17,8 @@ SURFACE, SPIKE, FRAGMENT = 0, 1, 2
 # dark areas (scanner drop-outs) as landmark neighbourhoods on the ICT surface:
 # name -> (landmark ids spanning the area, base radius mm)
 DARK_AREAS = {
-    "eye_right": (range(36, 42), 9.0),
-    "eye_left": (range(42, 48), 9.0),
+    "eye_right": (range(36, 42), 11.0),
+    "eye_left": (range(42, 48), 11.0),
     "brow_right": (range(17, 22), 6.0),
     "brow_left": (range(22, 27), 6.0),
     "nostril_right": ((31, 32), 4.5),

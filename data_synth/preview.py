@@ -20,8 +20,8 @@ def render_preview(scans, png_path, titles=None, max_scans=6, dpi=110):
 
     Each panel shows one scan projected along the scanner's viewing axis (-z
     of the scan frame), Lambert-shaded, with the 68 true landmarks: filled red
-    where the scan covers them, hollow where it does not; spikes are black
-    dots, floating fragments blue.
+    where the scan covers them, hollow where it does not; spikes show as dark
+    specks, floating fragments in blue.
 
     Parameters
     ----------
@@ -57,14 +57,12 @@ def render_preview(scans, png_path, titles=None, max_scans=6, dpi=110):
         kind = s.truth.get("vertex_kind", np.zeros(len(v), np.int8))
         order = np.argsort(v[f, 2].mean(1), kind="stable")      # far first
         f = f[order]
-        shade = _shade(v, f)
         frag = (kind[f] == FRAGMENT).any(1)
-        tri = Triangulation(v[:, 0], v[:, 1], f)
-        colors = plt.cm.gray(shade)
-        colors[frag] = (0.3, 0.5, 0.9, 1.0)
-        col = ax.tripcolor(tri, facecolors=shade, cmap="gray", vmin=0, vmax=1,
-                           shading="flat", edgecolors="none")
-        col.set_facecolor(colors)
+        for sel, cmap, top in ((~frag, "gray", 1.0), (frag, "Blues", 1.3)):
+            if sel.any():
+                ax.tripcolor(Triangulation(v[:, 0], v[:, 1], f[sel]),
+                             facecolors=_shade(v, f[sel]), cmap=cmap, vmin=0, vmax=top,
+                             shading="flat", edgecolors="none")
         sp = kind == SPIKE
         ax.plot(v[sp, 0], v[sp, 1], ",", color="k")
         lm = s.truth["landmarks"]
