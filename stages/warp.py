@@ -12,7 +12,17 @@ Its coefficients solve
     [ Pᵀ       0 ] [ a ] = [ 0 ],   K_ij = ||q_i - q_j||, P rows [1, q_iᵀ], D rows (p_i - q_i)ᵀ.
 
 Applied to every scan vertex, it lays the scan over the reference; the faces are
-kept. The inverse direction (a TPS fitted p -> q) carries reference points into
+kept.
+
+Smoothing sign: for U(r) = r the bending energy is J = −tr(Wᵀ K W) ≥ 0 (−r is the
+conditionally positive definite Green's function of Δ² in 3D), so the smoothing
+spline minimising Σ||f(q_i) − p_i||² + λ J solves the system with K − λI in the
+top-left block. DESIGN.md writes K + λI; with U(r) = r that block is indefinite
+on the side-condition subspace and becomes singular at some λ > 0 (landmark
+errors of 100 mm were observed), so λ enters here with the sign that makes it a
+smoothing parameter. At λ = 0 (the default) both are the same system.
+
+The inverse direction (a TPS fitted p -> q) carries reference points into
 the scan frame, e.g. to fill vertices the scan does not cover.
 """
 from dataclasses import asdict, dataclass, fields
@@ -136,7 +146,8 @@ def fit_tps(source, target, lam=0.0):
     target : (n, 3) float
         Where the centres go, p_i (mm).
     lam : float
-        Smoothing λ ≥ 0 added to the diagonal of K (0 interpolates).
+        Smoothing λ ≥ 0 (mm): the block is K − λI, see the module notes
+        (0 interpolates).
 
     Returns
     -------
@@ -165,7 +176,7 @@ def fit_tps(source, target, lam=0.0):
         raise ValueError("TPS centres are (nearly) coplanar: the affine part is undetermined")
     L = np.zeros((n + 4, n + 4))
     L[:n, :n] = _kernel(q, q)
-    L[np.arange(n), np.arange(n)] += lam
+    L[np.arange(n), np.arange(n)] -= lam  # smoothing: K - λI (see module notes)
     L[:n, n:] = P
     L[n:, :n] = P.T
     rhs = np.zeros((n + 4, 3))
