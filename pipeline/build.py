@@ -347,6 +347,14 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
     with sch.Runner(kind, catalog["scheduler"]["workers"], client=client, echo=echo,
                     progress=progress) as runner:
         results = runner.run(tasks)
+        for (sid, stage), r in results.items():   # a task that raised: its worker died
+            if "error" in r:
+                r.update(scan=sid, stage=stage)
+                if not st.scan_failure(root, sid):
+                    st.record_failure(root, sid, stage, r.pop("error"))
+                    st.update_scan_attrs(root, sid, failure=dict(
+                        st.scan_failure(root, sid), reason=r["reason"]))
+                r.pop("error", None)
         ok, failed = [], {}
         for sid, _ in scans:
             last = results[(sid, STAGES[-1].name)]

@@ -19,8 +19,8 @@ LOCAL = ("synchronous", "threads", "processes")
 class Progress:
     """A tqdm bar on a terminal, plain ``label: i/n`` lines (every 10%) otherwise."""
 
-    def __init__(self, total, label="mfm build", enabled=None, stream=None):
-        self.total, self.label, self.n = total, label, 0
+    def __init__(self, total, label="mfm build", enabled=None, stream=None, unit="task"):
+        self.total, self.label, self.n, self.unit = total, label, 0, unit
         self.stream = stream or sys.stderr
         self.enabled = enabled is not False
         self.tty = bool(enabled is None and getattr(self.stream, "isatty", lambda: False)())
@@ -29,7 +29,7 @@ class Progress:
         self._next = 0
         if self.enabled and self.tty:
             from tqdm import tqdm
-            self.bar = tqdm(total=total, desc=label, unit="task", file=self.stream,
+            self.bar = tqdm(total=total, desc=label, unit=unit, file=self.stream,
                             dynamic_ncols=True)
 
     def update(self, k=1):
@@ -41,7 +41,7 @@ class Progress:
         elif self.n >= self._next or self.n == self.total:
             step = max(1, self.total // 10)
             self._next = (self.n // step + 1) * step
-            print(f"{self.label}: {self.n}/{self.total} tasks "
+            print(f"{self.label}: {self.n}/{self.total} {self.unit}s "
                   f"({100 * self.n / max(1, self.total):.0f}%) "
                   f"{time.perf_counter() - self.t0:.1f} s", file=self.stream, flush=True)
 

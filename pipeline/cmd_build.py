@@ -1,0 +1,49 @@
+"""``mfm build``: register every scan of the catalog's database (Dask + Zarr),
+then build the model and write the report."""
+import click
+
+
+@click.command("build")
+@click.argument("catalog", required=False, type=click.Path(dir_okay=False))
+@click.option("--scans", "scans", metavar="GLOB",
+              help="Folder or glob of scan files (overrides database.scans).")
+@click.option("--store", "store", metavar="PATH_OR_URL",
+              help="Zarr store: a local path or an fsspec URL (s3://..., memory://...).")
+@click.option("--scheduler", "scheduler", metavar="KIND",
+              help="synchronous | threads | processes | distributed (default: a local "
+                   "cluster) | tcp://HOST:PORT (an existing Dask cluster).")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Worker processes/threads (default: one per core).")
+@click.option("--strict", is_flag=True, help="Exit with status 1 when any scan failed or "
+                                             "was flagged, or the model/report step failed.")
+@click.option("--no-report", is_flag=True, help="Do not write the data-quality report.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress display.")
+def command(catalog, scans, store, scheduler, workers, strict, no_report, quiet):
+    """Build the database of CATALOG (default ./catalog.yaml) into its store.
+
+    Every scan goes through cleanup -> landmarks -> warp -> resample as Dask tasks;
+    each (scan, stage) output is kept in the Zarr store with a fingerprint of its
+    inputs, parameters and code version, so a rerun redoes only what changed. A
+    scan that fails is recorded (see `mfm status`) and the build goes on. Ends
+    with a one-line summary; exit status 0 unless --strict (1 when a scan failed
+    or was flagged) or the build cannot run (2)."""
+    from .build import build
+    from .catalog import load_catalog
+
+    cat = load_catalog(catalog, overrides=dict(scans=scans, store=store, scheduler=scheduler,
+                                               workers=workers))
+    res = build(cat, echo=lambda m: click.echo(m, err=True),
+                progress=False if quiet else None, no_report=no_report)
+    for sid, reason in sorted(res.failed.items()):
+        click.echo(f"failed: {sid} [{reason}]", err=True)
+    for rej in res.rejected:
+        click.echo(f"failed: {rej['scan_id']} ({rej['path']}) [{rej['reason']}]", err=True)
+    if res.removed:
+        click.echo(f"removed from the store: {len(res.removed)} scan(s) no longer in the "
+                   "database", err=True)
+    if res.report:
+        click.echo(f"report: {res.report}", err=True)
+    click.echo(res.summary())
+    if strict and (res.failed or res.rejected or res.flagged or res.hook_errors):
+        return 1
+    return 0

@@ -1,0 +1,75 @@
+"""Per-scan state of a build, read back from the store (``mfm status``, the report).
+
+Status of a scan: ``failed`` (a failure is recorded), ``flagged`` (registered,
+but ``scans/<id>.attrs['flags']`` is non-empty: written by the model/QC code),
+``ok`` (every stage committed) or ``pending`` (not finished yet)."""
+import numpy as np
+
+from . import store as st
+from .build import STAGES
+
+STAGE_NAMES = [s.name for s in STAGES]
+COLUMNS = (["scan_id", "status", "last_stage", "reason", "failed_stage", "message", "flags",
+            "path"] + [f"seconds_{s}" for s in STAGE_NAMES] + ["seconds_total"])
+
+
+def scan_row(root, scan_id):
+    """The status row (dict) of one scan in the store."""
+    sattrs = st.scan_attrs(root, scan_id)
+    failure = sattrs.get("failure")
+    flags = [str(f) for f in (sattrs.get("flags") or [])]
+    row = dict(scan_id=scan_id, last_stage=None, reason=None, failed_stage=None, message=None,
+               flags="; ".join(flags), path=sattrs.get("source"))
+    chain = True            # last_stage: the end of the unbroken run of committed stages
+    for s in STAGE_NAMES:
+        a = st.stage_attrs(root, scan_id, s)
+        row[f"seconds_{s}"] = float(a["seconds"]) if a and "seconds" in a else np.nan
+        chain = chain and a is not None
+        if chain:
+            row["last_stage"] = s
+    done = row["last_stage"] == STAGE_NAMES[-1]
+    if failure:
+        row.update(status="failed", reason=failure.get("reason"),
+                   failed_stage=failure.get("stage"), message=failure.get("message"))
+    elif done and flags:
+        row.update(status="flagged", reason="; ".join(flags))
+    elif done:
+        row["status"] = "ok"
+    else:
+        row["status"] = "pending"
+    secs = [row[f"seconds_{s}"] for s in STAGE_NAMES]
+    row["seconds_total"] = float(np.nansum(secs)) if not np.all(np.isnan(secs)) else np.nan
+    return row
+
+
+def scan_table(root, catalog=None):
+    """One row per scan: scan_id, status (ok/failed/flagged/pending), last_stage,
+    reason, failed_stage, message, flags, path, seconds per stage, seconds_total.
+
+    Rows come from the store, plus the files the build rejected (duplicate or
+    bad ids, from the store's ``rejected`` attrs) and, with a catalog, its scans
+    not in the store yet (``pending``). Returns a pandas DataFrame."""
+    import pandas as pd
+
+    rows = [scan_row(root, sid) for sid in st.list_scans(root)]
+    for rej in root.attrs.get("rejected") or []:
+        rows.append(dict(scan_id=rej["scan_id"], status="failed", last_stage=None,
+                         reason=rej["reason"], failed_stage=rej.get("stage", "read"),
+                         message=rej.get("message"), flags="", path=rej.get("path")))
+    if catalog is not None:
+        from .catalog import find_scans
+
+        have = {r["scan_id"] for r in rows}
+        for sid, path, problem in find_scans(catalog):
+            if sid not in have and problem is None:
+                rows.append(dict(scan_id=sid, status="pending", path=path, flags=""))
+    df = pd.DataFrame(rows, columns=COLUMNS)
+    for s in STAGE_NAMES + ["total"]:
+        df[f"seconds_{s}"] = df[f"seconds_{s}"].astype(float)
+    return df.sort_values(["scan_id", "path"], kind="stable").reset_index(drop=True)
+
+
+def counts(table):
+    """``{status: count}`` for ok, flagged, failed, pending."""
+    vc = table["status"].value_counts()
+    return {k: int(vc.get(k, 0)) for k in ("ok", "flagged", "failed", "pending")}
