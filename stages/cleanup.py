@@ -1,0 +1,701 @@
+"""Mesh cleanup of a raw scan (DESIGN.md §2.1).
+
+Removes what a scanner leaves behind and registration must not see:
+duplicate and unreferenced vertices, null (zero-area) and duplicate faces,
+non-manifold edges and vertices, small floating components (by bounding-box
+diagonal relative to the largest component) and spikes (vertices far from the
+plane of their neighbours). Large holes stay open: missing data stays missing
+and is reported (boundary loops). Everything removed is counted.
+
+The simple topological filters are PyMeshLab's; the rest is vectorised numpy /
+scipy (connected components, spike test, non-manifold-vertex split), which is
+several times faster than the PyMeshLab equivalents and keeps the map from kept
+vertices to input vertices exact.
+
+Also checks what only the geometry can tell: a point cloud without faces
+(``no_faces``, or meshed by ball pivoting on request), a size that does not fit
+millimetres (``units``), almost nothing left (``too_little_data``) and
+degenerate input (``degenerate``).
+"""
+from dataclasses import asdict, dataclass, field, fields
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse.csgraph import connected_components
+
+from stages.errors import ScanError
+
+VERSION = "1"
+
+REMOVAL_KINDS = ("duplicate_vertices", "unreferenced_vertices", "null_faces", "duplicate_faces",
+                 "nonmanifold_edges", "nonmanifold_vertices", "small_components", "spikes",
+                 "meshed_point_cloud")
+
+
+@dataclass(frozen=True)
+class CleanupParams:
+    """Parameters of the cleanup stage.
+
+    Attributes
+    ----------
+    min_component_ratio : float
+        A connected component whose bounding-box diagonal is below this fraction
+        of the largest component's diagonal is a floating fragment and removed.
+    spike_threshold : float
+        A vertex is a spike when its distance to the least-squares plane of its
+        1-ring neighbours exceeds ``spike_threshold`` times the RMS radius of that
+        ring (dimensionless; smooth surfaces with range noise give < 0.3).
+    spike_passes : int
+        Detection rounds (clustered spikes are caught in later rounds). 0 disables.
+    spike_action : str
+        ``"flatten"`` (default): project a spike onto its neighbours' plane (the
+        vertex is kept, its wrong depth is replaced; no hole is created).
+        ``"remove"``: delete the spike vertex and its faces (leaves a small hole).
+    mesh_point_clouds : bool
+        A scan without faces is meshed by PyMeshLab ball pivoting when True; when
+        False (default) it is rejected with reason ``no_faces`` (meshing an unknown
+        point cloud can silently produce a poor surface: the user should decide).
+    ball_radius_mm : float
+        Ball-pivoting radius in mm; 0 lets PyMeshLab pick it from the point density.
+    size_range_mm : (float, float)
+        Plausible largest extent of the main component, mm. Outside: ``units``.
+    min_vertices : int
+        Fewer vertices left after cleanup: ``too_little_data``.
+    """
+
+    min_component_ratio: float = 0.1
+    spike_threshold: float = 1.0
+    spike_passes: int = 3
+    spike_action: str = "flatten"
+    mesh_point_clouds: bool = False
+    ball_radius_mm: float = 0.0
+    size_range_mm: tuple = (100.0, 800.0)
+    min_vertices: int = 1000
+
+    def __post_init__(self):
+        if not 0.0 <= self.min_component_ratio < 1.0:
+            raise ValueError(f"CleanupParams.min_component_ratio must be in [0, 1), got "
+                             f"{self.min_component_ratio!r}")
+        if not (np.isfinite(self.spike_threshold) and self.spike_threshold > 0):
+            raise ValueError(f"CleanupParams.spike_threshold must be > 0, got {self.spike_threshold!r}")
+        if int(self.spike_passes) != self.spike_passes or self.spike_passes < 0:
+            raise ValueError(f"CleanupParams.spike_passes must be an int >= 0, got {self.spike_passes!r}")
+        if self.spike_action not in ("flatten", "remove"):
+            raise ValueError(f"CleanupParams.spike_action must be 'flatten' or 'remove', got "
+                             f"{self.spike_action!r}")
+        if not (np.isfinite(self.ball_radius_mm) and self.ball_radius_mm >= 0):
+            raise ValueError(f"CleanupParams.ball_radius_mm must be >= 0, got {self.ball_radius_mm!r}")
+        lo, hi = (float(x) for x in self.size_range_mm)
+        if not 0 < lo < hi:
+            raise ValueError(f"CleanupParams.size_range_mm must be (lo, hi) with 0 < lo < hi, got "
+                             f"{self.size_range_mm!r}")
+        object.__setattr__(self, "size_range_mm", (lo, hi))
+        if int(self.min_vertices) != self.min_vertices or self.min_vertices < 3:
+            raise ValueError(f"CleanupParams.min_vertices must be an int >= 3, got {self.min_vertices!r}")
+
+    def to_dict(self):
+        d = asdict(self)
+        d["size_range_mm"] = list(self.size_range_mm)
+        return d
+
+    @classmethod
+    def from_dict(cls, d):
+        d = dict(d or {})
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown CleanupParams parameter(s): {', '.join(sorted(unknown))}")
+        if "size_range_mm" in d:
+            d["size_range_mm"] = tuple(d["size_range_mm"])
+        return cls(**d)
+
+
+@dataclass(frozen=True, eq=False)
+class CleanupResult:
+    """The cleaned mesh and what was removed.
+
+    Attributes
+    ----------
+    vertices : (n', 3) float64
+        Cleaned vertices, mm.
+    faces : (m', 3) int64
+        Cleaned triangles (indices into ``vertices``).
+    kept_vertex_ids : (n',) int64
+        Index of each kept vertex in the input ``vertices`` (a vertex split at a
+        non-manifold vertex maps to the same input vertex twice; -1 for vertices
+        created by meshing a point cloud never happens: they are the input points).
+    removed : dict[str, int]
+        Counts per kind (see ``REMOVAL_KINDS``): ``duplicate_vertices``,
+        ``unreferenced_vertices``, ``small_components``, ``spikes`` count vertices;
+        ``null_faces``, ``duplicate_faces``, ``nonmanifold_edges`` count faces
+        removed; ``nonmanifold_vertices`` counts vertex copies made to split
+        non-manifold vertices; ``meshed_point_cloud`` is 1 if the input had no
+        faces and was meshed by ball pivoting.
+    n_components : int
+        Connected components kept.
+    n_boundary_loops : int
+        Closed boundary loops of the cleaned mesh (outer borders and holes).
+    n_holes : int
+        Boundary loops that are not the outer border of their component (the
+        longest loop of each component is taken as its border).
+    boundary_edges : int
+        Edges used by one face only.
+    extent_mm : float
+        Largest bounding-box extent of the largest component, mm.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    kept_vertex_ids: np.ndarray
+    removed: dict = field(default_factory=dict)
+    n_components: int = 0
+    n_boundary_loops: int = 0
+    n_holes: int = 0
+    boundary_edges: int = 0
+    extent_mm: float = 0.0
+
+
+def _fail(reason, message):
+    return ScanError("cleanup", reason, message)
+
+
+# ---------------------------------------------------------------- topology
+
+class _Topology:
+    """Edge table of a triangle mesh, shared by the steps that need it.
+
+    Face edge 3f+k joins corners k and k+1 of face f. ``eid`` (3m,) is the index
+    of each face edge in the unique (sorted) edges ``lo``, ``hi`` (e,), and
+    ``count`` (e,) the number of faces per unique edge.
+    """
+
+    def __init__(self, faces, n):
+        self.faces, self.n = faces, n
+        a = faces.ravel()
+        b = faces[:, [1, 2, 0]].ravel()
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        key = lo * np.int64(n) + hi
+        order = np.argsort(key, kind="stable")
+        ks = key[order]
+        start = np.r_[True, ks[1:] != ks[:-1]] if len(ks) else np.zeros(0, bool)
+        eid_sorted = np.cumsum(start) - 1
+        self.eid = np.empty(len(key), np.int64)
+        self.eid[order] = eid_sorted
+        self.count = np.bincount(eid_sorted) if len(ks) else np.zeros(0, np.int64)
+        first = order[start]
+        self.lo, self.hi = lo[first], hi[first]
+        self._order, self._start = order, np.flatnonzero(start)
+        self._A = None
+
+    @property
+    def adjacency(self):
+        """Symmetric (n, n) CSR vertex adjacency, 1 per edge (null edges left out)."""
+        if self._A is None:
+            ok = self.lo != self.hi
+            lo, hi = self.lo[ok], self.hi[ok]
+            self._A = sparse.csr_matrix((np.ones(2 * len(lo)), (np.r_[lo, hi], np.r_[hi, lo])),
+                                        shape=(self.n, self.n))
+        return self._A
+
+    def interior_pairs(self):
+        """(k,) pairs of face edges (e1, e2) that are the two faces of an interior edge."""
+        s = self._start[self.count == 2]
+        return self._order[s], self._order[s + 1]
+
+    def relabel(self, faces):
+        """The same edge table for ``faces`` whose vertices were renamed consistently
+        (split copies): unique edges keep their indices."""
+        t = object.__new__(_Topology)
+        t.faces, t.n = faces, int(faces.max()) + 1 if len(faces) else 0
+        t.eid, t.count, t._order, t._start, t._A = self.eid, self.count, self._order, self._start, None
+        a = faces.ravel()
+        b = faces[:, [1, 2, 0]].ravel()
+        first = self._order[self._start]
+        t.lo, t.hi = np.minimum(a, b)[first], np.maximum(a, b)[first]
+        return t
+
+
+def _split_nonmanifold_vertices(topo):
+    """Split every vertex whose incident faces form more than one fan.
+
+    Corners (face f, slot k -> node 3f+k) of the same vertex are joined across
+    every edge shared by exactly two faces; each connected group of corners of a
+    vertex is one fan. The first fan keeps the vertex id, every further fan gets
+    a new vertex (a copy). Requires edge-manifold faces (≤ 2 faces per edge).
+
+    Returns
+    -------
+    faces : (m, 3) int64
+    source : (n2,) int64
+        Input vertex of each output vertex.
+    n_split : int
+        Vertex copies added.
+    """
+    faces, n = topo.faces, topo.n
+    m = len(faces)
+    if m == 0:
+        return faces, np.arange(n), 0
+    corner_a = np.arange(3 * m)
+    corner_b = np.arange(3 * m).reshape(m, 3)[:, [1, 2, 0]].ravel()
+    va = faces.ravel()
+    vb = faces[:, [1, 2, 0]].ravel()
+    low_first = va <= vb
+    c_lo = np.where(low_first, corner_a, corner_b)   # corner holding the lower end
+    c_hi = np.where(low_first, corner_b, corner_a)
+    e1, e2 = topo.interior_pairs()
+    rows = np.r_[c_lo[e1], c_hi[e1]]
+    cols = np.r_[c_lo[e2], c_hi[e2]]
+    G = sparse.csr_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(3 * m, 3 * m))
+    n_fans, label = connected_components(G, directed=False)
+    n_used = np.count_nonzero(np.bincount(va, minlength=n))
+    if n_fans == n_used:                   # one fan per vertex: nothing to split
+        return faces, np.arange(n), 0
+    pk, inverse = np.unique(va * np.int64(3 * m) + label, return_inverse=True)
+    pair_vert = pk // (3 * m)
+    is_first = np.r_[True, pair_vert[1:] != pair_vert[:-1]]
+    n_split = int((~is_first).sum())
+    new_id = pair_vert.copy()
+    new_id[~is_first] = n + np.arange(n_split)
+    source = np.r_[np.arange(n), pair_vert[~is_first]]
+    return new_id[inverse].reshape(m, 3), source, n_split
+
+
+def _keep_vertices(vertices, faces, ids, keep):
+    """Drop vertices where ``keep`` is False and every face touching them; compact."""
+    fkeep = keep[faces].all(axis=1)
+    remap = np.cumsum(keep) - 1
+    return vertices[keep], remap[faces[fkeep]], ids[keep]
+
+
+def _drop_unreferenced(vertices, faces, ids):
+    used = np.zeros(len(vertices), bool)
+    used[faces.ravel()] = True
+    if used.all():
+        return vertices, faces, ids, 0
+    v, f, i = _keep_vertices(vertices, faces, ids, used)
+    return v, f, i, int((~used).sum())
+
+
+def _bbox_per_label(vertices, label, n_comp):
+    """Bounding-box extents (n_comp, 3) per component label."""
+    order = np.argsort(label, kind="stable")
+    ls = label[order]
+    starts = np.flatnonzero(np.r_[True, ls[1:] != ls[:-1]])
+    vs = vertices[order]
+    ext = np.zeros((n_comp, 3))
+    ext[ls[starts]] = np.maximum.reduceat(vs, starts, axis=0) - np.minimum.reduceat(vs, starts, axis=0)
+    return ext
+
+
+# ---------------------------------------------------------------- spikes
+
+def _cross(a, b):
+    """Row-wise cross product of (k, 3) arrays (faster than np.cross for small k)."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], 1)
+
+
+class _Rings:
+    """Sparse operators for the 1-ring planes of every vertex of a fixed mesh.
+
+    ``A`` (n, n) adjacency, ``inc`` (n, m) vertex-face incidence, ``B`` (n, n)
+    with (B @ V)_i = Σ over faces (i, j, k) of (V_k − V_j): the sum of the ring
+    edges opposite i, zero for an interior vertex (closed ring)."""
+
+    def __init__(self, faces, A):
+        n, m = A.shape[0], len(faces)
+        self.faces, self.A = faces, A
+        self.deg = np.diff(A.indptr)
+        self.inc = sparse.csr_matrix((np.ones(3 * m), (faces.ravel(), np.repeat(np.arange(m), 3))),
+                                     shape=(n, m))
+        j = faces[:, [1, 2, 0]].ravel()
+        k = faces[:, [2, 0, 1]].ravel()
+        i = faces.ravel()
+        B = sparse.csr_matrix((np.r_[np.ones(3 * m), -np.ones(3 * m)], (np.r_[i, i], np.r_[k, j])),
+                              shape=(n, n))
+        B.eliminate_zeros()
+        self.B = B
+
+    def scores(self, v, rows=None):
+        """Spike score, neighbour centroid c, ring normal N, |N| and RMS ring radius of ``rows``
+        (all vertices when None); see :func:`spike_scores`."""
+        A, inc, B, deg = self.A, self.inc, self.B, self.deg
+        if rows is not None:
+            A, inc, B, deg = A[rows], inc[rows], B[rows], deg[rows]
+            vr = v[rows]
+        else:
+            vr = v
+        safe = np.maximum(deg, 1)
+        c = (A @ v) / safe[:, None]
+        r2 = np.maximum((A @ np.einsum("ij,ij->i", v, v)) / safe - np.einsum("ij,ij->i", c, c), 0.0)
+        f = self.faces
+        v0 = v[f[:, 0]]
+        fn = _cross(v[f[:, 1]] - v0, v[f[:, 2]] - v0)       # 2 × face area vectors
+        # Σ (V_j − c) × (V_k − c) = Σ n_f + (Σ (V_k − V_j)) × (c − V_i)
+        N = inc @ fn + _cross(B @ v, c - vr)
+        nn = np.sqrt(np.einsum("ij,ij->i", N, N))
+        ok = (deg >= 3) & (r2 > 0) & (nn > 1e-6 * r2)
+        score = np.zeros(len(vr))
+        dist = np.abs(np.einsum("ij,ij->i", vr[ok] - c[ok], N[ok])) / nn[ok]
+        r = np.sqrt(r2)
+        score[ok] = dist / r[ok]
+        return score, c, N, nn, r
+
+
+def spike_scores(vertices, faces, adjacency=None):
+    """Distance of each vertex to its neighbours' plane, relative to the ring size.
+
+    The plane of vertex i passes through the centroid c_i of its 1-ring
+    neighbours (the vertex itself excluded, so a spike does not tilt its own
+    plane); its normal is the vector area of the ring polygon fanned around c_i,
+    Σ_faces (a − c_i) × (b − c_i) over the edges (a, b) opposite i. The score is
+    |(v_i − c_i) · n̂_i| / r_i with r_i the RMS distance of the neighbours to c_i.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float, mm
+    faces : (m, 3) int, consistently oriented
+    adjacency : (n, n) sparse CSR, optional
+        Vertex adjacency (1 per edge); computed when not given.
+
+    Returns
+    -------
+    score : (n,) float
+        Dimensionless; 0 for vertices that cannot be judged (< 3 neighbours,
+        degenerate ring).
+    """
+    vertices = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces, np.int64)
+    A = _Topology(faces, len(vertices)).adjacency if adjacency is None else adjacency
+    return _Rings(faces, A).scores(vertices)[0]
+
+
+def _flatten_spikes(vertices, faces, A, threshold, passes):
+    """Put spikes back on their neighbours' plane; returns (vertices, n_spikes).
+
+    A spike moves to the ring centroid plus its in-plane offset from it, that
+    offset clipped to the ring's RMS radius (so it stays inside its ring).
+
+    Later passes re-score only the moved vertices and their neighbours (the only
+    scores that can change)."""
+    v = vertices.copy()
+    rings = _Rings(faces, A)
+    flagged = np.zeros(len(v), bool)
+    rows = None
+    for _ in range(passes):
+        score, c, N, nn, r = rings.scores(v, rows)
+        hit = score > threshold
+        if not hit.any():
+            break
+        idx = np.flatnonzero(hit) if rows is None else rows[hit]
+        nh = N[hit] / nn[hit, None]
+        d = v[idx] - c[hit]
+        t = d - np.einsum("ij,ij->i", d, nh)[:, None] * nh        # in-plane part
+        tl = np.sqrt(np.einsum("ij,ij->i", t, t))
+        t *= (np.minimum(tl, r[hit]) / np.maximum(tl, 1e-300))[:, None]
+        v[idx] = c[hit] + t
+        flagged[idx] = True
+        moved = np.zeros(len(v), bool)
+        moved[idx] = True
+        rows = np.flatnonzero(moved | (A @ moved.astype(np.float64) > 0))
+    return v, int(flagged.sum())
+
+
+# ---------------------------------------------------------------- PyMeshLab part
+
+def _pymeshlab_clean(vertices, faces, ids):
+    """Duplicate vertices, null faces, duplicate faces, non-manifold edges (only
+    when there are any: the filter is slow), unreferenced vertices, with PyMeshLab.
+    ``ids`` ride along as vertex quality.
+
+    Returns (vertices, faces, ids, removed counts, _Topology of the result)."""
+    import pymeshlab
+
+    removed = {}
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces.astype(np.int32),
+                               v_scalar_array=ids.astype(np.float64)))
+
+    def run(name, kind, what, **kw):
+        cm = ms.current_mesh()
+        before = cm.vertex_number() if what == "v" else cm.face_number()
+        ms.apply_filter(name, **kw)
+        cm = ms.current_mesh()
+        after = cm.vertex_number() if what == "v" else cm.face_number()
+        removed[kind] = removed.get(kind, 0) + before - after
+
+    run("meshing_remove_duplicate_vertices", "duplicate_vertices", "v")
+    run("meshing_remove_null_faces", "null_faces", "f")
+    run("meshing_remove_duplicate_faces", "duplicate_faces", "f")
+    run("meshing_remove_unreferenced_vertices", "unreferenced_vertices", "v")
+    cm = ms.current_mesh()
+    f = np.array(cm.face_matrix(), np.int64)
+    topo = _Topology(f, cm.vertex_number())
+    if (topo.count > 2).any():
+        run("meshing_repair_non_manifold_edges", "nonmanifold_edges", "f", method="Remove Faces")
+        run("meshing_remove_unreferenced_vertices", "unreferenced_vertices", "v")
+        cm = ms.current_mesh()
+        f = np.array(cm.face_matrix(), np.int64)
+        topo = _Topology(f, cm.vertex_number())
+    return (np.array(cm.vertex_matrix(), np.float64), f,
+            np.rint(cm.vertex_scalar_array()).astype(np.int64), removed, topo)
+
+
+def _ball_pivoting(points, radius_mm):
+    """Mesh a point cloud by PyMeshLab ball pivoting.
+
+    Returns (vertices (n',3), faces (m,3) int64, ids (n',) input index)."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=points,
+                               v_scalar_array=np.arange(len(points), dtype=np.float64)))
+    # normals oriented towards a viewpoint far along the cloud's thinnest axis
+    centred = points - points.mean(0)
+    axis = np.linalg.svd(centred[:: max(1, len(points) // 5000)], full_matrices=False)[2][-1]
+    view = points.mean(0) + axis * 10 * np.ptp(points, axis=0).max()
+    ms.apply_filter("compute_normal_for_point_clouds", k=10, viewpos=view)
+    kw = {}
+    if radius_mm > 0:
+        kw["ballradius"] = pymeshlab.PureValue(radius_mm)
+    ms.apply_filter("generate_surface_reconstruction_ball_pivoting", **kw)
+    cm = ms.current_mesh()
+    return (np.array(cm.vertex_matrix(), np.float64), np.array(cm.face_matrix(), np.int64),
+            np.rint(cm.vertex_scalar_array()).astype(np.int64))
+
+
+# ---------------------------------------------------------------- checks
+
+_UNIT_HINTS = {3: "metres read as mm? try units m", 1: "cm read as mm? try units cm",
+               -1: "mm read as cm? try units mm", -3: "mm read as m? try units mm",
+               -2: "cm read as m? try units cm"}
+
+
+def _check_units(extent, lo, hi, what):
+    if lo <= extent <= hi:
+        return
+    factor = np.sqrt(lo * hi) / max(extent, 1e-300)
+    power = int(np.round(np.log10(factor)))
+    direction = "small" if factor > 1 else "large"
+    hint = _UNIT_HINTS.get(power, f"rescale by 1e{power}")
+    raise _fail("units", f"{what} spans {extent:.3g} mm but a face scan spans "
+                f"{lo:g}-{hi:g} mm: its coordinates look ~{10.0 ** abs(power):g}x too "
+                f"{direction} ({hint})")
+
+
+def _check_input(vertices, faces):
+    v = np.asarray(vertices)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (n, 3), got {v.shape}")
+    if not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
+        raise ValueError(f"vertices must be numbers, got {v.dtype}")
+    f = np.zeros((0, 3), np.int64) if faces is None else np.asarray(faces)
+    if f.size == 0:
+        f = np.zeros((0, 3), np.int64)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"faces must have shape (m, 3), got {f.shape}")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"faces must be integers, got {f.dtype}")
+    if len(v) == 0:
+        raise _fail("too_little_data", "the scan has no vertices")
+    if len(v) >= 2**31 - 1:
+        raise ValueError(f"{len(v)} vertices: more than PyMeshLab can index")
+    v = np.array(v, dtype=np.float64)          # a copy: inputs are never mutated
+    finite = np.isfinite(v).all(axis=1)
+    if not finite.all():
+        raise _fail("nan", f"{int((~finite).sum())} of {len(v)} vertices have NaN/Inf coordinates")
+    f = np.array(f, dtype=np.int64)
+    if len(f) and (f.min() < 0 or f.max() >= len(v)):
+        raise _fail("bad_faces", f"face indices out of range [0, {len(v)}): "
+                    f"min {int(f.min())}, max {int(f.max())}")
+    return v, f
+
+
+# ---------------------------------------------------------------- the stage
+
+def cleanup(vertices, faces, params=CleanupParams()):
+    """Clean a raw scan mesh (DESIGN.md §2.1).
+
+    Steps: duplicate vertices (merged), null faces, duplicate faces, unreferenced
+    vertices, non-manifold edges (faces removed; PyMeshLab); non-manifold
+    vertices split into one vertex per fan; small components removed (bounding-box
+    diagonal < ``min_component_ratio`` × the largest's); units and degeneracy
+    checks on the largest component; spikes flattened (or removed). Holes are
+    never closed.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+        Scan vertices, mm.
+    faces : (m, 3) int
+        Triangles; (0, 3) or None for a point cloud.
+    params : CleanupParams
+
+    Returns
+    -------
+    CleanupResult
+
+    Raises
+    ------
+    ScanError
+        Stage ``cleanup``; reasons ``no_faces`` (point cloud and
+        ``mesh_point_clouds`` False), ``nan``, ``bad_faces``, ``units``,
+        ``degenerate``, ``too_little_data``.
+    """
+    if not isinstance(params, CleanupParams):
+        raise TypeError(f"params must be CleanupParams, got {type(params).__name__}")
+    v, f = _check_input(vertices, faces)
+    n_in = len(v)
+    removed = dict.fromkeys(REMOVAL_KINDS, 0)
+    ids = np.arange(n_in, dtype=np.int64)
+    lo, hi = params.size_range_mm
+
+    if len(f) == 0:
+        if not params.mesh_point_clouds:
+            raise _fail("no_faces", f"point cloud without faces ({n_in} points): give a mesh, "
+                        f"or enable mesh_point_clouds to mesh it by ball pivoting")
+        if n_in < params.min_vertices:
+            raise _fail("too_little_data", f"point cloud of {n_in} points "
+                        f"(at least {params.min_vertices} needed)")
+        _check_units(float(np.ptp(v, axis=0).max()), lo, hi, "the point cloud")
+        v, f, ids = _ball_pivoting(v, params.ball_radius_mm)
+        removed["meshed_point_cloud"] = 1
+        if len(f) == 0:
+            raise _fail("degenerate", f"ball pivoting made no triangles from {n_in} points")
+
+    m_in = len(f)
+    v, f, ids, r, topo = _pymeshlab_clean(v, f, ids)
+    for k, x in r.items():
+        removed[k] += x
+    if len(f) == 0:
+        raise _fail("degenerate", f"none of the {m_in} faces has a non-zero area")
+
+    f, source, n_split = _split_nonmanifold_vertices(topo)
+    if n_split:
+        v, ids = v[source], ids[source]
+        topo = topo.relabel(f)
+        topo.n = len(v)
+    removed["nonmanifold_vertices"] = n_split
+
+    v, f, ids, topo, n_small, label, extent = _remove_small_components(
+        v, f, ids, topo, params.min_component_ratio)
+    removed["small_components"] += n_small
+    _check_units(extent, lo, hi, "the scan's largest component")
+    sv = np.linalg.svd(v[:: max(1, len(v) // 5000)] - v.mean(0), compute_uv=False)
+    if sv[1] < 1e-6 * sv[0]:
+        raise _fail("degenerate", "the scan's points lie on a line")
+
+    if params.spike_passes:
+        if params.spike_action == "flatten":
+            v, removed["spikes"] = _flatten_spikes(v, f, topo.adjacency, params.spike_threshold,
+                                                   params.spike_passes)
+        else:
+            v, f, ids, n_sp, n_extra = _remove_spikes(v, f, ids, topo, params)
+            removed["spikes"] += n_sp
+            removed["small_components"] += n_extra
+            topo = _Topology(f, len(v))
+            label = None
+
+    if len(v) < params.min_vertices or len(f) == 0:
+        raise _fail("too_little_data", f"{len(v)} of {n_in} vertices left after cleanup "
+                    f"(at least {params.min_vertices} needed)")
+    stats = _boundary_stats(topo, label)
+    return CleanupResult(vertices=v, faces=f, kept_vertex_ids=ids, removed=removed,
+                         extent_mm=float(extent), **stats)
+
+
+def _remove_small_components(v, f, ids, topo, ratio):
+    """Remove components with bbox diagonal < ratio × the largest's.
+
+    Returns (v, f, ids, topo, vertices removed, component label (n',), largest
+    extent of the largest component in mm)."""
+    n_comp, label = connected_components(topo.adjacency, directed=False)
+    ext = _bbox_per_label(v, label, n_comp)
+    diag = np.linalg.norm(ext, axis=1)
+    big = int(np.argmax(diag))
+    extent = float(ext[big].max())
+    keep_comp = diag >= ratio * diag[big]
+    if keep_comp.all():
+        return v, f, ids, topo, 0, label, extent
+    keep = keep_comp[label]
+    v, f, ids = _keep_vertices(v, f, ids, keep)
+    # removing whole components keeps the order and the face counts of the other edges
+    ekeep = keep[topo.lo]
+    sub = object.__new__(_Topology)
+    sub.faces, sub.n, sub._A = f, len(v), None
+    remap = np.cumsum(keep) - 1
+    sub.lo, sub.hi, sub.count = remap[topo.lo[ekeep]], remap[topo.hi[ekeep]], topo.count[ekeep]
+    fkeep = np.repeat(keep[topo.faces[:, 0]], 3)
+    sub.eid = (np.cumsum(ekeep) - 1)[topo.eid[fkeep]]
+    sub._order = sub._start = None
+    return v, f, ids, sub, int((~keep).sum()), label[keep], extent
+
+
+def _remove_spikes(v, f, ids, topo, params):
+    """Delete spike vertices (and their faces); re-split non-manifold vertices and
+    drop what becomes unreferenced or a small component.
+
+    Returns (v, f, ids, spikes removed, further vertices removed)."""
+    n_spikes = n_extra = 0
+    for _ in range(params.spike_passes):
+        score = _Rings(f, topo.adjacency).scores(v)[0]
+        hit = score > params.spike_threshold
+        if not hit.any():
+            break
+        n_spikes += int(hit.sum())
+        v, f, ids = _keep_vertices(v, f, ids, ~hit)
+        v, f, ids, n_unref = _drop_unreferenced(v, f, ids)
+        n_extra += n_unref
+        if len(f) == 0:
+            break
+        topo = _Topology(f, len(v))
+        f, source, n_split = _split_nonmanifold_vertices(topo)
+        if n_split:
+            v, ids = v[source], ids[source]
+            topo = _Topology(f, len(v))
+        v, f, ids, topo, n_small, _, _ = _remove_small_components(
+            v, f, ids, topo, params.min_component_ratio)
+        n_extra += n_small
+    return v, f, ids, n_spikes, n_extra
+
+
+def _boundary_stats(topo, label=None):
+    n = topo.n
+    if label is None:
+        n_comp, label = connected_components(topo.adjacency, directed=False)
+    else:
+        n_comp = len(np.unique(label))
+    b = topo.count == 1
+    bl, bh = topo.lo[b], topo.hi[b]
+    out = dict(boundary_edges=int(b.sum()), n_components=int(n_comp), n_boundary_loops=0,
+               n_holes=0)
+    if len(bl) == 0:
+        return out
+    G = sparse.csr_matrix((np.ones(len(bl)), (bl, bh)), shape=(n, n))
+    _, loop = connected_components(G, directed=False)
+    loop_e = loop[bl]                                    # loop of each boundary edge
+    first = np.zeros(loop.max() + 1, np.int64)
+    first[loop_e] = np.arange(len(bl))                   # any edge of each loop
+    loops = np.unique(loop_e)
+    comp_of_loop = label[bl[first[loops]]]
+    out["n_boundary_loops"] = int(len(loops))
+    out["n_holes"] = int(len(loops) - len(np.unique(comp_of_loop)))
+    return out
+
+
+def boundary_stats(vertices, faces):
+    """Boundary edges, boundary loops and holes of a mesh.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+    faces : (m, 3) int, edge-manifold
+
+    Returns
+    -------
+    dict with ``boundary_edges`` (edges in one face), ``n_boundary_loops``
+    (connected loops of boundary edges), ``n_holes`` (loops minus one outer
+    border per component that has a boundary) and ``n_components``.
+    """
+    return _boundary_stats(_Topology(np.asarray(faces, np.int64), len(vertices)))
