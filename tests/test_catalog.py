@@ -1,0 +1,104 @@
+"""Catalog loading and validation (pipeline.catalog) and the CLI's exit 2 on bad catalogs."""
+import os
+import subprocess
+import sys
+
+import pytest
+
+from pipeline.catalog import find_scans, load_catalog
+from stages.errors import InputError
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MFM = [sys.executable, "-m", "pipeline.cli"]
+
+
+def write(path, text):
+    path.write_text(text)
+    return str(path)
+
+
+def test_repo_catalog_resolves_paths_against_its_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)          # the cwd must not matter
+    cat = load_catalog(os.path.join(REPO, "catalog.yaml"))
+    assert cat["database"]["scans"] == os.path.join(REPO, "data/default/scans/*.ply")
+    assert cat["store"] == os.path.join(REPO, "store/mfm.zarr")
+    assert cat["database"]["synthesize_if_missing"]["out"] == os.path.join(REPO, "data/default")
+    assert cat["scheduler"] == {"kind": "distributed", "workers": None}
+    assert set(cat["stages"]) == {"cleanup", "landmarks", "warp", "resample"}
+    assert cat.folder == REPO
+
+
+def test_overrides_and_urls(tmp_path, monkeypatch):
+    p = write(tmp_path / "c.yaml", "database: {scans: s/*.ply}\nstore: memory://x\n")
+    sub = tmp_path / "elsewhere"
+    sub.mkdir()
+    monkeypatch.chdir(sub)
+    cat = load_catalog(p)
+    assert cat["store"] == "memory://x"            # URLs are left alone
+    assert cat["database"]["scans"] == str(tmp_path / "s/*.ply")
+    cat = load_catalog(p, overrides=dict(store="st.zarr", scans="x/*.obj",
+                                         scheduler="tcp://127.0.0.1:8786", workers=3))
+    assert cat["store"] == str(sub / "st.zarr")    # flags: relative to the cwd
+    assert cat["database"]["scans"] == str(sub / "x/*.obj")
+    assert cat["scheduler"] == {"kind": "tcp://127.0.0.1:8786", "workers": 3}
+
+
+@pytest.mark.parametrize("text, words", [
+    ("database: {scans: a}\nbogus: 1\n", "unknown section"),
+    ("database: {scans: a, units: inch}\n", "units"),
+    ("database: {}\n", "database.scans"),
+    ("database: {scans: a}\nscheduler: {kind: slurm}\n", "scheduler.kind"),
+    ("database: {scans: a}\nscheduler: {workers: 0}\n", "scheduler.workers"),
+    ("database: {scans: a}\nstages: {teleport: {}}\n", "unknown stage"),
+    ("database: {scans: a}\nstages: {warp: {lam: -1}}\n", "lam"),
+    ("database: {scans: a}\nstages: {warp: {no_such_param: 1}}\n", "no_such_param"),
+    ("database: {scans: a, synthesize_if_missing: {out: d, n: 0}}\n", "n must be"),
+    ("database: [1, 2\n", "not valid YAML"),
+    ("- just\n- a list\n", "mapping"),
+    ("database: {scans: a}\nreference: my.npz\n", "reference"),
+])
+def test_bad_catalogs_raise_input_error(tmp_path, text, words):
+    p = write(tmp_path / "bad.yaml", text)
+    with pytest.raises(InputError, match=words):
+        load_catalog(p)
+
+
+def test_missing_catalog():
+    with pytest.raises(InputError, match="no catalog file"):
+        load_catalog("/nonexistent/catalog.yaml")
+
+
+def test_find_scans_ids_duplicates_and_folders(tmp_path):
+    d = tmp_path / "scans"
+    (d / "sub").mkdir(parents=True)
+    for name in ["a.ply", "b.obj", "bad id.ply", "notes.txt"]:
+        (d / name).write_bytes(b"x")
+    (d / "sub" / "a.ply").write_bytes(b"y")
+    p = write(tmp_path / "c.yaml", "database: {scans: scans}\n")
+    got = find_scans(load_catalog(p))                      # a folder: its mesh files
+    assert [(s, os.path.basename(f), pr and pr[0]) for s, f, pr in got] == [
+        ("a", "a.ply", None), ("b", "b.obj", None), ("bad id", "bad id.ply", "bad_id")]
+    p = write(tmp_path / "c2.yaml", "database: {scans: 'scans/**/*.ply'}\n")
+    got = find_scans(load_catalog(p))                      # a recursive glob
+    dup = [g for g in got if g[2] and g[2][0] == "duplicate_id"]
+    assert len(dup) == 1 and dup[0][1] == str(d / "sub" / "a.ply")
+    assert "already taken" in dup[0][2][1]
+
+
+def test_cli_bad_catalog_and_store_exit_2(tmp_path):
+    bad = write(tmp_path / "bad.yaml", "database: {scans: a, units: furlongs}\n")
+    for args in (["build", bad], ["status", bad], ["build", str(tmp_path / "none.yaml")]):
+        r = subprocess.run(MFM + args, capture_output=True, text=True, cwd=tmp_path)
+        assert r.returncode == 2, r.stderr
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("mfm: error:"), r.stderr
+    # an unreadable store: a plain file where the store should be
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "x.ply").write_bytes(b"")
+    (tmp_path / "store.zarr").write_text("not a store")
+    good = write(tmp_path / "ok.yaml", "database: {scans: s/*.ply}\nstore: store.zarr\n"
+                                       "scheduler: {kind: synchronous}\n")
+    for args in (["build", good, "--no-report"], ["status", good]):
+        r = subprocess.run(MFM + args, capture_output=True, text=True, cwd=tmp_path)
+        assert r.returncode == 2 and "store" in r.stderr and "is a file" in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1
