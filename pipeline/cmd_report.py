@@ -1,0 +1,43 @@
+"""``mfm report``: the data-quality report of a build (HTML, CSV, Parquet)."""
+import os
+
+import click
+
+
+@click.command("report")
+@click.argument("catalog", required=False, type=click.Path(dir_okay=False))
+@click.option("--store", "store", metavar="PATH_OR_URL", help="The build's Zarr store "
+              "(overrides the catalog's; without a catalog, the store alone).")
+@click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
+              help="The HTML file to write; report.csv/.parquet go beside it "
+                   "[default: catalog quality.report, else report.html beside the catalog].")
+@click.option("--flags/--no-flags", "flags", default=True, show_default=True,
+              help="First compute the QC signals and flags of registered scans whose stored "
+                   "signals are missing or stale (thresholds: catalog quality:).")
+def command(catalog, store, out, flags):
+    """Write the data-quality report of the build of CATALOG (default ./catalog.yaml):
+    one self-contained HTML file (summary, sortable per-scan table, histograms, the
+    reference coloured by missing data, per-landmark residuals, failure reasons, model
+    renders, thumbnails of failed and flagged scans), plus report.csv and report.parquet."""
+    from stages.errors import InputError
+
+    from .cmd_status import open_from
+    from .report import apply_quality_flags, write_report
+    from .store import list_scans
+
+    cat, root = open_from(catalog, store, mode="a" if flags else "r")
+    if out is None:
+        q = (cat or {}).get("quality") or {}
+        folder = (cat.folder if cat is not None else None) or "."
+        out = q.get("report") or os.path.join(folder, "report.html")
+    if os.path.isdir(out):
+        raise InputError(f"--out {out!r} is a folder; give the HTML file's path")
+    if flags:
+        apply_quality_flags(root, cat, list_scans(root))
+    try:
+        path = write_report(root, cat, out)
+    except OSError as exc:
+        raise InputError(f"cannot write the report to {out!r}: {exc.strerror or exc}")
+    click.echo(f"mfm report: wrote {path} (+ {path.with_suffix('.csv').name}, "
+               f"{path.with_suffix('.parquet').name})")
+    return 0

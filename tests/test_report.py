@@ -1,0 +1,163 @@
+"""The data-quality report: QC flags written to the store, the schema, the HTML checked in
+headless Chromium. The store is filled directly with stage outputs made from synthetic
+truth (the registration itself is tested elsewhere), so this runs in seconds."""
+import os
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from data_synth import make_scan
+from pipeline import store as S
+from pipeline.reference import load_reference
+from pipeline.report import (SCHEMA, SchemaError, apply_quality_flags, fig_model, scan_rows,
+                             validate_table, write_report)
+from stages.errors import ScanError
+
+CHROMIUM = "/usr/bin/chromium"
+N_GOOD = 4
+
+
+def _write_registered(root, sid, scan, rng, offset=None):
+    """Commit cleanup/landmarks/warp/resample outputs made from the scan's truth."""
+    v, f = scan.vertices, scan.faces
+    if offset is not None:  # a second copy of the face: a double surface
+        v, f = np.vstack([v, v + offset]), np.vstack([f, f + len(v)])
+    t = scan.truth
+    S.write_stage(root, sid, "cleanup", {"vertices": v, "faces": f},
+                  {"removed": {"spikes": 12, "small_components": 30}, "seconds": 0.5,
+                   "n_vertices_read": len(v) + 30}, "fp-c")
+    lm = t["landmarks"] + rng.normal(0, 0.5, t["landmarks"].shape)
+    S.write_stage(root, sid, "landmarks", {"landmarks": lm,
+                                           "residual": np.abs(rng.normal(0.6, 0.3, 68))},
+                  {"seconds": 2.0}, "fp-l")
+    S.write_stage(root, sid, "warp", {"vertices": v}, {"seconds": 0.1}, "fp-w")
+    valid = t["covered"]
+    S.write_stage(root, sid, "resample",
+                  {"registered": t["reference_vertices"], "valid": valid,
+                   "distance": np.where(valid, np.abs(rng.normal(0, 0.3, len(valid))), np.nan)},
+                  {"seconds": 0.7}, "fp-r")
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("report")
+    root = S.open_store(str(tmp / "mfm.zarr"), mode="w")
+    rng = np.random.default_rng(0)
+    for i in range(N_GOOD):
+        _write_registered(root, f"good{i}", make_scan(i, "realistic"), rng)
+    dbl = make_scan(10, "realistic")
+    R = dbl.truth["pose"][:3, :3] / np.cbrt(np.linalg.det(dbl.truth["pose"][:3, :3]))
+    _write_registered(root, "double", dbl, rng, offset=R @ [0.0, 0.0, 40.0])
+    S.update_scan_attrs(root, "good0", flags=["model_outlier: p=1e-6"], outlier_chi2=80.0,
+                        outlier_p=1e-6)
+    S.record_failure(root, "truncated", "cleanup",
+                     ScanError("read", "truncated", "file ends after 10 of 100 vertices"))
+    S.write_stage(root, "notaface", "cleanup", {"vertices": make_scan(3, "clean").vertices[:500],
+                                                "faces": np.zeros((0, 3), np.int64)},
+                  {"seconds": 0.2}, "fp-c")
+    S.record_failure(root, "notaface", "landmarks",
+                     ScanError("landmarks", "not_a_face", "no face-like surface"))
+    return tmp, root
+
+
+def test_quality_flags_in_store(store):
+    _, root = store
+    done = apply_quality_flags(root, {"quality": {}}, S.list_scans(root))
+    assert set(done) == {f"good{i}" for i in range(N_GOOD)} | {"double"}
+    assert done["double"] == ["double_surface"]
+    for i in range(N_GOOD):
+        assert done[f"good{i}"] == [], (i, S.scan_attrs(root, f"good{i}")["quality"])
+    a = S.scan_attrs(root, "good0")
+    assert a["flags"] == ["model_outlier: p=1e-6"]          # the model's flag is kept
+    assert 0.5 < a["quality"]["coverage"] < 0.9
+    assert a["quality"]["cleanup_removed"] == 42
+    # unchanged stages and thresholds: nothing recomputed; stricter thresholds: all again
+    assert apply_quality_flags(root, {"quality": {}}, S.list_scans(root)) == {}
+    strict = apply_quality_flags(root, {"quality": {"min_coverage": 0.95}}, ["good1"])
+    assert strict == {"good1": ["low_coverage"]}
+    apply_quality_flags(root, {"quality": {}}, ["good1"])
+    assert S.scan_attrs(root, "good1")["flags"] == []
+
+
+def test_table_and_schema(store):
+    _, root = store
+    apply_quality_flags(root, None, S.list_scans(root))
+    df = validate_table(scan_rows(root, None))
+    st = dict(zip(df.scan_id, df.status))
+    assert st == {"double": "flagged", "good0": "flagged", "good1": "ok", "good2": "ok",
+                  "good3": "ok", "notaface": "failed", "truncated": "failed"}
+    r = df.set_index("scan_id")
+    assert r.loc["truncated", "reasons"] == "read: truncated"
+    assert r.loc["notaface", "reasons"] == "landmarks: not_a_face"
+    assert r.loc["double", "reasons"] == "double_surface"
+    assert r.loc["good0", "outlier_p"] == pytest.approx(1e-6)
+    assert r.loc["good1", "seconds_total"] == pytest.approx(3.3)
+    # a bad table is rejected, naming the column
+    bad_cases = [("coverage", 1.5), ("status", "great"), ("seconds_total", -1.0),
+                 ("outlier_p", float("inf"))]
+    for col, value in bad_cases:
+        bad = df.copy()
+        bad.loc[0, col] = value
+        with pytest.raises(SchemaError, match=col):
+            validate_table(bad)
+    with pytest.raises(SchemaError, match="lacks column"):
+        validate_table(df.drop(columns=["coverage"]))
+    with pytest.raises(SchemaError, match="undeclared"):
+        validate_table(df.assign(extra=1))
+    with pytest.raises(SchemaError, match="null"):
+        validate_table(df.assign(status=None))
+    with pytest.raises(SchemaError, match="numeric"):
+        validate_table(df.assign(coverage="high"))
+    assert set(SCHEMA) == set(df.columns)
+
+
+def test_model_render():
+    from stages.pca import fit_model
+    from stages.regions import regions_from_reference
+
+    ref = load_reference()
+    reg = regions_from_reference(ref)
+    rng = np.random.default_rng(0)
+    faces = ref.vertices[None] + rng.normal(0, 1.0, (8, 1, 3)) * ref.normals[None]
+    model = fit_model(faces, reg.names, reg.vertex_ids, reg.weights, ref.faces, n_components=2,
+                      rank=8)
+    png = fig_model(model)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10000
+
+
+@pytest.mark.skipif(not os.path.exists(CHROMIUM),
+                    reason=f"{CHROMIUM} absent (apt-get install chromium; .ci/run installs it)")
+def test_report_renders_in_chromium(store, tmp_path):
+    tmp, root = store
+    apply_quality_flags(root, None, S.list_scans(root))
+    out = write_report(root, {"quality": {}}, tmp / "out" / "report.html")
+    assert out.exists()
+    df = pd.read_parquet(out.with_suffix(".parquet"))
+    assert len(df) == 7 and list(df.columns) == list(SCHEMA)
+    assert len(pd.read_csv(out.with_suffix(".csv"))) == 7
+    text = out.read_text()
+    assert "http://" not in text and "https://" not in text      # self-contained
+    shot = tmp / "report.png"
+    flags = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+             "--no-first-run", "--disable-background-networking", "--disable-component-update",
+             "--disable-sync", f"--user-data-dir={tmp_path / 'profile'}"]
+    dom = subprocess.run(flags + ["--dump-dom", out.as_uri()], capture_output=True, text=True,
+                         timeout=120).stdout
+    rows = re.findall(r'<tr class="(ok|flagged|failed|pending)"', dom)
+    assert sorted(rows) == sorted(["flagged"] * 2 + ["ok"] * 3 + ["failed"] * 2)
+    imgs = re.findall(r'<img alt="([^"]+)" src="data:image/png;base64,', dom)
+    for name in ("histograms", "missing", "landmarks", "failures"):
+        assert name in imgs
+    assert sum(a.startswith("thumbnail") for a in imgs) == 4
+    assert "4 ok" not in dom and re.search(r"<b>3</b> ok, <b>2</b> flagged", dom)
+    subprocess.run(flags + [f"--screenshot={shot}", "--window-size=1400,3000",
+                            "--hide-scrollbars", out.as_uri()], capture_output=True,
+                   timeout=120, check=True)
+    assert shot.stat().st_size > 50000
+    keep = os.environ.get("MFM_REPORT_SCREENSHOT")
+    if keep:
+        shutil.copy(shot, keep)
