@@ -1,15 +1,11 @@
 """Catalog loading and validation (pipeline.catalog) and the CLI's exit 2 on bad catalogs."""
 import os
-import subprocess
-import sys
-
 import pytest
 
 from pipeline.catalog import find_scans, load_catalog
 from stages.errors import InputError
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-MFM = [sys.executable, "-m", "pipeline.cli"]
 
 
 def write(path, text):
@@ -85,13 +81,24 @@ def test_find_scans_ids_duplicates_and_folders(tmp_path):
     assert "already taken" in dup[0][2][1]
 
 
-def test_cli_bad_catalog_and_store_exit_2(tmp_path):
+def run_cli(args, capsys):
+    """Run ``mfm ARGS`` in this process: (exit status, stderr)."""
+    from pipeline.cli import main
+
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main(args)
+    return e.value.code, capsys.readouterr().err
+
+
+def test_cli_bad_catalog_and_store_exit_2(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
     bad = write(tmp_path / "bad.yaml", "database: {scans: a, units: furlongs}\n")
     for args in (["build", bad], ["status", bad], ["build", str(tmp_path / "none.yaml")]):
-        r = subprocess.run(MFM + args, capture_output=True, text=True, cwd=tmp_path)
-        assert r.returncode == 2, r.stderr
-        lines = r.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("mfm: error:"), r.stderr
+        code, err = run_cli(args, capsys)
+        assert code == 2, err
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("mfm: error:"), err
     # an unreadable store: a plain file where the store should be
     (tmp_path / "s").mkdir()
     (tmp_path / "s" / "x.ply").write_bytes(b"")
@@ -99,6 +106,6 @@ def test_cli_bad_catalog_and_store_exit_2(tmp_path):
     good = write(tmp_path / "ok.yaml", "database: {scans: s/*.ply}\nstore: store.zarr\n"
                                        "scheduler: {kind: synchronous}\n")
     for args in (["build", good, "--no-report"], ["status", good]):
-        r = subprocess.run(MFM + args, capture_output=True, text=True, cwd=tmp_path)
-        assert r.returncode == 2 and "store" in r.stderr and "is a file" in r.stderr, r.stderr
-        assert len(r.stderr.strip().splitlines()) == 1
+        code, err = run_cli(args, capsys)
+        assert code == 2 and "store" in err and "is a file" in err, err
+        assert len(err.strip().splitlines()) == 1
