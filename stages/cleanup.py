@@ -42,9 +42,10 @@ class CleanupParams:
         A connected component whose bounding-box diagonal is below this fraction
         of the largest component's diagonal is a floating fragment and removed.
     spike_threshold : float
-        A vertex is a spike when its distance to the least-squares plane of its
-        1-ring neighbours exceeds ``spike_threshold`` times the RMS radius of that
-        ring (dimensionless; smooth surfaces with range noise give < 0.3).
+        A vertex is a spike when its distance to the plane of its 1-ring
+        neighbours exceeds ``spike_threshold`` times the ring's RMS radius (capped
+        at the mesh's median ring radius), and its score is the largest among its
+        neighbours (dimensionless; smooth range-scan surfaces score < 0.5).
     spike_passes : int
         Detection rounds (clustered spikes are caught in later rounds). 0 disables.
     spike_action : str
@@ -64,8 +65,8 @@ class CleanupParams:
     """
 
     min_component_ratio: float = 0.1
-    spike_threshold: float = 1.0
-    spike_passes: int = 3
+    spike_threshold: float = 0.8
+    spike_passes: int = 4
     spike_action: str = "flatten"
     mesh_point_clouds: bool = False
     ball_radius_mm: float = 0.0
@@ -316,6 +317,8 @@ class _Rings:
                               shape=(n, n))
         B.eliminate_zeros()
         self.B = B
+        self.nfaces = np.bincount(i, minlength=n)
+        self.h = None
 
     def scores(self, v, rows=None):
         """Spike score, neighbour centroid c, ring normal N, |N| and RMS ring radius of ``rows``
@@ -335,11 +338,16 @@ class _Rings:
         # Σ (V_j − c) × (V_k − c) = Σ n_f + (Σ (V_k − V_j)) × (c − V_i)
         N = inc @ fn + _cross(B @ v, c - vr)
         nn = np.sqrt(np.einsum("ij,ij->i", N, N))
-        ok = (deg >= 3) & (r2 > 0) & (nn > 1e-6 * r2)
+        nf = self.nfaces if rows is None else self.nfaces[rows]
+        ok = (nf >= 3) & (r2 > 0) & (nn > 1e-6 * r2)
         score = np.zeros(len(vr))
         dist = np.abs(np.einsum("ij,ij->i", vr[ok] - c[ok], N[ok])) / nn[ok]
         r = np.sqrt(r2)
-        score[ok] = dist / r[ok]
+        if self.h is None:
+            # a spike's neighbours (other spikes, a ragged border) can inflate its
+            # ring radius and hide it: the scale is capped by the median ring radius
+            self.h = float(np.median(r[ok])) if ok.any() else 0.0
+        score[ok] = dist / np.minimum(r[ok], self.h)
         return score, c, N, nn, r
 
 
@@ -350,7 +358,9 @@ def spike_scores(vertices, faces, adjacency=None):
     neighbours (the vertex itself excluded, so a spike does not tilt its own
     plane); its normal is the vector area of the ring polygon fanned around c_i,
     Σ_faces (a − c_i) × (b − c_i) over the edges (a, b) opposite i. The score is
-    |(v_i − c_i) · n̂_i| / r_i with r_i the RMS distance of the neighbours to c_i.
+    |(v_i − c_i) · n̂_i| / min(r_i, median_j r_j) with r_i the RMS distance of the
+    neighbours to c_i (the cap keeps a spike among other spikes, whose ring they
+    inflate, visible). Vertices with fewer than 3 faces are not judged.
 
     Parameters
     ----------
@@ -371,34 +381,52 @@ def spike_scores(vertices, faces, adjacency=None):
     return _Rings(faces, A).scores(vertices)[0]
 
 
+def _local_max(score, A):
+    """(n,) bool: score ≥ every neighbour's score (isolated vertices: True)."""
+    nb = score[A.indices]
+    start = A.indptr[:-1]
+    has = np.diff(A.indptr) > 0
+    m = np.zeros(len(score))
+    m[has] = np.maximum.reduceat(nb, start[has]) if len(nb) else 0.0
+    return score >= m
+
+
+def _detect_spikes(score, A, threshold):
+    """Spike candidates: above the threshold and the local maximum of the score.
+
+    A spike also lifts the scores of its neighbours (they have it in their
+    ring); taking only local maxima leaves them alone, later passes catch
+    clustered spikes one by one."""
+    return (score > threshold) & _local_max(score, A)
+
+
 def _flatten_spikes(vertices, faces, A, threshold, passes):
     """Put spikes back on their neighbours' plane; returns (vertices, n_spikes).
 
     A spike moves to the ring centroid plus its in-plane offset from it, that
     offset clipped to the ring's RMS radius (so it stays inside its ring).
-
     Later passes re-score only the moved vertices and their neighbours (the only
     scores that can change)."""
     v = vertices.copy()
     rings = _Rings(faces, A)
     flagged = np.zeros(len(v), bool)
-    rows = None
+    score, c, N, nn, r = rings.scores(v)
     for _ in range(passes):
-        score, c, N, nn, r = rings.scores(v, rows)
-        hit = score > threshold
+        hit = _detect_spikes(score, A, threshold)
         if not hit.any():
             break
-        idx = np.flatnonzero(hit) if rows is None else rows[hit]
-        nh = N[hit] / nn[hit, None]
-        d = v[idx] - c[hit]
+        idx = np.flatnonzero(hit)
+        nh = N[idx] / nn[idx, None]
+        d = v[idx] - c[idx]
         t = d - np.einsum("ij,ij->i", d, nh)[:, None] * nh        # in-plane part
         tl = np.sqrt(np.einsum("ij,ij->i", t, t))
-        t *= (np.minimum(tl, r[hit]) / np.maximum(tl, 1e-300))[:, None]
-        v[idx] = c[hit] + t
+        t *= (np.minimum(tl, r[idx]) / np.maximum(tl, 1e-300))[:, None]
+        v[idx] = c[idx] + t
         flagged[idx] = True
         moved = np.zeros(len(v), bool)
         moved[idx] = True
         rows = np.flatnonzero(moved | (A @ moved.astype(np.float64) > 0))
+        score[rows], c[rows], N[rows], nn[rows], r[rows] = rings.scores(v, rows)
     return v, int(flagged.sum())
 
 
@@ -640,7 +668,7 @@ def _remove_spikes(v, f, ids, topo, params):
     n_spikes = n_extra = 0
     for _ in range(params.spike_passes):
         score = _Rings(f, topo.adjacency).scores(v)[0]
-        hit = score > params.spike_threshold
+        hit = _detect_spikes(score, topo.adjacency, params.spike_threshold)
         if not hit.any():
             break
         n_spikes += int(hit.sum())
