@@ -14,7 +14,6 @@ whose right singular vectors and singular values are those of the centred union.
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,11 +43,19 @@ class PCASummary:
 
 
 def _svd_rows(M, rank):
-    """Thin SVD of M (m, d) with m ≪ d: returns s (k,), vt (k, d), k ≤ rank, s > 0."""
-    if M.shape[0] == 0:
-        return np.zeros(0), np.zeros((0, M.shape[1]))
-    _, s, vt = scipy.linalg.svd(M, full_matrices=False, lapack_driver="gesdd",
-                                check_finite=False)
+    """Thin SVD of M (m, d) with m ≪ d: returns s (k,), vt (k, d), k ≤ rank, s > 0.
+
+    Householder QR of Mᵀ = Q R first (Q (d, m)), then the SVD of the small Rᵀ = U S Wᵀ:
+    M = U S (Q W)ᵀ, so vt = Wᵀ Qᵀ (stable, O(d m²))."""
+    m, d = M.shape
+    if m == 0:
+        return np.zeros(0), np.zeros((0, d))
+    if m > d:
+        _, s, vt = np.linalg.svd(M, full_matrices=False)
+    else:
+        Q, R = np.linalg.qr(M.T)
+        _, s, wt = np.linalg.svd(R.T)
+        vt = wt @ Q.T
     tol = max(M.shape) * np.finfo(float).eps * (s[0] if len(s) else 0.0)
     k = min(rank, int(np.sum(s > tol)))
     return s[:k].copy(), vt[:k].copy()

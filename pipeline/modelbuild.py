@@ -1,0 +1,493 @@
+"""Building the regional model over the store (DESIGN.md §2.5–2.6): generalised
+Procrustes, missing-vertex filling, the incremental PCA as a Dask tree reduction
+over chunks of scans, the LSFM-style χ² quality control, the ``model/`` group.
+
+Every pass over the data is a ``dask.bag`` over chunks of scan ids (one partition
+per chunk): a chunk is loaded, aligned, filled and summarised inside its task, and
+the results are combined by ``Bag.reduction(..., split_every=2)`` (a binary tree),
+so the memory is O(chunk · V + r · 3V_k · tree depth), independent of the number of
+scans. Passes:
+
+1. Procrustes means (``procrustes_rounds``): align every face (valid vertices) to
+   the current target (round 0: the reference), sum and count → new mean,
+   re-aligned to the reference (frame and scale stay the reference's).
+2. PCA (``fill_rounds``): align to the final mean; fill the missing vertices —
+   round 0 from the warp (``registered`` already holds the warp fills), later rounds
+   from the previous model (``project_partial`` on the valid vertices); per region
+   ``summarize`` at rank r; ``merge`` pairwise.
+3. QC: project every face, whitened squared norm vs χ²_{Kc}; flag p < ``outlier_p``
+   (at most ``outlier_max_fraction`` of the scans, the worst first), rebuild
+   without them, score again with the clean model.
+"""
+import os
+
+import numpy as np
+
+from stages import pca
+from stages.errors import InputError
+from stages.model_quality import outlier_scores, select_outliers
+from stages.procrustes import apply_similarity, similarity_procrustes
+
+VERSION = "1"
+MODEL_FLAG = "model_outlier"
+DEFAULTS = {
+    "components": 5,            # c per region
+    "rank": 64,                 # r of the incremental SVD summaries
+    "chunk": 32,                # scans per leaf of the tree reduction
+    "procrustes_rounds": 3,     # rounds of generalised Procrustes
+    "fill_rounds": 2,           # PCA passes (1 = warp fills only)
+    "beta": 1.0,                # mm², prior weight of the model fill
+    "outlier_p": 1e-4,          # flag faces with χ² upper-tail p below this
+    "outlier_max_fraction": 0.1,
+    "qc": True,
+    "min_scans": 3,
+}
+
+
+def model_params(catalog):
+    """The ``model:`` section of the catalog merged with the defaults (InputError if bad)."""
+    sec = dict((catalog or {}).get("model") or {})
+    bad = set(sec) - set(DEFAULTS)
+    if bad:
+        raise InputError(f"catalog model: unknown key(s) {', '.join(sorted(bad))} "
+                         f"(known: {', '.join(DEFAULTS)})")
+    p = {**DEFAULTS, **sec}
+    for k in ("components", "rank", "chunk", "procrustes_rounds", "fill_rounds", "min_scans"):
+        if isinstance(p[k], bool) or not isinstance(p[k], int) or p[k] < (0 if k.endswith("rounds") else 1):
+            raise InputError(f"catalog model.{k} must be a positive integer, not {p[k]!r}")
+    if p["fill_rounds"] < 1:
+        raise InputError("catalog model.fill_rounds must be >= 1")
+    if p["rank"] < p["components"]:
+        raise InputError(f"catalog model.rank ({p['rank']}) must be >= components "
+                         f"({p['components']})")
+    for k in ("beta", "outlier_p", "outlier_max_fraction"):
+        if isinstance(p[k], bool) or not isinstance(p[k], (int, float)) or p[k] < 0:
+            raise InputError(f"catalog model.{k} must be a number >= 0, not {p[k]!r}")
+    p["beta"], p["outlier_p"] = float(p["beta"]), float(p["outlier_p"])
+    p["outlier_max_fraction"] = float(p["outlier_max_fraction"])
+    p["qc"] = bool(p["qc"])
+    return p
+
+
+# ---------------------------------------------------------------------------
+# Face sources (picklable: they travel to Dask workers)
+
+
+class StoreFaces:
+    """Loads (registered (n, V, 3) mm, valid (n, V) bool) of scans from the store's
+    resample stage; invalid vertices hold the warp fills."""
+
+    def __init__(self, root):
+        self.root = root
+
+    def __call__(self, ids):
+        from .store import read_stage
+
+        regs, vals = [], []
+        for sid in ids:
+            arrays, _ = read_stage(self.root, sid, "resample", names=["registered", "valid"])
+            regs.append(np.asarray(arrays["registered"], dtype=np.float64))
+            vals.append(np.asarray(arrays["valid"], dtype=bool))
+        return np.stack(regs), np.stack(vals)
+
+
+class ArrayFaces:
+    """Faces held in memory: ids are row indices of faces (N, V, 3), valid (N, V)."""
+
+    def __init__(self, faces, valid=None):
+        self.faces = np.asarray(faces, dtype=np.float64)
+        self.valid = (np.ones(self.faces.shape[:2], bool) if valid is None
+                      else np.asarray(valid, dtype=bool))
+
+    def __call__(self, ids):
+        ids = np.asarray(list(ids), dtype=np.int64)
+        return self.faces[ids], self.valid[ids]
+
+
+# ---------------------------------------------------------------------------
+# Per-chunk work (runs in Dask tasks)
+
+
+def _align(faces, valid, target, target_w=None):
+    """Similarity-align each face (valid vertices) to target (V, 3): (n, V, 3)."""
+    out = np.empty_like(faces)
+    for i, (f, v) in enumerate(zip(faces, valid)):
+        w = v if target_w is None else v & target_w
+        out[i] = apply_similarity(f, *similarity_procrustes(f, target, w))
+    return out
+
+
+def _fill(aligned, valid, model, beta):
+    """Replace invalid vertices by the model fit to the valid ones (in place)."""
+    for f, v in zip(aligned, valid):
+        if model is not None and not v.all():
+            g = pca.reconstruct(model, pca.project_partial(model, f, v, beta))
+            f[~v] = g[~v]
+    return aligned
+
+
+def _prepared(load, ids, target, model, beta):
+    faces, valid = load(ids)
+    A = _align(faces, valid, target)
+    return _fill(A, valid, model, beta), valid
+
+
+def _mean_task(ids, load, target):
+    faces, valid = load(ids)
+    A = _align(faces, valid, target)
+    vf = valid.astype(np.float64)
+    return np.einsum("nv,nvk->vk", vf, A), vf.sum(axis=0)
+
+
+def _pca_task(ids, load, target, model, beta, vertex_ids, rank, exclude):
+    ids = [i for i in ids if i not in exclude]
+    if not ids:
+        return [pca.summarize(np.zeros((0, 3 * len(v))), rank) for v in vertex_ids]
+    A, _ = _prepared(load, ids, target, model, beta)
+    return pca.summarize_regions(A, vertex_ids, rank)
+
+
+def _score_task(ids, load, target, model, beta):
+    A, valid = _prepared(load, ids, target, model, beta)
+    score, p, dof = outlier_scores(model, A)
+    return [(i, float(s), float(q), int((~v).sum())) for i, s, q, v in zip(ids, score, p, valid)]
+
+
+def _sum_pairs(items):
+    items = list(items)
+    s, c = items[0]
+    s, c = s.copy(), c.copy()
+    for a, b in items[1:]:
+        s += a
+        c += b
+    return s, c
+
+
+class _Merge:
+    """Tree-merge of a sequence of region-summary lists (picklable callable)."""
+
+    def __init__(self, rank):
+        self.rank = rank
+
+    def __call__(self, items):
+        items = list(items)
+        while len(items) > 1:
+            nxt = [pca.merge_regions(items[i], items[i + 1], self.rank)
+                   for i in range(0, len(items) - 1, 2)]
+            if len(items) % 2:
+                nxt.append(items[-1])
+            items = nxt
+        return items[0]
+
+
+def _compute(obj, client):
+    if client is not None:
+        return client.compute(obj).result()
+    return obj.compute(scheduler="synchronous")
+
+
+def _bag(chunks):
+    import dask.bag as db
+
+    return db.from_sequence(chunks, npartitions=max(1, len(chunks)))
+
+
+# ---------------------------------------------------------------------------
+# The reduction (arrays or store)
+
+
+def reduce_model(load, ids, regions, reference, params=None, client=None, log=None):
+    """Build the regional model from the faces ``load(ids)`` gives, chunk by chunk.
+
+    Parameters
+    ----------
+    load : callable(list of ids) -> (faces (n, V, 3) mm, valid (n, V) bool)
+    ids : list of scan ids (or row indices)
+    regions : stages.regions.Regions
+    reference : stages.reference.Reference
+    params : dict (see ``DEFAULTS``)
+    client : dask.distributed.Client, optional (default: the synchronous scheduler; BLAS
+        threads give the parallelism)
+
+    Returns
+    -------
+    dict: model (RegionalModel), target (V, 3) the Procrustes mean, scores {id:
+    (chi2, p, n_filled)}, flagged (list of ids), used (list of ids), dof.
+    """
+    import dask.bag as db  # noqa: F401
+
+    p = {**DEFAULTS, **(params or {})}
+    ids = list(ids)
+    if len(ids) < p["min_scans"]:
+        raise InputError(f"the model needs at least {p['min_scans']} usable scans, "
+                         f"got {len(ids)}")
+    say = log or (lambda msg: None)
+    chunks = [ids[i:i + p["chunk"]] for i in range(0, len(ids), p["chunk"])]
+    ref = np.asarray(reference.vertices, dtype=np.float64)
+    target = ref
+    for it in range(p["procrustes_rounds"]):
+        s, c = _compute(_bag(chunks).map(_mean_task, load, target)
+                        .reduction(_sum_pairs, _sum_pairs, split_every=2), client)
+        new = target.copy()
+        has = c > 0
+        new[has] = s[has] / c[has, None]
+        new = apply_similarity(new, *similarity_procrustes(new, ref, has))
+        say(f"procrustes round {it + 1}: mean moved "
+            f"{np.sqrt(np.mean(np.sum((new - target) ** 2, axis=1))):.4f} mm")
+        target = new
+    merge = _Merge(p["rank"])
+
+    def build(model, exclude):
+        summ = _compute(_bag(chunks).map(_pca_task, load, target, model, p["beta"],
+                                         regions.vertex_ids, p["rank"], frozenset(exclude))
+                        .reduction(merge, merge, split_every=2), client)
+        return pca.model_from_summaries(summ, regions.names, regions.vertex_ids,
+                                        regions.weights, reference.faces, p["components"])
+
+    model = None
+    for r in range(p["fill_rounds"]):
+        model = build(model, ())
+        say(f"PCA pass {r + 1} on {len(ids)} scans")
+
+    def score(m):
+        rows = _compute(_bag(chunks).map(_score_task, load, target, m, p["beta"]).flatten(),
+                        client)
+        return {i: (s, q, n) for i, s, q, n in rows}
+
+    flagged = []
+    scores = {}
+    dof = int(sum(int(np.count_nonzero(v > 0)) for v in model.variances))
+    if p["qc"]:
+        scores = score(model)
+        pv = np.array([scores[i][1] for i in ids])
+        mask = select_outliers(pv, p["outlier_p"], p["outlier_max_fraction"])
+        flagged = [i for i, m in zip(ids, mask) if m]
+        if flagged:
+            say(f"QC: {len(flagged)} model outlier(s), rebuilding without them")
+            model = build(model, flagged)
+            scores = score(model)
+    used = [i for i in ids if i not in set(flagged)]
+    return {"model": model, "target": target, "scores": scores, "flagged": flagged,
+            "used": used, "dof": dof, "params": p}
+
+
+def build_from_arrays(faces, valid, regions, reference, params=None, client=None):
+    """:func:`reduce_model` on in-memory faces (N, V, 3) mm and valid (N, V); ids are
+    the row indices."""
+    faces = np.asarray(faces)
+    return reduce_model(ArrayFaces(faces, valid), list(range(len(faces))), regions,
+                        reference, params, client)
+
+
+# ---------------------------------------------------------------------------
+# The store
+
+
+def _regions_hash(regions):
+    from .fingerprint import hash_arrays
+
+    return hash_arrays({"names": np.asarray(regions.names), "weights": regions.weights})
+
+
+def usable_scans(root, scan_ids):
+    """(id, resample fingerprint) of scans with a committed resample stage, no
+    failure and no flag other than the model's own: list of pairs."""
+    from .store import scan_attrs, stage_fingerprint
+
+    out = []
+    for sid in scan_ids:
+        fp = stage_fingerprint(root, sid, "resample")
+        if fp is None:
+            continue
+        a = scan_attrs(root, sid)
+        if a.get("failure"):
+            continue
+        other = [f for f in (a.get("flags") or []) if not str(f).startswith(MODEL_FLAG)]
+        if other:
+            continue
+        out.append((sid, fp))
+    return out
+
+
+def model_fingerprint(usable, params, regions):
+    """Hash of the usable scans' resample fingerprints, the model params, the regions
+    and the code version."""
+    from .fingerprint import hash_params
+
+    return hash_params({"version": VERSION, "params": params, "regions": _regions_hash(regions),
+                        "scans": sorted(usable)})
+
+
+def _write_array(grp, name, a):
+    a = np.ascontiguousarray(np.asarray(a))
+    grp.create_array(name, shape=a.shape, dtype=a.dtype,
+                     chunks=tuple(max(1, n) for n in a.shape) if a.ndim else "auto",
+                     overwrite=True)
+    if a.size:
+        grp[name][...] = a
+
+
+def write_model(root, result, fingerprint):
+    """Write the ``model/`` group: arrays first, the commit marker last."""
+    from .store import _jsonable
+
+    m = result["model"]
+    grp = root.require_group("model")
+    grp.attrs.put({"committed": False})
+    _write_array(grp, "weights", m.weights.astype(np.float64))
+    _write_array(grp, "faces", np.asarray(m.faces, dtype=np.int64))
+    _write_array(grp, "procrustes_mean", result["target"])
+    _write_array(grp, "region_names", np.asarray([str(n) for n in m.region_names]))
+    for k, name in enumerate(m.region_names):
+        g = grp.require_group(f"regions/{name}")
+        _write_array(g, "vertex_ids", m.vertex_ids[k])
+        _write_array(g, "mean", m.means[k])
+        _write_array(g, "components", m.components[k])
+        _write_array(g, "variances", m.variances[k])
+    p = result["params"]
+    grp.attrs.put(_jsonable({
+        "c": p["components"], "r": p["rank"], "chunk": p["chunk"], "params": p,
+        "region_names": [str(n) for n in m.region_names], "n_vertices": m.n_vertices,
+        "scans_used": result["used"], "n_used": len(result["used"]),
+        "flagged": result["flagged"], "dof": result["dof"], "version": VERSION,
+        "fingerprint": fingerprint, "committed": True}))
+
+
+def _update_flags(root, result, ids):
+    from .store import scan_attrs, update_scan_attrs
+
+    flagged = set(result["flagged"])
+    for sid in ids:
+        flags = [f for f in (scan_attrs(root, sid).get("flags") or [])
+                 if not str(f).startswith(MODEL_FLAG)]
+        vals = {}
+        if sid in result["scores"]:
+            chi, pv, nfill = result["scores"][sid]
+            vals = {"outlier_chi2": chi, "outlier_p": pv, "model_filled": nfill,
+                    "outlier_dof": result["dof"]}
+            if sid in flagged:
+                flags.append(f"{MODEL_FLAG}: chi2={chi:.1f} on {result['dof']} dof, p={pv:.2e}")
+        update_scan_attrs(root, sid, flags=flags, **vals)
+
+
+def build_model(root, catalog, scan_ids, client=None, reference=None, log=None):
+    """Build (or skip, when up to date) the model of the store's usable scans.
+
+    Parameters
+    ----------
+    root : zarr.Group (the store, writable)
+    catalog : Catalog or dict (its ``model:`` section)
+    scan_ids : iterable of str (the scans of the build)
+    client : dask.distributed.Client, optional
+
+    Returns
+    -------
+    dict: skipped (bool), fingerprint, n_used, flagged, c, r.
+    """
+    from pipeline.reference import load_reference
+    from stages.regions import regions_from_reference
+
+    params = model_params(catalog)
+    reference = reference or load_reference()
+    regions = regions_from_reference(reference)
+    usable = usable_scans(root, list(scan_ids))
+    fp = model_fingerprint(usable, params, regions)
+    old = _model_attrs(root)
+    if old and old.get("fingerprint") == fp:
+        return {"skipped": True, "fingerprint": fp, "n_used": old.get("n_used"),
+                "flagged": old.get("flagged", []), "c": old.get("c"), "r": old.get("r")}
+    ids = [sid for sid, _ in usable]
+    result = reduce_model(StoreFaces(root), ids, regions, reference, params, client, log)
+    write_model(root, result, fp)
+    _update_flags(root, result, ids)
+    return {"skipped": False, "fingerprint": fp, "n_used": len(result["used"]),
+            "flagged": result["flagged"], "c": params["components"], "r": params["rank"]}
+
+
+def _model_attrs(root):
+    try:
+        a = root["model"].attrs.asdict()
+    except (KeyError, Exception):
+        return None
+    return a if a.get("committed") is True else None
+
+
+def load_model(store_url_or_root):
+    """The :class:`stages.pca.RegionalModel` stored in a build's ``model/`` group.
+
+    Raises InputError when the store, or a complete model in it, is missing."""
+    from .store import open_store
+
+    root = store_url_or_root
+    if isinstance(root, (str, os.PathLike)):
+        root = open_store(root, mode="r")
+    a = _model_attrs(root)
+    if a is None:
+        raise InputError("the store holds no complete model (run `mfm build` first)")
+    try:
+        g = root["model"]
+        names = [str(n) for n in a["region_names"]]
+        ids, means, comps, variances = [], [], [], []
+        for name in names:
+            r = g[f"regions/{name}"]
+            ids.append(np.asarray(r["vertex_ids"][...], dtype=np.int64))
+            means.append(np.asarray(r["mean"][...], dtype=np.float64))
+            comps.append(np.asarray(r["components"][...], dtype=np.float64))
+            variances.append(np.asarray(r["variances"][...], dtype=np.float64))
+        weights = np.asarray(g["weights"][...], dtype=np.float64)
+        faces = np.asarray(g["faces"][...], dtype=np.int64)
+    except KeyError as exc:
+        raise InputError(f"the store's model is incomplete (missing {exc}); rebuild it")
+    return pca.RegionalModel(np.asarray(names), ids, weights, means, comps, variances, faces,
+                             int(a["n_vertices"]), int(a.get("n_used", 0)))
+
+
+def model_info(store_url_or_root):
+    """The ``model/`` attrs (c, r, scans_used, flagged, fingerprint, ...) or None."""
+    from .store import open_store
+
+    root = store_url_or_root
+    if isinstance(root, (str, os.PathLike)):
+        root = open_store(root, mode="r")
+    return _model_attrs(root)
+
+
+def export_model(root, out_dir):
+    """Write ``model.npz`` and PLY meshes (mean; ±3σ of every component of every region).
+
+    model.npz: faces (F, 3), region_names (K,), weights (V, K), and per region k
+    ``vertex_ids_<name>``, ``mean_<name>`` (V_k, 3), ``components_<name>`` (3V_k, c),
+    ``variances_<name>`` (c,), plus ``mean_face`` (V, 3). Returns the written paths."""
+    from .io import write_ply
+
+    m = load_model(root)
+    os.makedirs(out_dir, exist_ok=True)
+    arrays = {"faces": m.faces, "region_names": np.asarray(m.region_names),
+              "weights": m.weights, "mean_face": m.mean_face()}
+    for k, name in enumerate(m.region_names):
+        arrays[f"vertex_ids_{name}"] = m.vertex_ids[k]
+        arrays[f"mean_{name}"] = m.means[k]
+        arrays[f"components_{name}"] = m.components[k]
+        arrays[f"variances_{name}"] = m.variances[k]
+    paths = [os.path.join(out_dir, "model.npz")]
+    np.savez_compressed(paths[0], **arrays)
+    paths.append(os.path.join(out_dir, "mean.ply"))
+    write_ply(paths[-1], m.mean_face(), m.faces)
+    c = m.n_components
+    for k, name in enumerate(m.region_names):
+        for j in range(c):
+            for sign, tag in ((3.0, "plus3sd"), (-3.0, "minus3sd")):
+                W = np.zeros((c, m.n_regions))
+                W[j, k] = sign * np.sqrt(m.variances[k][j])
+                paths.append(os.path.join(out_dir, f"{name}_pc{j + 1}_{tag}.ply"))
+                write_ply(paths[-1], pca.reconstruct(m, W), m.faces)
+    return paths
+
+
+def load_training_faces(root, ids, model=None, beta=1.0, target=None):
+    """Aligned, filled faces of scans (for the evaluation): (faces (n, V, 3) mm in the
+    model frame, valid (n, V)). Aligned to the stored Procrustes mean; missing
+    vertices from the warp, then from ``model`` when given."""
+    if target is None:
+        target = np.asarray(root["model/procrustes_mean"][...], dtype=np.float64)
+    return _prepared(StoreFaces(root), list(ids), target, model, beta)
