@@ -35,4 +35,15 @@ model:
   rank: 64             # r, rank kept by the incremental SVD summaries (r >> c)
   chunk: 32            # scans per leaf of the Dask tree reduction
 
-quality: {}
+quality:
+  # a registered scan is `flagged` (kept out of the model) when a rule below is broken
+  # (stages/quality.py, DESIGN.md §2.6); lengths in mm
+  min_coverage: 0.3            # fraction of reference vertices that found the scan
+  max_landmark_median: 2.0     # median per-landmark ICP residual
+  max_landmark_worst: 8.0      # worst per-landmark ICP residual
+  max_registration_residual: 2.0   # median |t| of the resampling hits
+  max_double_surface: 0.15     # share of normal lines meeting the scan twice (two copies)
+  min_scale: 0.75              # size of the registered face / size of the reference
+  max_scale: 1.33
+  max_cleanup_removed: 0.5     # share of the scan's vertices removed by cleanup
+  # report: report.html        # where `mfm build` / `mfm report` write the report

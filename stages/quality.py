@@ -33,7 +33,7 @@ class QualityThresholds:
     Lengths in mm, fractions in [0, 1], scale as a ratio to the reference.
     """
 
-    min_coverage: float = 0.5
+    min_coverage: float = 0.3
     max_landmark_median: float = 2.0
     max_landmark_worst: float = 8.0
     max_registration_residual: float = 2.0
