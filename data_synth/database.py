@@ -185,7 +185,7 @@ def make_scan(seed: int, profile: str = "realistic") -> Scan:
 
     ref = posed[:N_REF]
     real = faces[(kind[faces] == D.SURFACE).all(1)]
-    covered = D.surface_distance(ref, vertices, real) <= COVER_DISTANCE
+    covered = D.within_distance(ref, vertices, real, COVER_DISTANCE)
     record.append(dict(kind="noise", sigma_mm=spec.noise))
     summary = _summary(record, expression, face_frac_missing)
     truth = dict(

@@ -281,3 +281,35 @@ def surface_distance(query, vertices, faces, k=32):
     cp = trimesh.triangles.closest_point(cand, np.repeat(query, k, axis=0))
     d = np.linalg.norm(cp - np.repeat(query, k, axis=0), axis=1).reshape(len(query), k)
     return d.min(1)
+
+
+def within_distance(query, vertices, faces, radius, k=32):
+    """Which query points have mesh surface within ``radius`` (exact test, fast).
+
+    A point whose nearest mesh vertex is within ``radius`` is inside; one whose
+    nearest vertex is farther than ``radius`` plus the longest edge is outside;
+    only the points in between get the exact point-to-triangle distance.
+
+    Parameters
+    ----------
+    query : (q, 3) float
+    vertices : (n, 3) float
+    faces : (m, 3) int
+    radius : float, mm
+
+    Returns
+    -------
+    (q,) bool
+    """
+    query = np.asarray(query, np.float64)
+    out = np.zeros(len(query), bool)
+    if len(faces) == 0:
+        return out
+    used = np.unique(faces)
+    dv, _ = cKDTree(vertices[used]).query(query)
+    edge = np.linalg.norm(vertices[faces] - vertices[np.roll(faces, 1, 1)], axis=2).max()
+    out[dv <= radius] = True
+    amb = np.flatnonzero((dv > radius) & (dv <= radius + edge))
+    if len(amb):
+        out[amb] = surface_distance(query[amb], vertices, faces, k=k) <= radius
+    return out

@@ -1,0 +1,258 @@
+"""data_synth and `mfm synth`: counts and defects per profile, truth against the
+scan surface, pose consistency, determinism, PLY round trip, CLI bad input."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+import data_synth as ds
+from data_synth.defects import FRAGMENT, SPIKE, SURFACE, surface_distance
+from data_synth.face import apply_pose, load_ict, neutral_face
+from pipeline.io import read_mesh
+
+LM = load_ict()["landmarks"]
+MFM = str(Path(sys.executable).with_name("mfm"))
+# landmarks away from scan borders (eye holes, lip crease, grazing jaw sides)
+INTERIOR = np.r_[6:11, 17:36, 48:60]
+
+
+@pytest.fixture(scope="module")
+def scans():
+    return {p: [ds.make_scan(s, p) for s in range(n)]
+            for p, n in (("clean", 2), ("realistic", 4), ("hard", 2))}
+
+
+def records(scan, kind):
+    return [r for r in json.loads(str(scan.truth["defects"])) if r["kind"] == kind]
+
+
+def components(scan):
+    n, f = len(scan.vertices), scan.faces
+    a = coo_matrix((np.ones(f.size), (f.ravel(), np.roll(f, 1, 1).ravel())), shape=(n, n))
+    return connected_components(a, directed=False)[1]
+
+
+def real_faces(scan):
+    k = scan.truth["vertex_kind"]
+    return scan.faces[(k[scan.faces] == SURFACE).all(1)]
+
+
+def boundary_points(vertices, faces):
+    """Vertices on the mesh border (edges used by one triangle): (b, 3)."""
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), 1)
+    u, c = np.unique(e, axis=0, return_counts=True)
+    return vertices[np.unique(u[c == 1])]
+
+
+def umeyama(src, dst):
+    """Similarity (4, 4) best mapping src (n, 3) onto dst (n, 3), and the RMS residual."""
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    u, s, vt = np.linalg.svd(b.T @ a / len(src))
+    d = np.diag([1, 1, np.sign(np.linalg.det(u @ vt))])
+    r = u @ d @ vt
+    c = np.trace(np.diag(s) @ d) / (a ** 2).sum(1).mean()
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = c * r, md - c * r @ ms
+    return m, np.sqrt(((apply_pose(m, src) - dst) ** 2).sum(1).mean())
+
+
+def test_shapes_and_types(scans):
+    s = scans["realistic"][0]
+    t = s.truth
+    assert s.vertices.dtype == np.float64 and s.vertices.shape[1] == 3
+    assert s.faces.dtype == np.int64 and s.faces.min() >= 0 and s.faces.max() < len(s.vertices)
+    assert t["reference_vertices"].shape == (6706, 3) and t["landmarks"].shape == (68, 3)
+    assert t["covered"].shape == (6706,) and t["covered"].dtype == bool
+    assert t["identity"].shape == (100,) and t["expression"].shape == (53,)
+    assert t["pose"].shape == (4, 4) and t["units"] == "mm"
+    assert t["vertex_kind"].shape == (len(s.vertices),)
+    np.testing.assert_array_equal(t["landmarks"], t["reference_vertices"][LM])
+    assert s.meta["n_vertices"] == len(s.vertices) and s.meta["profile"] == "realistic"
+    # every vertex is used by a triangle; no degenerate index triples
+    assert len(np.unique(s.faces)) == len(s.vertices)
+    assert (np.diff(np.sort(s.faces, 1), axis=1) > 0).all()
+
+
+@pytest.mark.parametrize("profile", ["clean", "realistic", "hard"])
+def test_vertex_counts(scans, profile):
+    n = np.array([s.meta["n_vertices"] for s in scans[profile]])
+    lo = 25000 if profile == "hard" else 30000
+    assert (n >= lo).all() and (n <= 40000).all(), n
+    if profile == "realistic":
+        assert abs(n.mean() - 35000) < 2000, n
+
+
+def test_clean_profile(scans):
+    for s in scans["clean"]:
+        k = s.truth["vertex_kind"]
+        assert (k == SURFACE).all()
+        assert not records(s, "hole") and not records(s, "dropout") and not records(s, "fragment")
+        np.testing.assert_allclose(s.truth["pose"], np.eye(4), atol=1e-12)
+        assert not s.truth["expression"].any()
+        # frontal: all nose and brow landmarks, most of the face covered
+        assert s.truth["covered"][LM[18:26]].all() and s.truth["covered"][LM[27:36]].all()
+        assert s.truth["covered"].mean() > 0.7
+
+
+def test_realistic_defects(scans):
+    for s in scans["realistic"]:
+        k = s.truth["vertex_kind"]
+        assert 2 <= len(records(s, "hole")) <= 5
+        assert 0.004 <= (k == SPIKE).mean() <= 0.006
+        frags = records(s, "fragment")
+        assert 1 <= len(frags) <= 3
+        lab = components(s)
+        flab = np.unique(lab[k == FRAGMENT])
+        assert len(flab) == len(frags)                      # each fragment its own component
+        assert not np.isin(lab[k != FRAGMENT], flab).any()  # and disconnected from the face
+        surf = cKDTree(s.vertices[k == SURFACE])
+        assert surf.query(s.vertices[k == FRAGMENT])[0].min() >= 20.0   # some cm away
+        m = s.meta["pose"]
+        assert abs(m["yaw"]) <= 30 and abs(m["pitch"]) <= 15 and abs(m["roll"]) <= 10
+        # spikes stick out: several mm from the real surface
+        d = surface_distance(s.vertices[k == SPIKE], s.vertices, real_faces(s))
+        assert np.median(d) > 2.0
+        # holes: no real surface left near the centre of a hole blob
+        for h in records(s, "hole"):
+            assert surf.query(h["centre"])[0] >= 0.8 * h["radius_mm"]
+    assert any(records(s, "dropout") for s in scans["realistic"])
+    assert any(s.truth["expression"].any() for s in scans["realistic"])
+    assert not all(s.truth["expression"].any() for s in scans["realistic"])
+    t = np.array([s.truth["pose"][:3, 3] for s in scans["realistic"]])
+    assert np.abs(t).max() > 100                                  # moved in the scanner frame
+
+
+def test_dark_area_dropouts_uncover_landmarks(scans):
+    lids = {"eye_right": [37, 38, 40, 41], "eye_left": [43, 44, 46, 47],
+            "brow_right": [18, 19, 20], "brow_left": [23, 24, 25]}
+    seen = 0
+    for s in scans["realistic"] + scans["hard"]:
+        for r in records(s, "dropout"):
+            if r["area"] in lids and r["removed"] > 0:
+                assert not s.truth["covered"][LM[lids[r["area"]]]].any(), r
+                seen += 1
+    assert seen >= 3
+
+
+def test_hard_profile(scans):
+    for s in scans["hard"]:
+        k = s.truth["vertex_kind"]
+        assert 0.015 <= (k == SPIKE).mean() <= 0.025
+        missing = float(s.meta["defects"].split("face_missing=")[1].split(";")[0])
+        assert 0.1 <= missing <= 0.3
+        sc = np.cbrt(np.linalg.det(s.truth["pose"][:3, :3]))
+        assert 0.85 <= sc <= 1.15
+        assert abs(s.meta["pose"]["yaw"]) <= 45 and abs(s.meta["pose"]["roll"]) <= 20
+        assert s.truth["covered"].mean() < scans["clean"][0].truth["covered"].mean()
+
+
+@pytest.mark.parametrize("profile,sigma", [("clean", 0.1), ("realistic", 0.2)])
+def test_truth_lies_on_scan_surface(scans, profile, sigma):
+    for s in scans[profile]:
+        cov = s.truth["covered"]
+        faces = real_faces(s)
+        d = surface_distance(s.truth["reference_vertices"][cov], s.vertices, faces)
+        assert np.median(d) < sigma and np.percentile(d, 80) < 3 * sigma
+        # covered landmarks away from holes and borders: on the surface within the noise
+        border = cKDTree(boundary_points(s.vertices, faces)).query(s.truth["landmarks"])[0]
+        ids = INTERIOR[cov[LM[INTERIOR]] & (border[INTERIOR] > 3.0)]
+        assert len(ids) >= 10
+        dl = surface_distance(s.truth["landmarks"][ids], s.vertices, faces)
+        assert np.median(dl) < sigma and dl.max() < 4 * sigma + 0.15, dl
+        # not covered = really no surface within 1.5 mm
+        far = surface_distance(s.truth["reference_vertices"][~cov], s.vertices, faces)
+        assert (far > 1.5).all()
+
+
+@pytest.mark.parametrize("profile", ["realistic", "hard"])
+def test_pose_maps_reference_onto_truth(scans, profile):
+    for s in scans[profile]:
+        t = s.truth
+        x = neutral_face(t["identity"], t["expression"])[:6706]
+        np.testing.assert_allclose(apply_pose(t["pose"], x), t["reference_vertices"], atol=1e-9)
+        if not t["expression"].any():
+            m, rms = umeyama(x, t["reference_vertices"])
+            assert rms < 1e-6
+            np.testing.assert_allclose(m, t["pose"], atol=1e-6)
+
+
+def test_same_seed_same_bytes_any_n(tmp_path):
+    a = ds.write_database(tmp_path / "a", 2, seed=3, progress=False)
+    b = ds.write_database(tmp_path / "b", 3, seed=3, progress=False)
+    assert list(a.scan_id) == ["realistic-3-0000", "realistic-3-0001"]
+    assert list(b.scan_id)[:2] == list(a.scan_id)
+    for sid in a.scan_id:
+        for sub, ext in (("scans", "ply"), ("truth", "npz")):
+            fa = (tmp_path / "a" / sub / f"{sid}.{ext}").read_bytes()
+            fb = (tmp_path / "b" / sub / f"{sid}.{ext}").read_bytes()
+            assert fa == fb
+    assert a.equals(b.iloc[:2])
+    assert (tmp_path / "a" / "manifest.csv").is_file()
+    # another seed gives other scans
+    c = ds.make_scan(int(b.seed[2]), "realistic")
+    assert not np.array_equal(c.truth["identity"],
+                              np.load(tmp_path / "b" / "truth" / f"{a.scan_id[0]}.npz")["identity"])
+    # the manifest's per-scan seed reproduces the scan; the PLY round-trips exactly
+    s = ds.make_scan(int(a.seed[1]), "realistic")
+    v, f = read_mesh(tmp_path / "a" / a.file[1])
+    np.testing.assert_array_equal(v, s.vertices)
+    np.testing.assert_array_equal(f, s.faces)
+    assert a.n_vertices[1] == len(v)
+    tr = np.load(tmp_path / "a" / a.truth[1])
+    for key in ("reference_vertices", "covered", "pose", "vertex_kind"):
+        np.testing.assert_array_equal(tr[key], s.truth[key])
+    assert str(tr["units"]) == "mm" and json.loads(str(tr["defects"]))
+
+
+def test_bad_arguments_raise():
+    with pytest.raises(ValueError, match="profile"):
+        ds.make_scan(0, "noisy")
+    with pytest.raises(ValueError, match="seed"):
+        ds.make_scan(-1)
+    with pytest.raises(ValueError, match="n must"):
+        ds.write_database("/nonexistent-never", 0)
+
+
+def run_mfm(*args):
+    return subprocess.run([MFM, "synth", *map(str, args)], capture_output=True, text=True,
+                          timeout=120)
+
+
+@pytest.mark.parametrize("case", ["n0", "profile", "unwritable", "file"])
+def test_cli_bad_input_one_line_exit_2(tmp_path, case):
+    (tmp_path / "afile").write_text("x")
+    args = {"n0": [tmp_path / "db", "--n", "0"],
+            "profile": [tmp_path / "db", "--profile", "noisy"],
+            "unwritable": [tmp_path / "afile" / "db", "--n", "1"],
+            "file": [tmp_path / "afile", "--n", "1"]}[case]
+    r = run_mfm(*args)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mfm: error:"), r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "db" / "manifest.csv").exists()
+
+
+def test_cli_writes_database_and_preview(tmp_path):
+    r = run_mfm(tmp_path / "db", "--n", "1", "--seed", "5", "--profile", "clean",
+                "--preview", tmp_path / "p.png", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    ids = ["clean-5-0000"]
+    for sid in ids:
+        v, f = read_mesh(tmp_path / "db" / "scans" / f"{sid}.ply")
+        assert len(v) > 30000 and len(f) > 55000
+        assert (tmp_path / "db" / "truth" / f"{sid}.npz").is_file()
+    import pandas as pd
+    m = pd.read_csv(tmp_path / "db" / "manifest.csv")
+    assert list(m.scan_id) == ids
+    assert {"scan_id", "file", "profile", "seed", "defects", "n_vertices"} <= set(m.columns)
+    png = (tmp_path / "p.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 50000
+    assert "--profile" in run_mfm("--help").stdout
