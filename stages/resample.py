@@ -44,6 +44,10 @@ class ResampleParams:
     max_angle : float
         Largest angle (degrees) between the hit triangle's normal and the
         reference normal.
+    border_distance : float
+        mm. A vertex whose line misses the scan but which lies within this
+        distance of it (the rim of a hole or of the scan) takes the closest
+        point; 0 = rays only (the paper).
     method : str
         ``paper`` (rays from the reference itself) or ``refined`` (rays from the
         reference after a smooth non-rigid ICP onto the warped scan).
@@ -61,6 +65,7 @@ class ResampleParams:
 
     t_max: float = 10.0
     max_angle: float = 60.0
+    border_distance: float = 1.5
     method: str = "refined"
     refine_iterations: int = 4
     refine_nodes: int = 400
@@ -114,6 +119,8 @@ class ResampleResult:
         the warped frame (NaN when missing).
     origins : (V, 3) float
         Ray origins (the reference, or the refined reference), warped frame, mm.
+    kind : (V,) int8
+        0 missing, 1 ray hit, 2 rim vertex taken from the closest point.
     """
 
     registered: np.ndarray
@@ -122,6 +129,7 @@ class ResampleResult:
     barycentric: np.ndarray
     distance: np.ndarray
     origins: np.ndarray
+    kind: np.ndarray
 
     @property
     def coverage(self):
@@ -202,11 +210,80 @@ def _line_triangle(origins, dirs, tri):
     return t, bary, ok
 
 
+def _closest_on_triangles(points, tri):
+    """Closest points of (k, 3) ``points`` on (k, 3, 3) triangles (exact, vectorised).
+
+    Returns the distance (k,) and barycentric coordinates (k, 3) of the closest point."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    # interior: projection on the plane, if inside
+    n = np.cross(b - a, c - a)
+    nn = np.einsum("ij,ij->i", n, n)
+    nn = np.where(nn > 0, nn, 1.0)
+    ap = points - a
+    w_b = np.einsum("ij,ij->i", np.cross(ap, c - a), n) / nn      # weight of b
+    w_c = np.einsum("ij,ij->i", np.cross(b - a, ap), n) / nn      # weight of c
+    bary_in = np.stack([1 - w_b - w_c, w_b, w_c], 1)
+    inside = (bary_in >= 0).all(1)
+    best_b = bary_in.copy()
+    proj = np.einsum("ij,ijk->ik", bary_in, tri)
+    best_d = np.where(inside, np.linalg.norm(points - proj, axis=1), np.inf)
+    # the three edges
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        p0, p1 = tri[:, i], tri[:, j]
+        e = p1 - p0
+        ee = np.einsum("ij,ij->i", e, e)
+        u = np.clip(np.einsum("ij,ij->i", points - p0, e) / np.where(ee > 0, ee, 1.0), 0, 1)
+        d = np.linalg.norm(points - (p0 + u[:, None] * e), axis=1)
+        better = d < best_d
+        if better.any():
+            bb = np.zeros((better.sum(), 3))
+            bb[:, i] = 1 - u[better]
+            bb[:, j] = u[better]
+            best_b[better] = bb
+            best_d[better] = d[better]
+    return best_d, best_b
+
+
+def _incident_triangles(faces, n_vertices):
+    """CSR of the triangles around each vertex: (starts (n+1,), triangle ids)."""
+    flat = faces.ravel()
+    order = np.argsort(flat, kind="stable")
+    starts = np.searchsorted(flat[order], np.arange(n_vertices + 1))
+    return starts, order // 3
+
+
+def _candidates(query_rows, nearest, starts, tri_ids):
+    """Pairs (row, triangle) of the triangles around each row's nearest vertices."""
+    rows, fcs = [], []
+    for j in range(nearest.shape[1]):
+        vv = nearest[:, j]
+        ok = vv < len(starts) - 1
+        vv, rr = vv[ok], query_rows[ok]
+        cnt = starts[vv + 1] - starts[vv]
+        pos = np.repeat(starts[vv] - np.r_[0, np.cumsum(cnt)[:-1]], cnt) + np.arange(cnt.sum())
+        rows.append(np.repeat(rr, cnt))
+        fcs.append(tri_ids[pos])
+    if not rows:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    rows, fcs = np.concatenate(rows), np.concatenate(fcs)
+    key = np.unique(rows * (tri_ids.max() + 1 if len(tri_ids) else 1) + fcs)
+    m = tri_ids.max() + 1 if len(tri_ids) else 1
+    return key // m, key % m
+
+
 # ----------------------------------------------------------------------------- ray casting
 
-def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, intersector=None,
-                 tree=None, fnormals=None):
+def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, border_distance=0.0,
+                 intersector=None, tree=None, fnormals=None):
     """Nearest acceptable hit of the lines origins + t·normals, |t| ≤ t_max (DESIGN.md §2.4).
+
+    Embree (float32) hits are re-intersected exactly in float64. Lines Embree
+    reports no hit for are tested exactly against the triangles around the 8
+    scan vertices nearest to the origin (Embree misses some lines through an
+    edge or a vertex). With ``border_distance`` > 0, a line that still has no
+    hit but whose origin lies within ``border_distance`` mm of a triangle with
+    an agreeing normal (a vertex at the rim of a hole or of the scan, whose
+    line passes just beside the surface) takes that closest point.
 
     Parameters
     ----------
@@ -219,13 +296,22 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, inter
         mm.
     max_angle : float
         Degrees; the hit triangle's oriented normal must be within this of n.
+    border_distance : float
+        mm; 0 disables the closest-point fallback.
     intersector, tree, fnormals : optional
         A prebuilt trimesh RayMeshIntersector, scipy cKDTree of mesh_vertices,
         and oriented unit face normals (m, 3), to reuse between calls.
 
     Returns
     -------
-    triangle : (V,) int (-1 = no hit), barycentric (V, 3), t (V,) float (NaN = no hit)
+    triangle : (V,) int
+        -1 = no hit.
+    barycentric : (V, 3) float
+    t : (V,) float
+        Signed distance along the line (NaN = no hit); for a closest-point
+        fallback, the signed normal offset of that point.
+    kind : (V,) int8
+        0 no hit, 1 ray hit, 2 closest-point fallback at a rim.
     """
     import trimesh
     from trimesh.ray.ray_pyembree import RayMeshIntersector
@@ -236,15 +322,18 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, inter
         fnormals, _ = face_normals(mesh_vertices, faces)
     if intersector is None:
         intersector = RayMeshIntersector(trimesh.Trimesh(mesh_vertices, faces, process=False))
+    if tree is None:
+        tree = cKDTree(mesh_vertices)
     cos_min = np.cos(np.deg2rad(max_angle))
     tri_all = mesh_vertices[faces]
 
     best_t = np.full(V, np.inf)
     best_f = np.full(V, -1, np.int64)
     best_b = np.zeros((V, 3))
+    kind = np.zeros(V, np.int8)
 
     def consider(ray_idx, face_idx):
-        """Exact re-intersection of candidate (ray, face) pairs; keep the best."""
+        """Exact re-intersection of candidate (ray, face) pairs; keep the best per ray."""
         if len(ray_idx) == 0:
             return
         o, d = origins[ray_idx], normals[ray_idx]
@@ -261,46 +350,41 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, inter
         better = np.abs(t) < np.abs(best_t[r])
         r, f, t, b = r[better], f[better], t[better], b[better]
         best_t[r], best_f[r], best_b[r] = t, f, b
+        kind[r] = 1
 
-    def embree(ray_idx, jitter=0.0, seed=0):
-        o = origins[ray_idx] - t_max * normals[ray_idx]
-        if jitter:
-            rng = np.random.default_rng(seed)
-            o = o + rng.normal(scale=jitter, size=o.shape)
-        fi, ri = intersector.intersects_id(o, normals[ray_idx], multiple_hits=True,
-                                           return_locations=False)
-        return ray_idx[np.asarray(ri, np.int64)], np.asarray(fi, np.int64)
+    # Embree: one cast per line from origin - t_max·n along +n, all hits along it
+    o = origins - t_max * normals
+    fi, ri = intersector.intersects_id(o, normals, multiple_hits=True, return_locations=False)
+    consider(np.asarray(ri, np.int64), np.asarray(fi, np.int64))
 
-    all_rays = np.arange(V)
-    consider(*embree(all_rays))
-    # rays embree may have missed at an edge/vertex: jittered re-casts, then exact tests
-    for k, jit in enumerate((1e-4, 1e-3)):
-        miss = np.flatnonzero(best_f < 0)
-        if len(miss) == 0:
-            break
-        consider(*embree(miss, jit, seed=k))
     miss = np.flatnonzero(best_f < 0)
     if len(miss):
-        if tree is None:
-            tree = cKDTree(mesh_vertices)
-        # triangles around the scan vertices nearest to the origin
-        dist, nv = tree.query(origins[miss], k=4, distance_upper_bound=t_max)
-        order = np.argsort(faces.ravel(), kind="stable")
-        fidx = order // 3
-        starts = np.searchsorted(faces.ravel()[order], np.arange(len(mesh_vertices) + 1))
-        rays, fcs = [], []
-        for j in range(nv.shape[1]):
-            ok = np.isfinite(dist[:, j])
-            vv = nv[ok, j]
-            cnt = starts[vv + 1] - starts[vv]
-            rep = np.repeat(miss[ok], cnt)
-            pos = np.repeat(starts[vv] - np.r_[0, np.cumsum(cnt)[:-1]], cnt) + np.arange(cnt.sum())
-            rays.append(rep)
-            fcs.append(fidx[pos])
-        if rays:
-            consider(np.concatenate(rays), np.concatenate(fcs))
+        starts, tri_ids = _incident_triangles(faces, len(mesh_vertices))
+        dist, nv = tree.query(origins[miss], k=min(8, len(mesh_vertices)),
+                              distance_upper_bound=t_max)
+        nv = nv.reshape(len(miss), -1)
+        consider(*_candidates(miss, nv, starts, tri_ids))
+        miss = np.flatnonzero(best_f < 0)
+        if border_distance > 0 and len(miss):
+            dist, nv = tree.query(origins[miss], k=min(4, len(mesh_vertices)),
+                                  distance_upper_bound=border_distance + 5.0)
+            rows, fcs = _candidates(miss, nv.reshape(len(miss), -1), starts, tri_ids)
+            if len(rows):
+                d, b = _closest_on_triangles(origins[rows], tri_all[fcs])
+                ok = (d <= border_distance) & (
+                    np.einsum("ij,ij->i", fnormals[fcs], normals[rows]) >= cos_min)
+                rows, fcs, d, b = rows[ok], fcs[ok], d[ok], b[ok]
+                order = np.lexsort((d, rows))
+                rows, fcs, d, b = rows[order], fcs[order], d[order], b[order]
+                first = np.r_[True, rows[1:] != rows[:-1]] if len(rows) else np.zeros(0, bool)
+                rows, fcs, b = rows[first], fcs[first], b[first]
+                pts = np.einsum("ij,ijk->ik", b, tri_all[fcs])
+                best_f[rows], best_b[rows] = fcs, b
+                best_t[rows] = np.einsum("ij,ij->i", pts - origins[rows], normals[rows])
+                kind[rows] = 2
     best_t[best_f < 0] = np.nan
-    return best_f, best_b, best_t
+    best_b[best_f < 0] = 0.0
+    return best_f, best_b, best_t, kind
 
 
 # ----------------------------------------------------------------------------- refinement
@@ -452,8 +536,9 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
         if np.median(tree.query(ref_v, k=1)[0]) < params.t_max:
             origins, dirs = refine_reference(ref_v, np.asarray(reference.faces, np.int64), W,
                                              F, params, tree=tree)
-    tri, bary, t = cast_normals(W, F, origins, dirs, params.t_max, params.max_angle,
-                                intersector=intersector, tree=tree, fnormals=fn)
+    tri, bary, t, kind = cast_normals(W, F, origins, dirs, params.t_max, params.max_angle,
+                                      params.border_distance, intersector=intersector,
+                                      tree=tree, fnormals=fn)
     valid = tri >= 0
     if valid.mean() < 0.05:
         raise ScanError("resample", "too_little_data",
@@ -464,4 +549,4 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
     if fill is not None:
         registered[~valid] = fill[~valid]
     return ResampleResult(registered=registered, valid=valid, triangle=tri, barycentric=bary,
-                          distance=t, origins=origins)
+                          distance=t, origins=origins, kind=kind)

@@ -1,0 +1,110 @@
+"""Normal ray-cast resampling (DESIGN.md §2.4)."""
+import numpy as np
+import pytest
+
+from pipeline.reference import load_reference
+from stages.errors import ScanError
+from stages.resample import (ResampleParams, boundary_vertices, cast_normals, resample)
+
+
+@pytest.fixture(scope="module")
+def ref():
+    return load_reference()
+
+
+def _subdivided(ref):
+    """The reference surface with a different, denser topology (each triangle split in 4)."""
+    import trimesh
+    v, f = trimesh.remesh.subdivide(ref.vertices, ref.faces)
+    return np.asarray(v, float), np.asarray(f, np.int64)
+
+
+@pytest.mark.parametrize("method", ["paper", "refined"])
+def test_unwarped_reference_resamples_to_itself(ref, method):
+    r = resample(ref.vertices, ref.faces, ref.vertices, ref, ResampleParams(method=method))
+    assert r.valid.all()
+    np.testing.assert_allclose(r.registered, ref.vertices, atol=1e-9)
+    np.testing.assert_allclose(r.distance, 0.0, atol=1e-9)
+    assert (r.triangle >= 0).all() and r.barycentric.shape == (ref.n_vertices, 3)
+    np.testing.assert_allclose(r.barycentric.sum(1), 1.0, atol=1e-12)
+
+
+def test_registered_vertices_come_from_the_unwarped_scan(ref):
+    """Triangle + barycentrics found on the warped mesh are applied to the unwarped one."""
+    v, f = _subdivided(ref)
+    rng = np.random.default_rng(0)
+    A = np.eye(3) + rng.normal(scale=0.05, size=(3, 3))
+    b = np.array([10.0, -250.0, 400.0])
+    unwarped = v @ A.T + b                       # "scan frame": an affine copy
+    r = resample(v, f, unwarped, ref, ResampleParams(method="paper"))
+    assert r.valid.mean() > 0.999
+    np.testing.assert_allclose(r.registered[r.valid], ref.vertices[r.valid] @ A.T + b, atol=1e-6)
+
+
+def test_flipped_winding_and_offset_surface(ref):
+    """A scan 2 mm out along the normals, triangles wound the other way: hits at t ≈ 2."""
+    v, f = _subdivided(ref)
+    import trimesh
+    n = trimesh.Trimesh(v, f, process=False).vertex_normals
+    out = v + 2.0 * n
+    r = resample(out, f[:, ::-1], out, ref, ResampleParams(method="paper"))
+    inner = ~boundary_vertices(ref.n_vertices, ref.faces)
+    assert r.valid[inner].mean() > 0.99
+    assert np.median(np.abs(r.distance[inner & r.valid] - 2.0)) < 0.05
+
+
+def test_holes_stay_missing(ref):
+    v, f = _subdivided(ref)
+    nose = ref.vertices[ref.landmarks[30]]
+    centroid = v[f].mean(1)
+    hole = np.linalg.norm(centroid - nose, axis=1) < 12.0
+    r = resample(v, f[~hole], v, ref, ResampleParams(method="paper", border_distance=1.0))
+    d = np.linalg.norm(ref.vertices - nose, axis=1)
+    assert not r.valid[d < 10.0].any()                  # inside the hole: missing
+    assert r.valid[d > 14.0].mean() > 0.999             # elsewhere: found
+    assert np.isnan(r.registered[~r.valid]).all()
+    assert (r.triangle[~r.valid] == -1).all()
+    # filled from `fill` when given, still flagged missing
+    fill = ref.vertices + 100.0
+    r2 = resample(v, f[~hole], v, ref, ResampleParams(method="paper", border_distance=1.0), fill=fill)
+    np.testing.assert_array_equal(r2.valid, r.valid)
+    np.testing.assert_allclose(r2.registered[~r.valid], fill[~r.valid])
+    # a rim vertex just beside the hole is taken from the closest point only within border_distance
+    r0 = resample(v, f[~hole], v, ref, ResampleParams(method="paper", border_distance=0.0))
+    assert r0.valid.sum() <= r.valid.sum()
+    assert (r.kind[r.valid & ~r0.valid] == 2).all()
+
+
+def test_far_surface_is_rejected_by_t_max(ref):
+    v, f = _subdivided(ref)
+    far = v + np.array([0.0, 0.0, 15.0])
+    tri, bary, t, kind = cast_normals(far, f, ref.vertices, ref.normals, 10.0, 60.0)
+    # rays whose hit along the normal is farther than t_max give nothing
+    hit = tri >= 0
+    assert np.all(np.abs(t[hit]) <= 10.0)
+    assert hit.mean() < 0.5
+    tri2, _, t2, _ = cast_normals(far, f, ref.vertices, ref.normals, 40.0, 60.0)
+    assert (tri2 >= 0).mean() > hit.mean()
+
+
+def test_edge_and_vertex_lines_are_not_missed(ref):
+    """Lines exactly through mesh vertices (the worst case for Embree) all hit."""
+    tri, bary, t, kind = cast_normals(ref.vertices, ref.faces, ref.vertices, ref.normals, 5.0, 60.0)
+    assert (tri >= 0).all() and (kind == 1).all()
+    np.testing.assert_allclose(t, 0.0, atol=1e-9)
+
+
+def test_bad_inputs(ref):
+    with pytest.raises(ScanError) as ei:
+        resample(ref.vertices, np.zeros((0, 3), int), ref.vertices, ref)
+    assert ei.value.stage == "resample" and ei.value.reason == "no_faces"
+    far = ref.vertices + 500.0
+    with pytest.raises(ScanError) as ei:
+        resample(far, ref.faces, far, ref)
+    assert ei.value.reason == "too_little_data"
+    with pytest.raises(ValueError):
+        resample(ref.vertices, ref.faces, ref.vertices[:10], ref)
+    with pytest.raises(ValueError):
+        ResampleParams(method="magic")
+    with pytest.raises(ValueError, match="unknown"):
+        ResampleParams.from_dict({"tmax": 3})
