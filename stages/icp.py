@@ -21,7 +21,8 @@ __all__ = [
     "check_mesh", "vertex_normals", "boundary_vertices", "apply_transform",
     "transform_normals", "similarity_matrix", "rotation_from_vector",
     "decompose_similarity", "Target", "build_target", "Matches", "match",
-    "solve_similarity", "solve_affine", "IcpResult", "icp",
+    "solve_similarity", "solve_similarity_batched", "solve_affine", "IcpResult", "icp",
+    "grouped_affine_icp",
 ]
 
 
@@ -258,6 +259,17 @@ def match(target, points, normals=None, *, max_distance=np.inf, k_median=3.0,
 
 
 # -------------------------------------------------------------------------- solvers
+def _group_sum(a, groups, G):
+    """Sum rows of ``a`` (k, ...) per sorted group -> (G, ...)."""
+    k = len(a)
+    out = np.zeros((G,) + a.shape[1:])
+    if k:
+        starts = np.searchsorted(groups, np.arange(G))
+        present = np.bincount(groups, minlength=G) > 0
+        out[present] = np.add.reduceat(a, starts[present], axis=0)
+    return out
+
+
 def solve_similarity(src, dst, dst_normals, weights=None, *, scale=True):
     """One linearised point-to-plane similarity step.
 
@@ -277,27 +289,60 @@ def solve_similarity(src, dst, dst_normals, weights=None, *, scale=True):
     (4, 4) float
         The increment, to be left-multiplied onto the current transform.
     """
+    if len(src) < (7 if scale else 6):
+        raise ValueError(f"need at least {7 if scale else 6} pairs, got {len(src)}")
+    return solve_similarity_batched(src, dst, dst_normals, weights, scale=scale)[0]
+
+
+def solve_similarity_batched(src, dst, dst_normals, weights=None, *, groups=None,
+                             n_groups=None, scale=True):
+    """:func:`solve_similarity` for many independent groups of pairs at once.
+
+    Parameters
+    ----------
+    src, dst, dst_normals : (k, 3) float
+    weights : (k,) float, optional
+        0 for rejected pairs.
+    groups : (k,) int, optional
+        Group of each pair, sorted ascending (default: one group).
+    n_groups : int, optional
+    scale : bool
+
+    Returns
+    -------
+    (G, 4, 4) float
+        One increment per group (identity for a group without weight).
+    """
     src = np.asarray(src, float)
     dst = np.asarray(dst, float)
     n = np.asarray(dst_normals, float)
-    w = np.ones(len(src)) if weights is None else np.asarray(weights, float)
-    if len(src) < (7 if scale else 6):
-        raise ValueError(f"need at least {7 if scale else 6} pairs, got {len(src)}")
-    c = (w[:, None] * src).sum(0) / w.sum()
-    p = src - c
+    k = len(src)
+    w = np.ones(k) if weights is None else np.asarray(weights, float)
+    if groups is None:
+        groups, n_groups = np.zeros(k, dtype=np.int64), 1
+    groups = np.asarray(groups, dtype=np.int64)
+    G = int(groups.max()) + 1 if n_groups is None else int(n_groups)
+    wsum = _group_sum(w, groups, G)
+    ok = wsum > 0
+    c = _group_sum(w[:, None] * src, groups, G) / np.where(ok, wsum, 1.0)[:, None]
+    p = src - c[groups]
     J = np.concatenate([np.cross(p, n), n, np.einsum("ij,ij->i", p, n)[:, None]], axis=1)
-    if not scale:
-        J = J[:, :6]
+    m = 7 if scale else 6
+    J = J[:, :m]
     b = -np.einsum("ij,ij->i", src - dst, n)
-    A = (J * w[:, None]).T @ J
-    rhs = (J * w[:, None]).T @ b
-    A[np.diag_indices_from(A)] += 1e-9 * np.trace(A) / len(A) + 1e-12
-    x = np.linalg.solve(A, rhs)
-    R = rotation_from_vector(x[:3])
-    s = np.exp(x[6]) if scale else 1.0
-    T = np.eye(4)
-    T[:3, :3] = s * R
-    T[:3, 3] = c + x[3:6] - s * R @ c
+    A = _group_sum(w[:, None, None] * J[:, :, None] * J[:, None, :], groups, G)
+    rhs = _group_sum((w * b)[:, None] * J, groups, G)
+    tr = np.trace(A, axis1=1, axis2=2)
+    A[:, np.arange(m), np.arange(m)] += (1e-9 * tr / m + 1e-12)[:, None]
+    x = np.zeros((G, m))
+    if ok.any():
+        x[ok] = np.linalg.solve(A[ok], rhs[ok][:, :, None])[:, :, 0]
+    T = np.tile(np.eye(4), (G, 1, 1))
+    for g in np.flatnonzero(ok):
+        R = rotation_from_vector(x[g, :3])
+        s = np.exp(x[g, 6]) if scale else 1.0
+        T[g, :3, :3] = s * R
+        T[g, :3, 3] = c[g] + x[g, 3:6] - s * R @ c[g]
     return T
 
 
@@ -368,15 +413,9 @@ def solve_affine(src, dst, dst_normals, weights=None, *, groups=None, n_groups=N
     wn = w / safe[groups]
     g = (n[:, :, None] * ut[:, None, :]).reshape(k, 12)                # kron(n, ut)
     r0 = np.einsum("ij,ij->i", src - dst, n)
-    starts = np.searchsorted(groups, np.arange(G))
-    present = np.bincount(groups, minlength=G) > 0
 
     def gsum(a):
-        out = np.zeros((G,) + a.shape[1:])
-        if k:
-            red = np.add.reduceat(a, np.minimum(starts, k - 1), axis=0)
-            out[present] = red[present]
-        return out
+        return _group_sum(a, groups, G)
 
     A = gsum(wn[:, None, None] * g[:, :, None] * g[:, None, :])
     b = gsum(-(wn * r0)[:, None] * g)
@@ -491,3 +530,69 @@ def icp(source, source_normals, target, T0=None, *, model="similarity", n_iter=3
     rms = float(np.sqrt(np.mean(m.residual[m.inlier] ** 2))) if m.inlier.any() else np.inf
     cap = max_distance if np.isfinite(max_distance) else 10.0
     return IcpResult(T, rms, _trimmed(m, trim, cap), m.inlier_fraction, it, m)
+
+
+def grouped_affine_icp(source, source_normals, target, groups=None, n_groups=None, *,
+                       centres=None, radius=None, regularization=0.0, point_weight=0.0,
+                       n_iter=10, tol=1e-3, max_distance=np.inf, k_median=3.0,
+                       min_cutoff=1.0, max_angle_deg=45.0, reject_boundary=True):
+    """Regularised affine ICP of one or many groups of points at once.
+
+    Each group ``g`` gets its own affine ``T_g`` (about ``c_g``, see
+    :func:`solve_affine`); every iteration re-matches all points and solves all
+    groups for their *total* deviation from the identity, so the Tikhonov term
+    pulls each ``T_g`` towards the start (the transform that produced ``source``).
+
+    Parameters
+    ----------
+    source : (k, 3) float
+        Points already moved by the start transform, mm.
+    source_normals : (k, 3) float
+    target : Target
+    groups : (k,) int, sorted ascending (default: one group)
+    n_groups, centres, radius, regularization, point_weight :
+        See :func:`solve_affine`.
+    n_iter, tol :
+        At most ``n_iter`` iterations; stop when no point moved more than ``tol`` mm.
+    max_distance, k_median, min_cutoff, max_angle_deg, reject_boundary :
+        Rejection rules, see :func:`match`.
+
+    Returns
+    -------
+    T : (G, 4, 4) float
+    matches : Matches at the final transforms
+    n_iterations : int
+    """
+    x = np.asarray(source, float)
+    xn = np.asarray(source_normals, float)
+    k = len(x)
+    if groups is None:
+        groups, n_groups = np.zeros(k, dtype=np.int64), 1
+    groups = np.asarray(groups, dtype=np.int64)
+    G = int(groups.max()) + 1 if n_groups is None else int(n_groups)
+    opts = dict(max_distance=max_distance, k_median=k_median, min_cutoff=min_cutoff,
+                max_angle_deg=max_angle_deg, reject_boundary=reject_boundary)
+
+    def moved(T):
+        y = np.einsum("kij,kj->ki", T[groups, :3, :3], x) + T[groups, :3, 3]
+        lin = np.linalg.inv(T[:, :3, :3]).transpose(0, 2, 1)
+        yn = np.einsum("kij,kj->ki", lin[groups], xn)
+        nrm = np.linalg.norm(yn, axis=1, keepdims=True)
+        return y, np.divide(yn, nrm, out=np.zeros_like(yn), where=nrm > 0)
+
+    T = np.tile(np.eye(4), (G, 1, 1))
+    y, yn = x, xn
+    m = match(target, y, yn, **opts)
+    it = 0
+    for it in range(1, n_iter + 1):
+        j = np.where(m.inlier, m.index, 0)
+        Tn = solve_affine(x, target.vertices[j], target.normals[j], m.inlier.astype(float),
+                          groups=groups, n_groups=G, centres=centres, radius=radius,
+                          regularization=regularization, point_weight=point_weight)
+        y_new, yn = moved(Tn)
+        step = np.abs(y_new - y).max() if k else 0.0
+        T, y = Tn, y_new
+        m = match(target, y, yn, **opts)
+        if step < tol:
+            break
+    return T, m, it

@@ -1,0 +1,529 @@
+"""Landmarks by three-stage ICP of the annotated reference (DESIGN.md §2.2; paper §2 step 1).
+
+The reference (with landmarks p_1..p_68) is moved onto the cleaned scan by
+
+0. an **initial pose** search: the scan's view direction (its vector area,
+   ``sum n dA``, points towards the scanner) is matched by the reference's
+   forward direction; candidate rolls about it and yaws about the reference's
+   vertical axis, for both normal orientations, are refined by a few batched
+   similarity ICP steps on a small subsample; the best few by trimmed residual
+   are refined further and the best one is kept;
+1. **rigid** (similarity) ICP ``T_r``: rotation, translation, one scale;
+2. **affine** ICP ``T_a`` (12 DoF) started from ``T_r``;
+3. a **local affine** ICP ``T_a,i`` per landmark patch ``R_i`` (reference
+   vertices within ``patch_radius`` of p_i), started from ``T_a T_r``,
+   Tikhonov-regularised towards the global transform, all 68 solved at once;
+   a local result whose patch residual is worse than the global one is
+   rejected (identity kept).
+
+Then ``q_i = T_a,i · T_a · T_r · p_i``. Correspondences (reference -> scan
+nearest vertex) are point-to-plane with distance (multiple of the median),
+normal-angle and scan-boundary rejection (:mod:`stages.icp`).
+"""
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from stages import icp
+from stages.errors import ScanError
+
+VERSION = "1"
+STAGE = "landmarks"
+
+
+@dataclass(frozen=True)
+class LandmarkParams:
+    """Tunables of :func:`find_landmarks` (lengths in mm, angles in degrees).
+
+    Initial pose: ``init_rolls`` rolls about the view direction x
+    ``init_yaws`` x (2 normal orientations if ``both_orientations``), each
+    refined by ``init_iterations`` similarity steps on ``init_points`` reference
+    points; the ``init_keep`` best go on for ``refine_iterations`` steps on
+    ``refine_points`` points.
+
+    Global stages: ``global_points`` reference points, ``rigid_iterations``
+    and ``affine_iterations`` at most, stop when no point moves more than
+    ``tol``. Rejection: farther than ``max(k_median * median, min_cutoff)`` or
+    ``max_distance``, normals apart by more than ``max_angle``, scan boundary.
+
+    Local stage: ``patch_radius``, at most ``patch_points`` per patch,
+    ``local_iterations``, ``local_regularization`` (Tikhonov weight on the
+    difference from the global transform, see :func:`stages.icp.solve_affine`),
+    ``local_point_weight`` (point-to-point term), ``local_max_distance``;
+    the local result is dropped if the landmark moves more than
+    ``local_max_shift`` or the patch residual is not better than the global one.
+    Residuals are truncated at ``residual_cap`` (an unmatched point counts as
+    the cap).
+
+    Not-a-face / too-little-data checks after the affine stage:
+    ``face_inlier_distance`` (a reference point is an inlier when matched within
+    it), ``min_inlier_fraction``, ``max_rms`` (RMS point-to-plane residual of
+    inliers), ``scale_range`` (similarity scale), ``max_stretch`` (ratio of the
+    affine's largest to smallest singular value), ``min_vertices``,
+    ``size_ratio_range`` (scan RMS radius / reference RMS radius, to catch wrong
+    units).
+    """
+
+    init_rolls: int = 12
+    init_yaws: tuple = (-45.0, -22.5, 0.0, 22.5, 45.0)
+    init_pitches: tuple = (-20.0, 0.0, 20.0)
+    both_orientations: bool = True
+    orientation_margin: float = 0.01
+    voxel: float = 6.0
+    coarse_cap: int = 3
+    coarse_points: int = 40
+    grid_step: float = 18.0
+    grid_extent: float = 90.0
+    depth_offsets: tuple = (-15.0, 0.0, 15.0)
+    depth_quantile: float = 0.9
+    coarse_keep: int = 36
+    init_points: int = 160
+    init_iterations: int = 6
+    init_keep: int = 3
+    refine_points: int = 500
+    refine_iterations: int = 15
+    init_max_distance: float = 40.0
+    global_points: int = 1500
+    rigid_iterations: int = 30
+    affine_iterations: int = 30
+    affine_regularization: float = 0.01
+    affine_point_weight: float = 0.1
+    tol: float = 2e-3
+    k_median: float = 3.0
+    min_cutoff: float = 1.5
+    max_distance: float = 20.0
+    max_angle: float = 45.0
+    trim: float = 0.8
+    patch_radius: float = 15.0
+    patch_points: int = 64
+    local_iterations: int = 10
+    local_regularization: float = 0.05
+    local_point_weight: float = 0.0
+    local_max_distance: float = 6.0
+    local_max_shift: float = 8.0
+    residual_cap: float = 3.0
+    face_inlier_distance: float = 2.5
+    min_inlier_fraction: float = 0.5
+    max_rms: float = 1.5
+    scale_range: tuple = (0.7, 1.45)
+    max_stretch: float = 1.6
+    min_vertices: int = 500
+    size_ratio_range: tuple = (0.4, 4.0)
+    seed: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class LandmarkResult:
+    """Landmarks found on a scan.
+
+    Attributes
+    ----------
+    landmarks : (68, 3) float
+        q_i in the scan frame, mm.
+    residual : (68,) float
+        RMS point-to-plane residual of each landmark's patch after its local
+        fit (truncated at ``residual_cap``), mm.
+    confidence : (68,) float in [0, 1]
+        Patch inlier fraction x (1 - residual / residual_cap).
+    rigid : (4, 4) float
+        T_r (similarity), reference -> scan.
+    affine : (4, 4) float
+        T_a, so that ``affine @ rigid`` is the global affine.
+    local : (68, 4, 4) float
+        T_a,i (identity where the local fit was rejected).
+    local_used : (68,) bool
+        Whether the local fit was kept.
+    rms : float
+        RMS point-to-plane residual of the global inliers after affine ICP, mm.
+    inlier_fraction : float
+        Fraction of reference sample points matched within ``face_inlier_distance``.
+    scale : float
+        Scale of T_r.
+    n_iterations : dict
+        Iterations per stage.
+    """
+
+    landmarks: np.ndarray
+    residual: np.ndarray
+    confidence: np.ndarray
+    rigid: np.ndarray
+    affine: np.ndarray
+    local: np.ndarray
+    local_used: np.ndarray
+    rms: float
+    inlier_fraction: float
+    scale: float
+    n_iterations: dict
+
+
+def _fail(reason, message):
+    return ScanError(STAGE, reason, message)
+
+
+def _vector_area(v, f):
+    tri = v[f]
+    return 0.5 * np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).sum(0)
+
+
+def _rotation_between(a, b):
+    """Rotation (3, 3) taking unit vector a onto unit vector b."""
+    a = a / np.linalg.norm(a)
+    b = b / np.linalg.norm(b)
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(a @ b)
+    if s < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        perp = np.eye(3)[np.argmin(np.abs(a))]
+        axis = np.cross(a, perp)
+        return icp.rotation_from_vector(np.pi * axis / np.linalg.norm(axis))
+    return icp.rotation_from_vector(axis / s * np.arctan2(s, c))
+
+
+def _start_rotations(ref_up, ref_fwd, view, p):
+    """Candidate rotations (C, 3, 3), reference -> scan.
+
+    The reference's forward direction goes onto ``view``; then ``init_rolls``
+    rolls about ``view`` and, for each, the face turned by ``init_yaws`` about
+    its vertical axis and ``init_pitches`` about its horizontal axis (degrees).
+    """
+    R0 = _rotation_between(ref_fwd, view)
+    out = []
+    for roll in np.linspace(0, 2 * np.pi, p.init_rolls, endpoint=False):
+        Rr = icp.rotation_from_vector(view * roll) @ R0
+        up = Rr @ ref_up
+        right = np.cross(up, view)
+        for pitch in p.init_pitches:
+            Rp = icp.rotation_from_vector(right * np.deg2rad(pitch)) @ Rr
+            for yaw in p.init_yaws:
+                out.append(icp.rotation_from_vector((Rp @ ref_up) * np.deg2rad(yaw)) @ Rp)
+    return np.array(out)
+
+
+def _chamfer_search(rots, ref_pts, ref_n, scan_pts, view, p):
+    """Best translation per candidate rotation on a truncated distance field.
+
+    The scan's vertices are voxelised (``voxel`` mm) and a chessboard distance
+    transform gives, for any point, its distance to the scan in voxels. For
+    each rotation, a grid of translations across the view (step ``grid_step``,
+    half-width ``grid_extent``) and along it (``depth_offsets``) around a
+    centroid/depth-quantile guess is scored by the mean truncated distance of
+    ``ref_pts``.
+
+    Returns
+    -------
+    poses : (C, 4, 4) float, similarity starts (scale 1)
+    score : (C,) float, mean truncated distance in voxels
+    """
+    from scipy import ndimage
+
+    h = p.voxel
+    cap = p.coarse_cap
+    lo = scan_pts.min(0) - 2 * h
+    shape = np.ceil((scan_pts.max(0) + 2 * h - lo) / h).astype(int) + 1
+    occ = np.ones(shape, dtype=bool)
+    occ[tuple(np.floor((scan_pts - lo) / h).astype(int).T)] = False
+    dist = np.minimum(ndimage.distance_transform_cdt(occ, metric="chessboard"), cap)
+    dist = dist.astype(np.float32).ravel()
+    e1 = np.cross(view, np.eye(3)[np.argmin(np.abs(view))])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(view, e1)
+    g = np.arange(-p.grid_extent, p.grid_extent + 1e-9, p.grid_step)
+    a, b, c = np.meshgrid(g, g, np.asarray(p.depth_offsets, float), indexing="ij")
+    offs = (a.reshape(-1, 1) * e1 + b.reshape(-1, 1) * e2 + c.reshape(-1, 1) * view)
+    sc = scan_pts.mean(0)
+    sdepth = np.quantile(scan_pts @ view, p.depth_quantile)
+    x = np.einsum("cij,kj->cki", rots, ref_pts)                       # (C, k, 3)
+    xn = np.einsum("cij,kj->cki", rots, ref_n)
+    vis = (xn @ view) > 0.3
+    nvis = np.maximum(vis.sum(1), 1)
+    xc = (x * vis[:, :, None]).sum(1) / nvis[:, None]
+    t0 = sc - xc
+    xd = np.quantile(x @ view, p.depth_quantile, axis=1)
+    t0 += (sdepth - xd - t0 @ view)[:, None] * view
+    strides = np.array([shape[1] * shape[2], shape[2], 1])
+    best_t = np.empty((len(rots), 3))
+    best_s = np.empty(len(rots))
+    for c0 in range(0, len(rots), 32):
+        sl = slice(c0, c0 + 32)
+        pts = (x[sl, None] + t0[sl, None, None] + offs[None, :, None] - lo) / h  # (c,T,k,3)
+        ijk = np.floor(pts).astype(np.int64)
+        inside = ((ijk >= 0) & (ijk < shape)).all(-1)
+        flat = np.where(inside, ijk @ strides, 0)
+        d = np.where(inside, dist[flat], cap).mean(-1)                   # (c, T)
+        i = d.argmin(1)
+        best_s[sl] = d[np.arange(len(i)), i]
+        best_t[sl] = t0[sl] + offs[i]
+    poses = np.tile(np.eye(4), (len(rots), 1, 1))
+    poses[:, :3, :3] = rots
+    poses[:, :3, 3] = best_t
+    return poses, best_s
+
+
+def _batched_icp(Ts, src, src_n, target, n_iter, p):
+    """A few rigid ICP steps for C start poses at once.
+
+    Returns the poses (C, 4, 4) and their scores (C,): the fraction of source
+    points matched within ``face_inlier_distance`` with compatible normals
+    (largest-common-pointset criterion; higher is better, -1 for an
+    implausible scale)."""
+    C, k = len(Ts), len(src)
+    groups = np.repeat(np.arange(C), k)
+    cap = p.init_max_distance
+    cos_max = np.cos(np.deg2rad(p.max_angle))
+    for it in range(n_iter + 1):
+        x = np.einsum("cij,kj->cki", Ts[:, :3, :3], src) + Ts[:, None, :3, 3]
+        lin = np.linalg.inv(Ts[:, :3, :3]).transpose(0, 2, 1)
+        nx = np.einsum("cij,kj->cki", lin, src_n)
+        nx /= np.linalg.norm(nx, axis=2, keepdims=True)
+        x, nx = x.reshape(-1, 3), nx.reshape(-1, 3)
+        d, j = target.tree.query(x, distance_upper_bound=cap)
+        ok = np.isfinite(d)
+        jj = np.where(ok, j, 0)
+        ok &= ~target.boundary[jj]
+        ok &= np.einsum("ij,ij->i", nx, target.normals[jj]) >= cos_max
+        if it == n_iter:
+            break
+        dd = np.where(ok, d, np.inf).reshape(C, k)
+        cnt = np.maximum(ok.reshape(C, k).sum(1), 1)
+        med = np.take_along_axis(np.sort(dd, axis=1), ((cnt - 1) // 2)[:, None], 1)[:, 0]
+        cut = np.maximum(p.k_median * np.where(np.isfinite(med), med, cap), p.min_cutoff)
+        ok &= (dd <= cut[:, None]).ravel()
+        D = icp.solve_similarity_batched(x, target.vertices[jj], target.normals[jj],
+                                         ok.astype(float), groups=groups, n_groups=C,
+                                         scale=False)
+        Ts = D @ Ts
+    score = (ok & (d <= p.face_inlier_distance)).reshape(C, k).mean(1)
+    s = np.cbrt(np.abs(np.linalg.det(Ts[:, :3, :3])))
+    score[(s < p.scale_range[0]) | (s > p.scale_range[1])] = -1.0
+    return Ts, score
+
+
+def _lcp(T, src, src_n, target, p):
+    """Fraction of ``src`` matched within ``face_inlier_distance`` (normals compatible)."""
+    m = icp.match(target, icp.apply_transform(T, src), icp.transform_normals(T, src_n),
+                  max_distance=p.face_inlier_distance, k_median=np.inf,
+                  max_angle_deg=p.max_angle)
+    return m
+
+
+def _patches(ref, p, rng):
+    """Patch point ids, sorted by landmark: (ids (k,), groups (k,))."""
+    tree = cKDTree(ref.vertices)
+    lists = tree.query_ball_point(ref.landmark_points, p.patch_radius)
+    ids, groups = [], []
+    for i, lst in enumerate(lists):
+        lst = np.asarray(lst, dtype=np.int64)
+        if len(lst) > p.patch_points:
+            lst = np.sort(rng.choice(lst, p.patch_points, replace=False))
+        ids.append(lst)
+        groups.append(np.full(len(lst), i))
+    return np.concatenate(ids), np.concatenate(groups)
+
+
+def _truncated_residual(m, groups, G, cap):
+    """Per-group RMS of point-to-plane residuals truncated at cap (rejected = cap)."""
+    r2 = np.where(m.inlier, np.minimum(m.residual ** 2, cap ** 2), cap ** 2)
+    cnt = np.bincount(groups, minlength=G)
+    res = np.sqrt(np.bincount(groups, weights=r2, minlength=G) / np.maximum(cnt, 1))
+    frac = np.bincount(groups, weights=m.inlier.astype(float), minlength=G) / np.maximum(cnt, 1)
+    return res, frac
+
+
+def _check_inputs(vertices, faces, reference, params):
+    if not isinstance(params, LandmarkParams):
+        raise TypeError(f"params must be LandmarkParams, got {type(params).__name__}")
+    for name in ("vertices", "normals", "landmarks", "faces"):
+        if not hasattr(reference, name):
+            raise TypeError("reference must be a stages.reference.Reference")
+    try:
+        v, f = icp.check_mesh(vertices, faces, min_vertices=0)
+    except ValueError as e:
+        if "NaN" in str(e):
+            raise _fail("nan", "scan vertices contain NaN or Inf") from None
+        if "out of range" in str(e):
+            raise _fail("bad_faces", str(e)) from None
+        raise
+    if len(v) < params.min_vertices or len(f) < params.min_vertices // 2:
+        raise _fail("too_little_data",
+                    f"scan has {len(v)} vertices and {len(f)} faces; at least "
+                    f"{params.min_vertices} vertices are needed")
+    return v, f
+
+
+def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
+    """Find the reference landmarks on a cleaned scan by three-stage ICP.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+        Cleaned scan vertices, mm, any pose.
+    faces : (m, 3) int
+        Its triangles.
+    reference : stages.reference.Reference
+        The annotated reference (vertices, normals, landmarks, mm).
+    params : LandmarkParams
+
+    Returns
+    -------
+    LandmarkResult
+        ``q_i = T_a,i · T_a · T_r · p_i`` (DESIGN.md §2.2) with residuals,
+        confidences and every transform.
+
+    Raises
+    ------
+    ValueError
+        Wrong array shapes or dtypes.
+    ScanError
+        Stage ``landmarks``: ``too_little_data`` (too few vertices, or too small
+        a part of the face matched although the fit is good), ``not_a_face``
+        (no plausible fit of the reference: residual, inlier fraction, scale or
+        stretch out of bounds), ``units`` (scan size far from a face's in mm),
+        ``nan``, ``bad_faces``.
+    """
+    p = params
+    v, f = _check_inputs(vertices, faces, reference, p)
+    rng = np.random.default_rng(p.seed)
+    rv = np.asarray(reference.vertices, float)
+    rn = np.asarray(reference.normals, float)
+
+    # scale sanity (wrong units) ------------------------------------------------
+    used = np.zeros(len(v), bool)
+    used[f.ravel()] = True
+    vs = v[used]
+    if len(vs) < p.min_vertices:
+        raise _fail("too_little_data", f"only {len(vs)} scan vertices are in a face")
+    size = np.sqrt(((vs - vs.mean(0)) ** 2).sum(1).mean())
+    rsize = np.sqrt(((rv - rv.mean(0)) ** 2).sum(1).mean())
+    ratio = size / rsize
+    if not p.size_ratio_range[0] <= ratio <= p.size_ratio_range[1]:
+        raise _fail("units", f"scan is {ratio:.3g} times the size of a face in mm "
+                             f"(RMS radius {size:.3g} mm); are the units right?")
+
+    target = icp.build_target(v, f)
+    va = _vector_area(v, f)
+    if np.linalg.norm(va) < 1e-9 * size ** 2:
+        raise _fail("not_a_face", "scan is closed or has no overall view direction "
+                                  "(vector area ~0)")
+    view = va / np.linalg.norm(va)
+
+    # reference directions and samples ------------------------------------------
+    ref_fwd = _vector_area(rv, reference.faces)
+    ref_fwd /= np.linalg.norm(ref_fwd)
+    c = rv - rv.mean(0)
+    _, _, Vt = np.linalg.svd(c, full_matrices=False)
+    ref_up = Vt[0] - (Vt[0] @ ref_fwd) * ref_fwd   # longest axis (chin -> forehead)
+    ref_up /= np.linalg.norm(ref_up)
+    gsel = np.sort(rng.choice(len(rv), min(p.global_points, len(rv)), replace=False))
+    isel = gsel[np.sort(rng.choice(len(gsel), min(p.init_points, len(gsel)), replace=False))]
+    rsel = gsel[np.sort(rng.choice(len(gsel), min(p.refine_points, len(gsel)), replace=False))]
+
+    # 0. initial pose -------------------------------------------------------------
+    # outward normals: the scan lies in front of its centroid along them
+    convex = float(np.mean(np.einsum("ij,ij->i", v - v.mean(0), target.normals)))
+    if abs(convex) < p.orientation_margin * size and p.both_orientations:
+        signs = (1.0, -1.0)
+    else:
+        signs = (1.0,) if convex >= 0 else (-1.0,)
+    csel = isel[np.sort(rng.choice(len(isel), min(p.coarse_points, len(isel)), replace=False))]
+    cands, scores, targets = [], [], []
+    for sign in signs:
+        tg = target if sign > 0 else target.flipped()
+        vw = sign * view
+        rots = _start_rotations(ref_up, ref_fwd, vw, p)
+        T0, s0 = _chamfer_search(rots, rv[csel], rn[csel], vs, vw, p)
+        keep = np.argsort(s0, kind="stable")[:p.coarse_keep]
+        Ts, sc = _batched_icp(T0[keep], rv[isel], rn[isel], tg, p.init_iterations, p)
+        cands.append(Ts)
+        scores.append(sc)
+        targets += [tg] * len(Ts)
+    cands = np.concatenate(cands)
+    scores = np.concatenate(scores)
+    order = np.argsort(-scores, kind="stable")[:p.init_keep]
+    opts = dict(k_median=p.k_median, min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle,
+                trim=p.trim)
+    best = None
+    for ci in order:
+        if scores[ci] < 0:
+            continue
+        r = icp.icp(rv[rsel], rn[rsel], targets[ci], cands[ci], model="rigid",
+                    n_iter=p.refine_iterations, tol=p.tol, max_distance=p.init_max_distance,
+                    **opts)
+        m = _lcp(r.transform, rv[rsel], rn[rsel], targets[ci], p)
+        score = m.inlier_fraction
+        if best is None or score > best[0]:
+            best = (score, r, targets[ci])
+    if best is None:
+        raise _fail("not_a_face", "no start pose of the reference fits the scan")
+    target = best[2]
+    best = (best[1], best[2])
+
+    # 1. rigid (similarity) ICP -------------------------------------------------
+    rig = icp.icp(rv[gsel], rn[gsel], target, best[0].transform, model="similarity",
+                  n_iter=p.rigid_iterations, tol=p.tol, max_distance=p.max_distance, **opts)
+    T_r = rig.transform
+    scale = float(np.cbrt(abs(np.linalg.det(T_r[:3, :3]))))
+    # 2. affine ICP ---------------------------------------------------------------
+    xg = icp.apply_transform(T_r, rv[gsel])
+    Ta, _, it_aff = icp.grouped_affine_icp(
+        xg, icp.transform_normals(T_r, rn[gsel]), target,
+        regularization=p.affine_regularization, point_weight=p.affine_point_weight,
+        n_iter=p.affine_iterations, tol=p.tol, max_distance=p.max_distance,
+        k_median=p.k_median, min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle)
+    G = Ta[0] @ T_r
+    T_a = G @ np.linalg.inv(T_r)
+
+    # plausibility -------------------------------------------------------------------
+    m = icp.match(target, icp.apply_transform(G, rv[gsel]), icp.transform_normals(G, rn[gsel]),
+                  max_distance=p.face_inlier_distance, k_median=np.inf,
+                  max_angle_deg=p.max_angle)
+    inl = m.inlier
+    frac = float(inl.mean())
+    rms = float(np.sqrt(np.mean(m.residual[inl] ** 2))) if inl.any() else np.inf
+    sv = np.linalg.svd(T_a[:3, :3], compute_uv=False)
+    stretch = float(sv[0] / sv[-1])
+    if not p.scale_range[0] <= scale <= p.scale_range[1]:
+        raise _fail("not_a_face", f"best fit needs the reference scaled by {scale:.2f} "
+                                  f"(allowed {p.scale_range[0]}-{p.scale_range[1]})")
+    if stretch > p.max_stretch:
+        raise _fail("not_a_face", f"best fit needs the reference stretched {stretch:.2f}:1 "
+                                  f"(allowed {p.max_stretch})")
+    if rms > p.max_rms:
+        raise _fail("not_a_face", f"reference fits the scan poorly: RMS {rms:.2f} mm "
+                                  f"(allowed {p.max_rms}), inliers {frac:.0%}")
+    if frac < p.min_inlier_fraction:
+        raise _fail("too_little_data" if rms <= 0.5 * p.max_rms else "not_a_face",
+                    f"only {frac:.0%} of the reference face matches the scan within "
+                    f"{p.face_inlier_distance} mm (need {p.min_inlier_fraction:.0%}); "
+                    f"RMS {rms:.2f} mm")
+
+    # 3. local affine per landmark patch (batched) -----------------------------------
+    L = len(reference.landmarks)
+    pid, grp = _patches(reference, p, rng)
+    x = icp.apply_transform(G, rv[pid])
+    xn = icp.transform_normals(G, rn[pid])
+    centres = icp.apply_transform(G, reference.landmark_points)
+    lopts = dict(max_distance=p.local_max_distance, k_median=p.k_median,
+                 min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle)
+    m0 = icp.match(target, x, xn, **lopts)
+    res0, frac0 = _truncated_residual(m0, grp, L, p.residual_cap)
+    Tl, m, it_local = icp.grouped_affine_icp(
+        x, xn, target, grp, L, centres=centres, radius=p.patch_radius,
+        regularization=p.local_regularization, point_weight=p.local_point_weight,
+        n_iter=p.local_iterations, tol=p.tol, **lopts)
+    res1, frac1 = _truncated_residual(m, grp, L, p.residual_cap)
+    q_glob = centres
+    q_loc = np.einsum("lij,lj->li", Tl[:, :3, :3], centres) + Tl[:, :3, 3]
+    shift = np.linalg.norm(q_loc - q_glob, axis=1)
+    use = (res1 < res0) & (shift <= p.local_max_shift) & np.isfinite(q_loc).all(1)
+    Tl[~use] = np.eye(4)
+    q = np.where(use[:, None], q_loc, q_glob)
+    res = np.where(use, res1, res0)
+    frac_l = np.where(use, frac1, frac0)
+    conf = np.clip(frac_l * (1.0 - res / p.residual_cap), 0.0, 1.0)
+    return LandmarkResult(
+        landmarks=q, residual=res, confidence=conf, rigid=T_r, affine=T_a, local=Tl,
+        local_used=use, rms=rms, inlier_fraction=frac, scale=scale,
+        n_iterations=dict(rigid=rig.n_iterations, affine=it_aff,
+                          local=it_local))
