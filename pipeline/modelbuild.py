@@ -75,14 +75,23 @@ def model_params(catalog):
 
 class StoreFaces:
     """Loads (registered (n, V, 3) mm, valid (n, V) bool) of scans from the store's
-    resample stage; invalid vertices hold the warp fills."""
+    resample stage; invalid vertices hold the warp fills. Pickled with ``url`` (for
+    Dask worker processes) it reopens the store there."""
 
-    def __init__(self, root):
-        self.root = root
+    def __init__(self, root, url=None):
+        self.root, self.url = root, url
+
+    def __getstate__(self):
+        return {"root": None if self.url else self.root, "url": self.url}
+
+    def __setstate__(self, state):
+        self.root, self.url = state["root"], state["url"]
 
     def __call__(self, ids):
-        from .store import read_stage
+        from .store import open_store, read_stage
 
+        if self.root is None:
+            self.root = open_store(self.url, mode="r")
         regs, vals = [], []
         for sid in ids:
             arrays, _ = read_stage(self.root, sid, "resample", names=["registered", "valid"])
@@ -397,7 +406,10 @@ def build_model(root, catalog, scan_ids, client=None, reference=None, log=None):
         return {"skipped": True, "fingerprint": fp, "n_used": old.get("n_used"),
                 "flagged": old.get("flagged", []), "c": old.get("c"), "r": old.get("r")}
     ids = [sid for sid, _ in usable]
-    result = reduce_model(StoreFaces(root), ids, regions, reference, params, client, log)
+    url = (catalog or {}).get("store") if client is not None else None
+    if url is not None and "://" in str(url) and str(url).startswith("memory://"):
+        url = None
+    result = reduce_model(StoreFaces(root, url), ids, regions, reference, params, client, log)
     write_model(root, result, fp)
     _update_flags(root, result, ids)
     return {"skipped": False, "fingerprint": fp, "n_used": len(result["used"]),
@@ -491,3 +503,119 @@ def load_training_faces(root, ids, model=None, beta=1.0, target=None):
     if target is None:
         target = np.asarray(root["model/procrustes_mean"][...], dtype=np.float64)
     return _prepared(StoreFaces(root), list(ids), target, model, beta)
+
+
+# ---------------------------------------------------------------------------
+# Evaluation (DESIGN.md §4): C(c), G(c), S(c), regional vs global
+
+
+def evaluate_faces(train, test, regions, triangles, c_max=10, test_valid=None,
+                   n_samples=100, seed=0):
+    """Compactness, generalisation and specificity of the regional model (c = 1..c_max
+    per region, 5c parameters) beside a global PCA with the same number of parameters.
+
+    Parameters
+    ----------
+    train : (N, V, 3) float, mm — aligned, complete training faces
+    test : (M, V, 3) float, mm — aligned held-out faces (not in ``train``)
+    regions : stages.regions.Regions
+    triangles : (F, 3) int
+    test_valid : (M, V) bool, optional — vertices where the error is measured
+
+    Returns
+    -------
+    dict (JSON-able): c, params, regional {C, G, S, C_region, G_region, S_region},
+    global {components, C, G, S}.
+    """
+    from stages.model_quality import compactness, generalisation, specificity
+
+    train = np.asarray(train, dtype=np.float64)
+    K = len(regions.names)
+    cs = list(range(1, c_max + 1))
+    rank = min(len(train) - 1, max(K * c_max, 64))
+    reg = pca.fit_model(train, regions.names, regions.vertex_ids, regions.weights, triangles,
+                        n_components=c_max, rank=rank)
+    glo = pca.global_model(train, triangles, n_components=K * c_max, rank=rank)
+    # compactness: variance kept / total variance (per region, and pooled over regions)
+    tot = [float(np.sum(X.var(axis=0, ddof=1))) for X in pca.region_data(train, regions.vertex_ids)]
+    Ck = np.stack([compactness(v, t, c_max) for v, t in zip(reg.variances, tot)], axis=1)
+    Cpool = (Ck * np.asarray(tot)).sum(axis=1) / sum(tot)
+    gtot = float(np.sum(train.reshape(len(train), -1).var(axis=0, ddof=1)))
+    Cg = compactness(glo.variances[0], gtot, K * c_max)
+    Gr = generalisation(reg, test, test_valid, cs, regions=regions.vertex_ids)
+    Gg = generalisation(glo, test, test_valid, [K * c for c in cs], regions=regions.vertex_ids)
+    Sr = specificity(reg, train, cs, n_samples, seed, regions=regions.vertex_ids)
+    Sg = specificity(glo, train, [K * c for c in cs], n_samples, seed, regions=regions.vertex_ids)
+    names = [str(n) for n in regions.names]
+
+    def per_region(A):
+        return {n: [float(x) for x in A[:, k]] for k, n in enumerate(names)}
+
+    return {
+        "c": cs, "params": [K * c for c in cs], "n_train": int(len(train)),
+        "n_test": int(len(test)), "regions": names,
+        "regional": {"C": Cpool.tolist(), "G": Gr["G"].tolist(), "S": Sr["S"].tolist(),
+                     "C_region": per_region(Ck), "G_region": per_region(Gr["G_region"]),
+                     "S_region": per_region(Sr["S_region"])},
+        "global": {"components": [K * c for c in cs], "C": Cg[[K * c - 1 for c in cs]].tolist(),
+                   "G": Gg["G"].tolist(), "S": Sg["S"].tolist(),
+                   "G_region": per_region(Gg["G_region"])},
+    }
+
+
+def split_train_test(ids, test_fraction=0.2):
+    """Deterministic split: every ⌈1/test_fraction⌉-th id is held out. (train, test)."""
+    ids = list(ids)
+    step = max(2, int(round(1.0 / test_fraction)))
+    test = ids[step - 1::step]
+    held = set(test)
+    return [i for i in ids if i not in held], test
+
+
+def evaluate_store(root, c_max=10, test_fraction=0.2, n_samples=100, seed=0):
+    """:func:`evaluate_faces` on the model's scans: split into train/test, aligned to
+    the stored Procrustes mean, missing vertices filled from the stored model (test
+    errors are measured on the valid vertices only)."""
+    from pipeline.reference import load_reference
+    from stages.regions import regions_from_arrays
+
+    info = model_info(root)
+    if info is None:
+        raise InputError("the store holds no complete model (run `mfm build` first)")
+    model = load_model(root)
+    ids = list(info["scans_used"])
+    train_ids, test_ids = split_train_test(ids, test_fraction)
+    if len(train_ids) < 3 or not test_ids:
+        raise InputError(f"evaluation needs at least 5 scans in the model, it has {len(ids)}")
+    beta = float(info.get("params", {}).get("beta", 1.0))
+    train, _ = load_training_faces(root, train_ids, model, beta)
+    test, test_valid = load_training_faces(root, test_ids, model, beta)
+    regions = regions_from_arrays(model.region_names, model.weights)
+    out = evaluate_faces(train, test, regions, load_reference().faces, c_max, test_valid,
+                         n_samples, seed)
+    out["source"] = "store"
+    return out
+
+
+def plot_evaluation(result, path):
+    """PNG of C, G, S against the number of parameters: regional (K·c) vs global."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = result["params"]
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
+    for ax, key, title, unit in zip(axes, "CGS", ("compactness C", "generalisation G",
+                                                 "specificity S"), ("fraction", "mm", "mm")):
+        ax.plot(x, result["regional"][key], "o-", label=f"regional ({len(result['regions'])} × c)")
+        ax.plot(x, result["global"][key], "s--", label="global (same parameters)")
+        ax.set_xlabel("parameters (regions × c, or global components)")
+        ax.set_ylabel(unit)
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.suptitle(f"mfm evaluate: {result['n_train']} training, {result['n_test']} held-out faces"
+                 f" ({result.get('source', '')})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,52 @@
+"""``mfm evaluate``: compactness, generalisation and specificity of the build's model,
+regional (5 regions × c) beside a global PCA with the same number of parameters."""
+import click
+
+
+@click.command("evaluate")
+@click.argument("catalog", required=False, type=click.Path(dir_okay=False))
+@click.option("--store", "store", metavar="PATH_OR_URL", help="The build's Zarr store "
+              "(overrides the catalog's; without a catalog, the store alone).")
+@click.option("--json", "as_json", is_flag=True, help="Print the figures as JSON.")
+@click.option("--png", "png", type=click.Path(dir_okay=False), default=None,
+              help="Write a PNG plot of C, G, S (regional vs global).")
+@click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
+              help="Also write the JSON to this file.")
+@click.option("--max-components", "c_max", type=click.IntRange(1, 50), default=10,
+              show_default=True, help="Evaluate c = 1..N components per region.")
+@click.option("--test-fraction", type=click.FloatRange(0.05, 0.5), default=0.2,
+              show_default=True, help="Fraction of the model's scans held out for G(c).")
+@click.option("--samples", type=click.IntRange(1, 100000), default=100, show_default=True,
+              help="Random model faces per c for the specificity S(c).")
+def command(catalog, store, as_json, png, out, c_max, test_fraction, samples):
+    """Compactness C(c), generalisation G(c) (held-out faces) and specificity S(c), for
+    c = 1..10 per region, beside a global PCA with the same total number of parameters
+    (5×c regional vs 5c global components). Errors are mean per-vertex distances in mm."""
+    import json
+
+    from stages.errors import InputError
+
+    from .cmd_status import open_from
+    from .modelbuild import evaluate_store, plot_evaluation
+
+    _, root = open_from(catalog, store)
+    res = evaluate_store(root, c_max=c_max, test_fraction=test_fraction, n_samples=samples)
+    text = json.dumps(res, indent=1)
+    for path, write in ((out, lambda p: open(p, "w").write(text)),
+                        (png, lambda p: plot_evaluation(res, p))):
+        if path:
+            try:
+                write(path)
+            except OSError as exc:
+                raise InputError(f"cannot write {path}: {exc.strerror or exc}")
+    if as_json:
+        click.echo(text)
+        return 0
+    click.echo(f"{res['n_train']} training / {res['n_test']} held-out faces")
+    click.echo(f"{'c':>3} {'params':>6} | {'C reg':>6} {'C glob':>6} | {'G reg mm':>8} "
+               f"{'G glob mm':>9} | {'S reg mm':>8} {'S glob mm':>9}")
+    r, g = res["regional"], res["global"]
+    for i, c in enumerate(res["c"]):
+        click.echo(f"{c:>3} {res['params'][i]:>6} | {r['C'][i]:6.3f} {g['C'][i]:6.3f} | "
+                   f"{r['G'][i]:8.3f} {g['G'][i]:9.3f} | {r['S'][i]:8.3f} {g['S'][i]:9.3f}")
+    return 0
