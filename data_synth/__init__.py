@@ -2,12 +2,24 @@
 
 ``make_scan(seed, profile)`` gives one :class:`Scan`; ``write_database(out, n)``
 writes a database (PLY scans, truth npz, manifest.csv); ``render_preview``
-draws a few scans with their true landmarks.
+draws a few scans with their true landmarks; ``load_truth(path)`` reads a truth
+file back.
+
+Profiles (:data:`PROFILES`): ``clean`` (frontal, range noise 0.1 mm only),
+``realistic`` (~35,000 points, noise 0.2 mm, 2-5 hole blobs, dark-area
+drop-outs at brows/eyes/nostrils, 0.5% spikes, 1-3 floating fragments, yaw +-30,
+pitch +-15, roll +-10 degrees, translation +-500 mm, mild expressions on ~40% of
+scans) and ``hard`` (yaw +-45, pitch/roll +-20, scale +-15%, 10-28% of the face
+occluded plus holes, 2% spikes up to 25 mm, 2-5 fragments).
+
+Note: the ICT surface has no eyeballs and the mouth is closed, so every scan has
+holes at the eye openings, and the inner-lip and eye-corner landmarks sit at
+scan borders.
 """
-from .database import (PROFILES, Profile, Scan, make_scan, save_npz, scan_id, scan_seed,
-                       write_database)
+from .database import (PROFILES, Profile, Scan, load_truth, make_scan, save_npz, scan_id,
+                       scan_seed, write_database)
 from .face import neutral_face, pose_matrix
 from .preview import render_preview
 
 __all__ = ["PROFILES", "Profile", "Scan", "make_scan", "write_database", "render_preview",
-           "neutral_face", "pose_matrix", "scan_seed", "scan_id", "save_npz"]
+           "load_truth", "neutral_face", "pose_matrix", "scan_seed", "scan_id", "save_npz"]

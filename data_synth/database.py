@@ -312,3 +312,21 @@ def write_database(out, n, seed=0, profile="realistic", progress=True, workers=1
     manifest = pd.DataFrame(rows)
     manifest.to_csv(os.path.join(out, "manifest.csv"), index=False)
     return manifest
+
+
+def load_truth(path):
+    """Read a truth file written by :func:`write_database`.
+
+    Returns
+    -------
+    dict
+        The arrays of :attr:`Scan.truth`; ``units`` as str and ``defects`` parsed
+        from JSON into a list of dicts (``kind``: hole, dropout, occlusion,
+        spikes, fragment, noise).
+    """
+    with np.load(path, allow_pickle=False) as d:
+        out = {k: d[k] for k in d.files}
+    out["units"] = str(out["units"])
+    if "defects" in out:
+        out["defects"] = json.loads(str(out["defects"]))
+    return out

@@ -185,7 +185,7 @@ def test_pose_maps_reference_onto_truth(scans, profile):
 
 def test_same_seed_same_bytes_any_n(tmp_path):
     a = ds.write_database(tmp_path / "a", 2, seed=3, progress=False)
-    b = ds.write_database(tmp_path / "b", 3, seed=3, progress=False)
+    b = ds.write_database(tmp_path / "b", 3, seed=3, progress=False, workers=2)
     assert list(a.scan_id) == ["realistic-3-0000", "realistic-3-0001"]
     assert list(b.scan_id)[:2] == list(a.scan_id)
     for sid in a.scan_id:
@@ -209,6 +209,8 @@ def test_same_seed_same_bytes_any_n(tmp_path):
     for key in ("reference_vertices", "covered", "pose", "vertex_kind"):
         np.testing.assert_array_equal(tr[key], s.truth[key])
     assert str(tr["units"]) == "mm" and json.loads(str(tr["defects"]))
+    lt = ds.load_truth(tmp_path / "a" / a.truth[1])
+    assert lt["units"] == "mm" and lt["defects"] == json.loads(s.truth["defects"])
 
 
 def test_bad_arguments_raise():
