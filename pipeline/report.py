@@ -130,22 +130,27 @@ def _committed(root, scan_id, stage):
 
 
 def scan_quality(root, scan_id, th, reference=None):
-    """QC signals of one registered scan (dict), or None when it has no committed resample."""
+    """QC signals of one scan (dict) from its committed stages; None without a cleanup.
+
+    A scan whose registration failed after cleanup gets the signals of its cleaned scan
+    (double surface, cleanup removals), which may explain the failure."""
     from .reference import load_reference
 
-    if not _committed(root, scan_id, "resample"):
+    if not _committed(root, scan_id, "cleanup"):
         return None
     ref = reference if reference is not None else load_reference()
-    res, _ = S.read_stage(root, scan_id, "resample")
-    kw = dict(registered=res["registered"], valid=res["valid"], distance=res.get("distance"))
+    kw = {}
+    cl, ca = S.read_stage(root, scan_id, "cleanup")
+    kw.update(scan_vertices=cl.get("vertices"), scan_faces=cl.get("faces"))
+    kw["removed"] = _removed_counts(cl, ca)
+    kw["n_input_vertices"] = _input_vertices(ca, cl, kw["removed"])
     if _committed(root, scan_id, "landmarks"):
         lm, _ = S.read_stage(root, scan_id, "landmarks")
         kw["landmark_residual"] = lm.get("residual")
-    if _committed(root, scan_id, "cleanup"):
-        cl, ca = S.read_stage(root, scan_id, "cleanup")
-        kw.update(scan_vertices=cl.get("vertices"), scan_faces=cl.get("faces"))
-        kw["removed"] = _removed_counts(cl, ca)
-        kw["n_input_vertices"] = _input_vertices(ca, cl, kw["removed"])
+    if _committed(root, scan_id, "resample"):
+        res, _ = S.read_stage(root, scan_id, "resample")
+        kw.update(registered=res["registered"], valid=res["valid"],
+                  distance=res.get("distance"))
     return quality_signals(reference_vertices=ref.vertices, reference_faces=ref.faces,
                            thresholds=th, **kw)
 
@@ -184,20 +189,21 @@ def quality_fingerprint(root, scan_id, th):
 
 
 def apply_quality_flags(root, catalog, scan_ids, force=False):
-    """Compute the QC signals of each registered scan in ``scan_ids`` and store them.
+    """Compute the QC signals of each scan in ``scan_ids`` and store them.
 
     Writes ``scans/<id>.attrs['quality']`` (dict of signals, with its fingerprint) and
     ``attrs['flags']``: the QC reason codes of :func:`stages.quality.flag_reasons` replace
-    earlier QC codes; flags of others (e.g. the model's outlier flag) are kept. Scans
-    without a committed resample stage, or failed, are skipped; a scan whose stored
-    signals match its stages and the thresholds is not recomputed unless ``force``.
-    Returns {scan_id: list of QC reasons} of the scans computed."""
+    earlier QC codes; flags of others (e.g. the model's outlier flag) are kept. Registered
+    scans get every signal; a scan that failed after cleanup gets those of its cleaned scan
+    (its status stays ``failed``, the flags explain it); a scan without a committed cleanup
+    is skipped. A scan whose stored signals match its stages and the thresholds is not
+    recomputed unless ``force``. Returns {scan_id: list of QC reasons} of the scans computed."""
     from .reference import load_reference
 
     th, ref, out = thresholds(catalog), load_reference(), {}
     for sid in scan_ids:
         a = S.scan_attrs(root, sid)
-        if a.get("failure") is not None or S.stage_fingerprint(root, sid, "resample") is None:
+        if S.stage_fingerprint(root, sid, "cleanup") is None:
             continue
         key = quality_fingerprint(root, sid, th)
         if not force and (a.get("quality") or {}).get("fingerprint") == key:
@@ -232,11 +238,13 @@ def scan_rows(root, catalog=None):
     rows = []
     for _, b in base.iterrows():
         a = S.scan_attrs(root, b["scan_id"]) if b["status"] != "failed" or b["last_stage"] else {}
+        flags = b["flags"] if isinstance(b["flags"], str) else ""
         if b["status"] == "failed":
-            reasons = f"{b['failed_stage'] or 'read'}: {b['reason']}"
+            reasons = "; ".join(x for x in (f"{b['failed_stage'] or 'read'}: {b['reason']}",
+                                            flags) if x)
         else:
-            reasons = b["flags"] if isinstance(b["flags"], str) else ""
-        q = (a.get("quality") or {}) if b["status"] in ("ok", "flagged") else {}
+            reasons = flags
+        q = a.get("quality") or {}
         row = dict(scan_id=b["scan_id"], status=b["status"],
                    last_stage=b["last_stage"] if isinstance(b["last_stage"], str) else None,
                    failed_stage=b["failed_stage"] if isinstance(b["failed_stage"], str) else None,

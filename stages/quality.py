@@ -3,8 +3,9 @@
 Pure functions on arrays (mm). The signals come from what the registration
 stages already produced (cleanup removals, landmark residuals, resampling hits)
 plus two checks of their own: a double-surface detector (rays cast along the
-registered face's normals that meet the scan twice with the same facing) and a
-size check (similarity scale of the registered face against the reference).
+cleaned scan's own normals that meet the scan twice with the same facing: it needs
+no registration, so it also explains a scan whose registration failed) and a size
+check (similarity scale of the registered face against the reference).
 The model's χ² outlier test lives with the model, not here.
 """
 from dataclasses import dataclass, fields
@@ -84,7 +85,7 @@ def vertex_normals(vertices, faces):
 
 def double_surface_fraction(points, normals, scan_vertices, scan_faces, reach=80.0, gap=5.0,
                             max_angle=45.0, samples=1500, frontal=0.7, seed=0):
-    """Fraction of face points whose normal line meets the scan a second time with the same facing.
+    """Fraction of surface points whose normal line meets the scan a second time, same facing.
 
     For each point x with unit normal n, the segment x + t n, t in [-reach, reach], is
     intersected with the scan; a hit counts as a second surface when |t| > ``gap`` and the
@@ -96,7 +97,8 @@ def double_surface_fraction(points, normals, scan_vertices, scan_faces, reach=80
     Parameters
     ----------
     points, normals : (k, 3) float
-        Registered face points (scan frame, mm) and their unit normals (out of the face).
+        Points on the face (scan frame, mm: e.g. the scan's own vertices or the registered
+        face) and their unit normals.
     scan_vertices : (n, 3) float, scan_faces : (m, 3) int
         The cleaned scan (same frame, mm).
     reach, gap : float
@@ -157,18 +159,18 @@ def similarity_scale(points, reference_points):
     return float(ra / rb) if rb > 0 else float("nan")
 
 
-def quality_signals(*, reference_vertices, reference_faces, registered, valid, distance=None,
-                    landmark_residual=None, removed=None, n_input_vertices=None,
+def quality_signals(*, reference_vertices, reference_faces, registered=None, valid=None,
+                    distance=None, landmark_residual=None, removed=None, n_input_vertices=None,
                     scan_vertices=None, scan_faces=None, thresholds=None):
-    """The QC signals of one registered scan.
+    """The QC signals of one scan (any input may be missing: its signals are then nan).
 
     Parameters
     ----------
     reference_vertices : (V, 3) float, reference_faces : (F, 3) int
         The reference template (mm).
-    registered : (V, 3) float
+    registered : (V, 3) float, optional
         Registered face in the scan's frame (mm); rows of invalid vertices are ignored.
-    valid : (V,) bool
+    valid : (V,) bool, optional
         Reference vertices that found the scan (resampling, §2.4).
     distance : (V,) float, optional
         |t| of each resampling hit (mm): the registration residual, warped reference to scan.
@@ -179,7 +181,7 @@ def quality_signals(*, reference_vertices, reference_faces, registered, valid, d
     n_input_vertices : int, optional
         Vertices of the raw scan (for the removed share).
     scan_vertices : (n, 3) float, scan_faces : (m, 3) int, optional
-        Cleaned scan, for the double-surface test.
+        Cleaned scan, for the double-surface test (rays along its own vertex normals).
     thresholds : QualityThresholds, optional
         Only the ray parameters are used here.
 
@@ -187,14 +189,20 @@ def quality_signals(*, reference_vertices, reference_faces, registered, valid, d
     -------
     dict of plain floats/ints: coverage, landmark_median, landmark_worst, landmark_worst_index,
     registration_residual, registration_p95, double_surface, scale, cleanup_removed,
-    cleanup_removed_fraction (nan where an input is missing).
+    cleanup_removed_fraction (nan / -1 where an input is missing).
     """
     th = thresholds or QualityThresholds()
     nan = float("nan")
     ref = np.asarray(reference_vertices, dtype=np.float64)
-    reg = np.asarray(registered, dtype=np.float64)
-    val = np.asarray(valid, dtype=bool) & np.isfinite(reg).all(1)
-    out = {"coverage": float(val.mean()) if len(val) else 0.0}
+    out = {}
+    if registered is not None and valid is not None:
+        reg = np.asarray(registered, dtype=np.float64)
+        val = np.asarray(valid, dtype=bool) & np.isfinite(reg).all(1)
+        out["coverage"] = float(val.mean()) if len(val) else 0.0
+        out["scale"] = similarity_scale(reg[val], ref[val]) if val.sum() >= 3 else nan
+    else:
+        val = None
+        out.update(coverage=nan, scale=nan)
 
     if landmark_residual is not None and len(landmark_residual):
         r = np.asarray(landmark_residual, dtype=np.float64)
@@ -205,33 +213,29 @@ def quality_signals(*, reference_vertices, reference_faces, registered, valid, d
     else:
         out.update(landmark_median=nan, landmark_worst=nan, landmark_worst_index=-1)
 
-    if distance is not None and val.any():
+    d = np.array([])
+    if distance is not None and val is not None and val.any():
         d = np.abs(np.asarray(distance, dtype=np.float64)[val])
         d = d[np.isfinite(d)]
-        out["registration_residual"] = float(np.median(d)) if len(d) else nan
-        out["registration_p95"] = float(np.percentile(d, 95)) if len(d) else nan
-    else:
-        out.update(registration_residual=nan, registration_p95=nan)
+    out["registration_residual"] = float(np.median(d)) if len(d) else nan
+    out["registration_p95"] = float(np.percentile(d, 95)) if len(d) else nan
 
-    out["scale"] = similarity_scale(reg[val], ref[val]) if val.sum() >= 3 else nan
-
-    if scan_vertices is not None and scan_faces is not None and val.sum() >= 3:
-        normals = vertex_normals(reg, reference_faces)
+    if scan_vertices is not None and scan_faces is not None and len(scan_faces):
+        sv = np.asarray(scan_vertices, dtype=np.float64)
         out["double_surface"] = double_surface_fraction(
-            reg[val], normals[val], scan_vertices, scan_faces, reach=th.ray_reach,
+            sv, vertex_normals(sv, scan_faces), sv, scan_faces, reach=th.ray_reach,
             gap=th.ray_gap, max_angle=th.ray_max_angle, samples=th.ray_samples,
             frontal=th.ray_frontal)
     else:
         out["double_surface"] = nan
 
-    if removed:
+    if removed is not None:
         total = int(sum(int(removed.get(k, 0)) for k in REMOVED_VERTEX_KINDS))
         out["cleanup_removed"] = total
-        out["cleanup_removed_fraction"] = (float(total / n_input_vertices)
+        out["cleanup_removed_fraction"] = (float(min(total / n_input_vertices, 1.0))
                                            if n_input_vertices else nan)
     else:
-        out.update(cleanup_removed=0 if removed is not None else -1,
-                   cleanup_removed_fraction=0.0 if removed is not None else nan)
+        out.update(cleanup_removed=-1, cleanup_removed_fraction=nan)
     return out
 
 

@@ -117,3 +117,19 @@ def test_inputs_not_mutated(ref):
     s = quality_signals(reference_vertices=ref.vertices, reference_faces=ref.faces, registered=v,
                         valid=valid, scan_vertices=v, scan_faces=ref.faces)
     assert s["coverage"] == 1.0 and np.isnan(s["landmark_median"])
+
+
+def test_double_surface_without_registration(ref):
+    """A scan whose registration failed still gets its double-surface signal (cleaned scan only)."""
+    rng = np.random.default_rng(2)
+    v, f, R, _ = _scan_of(ref, rng)
+    v2, f2 = np.vstack([v, v + R @ [10.0, 0, 39.0]]), np.vstack([f, f + len(v)])
+    s = quality_signals(reference_vertices=ref.vertices, reference_faces=ref.faces,
+                        scan_vertices=v2, scan_faces=f2, removed={"spikes": 0},
+                        n_input_vertices=len(v2))
+    assert np.isnan(s["coverage"]) and np.isnan(s["registration_residual"])
+    assert s["cleanup_removed"] == 0 and s["cleanup_removed_fraction"] == 0.0
+    assert flag_reasons(s, QualityThresholds()) == ["double_surface"]
+    single = quality_signals(reference_vertices=ref.vertices, reference_faces=ref.faces,
+                             scan_vertices=v, scan_faces=f)
+    assert flag_reasons(single, QualityThresholds()) == []

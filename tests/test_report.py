@@ -52,6 +52,14 @@ def store(tmp_path_factory):
     dbl = make_scan(10, "realistic")
     R = dbl.truth["pose"][:3, :3] / np.cbrt(np.linalg.det(dbl.truth["pose"][:3, :3]))
     _write_registered(root, "double", dbl, rng, offset=R @ [0.0, 0.0, 40.0])
+    # the same double scan, but its registration failed: the QC flag explains the failure
+    v, f = dbl.vertices, dbl.faces
+    off = R @ [0.0, 0.0, 40.0]
+    S.write_stage(root, "double_failed", "cleanup",
+                  {"vertices": np.vstack([v, v + off]), "faces": np.vstack([f, f + len(v)])},
+                  {"removed": {"spikes": 3}, "seconds": 0.4}, "fp-c")
+    S.record_failure(root, "double_failed", "landmarks",
+                     ScanError("landmarks", "not_a_face", "only 29% of the reference matches"))
     S.update_scan_attrs(root, "good0", flags=["model_outlier: p=1e-6"], outlier_chi2=80.0,
                         outlier_p=1e-6)
     S.record_failure(root, "truncated", "cleanup",
@@ -67,8 +75,10 @@ def store(tmp_path_factory):
 def test_quality_flags_in_store(store):
     _, root = store
     done = apply_quality_flags(root, {"quality": {}}, S.list_scans(root))
-    assert set(done) == {f"good{i}" for i in range(N_GOOD)} | {"double"}
-    assert done["double"] == ["double_surface"]
+    assert set(done) == {f"good{i}" for i in range(N_GOOD)} | {"double", "double_failed",
+                                                               "notaface"}
+    assert done["double"] == done["double_failed"] == ["double_surface"]
+    assert done["notaface"] == []
     for i in range(N_GOOD):
         assert done[f"good{i}"] == [], (i, S.scan_attrs(root, f"good{i}")["quality"])
     a = S.scan_attrs(root, "good0")
@@ -89,11 +99,14 @@ def test_table_and_schema(store):
     df = validate_table(scan_rows(root, None))
     st = dict(zip(df.scan_id, df.status))
     assert st == {"double": "flagged", "good0": "flagged", "good1": "ok", "good2": "ok",
-                  "good3": "ok", "notaface": "failed", "truncated": "failed"}
+                  "good3": "ok", "notaface": "failed", "truncated": "failed",
+                  "double_failed": "failed"}
     r = df.set_index("scan_id")
     assert r.loc["truncated", "reasons"] == "read: truncated"
     assert r.loc["notaface", "reasons"] == "landmarks: not_a_face"
     assert r.loc["double", "reasons"] == "double_surface"
+    assert r.loc["double_failed", "reasons"] == "landmarks: not_a_face; double_surface"
+    assert np.isnan(r.loc["double_failed", "coverage"]) and r.loc["double_failed", "double_surface"] > 0.3
     assert r.loc["good0", "outlier_p"] == pytest.approx(1e-6)
     assert r.loc["good1", "seconds_total"] == pytest.approx(3.3)
     # a bad table is rejected, naming the column
@@ -137,8 +150,8 @@ def test_report_renders_in_chromium(store, tmp_path):
     out = write_report(root, {"quality": {}}, tmp / "out" / "report.html")
     assert out.exists()
     df = pd.read_parquet(out.with_suffix(".parquet"))
-    assert len(df) == 7 and list(df.columns) == list(SCHEMA)
-    assert len(pd.read_csv(out.with_suffix(".csv"))) == 7
+    assert len(df) == 8 and list(df.columns) == list(SCHEMA)
+    assert len(pd.read_csv(out.with_suffix(".csv"))) == 8
     text = out.read_text()
     assert "http://" not in text and "https://" not in text      # self-contained
     shot = tmp / "report.png"
@@ -148,12 +161,12 @@ def test_report_renders_in_chromium(store, tmp_path):
     dom = subprocess.run(flags + ["--dump-dom", out.as_uri()], capture_output=True, text=True,
                          timeout=120).stdout
     rows = re.findall(r'<tr class="(ok|flagged|failed|pending)"', dom)
-    assert sorted(rows) == sorted(["flagged"] * 2 + ["ok"] * 3 + ["failed"] * 2)
+    assert sorted(rows) == sorted(["flagged"] * 2 + ["ok"] * 3 + ["failed"] * 3)
     imgs = re.findall(r'<img alt="([^"]+)" src="data:image/png;base64,', dom)
     for name in ("histograms", "missing", "landmarks", "failures"):
         assert name in imgs
-    assert sum(a.startswith("thumbnail") for a in imgs) == 4
-    assert "4 ok" not in dom and re.search(r"<b>3</b> ok, <b>2</b> flagged", dom)
+    assert sum(a.startswith("thumbnail") for a in imgs) == 5
+    assert "4 ok" not in dom and re.search(r"<b>3</b> ok, <b>2</b> flagged,\s*<b>3</b> failed", dom)
     subprocess.run(flags + [f"--screenshot={shot}", "--window-size=1400,3000",
                             "--hide-scrollbars", out.as_uri()], capture_output=True,
                    timeout=120, check=True)
