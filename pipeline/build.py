@@ -9,6 +9,7 @@ through the store, never through the scheduler.
 """
 import dataclasses
 import os
+import socket
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -233,7 +234,8 @@ def run_task(ctx, scan_id, path, stage, upstream):
         arrays, extra = spec.run(ctx, scan_id, path, data)
         seconds = time.perf_counter() - t0
         meta = dict(extra, version=spec.version(), params=params, inputs=inputs,
-                    seconds=seconds, output_hash=fp.hash_arrays(arrays))
+                    seconds=seconds, output_hash=fp.hash_arrays(arrays),
+                    host=socket.gethostname(), pid=os.getpid())
         if stage == "cleanup":
             st.update_scan_attrs(root, scan_id, source=path, file_hash=inputs["file"])
         st.write_stage(root, scan_id, stage, arrays, meta, key)
@@ -316,7 +318,8 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
 
     ``client``: an existing ``distributed.Client`` to use instead of the
     catalog's scheduler. ``progress``: None = bar on a TTY, plain lines otherwise;
-    False = silent."""
+    False = silent. ``model=False`` stops after registration (no QC flags, no
+    model); ``no_report`` skips the report."""
     from . import scheduler as sch
 
     t0 = time.perf_counter()
@@ -370,6 +373,8 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
         res = BuildResult(ok=ok, failed=failed, flagged=[], executed=executed, skipped=skipped,
                           removed=removed, rejected=rejected, seconds=0.0, tasks=results)
         if model:
+            # QC signals and flags first (the model leaves flagged scans out), then the model
+            _hook("pipeline.report", "apply_quality_flags", res, echo, root, catalog, sorted(ok))
             res.model = _hook("pipeline.modelbuild", "build_model", res, echo,
                               root, catalog, sorted(ok), runner.client)
     if not no_report:
