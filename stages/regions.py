@@ -36,7 +36,7 @@ _SEED_POLYLINES = {
     "chin": [[6, 7, 8, 9, 10], [57, 8], [58, 7], [56, 9], [59, 6], [55, 10]],
 }
 # Radius R_k (mm) of each feature region around its seeds.
-_RADII = {"eyes": 12.0, "nose": 12.0, "mouth": 9.0, "chin": 11.0}
+_RADII = {"eyes": 13.0, "nose": 14.0, "mouth": 11.0, "chin": 12.0}
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,7 +121,7 @@ def _smoothstep(x):
     return x * x * (3.0 - 2.0 * x)
 
 
-def define_regions(reference, band=8.0, radii=None, metric="geodesic"):
+def define_regions(reference, band=12.0, radii=None, metric="geodesic"):
     """The five overlapping regions with smooth blend weights.
 
     Parameters

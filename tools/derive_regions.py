@@ -19,7 +19,7 @@ from stages.regions import define_regions
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--band", type=float, default=8.0, help="half-width of the overlap bands, mm")
+    ap.add_argument("--band", type=float, default=12.0, help="half-width of the overlap bands, mm")
     ap.add_argument("--metric", choices=("geodesic", "euclidean"), default="geodesic")
     args = ap.parse_args(argv)
     ref = load_reference()
