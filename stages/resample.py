@@ -48,6 +48,11 @@ class ResampleParams:
         mm. A vertex whose line misses the scan but which lies within this
         distance of it (the rim of a hole or of the scan) takes the closest
         point; 0 = rays only (the paper).
+    backface_distance : float
+        mm. A vertex without an agreeing hit but within this distance of an
+        opposing surface (the reference vertex lies on the back of a thin sheet
+        the scanner saw from the front: inner eyelid, inner lip) takes it; 0 =
+        off (the paper).
     method : str
         ``paper`` (rays from the reference itself) or ``refined`` (rays from the
         reference after a smooth non-rigid ICP onto the warped scan).
@@ -65,8 +70,9 @@ class ResampleParams:
 
     t_max: float = 10.0
     max_angle: float = 60.0
-    border_distance: float = 1.5
-    method: str = "refined"
+    border_distance: float = 3.0
+    backface_distance: float = 2.0
+    method: str = "paper"
     refine_iterations: int = 4
     refine_nodes: int = 400
     refine_sigma: float = 12.0
@@ -82,6 +88,8 @@ class ResampleParams:
             raise ValueError(f"ResampleParams.method must be one of {METHODS}, got {self.method!r}")
         if self.refine_iterations < 0 or self.refine_nodes < 4:
             raise ValueError("ResampleParams.refine_iterations must be >= 0 and refine_nodes >= 4")
+        if self.border_distance < 0 or self.backface_distance < 0:
+            raise ValueError("ResampleParams.border_distance and backface_distance must be >= 0")
         if not (self.refine_sigma > 0 and self.refine_smooth >= 0 and self.refine_max_distance > 0):
             raise ValueError("ResampleParams.refine_sigma and refine_max_distance must be > 0, "
                              "refine_smooth >= 0")
@@ -120,7 +128,8 @@ class ResampleResult:
     origins : (V, 3) float
         Ray origins (the reference, or the refined reference), warped frame, mm.
     kind : (V,) int8
-        0 missing, 1 ray hit, 2 rim vertex taken from the closest point.
+        0 missing, 1 ray hit, 2 rim vertex taken from the closest point, 3 back
+        of a thin sheet.
     """
 
     registered: np.ndarray
@@ -274,7 +283,7 @@ def _candidates(query_rows, nearest, starts, tri_ids):
 # ----------------------------------------------------------------------------- ray casting
 
 def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, border_distance=0.0,
-                 intersector=None, tree=None, fnormals=None):
+                 backface_distance=0.0, intersector=None, tree=None, fnormals=None):
     """Nearest acceptable hit of the lines origins + t·normals, |t| ≤ t_max (DESIGN.md §2.4).
 
     Embree (float32) hits are re-intersected exactly in float64. Lines Embree
@@ -283,7 +292,9 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
     edge or a vertex). With ``border_distance`` > 0, a line that still has no
     hit but whose origin lies within ``border_distance`` mm of a triangle with
     an agreeing normal (a vertex at the rim of a hole or of the scan, whose
-    line passes just beside the surface) takes that closest point.
+    line passes just beside the surface) takes that closest point. With
+    ``backface_distance`` > 0, a line still without a hit may take the nearest
+    hit or closest point on an opposing triangle within that distance.
 
     Parameters
     ----------
@@ -298,6 +309,11 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         Degrees; the hit triangle's oriented normal must be within this of n.
     border_distance : float
         mm; 0 disables the closest-point fallback.
+    backface_distance : float
+        mm. A line with no hit on an agreeing triangle may take a hit (or the
+        closest point) on an *opposing* triangle within this distance: the
+        reference vertex is on the back of a thin sheet the scanner saw from
+        the front (inner eyelid, inner lip). 0 disables.
     intersector, tree, fnormals : optional
         A prebuilt trimesh RayMeshIntersector, scipy cKDTree of mesh_vertices,
         and oriented unit face normals (m, 3), to reuse between calls.
@@ -311,7 +327,8 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         Signed distance along the line (NaN = no hit); for a closest-point
         fallback, the signed normal offset of that point.
     kind : (V,) int8
-        0 no hit, 1 ray hit, 2 closest-point fallback at a rim.
+        0 no hit, 1 ray hit, 2 closest-point fallback at a rim, 3 back of a
+        thin sheet.
     """
     import trimesh
     from trimesh.ray.ray_pyembree import RayMeshIntersector
@@ -332,14 +349,16 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
     best_b = np.zeros((V, 3))
     kind = np.zeros(V, np.int8)
 
-    def consider(ray_idx, face_idx):
-        """Exact re-intersection of candidate (ray, face) pairs; keep the best per ray."""
+    def consider(ray_idx, face_idx, facing=1.0, tlim=t_max, code=1):
+        """Exact re-intersection of candidate (ray, face) pairs; keep the best per ray.
+
+        facing = 1: the triangle's normal must agree with n; -1: oppose it."""
         if len(ray_idx) == 0:
             return
         o, d = origins[ray_idx], normals[ray_idx]
         t, b, ok = _line_triangle(o, d, tri_all[face_idx])
-        cosang = np.einsum("ij,ij->i", fnormals[face_idx], d)
-        ok &= (np.abs(t) <= t_max) & (cosang >= cos_min)
+        cosang = facing * np.einsum("ij,ij->i", fnormals[face_idx], d)
+        ok &= (np.abs(t) <= tlim) & (cosang >= cos_min) & (best_f[ray_idx] < 0)
         ray_idx, face_idx, t, b = ray_idx[ok], face_idx[ok], t[ok], b[ok]
         if len(ray_idx) == 0:
             return
@@ -347,41 +366,54 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         ray_idx, face_idx, t, b = ray_idx[order], face_idx[order], t[order], b[order]
         first = np.r_[True, ray_idx[1:] != ray_idx[:-1]]
         r, f, t, b = ray_idx[first], face_idx[first], t[first], b[first]
-        better = np.abs(t) < np.abs(best_t[r])
-        r, f, t, b = r[better], f[better], t[better], b[better]
         best_t[r], best_f[r], best_b[r] = t, f, b
-        kind[r] = 1
+        kind[r] = code
+
+    def closest(rows, fcs, facing, dlim, code):
+        """Closest point on candidate triangles within dlim (mm), normal agreeing/opposing."""
+        if len(rows) == 0 or dlim <= 0:
+            return
+        keep = best_f[rows] < 0
+        rows, fcs = rows[keep], fcs[keep]
+        d, b = _closest_on_triangles(origins[rows], tri_all[fcs])
+        ok = (d <= dlim) & (facing * np.einsum("ij,ij->i", fnormals[fcs], normals[rows]) >= cos_min)
+        rows, fcs, d, b = rows[ok], fcs[ok], d[ok], b[ok]
+        if len(rows) == 0:
+            return
+        order = np.lexsort((d, rows))
+        rows, fcs, b = rows[order], fcs[order], b[order]
+        first = np.r_[True, rows[1:] != rows[:-1]]
+        rows, fcs, b = rows[first], fcs[first], b[first]
+        pts = np.einsum("ij,ijk->ik", b, tri_all[fcs])
+        best_f[rows], best_b[rows] = fcs, b
+        best_t[rows] = np.einsum("ij,ij->i", pts - origins[rows], normals[rows])
+        kind[rows] = code
 
     # Embree: one cast per line from origin - t_max·n along +n, all hits along it
     o = origins - t_max * normals
     fi, ri = intersector.intersects_id(o, normals, multiple_hits=True, return_locations=False)
-    consider(np.asarray(ri, np.int64), np.asarray(fi, np.int64))
+    ri, fi = np.asarray(ri, np.int64), np.asarray(fi, np.int64)
+    consider(ri, fi)
 
     miss = np.flatnonzero(best_f < 0)
     if len(miss):
+        # lines through an edge or a vertex that Embree missed: exact test nearby
         starts, tri_ids = _incident_triangles(faces, len(mesh_vertices))
         dist, nv = tree.query(origins[miss], k=min(8, len(mesh_vertices)),
                               distance_upper_bound=t_max)
-        nv = nv.reshape(len(miss), -1)
-        consider(*_candidates(miss, nv, starts, tri_ids))
+        rows, fcs = _candidates(miss, nv.reshape(len(miss), -1), starts, tri_ids)
+        consider(rows, fcs)
+        # the back of a thin sheet (inner eyelid, inner lip) seen from the front
+        if backface_distance > 0:
+            consider(ri, fi, facing=-1.0, tlim=backface_distance, code=3)
+            consider(rows, fcs, facing=-1.0, tlim=backface_distance, code=3)
         miss = np.flatnonzero(best_f < 0)
-        if border_distance > 0 and len(miss):
+        if len(miss) and max(border_distance, backface_distance) > 0:
             dist, nv = tree.query(origins[miss], k=min(4, len(mesh_vertices)),
-                                  distance_upper_bound=border_distance + 5.0)
+                                  distance_upper_bound=max(border_distance, backface_distance) + 5.0)
             rows, fcs = _candidates(miss, nv.reshape(len(miss), -1), starts, tri_ids)
-            if len(rows):
-                d, b = _closest_on_triangles(origins[rows], tri_all[fcs])
-                ok = (d <= border_distance) & (
-                    np.einsum("ij,ij->i", fnormals[fcs], normals[rows]) >= cos_min)
-                rows, fcs, d, b = rows[ok], fcs[ok], d[ok], b[ok]
-                order = np.lexsort((d, rows))
-                rows, fcs, d, b = rows[order], fcs[order], d[order], b[order]
-                first = np.r_[True, rows[1:] != rows[:-1]] if len(rows) else np.zeros(0, bool)
-                rows, fcs, b = rows[first], fcs[first], b[first]
-                pts = np.einsum("ij,ijk->ik", b, tri_all[fcs])
-                best_f[rows], best_b[rows] = fcs, b
-                best_t[rows] = np.einsum("ij,ij->i", pts - origins[rows], normals[rows])
-                kind[rows] = 2
+            closest(rows, fcs, 1.0, border_distance, 2)
+            closest(rows, fcs, -1.0, backface_distance, 3)
     best_t[best_f < 0] = np.nan
     best_b[best_f < 0] = 0.0
     return best_f, best_b, best_t, kind
@@ -401,22 +433,30 @@ def _farthest_points(points, k, seed_index=0):
     return idx
 
 
-def refine_reference(reference_vertices, reference_faces, scan_vertices, scan_faces, params,
-                     tree=None):
+def _sqdist(a, b):
+    d2 = (np.einsum("ij,ij->i", a, a)[:, None] + np.einsum("ij,ij->i", b, b)[None, :]
+          - 2.0 * a @ b.T)
+    return np.maximum(d2, 0.0, out=d2)
+
+
+def refine_reference(reference_vertices, reference_normals, scan_vertices, scan_faces, params,
+                     tree=None, data_stride=3):
     """Smooth non-rigid ICP of the reference onto the (warped) scan.
 
     The displacement field is d(x) = Σ_k c_k exp(−||x − x_k||² / 2σ²) on
     ``params.refine_nodes`` farthest-point nodes x_k of the reference, fitted
     each round by ridge-regularised least squares to point-to-plane targets:
-    each moved reference vertex goes to its projection on the tangent plane of
-    the nearest scan vertex, pairs rejected by distance (> refine_max_distance
-    and > 3 × median), normal (> 60°) and the scan border.
+    every ``data_stride``-th moved reference vertex goes to its projection on
+    the tangent plane of the nearest scan vertex; pairs are rejected by
+    distance (> refine_max_distance or > 3 × median), normal (> 60°) and the
+    scan border.
 
     Parameters
     ----------
-    reference_vertices : (V, 3) float, mm
-    reference_faces : (F, 3) int
-    scan_vertices : (n, 3) float, mm (warped frame)
+    reference_vertices, reference_normals : (V, 3) float
+        mm and unit normals.
+    scan_vertices : (n, 3) float
+        mm (warped frame).
     scan_faces : (m, 3) int
     params : ResampleParams
 
@@ -425,7 +465,7 @@ def refine_reference(reference_vertices, reference_faces, scan_vertices, scan_fa
     moved : (V, 3) float
         The refined reference, mm.
     normals : (V, 3) float
-        Its unit vertex normals.
+        The reference normals (the displacement is small and smooth).
     """
     from scipy.spatial import cKDTree
     from scipy.linalg import cho_factor, cho_solve
@@ -435,40 +475,39 @@ def refine_reference(reference_vertices, reference_faces, scan_vertices, scan_fa
         tree = cKDTree(scan_vertices)
     snormals = vertex_normals(scan_vertices, scan_faces)
     border = boundary_vertices(len(scan_vertices), scan_faces)
-    # orientation of the scan's normals relative to the reference's
     nodes = X[_farthest_points(X, params.refine_nodes)]
     s2 = 2.0 * params.refine_sigma ** 2
-    d2 = ((X[:, None, :] - nodes[None, :, :]) ** 2).sum(-1)
-    Phi = np.exp(-d2 / s2)                                   # (V, K)
-    Knn = np.exp(-((nodes[:, None] - nodes[None]) ** 2).sum(-1) / s2)
+    di = np.arange(0, len(X), data_stride)
+    Xd, Nd = X[di], reference_normals[di]
+    Phi = np.exp(-_sqdist(Xd, nodes) / s2)                  # (D, K)
+    Knn = np.exp(-_sqdist(nodes, nodes) / s2)
     coef = np.zeros((len(nodes), 3))
-    moved = X.copy()
-    mnormals = vertex_normals(moved, reference_faces)
+    moved = Xd.copy()
     cos_min = np.cos(np.deg2rad(60.0))
     sign = None
-    for it in range(params.refine_iterations):
+    for _ in range(params.refine_iterations):
         dist, nn = tree.query(moved, k=1)
         sn = snormals[nn]
         if sign is None:
-            sign = 1.0 if np.median(np.einsum("ij,ij->i", sn, mnormals)) >= 0 else -1.0
+            sign = 1.0 if np.median(np.einsum("ij,ij->i", sn, Nd)) >= 0 else -1.0
         sn = sn * sign
-        ok = (~border[nn]) & (np.einsum("ij,ij->i", sn, mnormals) >= cos_min)
-        lim = min(params.refine_max_distance, 3.0 * max(np.median(dist[ok]) if ok.any() else 0, 0.5))
-        ok &= dist <= lim
-        if ok.sum() < 3 * len(nodes) // 4:
+        ok = (~border[nn]) & (np.einsum("ij,ij->i", sn, Nd) >= cos_min)
+        if not ok.any():
             break
-        # point-to-plane target: projection of the moved vertex on the scan's tangent plane
+        lim = min(params.refine_max_distance, 3.0 * max(float(np.median(dist[ok])), 0.5))
+        ok &= dist <= lim
+        if ok.sum() < len(nodes):
+            break
         off = np.einsum("ij,ij->i", scan_vertices[nn] - moved, sn)
-        target = moved + off[:, None] * sn                   # (V, 3)
+        target = moved + off[:, None] * sn                   # tangent-plane projection
         A = Phi[ok]
         w = float(ok.sum())
-        lhs = A.T @ A + params.refine_smooth * w / len(nodes) * Knn
+        lhs = A.T @ A + (params.refine_smooth * w / len(nodes)) * Knn
         lhs[np.diag_indices_from(lhs)] += 1e-8 * w
-        rhs = A.T @ (target[ok] - X[ok])
-        coef = cho_solve(cho_factor(lhs), rhs)
-        moved = X + Phi @ coef
-        mnormals = vertex_normals(moved, reference_faces)
-    return moved, mnormals
+        coef = cho_solve(cho_factor(lhs), A.T @ (target[ok] - Xd[ok]))
+        moved = Xd + Phi @ coef
+    full = X + np.exp(-_sqdist(X, nodes) / s2) @ coef
+    return full, np.asarray(reference_normals, np.float64)
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -534,10 +573,10 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
     origins, dirs = ref_v, ref_n
     if params.method == "refined" and params.refine_iterations > 0:
         if np.median(tree.query(ref_v, k=1)[0]) < params.t_max:
-            origins, dirs = refine_reference(ref_v, np.asarray(reference.faces, np.int64), W,
-                                             F, params, tree=tree)
+            origins, dirs = refine_reference(ref_v, ref_n, W, F, params, tree=tree)
     tri, bary, t, kind = cast_normals(W, F, origins, dirs, params.t_max, params.max_angle,
-                                      params.border_distance, intersector=intersector,
+                                      params.border_distance, params.backface_distance,
+                                      intersector=intersector,
                                       tree=tree, fnormals=fn)
     valid = tri >= 0
     if valid.mean() < 0.05:
