@@ -44,7 +44,7 @@ class CleanupParams:
     spike_threshold : float
         A vertex is a spike when its distance to the plane of its 1-ring
         neighbours exceeds ``spike_threshold`` times the ring's RMS radius (capped
-        at the mesh's median ring radius), and its score is the largest among its
+        by the median length of the ring's edges), and its score is the largest among its
         neighbours (dimensionless; smooth range-scan surfaces score < 0.5).
     spike_passes : int
         Detection rounds (clustered spikes are caught in later rounds). 0 disables.
@@ -318,7 +318,34 @@ class _Rings:
         B.eliminate_zeros()
         self.B = B
         self.nfaces = np.bincount(i, minlength=n)
-        self.h = None
+        # corners grouped by vertex, for the median length of the opposite edges
+        self._j, self._k = j, k
+        self._corners = np.argsort(i, kind="stable")
+        self._offset = np.r_[0, np.cumsum(self.nfaces)]
+
+    def opposite_median(self, v, rows=None):
+        """Median length (mm) of the ring edges opposite each vertex of ``rows``.
+
+        Unlike the ring radius, it is not inflated by one or two outlying
+        neighbours (each touches only two of the ring's edges)."""
+        if rows is None:
+            counts = self.nfaces
+            corners = self._corners
+        else:
+            counts = self.nfaces[rows]
+            first = np.repeat(self._offset[rows] - (np.cumsum(counts) - counts), counts)
+            corners = self._corners[first + np.arange(counts.sum())]
+        d = v[self._j[corners]] - v[self._k[corners]]
+        length = np.sqrt(np.einsum("ij,ij->i", d, d))
+        group = np.repeat(np.arange(len(counts)), counts)
+        top = length.max() if len(length) else 1.0
+        q = np.minimum(length / max(top, 1e-300) * (1 << 30), (1 << 30) - 1).astype(np.int64)
+        order = np.argsort((group << 31) | q, kind="stable")
+        start = np.r_[0, np.cumsum(counts)[:-1]]
+        med = np.zeros(len(counts))
+        has = counts > 0
+        med[has] = length[order[start[has] + (counts[has] - 1) // 2]]
+        return med
 
     def scores(self, v, rows=None):
         """Spike score, neighbour centroid c, ring normal N, |N| and RMS ring radius of ``rows``
@@ -343,11 +370,10 @@ class _Rings:
         score = np.zeros(len(vr))
         dist = np.abs(np.einsum("ij,ij->i", vr[ok] - c[ok], N[ok])) / nn[ok]
         r = np.sqrt(r2)
-        if self.h is None:
-            # a spike's neighbours (other spikes, a ragged border) can inflate its
-            # ring radius and hide it: the scale is capped by the median ring radius
-            self.h = float(np.median(r[ok])) if ok.any() else 0.0
-        score[ok] = dist / np.minimum(r[ok], self.h)
+        # other spikes among the neighbours inflate the ring radius and would hide
+        # a spike: the scale is capped by the median length of the opposite edges
+        med = self.opposite_median(v, rows)
+        score[ok] = dist / np.minimum(r[ok], np.maximum(med[ok], 1e-12 * r[ok]))
         return score, c, N, nn, r
 
 
@@ -358,9 +384,10 @@ def spike_scores(vertices, faces, adjacency=None):
     neighbours (the vertex itself excluded, so a spike does not tilt its own
     plane); its normal is the vector area of the ring polygon fanned around c_i,
     Σ_faces (a − c_i) × (b − c_i) over the edges (a, b) opposite i. The score is
-    |(v_i − c_i) · n̂_i| / min(r_i, median_j r_j) with r_i the RMS distance of the
-    neighbours to c_i (the cap keeps a spike among other spikes, whose ring they
-    inflate, visible). Vertices with fewer than 3 faces are not judged.
+    |(v_i − c_i) · n̂_i| / min(r_i, e_i) with r_i the RMS distance of the
+    neighbours to c_i and e_i the median length of the ring edges opposite i (the
+    cap keeps a spike visible among other spikes, which inflate r_i but touch few
+    ring edges). Vertices with fewer than 3 faces are not judged.
 
     Parameters
     ----------
@@ -445,24 +472,27 @@ def _pymeshlab_clean(vertices, faces, ids):
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces.astype(np.int32),
                                v_scalar_array=ids.astype(np.float64)))
 
-    def run(name, kind, what, **kw):
+    def run(name, vkind=None, fkind=None, **kw):
         cm = ms.current_mesh()
-        before = cm.vertex_number() if what == "v" else cm.face_number()
+        nv, nf = cm.vertex_number(), cm.face_number()
         ms.apply_filter(name, **kw)
         cm = ms.current_mesh()
-        after = cm.vertex_number() if what == "v" else cm.face_number()
-        removed[kind] = removed.get(kind, 0) + before - after
+        for kind, d in ((vkind, nv - cm.vertex_number()), (fkind, nf - cm.face_number())):
+            if kind:
+                removed[kind] = removed.get(kind, 0) + d
 
-    run("meshing_remove_duplicate_vertices", "duplicate_vertices", "v")
-    run("meshing_remove_null_faces", "null_faces", "f")
-    run("meshing_remove_duplicate_faces", "duplicate_faces", "f")
-    run("meshing_remove_unreferenced_vertices", "unreferenced_vertices", "v")
+    # merging duplicates also drops the faces it makes degenerate (a repeated
+    # vertex): those count as null faces, like zero-area ones
+    run("meshing_remove_duplicate_vertices", "duplicate_vertices", "null_faces")
+    run("meshing_remove_null_faces", None, "null_faces")
+    run("meshing_remove_duplicate_faces", None, "duplicate_faces")
+    run("meshing_remove_unreferenced_vertices", "unreferenced_vertices")
     cm = ms.current_mesh()
     f = np.array(cm.face_matrix(), np.int64)
     topo = _Topology(f, cm.vertex_number())
     if (topo.count > 2).any():
-        run("meshing_repair_non_manifold_edges", "nonmanifold_edges", "f", method="Remove Faces")
-        run("meshing_remove_unreferenced_vertices", "unreferenced_vertices", "v")
+        run("meshing_repair_non_manifold_edges", None, "nonmanifold_edges", method="Remove Faces")
+        run("meshing_remove_unreferenced_vertices", "unreferenced_vertices")
         cm = ms.current_mesh()
         f = np.array(cm.face_matrix(), np.int64)
         topo = _Topology(f, cm.vertex_number())
