@@ -97,6 +97,8 @@ def read_mesh(path, units="mm"):
         raise
     except Exception as exc:  # trimesh raises many types for broken files
         text = str(exc).splitlines()[0] if str(exc) else ""
+        if isinstance(exc, IndexError) and "out of bounds" in text:
+            raise _fail("bad_faces", f"face indices of {name} out of range: {text}"[:300])
         raise _fail("unreadable", f"cannot parse {name}: {type(exc).__name__}: {text}"[:300])
     if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
         raise _fail("no_vertices", f"{name} holds no vertices")
