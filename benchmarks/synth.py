@@ -7,7 +7,8 @@ Usage::
 Runs the real command (`mfm synth OUT --n N ...`) in a subprocess, end to end
 (start-up, scanning, defects, coverage, PLY + truth writing), and prints a table
 and one JSON line: total seconds, seconds per scan, points and triangles per
-scan, bytes written, peak resident memory of the command. Target (issue 2):
+scan, bytes written, peak resident memory of the command, and its CPU
+seconds (user + system, all processes), which do not depend on the machine's load. Target (issue 2):
 100 realistic scans in under 60 s on this 2-core machine.
 """
 import argparse
@@ -43,12 +44,14 @@ def main(argv=None):
     wall = time.perf_counter() - t0
     if r.returncode:
         sys.exit(f"benchmark failed: {' '.join(cmd)}\n{r.stderr.strip()}")
-    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    peak_mb, cpu = ru.ru_maxrss / 1024, ru.ru_utime + ru.ru_stime
     m = pd.read_csv(os.path.join(out, "manifest.csv"))
     size = sum(f.stat().st_size for f in Path(out).rglob("*") if f.is_file())
     res = dict(benchmark="synth", n=int(len(m)), profile=a.profile, workers=a.workers,
                total_s=round(wall, 2), s_per_scan=round(wall / len(m), 3),
-               scans_per_s=round(len(m) / wall, 2),
+               scans_per_s=round(len(m) / wall, 2), cpu_s=round(cpu, 2),
+               cpu_s_per_scan=round(cpu / len(m), 3),
                points_per_scan=int(m.n_vertices.mean()), points_min=int(m.n_vertices.min()),
                points_max=int(m.n_vertices.max()), triangles_per_scan=int(m.n_faces.mean()),
                mb_written=round(size / 2 ** 20, 1), peak_rss_mb=round(peak_mb, 1),

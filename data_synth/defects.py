@@ -283,7 +283,7 @@ def surface_distance(query, vertices, faces, k=32):
     return d.min(1)
 
 
-def within_distance(query, vertices, faces, radius, k=32):
+def within_distance(query, vertices, faces, radius, k=16):
     """Which query points have mesh surface within ``radius`` (exact test, fast).
 
     A point whose nearest mesh vertex is within ``radius`` is inside; one whose
@@ -305,9 +305,11 @@ def within_distance(query, vertices, faces, radius, k=32):
     out = np.zeros(len(query), bool)
     if len(faces) == 0:
         return out
-    used = np.unique(faces)
+    used = np.bincount(faces.ravel(), minlength=len(vertices)) > 0
     dv, _ = cKDTree(vertices[used]).query(query)
-    edge = np.linalg.norm(vertices[faces] - vertices[np.roll(faces, 1, 1)], axis=2).max()
+    tri = vertices[faces]
+    edge = np.sqrt(max(((tri[:, a] - tri[:, b]) ** 2).sum(1).max()
+                       for a, b in ((0, 1), (1, 2), (2, 0))))
     out[dv <= radius] = True
     amb = np.flatnonzero((dv > radius) & (dv <= radius + edge))
     if len(amb):
