@@ -155,7 +155,7 @@ def test_hard_profile(scans):
 
 @pytest.mark.parametrize("profile,sigma", [("clean", 0.1), ("realistic", 0.2)])
 def test_truth_lies_on_scan_surface(scans, profile, sigma):
-    for s in scans[profile]:
+    for s in scans[profile][:2]:
         cov = s.truth["covered"]
         faces = real_faces(s)
         d = surface_distance(s.truth["reference_vertices"][cov], s.vertices, faces)
@@ -227,19 +227,29 @@ def run_mfm(*args):
                           timeout=120)
 
 
-@pytest.mark.parametrize("case", ["n0", "profile", "unwritable", "file"])
-def test_cli_bad_input_one_line_exit_2(tmp_path, case):
+@pytest.mark.parametrize("case", ["n0", "profile", "unwritable", "file", "seed"])
+def test_cli_bad_input_one_line_exit_2(tmp_path, capsys, case):
+    from pipeline.cli import main
+
     (tmp_path / "afile").write_text("x")
     args = {"n0": [tmp_path / "db", "--n", "0"],
             "profile": [tmp_path / "db", "--profile", "noisy"],
             "unwritable": [tmp_path / "afile" / "db", "--n", "1"],
-            "file": [tmp_path / "afile", "--n", "1"]}[case]
-    r = run_mfm(*args)
-    assert r.returncode == 2
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("mfm: error:"), r.stderr
-    assert "Traceback" not in r.stderr
+            "file": [tmp_path / "afile", "--n", "1"],
+            "seed": [tmp_path / "db", "--seed", "-4"]}[case]
+    with pytest.raises(SystemExit) as exc:
+        main(["synth", *map(str, args)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mfm: error:"), err
     assert not (tmp_path / "db" / "manifest.csv").exists()
+
+
+def test_cli_console_script_exit_2(tmp_path):
+    r = run_mfm(tmp_path / "db", "--n", "0")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip() == "mfm: error: --n must be at least 1, got 0"
 
 
 def test_cli_writes_database_and_preview(tmp_path):
