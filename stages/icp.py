@@ -188,7 +188,7 @@ def build_target(vertices, faces, normals=None):
         raise ValueError(f"normals must have shape {v.shape}, got {n.shape}")
     b = boundary_vertices(f, len(v))
     b |= ~(np.abs(n).sum(1) > 0)  # vertices without a normal are never matched
-    return Target(v, n, b, cKDTree(v, balanced_tree=False, compact_nodes=False))
+    return Target(v, n, b, cKDTree(v))
 
 
 @dataclass(frozen=True, eq=False)

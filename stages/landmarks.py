@@ -66,45 +66,47 @@ class LandmarkParams:
     """
 
     init_rolls: int = 12
+    pca_min_elongation: float = 1.12
+    pca_roll_spread: float = 25.0
     init_yaws: tuple = (-45.0, -22.5, 0.0, 22.5, 45.0)
     init_pitches: tuple = (-20.0, 0.0, 20.0)
     both_orientations: bool = True
     orientation_margin: float = 0.01
     voxel: float = 6.0
     coarse_cap: int = 3
-    coarse_points: int = 40
-    grid_step: float = 18.0
-    grid_extent: float = 90.0
+    coarse_points: int = 32
+    grid_step: float = 24.0
+    grid_extent: float = 72.0
     depth_offsets: tuple = (-15.0, 0.0, 15.0)
     depth_quantile: float = 0.9
-    coarse_keep: int = 36
-    init_points: int = 160
+    coarse_keep: int = 24
+    init_points: int = 100
     init_iterations: int = 6
-    init_keep: int = 3
-    refine_points: int = 500
-    refine_iterations: int = 15
+    init_keep: int = 2
+    refine_points: int = 300
+    refine_iterations: int = 10
     init_max_distance: float = 40.0
-    global_points: int = 1500
+    global_points: int = 800
     rigid_iterations: int = 30
     affine_iterations: int = 30
     affine_regularization: float = 0.01
     affine_point_weight: float = 0.1
-    tol: float = 2e-3
+    tol: float = 0.01
     k_median: float = 3.0
     min_cutoff: float = 1.5
     max_distance: float = 20.0
     max_angle: float = 45.0
     trim: float = 0.8
     patch_radius: float = 15.0
-    patch_points: int = 64
-    local_iterations: int = 10
-    local_regularization: float = 0.05
+    patch_points: int = 60
+    local_iterations: int = 15
+    local_regularization: float = 0.005
     local_point_weight: float = 0.0
     local_max_distance: float = 6.0
     local_max_shift: float = 8.0
     residual_cap: float = 3.0
     face_inlier_distance: float = 2.5
-    min_inlier_fraction: float = 0.5
+    min_inlier_fraction: float = 0.2
     max_rms: float = 1.5
     scale_range: tuple = (0.7, 1.45)
     max_stretch: float = 1.6
@@ -181,16 +183,18 @@ def _rotation_between(a, b):
     return icp.rotation_from_vector(axis / s * np.arctan2(s, c))
 
 
-def _start_rotations(ref_up, ref_fwd, view, p):
+def _start_rotations(ref_up, ref_fwd, view, p, rolls=None):
     """Candidate rotations (C, 3, 3), reference -> scan.
 
     The reference's forward direction goes onto ``view``; then ``init_rolls``
-    rolls about ``view`` and, for each, the face turned by ``init_yaws`` about
+    rolls about ``view`` (or the given ``rolls``, rad) and, for each, the face turned by ``init_yaws`` about
     its vertical axis and ``init_pitches`` about its horizontal axis (degrees).
     """
     R0 = _rotation_between(ref_fwd, view)
     out = []
-    for roll in np.linspace(0, 2 * np.pi, p.init_rolls, endpoint=False):
+    if rolls is None:
+        rolls = np.linspace(0, 2 * np.pi, p.init_rolls, endpoint=False)
+    for roll in rolls:
         Rr = icp.rotation_from_vector(view * roll) @ R0
         up = Rr @ ref_up
         right = np.cross(up, view)
@@ -199,6 +203,25 @@ def _start_rotations(ref_up, ref_fwd, view, p):
             for yaw in p.init_yaws:
                 out.append(icp.rotation_from_vector((Rp @ ref_up) * np.deg2rad(yaw)) @ Rp)
     return np.array(out)
+
+
+def _pca_rolls(scan_pts, view, ref_up, ref_fwd, p):
+    """Rolls (rad) about ``view`` that put the reference's vertical axis along the
+    scan's longest axis across the view (both ways, +- ``pca_roll_spread``), or
+    None (all ``init_rolls``) when the scan is not elongated enough
+    (``pca_min_elongation``)."""
+    e1 = np.cross(view, np.eye(3)[np.argmin(np.abs(view))])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(view, e1)
+    uv = (scan_pts - scan_pts.mean(0)) @ np.stack([e1, e2], 1)
+    evals, evecs = np.linalg.eigh(uv.T @ uv / len(uv))
+    if np.sqrt(evals[1] / max(evals[0], 1e-12)) < p.pca_min_elongation:
+        return None
+    axis = evecs[0, 1] * e1 + evecs[1, 1] * e2            # longest in-plane axis
+    up0 = _rotation_between(ref_fwd, view) @ ref_up        # reference up at roll 0
+    base = np.arctan2(np.cross(up0, axis) @ view, up0 @ axis)
+    spread = np.deg2rad(p.pca_roll_spread)
+    return np.array([base + k * np.pi + d for k in (0, 1) for d in (-spread, 0.0, spread)])
 
 
 def _chamfer_search(rots, ref_pts, ref_n, scan_pts, view, p):
@@ -243,18 +266,32 @@ def _chamfer_search(rots, ref_pts, ref_n, scan_pts, view, p):
     xd = np.quantile(x @ view, p.depth_quantile, axis=1)
     t0 += (sdepth - xd - t0 @ view)[:, None] * view
     strides = np.array([shape[1] * shape[2], shape[2], 1])
-    best_t = np.empty((len(rots), 3))
-    best_s = np.empty(len(rots))
-    for c0 in range(0, len(rots), 32):
-        sl = slice(c0, c0 + 32)
-        pts = (x[sl, None] + t0[sl, None, None] + offs[None, :, None] - lo) / h  # (c,T,k,3)
+
+    def score(xs, ts, offsets):
+        """Best offset per rotation: (translation (c, 3), score (c,))."""
+        pts = (xs[:, None] + ts[:, None, None] + offsets[None, :, None] - lo) / h
         ijk = np.floor(pts).astype(np.int64)
         inside = ((ijk >= 0) & (ijk < shape)).all(-1)
         flat = np.where(inside, ijk @ strides, 0)
         d = np.where(inside, dist[flat], cap).mean(-1)                   # (c, T)
         i = d.argmin(1)
-        best_s[sl] = d[np.arange(len(i)), i]
-        best_t[sl] = t0[sl] + offs[i]
+        return ts + offsets[i], d[np.arange(len(i)), i]
+
+    best_t = np.empty((len(rots), 3))
+    best_s = np.empty(len(rots))
+    for c0 in range(0, len(rots), 32):
+        sl = slice(c0, c0 + 32)
+        best_t[sl], best_s[sl] = score(x[sl], t0[sl], offs)
+    # finer translation steps around the best one, for the best rotations
+    n_tilt = len(p.init_yaws) * len(p.init_pitches)
+    per_roll = best_s.reshape(-1, n_tilt)
+    k_roll = max(1, -(-p.coarse_keep // len(per_roll)))
+    top = (np.argsort(per_roll, axis=1, kind="stable")[:, :k_roll]
+           + n_tilt * np.arange(len(per_roll))[:, None]).ravel()
+    f = np.arange(-2, 3) * (p.grid_step / 4)
+    a, b, c = np.meshgrid(f, f, f, indexing="ij")
+    fine = a.reshape(-1, 1) * e1 + b.reshape(-1, 1) * e2 + c.reshape(-1, 1) * view
+    best_t[top], best_s[top] = score(x[top], best_t[top], fine)
     poses = np.tile(np.eye(4), (len(rots), 1, 1))
     poses[:, :3, :3] = rots
     poses[:, :3, 3] = best_t
@@ -431,9 +468,14 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     for sign in signs:
         tg = target if sign > 0 else target.flipped()
         vw = sign * view
-        rots = _start_rotations(ref_up, ref_fwd, vw, p)
+        rots = _start_rotations(ref_up, ref_fwd, vw, p, _pca_rolls(vs, vw, ref_up, ref_fwd, p))
         T0, s0 = _chamfer_search(rots, rv[csel], rn[csel], vs, vw, p)
-        keep = np.argsort(s0, kind="stable")[:p.coarse_keep]
+        # keep the best few per roll (the coarse score alone confuses up and down)
+        n_tilt = len(p.init_yaws) * len(p.init_pitches)
+        per_roll = s0.reshape(-1, n_tilt)
+        k_roll = max(1, -(-p.coarse_keep // len(per_roll)))
+        keep = (np.argsort(per_roll, axis=1, kind="stable")[:, :k_roll]
+                + n_tilt * np.arange(len(per_roll))[:, None]).ravel()
         Ts, sc = _batched_icp(T0[keep], rv[isel], rn[isel], tg, p.init_iterations, p)
         cands.append(Ts)
         scores.append(sc)
