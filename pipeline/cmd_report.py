@@ -12,8 +12,8 @@ import click
               help="The HTML file to write; report.csv/.parquet go beside it "
                    "[default: catalog quality.report, else report.html beside the catalog].")
 @click.option("--flags/--no-flags", "flags", default=True, show_default=True,
-              help="First compute the QC signals and flags of registered scans whose stored "
-                   "signals are missing or stale (thresholds: catalog quality:).")
+              help="First compute the QC signals and flags of scans whose stored signals are "
+                   "missing or stale (thresholds: catalog quality:); writes to the store.")
 def command(catalog, store, out, flags):
     """Write the data-quality report of the build of CATALOG (default ./catalog.yaml):
     one self-contained HTML file (summary, sortable per-scan table, histograms, the
@@ -25,7 +25,11 @@ def command(catalog, store, out, flags):
     from .report import apply_quality_flags, write_report
     from .store import list_scans
 
-    cat, root = open_from(catalog, store, mode="a" if flags else "r")
+    cat, root = open_from(catalog, store, mode="r")   # never creates a store
+    if flags:
+        from .store import open_store
+
+        root = open_store(cat["store"] if cat is not None else store, mode="a")
     if out is None:
         q = (cat or {}).get("quality") or {}
         folder = (cat.folder if cat is not None else None) or "."

@@ -468,12 +468,25 @@ def _frontal(vertices, faces, landmarks, reference):
     return out, None
 
 
-def fig_thumbnail(vertices, faces, landmarks, reference, title):
-    """A small render of a scan with its landmarks (red)."""
+def fig_thumbnail(vertices, faces, landmarks, reference, title, note=None):
+    """A small render of a scan with its landmarks (red); points only when it has no
+    faces; the ``note`` (e.g. the failure message) when there is nothing to draw."""
+    import textwrap
+
     fig = _figure(2.6, 2.9)
     ax = fig.subplots()
-    if vertices is None or faces is None or len(faces) == 0:
-        ax.text(0.5, 0.5, "no mesh", ha="center", va="center", transform=ax.transAxes)
+    if vertices is None or len(vertices) == 0:
+        ax.text(0.5, 0.5, textwrap.fill(note or "no mesh", 28), ha="center", va="center",
+                fontsize=7, transform=ax.transAxes)
+        ax.axis("off")
+    elif faces is None or len(faces) == 0:
+        v = np.asarray(vertices, float)
+        v = v[:: max(1, len(v) // 20000)]
+        c = v.mean(0)
+        _, _, vt = np.linalg.svd(v - c, full_matrices=False)
+        p = (v - c) @ vt.T
+        ax.scatter(p[:, 1], p[:, 0], s=0.3, c=p[:, 2], cmap="gray")
+        ax.set_aspect("equal")
         ax.axis("off")
     else:
         f = np.asarray(faces)
@@ -483,7 +496,7 @@ def fig_thumbnail(vertices, faces, landmarks, reference, title):
         draw_mesh(ax, v, f)
         if lm is not None:
             ax.scatter(lm[:, 0], lm[:, 1], s=5, c="#d62728", zorder=3)
-    ax.set_title(title, fontsize=7)
+    ax.set_title("\n".join(textwrap.fill(t, 40) for t in title.split("\n")), fontsize=7)
     return _png(fig, dpi=72)
 
 
@@ -524,11 +537,18 @@ def _fmt(v, col):
     return html.escape(str(v)), html.escape(str(v))
 
 
+def _cell(v, col):
+    text, key = _fmt(v, col)
+    if col == "message" and len(text) > 60:  # the full message on hover
+        return f'<td data-v="{key}" title="{text}">{text[:57]}…</td>'
+    return f'<td data-v="{key}">{text}</td>'
+
+
 def _table_html(df):
     head = "".join(f'<th onclick="sortTable(this)">{html.escape(c)}</th>' for c in df.columns)
     body = []
     for _, r in df.iterrows():
-        cells = "".join('<td data-v="{1}">{0}</td>'.format(*_fmt(r[c], c)) for c in df.columns)
+        cells = "".join(_cell(r[c], c) for c in df.columns)
         body.append(f'<tr class="{r.status}">{cells}</tr>')
     return (f'<table id="scans"><thead><tr>{head}</tr></thead><tbody>{"".join(body)}'
             "</tbody></table>")
@@ -622,8 +642,9 @@ def write_report(root, catalog, out_path):
     thumbs = []
     for _, r in bad.head(MAX_THUMBNAILS).iterrows():
         v, f, lm = _scan_mesh(root, r.scan_id)
-        thumbs.append(_img(fig_thumbnail(v, f, lm, ref, f"{r.scan_id}\n{r.status}: {r.reasons}"),
-                           f"thumbnail {r.scan_id}"))
+        note = r.message if isinstance(r.message, str) else None
+        thumbs.append(_img(fig_thumbnail(v, f, lm, ref, f"{r.scan_id}\n{r.status}: {r.reasons}",
+                                         note), f"thumbnail {r.scan_id}"))
     more = (f"<p>… and {len(bad) - MAX_THUMBNAILS} more (see the table).</p>"
             if len(bad) > MAX_THUMBNAILS else "")
 
@@ -649,7 +670,8 @@ Total stage time {sum(times.values()):.1f} s. Code: {html.escape(_code_version(r
 <h2>Pictures</h2><div class="figs">{''.join(_img(p, n) for n, p in figs)}</div>
 <h2>Model</h2>{model_html}
 <h2>Failed and flagged scans</h2><div class="thumbs">{''.join(thumbs) or '<p>none</p>'}</div>{more}
-<h2>Scans</h2><p>Click a column header to sort.</p>{_table_html(df)}
+<h2>Scans</h2><p>Click a column header to sort.</p>
+<div style="overflow-x:auto">{_table_html(df)}</div>
 </body></html>"""
     out.write_text(doc, encoding="utf-8")
     return out

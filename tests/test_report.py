@@ -174,3 +174,19 @@ def test_report_renders_in_chromium(store, tmp_path):
     keep = os.environ.get("MFM_REPORT_SCREENSHOT")
     if keep:
         shutil.copy(shot, keep)
+
+
+def test_report_cli(store, tmp_path):
+    import sys
+
+    tmp, _ = store
+    run = lambda *a: subprocess.run([sys.executable, "-m", "pipeline.cli", "report", *a],  # noqa
+                                    capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    p = run("--store", str(tmp / "absent.zarr"))
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "no store" in p.stderr
+    assert not (tmp / "absent.zarr").exists()
+    out = tmp_path / "r" / "report.html"
+    p = run("--store", str(tmp / "mfm.zarr"), "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    assert out.exists() and (tmp_path / "r" / "report.parquet").exists()
+    assert "<table" in out.read_text()
