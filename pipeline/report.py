@@ -229,16 +229,25 @@ def _num(v, lo=None):
 def scan_rows(root, catalog=None):
     """The per-scan table (pandas.DataFrame, columns of :data:`SCHEMA`), one row per scan:
     the rows of :func:`pipeline.status.scan_table` joined with the QC signals and the
-    model's outlier score stored in each scan's attrs."""
+    model's outlier score stored in each scan's attrs. A scan that failed after cleanup
+    and has no up-to-date stored signals gets them computed here (not stored)."""
     import pandas as pd
 
     from .status import scan_table
 
+    th = thresholds(catalog)
     base = scan_table(root, catalog if catalog and "database" in catalog else None)
     rows = []
     for _, b in base.iterrows():
         a = S.scan_attrs(root, b["scan_id"]) if b["status"] != "failed" or b["last_stage"] else {}
         flags = b["flags"] if isinstance(b["flags"], str) else ""
+        if (b["status"] == "failed" and b["last_stage"] and
+                (a.get("quality") or {}).get("fingerprint") != quality_fingerprint(
+                    root, b["scan_id"], th)):
+            sig = scan_quality(root, b["scan_id"], th)
+            if sig is not None:
+                a = dict(a, quality=sig)
+                flags = "; ".join(flag_reasons(sig, th))
         if b["status"] == "failed":
             reasons = "; ".join(x for x in (f"{b['failed_stage'] or 'read'}: {b['reason']}",
                                             flags) if x)

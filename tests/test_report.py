@@ -128,6 +128,17 @@ def test_table_and_schema(store):
     assert set(SCHEMA) == set(df.columns)
 
 
+def test_table_explains_failed_scan_without_stored_signals(store):
+    _, root = store
+    attrs = root["scans/double_failed"].attrs
+    for k in ("quality", "flags"):
+        if k in attrs:
+            del attrs[k]
+    r = scan_rows(root, None).set_index("scan_id")
+    assert r.loc["double_failed", "reasons"] == "landmarks: not_a_face; double_surface"
+    assert "quality" not in root["scans/double_failed"].attrs    # computed, not stored
+
+
 def test_model_render():
     from stages.pca import fit_model
     from stages.regions import regions_from_reference
