@@ -19,13 +19,15 @@ scans. Passes:
    (at most ``outlier_max_fraction`` of the scans, the worst first), rebuild
    without them, score again with the clean model.
 """
+import contextlib
+import functools
 import os
 
 import numpy as np
 
 from stages import pca
 from stages.errors import InputError
-from stages.model_quality import outlier_scores, select_outliers
+from stages.model_quality import outlier_scores, select_outliers, whitened_parameters
 from stages.procrustes import apply_similarity, similarity_procrustes
 
 VERSION = "1"
@@ -117,6 +119,22 @@ class ArrayFaces:
 # Per-chunk work (runs in Dask tasks)
 
 
+def _one_blas_thread(fn):
+    """Run ``fn`` with BLAS limited to one thread (threadpoolctl, when installed): the
+    parallelism is Dask's; a multi-threaded OpenBLAS on a busy 2-core machine was
+    measured 10x slower."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kw):
+        try:
+            from threadpoolctl import threadpool_limits
+            ctx = threadpool_limits(limits=1, user_api="blas")
+        except ImportError:
+            ctx = contextlib.nullcontext()
+        with ctx:
+            return fn(*args, **kw)
+    return wrapper
+
+
 def _align(faces, valid, target, target_w=None):
     """Similarity-align each face (valid vertices) to target (V, 3): (n, V, 3)."""
     out = np.empty_like(faces)
@@ -141,6 +159,7 @@ def _prepared(load, ids, target, model, beta):
     return _fill(A, valid, model, beta), valid
 
 
+@_one_blas_thread
 def _mean_task(ids, load, target):
     faces, valid = load(ids)
     A = _align(faces, valid, target)
@@ -148,6 +167,7 @@ def _mean_task(ids, load, target):
     return np.einsum("nv,nvk->vk", vf, A), vf.sum(axis=0)
 
 
+@_one_blas_thread
 def _pca_task(ids, load, target, model, beta, vertex_ids, rank, exclude):
     ids = [i for i in ids if i not in exclude]
     if not ids:
@@ -156,10 +176,11 @@ def _pca_task(ids, load, target, model, beta, vertex_ids, rank, exclude):
     return pca.summarize_regions(A, vertex_ids, rank)
 
 
+@_one_blas_thread
 def _score_task(ids, load, target, model, beta):
     A, valid = _prepared(load, ids, target, model, beta)
-    score, p, dof = outlier_scores(model, A)
-    return [(i, float(s), float(q), int((~v).sum())) for i, s, q, v in zip(ids, score, p, valid)]
+    Z = whitened_parameters(model, A)
+    return [(i, z, int((~v).sum())) for i, z, v in zip(ids, Z, valid)]
 
 
 def _sum_pairs(items):
@@ -178,6 +199,7 @@ class _Merge:
     def __init__(self, rank):
         self.rank = rank
 
+    @_one_blas_thread
     def __call__(self, items):
         items = list(items)
         while len(items) > 1:
@@ -258,23 +280,25 @@ def reduce_model(load, ids, regions, reference, params=None, client=None, log=No
         model = build(model, ())
         say(f"PCA pass {r + 1} on {len(ids)} scans")
 
-    def score(m):
+    def score(m, exclude):
         rows = _compute(_bag(chunks).map(_score_task, load, target, m, p["beta"]).flatten(),
                         client)
-        return {i: (s, q, n) for i, s, q, n in rows}
+        Z = np.stack([z for _, z, _ in rows])
+        d2, pv, dof = outlier_scores(Z, [i not in exclude for i, _, _ in rows])
+        return {i: (float(s), float(q), n) for (i, _, n), s, q in zip(rows, d2, pv)}, dof
 
     flagged = []
     scores = {}
-    dof = int(sum(int(np.count_nonzero(v > 0)) for v in model.variances))
+    dof = int(model.n_components * model.n_regions)
     if p["qc"]:
-        scores = score(model)
+        scores, dof = score(model, set())
         pv = np.array([scores[i][1] for i in ids])
         mask = select_outliers(pv, p["outlier_p"], p["outlier_max_fraction"])
         flagged = [i for i, m in zip(ids, mask) if m]
         if flagged:
             say(f"QC: {len(flagged)} model outlier(s), rebuilding without them")
             model = build(model, flagged)
-            scores = score(model)
+            scores, dof = score(model, set(flagged))
     used = [i for i in ids if i not in set(flagged)]
     return {"model": model, "target": target, "scores": scores, "flagged": flagged,
             "used": used, "dof": dof, "params": p}
@@ -346,7 +370,6 @@ def write_model(root, result, fingerprint):
     _write_array(grp, "weights", m.weights.astype(np.float64))
     _write_array(grp, "faces", np.asarray(m.faces, dtype=np.int64))
     _write_array(grp, "procrustes_mean", result["target"])
-    _write_array(grp, "region_names", np.asarray([str(n) for n in m.region_names]))
     for k, name in enumerate(m.region_names):
         g = grp.require_group(f"regions/{name}")
         _write_array(g, "vertex_ids", m.vertex_ids[k])

@@ -2,39 +2,62 @@
 DESIGN.md §4: compactness C(c), generalisation G(c), specificity S(c).
 
 Outlierness: a face aligned to the model frame is projected, W = [P_kᵀ (m_k − φ_k)]
-(c, K); its whitened parameters z = W / σ have squared norm χ² = Σ z², compared with
-the χ² distribution with K·c degrees of freedom (p = P[χ²_{Kc} ≥ score]). Faces
-with p below a threshold are flagged, the model is rebuilt without them.
+(c, K), and whitened, z = W / σ (K·c values). In a global PCA the z_i are
+uncorrelated and ‖z‖² ~ χ²_{Kc} (LSFM). The regions of a regional model overlap
+and faces vary jointly across them, so the z of different regions are correlated:
+the score is the Mahalanobis form d² = (z − z̄)ᵀ C⁻¹ (z − z̄) with z̄, C the mean and
+covariance of the training faces' z (C = I gives back ‖z‖²). Its p-value is exact for
+Gaussian data and finite N (the χ²_{Kc} limit as N → ∞): a face in the training set
+has N d² / (N − 1)² ~ Beta(p/2, (N − p − 1)/2), a face outside it has
+d² N (N − p) / (p (N² − 1)) ~ F(p, N − p), p = K·c. With too few training faces
+(N ≤ p + 2) C is not estimable and d² = ‖z‖² against χ²_p is used. Faces with a
+p-value below a threshold are flagged and the model is rebuilt without them.
 """
 import numpy as np
-from scipy.stats import chi2
+from scipy.stats import beta as beta_dist
+from scipy.stats import chi2, f as f_dist
 
 from .pca import project, reconstruct, sample_parameters, truncate, whitened
 
 
-def outlier_scores(model, faces):
-    """χ² outlier scores of faces aligned to the model frame.
+def whitened_parameters(model, faces):
+    """z = W / σ for faces (N, V, 3) mm aligned to the model frame: (N, K·c) unitless
+    (region-major: z[:, k·c + j] = W[j, k] / σ_kj)."""
+    faces = np.asarray(faces, dtype=np.float64)
+    if not len(faces):
+        return np.zeros((0, model.n_components * model.n_regions))
+    return np.stack([whitened(model, project(model, f)).T.reshape(-1) for f in faces])
+
+
+def outlier_scores(Z, in_training):
+    """Outlier scores d² and p-values of whitened parameters.
 
     Parameters
     ----------
-    model : stages.pca.RegionalModel
-    faces : (N, V, 3) float, mm
+    Z : (N, p) float — :func:`whitened_parameters` of N faces
+    in_training : (N,) bool — the faces the model (and C) were built from
 
     Returns
     -------
-    score : (N,) float
-        Σ of squared whitened parameters (unitless).
-    p : (N,) float
-        Upper-tail probability under χ² with ``dof`` degrees of freedom.
-    dof : int
-        K·c (only components with positive variance count).
+    d2 : (N,) float — Mahalanobis squared norm (unitless)
+    p : (N,) float — upper-tail probability (Beta / F / χ², see module docs)
+    dof : int — p = K·c
     """
-    faces = np.asarray(faces, dtype=np.float64)
-    Z = np.stack([whitened(model, project(model, f)) for f in faces]) if len(faces) \
-        else np.zeros((0, model.n_components, model.n_regions))
-    dof = int(sum(int(np.count_nonzero(v > 0)) for v in model.variances))
-    score = (Z ** 2).sum(axis=(1, 2))
-    return score, chi2.sf(score, max(dof, 1)), dof
+    Z = np.asarray(Z, dtype=np.float64)
+    tr = np.asarray(in_training, dtype=bool)
+    N, dof = int(tr.sum()), Z.shape[1]
+    if N <= dof + 2:
+        d2 = (Z ** 2).sum(axis=1)
+        return d2, chi2.sf(d2, dof), dof
+    mu = Z[tr].mean(axis=0)
+    C = np.cov(Z[tr], rowvar=False)
+    D = Z - mu
+    d2 = np.einsum("ij,ij->i", D, np.linalg.lstsq(C, D.T, rcond=None)[0].T)
+    p = np.empty(len(Z))
+    p[tr] = beta_dist.sf(np.clip(N * d2[tr] / (N - 1) ** 2, 0, 1), dof / 2, (N - dof - 1) / 2)
+    out = ~tr
+    p[out] = f_dist.sf(d2[out] * N * (N - dof) / (dof * (N ** 2 - 1)), dof, N - dof)
+    return d2, p, dof
 
 
 def select_outliers(p, threshold=1e-4, max_fraction=0.1):
