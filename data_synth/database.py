@@ -47,7 +47,7 @@ class Profile:
 
 
 PROFILES = {
-    "clean": Profile("clean", noise=0.1, target_points=35000),
+    "clean": Profile("clean", noise=0.1, target_points=35700),
     "realistic": Profile(
         "realistic", yaw=30, pitch=15, roll=10, translation=500, noise=0.2,
         target_points=36500, holes=(2, 5), dropout=dict(eye=0.6, brow=0.4, nostril=0.5),
