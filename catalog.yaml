@@ -34,6 +34,12 @@ model:
   components: 5        # c, principal components per region
   rank: 64             # r, rank kept by the incremental SVD summaries (r >> c)
   chunk: 32            # scans per leaf of the Dask tree reduction
+  procrustes_rounds: 3 # generalised Procrustes rounds (similarity, valid vertices)
+  fill_rounds: 2       # PCA passes: 1 = warp fills only, then fills from the model
+  beta: 1.0            # mm², prior weight of the model fill (project_partial)
+  outlier_p: 1.0e-4    # QC: flag faces whose outlier p-value (chi2-type) is below this
+  outlier_max_fraction: 0.1   # ... at most this fraction of the scans, worst first
+  qc: true             # LSFM-style QC: flag model outliers and rebuild without them
 
 quality:
   # a registered scan is `flagged` (kept out of the model) when a rule below is broken
