@@ -1,0 +1,540 @@
+"""Applications of the model: fit, repair, animate, sample (DESIGN.md §2.7, paper §1).
+
+All functions take arrays (mm) and a :class:`stages.pca.RegionalModel`; none does
+I/O. The model lives in the *model frame* (the reference frame its training faces
+were Procrustes-aligned to); a face in a scan's frame is brought there by a
+similarity transform fitted on its valid vertices, and results go back by its
+inverse.
+
+The blended reconstruction is affine in the parameters: with W (c, K) flattened
+as ``w = W.reshape(-1)`` (index i·K + k for component i of region k),
+
+    reconstruct(W) = φ + B w,        φ (V, 3) blended mean, B (3V, cK),
+
+so the repair of DESIGN.md §2.7, w = (B_vᵀ B_v + β Σ⁻¹)⁻¹ B_vᵀ (m_v − φ_v), is solved
+on the blended basis B (rows of the valid vertices), which for non-overlapping
+regions and Σ = diag(σ²) is exactly the per-region formula of
+:func:`stages.pca.project_partial`.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from stages import pca
+from stages.errors import InputError, ScanError
+from stages.procrustes import apply_similarity as _apply_similarity, similarity_procrustes
+
+MIN_VALID = 30          # fewest valid vertices a fit/repair accepts
+BETA_GRID = np.logspace(-3, 4, 29)   # candidate β in mm² for cross-validation
+
+
+# ---------------------------------------------------------------------------
+# similarity transforms (x' = s · x Rᵀ + t)
+
+
+def similarity(source, target, weights=None):
+    """(s, R, t) with target ≈ s · source Rᵀ + t (:func:`stages.procrustes.similarity_procrustes`).
+
+    source, target : (n, 3) float, mm; weights : (n,) float, optional."""
+    s, R, t = similarity_procrustes(source, target, weights=weights)
+    return float(s), np.asarray(R, float), np.asarray(t, float)
+
+
+def apply_similarity(T, points):
+    """s · points Rᵀ + t for T = (s, R, t); points (n, 3) mm -> (n, 3) mm."""
+    return _apply_similarity(points, *T)
+
+
+def invert_similarity(T):
+    """The inverse (s, R, t) of T: x = (x' − t) R / s."""
+    s, R, t = T
+    return 1.0 / s, R.T, -(t @ R) / s
+
+
+# ---------------------------------------------------------------------------
+# the model as an affine map
+
+
+@dataclass(frozen=True, eq=False)
+class ModelBasis:
+    """The blended model as φ + B w (see module docstring).
+
+    Attributes
+    ----------
+    mean : (V, 3) float, mm          blended mean face φ
+    basis : (3V, cK) float           B, column i·K + k = reconstruct(e_ik) − φ
+    prior_sd : (cK,) float, mm       σ of each parameter (√ of the model variances)
+    shape : (c, K)
+    """
+
+    mean: np.ndarray
+    basis: np.ndarray
+    prior_sd: np.ndarray
+    shape: tuple
+
+
+def model_basis(model):
+    """The affine map W -> reconstruct(model, W) as a :class:`ModelBasis`.
+
+    Built from ``stages.pca.reconstruct`` itself (cK + 1 calls), so it follows the
+    model's blending exactly."""
+    c, K = model.n_components, model.n_regions
+    W = np.zeros((c, K))
+    mean = pca.reconstruct(model, W)
+    B = np.empty((mean.size, c * K))
+    for i in range(c):
+        for k in range(K):
+            W[i, k] = 1.0
+            B[:, i * K + k] = (pca.reconstruct(model, W) - mean).reshape(-1)
+            W[i, k] = 0.0
+    sd = np.sqrt(np.maximum(np.stack([np.asarray(v[:c], float) for v in model.variances],
+                                     axis=1), 0.0)).reshape(-1)
+    return ModelBasis(mean, B, sd, (c, K))
+
+
+def _prior_root(mb, prior_cov):
+    """L (cK, cK) with L Lᵀ = Σ (the prior covariance of w, mm²)."""
+    if prior_cov is None:
+        return np.diag(mb.prior_sd)
+    C = np.asarray(prior_cov, float)
+    n = mb.basis.shape[1]
+    if C.shape != (n, n):
+        raise ValueError(f"prior_cov must be ({n}, {n}), got {C.shape}")
+    ev, U = np.linalg.eigh(0.5 * (C + C.T))
+    return U * np.sqrt(np.maximum(ev, 0.0))
+
+
+def parameter_covariance(W):
+    """Sample covariance (cK, cK) mm² of training parameters W (n, c, K) (flattened i·K + k).
+
+    A joint prior for :func:`repair`: the regions' parameters are correlated (a wide
+    face has a wide chin), which the per-region variances alone do not say."""
+    W = np.asarray(W, float)
+    X = W.reshape(len(W), -1)
+    X = X - X.mean(0)
+    return X.T @ X / max(len(W) - 1, 1)
+
+
+# ---------------------------------------------------------------------------
+# regularised partial fit and the choice of β
+
+
+def _rows(vertex_ids):
+    return (3 * np.asarray(vertex_ids)[:, None] + np.arange(3)).reshape(-1)
+
+
+def _spatial_folds(points, n_folds, seed=0, n_iter=10):
+    """k-means labels (n,) int of points (n, 3): spatially contiguous folds."""
+    rng = np.random.default_rng(seed)
+    n_folds = max(2, min(n_folds, len(points) // 5))
+    centres = points[rng.choice(len(points), n_folds, replace=False)]
+    for _ in range(n_iter):
+        lab = cKDTree(centres).query(points)[1]
+        for f in range(n_folds):
+            if np.any(lab == f):
+                centres[f] = points[lab == f].mean(0)
+    return cKDTree(centres).query(points)[1]
+
+
+def choose_beta(A, r, labels, betas=BETA_GRID):
+    """β by spatial cross-validation over the valid vertices.
+
+    For each fold f, z_f(β) = (A_{¬f}ᵀ A_{¬f} + β I)⁻¹ A_{¬f}ᵀ r_{¬f} (whitened
+    parameters, w = L z), scored by the squared error on the held-out fold.
+
+    Parameters
+    ----------
+    A : (3n, m) float           whitened basis rows B_v L of the n valid vertices
+    r : (3n,) float, mm         m_v − φ_v
+    labels : (n,) int           fold of each valid vertex
+    betas : (b,) float, mm²     candidates
+    Returns
+    -------
+    beta : float (mm²), errors : (b,) float (mean squared held-out error, mm²)
+    """
+    lab3 = np.repeat(labels, 3)
+    G, g = A.T @ A, A.T @ r
+    m = A.shape[1]
+    err = np.zeros(len(betas))
+    for f in np.unique(labels):
+        sel = lab3 == f
+        Af, rf = A[sel], r[sel]
+        Gt, gt = G - Af.T @ Af, g - Af.T @ rf
+        for j, b in enumerate(betas):
+            z = np.linalg.solve(Gt + b * np.eye(m), gt)
+            err[j] += np.sum((Af @ z - rf) ** 2)
+    err /= len(r)
+    return float(betas[int(np.argmin(err))]), err
+
+
+def fit_partial(mb, face, valid, beta, L=None):
+    """Regularised fit to valid vertices (DESIGN.md §2.7) on the blended basis.
+
+    w = L z,  z = (Lᵀ B_vᵀ B_v L + β I)⁻¹ Lᵀ B_vᵀ (m_v − φ_v)
+    (= (B_vᵀ B_v + β Σ⁻¹)⁻¹ B_vᵀ (m_v − φ_v) with Σ = L Lᵀ).
+
+    Parameters
+    ----------
+    mb : ModelBasis
+    face : (V, 3) float, mm, aligned to the model frame (invalid rows ignored)
+    valid : (V,) bool
+    beta : float, mm² (0 = least squares)
+    L : (cK, cK) float, optional prior root (default diag σ)
+    Returns
+    -------
+    W : (c, K) float, mm
+    """
+    L = np.diag(mb.prior_sd) if L is None else L
+    rows = _rows(np.flatnonzero(valid))
+    A = mb.basis[rows] @ L
+    r = (np.asarray(face, float) - mb.mean)[valid].reshape(-1)
+    m = A.shape[1]
+    if beta > 0:
+        z = np.linalg.solve(A.T @ A + beta * np.eye(m), A.T @ r)
+    else:
+        z = np.linalg.lstsq(A, r, rcond=None)[0]
+    return (L @ z).reshape(mb.shape)
+
+
+LENGTH_GRID = (4.0, 8.0, 16.0, 32.0)   # candidate GP length scales ℓ (mm)
+GP_NOISE = 0.05                        # noise / signal variance ratio of the residual GP
+GP_MAX_POINTS = 800                    # valid vertices that carry the residual field
+
+
+def _gauss(a, b, ell):
+    d2 = (np.einsum("ij,ij->i", a, a)[:, None] + np.einsum("ij,ij->i", b, b)[None, :]
+          - 2.0 * a @ b.T)
+    return np.exp(-np.maximum(d2, 0.0) / (2.0 * ell * ell))
+
+
+def residual_field(points, valid, residual, labels, lengths=LENGTH_GRID, noise=GP_NOISE,
+                   max_points=GP_MAX_POINTS, seed=0):
+    """Smooth transition measured -> model: Gaussian-process regression of the residual.
+
+    The residual d_i = m_i − g_i (measured minus model face, model frame) on the
+    valid vertices is carried to every vertex by
+    d(x) = k(x, X) (K + η I)⁻¹ d,  k(x, y) = exp(−‖x − y‖² / 2ℓ²),
+    which reproduces the measurement on the valid part (up to noise η) and decays to
+    the model face (d = 0) a few ℓ away from it. ℓ is chosen by the spatial
+    cross-validation folds ``labels`` (ℓ = 0, i.e. no transfer, is a candidate).
+
+    Parameters
+    ----------
+    points : (V, 3) float, mm      where the vertices are (e.g. the model face)
+    valid : (V,) bool
+    residual : (V, 3) float, mm    (rows of invalid vertices ignored)
+    labels : (n_valid,) int        fold of each valid vertex
+    Returns
+    -------
+    field : (V, 3) float, mm ; ell : float (mm, 0 = none) ; errors : (len(lengths)+1,) mm²
+    """
+    vid = np.flatnonzero(valid)
+    if len(vid) > max_points:
+        keep = np.sort(np.random.default_rng(seed).choice(len(vid), max_points, replace=False))
+    else:
+        keep = np.arange(len(vid))
+    X, d, lab = points[vid[keep]], residual[vid[keep]], labels[keep]
+    errs = [float(np.mean(np.sum(d ** 2, 1)))]            # ℓ = 0: the model face alone
+    for ell in lengths:
+        K = _gauss(X, X, ell)
+        e = 0.0
+        for f in np.unique(lab):
+            te, tr = lab == f, lab != f
+            if tr.sum() < 3:
+                continue
+            alpha = np.linalg.solve(K[np.ix_(tr, tr)] + noise * np.eye(tr.sum()), d[tr])
+            e += np.sum((K[np.ix_(te, tr)] @ alpha - d[te]) ** 2)
+        errs.append(float(e / len(d)))
+    j = int(np.argmin(errs))
+    if j == 0:
+        return np.zeros_like(points), 0.0, np.asarray(errs)
+    ell = lengths[j - 1]
+    alpha = np.linalg.solve(_gauss(X, X, ell) + noise * np.eye(len(X)), d)
+    field = np.vstack([_gauss(points[i:i + 4096], X, ell) @ alpha
+                       for i in range(0, len(points), 4096)])
+    return field, float(ell), np.asarray(errs)
+
+
+def _check_face(model, face, valid, what):
+    face = np.asarray(face, dtype=np.float64)
+    if face.shape != (model.n_vertices, 3):
+        raise InputError(f"{what} has shape {face.shape}; the model needs "
+                         f"({model.n_vertices}, 3) vertices on the reference topology")
+    if valid is None:
+        valid = np.ones(len(face), bool)
+    valid = np.asarray(valid, bool) & np.isfinite(face).all(axis=1)
+    if valid.shape != (model.n_vertices,):
+        raise InputError(f"valid mask has shape {valid.shape}, expected ({model.n_vertices},)")
+    n = int(valid.sum())
+    if n < MIN_VALID:
+        raise ScanError("fit", "too_little_data",
+                        f"only {n} valid face vertices ({100.0 * n / len(face):.1f}% of the "
+                        f"face); at least {MIN_VALID} are needed to fit the model")
+    return np.where(valid[:, None], face, 0.0), valid
+
+
+@dataclass(frozen=True, eq=False)
+class RepairResult:
+    """Result of :func:`repair`.
+
+    Attributes
+    ----------
+    vertices : (V, 3) float, mm     the repaired face in the scan frame
+    model_face : (V, 3) float, mm   the model reconstruction alone, scan frame
+    params : (c, K) float, mm       fitted parameters W
+    beta : float, mm²               β used (chosen by cross-validation unless given)
+    cv_errors : (b,) float, mm²     held-out error per candidate β (empty if β given)
+    transform : (s, R, t)           similarity scan frame -> model frame
+    length : float, mm              ℓ of the residual transfer (0 = model face alone)
+    iterations : int
+    """
+
+    vertices: np.ndarray
+    model_face: np.ndarray
+    params: np.ndarray
+    beta: float
+    cv_errors: np.ndarray
+    transform: tuple
+    length: float
+    iterations: int
+
+
+def repair(model, registered, valid, *, beta=None, keep_measured=True,
+           prior_cov=None, n_iter=10, n_folds=5, seed=0, basis=None):
+    """Complete a defective registered face from its valid vertices (DESIGN.md §2.7).
+
+    Alternates (i) the similarity registered[valid] -> model face on the valid
+    vertices and (ii) the regularised fit w = (B_vᵀB_v + βΣ⁻¹)⁻¹B_vᵀ(m_v − φ_v), with
+    β chosen by spatial cross-validation over the valid vertices (:func:`choose_beta`)
+    unless given. The model face goes back to the scan frame; valid vertices keep
+    their measured position with a smooth transition to the model face
+    (:func:`residual_field`, ℓ by the same cross-validation folds).
+
+    Parameters
+    ----------
+    model : RegionalModel
+    registered : (V, 3) float, mm, scan frame (invalid rows ignored, may be NaN)
+    valid : (V,) bool
+    beta : float, optional, mm²
+    keep_measured : bool
+    prior_cov : (cK, cK) float, optional, mm²   joint prior Σ (default diag σ²)
+    n_iter : int                alternation rounds (stops earlier on convergence)
+    basis : ModelBasis, optional (precomputed :func:`model_basis`)
+    Returns
+    -------
+    RepairResult
+    Raises
+    ------
+    ScanError  (stage ``fit``, reason ``too_little_data``) with < MIN_VALID valid vertices
+    """
+    x, valid = _check_face(model, registered, valid, "registered face")
+    mb = model_basis(model) if basis is None else basis
+    L = _prior_root(mb, prior_cov)
+    vid = np.flatnonzero(valid)
+    rows = _rows(vid)
+    Bv = mb.basis[rows] @ L
+    labels = _spatial_folds(mb.mean[vid], n_folds, seed)
+    target = mb.mean
+    cv = np.zeros(0)
+    T = None
+    it = 0
+    for it in range(1, n_iter + 1):
+        # fit the model face onto the measurement (noise lives in the scan frame; the
+        # other direction would let the scale shrink towards the prior mean)
+        T_new = invert_similarity(similarity(target[valid], x[valid]))
+        aligned = apply_similarity(T_new, x)
+        r = (aligned - mb.mean)[valid].reshape(-1)
+        b = beta
+        if beta is None:
+            b, cv = choose_beta(Bv, r, labels)
+        m = Bv.shape[1]
+        z = np.linalg.solve(Bv.T @ Bv + b * np.eye(m), Bv.T @ r) if b > 0 else \
+            np.linalg.lstsq(Bv, r, rcond=None)[0]
+        target = mb.mean + (mb.basis @ (L @ z)).reshape(-1, 3)
+        moved = np.inf if T is None else np.sqrt(np.mean(np.sum(
+            (apply_similarity(T_new, x[valid]) - apply_similarity(T, x[valid])) ** 2, 1)))
+        T = T_new
+        if moved < 1e-4:
+            break
+    W = (L @ z).reshape(mb.shape)
+    model_scan = apply_similarity(invert_similarity(T), target)
+    ell = 0.0
+    if keep_measured:
+        res = np.where(valid[:, None], aligned - target, 0.0)
+        field, ell, _ = residual_field(target, valid, res, labels, seed=seed)
+        out = apply_similarity(invert_similarity(T), target + field)
+    else:
+        out = model_scan
+    return RepairResult(out, model_scan, W, float(b), cv, T, ell, it)
+
+
+# ---------------------------------------------------------------------------
+# fit
+
+
+@dataclass(frozen=True, eq=False)
+class FitResult:
+    """Result of :func:`fit`.
+
+    Attributes
+    ----------
+    params : (c, K) float, mm        W = [P_k⁺ (m_k − φ_k)] of the aligned face
+    variances : (c, K) float, mm²    the model's σ²_k beside them
+    reconstruction : (V, 3) float    model face φ + P w, blended, in the scan frame (mm)
+    aligned : (V, 3) float           the face that was projected (model frame, mm)
+    transform : (s, R, t)            similarity scan frame -> model frame
+    residual : (V,) float, mm        |reconstruction − registered| (NaN where invalid)
+    rms : float, mm                  RMS of residual over valid vertices
+    filled : (V,) bool               vertices filled by the model before projecting
+    """
+
+    params: np.ndarray
+    variances: np.ndarray
+    reconstruction: np.ndarray
+    aligned: np.ndarray
+    transform: tuple
+    residual: np.ndarray
+    rms: float
+    filled: np.ndarray
+
+
+def fit(model, registered, valid=None, *, basis=None):
+    """Fit the model to a registered face (paper §3; DESIGN.md §2.7 fit).
+
+    The face is similarity-aligned to the model mean on its valid vertices
+    (as the training faces were), missing vertices (if any) are filled by
+    :func:`repair` (the model itself, DESIGN.md §2.5.2), and the aligned face is
+    projected: W[:, k] = P_kᵀ (m_k − φ_k) (:func:`stages.pca.project`).
+    Reconstruction g_k = φ_k + P_k w_k, blended, is returned in the scan frame.
+
+    Parameters
+    ----------
+    model : RegionalModel
+    registered : (V, 3) float, mm, scan frame
+    valid : (V,) bool, optional (default: all finite vertices)
+    Returns
+    -------
+    FitResult
+    """
+    x, valid = _check_face(model, registered, valid, "registered face")
+    mean = pca.reconstruct(model, np.zeros((model.n_components, model.n_regions)))
+    filled = ~valid
+    if filled.any():
+        rep = repair(model, x, valid, keep_measured=False, basis=basis)
+        x = np.where(valid[:, None], x, rep.model_face)
+    T = similarity(x[valid], mean[valid])
+    aligned = apply_similarity(T, x)
+    W = pca.project(model, aligned)
+    recon = apply_similarity(invert_similarity(T), pca.reconstruct(model, W))
+    res = np.linalg.norm(recon - np.asarray(registered, float), axis=1)
+    res[~valid] = np.nan
+    c = W.shape[0]
+    var = np.stack([np.asarray(v[:c], float) for v in model.variances], axis=1)
+    return FitResult(W, var, recon, aligned, T, res, float(np.sqrt(np.nanmean(res ** 2))),
+                     filled)
+
+
+# ---------------------------------------------------------------------------
+# animate
+
+
+def expression_weights(names, spec):
+    """Blendshape weight vector from {name: weight}.
+
+    Parameters
+    ----------
+    names : (E,) str       the blendshape names (53 ICT / ARKit-style)
+    spec : dict or iterable of (name, weight)
+    Returns
+    -------
+    (E,) float in [0, 1]
+    Raises
+    ------
+    InputError  unknown name (with the closest names), weight not in [0, 1]
+    """
+    import difflib
+
+    names = [str(n) for n in names]
+    index = {n: i for i, n in enumerate(names)}
+    lower = {n.lower(): n for n in names}
+    w = np.zeros(len(names))
+    items = spec.items() if isinstance(spec, dict) else spec
+    for name, weight in items:
+        key = index.get(name, index.get(lower.get(str(name).lower(), ""), None))
+        if key is None:
+            close = difflib.get_close_matches(str(name), names, n=3, cutoff=0.5)
+            hint = f" (did you mean {', '.join(close)}?)" if close else \
+                " (`mfm animate --list` names them)"
+            raise InputError(f"unknown expression {name!r}{hint}")
+        weight = float(weight)
+        if not (np.isfinite(weight) and 0.0 <= weight <= 1.0):
+            raise InputError(f"expression {name}: weight {weight:g} is outside [0, 1]")
+        w[key] = weight
+    return w
+
+
+def animate(face, reference_vertices, modes, weights):
+    """Apply expression blendshapes to a face on the reference topology.
+
+    face' = face + s · (Σ_j w_j D_j) Rᵀ, where D_j (V, 3) are the blendshape
+    displacements defined on the neutral reference and (s, R) the similarity
+    reference -> face (least squares over all vertices): the displacements are
+    scaled to the face's size and turned into its pose.
+
+    Parameters
+    ----------
+    face : (V, 3) float, mm
+    reference_vertices : (V, 3) float, mm
+    modes : (E, V, 3) float, mm
+    weights : (E,) float
+    Returns
+    -------
+    (V, 3) float, mm
+    """
+    face = np.asarray(face, float)
+    ref = np.asarray(reference_vertices, float)
+    if face.shape != ref.shape:
+        raise InputError(f"face has {len(face)} vertices; animate needs a face on the "
+                         f"reference topology ({len(ref)} vertices), e.g. from mfm fit")
+    w = np.asarray(weights, float).reshape(-1)
+    nz = np.flatnonzero(w)
+    if not len(nz):
+        return face.copy()
+    s, R, _ = similarity(ref, face)
+    disp = np.tensordot(w[nz], np.asarray(modes, float)[nz], axes=1)
+    return face + s * disp @ R.T
+
+
+# ---------------------------------------------------------------------------
+# sample
+
+
+def sample(model, n, seed=0, sigma=1.0, prior_cov=None, basis=None):
+    """Random faces from the model (DESIGN.md §2.7 sample).
+
+    W ~ N(0, σ² Σ) with Σ = diag(σ²_k) per region (or ``prior_cov``), face =
+    φ + B w (the blended reconstruction, model frame).
+
+    Parameters
+    ----------
+    n : int
+    seed : int or numpy Generator
+    sigma : float ≥ 0   scale of the standard deviations (0 = the mean face)
+    prior_cov : (cK, cK) float, optional, mm²
+    Returns
+    -------
+    faces : (n, V, 3) float, mm
+    params : (n, c, K) float, mm
+    """
+    if int(n) < 1:
+        raise InputError(f"n must be at least 1, got {n}")
+    if not (np.isfinite(sigma) and sigma >= 0):
+        raise InputError(f"sigma must be finite and >= 0, got {sigma}")
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    mb = model_basis(model) if basis is None else basis
+    L = _prior_root(mb, prior_cov)
+    z = rng.standard_normal((int(n), L.shape[1]))
+    w = sigma * z @ L.T
+    faces = mb.mean[None] + (w @ mb.basis.T).reshape(int(n), -1, 3)
+    return faces, w.reshape((int(n),) + mb.shape)
