@@ -20,7 +20,7 @@ Then ``q_i = T_a,i · T_a · T_r · p_i``. Correspondences (reference -> scan
 nearest vertex) are point-to-plane with distance (multiple of the median),
 normal-angle and scan-boundary rejection (:mod:`stages.icp`).
 """
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -113,6 +113,66 @@ class LandmarkParams:
     min_vertices: int = 500
     size_ratio_range: tuple = (0.4, 4.0)
     seed: int = 0
+
+    _TUPLES = ("init_yaws", "init_pitches", "depth_offsets", "scale_range",
+               "size_ratio_range")
+    _POSITIVE = ("voxel", "grid_step", "grid_extent", "init_max_distance", "max_distance",
+                 "min_cutoff", "k_median", "tol", "patch_radius", "local_max_distance",
+                 "local_max_shift", "residual_cap", "face_inlier_distance", "max_rms",
+                 "max_stretch")
+    _COUNTS = ("init_rolls", "coarse_points", "coarse_keep", "init_points", "init_keep",
+               "refine_points", "global_points", "patch_points", "coarse_cap")
+
+    def __post_init__(self):
+        for name in self._TUPLES:
+            val = getattr(self, name)
+            try:
+                val = tuple(float(x) for x in val)
+            except TypeError:
+                raise ValueError(f"LandmarkParams.{name} must be a sequence of numbers, "
+                                 f"got {val!r}") from None
+            object.__setattr__(self, name, val)
+        for name in self._POSITIVE:
+            val = getattr(self, name)
+            if not (isinstance(val, (int, float)) and np.isfinite(val) and val > 0):
+                raise ValueError(f"LandmarkParams.{name} must be a number > 0, got {val!r}")
+        for name in self._COUNTS:
+            val = getattr(self, name)
+            if isinstance(val, bool) or int(val) != val or val < 1:
+                raise ValueError(f"LandmarkParams.{name} must be an integer >= 1, got {val!r}")
+        for name in ("init_iterations", "refine_iterations", "rigid_iterations",
+                     "affine_iterations", "local_iterations"):
+            val = getattr(self, name)
+            if isinstance(val, bool) or int(val) != val or not 0 <= val <= 1000:
+                raise ValueError(f"LandmarkParams.{name} must be an integer in [0, 1000], "
+                                 f"got {val!r}")
+        for name in ("local_regularization", "local_point_weight", "affine_regularization",
+                     "affine_point_weight"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"LandmarkParams.{name} must be >= 0")
+        for name in ("trim", "min_inlier_fraction"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"LandmarkParams.{name} must be in [0, 1]")
+        for name in ("scale_range", "size_ratio_range"):
+            lo_hi = getattr(self, name)
+            if len(lo_hi) != 2 or not 0 < lo_hi[0] < lo_hi[1]:
+                raise ValueError(f"LandmarkParams.{name} must be (lo, hi) with 0 < lo < hi")
+
+    def to_dict(self):
+        """Plain dict (tuples as lists) for YAML/JSON and fingerprints."""
+        d = asdict(self)
+        for name in self._TUPLES:
+            d[name] = list(d[name])
+        return d
+
+    @classmethod
+    def from_dict(cls, d):
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``."""
+        d = dict(d or {})
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown LandmarkParams parameter(s): {', '.join(sorted(unknown))}")
+        return cls(**d)
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,0 +1,174 @@
+"""stages.landmarks: three-stage ICP landmarks against synthetic truth; non-faces and bad input."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from pipeline.reference import data_path, load_reference
+from stages import icp
+from stages.errors import ScanError
+from stages.landmarks import VERSION, LandmarkParams, LandmarkResult, find_landmarks
+
+
+@pytest.fixture(scope="module")
+def ref():
+    return load_reference()
+
+
+@pytest.fixture(scope="module")
+def ict():
+    with data_path("ict_synth_identity.npz").open("rb") as fh:
+        d = np.load(fh)
+        return {k: d[k].astype(np.float64 if k != "faces" else np.int64) for k in d.files}
+
+
+def _front_scan(ict, ref, seed, rotation_deg, noise=0.2):
+    """A crude front 'scan' of a random ICT identity: the triangles facing +z in the
+    neutral frame, range noise, then an arbitrary similarity. Truth landmarks go along."""
+    rng = np.random.default_rng(seed)
+    w = rng.standard_normal(len(ict["identity_modes"]))
+    v = ict["neutral"] + np.tensordot(w, ict["identity_modes"], 1)
+    f = ict["faces"]
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    f = f[fn[:, 2] > 0.15 * np.linalg.norm(fn, axis=1)]
+    v = v + rng.normal(0, noise, v.shape)
+    used = np.unique(f)
+    remap = np.full(len(v), -1)
+    remap[used] = np.arange(len(used))
+    truth = v[ref.landmarks]
+    v, f = v[used], remap[f]
+    T = icp.similarity_matrix(rng.uniform(0.9, 1.1),
+                              icp.rotation_from_vector(np.deg2rad(rotation_deg)),
+                              rng.uniform(-500, 500, 3))
+    return icp.apply_transform(T, v), f, icp.apply_transform(T, truth)
+
+
+def _check_result(r, ref):
+    assert isinstance(r, LandmarkResult)
+    assert r.landmarks.shape == (68, 3) and r.residual.shape == (68,)
+    assert r.local.shape == (68, 4, 4) and r.rigid.shape == r.affine.shape == (4, 4)
+    assert ((r.confidence >= 0) & (r.confidence <= 1)).all()
+    assert (r.residual >= 0).all() and np.isfinite(r.landmarks).all()
+    # q_i = T_a,i T_a T_r p_i (DESIGN.md 2.2)
+    P = np.c_[ref.landmark_points, np.ones(68)]
+    q = np.einsum("lij,lj->li", r.local @ (r.affine @ r.rigid), P)[:, :3]
+    assert np.allclose(q, r.landmarks, atol=1e-6)
+
+
+def test_synthetic_realistic_scan(ref):
+    from data_synth import make_scan
+    from stages.cleanup import cleanup
+
+    sc = make_scan(7, "realistic")
+    cl = cleanup(sc.vertices, sc.faces)
+    r = find_landmarks(cl.vertices, cl.faces, ref)
+    _check_result(r, ref)
+    err = np.linalg.norm(r.landmarks - sc.truth["landmarks"], axis=1)
+    assert np.median(err[17:]) < 3.0, err[17:]
+    assert np.percentile(err[17:], 90) < 8.0
+    assert np.median(err[:17]) < 10.0
+    assert 0.9 < r.scale < 1.1 and r.rms < 1.5 and r.inlier_fraction > 0.25
+    # the local stage helps: better than the global affine alone
+    g = icp.apply_transform(r.affine @ r.rigid, ref.landmark_points)
+    assert np.median(err[17:]) < np.median(np.linalg.norm(g - sc.truth["landmarks"], axis=1)[17:])
+    # deterministic
+    r2 = find_landmarks(cl.vertices, cl.faces, ref)
+    assert np.array_equal(r.landmarks, r2.landmarks)
+
+
+@pytest.mark.parametrize("seed,rotation", [(11, [10.0, 170.0, 60.0]), (12, [-80.0, 20.0, -30.0])])
+def test_any_orientation(ict, ref, seed, rotation):
+    """Arbitrary scanner frames (not only the synthetic scanner's): upside down, sideways."""
+    v, f, truth = _front_scan(ict, ref, seed, rotation)
+    r = find_landmarks(v, f, ref)
+    _check_result(r, ref)
+    err = np.linalg.norm(r.landmarks - truth, axis=1)
+    assert np.median(err[17:]) < 3.0, err[17:]
+
+
+def _sphere(radius=90.0, n=40000):
+    import trimesh
+    s = trimesh.creation.icosphere(subdivisions=5, radius=radius)
+    return np.asarray(s.vertices), np.asarray(s.faces)
+
+
+def test_sphere_is_not_a_face(ref):
+    v, f = _sphere()
+    with pytest.raises(ScanError) as e:
+        find_landmarks(v, f, ref)
+    assert e.value.stage == "landmarks" and e.value.reason == "not_a_face"
+    # an open cap of a sphere (what a range scanner sees of a ball)
+    keep = (v[f][:, :, 2] > -20).all(1)
+    with pytest.raises(ScanError) as e:
+        find_landmarks(v, f[keep], ref)
+    assert e.value.reason == "not_a_face"
+
+
+def test_box_is_not_a_face(ref):
+    import trimesh
+    b = trimesh.creation.box((150.0, 200.0, 120.0)).subdivide_to_size(3.0)
+    v, f = np.asarray(b.vertices), np.asarray(b.faces)
+    with pytest.raises(ScanError) as e:
+        find_landmarks(v, f, ref)
+    assert e.value.reason == "not_a_face"
+    front = b.face_normals[:, 2] > -0.5                     # open at the back
+    with pytest.raises(ScanError) as e:
+        find_landmarks(v, f[front], ref)
+    assert e.value.reason == "not_a_face"
+
+
+def test_random_mesh_and_plane_are_not_faces(ref):
+    rng = np.random.default_rng(0)
+    v = rng.uniform(-100, 100, (3000, 3))
+    f = rng.integers(0, 3000, (6000, 3))
+    with pytest.raises(ScanError) as e:
+        find_landmarks(v, f, ref)
+    assert e.value.reason == "not_a_face"
+    from scipy.spatial import Delaunay
+    xy = np.mgrid[0:150:1.5, 0:200:1.5].reshape(2, -1).T
+    v = np.c_[xy, rng.normal(0, 5, len(xy))]
+    with pytest.raises(ScanError) as e:
+        find_landmarks(v, Delaunay(xy).simplices, ref)
+    assert e.value.reason == "not_a_face"
+
+
+def test_bad_input(ict, ref):
+    v, f, _ = _front_scan(ict, ref, 3, [0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match=r"\(n, 3\)"):
+        find_landmarks(v[:, :2], f, ref)
+    with pytest.raises(ValueError, match=r"\(m, 3\)"):
+        find_landmarks(v, f[:, :2], ref)
+    with pytest.raises(ValueError, match="integer"):
+        find_landmarks(v, f.astype(float), ref)
+    with pytest.raises(TypeError, match="Reference"):
+        find_landmarks(v, f, "reference")
+    with pytest.raises(TypeError, match="LandmarkParams"):
+        find_landmarks(v, f, ref, params={})
+    bad = v.copy()
+    bad[5] = np.nan
+    with pytest.raises(ScanError) as e:
+        find_landmarks(bad, f, ref)
+    assert e.value.reason == "nan"
+    with pytest.raises(ScanError) as e:
+        find_landmarks(v, np.r_[f, [[0, 1, len(v)]]], ref)
+    assert e.value.reason == "bad_faces"
+    with pytest.raises(ScanError) as e:                      # a few triangles only
+        find_landmarks(v[:300], f[(f < 300).all(1)], ref)
+    assert e.value.reason == "too_little_data"
+    with pytest.raises(ScanError) as e:                      # metres read as millimetres
+        find_landmarks(v / 1000.0, f, ref)
+    assert e.value.reason == "units"
+
+
+def test_params_roundtrip_and_version():
+    p = LandmarkParams(patch_radius=12.0, init_yaws=[-30.0, 0.0, 30.0])
+    assert p.init_yaws == (-30.0, 0.0, 30.0)
+    d = p.to_dict()
+    assert isinstance(d["init_yaws"], list)
+    assert LandmarkParams.from_dict(d) == p
+    with pytest.raises(ValueError, match="unknown"):
+        LandmarkParams.from_dict({"nope": 1})
+    with pytest.raises(ValueError, match="patch_radius"):
+        LandmarkParams(patch_radius=-1.0)
+    assert isinstance(VERSION, str) and VERSION
+    assert dataclasses.is_dataclass(LandmarkResult)
