@@ -248,17 +248,19 @@ def _split_nonmanifold_vertices(topo):
     cols = np.r_[c_lo[e2], c_hi[e2]]
     G = sparse.csr_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(3 * m, 3 * m))
     n_fans, label = connected_components(G, directed=False)
+    fan_vertex = np.empty(n_fans, np.int64)
+    fan_vertex[label] = va                 # all corners of a fan share its vertex
     n_used = np.count_nonzero(np.bincount(va, minlength=n))
     if n_fans == n_used:                   # one fan per vertex: nothing to split
         return faces, np.arange(n), 0
-    pk, inverse = np.unique(va * np.int64(3 * m) + label, return_inverse=True)
-    pair_vert = pk // (3 * m)
-    is_first = np.r_[True, pair_vert[1:] != pair_vert[:-1]]
-    n_split = int((~is_first).sum())
-    new_id = pair_vert.copy()
-    new_id[~is_first] = n + np.arange(n_split)
-    source = np.r_[np.arange(n), pair_vert[~is_first]]
-    return new_id[inverse].reshape(m, 3), source, n_split
+    order = np.argsort(fan_vertex, kind="stable")
+    fv = fan_vertex[order]
+    extra = np.r_[False, fv[1:] == fv[:-1]]           # not the first fan of its vertex
+    n_split = int(extra.sum())
+    new_id = np.empty(n_fans, np.int64)
+    new_id[order] = np.where(extra, n + np.cumsum(extra) - 1, fv)
+    source = np.r_[np.arange(n), fv[extra]]
+    return new_id[label].reshape(m, 3), source, n_split
 
 
 def _keep_vertices(vertices, faces, ids, keep):
@@ -298,83 +300,104 @@ def _cross(a, b):
 
 
 class _Rings:
-    """Sparse operators for the 1-ring planes of every vertex of a fixed mesh.
+    """The 1-ring planes of every vertex of a fixed mesh (positions may change).
 
-    ``A`` (n, n) adjacency, ``inc`` (n, m) vertex-face incidence, ``B`` (n, n)
-    with (B @ V)_i = Σ over faces (i, j, k) of (V_k − V_j): the sum of the ring
-    edges opposite i, zero for an interior vertex (closed ring)."""
+    For corner i of face (i, j, k) the opposite ring edge is (j, k). Per vertex:
+    the neighbour centroid c (adjacency ``A``), the ring normal N = Σ n_f +
+    (Σ (V_k − V_j)) × (c − V_i) (n_f = 2 × face area vector; the second sum is
+    zero for a closed ring), and the median opposite-edge length."""
 
     def __init__(self, faces, A):
         n, m = A.shape[0], len(faces)
-        self.faces, self.A = faces, A
+        self.faces, self.A, self.n = faces, A, n
         self.deg = np.diff(A.indptr)
-        self.inc = sparse.csr_matrix((np.ones(3 * m), (faces.ravel(), np.repeat(np.arange(m), 3))),
-                                     shape=(n, m))
-        j = faces[:, [1, 2, 0]].ravel()
-        k = faces[:, [2, 0, 1]].ravel()
         i = faces.ravel()
-        B = sparse.csr_matrix((np.r_[np.ones(3 * m), -np.ones(3 * m)], (np.r_[i, i], np.r_[k, j])),
-                              shape=(n, n))
-        B.eliminate_zeros()
-        self.B = B
         self.nfaces = np.bincount(i, minlength=n)
-        # corners grouped by vertex, for the median length of the opposite edges
-        self._j, self._k = j, k
+        # corners grouped by vertex: CSR rows without any sort of the entries
         self._corners = np.argsort(i, kind="stable")
         self._offset = np.r_[0, np.cumsum(self.nfaces)]
+        ones = np.ones(3 * m)
+        self.inc = sparse.csr_matrix((ones, self._corners // 3, self._offset), shape=(n, m))
+        self.corner = sparse.csr_matrix((ones, self._corners, self._offset), shape=(n, 3 * m))
+        self._kmax = int(self.nfaces.max()) if n else 0
 
-    def opposite_median(self, v, rows=None):
-        """Median length (mm) of the ring edges opposite each vertex of ``rows``.
+    def _rows_corners(self, rows):
+        """Corner ids (3f+s) of ``rows``, grouped by row, and the count per row."""
+        counts = self.nfaces[rows]
+        before = np.cumsum(counts) - counts
+        slot = np.arange(int(counts.sum())) - np.repeat(before, counts)
+        return self._corners[np.repeat(self._offset[rows], counts) + slot], counts
 
-        Unlike the ring radius, it is not inflated by one or two outlying
-        neighbours (each touches only two of the ring's edges)."""
-        if rows is None:
-            counts = self.nfaces
-            corners = self._corners
-        else:
-            counts = self.nfaces[rows]
-            first = np.repeat(self._offset[rows] - (np.cumsum(counts) - counts), counts)
-            corners = self._corners[first + np.arange(counts.sum())]
-        d = v[self._j[corners]] - v[self._k[corners]]
-        length = np.sqrt(np.einsum("ij,ij->i", d, d))
-        group = np.repeat(np.arange(len(counts)), counts)
-        top = length.max() if len(length) else 1.0
-        q = np.minimum(length / max(top, 1e-300) * (1 << 30), (1 << 30) - 1).astype(np.int64)
-        order = np.argsort((group << 31) | q, kind="stable")
-        start = np.r_[0, np.cumsum(counts)[:-1]]
+    def _median(self, lc, counts):
+        """Median of the grouped corner values ``lc`` (Σ counts,) per group."""
+        before = np.cumsum(counts) - counts
         med = np.zeros(len(counts))
         has = counts > 0
-        med[has] = length[order[start[has] + (counts[has] - 1) // 2]]
+        if self._kmax <= 32:               # padded sort: fast for mesh valences
+            slot = np.arange(len(lc)) - np.repeat(before, counts)
+            pad = np.full((len(counts), max(self._kmax, 1)), np.inf)
+            pad[np.repeat(np.arange(len(counts)), counts), slot] = lc
+            pad.sort(axis=1)
+            med[has] = pad[np.flatnonzero(has), (counts[has] - 1) // 2]
+        else:                              # huge fans: one global sort
+            order = np.lexsort((lc, np.repeat(np.arange(len(counts)), counts)))
+            med[has] = lc[order[before[has] + (counts[has] - 1) // 2]]
         return med
+
+    def _ring_sums(self, v, rows):
+        """(Σ n_f, Σ (V_k − V_j), grouped opposite-edge lengths, counts) of ``rows``."""
+        f = self.faces
+        if rows is None:
+            v0, v1, v2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+            # opposite edge vector V_k − V_j of corners 0, 1, 2, in corner order 3f+s
+            e = np.stack([v2 - v1, v0 - v2, v1 - v0], 1)
+            fn = _cross(e[:, 2], v2 - v0)                  # 2 × face area vectors
+            e = e.reshape(-1, 3)
+            length = np.sqrt(np.einsum("ij,ij->i", e, e))[self._corners]
+            return self.inc @ fn, self.corner @ e, length, self.nfaces
+        cc, counts = self._rows_corners(rows)
+        fi, si = cc // 3, cc % 3
+        vi = v[f[fi, si]]
+        vj = v[f[fi, (si + 1) % 3]]
+        vk = v[f[fi, (si + 2) % 3]]
+        e = vk - vj
+        fn = _cross(vj - vi, vk - vi)                      # the same for every corner of a face
+        start = np.cumsum(counts) - counts
+        S = np.add.reduceat(fn, start, axis=0)
+        D = np.add.reduceat(e, start, axis=0)
+        return S, D, np.sqrt(np.einsum("ij,ij->i", e, e)), counts
 
     def scores(self, v, rows=None):
         """Spike score, neighbour centroid c, ring normal N, |N| and RMS ring radius of ``rows``
-        (all vertices when None); see :func:`spike_scores`."""
-        A, inc, B, deg = self.A, self.inc, self.B, self.deg
+        (all vertices when None; every vertex of ``rows`` must be in a face); see
+        :func:`spike_scores`."""
+        A, deg, nf, vr = self.A, self.deg, self.nfaces, v
         if rows is not None:
-            A, inc, B, deg = A[rows], inc[rows], B[rows], deg[rows]
-            vr = v[rows]
-        else:
-            vr = v
+            A, deg, nf, vr = A[rows], deg[rows], nf[rows], v[rows]
         safe = np.maximum(deg, 1)
         c = (A @ v) / safe[:, None]
         r2 = np.maximum((A @ np.einsum("ij,ij->i", v, v)) / safe - np.einsum("ij,ij->i", c, c), 0.0)
-        f = self.faces
-        v0 = v[f[:, 0]]
-        fn = _cross(v[f[:, 1]] - v0, v[f[:, 2]] - v0)       # 2 × face area vectors
+        S, D, length, counts = self._ring_sums(v, rows)
         # Σ (V_j − c) × (V_k − c) = Σ n_f + (Σ (V_k − V_j)) × (c − V_i)
-        N = inc @ fn + _cross(B @ v, c - vr)
+        N = S + _cross(D, c - vr)
         nn = np.sqrt(np.einsum("ij,ij->i", N, N))
-        nf = self.nfaces if rows is None else self.nfaces[rows]
         ok = (nf >= 3) & (r2 > 0) & (nn > 1e-6 * r2)
         score = np.zeros(len(vr))
         dist = np.abs(np.einsum("ij,ij->i", vr[ok] - c[ok], N[ok])) / nn[ok]
         r = np.sqrt(r2)
         # other spikes among the neighbours inflate the ring radius and would hide
         # a spike: the scale is capped by the median length of the opposite edges
-        med = self.opposite_median(v, rows)
+        med = self._median(length, counts)
         score[ok] = dist / np.minimum(r[ok], np.maximum(med[ok], 1e-12 * r[ok]))
         return score, c, N, nn, r
+
+    def opposite_median(self, v, rows=None):
+        """Median length (mm) of the ring edges opposite each vertex of ``rows``.
+
+        Unlike the ring radius, it is not inflated by one or two outlying
+        neighbours (each touches only two of the ring's edges)."""
+        _, _, length, counts = self._ring_sums(v, rows)
+        return self._median(length, counts)
 
 
 def spike_scores(vertices, faces, adjacency=None):
