@@ -44,7 +44,8 @@ model:
 quality:
   # a registered scan is `flagged` (kept out of the model) when a rule below is broken
   # (stages/quality.py, DESIGN.md §2.6); lengths in mm
-  min_coverage: 0.3            # fraction of reference vertices that found the scan
+  min_coverage: 0.42           # fraction of reference vertices found on the scan ...
+  coverage_distance: 2.0       # ... within this distance along their normal
   max_landmark_median: 2.0     # median per-landmark ICP residual
   max_landmark_worst: 8.0      # worst per-landmark ICP residual
   max_registration_residual: 2.0   # median |t| of the resampling hits

@@ -44,6 +44,7 @@ SCHEMA = {
     "cleanup_removed": dict(kind="float", nullable=True, min=0),
     "cleanup_removed_fraction": dict(kind="float", nullable=True, min=0, max=1),
     "coverage": dict(kind="float", nullable=True, min=0, max=1),
+    "supported": dict(kind="float", nullable=True, min=0, max=1),
     "landmark_median": dict(kind="float", nullable=True, min=0),
     "landmark_worst": dict(kind="float", nullable=True, min=0),
     "worst_landmark": dict(kind="float", nullable=True, min=0, max=67),
@@ -262,6 +263,7 @@ def scan_rows(root, catalog=None):
                    cleanup_removed=_num(q.get("cleanup_removed"), 0),
                    cleanup_removed_fraction=_num(q.get("cleanup_removed_fraction")),
                    coverage=_num(q.get("coverage")),
+                   supported=_num(q.get("supported")),
                    landmark_median=_num(q.get("landmark_median")),
                    landmark_worst=_num(q.get("landmark_worst")),
                    worst_landmark=_num(q.get("landmark_worst_index"), 0),
@@ -343,7 +345,8 @@ def fig_histograms(df, th, p_threshold):
     """Histograms of coverage, landmark residual and outlier p-value, thresholds drawn."""
     fig = _figure(12, 3.2)
     axes = fig.subplots(1, 3)
-    spec = [("coverage", "coverage (fraction of valid vertices)", [th.min_coverage], False),
+    spec = [("supported", f"coverage: vertices found within {th.coverage_distance:g} mm "
+             "(valid: dashed)", [th.min_coverage], False),
             ("landmark_median", "landmark residual per scan, mm (median; worst dashed)",
              [th.max_landmark_median], False),
             ("outlier_p", "model outlier p-value (χ², log10)", [p_threshold], True)]
@@ -356,6 +359,11 @@ def fig_histograms(df, th, p_threshold):
             ax.hist(x, bins=min(30, max(5, len(x) // 2)), color="#4c78a8")
         else:
             ax.text(0.5, 0.5, "no values", ha="center", transform=ax.transAxes)
+        if col == "supported":
+            w = df["coverage"].dropna().to_numpy(float)
+            if len(w):
+                ax.hist(w, bins=min(30, max(5, len(w) // 2)), histtype="step", color="#54a24b",
+                        ls="--")
         if col == "landmark_median":
             w = df["landmark_worst"].dropna().to_numpy(float)
             if len(w):

@@ -14,7 +14,8 @@ import numpy as np
 
 # reason codes written to a scan's ``flags`` (one per rule)
 REASONS = {
-    "low_coverage": "fraction of valid reference vertices below min_coverage",
+    "low_coverage": "fraction of reference vertices found on the scan within coverage_distance "
+                    "below min_coverage",
     "landmark_residual": "median or worst landmark residual above its bound",
     "registration_residual": "median registered-to-scan distance above its bound",
     "double_surface": "rays along the face normals meet the scan twice (two copies of the face)",
@@ -34,7 +35,8 @@ class QualityThresholds:
     Lengths in mm, fractions in [0, 1], scale as a ratio to the reference.
     """
 
-    min_coverage: float = 0.3
+    min_coverage: float = 0.42
+    coverage_distance: float = 2.0
     max_landmark_median: float = 2.0
     max_landmark_worst: float = 8.0
     max_registration_residual: float = 2.0
@@ -187,9 +189,11 @@ def quality_signals(*, reference_vertices, reference_faces, registered=None, val
 
     Returns
     -------
-    dict of plain floats/ints: coverage, landmark_median, landmark_worst, landmark_worst_index,
-    registration_residual, registration_p95, double_surface, scale, cleanup_removed,
-    cleanup_removed_fraction (nan / -1 where an input is missing).
+    dict of plain floats/ints: coverage (valid fraction), supported (fraction valid with
+    |t| <= coverage_distance: a far hit is weak evidence), landmark_median, landmark_worst,
+    landmark_worst_index, registration_residual (median |t| over valid vertices),
+    registration_p95, double_surface, scale, cleanup_removed, cleanup_removed_fraction
+    (nan / -1 where an input is missing).
     """
     th = thresholds or QualityThresholds()
     nan = float("nan")
@@ -214,8 +218,12 @@ def quality_signals(*, reference_vertices, reference_faces, registered=None, val
         out.update(landmark_median=nan, landmark_worst=nan, landmark_worst_index=-1)
 
     d = np.array([])
+    out["supported"] = nan
     if distance is not None and val is not None and val.any():
-        d = np.abs(np.asarray(distance, dtype=np.float64)[val])
+        dist = np.abs(np.asarray(distance, dtype=np.float64))
+        close = val & (np.nan_to_num(dist, nan=np.inf) <= th.coverage_distance)
+        out["supported"] = float(close.mean())
+        d = dist[val]
         d = d[np.isfinite(d)]
     out["registration_residual"] = float(np.median(d)) if len(d) else nan
     out["registration_p95"] = float(np.percentile(d, 95)) if len(d) else nan
@@ -247,7 +255,7 @@ def flag_reasons(signals, thresholds):
     s, t = signals, thresholds
     g = lambda k: float(s.get(k, float("nan")))  # noqa: E731
     reasons = []
-    if g("coverage") < t.min_coverage:
+    if np.fmin(g("coverage"), g("supported")) < t.min_coverage:  # fmin ignores a nan
         reasons.append("low_coverage")
     if g("landmark_median") > t.max_landmark_median or g("landmark_worst") > t.max_landmark_worst:
         reasons.append("landmark_residual")

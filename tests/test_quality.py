@@ -36,11 +36,25 @@ def test_clean_registered_scan_is_not_flagged(ref):
                                  "null_faces": 7},
                         n_input_vertices=len(v) + 43, scan_vertices=v, scan_faces=f)
     assert s["coverage"] == pytest.approx(1 - 500 / ref.n_vertices)
+    assert s["supported"] == pytest.approx(s["coverage"])      # every hit within 2 mm
+    assert 0.1 < s["registration_residual"] < 0.35
     assert s["scale"] == pytest.approx(1.0, abs=0.01)
     assert s["cleanup_removed"] == 43
     assert s["double_surface"] < 0.05
     assert 0 <= s["landmark_worst_index"] < 68
     assert flag_reasons(s, QualityThresholds()) == []
+
+
+def test_far_hits_do_not_count_as_coverage(ref):
+    """A registration that slid off the face hits other surfaces far along the normals."""
+    rng = np.random.default_rng(3)
+    dist = np.abs(rng.normal(0, 0.3, ref.n_vertices))
+    dist[: int(0.7 * ref.n_vertices)] = rng.uniform(3, 10, int(0.7 * ref.n_vertices))
+    s = quality_signals(reference_vertices=ref.vertices, reference_faces=ref.faces,
+                        registered=ref.vertices, valid=np.ones(ref.n_vertices, bool),
+                        distance=dist)
+    assert s["coverage"] == 1.0 and s["supported"] == pytest.approx(0.3, abs=0.01)
+    assert flag_reasons(s, QualityThresholds()) == ["low_coverage", "registration_residual"]
 
 
 def test_double_surface_scan_is_flagged(ref):
@@ -77,8 +91,9 @@ def test_scale_signal_catches_wrong_units(ref):
 
 def test_flag_rules_on_constructed_signals():
     th = QualityThresholds()
-    good = dict(coverage=0.9, landmark_median=0.8, landmark_worst=3.0, registration_residual=0.4,
-                double_surface=0.01, scale=1.05, cleanup_removed_fraction=0.02)
+    good = dict(coverage=0.9, supported=0.85, landmark_median=0.8, landmark_worst=3.0,
+                registration_residual=0.4, double_surface=0.01, scale=1.05,
+                cleanup_removed_fraction=0.02)
     assert flag_reasons(good, th) == []
     cases = {
         "low_coverage": dict(coverage=0.1),
@@ -93,6 +108,9 @@ def test_flag_rules_on_constructed_signals():
         assert flag_reasons({**good, **change}, th) == [reason]
     assert flag_reasons({**good, "landmark_median": th.max_landmark_median * 2},
                         th) == ["landmark_residual"]
+    # valid hits far from the scan do not count as coverage
+    assert flag_reasons({**good, "supported": 0.2}, th) == ["low_coverage"]
+    assert flag_reasons({**good, "supported": float("nan")}, th) == []
     # a missing signal (nan) breaks no rule; several broken rules give several reasons
     assert flag_reasons({k: float("nan") for k in good}, th) == []
     both = flag_reasons({**good, "coverage": 0.05, "scale": 5.0}, th)
