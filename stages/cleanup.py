@@ -7,10 +7,12 @@ diagonal relative to the largest component) and spikes (vertices far from the
 plane of their neighbours). Large holes stay open: missing data stays missing
 and is reported (boundary loops). Everything removed is counted.
 
-The simple topological filters are PyMeshLab's; the rest is vectorised numpy /
-scipy (connected components, spike test, non-manifold-vertex split), which is
-several times faster than the PyMeshLab equivalents and keeps the map from kept
-vertices to input vertices exact.
+The simple topological filters are PyMeshLab's (run only when a cheap numpy
+check finds something for them to do: a clean 35,000-vertex scan skips the
+~30 ms PyMeshLab round trip); the rest is vectorised numpy / scipy (connected
+components, spike test, non-manifold-vertex split), several times faster than
+the PyMeshLab equivalents, and keeps the map from kept vertices to input
+vertices exact.
 
 Also checks what only the geometry can tell: a point cloud without faces
 (``no_faces``, or meshed by ball pivoting on request), a size that does not fit
@@ -483,8 +485,7 @@ def _flatten_spikes(vertices, faces, A, threshold, passes):
 # ---------------------------------------------------------------- PyMeshLab part
 
 def _pymeshlab_clean(vertices, faces, ids):
-    """Duplicate vertices, null faces, duplicate faces, non-manifold edges (only
-    when there are any: the filter is slow), unreferenced vertices, with PyMeshLab.
+    """Duplicate vertices, null faces, duplicate faces, unreferenced vertices, with PyMeshLab.
     ``ids`` ride along as vertex quality.
 
     Returns (vertices, faces, ids, removed counts, _Topology of the result)."""
@@ -512,15 +513,67 @@ def _pymeshlab_clean(vertices, faces, ids):
     run("meshing_remove_unreferenced_vertices", "unreferenced_vertices")
     cm = ms.current_mesh()
     f = np.array(cm.face_matrix(), np.int64)
-    topo = _Topology(f, cm.vertex_number())
-    if (topo.count > 2).any():
-        run("meshing_repair_non_manifold_edges", None, "nonmanifold_edges", method="Remove Faces")
-        run("meshing_remove_unreferenced_vertices", "unreferenced_vertices")
-        cm = ms.current_mesh()
-        f = np.array(cm.face_matrix(), np.int64)
-        topo = _Topology(f, cm.vertex_number())
     return (np.array(cm.vertex_matrix(), np.float64), f,
-            np.rint(cm.vertex_scalar_array()).astype(np.int64), removed, topo)
+            np.rint(cm.vertex_scalar_array()).astype(np.int64), removed,
+            _Topology(f, cm.vertex_number()))
+
+
+def _repair_nonmanifold_edges(v, f, topo):
+    """Make every edge used by at most two faces.
+
+    Of the faces on an edge with more, the two whose planes agree best (largest
+    |n̂_a · n̂_b|) are kept: the surface goes on, the fin or flap goes. (PyMeshLab's
+    ``meshing_repair_non_manifold_edges`` drops an arbitrary face, which can
+    keep the fin and cut the surface.)
+
+    Returns (faces (m', 3), number of faces removed)."""
+    bad = np.flatnonzero(topo.count > 2)
+    if len(bad) == 0:
+        return f, 0
+    v0 = v[f[:, 0]]
+    fn = _cross(v[f[:, 1]] - v0, v[f[:, 2]] - v0)
+    fn /= np.maximum(np.linalg.norm(fn, axis=1), 1e-300)[:, None]
+    order = np.argsort(topo.eid, kind="stable")
+    starts = np.searchsorted(topo.eid[order], bad)
+    drop = np.zeros(len(f), bool)
+    for e, st in zip(bad, starts):
+        faces_e = order[st:st + topo.count[e]] // 3
+        faces_e = faces_e[~drop[faces_e]]
+        if len(faces_e) <= 2:
+            continue
+        dots = np.abs(fn[faces_e] @ fn[faces_e].T)
+        np.fill_diagonal(dots, -1.0)
+        a, b = np.unravel_index(np.argmax(dots), dots.shape)
+        keep = np.zeros(len(faces_e), bool)
+        keep[[a, b]] = True
+        drop[faces_e[~keep]] = True
+    return f[~drop], int(drop.sum())
+
+
+def _needs_repair(v, f, topo):
+    """Whether the PyMeshLab filters have anything to do: exact duplicate
+    vertices, zero-area or repeated-vertex faces, duplicate faces, unreferenced
+    vertices, edges in more than two faces. Cheaper than the filters themselves
+    (building a PyMeshLab mesh alone costs ~20 ms for 35,000 vertices), so a
+    clean scan skips them."""
+    if (topo.count > 2).any():
+        return True
+    if np.bincount(f.ravel(), minlength=len(v)).min() == 0:
+        return True
+    v0 = v[f[:, 0]]
+    area2 = _cross(v[f[:, 1]] - v0, v[f[:, 2]] - v0)
+    if not np.einsum("ij,ij->i", area2, area2).all():
+        return True                          # zero area, also any repeated vertex
+    order = np.lexsort(v.T)
+    vs = v[order]
+    if (vs[1:] == vs[:-1]).all(axis=1).any():
+        return True
+    fs = np.sort(f, axis=1)
+    n = np.int64(len(v))
+    key = np.sort((fs[:, 0] * n + fs[:, 1]) * n + fs[:, 2]) if len(v) < 2_000_000 else None
+    if key is None:
+        return True                          # too many vertices for the key: let PyMeshLab check
+    return bool((key[1:] == key[:-1]).any())
 
 
 def _ball_pivoting(points, radius_mm):
@@ -599,9 +652,10 @@ def cleanup(vertices, faces, params=CleanupParams()):
     """Clean a raw scan mesh (DESIGN.md §2.1).
 
     Steps: duplicate vertices (merged), null faces, duplicate faces, unreferenced
-    vertices, non-manifold edges (faces removed; PyMeshLab); non-manifold
-    vertices split into one vertex per fan; small components removed (bounding-box
-    diagonal < ``min_component_ratio`` × the largest's); units and degeneracy
+    vertices (PyMeshLab); non-manifold edges (the faces that do not continue the
+    surface removed); non-manifold vertices split into one vertex per fan; small
+    components removed (bounding-box diagonal < ``min_component_ratio`` × the
+    largest's); units and degeneracy
     checks on the largest component; spikes flattened (or removed). Holes are
     never closed.
 
@@ -646,9 +700,16 @@ def cleanup(vertices, faces, params=CleanupParams()):
             raise _fail("degenerate", f"ball pivoting made no triangles from {n_in} points")
 
     m_in = len(f)
-    v, f, ids, r, topo = _pymeshlab_clean(v, f, ids)
-    for k, x in r.items():
-        removed[k] += x
+    topo = _Topology(f, len(v))
+    if _needs_repair(v, f, topo):
+        v, f, ids, r, topo = _pymeshlab_clean(v, f, ids)
+        for k, x in r.items():
+            removed[k] += x
+        f, removed["nonmanifold_edges"] = _repair_nonmanifold_edges(v, f, topo)
+        if removed["nonmanifold_edges"]:
+            v, f, ids, n_unref = _drop_unreferenced(v, f, ids)
+            removed["unreferenced_vertices"] += n_unref
+            topo = _Topology(f, len(v))
     if len(f) == 0:
         raise _fail("degenerate", f"none of the {m_in} faces has a non-zero area")
 

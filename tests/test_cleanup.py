@@ -151,6 +151,9 @@ def test_nonmanifold_vertex_split_and_edge_repaired():
     assert C._split_nonmanifold_vertices(topo)[2] == 0
     # the split vertex appears twice in the id map
     assert np.sum(r.kept_vertex_ids == centre) == 2
+    # the flap went, the surface stayed
+    assert _face_set(r.kept_vertex_ids[r.faces]) == _face_set(f_bow)
+    assert r.removed["spikes"] == 0
 
 
 def test_inputs_not_mutated(realistic):
@@ -248,3 +251,34 @@ def test_params():
         C.CleanupParams.from_dict({"nope": 1})
     with pytest.raises(TypeError):
         C.cleanup(np.zeros((3, 3)), np.zeros((1, 3), int), params={"spike_threshold": 1})
+
+
+@pytest.mark.parametrize("defect", ["duplicate_vertex", "duplicate_face", "null_face",
+                                    "unreferenced_vertex", "nonmanifold_edge"])
+def test_single_defect_found(defect):
+    """Each kind alone is found (the numpy pre-check must not skip PyMeshLab)."""
+    v, f = _grid()
+    n = len(v)
+    expect = {"duplicate_vertex": "duplicate_vertices", "duplicate_face": "duplicate_faces",
+              "null_face": "null_faces", "unreferenced_vertex": "unreferenced_vertices",
+              "nonmanifold_edge": "nonmanifold_edges"}[defect]
+    if defect == "duplicate_vertex":
+        v = np.r_[v, v[[700]]]
+        f = f.copy()
+        i = np.flatnonzero((f == 700).any(1))[0]
+        f[i][f[i] == 700] = n
+    elif defect == "duplicate_face":
+        f = np.r_[f, f[[500]][:, [2, 0, 1]]]
+    elif defect == "null_face":
+        f = np.r_[f, [[10, 11, 11]]]
+    elif defect == "unreferenced_vertex":
+        v = np.r_[v, [[0.0, 0.0, 300.0]]]
+    else:
+        e = f[900, :2]
+        v = np.r_[v, [[v[e, 0].mean(), v[e, 1].mean(), 80.0]]]
+        f = np.r_[f, [[e[0], e[1], n]]]
+    r = C.cleanup(v, f)
+    assert r.removed[expect] == 1
+    others = {k: x for k, x in r.removed.items()
+              if k not in (expect, "unreferenced_vertices") and x}
+    assert others == {}
