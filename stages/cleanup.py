@@ -124,9 +124,9 @@ class CleanupResult:
     faces : (m', 3) int64
         Cleaned triangles (indices into ``vertices``).
     kept_vertex_ids : (n',) int64
-        Index of each kept vertex in the input ``vertices`` (a vertex split at a
-        non-manifold vertex maps to the same input vertex twice; -1 for vertices
-        created by meshing a point cloud never happens: they are the input points).
+        Index of each kept vertex in the input ``vertices`` (the copies made by
+        splitting a non-manifold vertex map to the same input vertex; ball
+        pivoting creates no vertices, so a meshed point cloud maps too).
     removed : dict[str, int]
         Counts per kind (see ``REMOVAL_KINDS``): ``duplicate_vertices``,
         ``unreferenced_vertices``, ``small_components``, ``spikes`` count vertices;
@@ -564,10 +564,15 @@ def _needs_repair(v, f, topo):
     area2 = _cross(v[f[:, 1]] - v0, v[f[:, 2]] - v0)
     if not np.einsum("ij,ij->i", area2, area2).all():
         return True                          # zero area, also any repeated vertex
-    order = np.lexsort(v.T)
-    vs = v[order]
-    if (vs[1:] == vs[:-1]).all(axis=1).any():
-        return True
+    # exact duplicates share x: sort by x alone, compare whole rows only among
+    # vertices whose x repeats (scanner data: almost none)
+    xs = np.sort(v[:, 0])
+    rep = xs[1:] == xs[:-1]
+    if rep.any():
+        sub = v[np.isin(v[:, 0], xs[1:][rep])]
+        vs = sub[np.lexsort(sub.T)]
+        if (vs[1:] == vs[:-1]).all(axis=1).any():
+            return True
     fs = np.sort(f, axis=1)
     n = np.int64(len(v))
     key = np.sort((fs[:, 0] * n + fs[:, 1]) * n + fs[:, 2]) if len(v) < 2_000_000 else None
