@@ -43,6 +43,7 @@ DEFAULTS = {
     "outlier_max_fraction": 0.1,
     "qc": True,
     "min_scans": 3,
+    "partitions": None,         # P folds merged by the tree (None: the workers' threads)
 }
 
 
@@ -54,6 +55,11 @@ def model_params(catalog):
         raise InputError(f"catalog model: unknown key(s) {', '.join(sorted(bad))} "
                          f"(known: {', '.join(DEFAULTS)})")
     p = {**DEFAULTS, **sec}
+    if p["partitions"] is not None and (isinstance(p["partitions"], bool)
+                                        or not isinstance(p["partitions"], int)
+                                        or p["partitions"] < 1):
+        raise InputError(f"catalog model.partitions must be null or an integer >= 1, "
+                         f"not {p['partitions']!r}")
     for k in ("components", "rank", "chunk", "procrustes_rounds", "fill_rounds", "min_scans"):
         if isinstance(p[k], bool) or not isinstance(p[k], int) or p[k] < (0 if k.endswith("rounds") else 1):
             raise InputError(f"catalog model.{k} must be a positive integer, not {p[k]!r}")
@@ -217,6 +223,42 @@ def _compute(obj, client):
     return obj.compute(scheduler="synchronous")
 
 
+class _Fold:
+    """Per-partition work of a reduction: run ``task`` on each chunk of the partition in
+    turn and combine each result into the running one at once (one partial in memory)."""
+
+    def __init__(self, task, combine):
+        self.task, self.combine = task, combine
+
+    def __call__(self, chunks):
+        acc = None
+        for ch in chunks:
+            r = self.task(ch)
+            acc = r if acc is None else self.combine([acc, r])
+        return acc
+
+
+def _partitions(n_chunks, client, parts=None):
+    if parts is None:
+        parts = 2
+        if client is not None:
+            try:
+                parts = max(1, sum(client.nthreads().values()))
+            except Exception:
+                parts = 2
+    return max(1, min(n_chunks, int(parts)))
+
+
+def _reduce(chunks, task, combine, client, parts=None):
+    """Tree reduction (``Bag.reduction``, ``split_every=2``) over P partitions of the chunk
+    list, each partition folded chunk by chunk: memory O(P · partial), independent of
+    the number of chunks; P = the workers' threads (2 without a client)."""
+    import dask.bag as db
+
+    bag = db.from_sequence(chunks, npartitions=_partitions(len(chunks), client, parts))
+    return _compute(bag.reduction(_Fold(task, combine), combine, split_every=2), client)
+
+
 def _bag(chunks):
     import dask.bag as db
 
@@ -257,8 +299,8 @@ def reduce_model(load, ids, regions, reference, params=None, client=None, log=No
     ref = np.asarray(reference.vertices, dtype=np.float64)
     target = ref
     for it in range(p["procrustes_rounds"]):
-        s, c = _compute(_bag(chunks).map(_mean_task, load, target)
-                        .reduction(_sum_pairs, _sum_pairs, split_every=2), client)
+        s, c = _reduce(chunks, functools.partial(_mean_task, load=load, target=target),
+                       _sum_pairs, client, p.get("partitions"))
         new = target.copy()
         has = c > 0
         new[has] = s[has] / c[has, None]
@@ -269,9 +311,10 @@ def reduce_model(load, ids, regions, reference, params=None, client=None, log=No
     merge = _Merge(p["rank"])
 
     def build(model, exclude):
-        summ = _compute(_bag(chunks).map(_pca_task, load, target, model, p["beta"],
-                                         regions.vertex_ids, p["rank"], frozenset(exclude))
-                        .reduction(merge, merge, split_every=2), client)
+        task = functools.partial(_pca_task, load=load, target=target, model=model,
+                                 beta=p["beta"], vertex_ids=regions.vertex_ids,
+                                 rank=p["rank"], exclude=frozenset(exclude))
+        summ = _reduce(chunks, task, merge, client, p.get("partitions"))
         return pca.model_from_summaries(summ, regions.names, regions.vertex_ids,
                                         regions.weights, reference.faces, p["components"])
 
