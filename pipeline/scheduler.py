@@ -146,13 +146,16 @@ class Runner:
                 if key in names:
                     bar.update()
 
+        from threadpoolctl import threadpool_limits
+
         saved = {k: os.environ.get(k) for k in PIN_ENV}
         if self.kind == "processes":
             os.environ.update(PIN_ENV)
         try:
             kw = {"num_workers": self.workers} if self.workers and self.kind != "synchronous" \
                 else {}
-            with _Count():
+            # one BLAS thread here too: the same bits whatever the scheduler
+            with _Count(), threadpool_limits(limits=1):
                 values = dask.compute(*[tasks[k] for k in keys], scheduler=self.kind, **kw)
         finally:
             for k, v in saved.items():

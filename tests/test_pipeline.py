@@ -93,9 +93,12 @@ def test_pipeline_equals_register(db):
     from pipeline.io import read_mesh
     from pipeline.reference import load_reference
 
+    from threadpoolctl import threadpool_limits
+
     v, f = read_mesh(db["scans"] / "face1.ply")
-    reg = register(v, f, load_reference(), RegistrationParams.from_dict(
-        {"resample": {"method": "paper"}}))
+    with threadpool_limits(limits=1):      # as in the build: one BLAS thread
+        reg = register(v, f, load_reference(), RegistrationParams.from_dict(
+            {"resample": {"method": "paper"}}))
     root = st.open_store(db["store"], mode="r")
     r, _ = st.read_stage(root, "face1", "resample")
     lm, _ = st.read_stage(root, "face1", "landmarks")
