@@ -27,8 +27,21 @@ scheduler:
 stages:
   cleanup: {}
   landmarks: {}
-  warp: {}
-  resample: {}
+  warp:                      # TPS warp (DESIGN.md §2.3)
+    lam: 0.0                 # smoothing λ (mm); 0 interpolates the landmarks
+    min_confidence: 0.0      # leave out landmarks less confident than this
+  resample:                  # normal ray casting (DESIGN.md §2.4)
+    t_max: 10.0              # mm, largest |t| along the reference normal
+    max_angle: 60.0          # degrees between hit triangle normal and reference normal
+    border_distance: 2.0     # mm, rim of a hole/scan: take the closest point (0 = rays only)
+    backface_distance: 2.0   # mm, back of a thin sheet (inner eyelid/lip) (0 = off)
+    max_residual: 1.25       # mm, median |t| above this fails the scan (poor_fit; 0 = off)
+    method: paper            # paper | refined (smooth non-rigid ICP before casting)
+    refine_iterations: 4
+    refine_nodes: 400
+    refine_sigma: 12.0       # mm
+    refine_smooth: 0.05
+    refine_max_distance: 6.0 # mm
 
 model:
   components: 5        # c, principal components per region
@@ -46,7 +59,7 @@ quality:
   # (stages/quality.py, DESIGN.md §2.6); lengths in mm
   min_coverage: 0.42           # fraction of reference vertices found on the scan ...
   coverage_distance: 2.0       # ... within this distance along their normal
-  max_landmark_median: 2.0     # median per-landmark ICP residual
+  max_landmark_median: 2.6     # median per-landmark ICP residual (capped at landmarks.residual_cap)
   max_landmark_worst: 8.0      # worst per-landmark ICP residual
   max_registration_residual: 2.0   # median |t| of the resampling hits
   max_double_surface: 0.15     # share of normal lines meeting the scan twice (two copies)

@@ -53,6 +53,10 @@ class ResampleParams:
         opposing surface (the reference vertex lies on the back of a thin sheet
         the scanner saw from the front: inner eyelid, inner lip) takes it; 0 =
         off (the paper).
+    max_residual : float
+        mm. When the median |t| of the ray hits exceeds this, the warped scan
+        does not lie on the reference (wrong landmarks, not a face): the scan
+        fails with ``poor_fit``. 0 disables the check.
     method : str
         ``paper`` (rays from the reference itself) or ``refined`` (rays from the
         reference after a smooth non-rigid ICP onto the warped scan).
@@ -70,8 +74,9 @@ class ResampleParams:
 
     t_max: float = 10.0
     max_angle: float = 60.0
-    border_distance: float = 3.0
+    border_distance: float = 2.0
     backface_distance: float = 2.0
+    max_residual: float = 1.25
     method: str = "paper"
     refine_iterations: int = 4
     refine_nodes: int = 400
@@ -88,6 +93,8 @@ class ResampleParams:
             raise ValueError(f"ResampleParams.method must be one of {METHODS}, got {self.method!r}")
         if self.refine_iterations < 0 or self.refine_nodes < 4:
             raise ValueError("ResampleParams.refine_iterations must be >= 0 and refine_nodes >= 4")
+        if self.max_residual < 0:
+            raise ValueError(f"ResampleParams.max_residual must be >= 0, got {self.max_residual!r}")
         if self.border_distance < 0 or self.backface_distance < 0:
             raise ValueError("ResampleParams.border_distance and backface_distance must be >= 0")
         if not (self.refine_sigma > 0 and self.refine_smooth >= 0 and self.refine_max_distance > 0):
@@ -537,7 +544,8 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
     ------
     ScanError
         Stage ``resample``: ``no_faces`` (nothing to hit), ``too_little_data``
-        (fewer than 5% of the reference vertices found a hit).
+        (fewer than 5% of the reference vertices found a hit), ``poor_fit``
+        (median ray distance above ``max_residual``).
     """
     import trimesh
     from trimesh.ray.ray_pyembree import RayMeshIntersector
@@ -583,6 +591,13 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
         raise ScanError("resample", "too_little_data",
                         f"only {int(valid.sum())} of {V} reference vertices hit the warped scan "
                         f"within {params.t_max:g} mm")
+    hits = kind == 1
+    if params.max_residual > 0 and hits.any():
+        med = float(np.median(np.abs(t[hits])))
+        if med > params.max_residual:
+            raise ScanError("resample", "poor_fit",
+                            f"the warped scan lies {med:.2f} mm (median) off the reference "
+                            f"(allowed {params.max_residual:g} mm): landmarks misplaced or not a face")
     registered = np.full((V, 3), np.nan)
     registered[valid] = np.einsum("ij,ijk->ik", bary[valid], S[F[tri[valid]]])
     if fill is not None:

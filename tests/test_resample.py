@@ -47,10 +47,14 @@ def test_flipped_winding_and_offset_surface(ref):
     import trimesh
     n = trimesh.Trimesh(v, f, process=False).vertex_normals
     out = v + 2.0 * n
-    r = resample(out, f[:, ::-1], out, ref, ResampleParams(method="paper"))
+    r = resample(out, f[:, ::-1], out, ref, ResampleParams(method="paper", max_residual=0))
     inner = ~boundary_vertices(ref.n_vertices, ref.faces)
     assert r.valid[inner].mean() > 0.99
     assert np.median(np.abs(r.distance[inner & r.valid] - 2.0)) < 0.05
+    # with the residual check on, a surface 2 mm off the reference fails as a poor fit
+    with pytest.raises(ScanError) as ei:
+        resample(out, f, out, ref, ResampleParams(max_residual=1.25))
+    assert ei.value.stage == "resample" and ei.value.reason == "poor_fit"
 
 
 def test_holes_stay_missing(ref):

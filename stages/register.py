@@ -1,0 +1,195 @@
+"""Semantic registration of one scan: cleanup -> landmarks -> warp -> resample
+(DESIGN.md §2.1-2.4, paper §2).
+
+:func:`register` is the composition used by ``mfm register`` and the
+registration benchmark; the pipeline runs the four stages one by one itself
+with the same parameter objects (:class:`RegistrationParams`).
+"""
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from stages.cleanup import CleanupParams, cleanup
+from stages.errors import ScanError
+from stages.landmarks import LandmarkParams, find_landmarks
+from stages.resample import ResampleParams, resample
+from stages.warp import WarpParams, warp
+
+STAGES = ("cleanup", "landmarks", "warp", "resample")
+PARAM_CLASSES = {"cleanup": CleanupParams, "landmarks": LandmarkParams, "warp": WarpParams,
+                 "resample": ResampleParams}
+
+
+def _params_to_dict(p):
+    if hasattr(p, "to_dict"):
+        return p.to_dict()
+    from dataclasses import asdict
+    return asdict(p)
+
+
+def _params_from_dict(cls, d):
+    if hasattr(cls, "from_dict"):
+        return cls.from_dict(d)
+    return cls(**dict(d or {}))
+
+
+@dataclass(frozen=True)
+class RegistrationParams:
+    """The parameters of the four registration stages.
+
+    Attributes
+    ----------
+    cleanup : CleanupParams
+    landmarks : LandmarkParams
+    warp : WarpParams
+    resample : ResampleParams
+    """
+
+    cleanup: CleanupParams = field(default_factory=CleanupParams)
+    landmarks: LandmarkParams = field(default_factory=LandmarkParams)
+    warp: WarpParams = field(default_factory=WarpParams)
+    resample: ResampleParams = field(default_factory=ResampleParams)
+
+    @classmethod
+    def from_dict(cls, d):
+        """From a mapping stage -> {parameter: value} (the catalog's ``stages:``).
+
+        Missing stages/parameters take their defaults. Raises ValueError for an
+        unknown stage or parameter, or a bad value."""
+        d = dict(d or {})
+        unknown = set(d) - set(STAGES)
+        if unknown:
+            raise ValueError(f"unknown stage(s): {', '.join(sorted(unknown))}")
+        return cls(**{s: _params_from_dict(PARAM_CLASSES[s], d.get(s) or {}) for s in STAGES})
+
+    def to_dict(self):
+        """Mapping stage -> {parameter: value} (plain YAML/JSON types)."""
+        return {s: _params_to_dict(getattr(self, s)) for s in STAGES}
+
+
+@dataclass(frozen=True, eq=False)
+class Registration:
+    """One registered scan (V = reference vertices, L = landmarks).
+
+    Attributes
+    ----------
+    registered : (V, 3) float
+        Registered vertices in the scan's frame (mm); missing vertices filled
+        from the inverse warp (see ``valid``).
+    valid : (V,) bool
+        Vertices found on the scan by the ray cast.
+    triangle : (V,) int
+        Hit triangle in ``faces`` of the *cleaned* scan (-1 when missing).
+    barycentric : (V, 3) float
+    distance : (V,) float
+        Signed ray distance t (mm, warped frame; NaN when missing).
+    landmarks : (L, 3) float
+        q_i on the scan (mm, scan frame).
+    landmark_residual : (L,) float
+    landmark_confidence : (L,) float
+    rigid, affine : (4, 4) float
+        T_r and T_a (reference -> scan, mm).
+    local : (L, 4, 4) float
+        The local affines T_a,i.
+    cleaned_vertices : (n, 3) float
+    cleaned_faces : (m, 3) int
+    removed : dict
+        Cleanup removal counts.
+    timings : dict
+        Seconds per stage (``cleanup``, ``landmarks``, ``warp``, ``resample``).
+    """
+
+    registered: np.ndarray
+    valid: np.ndarray
+    triangle: np.ndarray
+    barycentric: np.ndarray
+    distance: np.ndarray
+    landmarks: np.ndarray
+    landmark_residual: np.ndarray
+    landmark_confidence: np.ndarray
+    rigid: np.ndarray
+    affine: np.ndarray
+    local: np.ndarray
+    cleaned_vertices: np.ndarray
+    cleaned_faces: np.ndarray
+    removed: dict
+    timings: dict
+
+    @property
+    def coverage(self):
+        """Fraction of valid reference vertices."""
+        return float(self.valid.mean())
+
+    @property
+    def transforms(self):
+        """(2 + L, 4, 4) float: rigid, affine, then the L local affines."""
+        return np.concatenate([self.rigid[None], self.affine[None], self.local])
+
+    def arrays(self):
+        """The arrays of ``registration.npz`` (mm): registered, valid, triangle,
+        barycentric, landmarks, landmark_residual, transforms, rigid, affine,
+        local, timings (seconds in STAGES order)."""
+        return dict(registered=self.registered, valid=self.valid,
+                    triangle=self.triangle.astype(np.int64), barycentric=self.barycentric,
+                    landmarks=self.landmarks, landmark_residual=self.landmark_residual,
+                    transforms=self.transforms, rigid=self.rigid, affine=self.affine,
+                    local=self.local,
+                    timings=np.array([self.timings.get(s, np.nan) for s in STAGES]))
+
+
+def register(vertices, faces, reference, params=RegistrationParams()):
+    """Register one scan to the reference topology (DESIGN.md §2.1-2.4).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+        Raw scan vertices, mm, scan frame. Not modified.
+    faces : (m, 3) int
+        Raw scan triangles ((0, 3) for a point cloud).
+    reference : stages.reference.Reference
+    params : RegistrationParams
+
+    Returns
+    -------
+    Registration
+
+    Raises
+    ------
+    ScanError
+        From the stage that cannot handle the scan (``cleanup``, ``landmarks``,
+        ``warp``, ``resample``); the caller adds the scan id (``with_scan``).
+    """
+    timings = {}
+    t0 = time.perf_counter()
+    cl = cleanup(vertices, faces, params.cleanup)
+    t1 = time.perf_counter()
+    timings["cleanup"] = t1 - t0
+    lm = find_landmarks(cl.vertices, cl.faces, reference, params.landmarks)
+    t2 = time.perf_counter()
+    timings["landmarks"] = t2 - t1
+    q = np.asarray(lm.landmarks, dtype=np.float64)
+    wr = warp(cl.vertices, q, reference.landmark_points, params.warp,
+              confidence=getattr(lm, "confidence", None))
+    t3 = time.perf_counter()
+    timings["warp"] = t3 - t2
+    fill = wr.to_scan(reference.vertices)
+    rs = resample(wr.vertices, cl.faces, cl.vertices, reference, params.resample, fill=fill)
+    if params.resample.method == "refined":
+        # missing vertices: the refined reference position carried back to the scan
+        miss = ~rs.valid
+        if miss.any():
+            rs.registered[miss] = wr.to_scan(rs.origins[miss])
+    timings["resample"] = time.perf_counter() - t3
+    if not np.isfinite(rs.registered).all():
+        raise ScanError("resample", "degenerate", "the registration has non-finite vertices")
+    L = len(q)
+    local = np.asarray(getattr(lm, "local", np.tile(np.eye(4), (L, 1, 1))), dtype=np.float64)
+    return Registration(
+        registered=rs.registered, valid=rs.valid, triangle=rs.triangle,
+        barycentric=rs.barycentric, distance=rs.distance, landmarks=q,
+        landmark_residual=np.asarray(lm.residual, dtype=np.float64),
+        landmark_confidence=np.asarray(getattr(lm, "confidence", np.ones(L)), dtype=np.float64),
+        rigid=np.asarray(lm.rigid, dtype=np.float64), affine=np.asarray(lm.affine, dtype=np.float64),
+        local=local, cleaned_vertices=cl.vertices, cleaned_faces=cl.faces,
+        removed=dict(getattr(cl, "removed", {}) or {}), timings=timings)
