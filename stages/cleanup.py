@@ -61,7 +61,8 @@ class CleanupParams:
     ball_radius_mm : float
         Ball-pivoting radius in mm; 0 lets PyMeshLab pick it from the point density.
     size_range_mm : (float, float)
-        Plausible largest extent of the main component, mm. Outside: ``units``.
+        Plausible largest bounding-box extent of the cleaned scan (after
+        fragment removal), mm. Outside: ``units``.
     min_vertices : int
         Fewer vertices left after cleanup: ``too_little_data``.
     """
@@ -144,7 +145,8 @@ class CleanupResult:
     boundary_edges : int
         Edges used by one face only.
     extent_mm : float
-        Largest bounding-box extent of the largest component, mm.
+        Largest bounding-box extent of the cleaned scan, mm (before spike
+        flattening; fragments excluded).
     """
 
     vertices: np.ndarray
@@ -606,9 +608,9 @@ def _ball_pivoting(points, radius_mm):
 
 # ---------------------------------------------------------------- checks
 
-_UNIT_HINTS = {3: "metres read as mm? try units m", 1: "cm read as mm? try units cm",
-               -1: "mm read as cm? try units mm", -3: "mm read as m? try units mm",
-               -2: "cm read as m? try units cm"}
+_UNIT_HINTS = {3: "metres read as mm? try --units m", 1: "cm read as mm? try --units cm",
+               -1: "mm read as cm? try --units mm", -3: "mm read as m? try --units mm",
+               -2: "cm read as m? try --units cm"}
 
 
 def _check_units(extent, lo, hi, what):
@@ -728,7 +730,9 @@ def cleanup(vertices, faces, params=CleanupParams()):
     v, f, ids, topo, n_small, label, extent = _remove_small_components(
         v, f, ids, topo, params.min_component_ratio)
     removed["small_components"] += n_small
-    _check_units(extent, lo, hi, "the scan's largest component")
+    # all kept components: a scan cut in two by a hole is still one face
+    extent = float(np.ptp(v, axis=0).max())
+    _check_units(extent, lo, hi, "the scan (without fragments)")
     sv = np.linalg.svd(v[:: max(1, len(v) // 5000)] - v.mean(0), compute_uv=False)
     if sv[1] < 1e-6 * sv[0]:
         raise _fail("degenerate", "the scan's points lie on a line")
