@@ -207,11 +207,11 @@ class _Topology:
         s = self._start[self.count == 2]
         return self._order[s], self._order[s + 1]
 
-    def relabel(self, faces):
-        """The same edge table for ``faces`` whose vertices were renamed consistently
-        (split copies): unique edges keep their indices."""
+    def relabel(self, faces, n):
+        """The same edge table for ``faces`` (on ``n`` vertices) whose vertices were
+        renamed consistently (split copies): unique edges keep their indices."""
         t = object.__new__(_Topology)
-        t.faces, t.n = faces, int(faces.max()) + 1 if len(faces) else 0
+        t.faces, t.n = faces, n
         t.eid, t.count, t._order, t._start, t._A = self.eid, self.count, self._order, self._start, None
         a = faces.ravel()
         b = faces[:, [1, 2, 0]].ravel()
@@ -723,8 +723,7 @@ def cleanup(vertices, faces, params=CleanupParams()):
     f, source, n_split = _split_nonmanifold_vertices(topo)
     if n_split:
         v, ids = v[source], ids[source]
-        topo = topo.relabel(f)
-        topo.n = len(v)
+        topo = topo.relabel(f, len(v))
     removed["nonmanifold_vertices"] = n_split
 
     v, f, ids, topo, n_small, label, extent = _remove_small_components(
@@ -771,7 +770,8 @@ def _remove_small_components(v, f, ids, topo, ratio):
         return v, f, ids, topo, 0, label, extent
     keep = keep_comp[label]
     v, f, ids = _keep_vertices(v, f, ids, keep)
-    # removing whole components keeps the order and the face counts of the other edges
+    # removing whole components keeps the order and the face counts of the other
+    # edges (the result has no sorted-order fields: interior_pairs is not available)
     ekeep = keep[topo.lo]
     sub = object.__new__(_Topology)
     sub.faces, sub.n, sub._A = f, len(v), None

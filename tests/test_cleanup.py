@@ -1,5 +1,7 @@
 """Cleanup stage (DESIGN.md §2.1): removals counted right, fragments and spikes
 dealt with, holes left open, inputs untouched, bad input rejected with a reason."""
+import json
+
 import numpy as np
 import pytest
 
@@ -51,7 +53,7 @@ def test_realistic_fragments_removed_holes_kept(realistic, realistic_result):
     before = C.boundary_stats(s.vertices, sub)
     assert r.boundary_edges == before["boundary_edges"]
     assert r.n_holes >= before["n_holes"] - r.removed["nonmanifold_vertices"]
-    n_blobs = sum(d["kind"] == "hole" for d in __import__("json").loads(s.truth["defects"]))
+    n_blobs = sum(d["kind"] == "hole" for d in json.loads(s.truth["defects"]))
     assert r.n_holes >= n_blobs > 0
 
 

@@ -1,5 +1,4 @@
 """Mesh I/O: formats round-trip, every bad file gets its own reason, never a hang."""
-import os
 
 import numpy as np
 import pytest
