@@ -284,3 +284,29 @@ def test_single_defect_found(defect):
     others = {k: x for k, x in r.removed.items()
               if k not in (expect, "unreferenced_vertices") and x}
     assert others == {}
+
+
+def test_holes_counted_and_left_open():
+    v, f = _grid(60, 4.0)
+    centres = v[[15 * 60 + 15, 30 * 60 + 40, 45 * 60 + 20]]
+    cent = v[f].mean(1)
+    hole = (np.linalg.norm(cent[:, None, :2] - centres[None, :, :2], axis=2) < 9.0).any(1)
+    r = C.cleanup(v, f[~hole])
+    assert (r.n_holes, r.n_boundary_loops, r.n_components) == (3, 4, 1)
+    assert r.boundary_edges == C.boundary_stats(v, f[~hole])["boundary_edges"]
+    assert len(r.faces) == (~hole).sum()
+    assert C.boundary_stats(v, f)["n_holes"] == 0
+
+
+def test_spike_scores_single_spike():
+    v, f = _grid(40, 5.0)
+    s0 = C.spike_scores(v, f)
+    assert s0.max() < 0.3
+    w = v.copy()
+    w[820, 2] += 6.0
+    s = C.spike_scores(w, f)
+    assert np.argmax(s) == 820 and s[820] > 1.0
+    assert np.sort(s)[-2] < 0.5 * s[820]
+    r = C.cleanup(w, f)
+    assert r.removed["spikes"] == 1
+    assert abs(r.vertices[820, 2] - v[820, 2]) < 0.5
