@@ -330,7 +330,12 @@ def solve_similarity_batched(src, dst, dst_normals, weights=None, *, groups=None
     m = 7 if scale else 6
     J = J[:, :m]
     b = -np.einsum("ij,ij->i", src - dst, n)
-    A = _group_sum(w[:, None, None] * J[:, :, None] * J[:, None, :], groups, G)
+    P = k // G if G else 0
+    if G and P * G == k and np.array_equal(groups, np.repeat(np.arange(G), P)):
+        Jr = J.reshape(G, P, m)
+        A = np.matmul((Jr * w.reshape(G, P, 1)).transpose(0, 2, 1), Jr)
+    else:
+        A = _group_sum(w[:, None, None] * J[:, :, None] * J[:, None, :], groups, G)
     rhs = _group_sum((w * b)[:, None] * J, groups, G)
     tr = np.trace(A, axis1=1, axis2=2)
     A[:, np.arange(m), np.arange(m)] += (1e-9 * tr / m + 1e-12)[:, None]
@@ -373,7 +378,7 @@ def solve_affine(src, dst, dst_normals, weights=None, *, groups=None, n_groups=N
         ``c_g`` (default: the weighted centroid of the group's sources).
     radius : float or (G,) float, optional
         ``h`` in mm (default: RMS distance of the group's sources to ``c_g``).
-    regularization : float
+    regularization : float or (G,) float
         ``lambda`` (dimensionless; an offset of 1 mm costs like 1 mm of RMS error
         squared times ``lambda``).
     point_weight : float
@@ -417,7 +422,13 @@ def solve_affine(src, dst, dst_normals, weights=None, *, groups=None, n_groups=N
     def gsum(a):
         return _group_sum(a, groups, G)
 
-    A = gsum(wn[:, None, None] * g[:, :, None] * g[:, None, :])
+    P = k // G if G else 0
+    if G and P * G == k and np.array_equal(groups, np.repeat(np.arange(G), P)):
+        # equal-size contiguous groups: batched matrix products, no (k, 12, 12) temporary
+        gw = (g * wn[:, None]).reshape(G, P, 12)
+        A = np.matmul(gw.transpose(0, 2, 1), g.reshape(G, P, 12))
+    else:
+        A = gsum(wn[:, None, None] * g[:, :, None] * g[:, None, :])
     b = gsum(-(wn * r0)[:, None] * g)
     if point_weight:
         U = gsum(wn[:, None, None] * ut[:, :, None] * ut[:, None, :])   # (G, 4, 4)
@@ -425,7 +436,8 @@ def solve_affine(src, dst, dst_normals, weights=None, *, groups=None, n_groups=N
         e = dst - src                                                    # (k, 3)
         b += point_weight * gsum((wn[:, None, None] * e[:, :, None] * ut[:, None, :])
                                  .reshape(k, 12))
-    A[:, np.arange(12), np.arange(12)] += regularization + 1e-9
+    reg = np.broadcast_to(np.asarray(regularization, float), (G,))
+    A[:, np.arange(12), np.arange(12)] += (reg + 1e-9)[:, None]
     theta = np.zeros((G, 12))
     ok = wsum > 0
     if ok.any():

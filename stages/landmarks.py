@@ -84,11 +84,11 @@ class LandmarkParams:
     init_iterations: int = 6
     init_keep: int = 2
     refine_points: int = 300
-    refine_iterations: int = 10
+    refine_iterations: int = 8
     init_max_distance: float = 40.0
     global_points: int = 800
-    rigid_iterations: int = 30
-    affine_iterations: int = 30
+    rigid_iterations: int = 20
+    affine_iterations: int = 15
     affine_regularization: float = 0.01
     affine_point_weight: float = 0.1
     tol: float = 0.01
@@ -98,8 +98,10 @@ class LandmarkParams:
     max_angle: float = 45.0
     trim: float = 0.8
     patch_radius: float = 15.0
-    patch_points: int = 60
-    local_iterations: int = 15
+    pre_patch_radii: tuple = ()
+    coverage_power: float = 0.0
+    patch_points: int = 50
+    local_iterations: int = 10
     local_regularization: float = 0.005
     local_point_weight: float = 0.0
     local_max_distance: float = 6.0
@@ -114,7 +116,7 @@ class LandmarkParams:
     size_ratio_range: tuple = (0.4, 4.0)
     seed: int = 0
 
-    _TUPLES = ("init_yaws", "init_pitches", "depth_offsets", "scale_range",
+    _TUPLES = ("init_yaws", "init_pitches", "depth_offsets", "scale_range", "pre_patch_radii",
                "size_ratio_range")
     _POSITIVE = ("voxel", "grid_step", "grid_extent", "init_max_distance", "max_distance",
                  "min_cutoff", "k_median", "tol", "patch_radius", "local_max_distance",
@@ -405,15 +407,18 @@ def _lcp(T, src, src_n, target, p):
     return m
 
 
-def _patches(ref, p, rng):
-    """Patch point ids, sorted by landmark: (ids (k,), groups (k,))."""
+def _patches(ref, radius, max_points, rng):
+    """Patch point ids (reference vertices within ``radius`` mm of each landmark, at
+    most ``max_points`` each), sorted by landmark: (ids (k,), groups (k,))."""
     tree = cKDTree(ref.vertices)
-    lists = tree.query_ball_point(ref.landmark_points, p.patch_radius)
+    lists = tree.query_ball_point(ref.landmark_points, radius)
     ids, groups = [], []
     for i, lst in enumerate(lists):
         lst = np.asarray(lst, dtype=np.int64)
-        if len(lst) > p.patch_points:
-            lst = np.sort(rng.choice(lst, p.patch_points, replace=False))
+        if len(lst) > max_points:
+            lst = np.sort(rng.choice(lst, max_points, replace=False))
+        elif 0 < len(lst) < max_points:      # equal sizes: batched solves (a few repeats)
+            lst = np.sort(np.r_[lst, rng.choice(lst, max_points - len(lst))])
         ids.append(lst)
         groups.append(np.full(len(lst), i))
     return np.concatenate(ids), np.concatenate(groups)
@@ -601,19 +606,36 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
                     f"RMS {rms:.2f} mm")
 
     # 3. local affine per landmark patch (batched) -----------------------------------
+    # optional coarser passes (pre_patch_radii) first; each pass starts from the
+    # previous one and is regularised towards it; the last uses patch_radius.
     L = len(reference.landmarks)
-    pid, grp = _patches(reference, p, rng)
-    x = icp.apply_transform(G, rv[pid])
-    xn = icp.transform_normals(G, rn[pid])
-    centres = icp.apply_transform(G, reference.landmark_points)
     lopts = dict(max_distance=p.local_max_distance, k_median=p.k_median,
                  min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle)
-    m0 = icp.match(target, x, xn, **lopts)
+    centres = icp.apply_transform(G, reference.landmark_points)
+    Tl = np.tile(np.eye(4), (L, 1, 1))
+    it_local = 0
+    radii = tuple(p.pre_patch_radii) + (p.patch_radius,)
+    for level, radius in enumerate(radii):
+        pid, grp = _patches(reference, radius, p.patch_points, rng)
+        x0 = icp.apply_transform(G, rv[pid])
+        xn0 = icp.transform_normals(G, rn[pid])
+        x = np.einsum("kij,kj->ki", Tl[grp, :3, :3], x0) + Tl[grp, :3, 3]
+        lin = np.linalg.inv(Tl[:, :3, :3]).transpose(0, 2, 1)
+        xn = np.einsum("kij,kj->ki", lin[grp], xn0)
+        xn /= np.linalg.norm(xn, axis=1, keepdims=True)
+        c_now = np.einsum("lij,lj->li", Tl[:, :3, :3], centres) + Tl[:, :3, 3]
+        # patches with little data (holes, border) are held closer to the start
+        _, frac_start = _truncated_residual(icp.match(target, x, xn, **lopts), grp, L,
+                                            p.residual_cap)
+        lam = p.local_regularization / np.maximum(frac_start, 0.1) ** p.coverage_power
+        Tn, m, it = icp.grouped_affine_icp(
+            x, xn, target, grp, L, centres=c_now, radius=radius,
+            regularization=lam, point_weight=p.local_point_weight,
+            n_iter=p.local_iterations, tol=p.tol, **lopts)
+        Tl = Tn @ Tl
+        it_local += it
+    m0 = icp.match(target, x0, xn0, **lopts)         # last patches, global transform
     res0, frac0 = _truncated_residual(m0, grp, L, p.residual_cap)
-    Tl, m, it_local = icp.grouped_affine_icp(
-        x, xn, target, grp, L, centres=centres, radius=p.patch_radius,
-        regularization=p.local_regularization, point_weight=p.local_point_weight,
-        n_iter=p.local_iterations, tol=p.tol, **lopts)
     res1, frac1 = _truncated_residual(m, grp, L, p.residual_cap)
     q_glob = centres
     q_loc = np.einsum("lij,lj->li", Tl[:, :3, :3], centres) + Tl[:, :3, 3]

@@ -159,3 +159,21 @@ def test_solve_affine_batched_matches_single_and_regularisation():
     D = icp.solve_similarity_batched(src, src + [0.5, 0, 0], np.tile([1.0, 0, 0], (k, 1)),
                                      groups=np.repeat([0, 1], k // 2), n_groups=3)
     assert np.allclose(D[0][:3, 3], [0.5, 0, 0], atol=1e-9) and np.allclose(D[2], np.eye(4))
+
+
+def test_batched_solvers_equal_and_unequal_groups_agree():
+    """The equal-size fast path and the general path give the same per-group solves."""
+    rng = np.random.default_rng(4)
+    src = rng.normal(size=(90, 3)) * 10
+    n = rng.normal(size=(90, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    dst = src + rng.normal(0, 0.3, src.shape)
+    w = rng.uniform(0.5, 1.0, 90)
+    for groups in (np.repeat([0, 1, 2], 30), np.repeat([0, 1, 2], [30, 15, 45])):
+        Ta = icp.solve_affine(src, dst, n, w, groups=groups, n_groups=3, regularization=0.1)
+        Ts = icp.solve_similarity_batched(src, dst, n, w, groups=groups, n_groups=3)
+        for g in range(3):
+            i = groups == g
+            assert np.allclose(Ta[g], icp.solve_affine(src[i], dst[i], n[i], w[i],
+                                                       regularization=0.1)[0])
+            assert np.allclose(Ts[g], icp.solve_similarity(src[i], dst[i], n[i], w[i]))
