@@ -19,6 +19,7 @@ regions and Σ = diag(σ²) is exactly the per-region formula of
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 from scipy.spatial import cKDTree
 
 from stages import pca
@@ -199,7 +200,7 @@ def fit_partial(mb, face, valid, beta, L=None):
 
 LENGTH_GRID = (4.0, 8.0, 16.0, 32.0)   # candidate GP length scales ℓ (mm)
 GP_NOISE = 0.05                        # noise / signal variance ratio of the residual GP
-GP_MAX_POINTS = 800                    # valid vertices that carry the residual field
+GP_MAX_POINTS = 400                    # valid vertices that carry the residual field
 
 
 def _gauss(a, b, ell):
@@ -243,14 +244,17 @@ def residual_field(points, valid, residual, labels, lengths=LENGTH_GRID, noise=G
             te, tr = lab == f, lab != f
             if tr.sum() < 3:
                 continue
-            alpha = np.linalg.solve(K[np.ix_(tr, tr)] + noise * np.eye(tr.sum()), d[tr])
+            alpha = scipy.linalg.cho_solve(scipy.linalg.cho_factor(
+                K[np.ix_(tr, tr)] + noise * np.eye(tr.sum()), check_finite=False), d[tr],
+                check_finite=False)
             e += np.sum((K[np.ix_(te, tr)] @ alpha - d[te]) ** 2)
         errs.append(float(e / len(d)))
     j = int(np.argmin(errs))
     if j == 0:
         return np.zeros_like(points), 0.0, np.asarray(errs)
     ell = lengths[j - 1]
-    alpha = np.linalg.solve(_gauss(X, X, ell) + noise * np.eye(len(X)), d)
+    alpha = scipy.linalg.cho_solve(scipy.linalg.cho_factor(
+        _gauss(X, X, ell) + noise * np.eye(len(X)), check_finite=False), d, check_finite=False)
     field = np.vstack([_gauss(points[i:i + 4096], X, ell) @ alpha
                        for i in range(0, len(points), 4096)])
     return field, float(ell), np.asarray(errs)
@@ -300,13 +304,69 @@ class RepairResult:
     iterations: int
 
 
+def _skew_rows(q):
+    """(n, 3) -> (n, 3, 3): the matrices −[q_i]× (d(ω × q_i)/dω)."""
+    z = np.zeros(len(q))
+    return -np.stack([np.stack([z, -q[:, 2], q[:, 1]], 1),
+                      np.stack([q[:, 2], z, -q[:, 0]], 1),
+                      np.stack([-q[:, 1], q[:, 0], z], 1)], 1)
+
+
+def _rodrigues(w):
+    th = np.linalg.norm(w)
+    if th < 1e-15:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+
+
+def _gauss_newton(phi, A, meas, beta, s, R, t, z, n_iter, tol=1e-7):
+    """Joint pose + shape fit in the scan frame (Gauss-Newton).
+
+    Minimises Σ_i ‖s R (φ_i + A_i z) + t − m_i‖² / s² + β ‖z‖² over the similarity
+    (s, R, t) (model -> scan) and the whitened parameters z (w = L z): the regularised
+    fit of DESIGN.md §2.7 with the pose estimated together with the shape.
+
+    phi : (n, 3) mean of the valid vertices; A : (3n, m) whitened basis rows;
+    meas : (n, 3) measured valid vertices (scan frame, mm).
+    Returns s, R, t, z, iterations.
+    """
+    n, m = len(phi), A.shape[1]
+    A3 = A.reshape(n, 3, m)
+    k = 0
+    for k in range(1, n_iter + 1):
+        y = phi + (A @ z).reshape(n, 3)
+        q = s * y @ R.T                                   # rotated, scaled model points
+        r = (meas - q - t).reshape(-1) / s
+        J = np.empty((n, 3, 7 + m))
+        J[:, :, 0:3] = np.eye(3)                          # δt
+        J[:, :, 3:6] = _skew_rows(q)                      # δω (rotation left of R)
+        J[:, :, 6] = q                                    # δ log s
+        J[:, :, 7:] = s * np.einsum("ab,nbm->nam", R, A3)  # δz
+        J = J.reshape(-1, 7 + m) / s
+        H = J.T @ J
+        g = J.T @ r
+        H[7:, 7:] += beta * np.eye(m)
+        g[7:] -= beta * z
+        H[np.arange(7), np.arange(7)] *= 1 + 1e-9
+        d = np.linalg.solve(H, g)
+        t = t + d[0:3]
+        R = _rodrigues(d[3:6]) @ R
+        s = s * np.exp(d[6])
+        z = z + d[7:]
+        if np.sqrt(np.mean(np.sum((J @ d).reshape(n, 3) ** 2, 1))) < tol:
+            break
+    return s, R, t, z, k
+
+
 def repair(model, registered, valid, *, beta=None, keep_measured=True,
-           prior_cov=None, n_iter=10, n_folds=5, seed=0, basis=None):
+           prior_cov=None, n_iter=30, n_folds=5, seed=0, basis=None):
     """Complete a defective registered face from its valid vertices (DESIGN.md §2.7).
 
-    Alternates (i) the similarity registered[valid] -> model face on the valid
-    vertices and (ii) the regularised fit w = (B_vᵀB_v + βΣ⁻¹)⁻¹B_vᵀ(m_v − φ_v), with
-    β chosen by spatial cross-validation over the valid vertices (:func:`choose_beta`)
+    Fits the similarity model -> scan and the regularised parameters together
+    (:func:`_gauss_newton`: w = (B_vᵀB_v + βΣ⁻¹)⁻¹B_vᵀ(m_v − φ_v) at the optimal pose),
+    with β chosen by spatial cross-validation over the valid vertices (:func:`choose_beta`)
     unless given. The model face goes back to the scan frame; valid vertices keep
     their measured position with a smooth transition to the model face
     (:func:`residual_field`, ℓ by the same cross-validation folds).
@@ -319,7 +379,7 @@ def repair(model, registered, valid, *, beta=None, keep_measured=True,
     beta : float, optional, mm²
     keep_measured : bool
     prior_cov : (cK, cK) float, optional, mm²   joint prior Σ (default diag σ²)
-    n_iter : int                alternation rounds (stops earlier on convergence)
+    n_iter : int                Gauss-Newton steps per round (stops earlier on convergence)
     basis : ModelBasis, optional (precomputed :func:`model_basis`)
     Returns
     -------
@@ -335,28 +395,23 @@ def repair(model, registered, valid, *, beta=None, keep_measured=True,
     rows = _rows(vid)
     Bv = mb.basis[rows] @ L
     labels = _spatial_folds(mb.mean[vid], n_folds, seed)
-    target = mb.mean
+    m = Bv.shape[1]
+    xv = x[valid]
+    z = np.zeros(m)
+    # model -> scan similarity (s, R, t); start: the mean face onto the valid part
+    s_, R, t = similarity(mb.mean[valid], xv)
     cv = np.zeros(0)
-    T = None
+    b = beta
     it = 0
-    for it in range(1, n_iter + 1):
-        # fit the model face onto the measurement (noise lives in the scan frame; the
-        # other direction would let the scale shrink towards the prior mean)
-        T_new = invert_similarity(similarity(target[valid], x[valid]))
-        aligned = apply_similarity(T_new, x)
-        r = (aligned - mb.mean)[valid].reshape(-1)
-        b = beta
-        if beta is None:
-            b, cv = choose_beta(Bv, r, labels)
-        m = Bv.shape[1]
-        z = np.linalg.solve(Bv.T @ Bv + b * np.eye(m), Bv.T @ r) if b > 0 else \
-            np.linalg.lstsq(Bv, r, rcond=None)[0]
-        target = mb.mean + (mb.basis @ (L @ z)).reshape(-1, 3)
-        moved = np.inf if T is None else np.sqrt(np.mean(np.sum(
-            (apply_similarity(T_new, x[valid]) - apply_similarity(T, x[valid])) ** 2, 1)))
-        T = T_new
-        if moved < 1e-4:
-            break
+    for rnd in range(2 if beta is None else 1):
+        if beta is None:   # β by cross-validation at the current pose
+            aligned = apply_similarity(invert_similarity((s_, R, t)), x)
+            b, cv = choose_beta(Bv, (aligned - mb.mean)[valid].reshape(-1), labels)
+        s_, R, t, z, k = _gauss_newton(mb.mean[valid], Bv, xv, b, s_, R, t, z, n_iter)
+        it += k
+    T = invert_similarity((s_, R, t))
+    target = mb.mean + (mb.basis @ (L @ z)).reshape(-1, 3)
+    aligned = apply_similarity(T, x)
     W = (L @ z).reshape(mb.shape)
     model_scan = apply_similarity(invert_similarity(T), target)
     ell = 0.0

@@ -1,0 +1,61 @@
+"""``mfm repair SCAN --model STORE --out OUT.ply``: complete a defective scan.
+
+The scan is registered as far as it goes; the model is fitted to the valid
+vertices only with the prior (β by spatial cross-validation over the valid
+vertices unless ``--beta`` is given), the whole face is reconstructed in the
+scan's frame, and the valid part keeps its measured positions with a smooth
+transition to the model. OUT.json beside OUT.ply records β, coverage and the
+parameters.
+"""
+import json
+import os
+
+import click
+
+
+@click.command(name="repair")
+@click.argument("scan", type=click.Path(dir_okay=False))
+@click.option("--model", "store", required=True, help="Store of a build (`mfm build`) holding the model.")
+@click.option("--out", "out", required=True, type=click.Path(dir_okay=False),
+              help="Repaired face (PLY, reference topology, scan frame and units).")
+@click.option("--units", type=click.Choice(["mm", "cm", "m"]), default="mm", show_default=True,
+              help="Units of the scan file's coordinates.")
+@click.option("--beta", type=float, default=None,
+              help="Prior weight β in mm² [default: chosen by cross-validation].")
+@click.option("--model-only", is_flag=True,
+              help="Output the model face alone (valid vertices do not keep their measurement).")
+def command(scan, store, out, units, beta, model_only):
+    """Repair SCAN from its valid part with the model prior and write the whole face."""
+    from pipeline.appcli import load_model, register_file, scan_stem
+    from pipeline.io import write_ply
+    from stages.applications import repair
+    from stages.errors import InputError, ScanError
+
+    if beta is not None and not (beta >= 0):
+        raise InputError(f"--beta must be >= 0, got {beta}")
+    model = load_model(store)
+    stem = scan_stem(scan)
+    try:
+        reg, reference, scale = register_file(scan, units)
+    except ScanError as exc:
+        raise ScanError(exc.stage, exc.reason, "registration failed, so the scan cannot be "
+                        f"repaired: {exc.message}", exc.scan)
+    try:
+        res = repair(model, reg.registered, reg.valid, beta=beta, keep_measured=not model_only)
+    except ScanError as exc:
+        raise exc.with_scan(stem)
+    out_dir = os.path.dirname(os.path.abspath(out))
+    os.makedirs(out_dir, exist_ok=True)
+    write_ply(out, res.vertices / scale, model.faces,
+              comment=f"mfm repair of {stem}: reference topology, scan frame and units")
+    cov = float(reg.valid.mean())
+    doc = {"scan": stem, "coverage": cov, "n_valid": int(reg.valid.sum()),
+           "beta_mm2": res.beta, "beta_chosen_by": "given" if beta is not None else
+           "spatial cross-validation over the valid vertices",
+           "transition_length_mm": res.length, "iterations": res.iterations,
+           "regions": [str(n) for n in model.region_names],
+           "parameter_matrix": res.params.tolist()}
+    with open(os.path.splitext(out)[0] + ".json", "w") as fh:
+        json.dump(doc, fh, indent=1)
+    click.echo(f"{stem}: {100 * cov:.1f}% of the face valid, beta {res.beta:.3g} mm^2, "
+               f"transition {res.length:g} mm -> {out}")

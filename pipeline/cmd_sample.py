@@ -1,0 +1,47 @@
+"""``mfm sample --model STORE --n N --out DIR [--seed S] [--sigma 1.0]``.
+
+Draws N parameter matrices W ~ N(0, σ² diag(σ²_k)) and writes the faces
+(DIR/sample_000.ply, ..., model frame, mm), their parameters (DIR/params.npz) and a
+contact sheet (DIR/contact_sheet.png).
+"""
+import os
+
+import click
+
+
+@click.command(name="sample")
+@click.option("--model", "store", required=True, help="Store of a build (`mfm build`) holding the model.")
+@click.option("--n", "n", type=int, default=8, show_default=True, help="Number of faces.")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Output folder.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
+@click.option("--sigma", type=float, default=1.0, show_default=True,
+              help="Scale of the model's standard deviations (0 = the mean face).")
+@click.option("--sheet-max", type=int, default=24, show_default=True,
+              help="At most this many faces on the contact sheet.")
+def command(store, n, out, seed, sigma, sheet_max):
+    """Draw random plausible faces from the model."""
+    import numpy as np
+
+    from pipeline.appcli import draw_faces, load_model
+    from pipeline.io import write_ply
+    from stages.applications import sample
+    from stages.errors import InputError
+
+    if n < 1:
+        raise InputError(f"--n must be at least 1, got {n}")
+    if not (np.isfinite(sigma) and sigma >= 0):
+        raise InputError(f"--sigma must be finite and >= 0, got {sigma}")
+    model = load_model(store)
+    faces, W = sample(model, n, seed=seed, sigma=sigma)
+    os.makedirs(out, exist_ok=True)
+    width = max(3, len(str(n - 1)))
+    for i, f in enumerate(faces):
+        write_ply(os.path.join(out, f"sample_{i:0{width}d}.ply"), f, model.faces,
+                  comment=f"mfm sample {i} (seed {seed}, sigma {sigma:g}), model frame, mm")
+    np.savez_compressed(os.path.join(out, "params.npz"), params=W, seed=seed, sigma=sigma,
+                        regions=np.asarray([str(r) for r in model.region_names]))
+    k = min(n, max(1, sheet_max))
+    draw_faces(os.path.join(out, "contact_sheet.png"), faces[:k], model.faces,
+               titles=[f"sample {i}" for i in range(k)], ncols=min(k, 6),
+               suptitle=f"{n} samples, seed {seed}, sigma {sigma:g}")
+    click.echo(f"{n} faces (seed {seed}, sigma {sigma:g}) -> {out}")

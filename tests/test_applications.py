@@ -1,0 +1,341 @@
+"""Applications of the model (issue 6): fit, repair, animate, sample; their CLIs.
+
+Test models are built from faces drawn from the ICT identity modes (data
+generation only; the method never sees them)."""
+import json
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.reference import data_path, load_blendshapes, load_reference
+from stages import applications as A
+from stages import pca
+from stages.errors import InputError, ScanError
+from stages.procrustes import apply_similarity
+from stages.regions import regions_from_reference
+
+V = 6706
+
+
+@pytest.fixture(scope="module")
+def ref():
+    return load_reference()
+
+
+@pytest.fixture(scope="module")
+def ict():
+    with data_path("ict_synth_identity.npz").open("rb") as fh:
+        d = np.load(fh)
+        return d["neutral"][:V].astype(np.float64), d["identity_modes"][:, :V].astype(np.float64)
+
+
+def ict_faces(ict, n, seed):
+    neutral, modes = ict
+    w = np.random.default_rng(seed).standard_normal((n, len(modes)))
+    return neutral + np.einsum("nm,mvk->nvk", w, modes)
+
+
+def random_pose(rng):
+    Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    Q *= np.sign(np.linalg.det(Q))
+    return rng.uniform(0.9, 1.1), Q, rng.uniform(-200, 200, 3)
+
+
+@pytest.fixture(scope="module")
+def built(ict, ref):
+    """(build result, model) from 60 ICT faces through the model builder."""
+    from pipeline import modelbuild as mb
+
+    faces = ict_faces(ict, 60, seed=1)
+    rng = np.random.default_rng(2)
+    posed = np.stack([apply_similarity(f, *random_pose(rng)) for f in faces])
+    res = mb.build_from_arrays(posed, None, regions_from_reference(ref), ref,
+                               {"chunk": 30, "fill_rounds": 1, "qc": False})
+    return res, res["model"]
+
+
+@pytest.fixture(scope="module")
+def model(built):
+    return built[1]
+
+
+@pytest.fixture(scope="module")
+def store(built, tmp_path_factory):
+    from pipeline import modelbuild as mb
+    from pipeline.store import open_store
+
+    path = str(tmp_path_factory.mktemp("apps") / "mfm.zarr")
+    mb.write_model(open_store(path, mode="w"), built[0], "test")
+    return path
+
+
+def blobs_mask(ref, rng, frac=0.2):
+    keep = np.zeros(V, bool)
+    while keep.mean() < frac:
+        c = ref.vertices[rng.integers(V)]
+        keep |= np.linalg.norm(ref.vertices - c, axis=1) < rng.uniform(5, 12)
+    return keep
+
+
+def patch_mask(ref, rng, frac=0.2):
+    d = np.linalg.norm(ref.vertices - ref.vertices[rng.integers(V)], axis=1)
+    keep = np.zeros(V, bool)
+    keep[np.argsort(d)[:int(frac * V)]] = True
+    return keep
+
+
+def rms(a, b):
+    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))))
+
+
+# ---------------------------------------------------------------------------
+# fit
+
+
+def test_basis_is_the_blended_reconstruction(model):
+    mb = A.model_basis(model)
+    W = np.random.default_rng(0).standard_normal(mb.shape) * 3
+    np.testing.assert_allclose(mb.mean + (mb.basis @ W.ravel()).reshape(-1, 3),
+                               pca.reconstruct(model, W), atol=1e-9)
+
+
+def test_fit_equals_projecting_the_aligned_face(model, ict):
+    face = ict_faces(ict, 1, seed=99)[0]                     # held out
+    T = random_pose(np.random.default_rng(3))
+    scan = apply_similarity(face, *T)
+    res = A.fit(model, scan)
+    mean = model.mean_face()
+    direct = pca.project(model, apply_similarity(scan, *A.similarity(scan, mean)))
+    assert np.max(np.abs(res.params - direct)) < 1e-6
+    # reconstruction back in the scan frame: the pose is undone exactly
+    back = apply_similarity(pca.reconstruct(model, direct), *A.invert_similarity(res.transform))
+    assert np.max(np.abs(res.reconstruction - back)) < 1e-6
+    # a real fit: far closer to the face than the mean face is
+    mean_scan = apply_similarity(mean, *A.invert_similarity(res.transform))
+    assert res.rms < 0.6 * rms(mean_scan, scan)
+    assert res.rms == pytest.approx(rms(res.reconstruction, scan), rel=1e-9)
+    assert not res.filled.any() and res.variances.shape == res.params.shape
+
+
+def test_fit_fills_missing_vertices_first(model, ict, ref):
+    face = ict_faces(ict, 1, seed=98)[0]
+    valid = ~blobs_mask(ref, np.random.default_rng(4), 0.1)    # 10% missing
+    scan = np.where(valid[:, None], face, np.nan)
+    res = A.fit(model, scan, valid)
+    assert res.filled.sum() == (~valid).sum()
+    full = A.fit(model, face)
+    # nearly the fit of the complete face (the fill is the model's own guess)
+    assert rms(res.reconstruction, full.reconstruction) < 0.6            # mm
+    assert rms(res.reconstruction, full.reconstruction) < 0.2 * rms(model.mean_face(), face)
+    assert res.rms < 1.2 * full.rms
+    assert np.isnan(res.residual[~valid]).all() and np.isfinite(res.rms)
+
+
+# ---------------------------------------------------------------------------
+# repair
+
+
+def test_repair_recovers_a_face_of_the_model_span(model, ref):
+    rng = np.random.default_rng(7)
+    W = pca.sample_parameters(model, 1, rng)[0]
+    truth = apply_similarity(pca.reconstruct(model, W), *random_pose(rng))
+    keep = blobs_mask(ref, rng)
+    res = A.repair(model, np.where(keep[:, None], truth, np.nan), keep)
+    assert rms(res.vertices, truth) < 0.05                    # mm
+    assert rms(res.vertices[~keep], truth[~keep]) < 0.06
+    assert res.beta <= 1e-1 and len(res.cv_errors) == len(A.BETA_GRID)
+
+
+def test_repair_from_one_patch_keeps_it_and_guesses_the_rest(model, ref):
+    rng = np.random.default_rng(8)
+    W = pca.sample_parameters(model, 1, rng)[0]
+    truth = apply_similarity(pca.reconstruct(model, W), *random_pose(rng))
+    keep = patch_mask(ref, rng)
+    res = A.repair(model, np.where(keep[:, None], truth, np.nan), keep)
+    mean = model.mean_face()
+    naive = apply_similarity(mean, *A.similarity(mean[keep], truth[keep]))
+    assert rms(res.vertices[keep], truth[keep]) < 0.05
+    assert rms(res.vertices, truth) < 0.6 * rms(naive, truth)
+
+
+def test_repair_beats_the_aligned_mean_on_new_faces(model, ict, ref):
+    rng = np.random.default_rng(11)
+    ours, naive = [], []
+    for face in ict_faces(ict, 3, seed=50):
+        truth = apply_similarity(face, *random_pose(rng))
+        keep = blobs_mask(ref, rng)
+        meas = truth + rng.normal(0, 0.2, truth.shape)
+        res = A.repair(model, np.where(keep[:, None], meas, np.nan), keep)
+        mean = model.mean_face()
+        fill = apply_similarity(mean, *A.similarity(mean[keep], meas[keep]))
+        ours.append(rms(res.vertices[~keep], truth[~keep]))
+        naive.append(rms(fill[~keep], truth[~keep]))
+        assert res.beta > 1e-2                                 # real faces need the prior
+    assert np.mean(ours) < 0.85 * np.mean(naive)
+
+
+def test_repair_with_no_data_is_a_scan_error(model):
+    with pytest.raises(ScanError, match="too_little_data"):
+        A.repair(model, np.zeros((V, 3)), np.zeros(V, bool))
+    with pytest.raises(InputError):
+        A.repair(model, np.zeros((100, 3)), np.ones(100, bool))
+
+
+# ---------------------------------------------------------------------------
+# animate
+
+
+def test_animate_weight_zero_and_one(ref):
+    names, modes = load_blendshapes()
+    face = ref.vertices + 1.0
+    assert np.array_equal(A.animate(face, ref.vertices, modes, np.zeros(len(names))), face)
+    for j in (0, int(np.flatnonzero(names == "jawOpen")[0])):
+        w = np.zeros(len(names))
+        w[j] = 1.0
+        out = A.animate(ref.vertices, ref.vertices, modes, w)
+        assert np.max(np.abs(out - (ref.vertices + modes[j]))) < 1e-6
+
+
+def test_animate_follows_the_face_pose_and_size(ref):
+    names, modes = load_blendshapes()
+    w = A.expression_weights(names, {"jawOpen": 0.7, "eyeBlink_L": 1.0})
+    T = random_pose(np.random.default_rng(5))
+    out = A.animate(apply_similarity(ref.vertices, *T), ref.vertices, modes, w)
+    expected = apply_similarity(ref.vertices + np.tensordot(w, modes, 1), *T)
+    assert np.max(np.abs(out - expected)) < 1e-6
+
+
+def test_expression_weights_reject_bad_input():
+    names, _ = load_blendshapes()
+    with pytest.raises(InputError, match="jawOpen"):
+        A.expression_weights(names, {"jawOpn": 0.5})
+    for bad in (1.5, -0.1, float("nan")):
+        with pytest.raises(InputError, match="outside"):
+            A.expression_weights(names, {"jawOpen": bad})
+
+
+# ---------------------------------------------------------------------------
+# sample
+
+
+def test_sample_sigma_zero_is_the_mean(model):
+    faces, W = A.sample(model, 3, seed=1, sigma=0.0)
+    assert np.all(W == 0)
+    np.testing.assert_allclose(faces, np.broadcast_to(model.mean_face(), faces.shape), atol=1e-9)
+
+
+def test_sample_statistics_match_the_model_variances(model):
+    n, batch = 4000, 500
+    W = []
+    for seed in range(n // batch):          # batches keep the faces' memory small
+        faces, w = A.sample(model, batch, seed=seed, sigma=1.0)
+        W.append(w)
+    W = np.concatenate(W)
+    var = np.stack([v[:W.shape[1]] for v in model.variances], axis=1)
+    ok = var > 1e-6
+    ratio = W.var(axis=0, ddof=1)[ok] / var[ok]
+    assert np.all(np.abs(ratio - 1) < 5 * np.sqrt(2 / n))       # ~11%, 5 sigma of the estimate
+    assert np.max(np.abs(W.mean(axis=0)) / np.sqrt(np.maximum(var, 1e-12))) < 5 / np.sqrt(n) * 1.5
+    for i in (0, batch - 1):
+        np.testing.assert_allclose(faces[i], pca.reconstruct(model, w[i]), atol=1e-9)
+    half, _ = A.sample(model, 500, seed=3, sigma=0.5)
+    full, _ = A.sample(model, 500, seed=3, sigma=1.0)
+    mean = model.mean_face()
+    np.testing.assert_allclose(half - mean, 0.5 * (full - mean), atol=1e-9)
+
+
+# ---------------------------------------------------------------------------
+# CLIs
+
+
+def run(capsys, *args):
+    with pytest.raises(SystemExit) as exc:
+        main([str(a) for a in args])
+    cap = capsys.readouterr()
+    return exc.value.code, cap.out, cap.err
+
+
+def test_cli_sample_and_animate(store, ref, tmp_path, capsys):
+    from pipeline.appcli import load_model
+    from pipeline.io import read_mesh
+
+    code, out, _ = run(capsys, "sample", "--model", store, "--n", 4, "--out",
+                       tmp_path / "s", "--seed", 3)
+    assert code == 0
+    v, f = read_mesh(tmp_path / "s" / "sample_001.ply")
+    faces, _ = A.sample(load_model(store), 4, seed=3)
+    assert np.max(np.abs(v - faces[1])) < 1e-3 and f.shape == ref.faces.shape
+    assert (tmp_path / "s" / "contact_sheet.png").stat().st_size > 5000
+    code, out, _ = run(capsys, "animate", "--list")
+    assert code == 0 and len(out.split()) == 53 and "jawOpen" in out.split()
+    code, _, err = run(capsys, "animate", tmp_path / "s" / "sample_001.ply", "-e",
+                       "jawOpen=1", "--out", tmp_path / "a.ply", "--strip", tmp_path / "a.png",
+                       "--frames", 3)
+    assert code == 0, err
+    names, modes = load_blendshapes()
+    a, _ = read_mesh(tmp_path / "a.ply")
+    w = A.expression_weights(names, {"jawOpen": 1})
+    assert np.max(np.abs(a - A.animate(v, ref.vertices, modes, w))) < 1e-3
+    assert (tmp_path / "a.png").stat().st_size > 5000
+
+
+def test_cli_fit_and_repair_on_a_synthetic_scan(store, tmp_path, capsys):
+    from data_synth import make_scan
+    from pipeline.appcli import load_model
+    from pipeline.io import read_mesh, write_ply
+
+    scan = make_scan(123, "clean")
+    path = tmp_path / "scan.ply"
+    write_ply(path, scan.vertices, scan.faces)
+    code, out, err = run(capsys, "fit", path, "--model", store, "--out", tmp_path / "fit")
+    assert code == 0, err
+    doc = json.loads((tmp_path / "fit" / "params.json").read_text())
+    reg = np.load(tmp_path / "fit" / "registration.npz")
+    model = load_model(store)
+    direct = A.fit(model, reg["registered"], reg["valid"])
+    assert np.max(np.abs(np.array(doc["parameter_matrix"]) - direct.params)) < 1e-6
+    assert set(doc["parameters"]) == {str(n) for n in model.region_names}
+    rec, _ = read_mesh(tmp_path / "fit" / "reconstruction.ply")
+    assert np.max(np.abs(rec - direct.reconstruction)) < 1e-3
+    truth = scan.truth["reference_vertices"]
+    assert rms(rec, truth) < 6.0 and doc["residual_rms_mm"] == pytest.approx(direct.rms)
+    code, out, err = run(capsys, "repair", path, "--model", store, "--out", tmp_path / "r.ply")
+    assert code == 0, err
+    rep, _ = read_mesh(tmp_path / "r.ply")
+    assert rep.shape == (V, 3) and np.isfinite(rep).all() and rms(rep, truth) < 6.0
+    assert json.loads((tmp_path / "r.json").read_text())["beta_mm2"] > 0
+
+
+def test_cli_bad_input_one_line_exit_2(store, ref, tmp_path, capsys):
+    from pipeline.io import write_ply
+    from pipeline.store import open_store
+
+    empty = str(tmp_path / "empty.zarr")
+    open_store(empty, mode="w")
+    face = tmp_path / "face.ply"
+    write_ply(face, ref.vertices, ref.faces)
+    small = tmp_path / "small.ply"
+    write_ply(small, ref.vertices[:100], np.zeros((0, 3), int))
+    g = np.stack(np.meshgrid(np.linspace(-80, 80, 60), np.linspace(-80, 80, 60)), -1).reshape(-1, 2)
+    plane = tmp_path / "plane.ply"      # a flat sheet: no face at all
+    tri = np.array([[i * 60 + j, i * 60 + j + 1, (i + 1) * 60 + j] for i in range(59)
+                    for j in range(59)])
+    write_ply(plane, np.c_[g, np.zeros(len(g))], tri)
+    cases = [
+        ("sample", "--model", tmp_path / "nowhere.zarr", "--n", 2, "--out", tmp_path / "x"),
+        ("sample", "--model", empty, "--n", 2, "--out", tmp_path / "x"),
+        ("sample", "--model", store, "--n", 0, "--out", tmp_path / "x"),
+        ("sample", "--model", store, "--sigma", -1, "--out", tmp_path / "x"),
+        ("fit", face, "--model", tmp_path / "nowhere.zarr"),
+        ("repair", face, "--model", empty, "--out", tmp_path / "r.ply"),
+        ("repair", plane, "--model", store, "--out", tmp_path / "r.ply"),
+        ("animate", face, "-e", "smileBig=0.5", "--out", tmp_path / "a.ply"),
+        ("animate", face, "-e", "jawOpen=1.5", "--out", tmp_path / "a.ply"),
+        ("animate", face, "-e", "jawOpen", "--out", tmp_path / "a.ply"),
+        ("animate", small, "-e", "jawOpen=0.5", "--out", tmp_path / "a.ply"),
+    ]
+    for case in cases:
+        code, _, err = run(capsys, *case)
+        assert code == 2, (case, err)
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, (case, err)
