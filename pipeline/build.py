@@ -191,18 +191,17 @@ assert tuple(s.name for s in STAGES) == STAGE_NAMES
 
 # ----------------------------------------------------------------------------- the task
 
-def run_task(ctx, scan_id, path, stage, upstream):
-    """Run (or skip) one (scan, stage); never raises for a bad scan.
+def _check(ctx, root, scan_id, path, stage, upstream):
+    """Fingerprint one (scan, stage) and compare with the store.
 
-    ``upstream``: stage -> result dict of the tasks this one reads from. Returns
-    a small dict: scan, stage, status (``done``/``skipped``/``failed``/
-    ``blocked``), output_hash, seconds, fingerprint, reason."""
+    Returns ``(out, params, inputs, key)``; ``out["status"]`` is ``skipped`` (up to
+    date), ``failed`` (a cached deterministic failure, or the inputs cannot be
+    hashed), ``blocked`` (an upstream stage did not finish) or None (must run)."""
     spec = STAGE_INDEX[stage]
     out = dict(scan=scan_id, stage=stage, status="blocked", output_hash=None,
                seconds=0.0, fingerprint=None, reason=None)
     if any(u is None or u.get("status") not in ("done", "skipped") for u in upstream.values()):
-        return out
-    root = task_store(ctx)
+        return out, None, None, None
     try:
         params = _params_dict(ctx.params(stage))
         if spec.name == "cleanup":
@@ -215,19 +214,34 @@ def run_task(ctx, scan_id, path, stage, upstream):
     except Exception as exc:     # unreadable file, bad parameter, missing stage code
         fail = st.record_failure(root, scan_id, stage, exc)
         out.update(status="failed", reason=fail["reason"])
-        return out
-    out["fingerprint"] = key
+        return out, None, None, None
+    out.update(fingerprint=key, status=None)
     attrs = st.stage_attrs(root, scan_id, stage)
     if attrs is not None and attrs.get("fingerprint") == key:
         out.update(status="skipped", output_hash=attrs["output_hash"],
                    seconds=attrs.get("seconds", 0.0))
+        return out, params, inputs, key
+    failure = st.scan_failure(root, scan_id)
+    if failure is not None and failure.get("task") == stage and \
+            failure.get("fingerprint") == key and failure.get("reason") != "exception":
+        out.update(status="failed", reason=failure["reason"], cached=True)
+    return out, params, inputs, key
+
+
+def run_task(ctx, scan_id, path, stage, upstream):
+    """Run (or skip) one (scan, stage); never raises for a bad scan.
+
+    ``upstream``: stage -> result dict of the tasks this one reads from. Returns
+    a small dict: scan, stage, status (``done``/``skipped``/``failed``/
+    ``blocked``), output_hash, seconds, fingerprint, reason."""
+    spec = STAGE_INDEX[stage]
+    root = task_store(ctx)
+    out, params, inputs, key = _check(ctx, root, scan_id, path, stage, upstream)
+    if out["status"] is not None:
         return out
     failure = st.scan_failure(root, scan_id)
     if failure is not None and failure.get("task") == stage:
-        if failure.get("fingerprint") == key and failure.get("reason") != "exception":
-            out.update(status="failed", reason=failure["reason"], cached=True)
-            return out
-        st.clear_failure(root, scan_id)
+        st.clear_failure(root, scan_id)          # retried: inputs, params or code changed
     t0 = time.perf_counter()
     try:
         data = {u: st.read_stage(root, scan_id, u, names)[0] for u, names in spec.reads.items()}
@@ -247,6 +261,35 @@ def run_task(ctx, scan_id, path, stage, upstream):
         return out
     out.update(status="done", output_hash=meta["output_hash"], seconds=seconds)
     return out
+
+
+def plan_scan(ctx, root, scan_id, path):
+    """The results of a scan's stages if nothing needs to run (every stage up to
+    date, or a cached failure), else None. Cheap: file hash + attrs reads."""
+    results = {}
+    for spec in STAGES:
+        up = {u: results[u] for u in spec.reads}
+        out, *_ = _check(ctx, root, scan_id, path, spec.name, up)
+        if out["status"] is None:
+            return None
+        results[spec.name] = out
+    return results
+
+
+def plan(ctx, root, scans, threads=8):
+    """Split ``scans`` into up-to-date ones (``{(sid, stage): result}``) and those
+    with work to do, checking fingerprints in the driver (threads: I/O bound)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(threads) as ex:
+        plans = list(ex.map(lambda sp: plan_scan(ctx, root, *sp), scans))
+    done, todo = {}, []
+    for (sid, path), p in zip(scans, plans):
+        if p is None:
+            todo.append((sid, path))
+        else:
+            done.update({(sid, s): r for s, r in p.items()})
+    return done, todo
 
 
 # ----------------------------------------------------------------------------- the graph
@@ -346,10 +389,11 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
     ctx = BuildContext(store=url, units=catalog["database"]["units"],
                        stages=catalog["stages"], storage_options=storage_options)
     token = fp.hash_bytes(f"{time.time_ns()}-{os.getpid()}".encode())[:10]
-    tasks = build_graph(ctx, scans, token)
-    with sch.Runner(kind, catalog["scheduler"]["workers"], client=client, echo=echo,
-                    progress=progress) as runner:
-        results = runner.run(tasks)
+    results, todo = plan(ctx, root, scans)   # nothing to do -> no cluster is started
+    tasks = build_graph(ctx, todo, token)
+    with sch.Runner(kind if tasks else "synchronous", catalog["scheduler"]["workers"],
+                    client=client, echo=echo, progress=progress) as runner:
+        results.update(runner.run(tasks) if tasks else {})
         for (sid, stage), r in results.items():   # a task that raised: its worker died
             if "error" in r:
                 r.update(scan=sid, stage=stage)

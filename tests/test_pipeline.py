@@ -244,6 +244,12 @@ def test_local_cluster_two_workers(db, tmp_path):
     root = st.open_store(tmp_path / "s.zarr", mode="r")
     pids = {st.stage_attrs(root, s, g)["pid"] for s in ("face0", "face1") for g in STAGES}
     assert os.getpid() not in pids          # the work ran in the worker processes
+    # a rebuild with nothing to do is planned in the driver: no cluster is started
+    said = []
+    res = build(load_catalog(cat), echo=said.append, progress=False, model=False,
+                no_report=True)
+    assert n_done(res) == 0 and res.skipped == {s: 2 for s in STAGES}
+    assert not any("Dask cluster" in m for m in said), said
 
 
 def free_port():
