@@ -281,10 +281,7 @@ def _candidates(query_rows, nearest, starts, tri_ids):
         fcs.append(tri_ids[pos])
     if not rows:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    rows, fcs = np.concatenate(rows), np.concatenate(fcs)
-    key = np.unique(rows * (tri_ids.max() + 1 if len(tri_ids) else 1) + fcs)
-    m = tri_ids.max() + 1 if len(tri_ids) else 1
-    return key // m, key % m
+    return np.concatenate(rows), np.concatenate(fcs)  # duplicates are harmless
 
 
 # ----------------------------------------------------------------------------- ray casting
@@ -357,7 +354,7 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
     kind = np.zeros(V, np.int8)
 
     def consider(ray_idx, face_idx, facing=1.0, tlim=t_max, code=1):
-        """Exact re-intersection of candidate (ray, face) pairs; keep the best per ray.
+        """Exact re-intersection of candidate (ray, face) pairs; keep the smallest |t| per ray.
 
         facing = 1: the triangle's normal must agree with n; -1: oppose it."""
         if len(ray_idx) == 0:
@@ -365,7 +362,7 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         o, d = origins[ray_idx], normals[ray_idx]
         t, b, ok = _line_triangle(o, d, tri_all[face_idx])
         cosang = facing * np.einsum("ij,ij->i", fnormals[face_idx], d)
-        ok &= (np.abs(t) <= tlim) & (cosang >= cos_min) & (best_f[ray_idx] < 0)
+        ok &= (np.abs(t) <= tlim) & (cosang >= cos_min)
         ray_idx, face_idx, t, b = ray_idx[ok], face_idx[ok], t[ok], b[ok]
         if len(ray_idx) == 0:
             return
@@ -373,6 +370,8 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         ray_idx, face_idx, t, b = ray_idx[order], face_idx[order], t[order], b[order]
         first = np.r_[True, ray_idx[1:] != ray_idx[:-1]]
         r, f, t, b = ray_idx[first], face_idx[first], t[first], b[first]
+        better = np.abs(t) < np.abs(best_t[r])
+        r, f, t, b = r[better], f[better], t[better], b[better]
         best_t[r], best_f[r], best_b[r] = t, f, b
         kind[r] = code
 
@@ -396,11 +395,29 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         best_t[rows] = np.einsum("ij,ij->i", pts - origins[rows], normals[rows])
         kind[rows] = code
 
-    # Embree: one cast per line from origin - t_max·n along +n, all hits along it
-    o = origins - t_max * normals
-    fi, ri = intersector.intersects_id(o, normals, multiple_hits=True, return_locations=False)
-    ri, fi = np.asarray(ri, np.int64), np.asarray(fi, np.int64)
-    consider(ri, fi)
+    # Embree: first hits along +n and along -n from the origin; a hit rejected by
+    # its normal is stepped over (re-cast from just beyond it) while |t| <= t_max
+    seen_r, seen_f = [], []
+    for sgn in (1.0, -1.0):
+        idx = np.arange(V)
+        o = origins
+        for _ in range(4):
+            if len(idx) == 0:
+                break
+            f = np.asarray(intersector.intersects_first(o, sgn * normals[idx]), np.int64)
+            hit = f >= 0
+            idx, f = idx[hit], f[hit]
+            if len(idx) == 0:
+                break
+            seen_r.append(idx)
+            seen_f.append(f)
+            consider(idx, f)
+            t, _, _ = _line_triangle(origins[idx], normals[idx], tri_all[f])
+            again = (np.abs(t) < t_max) & (best_f[idx] != f)
+            idx, t = idx[again], t[again]
+            o = origins[idx] + (t + sgn * 1e-4)[:, None] * normals[idx]
+    ri = np.concatenate(seen_r) if seen_r else np.zeros(0, np.int64)
+    fi = np.concatenate(seen_f) if seen_f else np.zeros(0, np.int64)
 
     miss = np.flatnonzero(best_f < 0)
     if len(miss):
@@ -412,8 +429,10 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         consider(rows, fcs)
         # the back of a thin sheet (inner eyelid, inner lip) seen from the front
         if backface_distance > 0:
-            consider(ri, fi, facing=-1.0, tlim=backface_distance, code=3)
-            consider(rows, fcs, facing=-1.0, tlim=backface_distance, code=3)
+            rows, fcs = rows[best_f[rows] < 0], fcs[best_f[rows] < 0]
+            sel = best_f[ri] < 0
+            consider(np.r_[ri[sel], rows], np.r_[fi[sel], fcs], facing=-1.0,
+                     tlim=backface_distance, code=3)
         miss = np.flatnonzero(best_f < 0)
         if len(miss) and max(border_distance, backface_distance) > 0:
             dist, nv = tree.query(origins[miss], k=min(4, len(mesh_vertices)),
@@ -573,9 +592,11 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
     ref_v = np.asarray(reference.vertices, dtype=np.float64)
     ref_n = np.asarray(reference.normals, dtype=np.float64)
     # the scan's triangle winding may be either way round: orient by the nearest hits
-    fi, ri = intersector.intersects_id(ref_v - params.t_max * ref_n, ref_n,
-                                       multiple_hits=False, return_locations=False)
-    if len(fi) and np.median(np.einsum("ij,ij->i", fn[fi], ref_n[ri])) < 0:
+    sub = np.arange(0, len(ref_v), 8)
+    fi = np.asarray(intersector.intersects_first(ref_v[sub] - params.t_max * ref_n[sub],
+                                                 ref_n[sub]), np.int64)
+    ok = fi >= 0
+    if ok.any() and np.median(np.einsum("ij,ij->i", fn[fi[ok]], ref_n[sub][ok])) < 0:
         fn = -fn
 
     origins, dirs = ref_v, ref_n
