@@ -385,7 +385,7 @@ class _Rings:
         # Σ (V_j − c) × (V_k − c) = Σ n_f + (Σ (V_k − V_j)) × (c − V_i)
         N = S + _cross(D, c - vr)
         nn = np.sqrt(np.einsum("ij,ij->i", N, N))
-        ok = (nf >= 3) & (r2 > 0) & (nn > 1e-6 * r2)
+        ok = (nf >= 2) & (r2 > 0) & (nn > 1e-6 * r2)
         score = np.zeros(len(vr))
         dist = np.abs(np.einsum("ij,ij->i", vr[ok] - c[ok], N[ok])) / nn[ok]
         r = np.sqrt(r2)
@@ -393,6 +393,7 @@ class _Rings:
         # a spike: the scale is capped by the median length of the opposite edges
         med = self._median(length, counts)
         score[ok] = dist / np.minimum(r[ok], np.maximum(med[ok], 1e-12 * r[ok]))
+        score[nf == 2] *= 0.5        # a border corner: a plane from 3 points, less evidence
         return score, c, N, nn, r
 
     def opposite_median(self, v, rows=None):
@@ -414,7 +415,8 @@ def spike_scores(vertices, faces, adjacency=None):
     |(v_i − c_i) · n̂_i| / min(r_i, e_i) with r_i the RMS distance of the
     neighbours to c_i and e_i the median length of the ring edges opposite i (the
     cap keeps a spike visible among other spikes, which inflate r_i but touch few
-    ring edges). Vertices with fewer than 3 faces are not judged.
+    ring edges). A vertex in 2 faces (a border corner) scores half; one in a
+    single face is not judged.
 
     Parameters
     ----------
