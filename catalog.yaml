@@ -59,6 +59,8 @@ quality:
   # (stages/quality.py, DESIGN.md §2.6); lengths in mm
   min_coverage: 0.42           # fraction of reference vertices found on the scan ...
   coverage_distance: 2.0       # ... within this distance along their normal
+  min_fit_coverage: 0.6        # fraction of reference vertices placed by the global landmark
+  fit_coverage_distance: 5.0   # fit within this distance of the scan (needs no resampling)
   max_landmark_median: 2.6     # median per-landmark ICP residual (capped at landmarks.residual_cap)
   max_landmark_worst: 8.0      # worst per-landmark ICP residual
   max_registration_residual: 2.0   # median |t| of the resampling hits

@@ -26,7 +26,7 @@ STAGES = ("cleanup", "landmarks", "warp", "resample")
 STATUSES = ("ok", "flagged", "failed", "pending")
 MAX_THUMBNAILS = 30
 DEFAULT_OUTLIER_P = 1e-4
-QC_VERSION = "1"
+QC_VERSION = "2"
 
 
 class SchemaError(InputError):
@@ -45,6 +45,7 @@ SCHEMA = {
     "cleanup_removed_fraction": dict(kind="float", nullable=True, min=0, max=1),
     "coverage": dict(kind="float", nullable=True, min=0, max=1),
     "supported": dict(kind="float", nullable=True, min=0, max=1),
+    "fit_coverage": dict(kind="float", nullable=True, min=0, max=1),
     "landmark_median": dict(kind="float", nullable=True, min=0),
     "landmark_worst": dict(kind="float", nullable=True, min=0),
     "worst_landmark": dict(kind="float", nullable=True, min=0, max=67),
@@ -148,6 +149,8 @@ def scan_quality(root, scan_id, th, reference=None):
     if _committed(root, scan_id, "landmarks"):
         lm, _ = S.read_stage(root, scan_id, "landmarks")
         kw["landmark_residual"] = lm.get("residual")
+        if lm.get("affine") is not None and lm.get("rigid") is not None:
+            kw["global_transform"] = np.asarray(lm["affine"]) @ np.asarray(lm["rigid"])
     if _committed(root, scan_id, "resample"):
         res, _ = S.read_stage(root, scan_id, "resample")
         kw.update(registered=res["registered"], valid=res["valid"],
@@ -264,6 +267,7 @@ def scan_rows(root, catalog=None):
                    cleanup_removed_fraction=_num(q.get("cleanup_removed_fraction")),
                    coverage=_num(q.get("coverage")),
                    supported=_num(q.get("supported")),
+                   fit_coverage=_num(q.get("fit_coverage")),
                    landmark_median=_num(q.get("landmark_median")),
                    landmark_worst=_num(q.get("landmark_worst")),
                    worst_landmark=_num(q.get("landmark_worst_index"), 0),

@@ -15,7 +15,8 @@ import numpy as np
 # reason codes written to a scan's ``flags`` (one per rule)
 REASONS = {
     "low_coverage": "fraction of reference vertices found on the scan within coverage_distance "
-                    "below min_coverage",
+                    "below min_coverage, or near it after the global landmark fit below "
+                    "min_fit_coverage",
     "landmark_residual": "median or worst landmark residual above its bound",
     "registration_residual": "median registered-to-scan distance above its bound",
     "double_surface": "rays along the face normals meet the scan twice (two copies of the face)",
@@ -37,7 +38,9 @@ class QualityThresholds:
 
     min_coverage: float = 0.42
     coverage_distance: float = 2.0
-    max_landmark_median: float = 2.0
+    min_fit_coverage: float = 0.6
+    fit_coverage_distance: float = 5.0
+    max_landmark_median: float = 2.6
     max_landmark_worst: float = 8.0
     max_registration_residual: float = 2.0
     max_double_surface: float = 0.15
@@ -162,8 +165,9 @@ def similarity_scale(points, reference_points):
 
 
 def quality_signals(*, reference_vertices, reference_faces, registered=None, valid=None,
-                    distance=None, landmark_residual=None, removed=None, n_input_vertices=None,
-                    scan_vertices=None, scan_faces=None, thresholds=None):
+                    distance=None, landmark_residual=None, global_transform=None, removed=None,
+                    n_input_vertices=None, scan_vertices=None, scan_faces=None,
+                    thresholds=None):
     """The QC signals of one scan (any input may be missing: its signals are then nan).
 
     Parameters
@@ -178,6 +182,9 @@ def quality_signals(*, reference_vertices, reference_faces, registered=None, val
         |t| of each resampling hit (mm): the registration residual, warped reference to scan.
     landmark_residual : (L,) float, optional
         Per-landmark ICP residual (mm, §2.2).
+    global_transform : (4, 4) float, optional
+        The landmark stage's global fit T_a · T_r (reference -> scan, §2.2): with the
+        scan, gives ``fit_coverage``, a coverage that needs no resampling.
     removed : dict[str, int], optional
         Cleanup removal counts (§2.1); the kinds in ``REMOVED_VERTEX_KINDS`` are summed.
     n_input_vertices : int, optional
@@ -192,8 +199,9 @@ def quality_signals(*, reference_vertices, reference_faces, registered=None, val
     dict of plain floats/ints: coverage (valid fraction), supported (fraction valid with
     |t| <= coverage_distance: a far hit is weak evidence), landmark_median, landmark_worst,
     landmark_worst_index, registration_residual (median |t| over valid vertices),
-    registration_p95, double_surface, scale, cleanup_removed, cleanup_removed_fraction
-    (nan / -1 where an input is missing).
+    registration_p95, fit_coverage (fraction of reference vertices mapped by the global fit
+    to within fit_coverage_distance of a scan vertex), double_surface, scale, cleanup_removed,
+    cleanup_removed_fraction (nan / -1 where an input is missing).
     """
     th = thresholds or QualityThresholds()
     nan = float("nan")
@@ -228,6 +236,17 @@ def quality_signals(*, reference_vertices, reference_faces, registered=None, val
     out["registration_residual"] = float(np.median(d)) if len(d) else nan
     out["registration_p95"] = float(np.percentile(d, 95)) if len(d) else nan
 
+    out["fit_coverage"] = nan
+    if global_transform is not None and scan_vertices is not None and len(scan_vertices):
+        from scipy.spatial import cKDTree
+
+        A = np.asarray(global_transform, dtype=np.float64)
+        if A.shape == (4, 4) and np.isfinite(A).all():
+            placed = ref @ A[:3, :3].T + A[:3, 3]
+            d, _ = cKDTree(np.asarray(scan_vertices, dtype=np.float64)).query(
+                placed, distance_upper_bound=th.fit_coverage_distance)
+            out["fit_coverage"] = float(np.mean(d <= th.fit_coverage_distance))
+
     if scan_vertices is not None and scan_faces is not None and len(scan_faces):
         sv = np.asarray(scan_vertices, dtype=np.float64)
         out["double_surface"] = double_surface_fraction(
@@ -255,7 +274,8 @@ def flag_reasons(signals, thresholds):
     s, t = signals, thresholds
     g = lambda k: float(s.get(k, float("nan")))  # noqa: E731
     reasons = []
-    if np.fmin(g("coverage"), g("supported")) < t.min_coverage:  # fmin ignores a nan
+    if (np.fmin(g("coverage"), g("supported")) < t.min_coverage  # fmin ignores a nan
+            or g("fit_coverage") < t.min_fit_coverage):
         reasons.append("low_coverage")
     if g("landmark_median") > t.max_landmark_median or g("landmark_worst") > t.max_landmark_worst:
         reasons.append("landmark_residual")

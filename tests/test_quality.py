@@ -57,6 +57,24 @@ def test_far_hits_do_not_count_as_coverage(ref):
     assert flag_reasons(s, QualityThresholds()) == ["low_coverage", "registration_residual"]
 
 
+def test_fit_coverage_without_resampling(ref):
+    """Most of the face missing: the reference placed by the global fit finds no scan nearby."""
+    rng = np.random.default_rng(4)
+    v, f, R, t = _scan_of(ref, rng)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    full = quality_signals(reference_vertices=ref.vertices, reference_faces=ref.faces,
+                           scan_vertices=v, scan_faces=f, global_transform=T)
+    assert full["fit_coverage"] > 0.99 and flag_reasons(full, QualityThresholds()) == []
+    chin = ref.vertices[ref.landmarks[8]]
+    keep = np.linalg.norm(ref.vertices - chin, axis=1) < 40.0          # ~10% of the face
+    part = quality_signals(reference_vertices=ref.vertices, reference_faces=ref.faces,
+                           scan_vertices=v[keep], scan_faces=np.zeros((0, 3), int),
+                           global_transform=T)
+    assert part["fit_coverage"] < 0.3
+    assert flag_reasons(part, QualityThresholds()) == ["low_coverage"]
+
+
 def test_double_surface_scan_is_flagged(ref):
     """Two copies of the face 40 mm apart (misaligned views) vs the single face."""
     rng = np.random.default_rng(1)

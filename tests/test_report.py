@@ -21,6 +21,16 @@ CHROMIUM = "/usr/bin/chromium"
 N_GOOD = 4
 
 
+def _affine_fit(target):
+    """The affine (4, 4) mapping the reference onto ``target`` (stands in for T_a T_r)."""
+    ref = load_reference().vertices
+    X = np.c_[ref, np.ones(len(ref))]
+    M = np.linalg.lstsq(X, target, rcond=None)[0]
+    T = np.eye(4)
+    T[:3, :] = M.T
+    return T
+
+
 def _write_registered(root, sid, scan, rng, offset=None):
     """Commit cleanup/landmarks/warp/resample outputs made from the scan's truth."""
     v, f = scan.vertices, scan.faces
@@ -32,7 +42,9 @@ def _write_registered(root, sid, scan, rng, offset=None):
                    "n_vertices_read": len(v) + 30}, "fp-c")
     lm = t["landmarks"] + rng.normal(0, 0.5, t["landmarks"].shape)
     S.write_stage(root, sid, "landmarks", {"landmarks": lm,
-                                           "residual": np.abs(rng.normal(0.6, 0.3, 68))},
+                                           "residual": np.abs(rng.normal(0.6, 0.3, 68)),
+                                           "rigid": _affine_fit(t["reference_vertices"]),
+                                           "affine": np.eye(4)},
                   {"seconds": 2.0}, "fp-l")
     S.write_stage(root, sid, "warp", {"vertices": v}, {"seconds": 0.1}, "fp-w")
     valid = t["covered"]
@@ -84,6 +96,7 @@ def test_quality_flags_in_store(store):
     a = S.scan_attrs(root, "good0")
     assert a["flags"] == ["model_outlier: p=1e-6"]          # the model's flag is kept
     assert 0.5 < a["quality"]["coverage"] < 0.9
+    assert 0.6 < a["quality"]["fit_coverage"] <= 1.0
     assert a["quality"]["cleanup_removed"] == 42
     # unchanged stages and thresholds: nothing recomputed; stricter thresholds: all again
     assert apply_quality_flags(root, {"quality": {}}, S.list_scans(root)) == {}
