@@ -148,3 +148,13 @@ def test_global_model_and_truncate_shapes():
     np.testing.assert_allclose(P.T @ P, np.eye(9), atol=1e-10)
     assert pca.truncate(model, 3).components[1].shape[1] == 3
     np.testing.assert_allclose(g.mean_face(), faces.mean(0), atol=1e-10)
+
+
+def test_align_to_model_undoes_a_pose():
+    model, faces, rng = tiny_model(n_faces=8, c=5)
+    target = model.mean_face()
+    s, R, t = random_similarity(rng)
+    posed = apply_similarity(target, s, R, t)
+    aligned, (s2, _, _) = pca.align_to_model(model, posed)
+    np.testing.assert_allclose(aligned, target, atol=1e-8)
+    assert abs(s2 * s - 1) < 1e-10
