@@ -16,13 +16,20 @@ Per scan (one JSON line) and summarised (last line):
 """
 import argparse
 import json
+import os
+import sys
 import time
 
-import numpy as np
+# run as a script, this folder comes first on sys.path and benchmarks/pipeline.py
+# would shadow the ``pipeline`` package
+_here = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _here]
 
-from data_synth.database import make_scan
-from data_synth.defects import FRAGMENT, SPIKE, SURFACE, surface_distance
-from stages.cleanup import boundary_stats, cleanup
+import numpy as np  # noqa: E402
+
+from data_synth.database import make_scan  # noqa: E402
+from data_synth.defects import FRAGMENT, SPIKE, SURFACE, surface_distance  # noqa: E402
+from stages.cleanup import boundary_stats, cleanup  # noqa: E402
 
 
 def evaluate(s, r):

@@ -437,23 +437,24 @@ def spike_scores(vertices, faces, adjacency=None):
     return _Rings(faces, A).scores(vertices)[0]
 
 
-def _local_max(score, A):
-    """(n,) bool: score ≥ every neighbour's score (isolated vertices: True)."""
-    nb = score[A.indices]
-    start = A.indptr[:-1]
-    has = np.diff(A.indptr) > 0
-    m = np.zeros(len(score))
-    m[has] = np.maximum.reduceat(nb, start[has]) if len(nb) else 0.0
-    return score >= m
-
-
 def _detect_spikes(score, A, threshold):
-    """Spike candidates: above the threshold and the local maximum of the score.
+    """(n,) bool spikes: above the threshold and the local maximum of the score.
 
     A spike also lifts the scores of its neighbours (they have it in their
     ring); taking only local maxima leaves them alone, later passes catch
     clustered spikes one by one."""
-    return (score > threshold) & _local_max(score, A)
+    hit = score > threshold
+    cand = np.flatnonzero(hit)
+    if len(cand) == 0:
+        return hit
+    sub = A[cand]
+    counts = np.diff(sub.indptr)
+    has = counts > 0
+    best = np.zeros(len(cand))
+    if sub.nnz:
+        best[has] = np.maximum.reduceat(score[sub.indices], sub.indptr[:-1][has])
+    hit[cand] = score[cand] >= best
+    return hit
 
 
 def _flatten_spikes(vertices, faces, A, threshold, passes):
