@@ -173,13 +173,10 @@ def register(vertices, faces, reference, params=RegistrationParams()):
               confidence=getattr(lm, "confidence", None))
     t3 = time.perf_counter()
     timings["warp"] = t3 - t2
-    fill = wr.to_scan(reference.vertices)
-    rs = resample(wr.vertices, cl.faces, cl.vertices, reference, params.resample, fill=fill)
-    if params.resample.method == "refined":
-        # missing vertices: the refined reference position carried back to the scan
-        miss = ~rs.valid
-        if miss.any():
-            rs.registered[miss] = wr.to_scan(rs.origins[miss])
+    # missing vertices: their ray origin (the reference, or the refined reference)
+    # carried back into the scan frame by the inverse warp
+    rs = resample(wr.vertices, cl.faces, cl.vertices, reference, params.resample,
+                  fill=wr.to_scan)
     timings["resample"] = time.perf_counter() - t3
     if not np.isfinite(rs.registered).all():
         raise ScanError("resample", "degenerate", "the registration has non-finite vertices")

@@ -551,9 +551,12 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
         The unwarped scan (scan frame), mm.
     reference : stages.reference.Reference
     params : ResampleParams
-    fill : (V, 3) float, optional
-        Positions (scan frame, mm) for missing vertices (e.g. the reference
-        carried back by the inverse warp); NaN if not given.
+    fill : (V, 3) float or callable, optional
+        Positions (scan frame, mm) for missing vertices, e.g. the reference
+        carried back by the inverse warp; or a function mapping (k, 3) points
+        of the warped frame to the scan frame (``WarpResult.to_scan``), applied
+        to the ray origins of the missing vertices (the reference, or the
+        refined reference). NaN if not given.
 
     Returns
     -------
@@ -581,7 +584,7 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
         raise ValueError("faces index out of range")
     F = F.astype(np.int64)
     V = reference.n_vertices
-    if fill is not None:
+    if fill is not None and not callable(fill):
         fill = np.asarray(fill, dtype=np.float64)
         if fill.shape != (V, 3):
             raise ValueError(f"fill must have shape ({V}, 3), got {fill.shape}")
@@ -621,7 +624,10 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
                             f"(allowed {params.max_residual:g} mm): landmarks misplaced or not a face")
     registered = np.full((V, 3), np.nan)
     registered[valid] = np.einsum("ij,ijk->ik", bary[valid], S[F[tri[valid]]])
-    if fill is not None:
+    if callable(fill):
+        if (~valid).any():
+            registered[~valid] = np.asarray(fill(origins[~valid]), dtype=np.float64)
+    elif fill is not None:
         registered[~valid] = fill[~valid]
     return ResampleResult(registered=registered, valid=valid, triangle=tri, barycentric=bary,
                           distance=t, origins=origins, kind=kind)

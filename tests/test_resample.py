@@ -73,6 +73,9 @@ def test_holes_stay_missing(ref):
     r2 = resample(v, f[~hole], v, ref, ResampleParams(method="paper", border_distance=1.0), fill=fill)
     np.testing.assert_array_equal(r2.valid, r.valid)
     np.testing.assert_allclose(r2.registered[~r.valid], fill[~r.valid])
+    r3 = resample(v, f[~hole], v, ref, ResampleParams(method="paper", border_distance=1.0),
+                  fill=lambda p: p + 100.0)
+    np.testing.assert_allclose(r3.registered[~r.valid], fill[~r.valid])
     # a rim vertex just beside the hole is taken from the closest point only within border_distance
     r0 = resample(v, f[~hole], v, ref, ResampleParams(method="paper", border_distance=0.0))
     assert r0.valid.sum() <= r.valid.sum()
