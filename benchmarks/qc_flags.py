@@ -25,6 +25,11 @@ import time
 
 import numpy as np
 
+# run as a script, this folder comes first on sys.path and its pipeline.py would shadow
+# the package
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
+
 # reason codes that count as "the right reason" for each injected defect
 EXPECTED = {
     "bad_nonface": {"not_a_face", "landmark_residual", "registration_residual", "low_coverage",
