@@ -82,10 +82,12 @@ class LandmarkParams:
     coarse_keep: int = 24
     init_points: int = 100
     init_iterations: int = 6
-    init_keep: int = 2
+    init_keep: int = 3
     refine_points: int = 300
     refine_iterations: int = 8
     init_max_distance: float = 40.0
+    init_scale: bool = False
+    init_scale_range: tuple = (0.8, 1.25)
     global_points: int = 800
     rigid_iterations: int = 20
     affine_iterations: int = 15
@@ -117,6 +119,7 @@ class LandmarkParams:
     seed: int = 0
 
     _TUPLES = ("init_yaws", "init_pitches", "depth_offsets", "scale_range", "pre_patch_radii",
+               "init_scale_range",
                "size_ratio_range")
     _POSITIVE = ("voxel", "grid_step", "grid_extent", "init_max_distance", "max_distance",
                  "min_cutoff", "k_median", "tol", "patch_radius", "local_max_distance",
@@ -391,8 +394,16 @@ def _batched_icp(Ts, src, src_n, target, n_iter, p):
         ok &= (dd <= cut[:, None]).ravel()
         D = icp.solve_similarity_batched(x, target.vertices[jj], target.normals[jj],
                                          ok.astype(float), groups=groups, n_groups=C,
-                                         scale=False)
+                                         scale=p.init_scale)
         Ts = D @ Ts
+        # keep the scale within init_scale_range (about the moved sources' centroid)
+        sc = np.cbrt(np.abs(np.linalg.det(Ts[:, :3, :3])))
+        lo, hi = p.init_scale_range
+        fix = np.clip(sc, lo, hi) / sc
+        if (fix != 1).any():
+            cen = x.reshape(C, k, 3).mean(1)
+            Ts[:, :3, :3] *= fix[:, None, None]
+            Ts[:, :3, 3] = fix[:, None] * Ts[:, :3, 3] + (1 - fix)[:, None] * cen
     score = (ok & (d <= p.face_inlier_distance)).reshape(C, k).mean(1)
     s = np.cbrt(np.abs(np.linalg.det(Ts[:, :3, :3])))
     score[(s < p.scale_range[0]) | (s > p.scale_range[1])] = -1.0
@@ -547,27 +558,24 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         targets += [tg] * len(Ts)
     cands = np.concatenate(cands)
     scores = np.concatenate(scores)
-    order = np.argsort(-scores, kind="stable")[:p.init_keep]
+    order = [ci for ci in np.argsort(-scores, kind="stable")[:p.init_keep] if scores[ci] >= 0]
+    if not order:
+        raise _fail("not_a_face", "no start pose of the reference fits the scan")
     opts = dict(k_median=p.k_median, min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle,
                 trim=p.trim)
     best = None
     for ci in order:
-        if scores[ci] < 0:
-            continue
-        r = icp.icp(rv[rsel], rn[rsel], targets[ci], cands[ci], model="rigid",
-                    n_iter=p.refine_iterations, tol=p.tol, max_distance=p.init_max_distance,
-                    **opts)
-        m = _lcp(r.transform, rv[rsel], rn[rsel], targets[ci], p)
-        score = m.inlier_fraction
-        if best is None or score > best[0]:
-            best = (score, r, targets[ci])
-    if best is None:
-        raise _fail("not_a_face", "no start pose of the reference fits the scan")
+        Tr, _ = _batched_icp(cands[ci][None], rv[rsel], rn[rsel], targets[ci],
+                             p.refine_iterations, p)
+        # a short similarity ICP for each of the best starts; keep the best fit
+        r = icp.icp(rv[rsel], rn[rsel], targets[ci], Tr[0], model="similarity",
+                    n_iter=p.refine_iterations, tol=p.tol, max_distance=p.max_distance, **opts)
+        sc = _lcp(r.transform, rv[rsel], rn[rsel], targets[ci], p).inlier_fraction
+        if best is None or sc > best[0]:
+            best = (sc, r, targets[ci])
     target = best[2]
-    best = (best[1], best[2])
-
-    # 1. rigid (similarity) ICP -------------------------------------------------
-    rig = icp.icp(rv[gsel], rn[gsel], target, best[0].transform, model="similarity",
+    # 1. rigid (similarity) ICP -------------------------------------------------------
+    rig = icp.icp(rv[gsel], rn[gsel], target, best[1].transform, model="similarity",
                   n_iter=p.rigid_iterations, tol=p.tol, max_distance=p.max_distance, **opts)
     T_r = rig.transform
     scale = float(np.cbrt(abs(np.linalg.det(T_r[:3, :3]))))
