@@ -45,14 +45,16 @@ class CleanupParams:
         of the largest component's diagonal is a floating fragment and removed.
     spike_threshold : float
         A vertex is a spike when its distance to the plane of its 1-ring
-        neighbours exceeds ``spike_threshold`` times the ring's RMS radius (capped
-        by the median length of the ring's edges), and its score is the largest among its
-        neighbours (dimensionless; smooth range-scan surfaces score < 0.5).
+        neighbours exceeds ``spike_threshold`` times the ring's RMS radius
+        (capped by the median length of the ring's edges) and its score is the
+        largest among its neighbours (dimensionless; see :func:`spike_scores`;
+        smooth range-scan surfaces with 0.2 mm noise score < 0.5).
     spike_passes : int
         Detection rounds (clustered spikes are caught in later rounds). 0 disables.
     spike_action : str
-        ``"flatten"`` (default): project a spike onto its neighbours' plane (the
-        vertex is kept, its wrong depth is replaced; no hole is created).
+        ``"flatten"`` (default): move a spike onto its neighbours' plane, inside
+        its ring (the vertex is kept, its wrong depth is replaced by the local
+        surface; no hole is created, the registration sees a continuous surface).
         ``"remove"``: delete the spike vertex and its faces (leaves a small hole).
     mesh_point_clouds : bool
         A scan without faces is meshed by PyMeshLab ball pivoting when True; when
@@ -140,8 +142,8 @@ class CleanupResult:
     n_boundary_loops : int
         Closed boundary loops of the cleaned mesh (outer borders and holes).
     n_holes : int
-        Boundary loops that are not the outer border of their component (the
-        longest loop of each component is taken as its border).
+        Boundary loops that are not an outer border: loops minus one per
+        component that has a boundary.
     boundary_edges : int
         Edges used by one face only.
     extent_mm : float
