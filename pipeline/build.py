@@ -347,8 +347,10 @@ def prepare_database(catalog, echo=print):
                              f"synthetic data generator is not available ({exc})")
         echo(f"mfm build: no scans at {catalog['database']['scans']}; writing {syn['n']} "
              f"synthetic {syn['profile']} scans to {syn['out']}")
+        from .scheduler import default_workers
+
         write_database(syn["out"], syn["n"], seed=syn["seed"], profile=syn["profile"],
-                       progress=True)
+                       progress=True, workers=default_workers())
         scans = find_scans(catalog)
     if not scans:
         raise InputError(f"no scan files match {catalog['database']['scans']!r}")
