@@ -200,11 +200,12 @@ def boundary_vertices(n_vertices, faces):
     return out
 
 
-def _line_triangle(origins, dirs, tri):
+def _line_triangle(origins, dirs, tri, eps=1e-9):
     """Exact (float64) line/triangle intersection, Möller–Trumbore, vectorised.
 
     origins, dirs : (k, 3); tri : (k, 3, 3). Returns t (k,), barycentric (k, 3)
-    (weights of the three corners) and ok (k,) (non-parallel and inside within 1e-9).
+    (weights of the three corners, clipped to the triangle) and ok (k,)
+    (non-parallel and inside within ``eps`` in barycentric units).
     """
     e1 = tri[:, 1] - tri[:, 0]
     e2 = tri[:, 2] - tri[:, 0]
@@ -218,7 +219,6 @@ def _line_triangle(origins, dirs, tri):
     v = np.einsum("ij,ij->i", dirs, qv) * inv
     t = np.einsum("ij,ij->i", e2, qv) * inv
     bary = np.stack([1.0 - u - v, u, v], axis=1)
-    eps = 1e-9
     ok = good & (bary >= -eps).all(1)
     bary = np.clip(bary, 0.0, None)
     s = bary.sum(1, keepdims=True)
@@ -353,14 +353,15 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
     best_b = np.zeros((V, 3))
     kind = np.zeros(V, np.int8)
 
-    def consider(ray_idx, face_idx, facing=1.0, tlim=t_max, code=1):
+    def consider(ray_idx, face_idx, facing=1.0, tlim=t_max, code=1, eps=1e-9):
         """Exact re-intersection of candidate (ray, face) pairs; keep the smallest |t| per ray.
 
-        facing = 1: the triangle's normal must agree with n; -1: oppose it."""
+        facing = 1: the triangle's normal must agree with n; -1: oppose it. Hits
+        Embree reported get a small tolerance ``eps`` (float32 hits on an edge)."""
         if len(ray_idx) == 0:
             return
         o, d = origins[ray_idx], normals[ray_idx]
-        t, b, ok = _line_triangle(o, d, tri_all[face_idx])
+        t, b, ok = _line_triangle(o, d, tri_all[face_idx], eps)
         cosang = facing * np.einsum("ij,ij->i", fnormals[face_idx], d)
         ok &= (np.abs(t) <= tlim) & (cosang >= cos_min)
         ray_idx, face_idx, t, b = ray_idx[ok], face_idx[ok], t[ok], b[ok]
@@ -411,7 +412,7 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
                 break
             seen_r.append(idx)
             seen_f.append(f)
-            consider(idx, f)
+            consider(idx, f, eps=1e-5)
             t, _, _ = _line_triangle(origins[idx], normals[idx], tri_all[f])
             again = (np.abs(t) < t_max) & (best_f[idx] != f)
             idx, t = idx[again], t[again]
@@ -431,8 +432,8 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         if backface_distance > 0:
             rows, fcs = rows[best_f[rows] < 0], fcs[best_f[rows] < 0]
             sel = best_f[ri] < 0
-            consider(np.r_[ri[sel], rows], np.r_[fi[sel], fcs], facing=-1.0,
-                     tlim=backface_distance, code=3)
+            consider(ri[sel], fi[sel], facing=-1.0, tlim=backface_distance, code=3, eps=1e-5)
+            consider(rows, fcs, facing=-1.0, tlim=backface_distance, code=3)
         miss = np.flatnonzero(best_f < 0)
         if len(miss) and max(border_distance, backface_distance) > 0:
             dist, nv = tree.query(origins[miss], k=min(4, len(mesh_vertices)),
