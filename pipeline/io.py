@@ -257,8 +257,17 @@ def write_ply(path, vertices, faces=None, *, vertex_colors=None, comment=None):
     comment : str, optional
         One header comment line.
     """
-    v = np.ascontiguousarray(vertices, dtype="<f4").reshape(-1, 3)
-    f = np.zeros((0, 3), "<i4") if faces is None else np.asarray(faces, "<i4").reshape(-1, 3)
+    vertices = np.asarray(vertices)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (n, 3), got {vertices.shape}")
+    v = np.ascontiguousarray(vertices, dtype="<f4")
+    if faces is None or np.size(faces) == 0:
+        f = np.zeros((0, 3), "<i4")
+    else:
+        faces = np.asarray(faces)
+        if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
+            raise ValueError(f"faces must be an (m, 3) integer array, got {faces.shape} {faces.dtype}")
+        f = np.asarray(faces, "<i4")
     head = ["ply", "format binary_little_endian 1.0"]
     if comment:
         head.append("comment " + comment.replace("\n", " "))

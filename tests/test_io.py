@@ -144,3 +144,14 @@ def test_point_cloud_reads_without_faces(tmp_path, mesh):
     write_ply(tmp_path / "p.ply", v)
     v2, f2 = read_mesh(tmp_path / "p.ply")
     assert v2.shape == v.shape and f2.shape == (0, 3)
+
+
+def test_write_ply_checks(tmp_path, mesh):
+    v, f = mesh
+    with pytest.raises(ValueError):
+        write_ply(tmp_path / "x.ply", v[:, :2], f)
+    with pytest.raises(ValueError):
+        write_ply(tmp_path / "x.ply", v, f.astype(float))
+    assert not (tmp_path / "x.ply").exists()
+    write_ply(tmp_path / "e.ply", v, np.zeros((0, 3), int))
+    assert read_mesh(tmp_path / "e.ply")[1].shape == (0, 3)
