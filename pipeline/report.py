@@ -347,11 +347,12 @@ def draw_mesh(ax, vertices, faces, values=None, cmap="viridis", vmin=None, vmax=
 
 def fig_histograms(df, th, p_threshold):
     """Histograms of coverage, landmark residual and outlier p-value, thresholds drawn."""
-    fig = _figure(12, 3.2)
+    fig = _figure(13, 3.2)
     axes = fig.subplots(1, 3)
-    spec = [("supported", f"coverage: vertices found within {th.coverage_distance:g} mm "
-             "(valid: dashed)", [th.min_coverage], False),
-            ("landmark_median", "landmark residual per scan, mm (median; worst dashed)",
+    fig.subplots_adjust(wspace=0.3)
+    spec = [("supported", f"coverage (hits ≤ {th.coverage_distance:g} mm; all valid: dashed)",
+             [th.min_coverage], False),
+            ("landmark_median", "landmark residual, mm (median; worst: dashed)",
              [th.max_landmark_median], False),
             ("outlier_p", "model outlier p-value (χ², log10)", [p_threshold], True)]
     for ax, (col, title, lines, logp) in zip(axes, spec):
@@ -412,16 +413,20 @@ def fig_failures(df):
 
     c = Counter()
     for _, r in df.iterrows():
-        if r.status == "failed":
-            c[f"failed · {r.reasons}"] += 1
+        parts = [p for p in r.reasons.split("; ") if p]
+        if r.status == "failed":          # "stage: reason" first, then QC flags that explain it
+            c[f"failed · {parts[0]}"] += 1
+            for p in parts[1:]:
+                c[f"failed, QC says · {p.split(':')[0]}"] += 1
         elif r.status == "flagged":
-            for reason in r.reasons.split("; "):
-                c[f"flagged · {reason}"] += 1
+            for p in parts:
+                c[f"flagged · {p.split(':')[0]}"] += 1
     fig = _figure(7, 0.6 + 0.35 * max(len(c), 1))
     ax = fig.subplots()
     if c:
         labels, counts = zip(*sorted(c.items()))
-        colors = ["#e45756" if k.startswith("failed") else "#f2a93b" for k in labels]
+        colors = ["#e45756" if k.startswith("failed ·") else "#b279a2" if k.startswith("failed,")
+                  else "#f2a93b" for k in labels]
         ax.barh(range(len(labels)), counts, color=colors)
         ax.set_yticks(range(len(labels)), labels, fontsize=8)
         ax.invert_yaxis()
@@ -535,7 +540,7 @@ _CSS = """
 body{font-family:system-ui,Arial,sans-serif;margin:24px;color:#222}
 table{border-collapse:collapse;font-size:12px}td,th{border:1px solid #ccc;padding:3px 6px}
 th{background:#eee;cursor:pointer;position:sticky;top:0}
-tr.failed td{background:#fde2e1}tr.flagged td{background:#fff3d6}
+tr.failed td{background:#fde2e1}td.msg{min-width:24em}tr.flagged td{background:#fff3d6}
 .figs img{max-width:100%;margin:6px}.thumbs img{margin:4px;border:1px solid #ddd}
 pre{background:#f6f6f6;padding:8px;font-size:11px;max-height:300px;overflow:auto}
 """
@@ -561,7 +566,7 @@ def _fmt(v, col):
 def _cell(v, col):
     text, key = _fmt(v, col)
     if col == "message" and len(text) > 60:  # the full message on hover
-        return f'<td data-v="{key}" title="{text}">{text[:57]}…</td>'
+        return f'<td class="msg" data-v="{key}" title="{text}">{text[:57]}…</td>'
     return f'<td data-v="{key}">{text}</td>'
 
 
