@@ -287,8 +287,6 @@ def reduce_model(load, ids, regions, reference, params=None, client=None, log=No
     dict: model (RegionalModel), target (V, 3) the Procrustes mean, scores {id:
     (chi2, p, n_filled)}, flagged (list of ids), used (list of ids), dof.
     """
-    import dask.bag as db  # noqa: F401
-
     p = {**DEFAULTS, **(params or {})}
     ids = list(ids)
     if len(ids) < p["min_scans"]:

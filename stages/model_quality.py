@@ -17,7 +17,7 @@ import numpy as np
 from scipy.stats import beta as beta_dist
 from scipy.stats import chi2, f as f_dist
 
-from .pca import project, reconstruct, sample_parameters, truncate, whitened
+from .pca import project, project_partial, reconstruct, sample_parameters, truncate, whitened
 
 
 def whitened_parameters(model, faces):
@@ -90,8 +90,10 @@ def generalisation(model, faces, valid=None, c_values=(5,), regions=None):
     """G(c): mean per-vertex error (mm) of reconstructing held-out faces.
 
     Faces (N, V, 3) are aligned to the model frame; each is projected with the
-    first c components per region and reconstructed (blended); the error is the
-    mean over faces of the mean per-vertex distance on its valid vertices.
+    first c components per region (W = P⁺(m − φ); for a face with invalid vertices,
+    the least-squares fit to its valid vertices only, so that no filled vertex enters)
+    and reconstructed (blended); the error is the mean over faces of the mean
+    per-vertex distance on its valid vertices.
     ``regions`` (list of vertex-id arrays) also gives per-region errors.
 
     Returns dict: 'G' (len(c_values),) and, with ``regions``, 'G_region' (len(c), R).
@@ -104,7 +106,8 @@ def generalisation(model, faces, valid=None, c_values=(5,), regions=None):
         m = truncate(model, c)
         errs, rerrs = [], []
         for f, v in zip(faces, valid):
-            d = np.linalg.norm(reconstruct(m, project(m, f)) - f, axis=1)
+            W = project(m, f) if v.all() else project_partial(m, f, v, beta=1e-9)
+            d = np.linalg.norm(reconstruct(m, W) - f, axis=1)
             errs.append(d[v].mean())
             if regions:
                 rerrs.append([d[ids][v[ids]].mean() if v[ids].any() else np.nan
