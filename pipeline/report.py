@@ -170,7 +170,7 @@ def _removed_counts(arrays, attrs):
 
 
 def _input_vertices(attrs, arrays, removed):
-    for key in ("n_input_vertices", "input_vertices", "n_vertices_in"):
+    for key in ("n_vertices_read", "n_input_vertices"):
         if isinstance(attrs.get(key), (int, float)) and attrs[key] > 0:
             return int(attrs[key])
     if "vertices" in arrays and removed is not None:  # kept + removed (splits add copies)
