@@ -137,17 +137,12 @@ def _run_resample(ctx, scan_id, path, inputs):
     from .reference import load_reference
 
     c, w = inputs["cleanup"], inputs["warp"]
-    params = ctx.params("resample")
-    res = R.resample(w["vertices"], c["faces"], c["vertices"], load_reference(), params,
-                     fill=w["fill"])
+    # as stages.register.register: missing vertices are their ray origins carried
+    # back into the scan frame by the inverse warp (rebuilt from the warp's arrays)
+    inverse = TPS(w["inverse_centers"], w["inverse_weights"], w["inverse_affine"])
+    res = R.resample(w["vertices"], c["faces"], c["vertices"], load_reference(),
+                     ctx.params("resample"), fill=lambda pts: apply_tps(inverse, pts))
     arrays, attrs = _split(res)
-    miss = ~res.valid
-    if getattr(params, "method", None) == "refined" and miss.any():
-        # as stages.register.register: missing vertices from the refined reference
-        # position carried back into the scan frame by the inverse warp
-        inverse = TPS(w["inverse_centers"], w["inverse_weights"], w["inverse_affine"])
-        arrays["registered"] = res.registered.copy()
-        arrays["registered"][miss] = apply_tps(inverse, res.origins[miss])
     if not np.isfinite(arrays["registered"]).all():
         raise ScanError("resample", "degenerate", "the registration has non-finite vertices")
     attrs["coverage"] = float(np.mean(res.valid))
@@ -164,14 +159,19 @@ def _version(module):
 @dataclass(frozen=True)
 class Stage:
     """One row of the stage table: name, inputs (upstream stage -> array names),
-    the adapter ``run(ctx, scan_id, path, inputs) -> (arrays, attrs)``, the code
-    version, and whether the reference is an input."""
+    the adapter ``run(ctx, scan_id, path, inputs) -> (arrays, attrs)``, the stage
+    module's version, whether the reference is an input, the adapter's version."""
 
     name: str
     reads: dict
     run: object
     version: object
     uses_reference: bool = True
+    adapter: str = "1"       # bump when the adapter's output changes
+
+    def code_version(self):
+        """Version in the fingerprint: the stage module's VERSION + the adapter's."""
+        return f"{self.version()}+a{self.adapter}"
 
 
 STAGES = (
@@ -181,7 +181,7 @@ STAGES = (
     Stage("warp", {"cleanup": ("vertices",), "landmarks": ("landmarks", "confidence")},
           _run_warp, _version("stages.warp")),
     Stage("resample", {"cleanup": ("vertices", "faces"),
-                       "warp": ("vertices", "fill", "inverse_centers", "inverse_weights",
+                       "warp": ("vertices", "inverse_centers", "inverse_weights",
                                 "inverse_affine")},
           _run_resample, _version("stages.resample")),
 )
@@ -210,7 +210,7 @@ def _check(ctx, root, scan_id, path, stage, upstream):
             inputs = {u: upstream[u]["output_hash"] for u in spec.reads}
         if spec.uses_reference:
             inputs["reference"] = reference_hash()
-        key = fp.stage_fingerprint(stage, spec.version(), params, inputs)
+        key = fp.stage_fingerprint(stage, spec.code_version(), params, inputs)
     except Exception as exc:     # unreadable file, bad parameter, missing stage code
         fail = st.record_failure(root, scan_id, stage, exc)
         out.update(status="failed", reason=fail["reason"])
@@ -247,7 +247,7 @@ def run_task(ctx, scan_id, path, stage, upstream):
         data = {u: st.read_stage(root, scan_id, u, names)[0] for u, names in spec.reads.items()}
         arrays, extra = spec.run(ctx, scan_id, path, data)
         seconds = time.perf_counter() - t0
-        meta = dict(extra, version=spec.version(), params=params, inputs=inputs,
+        meta = dict(extra, version=spec.code_version(), params=params, inputs=inputs,
                     seconds=seconds, output_hash=fp.hash_arrays(arrays),
                     host=socket.gethostname(), pid=os.getpid())
         if stage == "cleanup":
