@@ -350,7 +350,8 @@ def prepare_database(catalog, echo=print):
         from .scheduler import default_workers
 
         write_database(syn["out"], syn["n"], seed=syn["seed"], profile=syn["profile"],
-                       progress=True, workers=default_workers())
+                       progress=True,
+                       workers=min(default_workers(), max(1, syn["n"] // 8)))
         scans = find_scans(catalog)
     if not scans:
         raise InputError(f"no scan files match {catalog['database']['scans']!r}")

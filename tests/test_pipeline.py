@@ -389,3 +389,28 @@ def test_status_and_export(db, tmp_path, capsys):
     r, _ = st.read_stage(st.open_store(db["store"], mode="r"), "face1", "resample")
     assert d["registered"].tobytes() == r["registered"].tobytes()
     assert d["transforms"].shape == (70, 4, 4)
+
+
+def test_build_synthesizes_a_missing_database(tmp_path, capsys):
+    """`synthesize_if_missing`: no scans there -> data_synth writes them, then the build."""
+    import json
+    from pipeline.cli import main
+
+    cat = tmp_path / "catalog.yaml"
+    cat.write_text("database:\n  scans: data/scans/*.ply\n  synthesize_if_missing: "
+                   "{out: data, n: 2, profile: clean, seed: 3}\nstore: store.zarr\n"
+                   "scheduler: {kind: threads, workers: 2}\n" + STAGE_YAML)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main(["build", str(cat), "--no-report", "-q"])
+    err = capsys.readouterr().err
+    assert e.value.code == 0, err
+    assert "writing 2 synthetic clean scans" in err
+    files = sorted(os.listdir(tmp_path / "data" / "scans"))
+    assert files == ["clean-3-0000.ply", "clean-3-0001.ply"]
+    with pytest.raises(SystemExit):
+        main(["status", str(cat), "--json"])
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["scan_id"] for r in rows] == ["clean-3-0000", "clean-3-0001"]
+    assert all(r["status"] in ("ok", "flagged", "failed") for r in rows)   # none pending
+    assert all(r["reason"] for r in rows if r["status"] == "failed")
