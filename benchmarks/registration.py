@@ -16,7 +16,8 @@ scan back through ``pipeline.io.read_mesh`` and runs ``stages.register.register`
 - coverage = |valid ∧ covered| / |covered| per scan (median, min);
 - failures with stage and reason; on ``hard``, scans that registered with an
   inner-51 median above 3 mm (silent bad results);
-- seconds per stage and for the four stages (median, p90).
+- seconds per stage and for the four stages (median, p90), wall clock and CPU
+  time of this process (the one-core cost; the machine may be shared).
 
 Beside the default configuration the same cleaned scans and landmarks are
 resampled with the paper's pure method (rays only: no rim/back-face rules, no
@@ -121,7 +122,8 @@ def bench_profile(profile, files, db, ref, params, out_dir, n_peer):
     variants = variant_params(params)
     acc = {v: dict(lm51=[], jaw=[], corr=[], cov=[], lm51_scan=[]) for v in variants}
     secs = {s: [] for s in STAGES}
-    total, wall, failures, silent, peer = [], [], [], [], dict(corr=[], cov=[], sec=[], ours=[])
+    cpus = {s: [] for s in STAGES}
+    total, cpu_total, wall, failures, silent, peer = [], [], [], [], dict(corr=[], cov=[], sec=[], ours=[])
     for i, path in enumerate(files):
         sid = os.path.splitext(os.path.basename(path))[0]
         truth = load_truth(os.path.join(db, "truth", sid + ".npz"))
@@ -138,7 +140,9 @@ def bench_profile(profile, files, db, ref, params, out_dir, n_peer):
         wall.append(w)
         for s in STAGES:
             secs[s].append(reg.timings[s])
+            cpus[s].append(reg.cpu_seconds[s])
         total.append(sum(reg.timings.values()))
+        cpu_total.append(sum(reg.cpu_seconds.values()))
         if out_dir:
             d = os.path.join(out_dir, profile, sid)
             os.makedirs(d, exist_ok=True)
@@ -181,11 +185,14 @@ def bench_profile(profile, files, db, ref, params, out_dir, n_peer):
                silent_bad_lm51_over_3mm=silent,
                good_fraction=float(sum(1 for x in acc["default"]["lm51_scan"] if x <= 3.0)
                                    / max(len(files), 1)),
-               seconds={s: dict(median=float(np.median(secs[s])) if secs[s] else float("nan"))
+               seconds={s: dict(median=float(np.median(secs[s])) if secs[s] else float("nan"),
+                                cpu_median=float(np.median(cpus[s])) if cpus[s] else float("nan"))
                         for s in STAGES})
     res["seconds"]["four_stages"] = dict(
         median=float(np.median(total)) if total else float("nan"),
-        p90=float(np.percentile(total, 90)) if total else float("nan"))
+        p90=float(np.percentile(total, 90)) if total else float("nan"),
+        cpu_median=float(np.median(cpu_total)) if cpu_total else float("nan"),
+        cpu_p90=float(np.percentile(cpu_total, 90)) if cpu_total else float("nan"))
     res["seconds"]["wall_with_read"] = dict(median=float(np.median(wall)) if wall else float("nan"))
     res["methods"] = {}
     for name, a in acc.items():
@@ -230,10 +237,14 @@ def table(results):
     lines.append("")
     for prof, r in results.items():
         s = r["seconds"]
-        lines.append(f"{prof}: seconds per scan (median) " + ", ".join(
+        lines.append(f"{prof}: wall seconds per scan (median) " + ", ".join(
             f"{k} {s[k]['median']:.3f}" for k in STAGES)
             + f"; four stages {s['four_stages']['median']:.3f} (p90 {s['four_stages']['p90']:.3f})"
             + f"; with reading {s['wall_with_read']['median']:.3f}")
+        lines.append(f"{prof}: CPU seconds per scan (median, one thread) " + ", ".join(
+            f"{k} {s[k]['cpu_median']:.3f}" for k in STAGES)
+            + f"; four stages {s['four_stages']['cpu_median']:.3f} "
+            f"(p90 {s['four_stages']['cpu_p90']:.3f})")
         lines.append(f"{prof}: {r['registered']}/{r['n']} registered, {len(r['failures'])} failed, "
                      f"{len(r['silent_bad_lm51_over_3mm'])} registered with inner-51 median > 3 mm; "
                      f"good (inner-51 median <= 3 mm) {100 * r['good_fraction']:.0f}%")

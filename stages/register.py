@@ -97,7 +97,10 @@ class Registration:
     removed : dict
         Cleanup removal counts.
     timings : dict
-        Seconds per stage (``cleanup``, ``landmarks``, ``warp``, ``resample``).
+        Wall-clock seconds per stage (``cleanup``, ``landmarks``, ``warp``, ``resample``).
+    cpu_seconds : dict
+        CPU seconds of this process per stage (``time.process_time``; the
+        one-core cost when BLAS runs single-threaded, robust to a busy machine).
     """
 
     registered: np.ndarray
@@ -115,6 +118,7 @@ class Registration:
     cleaned_faces: np.ndarray
     removed: dict
     timings: dict
+    cpu_seconds: dict = field(default_factory=dict)
 
     @property
     def coverage(self):
@@ -160,24 +164,27 @@ def register(vertices, faces, reference, params=RegistrationParams()):
         From the stage that cannot handle the scan (``cleanup``, ``landmarks``,
         ``warp``, ``resample``); the caller adds the scan id (``with_scan``).
     """
-    timings = {}
-    t0 = time.perf_counter()
+    timings, cpu = {}, {}
+    clock = [time.perf_counter(), time.process_time()]
+
+    def lap(stage):
+        now = [time.perf_counter(), time.process_time()]
+        timings[stage], cpu[stage] = now[0] - clock[0], now[1] - clock[1]
+        clock[:] = now
+
     cl = cleanup(vertices, faces, params.cleanup)
-    t1 = time.perf_counter()
-    timings["cleanup"] = t1 - t0
+    lap("cleanup")
     lm = find_landmarks(cl.vertices, cl.faces, reference, params.landmarks)
-    t2 = time.perf_counter()
-    timings["landmarks"] = t2 - t1
+    lap("landmarks")
     q = np.asarray(lm.landmarks, dtype=np.float64)
     wr = warp(cl.vertices, q, reference.landmark_points, params.warp,
               confidence=getattr(lm, "confidence", None))
-    t3 = time.perf_counter()
-    timings["warp"] = t3 - t2
+    lap("warp")
     # missing vertices: their ray origin (the reference, or the refined reference)
     # carried back into the scan frame by the inverse warp
     rs = resample(wr.vertices, cl.faces, cl.vertices, reference, params.resample,
                   fill=wr.to_scan)
-    timings["resample"] = time.perf_counter() - t3
+    lap("resample")
     if not np.isfinite(rs.registered).all():
         raise ScanError("resample", "degenerate", "the registration has non-finite vertices")
     L = len(q)
@@ -189,4 +196,4 @@ def register(vertices, faces, reference, params=RegistrationParams()):
         landmark_confidence=np.asarray(getattr(lm, "confidence", np.ones(L)), dtype=np.float64),
         rigid=np.asarray(lm.rigid, dtype=np.float64), affine=np.asarray(lm.affine, dtype=np.float64),
         local=local, cleaned_vertices=cl.vertices, cleaned_faces=cl.faces,
-        removed=dict(getattr(cl, "removed", {}) or {}), timings=timings)
+        removed=dict(getattr(cl, "removed", {}) or {}), timings=timings, cpu_seconds=cpu)

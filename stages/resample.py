@@ -158,7 +158,7 @@ class ResampleResult:
 def face_normals(vertices, faces):
     """Unit face normals (m, 3) and areas (m,) (mm²); zero normal for degenerate faces."""
     tri = vertices[faces]
-    cr = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    cr = _cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     norm = np.linalg.norm(cr, axis=1)
     out = np.zeros_like(cr)
     ok = norm > 0
@@ -200,6 +200,15 @@ def boundary_vertices(n_vertices, faces):
     return out
 
 
+def _cross(a, b):
+    """Row-wise cross product of (k, 3) arrays (faster than np.cross for small rows)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
 def _line_triangle(origins, dirs, tri, eps=1e-9):
     """Exact (float64) line/triangle intersection, Möller–Trumbore, vectorised.
 
@@ -209,13 +218,13 @@ def _line_triangle(origins, dirs, tri, eps=1e-9):
     """
     e1 = tri[:, 1] - tri[:, 0]
     e2 = tri[:, 2] - tri[:, 0]
-    pv = np.cross(dirs, e2)
+    pv = _cross(dirs, e2)
     det = np.einsum("ij,ij->i", e1, pv)
     good = np.abs(det) > 1e-12
     inv = np.where(good, 1.0 / np.where(good, det, 1.0), 0.0)
     tv = origins - tri[:, 0]
     u = np.einsum("ij,ij->i", tv, pv) * inv
-    qv = np.cross(tv, e1)
+    qv = _cross(tv, e1)
     v = np.einsum("ij,ij->i", dirs, qv) * inv
     t = np.einsum("ij,ij->i", e2, qv) * inv
     bary = np.stack([1.0 - u - v, u, v], axis=1)
@@ -232,12 +241,12 @@ def _closest_on_triangles(points, tri):
     Returns the distance (k,) and barycentric coordinates (k, 3) of the closest point."""
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
     # interior: projection on the plane, if inside
-    n = np.cross(b - a, c - a)
+    n = _cross(b - a, c - a)
     nn = np.einsum("ij,ij->i", n, n)
     nn = np.where(nn > 0, nn, 1.0)
     ap = points - a
-    w_b = np.einsum("ij,ij->i", np.cross(ap, c - a), n) / nn      # weight of b
-    w_c = np.einsum("ij,ij->i", np.cross(b - a, ap), n) / nn      # weight of c
+    w_b = np.einsum("ij,ij->i", _cross(ap, c - a), n) / nn      # weight of b
+    w_c = np.einsum("ij,ij->i", _cross(b - a, ap), n) / nn      # weight of c
     bary_in = np.stack([1 - w_b - w_c, w_b, w_c], 1)
     inside = (bary_in >= 0).all(1)
     best_b = bary_in.copy()
@@ -291,7 +300,7 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
     """Nearest acceptable hit of the lines origins + t·normals, |t| ≤ t_max (DESIGN.md §2.4).
 
     Embree (float32) hits are re-intersected exactly in float64. Lines Embree
-    reports no hit for are tested exactly against the triangles around the 8
+    reports no hit for are tested exactly against the triangles around the 6
     scan vertices nearest to the origin (Embree misses some lines through an
     edge or a vertex). With ``border_distance`` > 0, a line that still has no
     hit but whose origin lies within ``border_distance`` mm of a triangle with
@@ -359,14 +368,14 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         facing = 1: the triangle's normal must agree with n; -1: oppose it. Hits
         Embree reported get a small tolerance ``eps`` (float32 hits on an edge)."""
         if len(ray_idx) == 0:
-            return
+            return np.zeros(0)
         o, d = origins[ray_idx], normals[ray_idx]
-        t, b, ok = _line_triangle(o, d, tri_all[face_idx], eps)
+        t_all, b, ok = _line_triangle(o, d, tri_all[face_idx], eps)
         cosang = facing * np.einsum("ij,ij->i", fnormals[face_idx], d)
-        ok &= (np.abs(t) <= tlim) & (cosang >= cos_min)
-        ray_idx, face_idx, t, b = ray_idx[ok], face_idx[ok], t[ok], b[ok]
+        ok &= (np.abs(t_all) <= tlim) & (cosang >= cos_min)
+        ray_idx, face_idx, t, b = ray_idx[ok], face_idx[ok], t_all[ok], b[ok]
         if len(ray_idx) == 0:
-            return
+            return t_all
         order = np.lexsort((np.abs(t), ray_idx))  # per ray, smallest |t| first
         ray_idx, face_idx, t, b = ray_idx[order], face_idx[order], t[order], b[order]
         first = np.r_[True, ray_idx[1:] != ray_idx[:-1]]
@@ -375,6 +384,7 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         r, f, t, b = r[better], f[better], t[better], b[better]
         best_t[r], best_f[r], best_b[r] = t, f, b
         kind[r] = code
+        return t_all
 
     def closest(rows, fcs, facing, dlim, code):
         """Closest point on candidate triangles within dlim (mm), normal agreeing/opposing."""
@@ -412,8 +422,7 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
                 break
             seen_r.append(idx)
             seen_f.append(f)
-            consider(idx, f, eps=1e-5)
-            t, _, _ = _line_triangle(origins[idx], normals[idx], tri_all[f])
+            t = consider(idx, f, eps=1e-5)
             again = (np.abs(t) < t_max) & (best_f[idx] != f)
             idx, t = idx[again], t[again]
             o = origins[idx] + (t + sgn * 1e-4)[:, None] * normals[idx]
@@ -424,7 +433,7 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
     if len(miss):
         # lines through an edge or a vertex that Embree missed: exact test nearby
         starts, tri_ids = _incident_triangles(faces, len(mesh_vertices))
-        dist, nv = tree.query(origins[miss], k=min(8, len(mesh_vertices)),
+        dist, nv = tree.query(origins[miss], k=min(6, len(mesh_vertices)),
                               distance_upper_bound=t_max)
         rows, fcs = _candidates(miss, nv.reshape(len(miss), -1), starts, tri_ids)
         consider(rows, fcs)
@@ -437,7 +446,7 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         miss = np.flatnonzero(best_f < 0)
         if len(miss) and max(border_distance, backface_distance) > 0:
             dist, nv = tree.query(origins[miss], k=min(4, len(mesh_vertices)),
-                                  distance_upper_bound=max(border_distance, backface_distance) + 5.0)
+                                  distance_upper_bound=max(border_distance, backface_distance) + 2.0)
             rows, fcs = _candidates(miss, nv.reshape(len(miss), -1), starts, tri_ids)
             closest(rows, fcs, 1.0, border_distance, 2)
             closest(rows, fcs, -1.0, backface_distance, 3)
