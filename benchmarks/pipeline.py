@@ -12,6 +12,7 @@ import json
 import os
 import resource
 import shutil
+import subprocess
 import sys
 import time
 from collections import Counter
@@ -108,12 +109,27 @@ def main(argv=None):
     only_last = set(r["executed"]) <= {"resample"}
 
     fig["loadavg"] = os.getloadavg()
+    # the whole `mfm build` command (QC flags + model after registration; no report):
+    # first run builds the model, the second is a complete no-op
+    cli_cat = write_catalog(out, store, t_max=9.0)
+    for name in ("mfm build --no-report (QC + model)", "mfm build --no-report (no-op)"):
+        t0 = time.perf_counter()
+        p = subprocess.run([sys.executable, "-m", "pipeline.cli", "build", cli_cat,
+                            "--no-report", "-q"], capture_output=True, text=True)
+        sec = time.perf_counter() - t0
+        summary = (p.stdout.strip().splitlines() or ["?"])[-1]
+        fig[name] = dict(seconds=sec, returncode=p.returncode, summary=summary)
+        rows.append((name, sec, -1, -1, -1, float("nan")))
+        print(f"# {name}: {sec:.1f} s, exit {p.returncode}: {summary}", flush=True)
+
     print(f"\nmfm build benchmark: {args.n} {args.profile} scans, {fig['cores']} cores, "
           f"load average {fig['loadavg'][0]:.1f} (other users of the machine)")
     print(f"{'run':38s} {'seconds':>9s} {'ok':>5s} {'failed':>6s} {'tasks run':>9s} "
           f"{'peak MB/worker':>14s}")
     for name, s, ok, failed, ran, mb in rows:
-        print(f"{name:38s} {s:9.1f} {ok:5d} {failed:6d} {ran:9d} {mb:14.0f}")
+        cells = [str(x) if x >= 0 else "-" for x in (ok, failed, ran)]
+        print(f"{name:38s} {s:9.1f} {cells[0]:>5s} {cells[1]:>6s} {cells[2]:>9s} "
+              f"{mb:14.0f}")
     print(f"speed-up 2 vs 1 worker: {fig['speedup']:.2f}x; throughput (2 workers) "
           f"{args.n / fig['build_w2']['seconds']:.2f} scans/s")
     print(f"no-op rebuild: {noop:.2f} s (target <= 5 s for 200 scans; "
