@@ -400,11 +400,9 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
         for (sid, stage), r in results.items():   # a task that raised: its worker died
             if "error" in r:
                 r.update(scan=sid, stage=stage)
+                exc = r.pop("error")
                 if not st.scan_failure(root, sid):
-                    st.record_failure(root, sid, stage, r.pop("error"))
-                    st.update_scan_attrs(root, sid, failure=dict(
-                        st.scan_failure(root, sid), reason=r["reason"]))
-                r.pop("error", None)
+                    st.record_failure(root, sid, stage, exc, reason=r["reason"])
         ok, failed = [], {}
         for sid, _ in scans:
             last = results[(sid, STAGES[-1].name)]
@@ -426,7 +424,7 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
                               root, catalog, sorted(ok), runner.client)
     if not no_report:
         out = catalog["quality"].get("report") or os.path.join(catalog.folder or ".",
-                                                                "report.html")
+                                                                "report.html")  # as mfm report
         res.report = _hook("pipeline.report", "write_report", res, echo, root, catalog, out)
     res.flagged = sorted(s for s in ok if st.scan_attrs(root, s).get("flags"))
     res.seconds = time.perf_counter() - t0

@@ -180,7 +180,33 @@ def validate(data, folder=".", path=None, overrides=None):
         out[sec] = dict(v)
     if ov:
         raise InputError(f"unknown catalog override(s) {', '.join(sorted(ov))}")
-    return Catalog(out, path=path, folder=folder)
+    rep = out["quality"].get("report")
+    if rep is not None:
+        if not isinstance(rep, str) or not rep:
+            raise _err(where, "quality.report must be the report's HTML path")
+        out["quality"]["report"] = _resolve(folder, rep)
+    cat = Catalog(out, path=path, folder=folder)
+    # the model's and the report's own checks, when that code is there
+    for module, name in (("pipeline.modelbuild", "model_params"), ("pipeline.report",
+                                                                   "thresholds")):
+        check = _optional(module, name)
+        if check is not None:
+            try:
+                check(cat)
+            except InputError as exc:
+                raise _err(where, str(exc).removeprefix("catalog "))
+    return cat
+
+
+def _optional(module, name):
+    import importlib
+
+    try:
+        return getattr(importlib.import_module(module), name)
+    except ModuleNotFoundError as exc:
+        if exc.name != module:
+            raise
+        return None
 
 
 def registration_params(stages):

@@ -193,15 +193,15 @@ def update_scan_attrs(root, scan_id, **values):
     grp.attrs.update(_jsonable(values))
 
 
-def record_failure(root, scan_id, stage, exc, fingerprint=None):
+def record_failure(root, scan_id, stage, exc, fingerprint=None, reason=None):
     """Record that ``scan_id`` failed ``stage`` with ``exc`` (kept in the scan attrs).
 
     A ScanError keeps its own stage (e.g. ``read`` inside the cleanup task) and
-    reason; any other exception gets reason ``exception``."""
+    reason; any other exception gets reason ``exception`` (or ``reason``)."""
     if isinstance(exc, ScanError):
-        stage_, reason, message = exc.stage, exc.reason, exc.message
+        stage_, reason, message = exc.stage, reason or exc.reason, exc.message
     else:
-        stage_, reason = stage, "exception"
+        stage_, reason = stage, reason or "exception"
         message = (str(exc).splitlines() or [""])[0]
     tb = "".join(_tb.format_exception(type(exc), exc, exc.__traceback__))
     failure = {"stage": stage_, "task": stage, "reason": reason,

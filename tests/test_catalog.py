@@ -52,6 +52,8 @@ def test_overrides_and_urls(tmp_path, monkeypatch):
     ("database: [1, 2\n", "not valid YAML"),
     ("- just\n- a list\n", "mapping"),
     ("database: {scans: a}\nreference: my.npz\n", "reference"),
+    ("database: {scans: a}\nmodel: {components: 0}\n", "model.components"),
+    ("database: {scans: a}\nmodel: {bogus: 1}\n", "unknown key"),
 ])
 def test_bad_catalogs_raise_input_error(tmp_path, text, words):
     p = write(tmp_path / "bad.yaml", text)
