@@ -38,8 +38,8 @@ stages:
     max_residual: 1.25       # mm, median |t| above this fails the scan (poor_fit; 0 = off)
     method: paper            # paper | refined (smooth non-rigid ICP before casting)
     refine_iterations: 4
-    refine_nodes: 400
-    refine_sigma: 12.0       # mm
+    refine_nodes: 200
+    refine_sigma: 15.0       # mm
     refine_smooth: 0.05
     refine_max_distance: 6.0 # mm
 

@@ -79,8 +79,8 @@ class ResampleParams:
     max_residual: float = 1.25
     method: str = "paper"
     refine_iterations: int = 4
-    refine_nodes: int = 400
-    refine_sigma: float = 12.0
+    refine_nodes: int = 200
+    refine_sigma: float = 15.0
     refine_smooth: float = 0.05
     refine_max_distance: float = 6.0
 
@@ -612,26 +612,34 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
     if ok.any() and np.median(np.einsum("ij,ij->i", fn[fi[ok]], ref_n[sub][ok])) < 0:
         fn = -fn
 
+    def cast(o, n):
+        return cast_normals(W, F, o, n, params.t_max, params.max_angle, params.border_distance,
+                            params.backface_distance, intersector=intersector, tree=tree,
+                            fnormals=fn)
+
+    def check(tri, t, kind):
+        valid = tri >= 0
+        if valid.mean() < 0.05:
+            raise ScanError("resample", "too_little_data",
+                            f"only {int(valid.sum())} of {V} reference vertices hit the warped "
+                            f"scan within {params.t_max:g} mm")
+        hits = kind == 1
+        if params.max_residual > 0 and hits.any():
+            med = float(np.median(np.abs(t[hits])))
+            if med > params.max_residual:
+                raise ScanError("resample", "poor_fit",
+                                f"the warped scan lies {med:.2f} mm (median) off the reference "
+                                f"(allowed {params.max_residual:g} mm): landmarks misplaced or "
+                                f"not a face")
+
     origins, dirs = ref_v, ref_n
+    tri, bary, t, kind = cast(origins, dirs)
+    check(tri, t, kind)   # judged on the reference itself, before any refinement
     if params.method == "refined" and params.refine_iterations > 0:
-        if np.median(tree.query(ref_v, k=1)[0]) < params.t_max:
-            origins, dirs = refine_reference(ref_v, ref_n, W, F, params, tree=tree)
-    tri, bary, t, kind = cast_normals(W, F, origins, dirs, params.t_max, params.max_angle,
-                                      params.border_distance, params.backface_distance,
-                                      intersector=intersector,
-                                      tree=tree, fnormals=fn)
+        origins, dirs = refine_reference(ref_v, ref_n, W, F, params, tree=tree)
+        tri, bary, t, kind = cast(origins, dirs)
+        check(tri, t, kind)
     valid = tri >= 0
-    if valid.mean() < 0.05:
-        raise ScanError("resample", "too_little_data",
-                        f"only {int(valid.sum())} of {V} reference vertices hit the warped scan "
-                        f"within {params.t_max:g} mm")
-    hits = kind == 1
-    if params.max_residual > 0 and hits.any():
-        med = float(np.median(np.abs(t[hits])))
-        if med > params.max_residual:
-            raise ScanError("resample", "poor_fit",
-                            f"the warped scan lies {med:.2f} mm (median) off the reference "
-                            f"(allowed {params.max_residual:g} mm): landmarks misplaced or not a face")
     registered = np.full((V, 3), np.nan)
     registered[valid] = np.einsum("ij,ijk->ik", bary[valid], S[F[tri[valid]]])
     if callable(fill):
