@@ -22,6 +22,9 @@ scan back through ``pipeline.io.read_mesh`` and runs ``stages.register.register`
 Beside the default configuration the same cleaned scans and landmarks are
 resampled with the paper's pure method (rays only: no rim/back-face rules, no
 residual check) and with ``method=refined``, so the effect of each is measured.
+A diagnostic row (evaluation only) feeds our warp + resample the *true*
+landmarks: the gap to the default row is the landmark stage's share of the
+correspondence error.
 The peer runs on the first ``--peer`` realistic scans (it takes tens of seconds
 per scan) from our rigid start T_r (reference → cleaned scan).
 
@@ -98,6 +101,9 @@ def variant_params(params):
             params, resample=dataclasses.replace(rs, method="paper", border_distance=0.0,
                                                  backface_distance=0.0, max_residual=0.0)),
         "refined": dataclasses.replace(params, resample=dataclasses.replace(rs, method="refined")),
+        # evaluation only, never the method: our warp + resample fed the TRUE landmarks, to
+        # separate the landmark stage's share of the correspondence error from the rest
+        "diag: true landmarks": params,
     }
 
 
@@ -123,7 +129,7 @@ def bench_profile(profile, files, db, ref, params, out_dir, n_peer):
     acc = {v: dict(lm51=[], jaw=[], corr=[], cov=[], lm51_scan=[]) for v in variants}
     secs = {s: [] for s in STAGES}
     cpus = {s: [] for s in STAGES}
-    total, cpu_total, wall, failures, silent, peer = [], [], [], [], dict(corr=[], cov=[], sec=[], ours=[])
+    total, cpu_total, wall, failures, silent, peer = [], [], [], [], [], dict(corr=[], cov=[], sec=[], ours=[])
     for i, path in enumerate(files):
         sid = os.path.splitext(os.path.basename(path))[0]
         truth = load_truth(os.path.join(db, "truth", sid + ".npz"))
@@ -154,8 +160,9 @@ def bench_profile(profile, files, db, ref, params, out_dir, n_peer):
             if name == "default":
                 reg_v, val_v = reg.registered, reg.valid
             else:
+                q = truth["landmarks"] if name.startswith("diag") else reg.landmarks
                 try:
-                    wr = warp(reg.cleaned_vertices, reg.landmarks, ref.landmark_points, p.warp,
+                    wr = warp(reg.cleaned_vertices, q, ref.landmark_points, p.warp,
                               confidence=reg.landmark_confidence)
                     rs = resample(wr.vertices, reg.cleaned_faces, reg.cleaned_vertices, ref,
                                   p.resample, fill=wr.to_scan(ref.vertices))
@@ -164,11 +171,12 @@ def bench_profile(profile, files, db, ref, params, out_dir, n_peer):
                     continue
             _, _, corr, cov = score(reg_v, val_v, None, truth)
             a = acc[name]
-            a["lm51"].append(lm51)
-            a["jaw"].append(jaw)
+            diag = name.startswith("diag")
+            a["lm51"].append(np.zeros_like(lm51) if diag else lm51)
+            a["jaw"].append(np.zeros_like(jaw) if diag else jaw)
             a["corr"].append(corr)
             a["cov"].append(cov)
-            a["lm51_scan"].append(float(np.median(lm51)))
+            a["lm51_scan"].append(0.0 if diag else float(np.median(lm51)))
         if np.median(lm51) > 3.0:
             silent.append(dict(scan=sid, lm51_median=float(np.median(lm51))))
         if profile == "realistic" and len(peer["sec"]) < n_peer:

@@ -28,7 +28,7 @@ import numpy as np
 
 from stages.errors import ScanError
 
-VERSION = "1"
+VERSION = "2"
 
 METHODS = ("paper", "refined")
 

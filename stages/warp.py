@@ -31,7 +31,7 @@ import numpy as np
 
 from stages.errors import ScanError
 
-VERSION = "1"
+VERSION = "2"
 
 
 @dataclass(frozen=True)
