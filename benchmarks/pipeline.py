@@ -94,10 +94,11 @@ def main(argv=None):
     # no-op rebuild as `mfm build` runs it (default scheduler; nothing to do -> no cluster)
     store = os.path.join(out, "store-w2.zarr")
     cat = load_catalog(write_catalog(out, store))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = build(cat, echo=lambda m: None, progress=False, model=False, no_report=True)
-    noop = time.perf_counter() - t0
-    fig["noop"] = dict(seconds=noop, executed=dict(res.executed), skipped=dict(res.skipped))
+    noop, noop_cpu = time.perf_counter() - t0, time.process_time() - c0
+    fig["noop"] = dict(seconds=noop, cpu_seconds=noop_cpu, executed=dict(res.executed),
+                       skipped=dict(res.skipped))
     rows.append(("no-op rebuild", noop, len(res.ok), len(res.failed),
                  sum(res.executed.values()), peak_rss_mb()))
 
@@ -132,8 +133,8 @@ def main(argv=None):
               f"{mb:14.0f}")
     print(f"speed-up 2 vs 1 worker: {fig['speedup']:.2f}x; throughput (2 workers) "
           f"{args.n / fig['build_w2']['seconds']:.2f} scans/s")
-    print(f"no-op rebuild: {noop:.2f} s (target <= 5 s for 200 scans; "
-          f"{1000 * noop / args.n:.1f} ms per scan)")
+    print(f"no-op rebuild: {noop:.2f} s wall, {noop_cpu:.2f} s CPU (target <= 5 s for 200 "
+          f"scans; {1000 * noop / args.n:.1f} ms per scan)")
     print(f"parameter change of the last stage: stages run {r['executed']} "
           f"({'only resample' if only_last else 'NOT only resample'})")
     if args.json:
