@@ -1,7 +1,10 @@
 """Mesh file I/O: read any scan format trimesh knows (PLY, OBJ, STL, OFF, GLB, ...),
-write binary PLY. Reading checks what a stage cannot check for itself (empty or
-truncated file, non-finite coordinates) and raises :class:`stages.errors.ScanError`
-with stage ``read``."""
+write binary PLY. Reading checks what a stage cannot check for itself and raises
+:class:`stages.errors.ScanError` with stage ``read`` and a specific reason: an
+empty file, a PLY or binary STL shorter than its header announces (binary and
+ASCII), binary garbage in a text format, an unparsable file, NaN/Inf
+coordinates, face indices out of range. Every check is a bounded read of the
+file: no input makes it hang."""
 import os
 
 import numpy as np
