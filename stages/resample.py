@@ -511,7 +511,8 @@ def refine_reference(reference_vertices, reference_normals, scan_vertices, scan_
         tree = cKDTree(scan_vertices)
     snormals = vertex_normals(scan_vertices, scan_faces)
     border = boundary_vertices(len(scan_vertices), scan_faces)
-    nodes = X[_farthest_points(X, params.refine_nodes)]
+    pool = X[::4]                                            # FPS on a quarter: 4x faster
+    nodes = pool[_farthest_points(pool, params.refine_nodes)]
     s2 = 2.0 * params.refine_sigma ** 2
     di = np.arange(0, len(X), data_stride)
     Xd, Nd = X[di], reference_normals[di]

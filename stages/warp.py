@@ -145,9 +145,9 @@ def fit_tps(source, target, lam=0.0):
         Centres q_i (mm); n ≥ 4, not all in one plane.
     target : (n, 3) float
         Where the centres go, p_i (mm).
-    lam : float
-        Smoothing λ ≥ 0 (mm): the block is K − λI, see the module notes
-        (0 interpolates).
+    lam : float or (n,) float
+        Smoothing λ ≥ 0 (mm), one for all points or one per point: the block
+        is K − diag(λ), see the module notes (0 interpolates).
 
     Returns
     -------
@@ -167,8 +167,9 @@ def fit_tps(source, target, lam=0.0):
     n = len(q)
     if n < 4:
         raise ValueError(f"a 3D TPS needs at least 4 points, got {n}")
-    if lam < 0 or not np.isfinite(lam):
-        raise ValueError(f"lam must be finite and >= 0, got {lam!r}")
+    lam = np.broadcast_to(np.asarray(lam, dtype=np.float64), (n,))
+    if (lam < 0).any() or not np.isfinite(lam).all():
+        raise ValueError(f"lam must be finite and >= 0 (a number or one per point)")
     P = np.hstack([np.ones((n, 1)), q])
     centred = q - q.mean(0)
     sv = np.linalg.svd(centred, compute_uv=False)
