@@ -110,3 +110,18 @@ def test_bad_inputs(ref):
     flat[:, 2] = 0.0
     with pytest.raises(ScanError, match="coplanar"):
         warp(ref.vertices, flat, p)
+
+
+def test_per_point_smoothing(ref):
+    rng = np.random.default_rng(5)
+    p = ref.landmark_points
+    q = p + rng.normal(scale=1.5, size=p.shape)
+    exact = fit_tps(q, p, lam=np.zeros(68))
+    np.testing.assert_allclose(apply_tps(exact, q), p, atol=1e-8)
+    lam = np.zeros(68)
+    lam[:17] = 50.0                                  # smooth only the jawline
+    t = fit_tps(q, p, lam=lam)
+    r = np.linalg.norm(apply_tps(t, q) - p, axis=1)
+    assert r[17:].max() < 1e-8 and r[:17].max() > 1e-3
+    with pytest.raises(ValueError):
+        fit_tps(q, p, lam=-np.ones(68))
