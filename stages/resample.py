@@ -593,6 +593,8 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
         raise ScanError("resample", "no_faces", "the scan has no triangles to cast rays on")
     if F.min() < 0 or F.max() >= len(W):
         raise ValueError("faces index out of range")
+    if not (np.isfinite(W).all() and np.isfinite(S).all()):
+        raise ValueError("warped_vertices/vertices contain NaN or Inf")
     F = F.astype(np.int64)
     V = reference.n_vertices
     if fill is not None and not callable(fill):

@@ -111,6 +111,10 @@ def test_bad_inputs(ref):
     assert ei.value.reason == "too_little_data"
     with pytest.raises(ValueError):
         resample(ref.vertices, ref.faces, ref.vertices[:10], ref)
+    bad = ref.vertices.copy()
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        resample(bad, ref.faces, ref.vertices, ref)
     with pytest.raises(ValueError):
         ResampleParams(method="magic")
     with pytest.raises(ValueError, match="unknown"):
