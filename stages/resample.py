@@ -8,19 +8,28 @@ kept, as (triangle, barycentric coordinates). The same triangle and
 coordinates applied to the **unwarped** scan give the registered vertex in the
 scan's own frame. Vertices without an acceptable hit are *missing*.
 
-Ray engine: trimesh + Embree (embreex). Embree works in float32 and can miss a
-ray that passes exactly through an edge or a vertex; every hit is therefore
-re-intersected in float64 (Möller–Trumbore on the hit triangle), and rays
-without a hit are re-cast from slightly jittered origins and finally tested
-exactly against the triangles around the nearest scan vertices.
+Ray engine: trimesh + Embree (embreex). Each line is cast from p along +n and
+along −n (first hits; a hit whose normal disagrees is stepped over while
+|t| ≤ t_max). Embree works in float32 and can miss a line through an edge or a
+vertex: every hit is re-intersected in float64 (Möller–Trumbore on the hit
+triangle), and lines without a hit are tested exactly against the triangles
+around the nearest scan vertices.
+
+Two rules beyond the paper (``border_distance``, ``backface_distance``; 0
+turns them off) keep vertices the scan does cover: a vertex at the rim of a
+hole or of the scan, whose line passes just beside the surface, takes the
+closest point within ``border_distance``; a vertex on the back of a thin sheet
+the scanner saw from the front (inner eyelid, inner lip: the reference normal
+opposes the scan's) takes the opposing surface within ``backface_distance``.
+Everything farther is missing. A warp that does not lay the scan on the
+reference (median |t| above ``max_residual``) fails the scan (``poor_fit``).
 
 ``method="refined"`` (not in the paper) first moves the reference towards the
-warped scan by a few rounds of smooth non-rigid ICP — a radial-basis
-displacement field on well-spread reference nodes, fitted by regularised least
-squares to point-to-plane closest points (distance, normal and boundary
-rejection) — and casts the rays from the moved reference along its moved
-normals. This corrects the tangential error a 68-landmark TPS leaves between
-the landmarks (cheeks, forehead, nose flanks).
+warped scan by a few rounds of smooth non-rigid ICP — a Gaussian radial-basis
+displacement field on farthest-point reference nodes, fitted by ridge-regularised
+least squares to point-to-plane closest points (distance, normal and border
+rejection) — and casts the rays from the moved reference. It is measured
+beside the paper's method by ``benchmarks/registration.py``.
 """
 from dataclasses import asdict, dataclass, fields
 
