@@ -1,6 +1,6 @@
 """Benchmark of the regional model (issue 5; not a test). Prints a JSON document.
 
-    python benchmarks/model.py [--part exact,memory,figures] [--store PATH]
+    python benchmarks/model.py [--part exact,memory,ntrain,figures] [--store PATH] [--mixed]
 
 1. ``exact``: the incremental reduction (chunks of 32, pairwise merges) against the
    exact batch SVD (numpy) of the same faces, per region and for the whole face:
@@ -11,7 +11,11 @@
    a fresh subprocess: tracemalloc peak (numpy allocations) and peak RSS.
 3. ``figures``: C, G, S of the regional 5×c model vs a global PCA with 5c components —
    on the registered faces of a built store (``--store``), else on faces drawn from the
-   ICT identity modes (200: 160 training, 40 held out); the JSON says which.
+   ICT identity modes (200: 160 training, 40 held out), or (``--mixed``) on ICT faces
+   whose five regions come from independent identities; the JSON says which.
+
+4. ``ntrain``: G of the regional 5×5 vs the global 25 model against the number of
+   training faces (10..160) on ICT identity-mode faces.
 
 Faces from the ICT modes: neutral + Σ_i w_i mode_i, w ~ N(0, I_100), ICT vertices
 [0, 6706) (mm). They are benchmark data only: the method never sees the modes.
@@ -24,6 +28,10 @@ import sys
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# run as a script, this folder comes first on sys.path and its pipeline.py would shadow
+# the package
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 
 import numpy as np  # noqa: E402
 
@@ -135,7 +143,7 @@ def part_memory(sizes=(200, 2000), chunk=32):
     return dict(rows=rows)
 
 
-def part_figures(store=None, n=200, c_max=10, samples=100):
+def part_figures(store=None, n=200, c_max=10, samples=100, mixed=False):
     from pipeline.modelbuild import evaluate_faces, evaluate_store
     from pipeline.reference import load_reference
     from stages.regions import regions_from_reference
@@ -148,21 +156,53 @@ def part_figures(store=None, n=200, c_max=10, samples=100):
         return res
     ref = load_reference()
     reg = regions_from_reference(ref)
-    faces = ict_faces(n, seed=21)
     k = int(0.8 * n)
+    if mixed:
+        # each region's shape from its own independent identity, blended by the weights
+        parts = np.stack([ict_faces(n, seed=31 + j) for j in range(len(reg.names))])
+        faces = np.einsum("vk,knvd->nvd", reg.weights, parts)
+        source = "ICT faces with independent identities per region (blended)"
+    else:
+        faces = ict_faces(n, seed=21)
+        source = "ICT identity-mode faces (not registered scans)"
     res = evaluate_faces(faces[:k], faces[k:], reg, ref.faces, c_max, n_samples=samples)
-    res["source"] = "ICT identity-mode faces (not registered scans)"
+    res["source"] = source
     return res
+
+
+def part_ntrain(sizes=(10, 15, 20, 30, 60, 160), n_test=40):
+    """G of the regional 5×5 vs the global 25-component model against the number of
+    training faces (ICT identity-mode faces; the same 40 held-out faces)."""
+    from pipeline.reference import load_reference
+    from stages import pca
+    from stages.model_quality import generalisation
+    from stages.regions import regions_from_reference
+
+    ref = load_reference()
+    reg = regions_from_reference(ref)
+    faces = ict_faces(max(sizes) + n_test, seed=21)
+    test = faces[max(sizes):]
+    rows = []
+    for n in sizes:
+        tr = faces[:n]
+        m = pca.fit_model(tr, reg.names, reg.vertex_ids, reg.weights, ref.faces, 5, 64)
+        g = pca.global_model(tr, ref.faces, 25, 64)
+        rows.append(dict(n_train=n, G_regional_5x5_mm=float(generalisation(m, test, None, [5])["G"][0]),
+                         G_global_25_mm=float(generalisation(g, test, None, [25])["G"][0]),
+                         global_components_with_variance=int((g.variances[0] > 0).sum())))
+    return dict(source="ICT identity-mode faces", n_test=n_test, rows=rows)
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--part", default="exact,memory,figures")
+    ap.add_argument("--part", default="exact,memory,ntrain,figures")
     ap.add_argument("--store", default=None, help="evaluate a built store for part 3")
     ap.add_argument("--sizes", default="200,2000")
     ap.add_argument("--chunk", type=int, default=32)
     ap.add_argument("--memory-child", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--png", default=None, help="write the C/G/S plot of part 3")
+    ap.add_argument("--mixed", action="store_true",
+                    help="part 3 on ICT faces whose regions vary independently")
     a = ap.parse_args()
     if a.memory_child:
         memory_child(a.memory_child, a.chunk)
@@ -175,8 +215,11 @@ def main():
     if "memory" in parts:
         out["memory"] = part_memory(tuple(int(s) for s in a.sizes.split(",")), a.chunk)
         print(json.dumps({"memory": out["memory"]}), flush=True)
+    if "ntrain" in parts:
+        out["ntrain"] = part_ntrain()
+        print(json.dumps({"ntrain": out["ntrain"]}), flush=True)
     if "figures" in parts:
-        out["figures"] = part_figures(a.store)
+        out["figures"] = part_figures(a.store, mixed=a.mixed)
         if a.png:
             from pipeline.modelbuild import plot_evaluation
 
