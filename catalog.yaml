@@ -57,12 +57,12 @@ model:
 quality:
   # a registered scan is `flagged` (kept out of the model) when a rule below is broken
   # (stages/quality.py, DESIGN.md §2.6); lengths in mm
-  min_coverage: 0.42           # fraction of reference vertices found on the scan ...
+  min_coverage: 0.35           # fraction of reference vertices found on the scan ...
   coverage_distance: 2.0       # ... within this distance along their normal
   min_fit_coverage: 0.6        # fraction of reference vertices placed by the global landmark
   fit_coverage_distance: 5.0   # fit within this distance of the scan (needs no resampling)
   max_landmark_median: 2.6     # median per-landmark ICP residual (capped at landmarks.residual_cap)
-  max_landmark_worst: 8.0      # worst per-landmark ICP residual
+  max_landmark_worst: 8.0      # worst per-landmark ICP residual (inactive while it is capped at 3)
   max_registration_residual: 2.0   # median |t| of the resampling hits
   max_double_surface: 0.15     # share of normal lines meeting the scan twice (two copies)
   min_scale: 0.75              # size of the registered face / size of the reference

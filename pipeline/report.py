@@ -374,7 +374,14 @@ def fig_histograms(df, th, p_threshold):
             if len(w):
                 ax.hist(w, bins=min(30, max(5, len(w) // 2)), histtype="step", color="#f58518",
                         ls="--")
-            ax.axvline(th.max_landmark_worst, color="#f58518", ls=":", lw=1.5)
+            top = max([th.max_landmark_median] + ([w.max()] if len(w) else []) +
+                      ([x.max()] if len(x) else [])) * 1.15
+            if th.max_landmark_worst <= top:
+                ax.axvline(th.max_landmark_worst, color="#f58518", ls=":", lw=1.5)
+            else:
+                ax.text(0.98, 0.95, f"worst bound {th.max_landmark_worst:g} mm →", ha="right",
+                        va="top", fontsize=7, color="#f58518", transform=ax.transAxes)
+            ax.set_xlim(0, top)
         for v in lines:
             ax.axvline(v, color="#e45756", lw=2)
         ax.set_title(title, fontsize=9)

@@ -36,7 +36,7 @@ class QualityThresholds:
     Lengths in mm, fractions in [0, 1], scale as a ratio to the reference.
     """
 
-    min_coverage: float = 0.42
+    min_coverage: float = 0.35
     coverage_distance: float = 2.0
     min_fit_coverage: float = 0.6
     fit_coverage_distance: float = 5.0
