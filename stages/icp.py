@@ -484,7 +484,7 @@ def _trimmed(m, trim, cap):
 def icp(source, source_normals, target, T0=None, *, model="similarity", n_iter=30,
         tol=1e-3, max_distance=np.inf, k_median=3.0, min_cutoff=1.0,
         max_angle_deg=45.0, reject_boundary=True, unsigned=False, trim=0.8,
-        min_pairs=12):
+        min_pairs=12, scale_bounds=None):
     """Iterative closest points, source -> target, point-to-plane.
 
     Parameters
@@ -507,6 +507,9 @@ def icp(source, source_normals, target, T0=None, *, model="similarity", n_iter=3
         Fraction of points in the trimmed residual.
     min_pairs : int
         Stop (keep the current transform) when fewer inliers remain.
+    scale_bounds : (lo, hi), optional
+        Keep the scale of a similarity/affine transform within these bounds
+        (rescaled about the moved points' centroid after each step).
 
     Returns
     -------
@@ -533,7 +536,14 @@ def icp(source, source_normals, target, T0=None, *, model="similarity", n_iter=3
         else:
             D = solve_similarity(x[i], q, qn, scale=(model == "similarity"))
         T = D @ T
-        step = np.abs(apply_transform(D, x) - x).max()
+        if scale_bounds is not None:
+            s = np.cbrt(abs(np.linalg.det(T[:3, :3])))
+            fix = np.clip(s, *scale_bounds) / s
+            if fix != 1.0:               # rescale about the moved sources' centroid
+                c = apply_transform(T, src).mean(0)
+                T[:3, :] *= fix
+                T[:3, 3] += (1 - fix) * c
+        step = np.abs(apply_transform(T, src) - x).max()
         if step < tol:
             break
     x = apply_transform(T, src)

@@ -80,15 +80,20 @@ class LandmarkParams:
     depth_offsets: tuple = (-15.0, 0.0, 15.0)
     depth_quantile: float = 0.9
     coarse_keep: int = 24
-    init_points: int = 100
-    init_iterations: int = 6
-    init_keep: int = 3
+    init_points: int = 200
+    init_iterations: int = 8
+    init_keep: int = 2
     refine_points: int = 300
     refine_iterations: int = 8
     init_max_distance: float = 40.0
     init_scale: bool = False
+    init_point_weight: float = 0.0
     init_scale_range: tuple = (0.8, 1.25)
     global_points: int = 800
+    inner_fraction: float = 0.4
+    rank_on_inner: bool = False
+    inner_radius: float = 20.0
+    rigid_model: str = "similarity"
     rigid_iterations: int = 20
     affine_iterations: int = 15
     affine_regularization: float = 0.01
@@ -155,7 +160,7 @@ class LandmarkParams:
                      "affine_point_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"LandmarkParams.{name} must be >= 0")
-        for name in ("trim", "min_inlier_fraction"):
+        for name in ("trim", "min_inlier_fraction", "inner_fraction"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"LandmarkParams.{name} must be in [0, 1]")
         for name in ("scale_range", "size_ratio_range"):
@@ -205,6 +210,8 @@ class LandmarkResult:
         RMS point-to-plane residual of the global inliers after affine ICP, mm.
     inlier_fraction : float
         Fraction of reference sample points matched within ``face_inlier_distance``.
+    inner_inlier_fraction : float
+        The same over the inner face (eyes, nose, mouth; ``inner_radius``).
     scale : float
         Scale of T_r.
     n_iterations : dict
@@ -220,6 +227,7 @@ class LandmarkResult:
     local_used: np.ndarray
     rms: float
     inlier_fraction: float
+    inner_inlier_fraction: float
     scale: float
     n_iterations: dict
 
@@ -363,7 +371,7 @@ def _chamfer_search(rots, ref_pts, ref_n, scan_pts, view, p):
     return poses, best_s
 
 
-def _batched_icp(Ts, src, src_n, target, n_iter, p):
+def _batched_icp(Ts, src, src_n, target, n_iter, p, score_mask=None):
     """A few rigid ICP steps for C start poses at once.
 
     Returns the poses (C, 4, 4) and their scores (C,): the fraction of source
@@ -392,9 +400,22 @@ def _batched_icp(Ts, src, src_n, target, n_iter, p):
         med = np.take_along_axis(np.sort(dd, axis=1), ((cnt - 1) // 2)[:, None], 1)[:, 0]
         cut = np.maximum(p.k_median * np.where(np.isfinite(med), med, cap), p.min_cutoff)
         ok &= (dd <= cut[:, None]).ravel()
-        D = icp.solve_similarity_batched(x, target.vertices[jj], target.normals[jj],
-                                         ok.astype(float), groups=groups, n_groups=C,
-                                         scale=p.init_scale)
+        q, qn, w = target.vertices[jj], target.normals[jj], ok.astype(float)
+        mu = p.init_point_weight
+        if mu > 0:
+            # add mu * |x - q|^2 as three point-to-plane rows along the axes: lets
+            # far-off starts slide along the surface
+            ax = np.broadcast_to(np.eye(3)[:, None, None, :], (3, C, k, 3))
+            xs = np.concatenate([x.reshape(1, C, k, 3)] * 4, 0).transpose(1, 0, 2, 3)
+            qs = np.concatenate([q.reshape(1, C, k, 3)] * 4, 0).transpose(1, 0, 2, 3)
+            ns = np.concatenate([qn.reshape(1, C, k, 3), ax], 0).transpose(1, 0, 2, 3)
+            ws = (w.reshape(1, C, k) * np.array([1.0, mu, mu, mu])[:, None, None]).transpose(1, 0, 2)
+            D = icp.solve_similarity_batched(
+                xs.reshape(-1, 3), qs.reshape(-1, 3), ns.reshape(-1, 3), ws.reshape(-1),
+                groups=np.repeat(np.arange(C), 4 * k), n_groups=C, scale=p.init_scale)
+        else:
+            D = icp.solve_similarity_batched(x, q, qn, w, groups=groups, n_groups=C,
+                                             scale=p.init_scale)
         Ts = D @ Ts
         # keep the scale within init_scale_range (about the moved sources' centroid)
         sc = np.cbrt(np.abs(np.linalg.det(Ts[:, :3, :3])))
@@ -404,7 +425,8 @@ def _batched_icp(Ts, src, src_n, target, n_iter, p):
             cen = x.reshape(C, k, 3).mean(1)
             Ts[:, :3, :3] *= fix[:, None, None]
             Ts[:, :3, 3] = fix[:, None] * Ts[:, :3, 3] + (1 - fix)[:, None] * cen
-    score = (ok & (d <= p.face_inlier_distance)).reshape(C, k).mean(1)
+    hit = (ok & (d <= p.face_inlier_distance)).reshape(C, k)
+    score = (hit if score_mask is None else hit[:, score_mask]).mean(1)
     s = np.cbrt(np.abs(np.linalg.det(Ts[:, :3, :3])))
     score[(s < p.scale_range[0]) | (s > p.scale_range[1])] = -1.0
     return Ts, score
@@ -416,6 +438,23 @@ def _lcp(T, src, src_n, target, p):
                   max_distance=p.face_inlier_distance, k_median=np.inf,
                   max_angle_deg=p.max_angle)
     return m
+
+
+def _global_sample(ref, p, rng):
+    """Reference vertex ids for the global stages (sorted): ``inner_fraction`` of
+    them from the inner face (within ``inner_radius`` mm of the inner-51
+    landmarks: eyes, nose, mouth, which pin the pose), the rest from anywhere;
+    and the inner-face mask (V,) bool (start poses are ranked on it)."""
+    n = min(p.global_points, len(ref.vertices))
+    d, _ = cKDTree(ref.vertices[ref.landmarks[17:]]).query(ref.vertices)
+    inner = np.flatnonzero(d <= p.inner_radius)
+    k = min(int(round(p.inner_fraction * n)), len(inner))
+    a = rng.choice(inner, k, replace=False)
+    rest = np.setdiff1d(np.arange(len(ref.vertices)), a)
+    b = rng.choice(rest, n - k, replace=False)
+    mask = np.zeros(len(ref.vertices), bool)
+    mask[inner] = True
+    return np.sort(np.r_[a, b]), mask
 
 
 def _patches(ref, radius, max_points, rng):
@@ -528,7 +567,7 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     _, _, Vt = np.linalg.svd(c, full_matrices=False)
     ref_up = Vt[0] - (Vt[0] @ ref_fwd) * ref_fwd   # longest axis (chin -> forehead)
     ref_up /= np.linalg.norm(ref_up)
-    gsel = np.sort(rng.choice(len(rv), min(p.global_points, len(rv)), replace=False))
+    gsel, inner = _global_sample(reference, p, rng)
     isel = gsel[np.sort(rng.choice(len(gsel), min(p.init_points, len(gsel)), replace=False))]
     rsel = gsel[np.sort(rng.choice(len(gsel), min(p.refine_points, len(gsel)), replace=False))]
 
@@ -540,7 +579,7 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     else:
         signs = (1.0,) if convex >= 0 else (-1.0,)
     csel = isel[np.sort(rng.choice(len(isel), min(p.coarse_points, len(isel)), replace=False))]
-    cands, scores, targets = [], [], []
+    cands, scores, targets, groups = [], [], [], []
     for sign in signs:
         tg = target if sign > 0 else target.flipped()
         vw = sign * view
@@ -552,13 +591,20 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         k_roll = max(1, -(-p.coarse_keep // len(per_roll)))
         keep = (np.argsort(per_roll, axis=1, kind="stable")[:, :k_roll]
                 + n_tilt * np.arange(len(per_roll))[:, None]).ravel()
-        Ts, sc = _batched_icp(T0[keep], rv[isel], rn[isel], tg, p.init_iterations, p)
+        Ts, sc = _batched_icp(T0[keep], rv[isel], rn[isel], tg, p.init_iterations, p,
+                              inner[isel] if p.rank_on_inner else None)
         cands.append(Ts)
         scores.append(sc)
         targets += [tg] * len(Ts)
+        # direction groups: 3 neighbouring rolls each (PCA rolls: upright / upside down)
+        groups.append(len(groups) * 100 + (keep // n_tilt) // 3)
     cands = np.concatenate(cands)
     scores = np.concatenate(scores)
-    order = [ci for ci in np.argsort(-scores, kind="stable")[:p.init_keep] if scores[ci] >= 0]
+    groups = np.concatenate(groups)
+    order = []
+    for g in np.unique(groups):              # the best few of every direction group
+        ids = np.flatnonzero((groups == g) & (scores >= 0))
+        order += list(ids[np.argsort(-scores[ids], kind="stable")[:p.init_keep]])
     if not order:
         raise _fail("not_a_face", "no start pose of the reference fits the scan")
     opts = dict(k_median=p.k_median, min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle,
@@ -568,15 +614,18 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         Tr, _ = _batched_icp(cands[ci][None], rv[rsel], rn[rsel], targets[ci],
                              p.refine_iterations, p)
         # a short similarity ICP for each of the best starts; keep the best fit
-        r = icp.icp(rv[rsel], rn[rsel], targets[ci], Tr[0], model="similarity",
-                    n_iter=p.refine_iterations, tol=p.tol, max_distance=p.max_distance, **opts)
-        sc = _lcp(r.transform, rv[rsel], rn[rsel], targets[ci], p).inlier_fraction
+        r = icp.icp(rv[rsel], rn[rsel], targets[ci], Tr[0], model=p.rigid_model,
+                    n_iter=p.refine_iterations, tol=p.tol, max_distance=p.max_distance, **opts,
+                    scale_bounds=p.scale_range)
+        m = _lcp(r.transform, rv[rsel], rn[rsel], targets[ci], p)
+        sc = m.inlier[inner[rsel]].mean() if p.rank_on_inner else m.inlier_fraction
         if best is None or sc > best[0]:
             best = (sc, r, targets[ci])
     target = best[2]
     # 1. rigid (similarity) ICP -------------------------------------------------------
-    rig = icp.icp(rv[gsel], rn[gsel], target, best[1].transform, model="similarity",
-                  n_iter=p.rigid_iterations, tol=p.tol, max_distance=p.max_distance, **opts)
+    rig = icp.icp(rv[gsel], rn[gsel], target, best[1].transform, model=p.rigid_model,
+                  n_iter=p.rigid_iterations, tol=p.tol, max_distance=p.max_distance, **opts,
+                scale_bounds=p.scale_range)
     T_r = rig.transform
     scale = float(np.cbrt(abs(np.linalg.det(T_r[:3, :3]))))
     # 2. affine ICP ---------------------------------------------------------------
@@ -595,10 +644,12 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
                   max_angle_deg=p.max_angle)
     inl = m.inlier
     frac = float(inl.mean())
+    inner_frac = float(inl[inner[gsel]].mean())
     rms = float(np.sqrt(np.mean(m.residual[inl] ** 2))) if inl.any() else np.inf
     sv = np.linalg.svd(T_a[:3, :3], compute_uv=False)
     stretch = float(sv[0] / sv[-1])
-    if not p.scale_range[0] <= scale <= p.scale_range[1]:
+    lo, hi = p.scale_range
+    if not lo * 1.001 < scale < hi * 0.999:   # at a bound of the clamped similarity ICP
         raise _fail("not_a_face", f"best fit needs the reference scaled by {scale:.2f} "
                                   f"(allowed {p.scale_range[0]}-{p.scale_range[1]})")
     if stretch > p.max_stretch:
@@ -656,6 +707,7 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     conf = np.clip(frac_l * (1.0 - res / p.residual_cap), 0.0, 1.0)
     return LandmarkResult(
         landmarks=q, residual=res, confidence=conf, rigid=T_r, affine=T_a, local=Tl,
-        local_used=use, rms=rms, inlier_fraction=frac, scale=scale,
+        local_used=use, rms=rms, inlier_fraction=frac, inner_inlier_fraction=inner_frac,
+        scale=scale,
         n_iterations=dict(rigid=rig.n_iterations, affine=it_aff,
                           local=it_local))
