@@ -209,8 +209,29 @@ def main(argv=None):
         print(f"{s:16s} {st:8s} {str(right[s]):12s} {why}")
     for s in sorted(pred - inj):
         print(f"{s:16s} {verdict[s][0]:8s} {'(good scan)':12s} {verdict[s][1]}")
+    good = report[~report.scan_id.isin(inj)]
+    reg = good[good.status.isin(["ok", "flagged"])]
+    from dataclasses import asdict
+
+    from pipeline.report import outlier_threshold, thresholds
+
+    th = dict(asdict(thresholds(cat)), outlier_p=outlier_threshold(cat))
+    margins = {}   # QC signals of the registered good scans beside their bounds
+    for col, bound, side in (("supported", "min_coverage", "min"),
+                             ("fit_coverage", "min_fit_coverage", "min"),
+                             ("landmark_median", "max_landmark_median", "max"),
+                             ("registration_residual", "max_registration_residual", "max"),
+                             ("double_surface", "max_double_surface", "max"),
+                             ("scale", "min_scale", "min"), ("scale", "max_scale", "max"),
+                             ("outlier_p", "outlier_p", "min")):
+        v = reg[col].dropna()
+        if len(v):
+            margins[f"{col} ({side})"] = {"good": round(float(getattr(v, side)()), 4),
+                                          "bound": th.get(bound)}
     res = {
-        "good_scans": a.n, "injected": len(inj), "flagged_or_failed": len(pred),
+        "good_scans": a.n,
+        "good_flagged_by_qc": int((good.status == "flagged").sum()),
+        "good_failed_by_pipeline": int((good.status == "failed").sum()), "injected": len(inj), "flagged_or_failed": len(pred),
         "true_positive": tp, "false_positive": fp, "false_negative": fn,
         "precision": tp / (tp + fp) if tp + fp else float("nan"),
         "recall": tp / (tp + fn) if tp + fn else float("nan"),
@@ -218,6 +239,7 @@ def main(argv=None):
         "status_counts": report.status.value_counts().to_dict(),
         "synth_seconds": round(t_synth, 1), "build_seconds": round(t_build, 1),
         "report": cat["quality"].get("report"),
+        "good_scan_signals_vs_bounds": margins,
     }
     if res["report"] and os.path.exists(res["report"]):
         res["screenshot"] = screenshot(res["report"], os.path.join(a.out, "report.png"))
