@@ -26,7 +26,7 @@ def peak_rss_mb():
 
 
 def write_catalog(out, store, t_max=None):
-    path = os.path.join(out, f"catalog-{os.path.basename(store)}.yaml")
+    path = os.path.join(out, f"{os.path.basename(store)}.yaml")
     stages = "stages: {}\n" if t_max is None else f"stages: {{resample: {{t_max: {t_max}}}}}\n"
     with open(path, "w") as fh:
         fh.write(f"database: {{scans: 'db/scans/*.ply'}}\nstore: '{store}'\n" + stages)
@@ -56,12 +56,49 @@ def run_build(cat_path, workers):
                 peak_worker_mb=max(rss.values()), failures=Counter(res.failed.values()))
 
 
+def noop_copies(out, store, k):
+    """No-op rebuild of ``k`` copies of every scan of ``store`` (same bytes, new ids)."""
+    import glob
+
+    from pipeline.build import build
+    from pipeline.catalog import load_catalog
+
+    rep = os.path.join(out, "copies")
+    shutil.rmtree(rep, ignore_errors=True)
+    os.makedirs(os.path.join(rep, "db", "scans"))
+    rstore = os.path.join(rep, "store.zarr")
+    shutil.copytree(store, rstore, ignore=shutil.ignore_patterns("scans"))
+    os.makedirs(os.path.join(rstore, "scans"))
+    shutil.copy(os.path.join(store, "scans", "zarr.json"), os.path.join(rstore, "scans"))
+    for f in sorted(glob.glob(os.path.join(out, "db", "scans", "*.ply"))):
+        sid = os.path.basename(f)[:-4]
+        for i in range(k):
+            shutil.copy(f, os.path.join(rep, "db", "scans", f"{sid}-c{i}.ply"))
+            shutil.copytree(os.path.join(store, "scans", sid),
+                            os.path.join(rstore, "scans", f"{sid}-c{i}"))
+    with open(os.path.join(out, os.path.basename(store) + ".yaml")) as fh:
+        stages = fh.read().split("stages:", 1)[1]
+    cat_path = os.path.join(rep, "catalog.yaml")
+    with open(cat_path, "w") as fh:
+        fh.write(f"database: {{scans: 'db/scans/*.ply'}}\nstore: store.zarr\nstages:{stages}")
+    cat = load_catalog(cat_path)
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = build(cat, echo=lambda m: None, progress=False, model=False, no_report=True)
+    return dict(n=len(res.ok) + len(res.failed), seconds=time.perf_counter() - t0,
+                cpu_seconds=time.process_time() - c0, ok=len(res.ok), failed=len(res.failed),
+                ran=sum(res.executed.values()))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--profile", default="realistic")
     ap.add_argument("--out", default="/tmp/mfm-bench-pipeline")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--noop-copies", type=int, default=0, metavar="K",
+                    help="also time a no-op rebuild of K copies of every built scan (files "
+                         "and store entries copied under new ids: the same content, so the "
+                         "same fingerprints), e.g. --n 40 --noop-copies 5 for 200 scans")
     args = ap.parse_args(argv)
     if args.n < 1:
         ap.error("--n must be >= 1")
@@ -102,6 +139,12 @@ def main(argv=None):
     rows.append(("no-op rebuild", noop, len(res.ok), len(res.failed),
                  sum(res.executed.values()), peak_rss_mb()))
 
+    if args.noop_copies > 0:
+        fig["noop_copies"] = noop_copies(out, store, args.noop_copies)
+        c = fig["noop_copies"]
+        rows.append((f"no-op rebuild, {c['n']} scans (copies)", c["seconds"], c["ok"],
+                     c["failed"], c["ran"], float("nan")))
+
     # one parameter of the last stage changed: only resample may rerun
     r = run_build(write_catalog(out, store, t_max=9.0), 2)
     fig["param_change"] = r
@@ -135,6 +178,10 @@ def main(argv=None):
           f"{args.n / fig['build_w2']['seconds']:.2f} scans/s")
     print(f"no-op rebuild: {noop:.2f} s wall, {noop_cpu:.2f} s CPU (target <= 5 s for 200 "
           f"scans; {1000 * noop / args.n:.1f} ms per scan)")
+    if "noop_copies" in fig:
+        c = fig["noop_copies"]
+        print(f"no-op rebuild of {c['n']} scans (copies): {c['seconds']:.2f} s wall, "
+              f"{c['cpu_seconds']:.2f} s CPU, {c['ran']} tasks run")
     print(f"parameter change of the last stage: stages run {r['executed']} "
           f"({'only resample' if only_last else 'NOT only resample'})")
     if args.json:
