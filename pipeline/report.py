@@ -379,7 +379,7 @@ def fig_histograms(df, th, p_threshold):
             if th.max_landmark_worst <= top:
                 ax.axvline(th.max_landmark_worst, color="#f58518", ls=":", lw=1.5)
             else:
-                ax.text(0.98, 0.95, f"worst bound {th.max_landmark_worst:g} mm →", ha="right",
+                ax.text(0.02, 0.6, f"worst bound {th.max_landmark_worst:g} mm →", ha="left",
                         va="top", fontsize=7, color="#f58518", transform=ax.transAxes)
             ax.set_xlim(0, top)
         for v in lines:
