@@ -35,7 +35,7 @@ stages:
     max_angle: 60.0          # degrees between hit triangle normal and reference normal
     border_distance: 2.0     # mm, rim of a hole/scan: take the closest point (0 = rays only)
     backface_distance: 2.0   # mm, back of a thin sheet (inner eyelid/lip) (0 = off)
-    max_residual: 1.25       # mm, median |t| above this fails the scan (poor_fit; 0 = off)
+    max_residual: 1.05       # mm, median |t| above this fails the scan (poor_fit; 0 = off)
     method: paper            # paper | refined (smooth non-rigid ICP before casting)
     refine_iterations: 4
     refine_nodes: 200

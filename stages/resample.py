@@ -85,7 +85,7 @@ class ResampleParams:
     max_angle: float = 60.0
     border_distance: float = 2.0
     backface_distance: float = 2.0
-    max_residual: float = 1.25
+    max_residual: float = 1.05
     method: str = "paper"
     refine_iterations: int = 4
     refine_nodes: int = 200
