@@ -82,6 +82,7 @@ class LandmarkParams:
     coarse_keep: int = 24
     init_points: int = 200
     init_iterations: int = 8
+    init_halving: bool = True
     init_keep: int = 2
     refine_points: int = 300
     refine_iterations: int = 8
@@ -591,8 +592,15 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         k_roll = max(1, -(-p.coarse_keep // len(per_roll)))
         keep = (np.argsort(per_roll, axis=1, kind="stable")[:, :k_roll]
                 + n_tilt * np.arange(len(per_roll))[:, None]).ravel()
-        Ts, sc = _batched_icp(T0[keep], rv[isel], rn[isel], tg, p.init_iterations, p,
-                              inner[isel] if p.rank_on_inner else None)
+        smask = inner[isel] if p.rank_on_inner else None
+        # successive halving: all candidates for half the steps, the better half on
+        n1 = p.init_iterations // 2 if p.init_halving else p.init_iterations
+        Ts, sc = _batched_icp(T0[keep], rv[isel], rn[isel], tg, n1, p, smask)
+        if p.init_halving and p.init_iterations - n1 > 0:
+            top = np.argsort(-sc, kind="stable")[:max(1, (len(sc) + 1) // 2)]
+            Ts, sc = _batched_icp(Ts[top], rv[isel], rn[isel], tg, p.init_iterations - n1,
+                                  p, smask)
+            keep = keep[top]
         cands.append(Ts)
         scores.append(sc)
         targets += [tg] * len(Ts)
@@ -610,9 +618,13 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     opts = dict(k_median=p.k_median, min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle,
                 trim=p.trim)
     best = None
+    refined = {}
+    for tg in {id(targets[ci]): targets[ci] for ci in order}.values():   # batched per target
+        ids = [ci for ci in order if targets[ci] is tg]
+        Tr, _ = _batched_icp(cands[ids], rv[rsel], rn[rsel], tg, p.refine_iterations, p)
+        refined.update(zip(ids, Tr))
     for ci in order:
-        Tr, _ = _batched_icp(cands[ci][None], rv[rsel], rn[rsel], targets[ci],
-                             p.refine_iterations, p)
+        Tr = [refined[ci]]
         # a short similarity ICP for each of the best starts; keep the best fit
         r = icp.icp(rv[rsel], rn[rsel], targets[ci], Tr[0], model=p.rigid_model,
                     n_iter=p.refine_iterations, tol=p.tol, max_distance=p.max_distance, **opts,
