@@ -61,8 +61,6 @@ def command(png, as_json):
     vertex counts per region and in overlaps; optionally a PNG."""
     import json
 
-    import numpy as np
-
     from pipeline.reference import load_reference
     from stages.regions import regions_from_reference
 
@@ -88,4 +86,3 @@ def command(png, as_json):
         click.echo(f"{n:<8} {r['vertices']:>9} {r['core']:>7} {r['blend']:>7}")
     click.echo(f"{overlap} of {ref.n_vertices} vertices lie in an overlap band"
                + (f"; wrote {png}" if png else ""))
-    _ = np
