@@ -192,7 +192,7 @@ def quality_fingerprint(root, scan_id, th):
     return hash_params({"stages": fps, "thresholds": asdict(th), "version": QC_VERSION})
 
 
-def apply_quality_flags(root, catalog, scan_ids, force=False):
+def apply_quality_flags(root, catalog, scan_ids, force=False, workers=None):
     """Compute the QC signals of each scan in ``scan_ids`` and store them.
 
     Writes ``scans/<id>.attrs['quality']`` (dict of signals, with its fingerprint) and
@@ -201,23 +201,35 @@ def apply_quality_flags(root, catalog, scan_ids, force=False):
     scans get every signal; a scan that failed after cleanup gets those of its cleaned scan
     (its status stays ``failed``, the flags explain it); a scan without a committed cleanup
     is skipped. A scan whose stored signals match its stages and the thresholds is not
-    recomputed unless ``force``. Returns {scan_id: list of QC reasons} of the scans computed."""
+    recomputed unless ``force``. ``workers``: threads (default: the cores, at most 4).
+    Returns {scan_id: list of QC reasons} of the scans computed."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from .reference import load_reference
 
-    th, ref, out = thresholds(catalog), load_reference(), {}
-    for sid in scan_ids:
+    th, ref = thresholds(catalog), load_reference()
+
+    def one(sid):
         a = S.scan_attrs(root, sid)
         if S.stage_fingerprint(root, sid, "cleanup") is None:
-            continue
+            return None
         key = quality_fingerprint(root, sid, th)
         if not force and (a.get("quality") or {}).get("fingerprint") == key:
-            continue
+            return None
         sig = scan_quality(root, sid, th, ref)
         reasons = flag_reasons(sig, th)
         old = [f for f in (a.get("flags") or []) if f not in REASONS]
         S.update_scan_attrs(root, sid, quality=dict(sig, fingerprint=key), flags=reasons + old)
-        out[sid] = reasons
-    return out
+        return reasons
+
+    ids = list(scan_ids)
+    n = workers or min(4, os.cpu_count() or 1)
+    if n > 1 and len(ids) > 1:
+        with ThreadPoolExecutor(n) as ex:
+            done = list(ex.map(one, ids))
+    else:
+        done = [one(s) for s in ids]
+    return {s: r for s, r in zip(ids, done) if r is not None}
 
 
 # ----------------------------------------------------------------------------- table
