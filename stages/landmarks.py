@@ -56,6 +56,17 @@ class LandmarkParams:
     Residuals are truncated at ``residual_cap`` (an unmatched point counts as
     the cap).
 
+    ``inner_fraction`` of the global sample comes from the inner face (within
+    ``inner_radius`` of the inner-51 landmarks); ``rank_on_inner`` ranks start
+    poses on it only. ``init_halving``: successive halving of the start
+    candidates; ``init_scale``/``init_scale_range``: let the start search fit a
+    (clamped) scale; ``init_point_weight``: point-to-point term in it.
+    ``pre_patch_radii``: coarser local passes before ``patch_radius``;
+    ``coverage_power``: regularise patches with little data more
+    (lambda / coverage^power). ``max_restarts``: when the fit from the best start
+    is implausible, try this many next-best starts (off by default: a rescued fit
+    was sometimes wrong yet plausible).
+
     Not-a-face / too-little-data checks after the affine stage:
     ``face_inlier_distance`` (a reference point is an inlier when matched within
     it), ``min_inlier_fraction``, ``max_rms`` (RMS point-to-plane residual of
@@ -122,6 +133,7 @@ class LandmarkParams:
     max_stretch: float = 1.6
     min_vertices: int = 500
     size_ratio_range: tuple = (0.4, 4.0)
+    max_restarts: int = 0
     seed: int = 0
 
     _TUPLES = ("init_yaws", "init_pitches", "depth_offsets", "scale_range", "pre_patch_radii",
@@ -505,6 +517,53 @@ def _check_inputs(vertices, faces, reference, params):
     return v, f
 
 
+def _global_stages(rv, rn, gsel, inner, target, T0, p, opts):
+    """Stages 1-2 (similarity ICP T_r, regularised affine ICP T_a) from ``T0`` and the
+    plausibility checks; raises ScanError (``not_a_face``/``too_little_data``)."""
+    # 1. rigid (similarity) ICP -------------------------------------------------------
+    rig = icp.icp(rv[gsel], rn[gsel], target, T0, model=p.rigid_model,
+                  n_iter=p.rigid_iterations, tol=p.tol, max_distance=p.max_distance, **opts,
+                  scale_bounds=p.scale_range)
+    T_r = rig.transform
+    scale = float(np.cbrt(abs(np.linalg.det(T_r[:3, :3]))))
+    # 2. affine ICP ---------------------------------------------------------------
+    xg = icp.apply_transform(T_r, rv[gsel])
+    Ta, _, it_aff = icp.grouped_affine_icp(
+        xg, icp.transform_normals(T_r, rn[gsel]), target,
+        regularization=p.affine_regularization, point_weight=p.affine_point_weight,
+        n_iter=p.affine_iterations, tol=p.tol, max_distance=p.max_distance,
+        k_median=p.k_median, min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle)
+    G = Ta[0] @ T_r
+    T_a = G @ np.linalg.inv(T_r)
+
+    # plausibility -------------------------------------------------------------------
+    m = icp.match(target, icp.apply_transform(G, rv[gsel]), icp.transform_normals(G, rn[gsel]),
+                  max_distance=p.face_inlier_distance, k_median=np.inf,
+                  max_angle_deg=p.max_angle)
+    inl = m.inlier
+    frac = float(inl.mean())
+    inner_frac = float(inl[inner[gsel]].mean())
+    rms = float(np.sqrt(np.mean(m.residual[inl] ** 2))) if inl.any() else np.inf
+    sv = np.linalg.svd(T_a[:3, :3], compute_uv=False)
+    stretch = float(sv[0] / sv[-1])
+    lo, hi = p.scale_range
+    if not lo * 1.001 < scale < hi * 0.999:   # at a bound of the clamped similarity ICP
+        raise _fail("not_a_face", f"best fit needs the reference scaled by {scale:.2f} "
+                                  f"(allowed {p.scale_range[0]}-{p.scale_range[1]})")
+    if stretch > p.max_stretch:
+        raise _fail("not_a_face", f"best fit needs the reference stretched {stretch:.2f}:1 "
+                                  f"(allowed {p.max_stretch})")
+    if rms > p.max_rms:
+        raise _fail("not_a_face", f"reference fits the scan poorly: RMS {rms:.2f} mm "
+                                  f"(allowed {p.max_rms}), inliers {frac:.0%}")
+    if frac < p.min_inlier_fraction:
+        raise _fail("too_little_data" if rms <= 0.5 * p.max_rms else "not_a_face",
+                    f"only {frac:.0%} of the reference face matches the scan within "
+                    f"{p.face_inlier_distance} mm (need {p.min_inlier_fraction:.0%}); "
+                    f"RMS {rms:.2f} mm")
+    return T_r, T_a, G, rig.n_iterations, it_aff, frac, inner_frac, rms, scale
+
+
 def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     """Find the reference landmarks on a cleaned scan by three-stage ICP.
 
@@ -617,7 +676,7 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         raise _fail("not_a_face", "no start pose of the reference fits the scan")
     opts = dict(k_median=p.k_median, min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle,
                 trim=p.trim)
-    best = None
+    ranked = []
     refined = {}
     for tg in {id(targets[ci]): targets[ci] for ci in order}.values():   # batched per target
         ids = [ci for ci in order if targets[ci] is tg]
@@ -631,50 +690,19 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
                     scale_bounds=p.scale_range)
         m = _lcp(r.transform, rv[rsel], rn[rsel], targets[ci], p)
         sc = m.inlier[inner[rsel]].mean() if p.rank_on_inner else m.inlier_fraction
-        if best is None or sc > best[0]:
-            best = (sc, r, targets[ci])
-    target = best[2]
-    # 1. rigid (similarity) ICP -------------------------------------------------------
-    rig = icp.icp(rv[gsel], rn[gsel], target, best[1].transform, model=p.rigid_model,
-                  n_iter=p.rigid_iterations, tol=p.tol, max_distance=p.max_distance, **opts,
-                scale_bounds=p.scale_range)
-    T_r = rig.transform
-    scale = float(np.cbrt(abs(np.linalg.det(T_r[:3, :3]))))
-    # 2. affine ICP ---------------------------------------------------------------
-    xg = icp.apply_transform(T_r, rv[gsel])
-    Ta, _, it_aff = icp.grouped_affine_icp(
-        xg, icp.transform_normals(T_r, rn[gsel]), target,
-        regularization=p.affine_regularization, point_weight=p.affine_point_weight,
-        n_iter=p.affine_iterations, tol=p.tol, max_distance=p.max_distance,
-        k_median=p.k_median, min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle)
-    G = Ta[0] @ T_r
-    T_a = G @ np.linalg.inv(T_r)
-
-    # plausibility -------------------------------------------------------------------
-    m = icp.match(target, icp.apply_transform(G, rv[gsel]), icp.transform_normals(G, rn[gsel]),
-                  max_distance=p.face_inlier_distance, k_median=np.inf,
-                  max_angle_deg=p.max_angle)
-    inl = m.inlier
-    frac = float(inl.mean())
-    inner_frac = float(inl[inner[gsel]].mean())
-    rms = float(np.sqrt(np.mean(m.residual[inl] ** 2))) if inl.any() else np.inf
-    sv = np.linalg.svd(T_a[:3, :3], compute_uv=False)
-    stretch = float(sv[0] / sv[-1])
-    lo, hi = p.scale_range
-    if not lo * 1.001 < scale < hi * 0.999:   # at a bound of the clamped similarity ICP
-        raise _fail("not_a_face", f"best fit needs the reference scaled by {scale:.2f} "
-                                  f"(allowed {p.scale_range[0]}-{p.scale_range[1]})")
-    if stretch > p.max_stretch:
-        raise _fail("not_a_face", f"best fit needs the reference stretched {stretch:.2f}:1 "
-                                  f"(allowed {p.max_stretch})")
-    if rms > p.max_rms:
-        raise _fail("not_a_face", f"reference fits the scan poorly: RMS {rms:.2f} mm "
-                                  f"(allowed {p.max_rms}), inliers {frac:.0%}")
-    if frac < p.min_inlier_fraction:
-        raise _fail("too_little_data" if rms <= 0.5 * p.max_rms else "not_a_face",
-                    f"only {frac:.0%} of the reference face matches the scan within "
-                    f"{p.face_inlier_distance} mm (need {p.min_inlier_fraction:.0%}); "
-                    f"RMS {rms:.2f} mm")
+        ranked.append((sc, r, targets[ci]))
+    ranked.sort(key=lambda t: -t[0])
+    # stages 1-2 from the best start; if the fit is implausible, from the next ones
+    first_error = None
+    for _, r0, target in ranked[:1 + p.max_restarts]:
+        try:
+            T_r, T_a, G, it_rig, it_aff, frac, inner_frac, rms, scale = _global_stages(
+                rv, rn, gsel, inner, target, r0.transform, p, opts)
+            break
+        except ScanError as e:
+            first_error = first_error or e
+    else:
+        raise first_error
 
     # 3. local affine per landmark patch (batched) -----------------------------------
     # optional coarser passes (pre_patch_radii) first; each pass starts from the
@@ -721,5 +749,5 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         landmarks=q, residual=res, confidence=conf, rigid=T_r, affine=T_a, local=Tl,
         local_used=use, rms=rms, inlier_fraction=frac, inner_inlier_fraction=inner_frac,
         scale=scale,
-        n_iterations=dict(rigid=rig.n_iterations, affine=it_aff,
+        n_iterations=dict(rigid=it_rig, affine=it_aff,
                           local=it_local))
