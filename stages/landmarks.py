@@ -106,8 +106,8 @@ class LandmarkParams:
     rank_on_inner: bool = False
     inner_radius: float = 20.0
     rigid_model: str = "similarity"
-    rigid_iterations: int = 20
-    affine_iterations: int = 15
+    rigid_iterations: int = 15
+    affine_iterations: int = 10
     affine_regularization: float = 0.01
     affine_point_weight: float = 0.1
     tol: float = 0.01
@@ -120,7 +120,7 @@ class LandmarkParams:
     pre_patch_radii: tuple = ()
     coverage_power: float = 0.0
     patch_points: int = 50
-    local_iterations: int = 10
+    local_iterations: int = 6
     local_regularization: float = 0.005
     local_point_weight: float = 0.0
     local_max_distance: float = 6.0
