@@ -52,10 +52,10 @@ def command(scan, store, out, units, beta, model_only):
     doc = {"scan": stem, "coverage": cov, "n_valid": int(reg.valid.sum()),
            "beta_mm2": res.beta, "beta_chosen_by": "given" if beta is not None else
            "spatial cross-validation over the valid vertices",
-           "transition_length_mm": res.length, "iterations": res.iterations,
+           "transition": res.transition, "iterations": res.iterations,
            "regions": [str(n) for n in model.region_names],
            "parameter_matrix": res.params.tolist()}
     with open(os.path.splitext(out)[0] + ".json", "w") as fh:
         json.dump(doc, fh, indent=1)
     click.echo(f"{stem}: {100 * cov:.1f}% of the face valid, beta {res.beta:.3g} mm^2, "
-               f"transition {res.length:g} mm -> {out}")
+               f"transition {res.transition} -> {out}")

@@ -198,9 +198,12 @@ def fit_partial(mb, face, valid, beta, L=None):
     return (L @ z).reshape(mb.shape)
 
 
-LENGTH_GRID = (4.0, 8.0, 16.0, 32.0)   # candidate GP length scales ℓ (mm)
-GP_NOISE = 0.05                        # noise / signal variance ratio of the residual GP
-GP_MAX_POINTS = 400                    # valid vertices that carry the residual field
+# candidate transitions measured -> model, chosen by cross-validation:
+# ("none",), ("tps", λ) thin-plate spline of the residual, ("gp", ℓ mm) Gaussian process
+TRANSITIONS = (("none", 0.0), ("tps", 0.0), ("tps", 10.0), ("gp", 4.0), ("gp", 8.0),
+               ("gp", 16.0))
+GP_NOISE = 0.05          # noise / signal variance ratio of the residual GP
+FIELD_MAX_POINTS = 300   # valid vertices that carry the residual field
 
 
 def _gauss(a, b, ell):
@@ -209,55 +212,95 @@ def _gauss(a, b, ell):
     return np.exp(-np.maximum(d2, 0.0) / (2.0 * ell * ell))
 
 
-def residual_field(points, valid, residual, labels, lengths=LENGTH_GRID, noise=GP_NOISE,
-                   max_points=GP_MAX_POINTS, seed=0):
-    """Smooth transition measured -> model: Gaussian-process regression of the residual.
+def _field(kind, par, X, d, Y):
+    """Residual d (n, 3) at X (n, 3) carried to Y (m, 3) by one transition."""
+    if kind == "none":
+        return np.zeros((len(Y), 3))
+    if kind == "tps":
+        from stages.warp import apply_tps, fit_tps
+
+        return apply_tps(fit_tps(X, X + d, par), Y) - Y
+    K = _gauss(X, X, par) + GP_NOISE * np.eye(len(X))
+    alpha = scipy.linalg.cho_solve(scipy.linalg.cho_factor(K, check_finite=False), d,
+                                   check_finite=False)
+    return np.vstack([_gauss(Y[i:i + 4096], X, par) @ alpha for i in range(0, len(Y), 4096)])
+
+
+def residual_field(points, valid, residual, labels, fold_models=None, transitions=TRANSITIONS,
+                   max_points=FIELD_MAX_POINTS, seed=0):
+    """Smooth transition measured -> model: the residual carried over the face.
 
     The residual d_i = m_i − g_i (measured minus model face, model frame) on the
-    valid vertices is carried to every vertex by
-    d(x) = k(x, X) (K + η I)⁻¹ d,  k(x, y) = exp(−‖x − y‖² / 2ℓ²),
-    which reproduces the measurement on the valid part (up to noise η) and decays to
-    the model face (d = 0) a few ℓ away from it. ℓ is chosen by the spatial
-    cross-validation folds ``labels`` (ℓ = 0, i.e. no transfer, is a candidate).
+    valid vertices becomes a field over every vertex, one of
+    - ``tps``: the thin-plate spline f(x) = x + Σ w_j ‖x − x_j‖ + a_0 + A x with
+      f(x_j) = x_j + d_j (DESIGN.md §2.3, smoothing λ), which also absorbs a residual
+      affine misfit and reproduces the measurement on the valid part;
+    - ``gp``: d(x) = k(x, X)(K + ηI)⁻¹ d, k = exp(−‖x − y‖²/2ℓ²), which decays to
+      the model face a few ℓ away from the data;
+    - ``none``: the model face alone,
+    chosen by spatial cross-validation over the folds ``labels``: for fold f the
+    model face ``fold_models[f]`` fitted without fold f gives the training residual,
+    the transition carries it to fold f, and the held-out squared error of model +
+    field against the measurement scores it (without ``fold_models`` the full fit's
+    residual is used, which favours ``none``).
 
     Parameters
     ----------
-    points : (V, 3) float, mm      where the vertices are (e.g. the model face)
+    points : (V, 3) float, mm      the model face (model frame)
     valid : (V,) bool
-    residual : (V, 3) float, mm    (rows of invalid vertices ignored)
+    residual : (V, 3) float, mm    measured − model face (rows of invalid vertices ignored)
     labels : (n_valid,) int        fold of each valid vertex
+    fold_models : dict fold -> (n_valid, 3) float, optional
+        Model face at the valid vertices fitted without that fold.
     Returns
     -------
-    field : (V, 3) float, mm ; ell : float (mm, 0 = none) ; errors : (len(lengths)+1,) mm²
+    field : (V, 3) float, mm ; choice : str ; errors : (len(transitions),) mm²
     """
     vid = np.flatnonzero(valid)
-    if len(vid) > max_points:
-        keep = np.sort(np.random.default_rng(seed).choice(len(vid), max_points, replace=False))
-    else:
-        keep = np.arange(len(vid))
-    X, d, lab = points[vid[keep]], residual[vid[keep]], labels[keep]
-    errs = [float(np.mean(np.sum(d ** 2, 1)))]            # ℓ = 0: the model face alone
-    for ell in lengths:
-        K = _gauss(X, X, ell)
-        e = 0.0
-        for f in np.unique(lab):
-            te, tr = lab == f, lab != f
-            if tr.sum() < 3:
-                continue
-            alpha = scipy.linalg.cho_solve(scipy.linalg.cho_factor(
-                K[np.ix_(tr, tr)] + noise * np.eye(tr.sum()), check_finite=False), d[tr],
-                check_finite=False)
-            e += np.sum((K[np.ix_(te, tr)] @ alpha - d[te]) ** 2)
-        errs.append(float(e / len(d)))
+    rng = np.random.default_rng(seed)
+    X = points[vid]
+    meas = X + residual[vid]
+    errs = np.zeros(len(transitions))
+    cnt = 0
+    for f in (np.unique(labels) if len(transitions) > 1 else ()):
+        te, tr = np.flatnonzero(labels == f), np.flatnonzero(labels != f)
+        if len(tr) < 8:
+            continue
+        tr = tr[rng.choice(len(tr), min(max_points, len(tr)), replace=False)]
+        g = X if fold_models is None else fold_models[f]
+        d = meas - g
+        for j, (kind, par) in enumerate(transitions):
+            try:
+                pred = g[te] + _field(kind, par, X[tr], d[tr], X[te])
+            except (ValueError, np.linalg.LinAlgError):
+                pred = np.full((len(te), 3), np.inf)
+            errs[j] += np.sum((pred - meas[te]) ** 2)
+        cnt += len(te)
+    errs /= max(cnt, 1)
     j = int(np.argmin(errs))
-    if j == 0:
-        return np.zeros_like(points), 0.0, np.asarray(errs)
-    ell = lengths[j - 1]
-    alpha = scipy.linalg.cho_solve(scipy.linalg.cho_factor(
-        _gauss(X, X, ell) + noise * np.eye(len(X)), check_finite=False), d, check_finite=False)
-    field = np.vstack([_gauss(points[i:i + 4096], X, ell) @ alpha
-                       for i in range(0, len(points), 4096)])
-    return field, float(ell), np.asarray(errs)
+    kind, par = transitions[j]
+    sub = vid[rng.choice(len(vid), min(max_points, len(vid)), replace=False)]
+    try:
+        field = _field(kind, par, points[sub], residual[sub], points)
+    except (ValueError, np.linalg.LinAlgError):
+        kind, field = "none", np.zeros_like(points)
+    name = kind if kind == "none" else (f"tps lambda={par:g}" if kind == "tps" else
+                                         f"gp length={par:g}mm")
+    return field, name, errs
+
+
+def _fold_models(phi, A, r, labels, beta):
+    """{fold: (n, 3) model face at the valid vertices fitted without that fold}."""
+    lab3 = np.repeat(labels, 3)
+    G, g = A.T @ A, A.T @ r
+    m = A.shape[1]
+    out = {}
+    for f in np.unique(labels):
+        sel = lab3 == f
+        z = np.linalg.solve(G - A[sel].T @ A[sel] + max(beta, 1e-9) * np.eye(m),
+                            g - A[sel].T @ r[sel])
+        out[f] = phi + (A @ z).reshape(-1, 3)
+    return out
 
 
 def _check_face(model, face, valid, what):
@@ -290,7 +333,7 @@ class RepairResult:
     beta : float, mm²               β used (chosen by cross-validation unless given)
     cv_errors : (b,) float, mm²     held-out error per candidate β (empty if β given)
     transform : (s, R, t)           similarity scan frame -> model frame
-    length : float, mm              ℓ of the residual transfer (0 = model face alone)
+    transition : str                residual transfer chosen (:func:`residual_field`)
     iterations : int
     """
 
@@ -300,7 +343,7 @@ class RepairResult:
     beta: float
     cv_errors: np.ndarray
     transform: tuple
-    length: float
+    transition: str
     iterations: int
 
 
@@ -360,7 +403,7 @@ def _gauss_newton(phi, A, meas, beta, s, R, t, z, n_iter, tol=1e-7):
     return s, R, t, z, k
 
 
-def repair(model, registered, valid, *, beta=None, keep_measured=True,
+def repair(model, registered, valid, *, beta=None, keep_measured=True, transition="tps",
            prior_cov=None, n_iter=30, n_folds=5, seed=0, basis=None):
     """Complete a defective registered face from its valid vertices (DESIGN.md §2.7).
 
@@ -368,8 +411,12 @@ def repair(model, registered, valid, *, beta=None, keep_measured=True,
     (:func:`_gauss_newton`: w = (B_vᵀB_v + βΣ⁻¹)⁻¹B_vᵀ(m_v − φ_v) at the optimal pose),
     with β chosen by spatial cross-validation over the valid vertices (:func:`choose_beta`)
     unless given. The model face goes back to the scan frame; valid vertices keep
-    their measured position with a smooth transition to the model face
-    (:func:`residual_field`, ℓ by the same cross-validation folds).
+    their measured position with a smooth transition to the model face: the
+    residual (measured − model) carried over the face by a thin-plate spline
+    (``transition='tps'``, the default: it reproduces the measurement on the valid
+    part and bends the model face smoothly towards it around), a Gaussian process
+    (``'gp'``), or the candidate chosen by the cross-validation folds (``'cv'``),
+    see :func:`residual_field`.
 
     Parameters
     ----------
@@ -378,6 +425,7 @@ def repair(model, registered, valid, *, beta=None, keep_measured=True,
     valid : (V,) bool
     beta : float, optional, mm²
     keep_measured : bool
+    transition : {'tps', 'gp', 'cv'}
     prior_cov : (cK, cK) float, optional, mm²   joint prior Σ (default diag σ²)
     n_iter : int                Gauss-Newton steps per round (stops earlier on convergence)
     basis : ModelBasis, optional (precomputed :func:`model_basis`)
@@ -414,14 +462,20 @@ def repair(model, registered, valid, *, beta=None, keep_measured=True,
     aligned = apply_similarity(T, x)
     W = (L @ z).reshape(mb.shape)
     model_scan = apply_similarity(invert_similarity(T), target)
-    ell = 0.0
+    choice = "none"
     if keep_measured:
         res = np.where(valid[:, None], aligned - target, 0.0)
-        field, ell, _ = residual_field(target, valid, res, labels, seed=seed)
+        folds = _fold_models(mb.mean[valid], Bv, (aligned - mb.mean)[valid].reshape(-1),
+                             labels, b)
+        cands = {"tps": (("tps", 0.0),), "gp": (("gp", 8.0),), "cv": TRANSITIONS}
+        if transition not in cands:
+            raise InputError(f"transition must be one of {', '.join(cands)}, not {transition!r}")
+        field, choice, _ = residual_field(target, valid, res, labels, folds, cands[transition],
+                                          seed=seed)
         out = apply_similarity(invert_similarity(T), target + field)
     else:
         out = model_scan
-    return RepairResult(out, model_scan, W, float(b), cv, T, ell, it)
+    return RepairResult(out, model_scan, W, float(b), cv, T, choice, it)
 
 
 # ---------------------------------------------------------------------------
