@@ -134,6 +134,7 @@ class LandmarkParams:
     min_vertices: int = 500
     size_ratio_range: tuple = (0.4, 4.0)
     max_restarts: int = 0
+    restart_best: bool = False
     seed: int = 0
 
     _TUPLES = ("init_yaws", "init_pitches", "depth_offsets", "scale_range", "pre_patch_radii",
@@ -693,16 +694,20 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         ranked.append((sc, r, targets[ci]))
     ranked.sort(key=lambda t: -t[0])
     # stages 1-2 from the best start; if the fit is implausible, from the next ones
-    first_error = None
-    for _, r0, target in ranked[:1 + p.max_restarts]:
+    first_error, fits = None, []
+    for _, r0, tg in ranked[:1 + p.max_restarts]:
         try:
-            T_r, T_a, G, it_rig, it_aff, frac, inner_frac, rms, scale = _global_stages(
-                rv, rn, gsel, inner, target, r0.transform, p, opts)
-            break
+            fits.append(_global_stages(rv, rn, gsel, inner, tg, r0.transform, p, opts)
+                        + (tg,))
+            if not p.restart_best:
+                break
         except ScanError as e:
             first_error = first_error or e
-    else:
+    if not fits:
         raise first_error
+    # restart_best: the plausible fit with the most inliers
+    T_r, T_a, G, it_rig, it_aff, frac, inner_frac, rms, scale, target = max(
+        fits, key=lambda t: t[5])
 
     # 3. local affine per landmark patch (batched) -----------------------------------
     # optional coarser passes (pre_patch_radii) first; each pass starts from the

@@ -172,3 +172,16 @@ def test_params_roundtrip_and_version():
         LandmarkParams(patch_radius=-1.0)
     assert isinstance(VERSION, str) and VERSION
     assert dataclasses.is_dataclass(LandmarkResult)
+
+
+def test_optional_refinements_run_and_stay_accurate(ict, ref):
+    """The non-default options (coarse-to-fine patches, restarts, point-to-point start
+    search, coverage-weighted regularisation) give valid, accurate results too."""
+    v, f, truth = _front_scan(ict, ref, 13, [5.0, -20.0, 10.0])
+    p = LandmarkParams(pre_patch_radii=(25.0,), max_restarts=1, restart_best=True,
+                       init_point_weight=0.5, coverage_power=1.0, rank_on_inner=True,
+                       init_halving=False)
+    r = find_landmarks(v, f, ref, p)
+    _check_result(r, ref)
+    err = np.linalg.norm(r.landmarks - truth, axis=1)
+    assert np.median(err[17:]) < 3.0
