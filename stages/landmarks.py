@@ -3,13 +3,20 @@
 The reference (with landmarks p_1..p_68) is moved onto the cleaned scan by
 
 0. an **initial pose** search: the scan's view direction (its vector area,
-   ``sum n dA``, points towards the scanner) is matched by the reference's
-   forward direction; candidate rolls about it and yaws about the reference's
-   vertical axis, for both normal orientations, are refined by a few batched
-   similarity ICP steps on a small subsample; the best few by trimmed residual
-   are refined further and the best one is kept;
-1. **rigid** (similarity) ICP ``T_r``: rotation, translation, one scale;
-2. **affine** ICP ``T_a`` (12 DoF) started from ``T_r``;
+   ``sum n dA``, points towards the scanner; the normal orientation comes from
+   the scan lying in front of its centroid) is matched by the reference's
+   forward direction; candidate rolls about it (around the scan's longest axis
+   across the view when it is elongated, else all round), and yaws/pitches of
+   the face; for each rotation the best translation on a grid is found on a
+   chessboard distance field of the scan (chamfer score); the best few per roll
+   are refined by batched rigid point-to-plane ICP (successive halving), ranked
+   by the fraction of reference points that fit (largest common pointset), and
+   the best per direction group get a short similarity ICP; the best is kept;
+1. **rigid** (similarity) ICP ``T_r``: rotation, translation, one scale (kept
+   within ``scale_range``; a fit at the bound is rejected), on a reference sample
+   weighted towards the inner face;
+2. **affine** ICP ``T_a`` (12 DoF) started from ``T_r``, lightly regularised
+   towards it (with a small point-to-point term, so it cannot collapse);
 3. a **local affine** ICP ``T_a,i`` per landmark patch ``R_i`` (reference
    vertices within ``patch_radius`` of p_i), started from ``T_a T_r``,
    Tikhonov-regularised towards the global transform, all 68 solved at once;
