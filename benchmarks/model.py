@@ -105,9 +105,20 @@ def part_exact(n=400, c=5, chunk=32):
     return dict(n_faces=n, c=c, chunk=chunk, data_rank=100, rows=out)
 
 
+def _vm_hwm_mb():
+    """Peak resident set size of this process (MB): VmHWM, reset at exec (ru_maxrss
+    is not: it would carry the parent's peak)."""
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def memory_child(n, chunk):
     """Runs in a subprocess: peak memory of reduce_model over n generated faces."""
-    import resource
     import tracemalloc
 
     from pipeline.modelbuild import reduce_model
@@ -118,7 +129,7 @@ def memory_child(n, chunk):
     reg = regions_from_reference(ref)
     load = ICTFaces()
     load([0])                                          # the modes, loaded before the count
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss0 = _vm_hwm_mb()
     tracemalloc.start()
     t = time.perf_counter()
     res = reduce_model(load, list(range(n)), reg, ref,
@@ -126,7 +137,7 @@ def memory_child(n, chunk):
     sec = time.perf_counter() - t
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss = _vm_hwm_mb()
     print(json.dumps(dict(n_faces=n, chunk=chunk, seconds=round(sec, 1),
                           tracemalloc_peak_mb=round(peak / 2 ** 20, 1),
                           peak_rss_mb=round(rss, 1), rss_before_mb=round(rss0, 1),
