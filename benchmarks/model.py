@@ -1,6 +1,6 @@
 """Benchmark of the regional model (issue 5; not a test). Prints a JSON document.
 
-    python benchmarks/model.py [--part exact,memory,ntrain,figures] [--store PATH] [--mixed]
+    python benchmarks/model.py [--part exact,memory,ntrain,qc,figures] [--store PATH] [--mixed]
 
 1. ``exact``: the incremental reduction (chunks of 32, pairwise merges) against the
    exact batch SVD (numpy) of the same faces, per region and for the whole face:
@@ -14,7 +14,9 @@
    ICT identity modes (200: 160 training, 40 held out), or (``--mixed``) on ICT faces
    whose five regions come from independent identities; the JSON says which.
 
-4. ``ntrain``: G of the regional 5×5 vs the global 25 model against the number of
+4. ``qc`` (with ``--store`` of a synthetic database): median correspondence error of the
+   scans the model used vs those its χ² QC flagged.
+5. ``ntrain``: G of the regional 5×5 vs the global 25 model against the number of
    training faces (10..160) on ICT identity-mode faces.
 
 Faces from the ICT modes: neutral + Σ_i w_i mode_i, w ~ N(0, I_100), ICT vertices
@@ -204,9 +206,36 @@ def part_ntrain(sizes=(10, 15, 20, 30, 60, 160), n_test=40):
     return dict(source="ICT identity-mode faces", n_test=n_test, rows=rows)
 
 
+def part_qc(store):
+    """Model QC against the synthetic truth of a built store: per-scan median
+    correspondence error (registered vs true reference vertices, valid vertices, mm)
+    of the scans the model used and of those it flagged as outliers."""
+    from pipeline.modelbuild import model_info
+    from pipeline.store import open_store, read_stage, scan_attrs
+
+    root = open_store(store, mode="r")
+    info = model_info(root)
+    truth = (root.attrs.asdict().get("catalog") or {}).get("database", {}).get("truth")
+    if info is None or not truth:
+        return {"skipped": "needs a built store with a truth folder"}
+    rows = {}
+    for group, ids in (("used", info["scans_used"]), ("flagged", info["flagged"])):
+        med = []
+        for sid in ids:
+            a, _ = read_stage(root, sid, "resample", ["registered", "valid"])
+            with np.load(os.path.join(truth, f"{sid}.npz")) as t:
+                e = np.linalg.norm(a["registered"] - t["reference_vertices"], axis=1)[a["valid"]]
+            med.append(float(np.median(e)))
+        rows[group] = dict(n=len(ids), median_of_median_error_mm=float(np.median(med)) if med else None,
+                           n_median_error_over_3mm=int(np.sum(np.asarray(med) > 3.0)),
+                           per_scan=dict(zip(ids, [round(m, 2) for m in med])) if group == "flagged" else None,
+                           outlier_p=[scan_attrs(root, i).get("outlier_p") for i in ids] if group == "flagged" else None)
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--part", default="exact,memory,ntrain,figures")
+    ap.add_argument("--part", default="exact,memory,ntrain,qc,figures")
     ap.add_argument("--store", default=None, help="evaluate a built store for part 3")
     ap.add_argument("--sizes", default="200,2000")
     ap.add_argument("--chunk", type=int, default=32)
@@ -226,6 +255,9 @@ def main():
     if "memory" in parts:
         out["memory"] = part_memory(tuple(int(s) for s in a.sizes.split(",")), a.chunk)
         print(json.dumps({"memory": out["memory"]}), flush=True)
+    if "qc" in parts and a.store:
+        out["qc"] = part_qc(a.store)
+        print(json.dumps({"qc": out["qc"]}), flush=True)
     if "ntrain" in parts:
         out["ntrain"] = part_ntrain()
         print(json.dumps({"ntrain": out["ntrain"]}), flush=True)
