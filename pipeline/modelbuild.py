@@ -2,10 +2,11 @@
 Procrustes, missing-vertex filling, the incremental PCA as a Dask tree reduction
 over chunks of scans, the LSFM-style χ² quality control, the ``model/`` group.
 
-Every pass over the data is a ``dask.bag`` over chunks of scan ids (one partition
-per chunk): a chunk is loaded, aligned, filled and summarised inside its task, and
-the results are combined by ``Bag.reduction(..., split_every=2)`` (a binary tree),
-so the memory is O(chunk · V + r · 3V_k · tree depth), independent of the number of
+Every pass over the data is a ``dask.bag`` over chunks of scan ids split into P
+partitions (P = the workers' threads): inside a partition each chunk is loaded,
+aligned, filled and summarised in turn and merged into the partition's running
+summary at once; the P partials are combined by ``Bag.reduction(..., split_every=2)``
+(a binary tree). Memory is O(chunk · V + P · r · 3V_k), independent of the number of
 scans. Passes:
 
 1. Procrustes means (``procrustes_rounds``): align every face (valid vertices) to
@@ -15,7 +16,8 @@ scans. Passes:
    round 0 from the warp (``registered`` already holds the warp fills), later rounds
    from the previous model (``project_partial`` on the valid vertices); per region
    ``summarize`` at rank r; ``merge`` pairwise.
-3. QC: project every face, whitened squared norm vs χ²_{Kc}; flag p < ``outlier_p``
+3. QC: project every face; score its whitened parameters (Mahalanobis over the K·c
+   values, χ²_{Kc}-type p-value, see ``stages.model_quality``); flag p < ``outlier_p``
    (at most ``outlier_max_fraction`` of the scans, the worst first), rebuild
    without them, score again with the clean model.
 """
