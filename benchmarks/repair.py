@@ -19,7 +19,10 @@ Repair: each test face keeps only 20% of its 6706 vertices (``blobs``: random
 discs of 5-12 mm until 20%; ``patch``: the 20% nearest one random vertex), with
 0.2 mm noise (the profile's range noise) on the true positions; RMS error against
 the truth on the whole face and on the missing part, for the repair
-(``stages.applications.repair``, β by cross-validation) and two naive fills that
+(``stages.applications.repair``, β by cross-validation; ``repair_joint`` with the
+joint prior of the training parameters, what ``mfm repair`` uses on a built store;
+``repair`` with the per-region variances; ``model_only`` without the measured part)
+and two naive fills that
 also keep the measured 20%: the model mean similarity-aligned on the valid part, and
 the reference warped by a TPS (``stages.warp.fit_tps``) fitted on ≤ 300 valid vertices.
 Fit: each full test scan is registered and fitted (``stages.applications.fit``, what
@@ -128,16 +131,18 @@ def build(faces, valid, ref):
 
 
 def joint_prior(result, faces, valid):
-    """Covariance of the training parameters (cK, cK): the joint prior variant."""
+    """Covariance of the training parameters (cK, cK): the joint prior, computed as
+    ``pipeline.appcli.joint_prior`` does from a store (faces aligned to the Procrustes
+    mean and filled by the model builder, then projected)."""
+    from pipeline import modelbuild as mb
     from stages import applications as A
     from stages import pca
 
     model, target = result["model"], result["target"]
-    W = []
-    for f, v in zip(faces, valid):
-        v = np.ones(len(f), bool) if v is None else v
-        W.append(pca.project(model, A.apply_similarity(A.similarity(f[v], target[v]), f)))
-    return A.parameter_covariance(np.stack(W))
+    ids = list(result["used"])
+    aligned, _ = mb._prepared(mb.ArrayFaces(faces, valid), ids, target, model,
+                              result["params"]["beta"])
+    return A.parameter_covariance(np.stack([pca.project(model, f) for f in aligned]))
 
 
 def evaluate(model, prior_cov, tests, ref, rng_seed=0):
@@ -167,14 +172,15 @@ def evaluate(model, prior_cov, tests, ref, rng_seed=0):
                          ("model_only", rep.model_face), ("mean", mean), ("tps", tps)):
                 r[k].append((rms(f, truth), rms(f[~keep], truth[~keep])))
             if i == 0:
-                example[kind] = (truth, scan, rep.vertices, tps)
+                example[kind] = (truth, scan, repj.vertices, tps)
         out = {}
         for k, v in r.items():
             v = np.asarray(v)
             out[k] = {"whole_rms_mm": float(v[:, 0].mean()), "missing_rms_mm": float(v[:, 1].mean()),
                       "whole_rms_median_mm": float(np.median(v[:, 0]))}
         better = min(out["mean"]["whole_rms_mm"], out["tps"]["whole_rms_mm"])
-        out["reduction_vs_better_naive"] = 1.0 - out["repair"]["whole_rms_mm"] / better
+        out["reduction_vs_better_naive"] = 1.0 - out["repair_joint"]["whole_rms_mm"] / better
+        out["reduction_vs_better_naive_diagonal"] = 1.0 - out["repair"]["whole_rms_mm"] / better
         out["beta_median_mm2"] = float(np.median(betas))
         out["cpu_s_per_repair"] = float(np.mean(t_rep))
         rows[kind] = out
@@ -221,6 +227,8 @@ def draw(example, ref, path):
     for ax, f, t, v in zip(axes.ravel(), faces, titles, values):
         sm = draw_mesh(ax, f, ref.faces, values=v, cmap="magma", vmin=0.0 if v is not None else None,
                        vmax=5.0 if v is not None else None)
+        ax.set_xlim(ref.vertices[:, 0].min() - 5, ref.vertices[:, 0].max() + 5)
+        ax.set_ylim(ref.vertices[:, 1].min() - 5, ref.vertices[:, 1].max() + 5)
         ax.set_title(t, fontsize=8)
         if sm is not None:
             fig.colorbar(sm, ax=ax, shrink=0.7, label="mm")
@@ -255,15 +263,13 @@ def main(argv=None):
         if src == "truth":
             faces = np.stack([s["truth"] for s in train])
             valid = None
-            vlist = [None] * len(faces)
         else:
             ok = [s for s in train if bool(s["ok"])]
             faces = np.stack([s["registered"] for s in ok])
             valid = np.stack([s["valid"] for s in ok])
-            vlist = list(valid)
             report["registered_train_failed"] = len(train) - len(ok)
         res = build(faces, valid, ref)
-        C = joint_prior(res, faces, vlist)
+        C = joint_prior(res, faces, valid)
         rows, ex = evaluate(res["model"], C, tests, ref)
         rows["model_seconds"] = time.time() - t1
         rows["n_train_used"] = len(res["used"])
@@ -277,11 +283,12 @@ def main(argv=None):
     for src in sources:
         for kind in ("blobs", "patch"):
             r = report[src][kind]
-            for k in ("repair", "repair_joint", "model_only", "mean", "tps"):
+            for k in ("repair_joint", "repair", "model_only", "mean", "tps"):
                 print(f"{src:<11}{kind:<7}{k:<14}{r[k]['whole_rms_mm']:>10.3f}"
                       f"{r[k]['missing_rms_mm']:>13.3f}")
-            print(f"{'':<18}repair vs better naive fill: {100 * r['reduction_vs_better_naive']:.1f}% "
-                  f"lower; beta median {r['beta_median_mm2']:.3g} mm^2; "
+            print(f"{'':<18}repair (joint prior) vs better naive fill: "
+                  f"{100 * r['reduction_vs_better_naive']:.1f}% lower (diagonal prior "
+                  f"{100 * r['reduction_vs_better_naive_diagonal']:.1f}%); beta median {r['beta_median_mm2']:.3g} mm^2; "
                   f"{r['cpu_s_per_repair']:.2f} CPU s/repair")
         f = report[src]["fit"]
         print(f"{src:<11}fit of {f['n']} full registered test scans: reconstruction mean error "

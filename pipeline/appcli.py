@@ -93,3 +93,52 @@ def draw_faces(path, faces, triangles, titles=None, values=None, ncols=None, siz
     os.makedirs(d, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def joint_prior(store, model, max_scans=300):
+    """The joint prior Σ (cK, cK) mm² of the parameters, from the store's training faces.
+
+    The faces the model was built from (up to ``max_scans``, evenly spread), aligned
+    and filled as the model builder does, are projected (W = [P_kᵀ(m_k − φ_k)]) and
+    their sample covariance returned (:func:`stages.applications.parameter_covariance`).
+    None when the store holds fewer training faces than parameters + 1 (e.g. a store
+    with only a model): callers then use the per-region variances."""
+    from pipeline.modelbuild import load_training_faces, model_info
+    from pipeline.store import open_store
+    from stages import pca
+    from stages.applications import parameter_covariance
+
+    root = open_store(store, mode="r")
+    info = model_info(root) or {}
+    ids = list(info.get("scans_used") or [])
+    need = model.n_components * model.n_regions + 1
+    if len(ids) < need:
+        return None
+    if len(ids) > max_scans:
+        ids = [ids[i] for i in np.linspace(0, len(ids) - 1, max_scans).round().astype(int)]
+    try:
+        beta = float((info.get("params") or {}).get("beta", 1.0))
+        faces, _ = load_training_faces(root, ids, model=model, beta=beta)
+    except (KeyError, FileNotFoundError):
+        return None
+    return parameter_covariance(np.stack([pca.project(model, f) for f in faces]))
+
+
+def prior_option(fn):
+    """The ``--prior joint|diagonal`` option of fit/repair/sample."""
+    import click
+
+    return click.option(
+        "--prior", type=click.Choice(["joint", "diagonal"]), default="joint", show_default=True,
+        help="Parameter prior: 'joint' = covariance of the store's training parameters "
+             "(regions correlate; falls back to 'diagonal' when the store holds no training "
+             "faces), 'diagonal' = the per-region component variances.")(fn)
+
+
+def load_prior(kind, store, model):
+    """(prior_cov or None, name actually used)."""
+    if kind == "joint":
+        C = joint_prior(store, model)
+        if C is not None:
+            return C, "joint"
+    return None, "diagonal"

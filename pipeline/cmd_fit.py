@@ -11,6 +11,8 @@ import os
 import click
 import numpy as np
 
+from pipeline.appcli import prior_option
+
 
 @click.command(name="fit")
 @click.argument("scan", type=click.Path(dir_okay=False))
@@ -19,9 +21,10 @@ import numpy as np
               help="Output folder (default: SCAN_STEM_fit beside the current folder).")
 @click.option("--units", type=click.Choice(["mm", "cm", "m"]), default="mm", show_default=True,
               help="Units of the scan file's coordinates.")
-def command(scan, store, out, units):
+@prior_option
+def command(scan, store, out, units, prior):
     """Register SCAN, project it into the model and write its parameters and reconstruction."""
-    from pipeline.appcli import load_model, register_file, scan_stem
+    from pipeline.appcli import load_model, load_prior, register_file, scan_stem
     from pipeline.cmd_register import write_outputs
     from pipeline.io import write_ply
     from stages.applications import fit
@@ -30,7 +33,8 @@ def command(scan, store, out, units):
     stem = scan_stem(scan)
     out = out or f"{stem}_fit"
     reg, reference, scale = register_file(scan, units)
-    res = fit(model, reg.registered, reg.valid)
+    prior_cov, prior = (None, "diagonal") if reg.valid.all() else load_prior(prior, store, model)
+    res = fit(model, reg.registered, reg.valid, prior_cov=prior_cov)
     os.makedirs(out, exist_ok=True)
     write_outputs(out, reg, reference, scale, stem)
     write_ply(os.path.join(out, "reconstruction.ply"), res.reconstruction / scale, model.faces,
@@ -52,6 +56,7 @@ def command(scan, store, out, units):
         "residual_p95_mm": float(np.percentile(valid_res, 95)),
         "coverage": float(np.mean(reg.valid)),
         "n_filled": int(res.filled.sum()),
+        "fill_prior": prior,
         "scan_to_model": {"scale": s, "rotation": R.tolist(), "translation_mm": t.tolist()},
     }
     with open(os.path.join(out, "params.json"), "w") as fh:

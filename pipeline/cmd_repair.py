@@ -12,6 +12,8 @@ import os
 
 import click
 
+from pipeline.appcli import prior_option
+
 
 @click.command(name="repair")
 @click.argument("scan", type=click.Path(dir_okay=False))
@@ -22,11 +24,12 @@ import click
               help="Units of the scan file's coordinates.")
 @click.option("--beta", type=float, default=None,
               help="Prior weight β in mm² [default: chosen by cross-validation].")
+@prior_option
 @click.option("--model-only", is_flag=True,
               help="Output the model face alone (valid vertices do not keep their measurement).")
-def command(scan, store, out, units, beta, model_only):
+def command(scan, store, out, units, beta, prior, model_only):
     """Repair SCAN from its valid part with the model prior and write the whole face."""
-    from pipeline.appcli import load_model, register_file, scan_stem
+    from pipeline.appcli import load_model, load_prior, register_file, scan_stem
     from pipeline.io import write_ply
     from stages.applications import repair
     from stages.errors import InputError, ScanError
@@ -34,6 +37,7 @@ def command(scan, store, out, units, beta, model_only):
     if beta is not None and not (beta >= 0):
         raise InputError(f"--beta must be >= 0, got {beta}")
     model = load_model(store)
+    prior_cov, prior = load_prior(prior, store, model)
     stem = scan_stem(scan)
     try:
         reg, reference, scale = register_file(scan, units)
@@ -41,7 +45,8 @@ def command(scan, store, out, units, beta, model_only):
         raise ScanError(exc.stage, exc.reason, "registration failed, so the scan cannot be "
                         f"repaired: {exc.message}", exc.scan)
     try:
-        res = repair(model, reg.registered, reg.valid, beta=beta, keep_measured=not model_only)
+        res = repair(model, reg.registered, reg.valid, beta=beta, keep_measured=not model_only,
+                     prior_cov=prior_cov)
     except ScanError as exc:
         raise exc.with_scan(stem)
     out_dir = os.path.dirname(os.path.abspath(out))
@@ -52,10 +57,10 @@ def command(scan, store, out, units, beta, model_only):
     doc = {"scan": stem, "coverage": cov, "n_valid": int(reg.valid.sum()),
            "beta_mm2": res.beta, "beta_chosen_by": "given" if beta is not None else
            "spatial cross-validation over the valid vertices",
-           "transition": res.transition, "iterations": res.iterations,
+           "transition": res.transition, "prior": prior, "iterations": res.iterations,
            "regions": [str(n) for n in model.region_names],
            "parameter_matrix": res.params.tolist()}
     with open(os.path.splitext(out)[0] + ".json", "w") as fh:
         json.dump(doc, fh, indent=1)
     click.echo(f"{stem}: {100 * cov:.1f}% of the face valid, beta {res.beta:.3g} mm^2, "
-               f"transition {res.transition} -> {out}")
+               f"{prior} prior, transition {res.transition} -> {out}")

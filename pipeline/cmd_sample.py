@@ -1,12 +1,15 @@
 """``mfm sample --model STORE --n N --out DIR [--seed S] [--sigma 1.0]``.
 
-Draws N parameter matrices W ~ N(0, σ² diag(σ²_k)) and writes the faces
+Draws N parameter matrices W ~ N(0, σ² Σ) (Σ: the joint covariance of the store's
+training parameters, or diag(σ²_k) with ``--prior diagonal``) and writes the faces
 (DIR/sample_000.ply, ..., model frame, mm), their parameters (DIR/params.npz) and a
 contact sheet (DIR/contact_sheet.png).
 """
 import os
 
 import click
+
+from pipeline.appcli import prior_option
 
 
 @click.command(name="sample")
@@ -18,11 +21,12 @@ import click
               help="Scale of the model's standard deviations (0 = the mean face).")
 @click.option("--sheet-max", type=int, default=24, show_default=True,
               help="At most this many faces on the contact sheet.")
-def command(store, n, out, seed, sigma, sheet_max):
+@prior_option
+def command(store, n, out, seed, sigma, sheet_max, prior):
     """Draw random plausible faces from the model."""
     import numpy as np
 
-    from pipeline.appcli import draw_faces, load_model
+    from pipeline.appcli import draw_faces, load_model, load_prior
     from pipeline.io import write_ply
     from stages.applications import sample
     from stages.errors import InputError
@@ -32,16 +36,17 @@ def command(store, n, out, seed, sigma, sheet_max):
     if not (np.isfinite(sigma) and sigma >= 0):
         raise InputError(f"--sigma must be finite and >= 0, got {sigma}")
     model = load_model(store)
-    faces, W = sample(model, n, seed=seed, sigma=sigma)
+    prior_cov, prior = load_prior(prior, store, model)
+    faces, W = sample(model, n, seed=seed, sigma=sigma, prior_cov=prior_cov)
     os.makedirs(out, exist_ok=True)
     width = max(3, len(str(n - 1)))
     for i, f in enumerate(faces):
         write_ply(os.path.join(out, f"sample_{i:0{width}d}.ply"), f, model.faces,
                   comment=f"mfm sample {i} (seed {seed}, sigma {sigma:g}), model frame, mm")
     np.savez_compressed(os.path.join(out, "params.npz"), params=W, seed=seed, sigma=sigma,
-                        regions=np.asarray([str(r) for r in model.region_names]))
+                        prior=prior, regions=np.asarray([str(r) for r in model.region_names]))
     k = min(n, max(1, sheet_max))
     draw_faces(os.path.join(out, "contact_sheet.png"), faces[:k], model.faces,
                titles=[f"sample {i}" for i in range(k)], ncols=min(k, 6),
                suptitle=f"{n} samples, seed {seed}, sigma {sigma:g}")
-    click.echo(f"{n} faces (seed {seed}, sigma {sigma:g}) -> {out}")
+    click.echo(f"{n} faces (seed {seed}, sigma {sigma:g}, {prior} prior) -> {out}")

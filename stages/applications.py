@@ -508,7 +508,7 @@ class FitResult:
     filled: np.ndarray
 
 
-def fit(model, registered, valid=None, *, basis=None):
+def fit(model, registered, valid=None, *, basis=None, prior_cov=None):
     """Fit the model to a registered face (paper §3; DESIGN.md §2.7 fit).
 
     The face is similarity-aligned to the model mean on its valid vertices
@@ -522,6 +522,7 @@ def fit(model, registered, valid=None, *, basis=None):
     model : RegionalModel
     registered : (V, 3) float, mm, scan frame
     valid : (V,) bool, optional (default: all finite vertices)
+    prior_cov : (cK, cK) float, optional, mm² — prior of the fill (see :func:`repair`)
     Returns
     -------
     FitResult
@@ -530,7 +531,7 @@ def fit(model, registered, valid=None, *, basis=None):
     mean = pca.reconstruct(model, np.zeros((model.n_components, model.n_regions)))
     filled = ~valid
     if filled.any():
-        rep = repair(model, x, valid, keep_measured=False, basis=basis)
+        rep = repair(model, x, valid, keep_measured=False, basis=basis, prior_cov=prior_cov)
         x = np.where(valid[:, None], x, rep.model_face)
     T = similarity(x[valid], mean[valid])
     aligned = apply_similarity(T, x)
