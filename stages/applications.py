@@ -28,6 +28,7 @@ from stages.procrustes import apply_similarity as _apply_similarity, similarity_
 
 MIN_VALID = 30          # fewest valid vertices a fit/repair accepts
 BETA_GRID = np.logspace(-3, 4, 29)   # candidate β in mm² for cross-validation
+BETA_START = 1.0                     # β (mm²) of the first joint fit before cross-validation
 
 
 # ---------------------------------------------------------------------------
@@ -449,12 +450,17 @@ def repair(model, registered, valid, *, beta=None, keep_measured=True, transitio
     # model -> scan similarity (s, R, t); start: the mean face onto the valid part
     s_, R, t = similarity(mb.mean[valid], xv)
     cv = np.zeros(0)
-    b = beta
-    it = 0
-    for rnd in range(2 if beta is None else 1):
-        if beta is None:   # β by cross-validation at the current pose
-            aligned = apply_similarity(invert_similarity((s_, R, t)), x)
-            b, cv = choose_beta(Bv, (aligned - mb.mean)[valid].reshape(-1), labels)
+    # β given: one joint fit. Otherwise start with a mild prior (BETA_START), then
+    # alternate β by cross-validation at the current pose and the joint fit until β
+    # settles (a strong prior at a poor start pose would otherwise confirm itself).
+    b = BETA_START if beta is None else beta
+    s_, R, t, z, it = _gauss_newton(mb.mean[valid], Bv, xv, b, s_, R, t, z, n_iter)
+    for rnd in range(4 if beta is None else 0):
+        aligned = apply_similarity(invert_similarity((s_, R, t)), x)
+        b_new, cv = choose_beta(Bv, (aligned - mb.mean)[valid].reshape(-1), labels)
+        if rnd and b_new == b:
+            break
+        b = b_new
         s_, R, t, z, k = _gauss_newton(mb.mean[valid], Bv, xv, b, s_, R, t, z, n_iter)
         it += k
     T = invert_similarity((s_, R, t))

@@ -339,3 +339,24 @@ def test_cli_bad_input_one_line_exit_2(store, ref, tmp_path, capsys):
         code, _, err = run(capsys, *case)
         assert code == 2, (case, err)
         assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, (case, err)
+
+
+def test_joint_prior_sampling_and_repair(model, ict, ref):
+    faces = ict_faces(ict, 80, seed=21)
+    W = np.stack([pca.project(model, apply_similarity(f, *A.similarity(f, model.mean_face())))
+                  for f in faces])
+    C = A.parameter_covariance(W)
+    assert C.shape == (W[0].size,) * 2 and np.allclose(C, C.T)
+    # regions correlate: some off-diagonal correlations are strong
+    sd = np.sqrt(np.diag(C))
+    corr = C / np.outer(sd, sd)
+    assert np.max(np.abs(corr - np.eye(len(C)))) > 0.5
+    _, S = A.sample(model, 3000, seed=4, prior_cov=C)
+    E = np.cov(S.reshape(len(S), -1).T)
+    assert np.max(np.abs(E - C)) < 0.15 * np.max(np.diag(C))
+    # a face of the joint prior's span is still recovered from its blobs
+    rng = np.random.default_rng(9)
+    truth = apply_similarity(pca.reconstruct(model, S[0]), *random_pose(rng))
+    keep = blobs_mask(ref, rng)
+    res = A.repair(model, np.where(keep[:, None], truth, np.nan), keep, prior_cov=C)
+    assert rms(res.vertices, truth) < 0.05
