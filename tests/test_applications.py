@@ -360,3 +360,28 @@ def test_joint_prior_sampling_and_repair(model, ict, ref):
     keep = blobs_mask(ref, rng)
     res = A.repair(model, np.where(keep[:, None], truth, np.nan), keep, prior_cov=C)
     assert rms(res.vertices, truth) < 0.05
+
+
+def test_cli_joint_prior_from_a_built_store(ict, tmp_path, capsys):
+    from pipeline import modelbuild as mb_
+    from pipeline.appcli import joint_prior, load_model
+    from pipeline.store import open_store, write_stage
+
+    rng = np.random.default_rng(31)
+    root = open_store(str(tmp_path / "b.zarr"), mode="w")
+    faces = ict_faces(ict, 30, seed=31)
+    ids = [f"s{i:02d}" for i in range(len(faces))]
+    for sid, f in zip(ids, faces):
+        write_stage(root, sid, "resample", {"registered": apply_similarity(f, *random_pose(rng)),
+                                            "valid": rng.random(V) > 0.03},
+                    {"version": "test"}, fingerprint=f"fp-{sid}")
+    mb_.build_model(root, {"model": {"chunk": 15, "fill_rounds": 1, "qc": False}}, ids)
+    store = str(tmp_path / "b.zarr")
+    model = load_model(store)
+    C = joint_prior(store, model)
+    assert C.shape == (25, 25) and np.all(np.linalg.eigvalsh(C) > -1e-9)
+    # its diagonal is the model's own variance of the training parameters
+    var = np.stack(model.variances, axis=1).reshape(-1)
+    assert np.allclose(np.diag(C), var, rtol=0.35)
+    code, out, err = run(capsys, "sample", "--model", store, "--n", 2, "--out", tmp_path / "s")
+    assert code == 0 and "joint prior" in out, err
