@@ -19,7 +19,8 @@ REASONS = {
                     "min_fit_coverage",
     "landmark_residual": "median or worst landmark residual above its bound",
     "registration_residual": "median registered-to-scan distance above its bound",
-    "double_surface": "lines along the scan's normals meet it twice, same facing (two copies of the face)",
+    "double_surface": "lines along the scan's normals meet it twice, same facing "
+                      "(two copies of the face)",
     "scale": "registered face much smaller or larger than the reference (wrong units?)",
     "cleanup_removed": "cleanup removed too large a share of the scan",
 }
