@@ -28,6 +28,7 @@ from stages.procrustes import apply_similarity as _apply_similarity, similarity_
 
 MIN_VALID = 30          # fewest valid vertices a fit/repair accepts
 BETA_GRID = np.logspace(-3, 4, 29)   # candidate β in mm² for cross-validation
+BETA_POSE_GRID = np.logspace(-1, 3.5, 10)   # candidate β (mm²) of the pose-refitting CV
 BETA_START = 1.0                     # β (mm²) of the first joint fit before cross-validation
 
 
@@ -167,6 +168,32 @@ def choose_beta(A, r, labels, betas=BETA_GRID):
             z = np.linalg.solve(Gt + b * np.eye(m), gt)
             err[j] += np.sum((Af @ z - rf) ** 2)
     err /= len(r)
+    return float(betas[int(np.argmin(err))]), err
+
+
+def choose_beta_posed(phi, A, meas, labels, start, betas=BETA_POSE_GRID, n_iter=6):
+    """β by spatial cross-validation with the pose refitted per fold.
+
+    For each fold f and candidate β, the joint pose + shape fit (:func:`_gauss_newton`,
+    warm-started at ``start`` = (s, R, t, z)) on the other folds predicts the held-out
+    vertices in the scan frame; the held-out squared error scores β. Refitting the
+    pose matters when the valid part is one patch: pose and shape then trade off.
+
+    phi : (n, 3) mean at the valid vertices; A : (3n, m) whitened basis rows;
+    meas : (n, 3) measured valid vertices (scan frame, mm); labels : (n,) folds.
+    Returns beta (mm²), errors (b,) mm².
+    """
+    n, m = len(phi), A.shape[1]
+    A3 = A.reshape(n, 3, m)
+    err = np.zeros(len(betas))
+    for f in np.unique(labels):
+        te, tr = labels == f, labels != f
+        Atr = A3[tr].reshape(-1, m)
+        for j, b in enumerate(betas):
+            s, R, t, z, _ = _gauss_newton(phi[tr], Atr, meas[tr], b, *start, n_iter)
+            pred = s * (phi[te] + (A3[te] @ z)) @ R.T + t
+            err[j] += np.sum((pred - meas[te]) ** 2)
+    err /= 3 * n
     return float(betas[int(np.argmin(err))]), err
 
 
@@ -405,7 +432,7 @@ def _gauss_newton(phi, A, meas, beta, s, R, t, z, n_iter, tol=1e-7):
 
 
 def repair(model, registered, valid, *, beta=None, keep_measured=True, transition="tps",
-           prior_cov=None, n_iter=30, n_folds=5, seed=0, basis=None):
+           prior_cov=None, n_iter=30, n_folds=5, seed=0, basis=None, cv_pose="refit"):
     """Complete a defective registered face from its valid vertices (DESIGN.md §2.7).
 
     Fits the similarity model -> scan and the regularised parameters together
@@ -427,6 +454,9 @@ def repair(model, registered, valid, *, beta=None, keep_measured=True, transitio
     beta : float, optional, mm²
     keep_measured : bool
     transition : {'tps', 'gp', 'cv'}
+    cv_pose : {'refit', 'fixed'}
+        Cross-validation of β refitting the pose per fold (:func:`choose_beta_posed`,
+        default) or at the fixed current pose (:func:`choose_beta`, faster).
     prior_cov : (cK, cK) float, optional, mm²   joint prior Σ (default diag σ²)
     n_iter : int                Gauss-Newton steps per round (stops earlier on convergence)
     basis : ModelBasis, optional (precomputed :func:`model_basis`)
@@ -455,12 +485,16 @@ def repair(model, registered, valid, *, beta=None, keep_measured=True, transitio
     # settles (a strong prior at a poor start pose would otherwise confirm itself).
     b = BETA_START if beta is None else beta
     s_, R, t, z, it = _gauss_newton(mb.mean[valid], Bv, xv, b, s_, R, t, z, n_iter)
-    for rnd in range(4 if beta is None else 0):
+    for rnd in range(4 if (beta is None and cv_pose == "fixed") else 0):
         aligned = apply_similarity(invert_similarity((s_, R, t)), x)
         b_new, cv = choose_beta(Bv, (aligned - mb.mean)[valid].reshape(-1), labels)
         if rnd and b_new == b:
             break
         b = b_new
+        s_, R, t, z, k = _gauss_newton(mb.mean[valid], Bv, xv, b, s_, R, t, z, n_iter)
+        it += k
+    if beta is None and cv_pose == "refit":
+        b, cv = choose_beta_posed(mb.mean[valid], Bv, xv, labels, (s_, R, t, z))
         s_, R, t, z, k = _gauss_newton(mb.mean[valid], Bv, xv, b, s_, R, t, z, n_iter)
         it += k
     T = invert_similarity((s_, R, t))
