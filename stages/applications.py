@@ -28,7 +28,7 @@ from stages.procrustes import apply_similarity as _apply_similarity, similarity_
 
 MIN_VALID = 30          # fewest valid vertices a fit/repair accepts
 BETA_GRID = np.logspace(-3, 4, 29)   # candidate β in mm² for cross-validation
-BETA_POSE_GRID = np.logspace(-1, 3.5, 10)   # candidate β (mm²) of the pose-refitting CV
+BETA_POSE_GRID = np.logspace(-2, 3.5, 12)   # candidate β (mm²) of the pose-refitting CV
 BETA_START = 1.0                     # β (mm²) of the first joint fit before cross-validation
 
 

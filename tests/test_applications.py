@@ -144,7 +144,7 @@ def test_repair_recovers_a_face_of_the_model_span(model, ref):
     res = A.repair(model, np.where(keep[:, None], truth, np.nan), keep)
     assert rms(res.vertices, truth) < 0.05                    # mm
     assert rms(res.vertices[~keep], truth[~keep]) < 0.06
-    assert res.beta <= 1e-1 and len(res.cv_errors) == len(A.BETA_GRID)
+    assert res.beta <= 1e-1 and len(res.cv_errors) == len(A.BETA_POSE_GRID)
 
 
 def test_repair_from_one_patch_keeps_it_and_guesses_the_rest(model, ref):
