@@ -41,17 +41,21 @@ def run_build(cat_path, workers):
 
     cat = load_catalog(cat_path)
     with Runner("distributed", workers, echo=lambda m: None) as runner:
-        runner.client.run(lambda: None)                       # workers up
+        cpu0 = runner.client.run(time.process_time)          # workers up
         t0 = time.perf_counter()
         res = build(cat, client=runner.client, echo=lambda m: None, progress=False,
                     model=False, no_report=True)
         seconds = time.perf_counter() - t0
+        cpu1 = runner.client.run(time.process_time)
         rss = runner.client.run(peak_rss_mb)
+    # CPU the workers got: with 2 workers on 2 free cores this approaches 2 x wall
+    worker_cpu = sum(cpu1[w] - cpu0[w] for w in cpu1)
     per_stage = Counter()
     for r in res.tasks.values():
         if r["status"] == "done":
             per_stage[r["stage"]] += r["seconds"]
-    return dict(seconds=seconds, ok=len(res.ok), failed=len(res.failed) + len(res.rejected),
+    return dict(seconds=seconds, worker_cpu_seconds=worker_cpu,
+                cores_used=worker_cpu / seconds, ok=len(res.ok), failed=len(res.failed) + len(res.rejected),
                 executed=dict(res.executed), stage_seconds=dict(per_stage),
                 peak_worker_mb=max(rss.values()), failures=Counter(res.failed.values()))
 
@@ -124,7 +128,8 @@ def main(argv=None):
         fig[f"build_w{w}"] = r
         rows.append((f"build, {w} worker(s)", r["seconds"], r["ok"], r["failed"],
                      sum(r["executed"].values()), r["peak_worker_mb"]))
-        print(f"# {w} worker(s): {r['seconds']:.1f} s, ok {r['ok']}, failed {r['failed']} "
+        print(f"# {w} worker(s): {r['seconds']:.1f} s, worker CPU {r['worker_cpu_seconds']:.1f} s "
+              f"({r['cores_used']:.2f} cores used), ok {r['ok']}, failed {r['failed']} "
               f"{dict(r['failures'])}, stage seconds {r['stage_seconds']}", flush=True)
     fig["speedup"] = fig["build_w1"]["seconds"] / fig["build_w2"]["seconds"]
 
@@ -175,7 +180,9 @@ def main(argv=None):
         print(f"{name:38s} {s:9.1f} {cells[0]:>5s} {cells[1]:>6s} {cells[2]:>9s} "
               f"{mb:14.0f}")
     print(f"speed-up 2 vs 1 worker: {fig['speedup']:.2f}x; throughput (2 workers) "
-          f"{args.n / fig['build_w2']['seconds']:.2f} scans/s")
+          f"{args.n / fig['build_w2']['seconds']:.2f} scans/s; cores the workers got: "
+          f"{fig['build_w1']['cores_used']:.2f} (1 worker), {fig['build_w2']['cores_used']:.2f} "
+          f"(2 workers)")
     print(f"no-op rebuild: {noop:.2f} s wall, {noop_cpu:.2f} s CPU (target <= 5 s for 200 "
           f"scans; {1000 * noop / args.n:.1f} ms per scan)")
     if "noop_copies" in fig:
