@@ -27,7 +27,7 @@ also keep the measured 20%: the model mean similarity-aligned on the valid part,
 the reference warped by a TPS (``stages.warp.fit_tps``) fitted on ≤ 300 valid vertices.
 Fit: each full test scan is registered and fitted (``stages.applications.fit``, what
 ``mfm fit`` runs); mean per-vertex error of the reconstruction against the truth and
-the fit residual. Prints a table and one JSON line; writes OUT/repair.png (a
+the fit residual; and the fit of the true faces themselves (no registration error). Prints a table and one JSON line; writes OUT/repair.png (a
 repaired face beside its truth) and OUT/repair.json. Scans and registrations are
 cached in OUT/cache.
 """
@@ -186,6 +186,8 @@ def evaluate(model, prior_cov, tests, ref, rng_seed=0):
         rows[kind] = out
     # fit of the full scans (registered)
     fit_err, fit_res, n_fail = [], [], 0
+    exact = [np.mean(np.linalg.norm(A.fit(model, sc["truth"], basis=mb_).reconstruction
+                                    - sc["truth"], axis=1)) for sc in tests]
     for sc in tests:
         if "registered" not in sc or not bool(sc["ok"]):
             n_fail += 1
@@ -195,7 +197,8 @@ def evaluate(model, prior_cov, tests, ref, rng_seed=0):
         fit_res.append(res.rms)
     rows["fit"] = {"n": len(fit_err), "failed_registration": n_fail,
                    "reconstruction_mean_error_mm": float(np.mean(fit_err)) if fit_err else None,
-                   "residual_rms_mm": float(np.mean(fit_res)) if fit_res else None}
+                   "residual_rms_mm": float(np.mean(fit_res)) if fit_res else None,
+                   "true_face_mean_error_mm": float(np.mean(exact))}
     return rows, example
 
 
@@ -292,7 +295,8 @@ def main(argv=None):
                   f"{r['cpu_s_per_repair']:.2f} CPU s/repair")
         f = report[src]["fit"]
         print(f"{src:<11}fit of {f['n']} full registered test scans: reconstruction mean error "
-              f"{f['reconstruction_mean_error_mm']:.3f} mm, fit residual RMS {f['residual_rms_mm']:.3f} mm")
+              f"{f['reconstruction_mean_error_mm']:.3f} mm, fit residual RMS {f['residual_rms_mm']:.3f} mm; "
+              f"fit of the true faces (exact correspondence): mean error {f['true_face_mean_error_mm']:.3f} mm")
     with open(os.path.join(a.out, "repair.json"), "w") as fh:
         json.dump(report, fh, indent=1)
     print(json.dumps(report))
