@@ -263,16 +263,16 @@ def test_external_dask_cluster(db, tmp_path, capsys):
     from distributed import Client
     from pipeline.cli import main
 
-    dask = os.path.join(os.path.dirname(sys.executable), "dask")
+    dask = [sys.executable, "-m", "dask"]                   # the `dask` command
     port = free_port()
     addr = f"tcp://127.0.0.1:{port}"
     env = dict(os.environ, PYTHONPATH=os.path.dirname(os.path.dirname(__file__)))
-    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port),
+    procs = [subprocess.Popen(dask + ["scheduler", "--host", "127.0.0.1", "--port", str(port),
                                "--dashboard-address", ":0", "--no-show"], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     try:
         for _ in range(2):
-            procs.append(subprocess.Popen([dask, "worker", addr, "--nthreads", "1",
+            procs.append(subprocess.Popen(dask + ["worker", addr, "--nthreads", "1",
                                            "--nworkers", "1", "--no-dashboard"], env=env,
                                           stdout=subprocess.DEVNULL,
                                           stderr=subprocess.DEVNULL))
