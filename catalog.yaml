@@ -25,7 +25,15 @@ scheduler:
   workers: null        # null = one worker process per core
 
 stages:
-  cleanup: {}
+  cleanup:                   # PyMeshLab + numpy cleanup (DESIGN.md §2.1); holes stay open
+    min_component_ratio: 0.1 # drop components smaller than this × the largest one's diameter
+    spike_threshold: 0.8     # spike score (distance to the neighbours' plane / ring radius)
+    spike_passes: 4
+    spike_action: flatten    # flatten (move onto the neighbours' plane) | remove
+    mesh_point_clouds: false # true: mesh faceless point clouds by ball pivoting; false: reject
+    ball_radius_mm: 0.0      # ball-pivoting radius (0 = automatic)
+    size_range_mm: [100.0, 800.0]  # plausible face-scan extent; outside → `units` failure
+    min_vertices: 1000
   landmarks: {}
   warp:                      # TPS warp (DESIGN.md §2.3)
     lam: 0.0                 # smoothing λ (mm); 0 interpolates the landmarks
