@@ -15,31 +15,9 @@ from stages.errors import InputError, ScanError
 from stages.procrustes import apply_similarity
 from stages.regions import regions_from_reference
 
+from helpers import ict_faces, random_pose
+
 V = 6706
-
-
-@pytest.fixture(scope="module")
-def ref():
-    return load_reference()
-
-
-@pytest.fixture(scope="module")
-def ict():
-    with data_path("ict_synth_identity.npz").open("rb") as fh:
-        d = np.load(fh)
-        return d["neutral"][:V].astype(np.float64), d["identity_modes"][:, :V].astype(np.float64)
-
-
-def ict_faces(ict, n, seed):
-    neutral, modes = ict
-    w = np.random.default_rng(seed).standard_normal((n, len(modes)))
-    return neutral + np.einsum("nm,mvk->nvk", w, modes)
-
-
-def random_pose(rng):
-    Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
-    Q *= np.sign(np.linalg.det(Q))
-    return rng.uniform(0.9, 1.1), Q, rng.uniform(-200, 200, 3)
 
 
 @pytest.fixture(scope="module")

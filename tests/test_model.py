@@ -14,37 +14,14 @@ from stages.procrustes import apply_similarity, generalized_procrustes
 from stages.regions import edge_graph, regions_from_reference
 from stages.resample import boundary_vertices
 
+from helpers import ict_faces, random_pose
+
 V = 6706
-
-
-@pytest.fixture(scope="module")
-def ref():
-    return load_reference()
 
 
 @pytest.fixture(scope="module")
 def regions(ref):
     return regions_from_reference(ref)
-
-
-@pytest.fixture(scope="module")
-def ict():
-    with data_path("ict_synth_identity.npz").open("rb") as fh:
-        d = np.load(fh)
-        return d["neutral"][:V].astype(np.float64), d["identity_modes"][:, :V].astype(np.float64)
-
-
-def ict_faces(ict, n, seed):
-    """n faces neutral + Σ w_i mode_i, w ~ N(0, I_100) (mm, reference frame)."""
-    neutral, modes = ict
-    w = np.random.default_rng(seed).standard_normal((n, len(modes)))
-    return neutral + np.einsum("nm,mvk->nvk", w, modes)
-
-
-def random_pose(rng):
-    Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
-    Q *= np.sign(np.linalg.det(Q))
-    return rng.uniform(0.9, 1.1), Q, rng.uniform(-200, 200, 3)
 
 
 def test_reconstructions_blend_without_seams(ict, ref, regions):
