@@ -169,7 +169,7 @@ def fit_tps(source, target, lam=0.0):
         raise ValueError(f"a 3D TPS needs at least 4 points, got {n}")
     lam = np.broadcast_to(np.asarray(lam, dtype=np.float64), (n,))
     if (lam < 0).any() or not np.isfinite(lam).all():
-        raise ValueError(f"lam must be finite and >= 0 (a number or one per point)")
+        raise ValueError("lam must be finite and >= 0 (a number or one per point)")
     P = np.hstack([np.ones((n, 1)), q])
     centred = q - q.mean(0)
     sv = np.linalg.svd(centred, compute_uv=False)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main
-from pipeline.reference import data_path, load_blendshapes, load_reference
+from pipeline.reference import load_blendshapes
 from stages import applications as A
 from stages import pca
 from stages.errors import InputError, ScanError

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from pipeline import modelbuild as mb
-from pipeline.reference import data_path, load_reference
 from stages import pca
 from stages.errors import InputError
 from stages.procrustes import apply_similarity, generalized_procrustes
