@@ -638,10 +638,43 @@ def split_train_test(ids, test_fraction=0.2):
     return [i for i in ids if i not in held], test
 
 
-def evaluate_store(root, c_max=10, test_fraction=0.2, n_samples=100, seed=0):
-    """:func:`evaluate_faces` on the model's scans: split into train/test, aligned to
-    the stored Procrustes mean, missing vertices filled from the stored model (test
-    errors are measured on the valid vertices only)."""
+def split_model(load, train_ids, test_ids, regions, reference, params=None, client=None,
+                log=None):
+    """Everything the evaluation of one split uses, from the training split only.
+
+    The Procrustes mean and the fill model are built by :func:`reduce_model` (the code
+    path of the build: generalised Procrustes, warp fills, then fills from the model)
+    on ``train_ids`` alone, QC off (the ids are the build's QC-passed scans). The
+    training faces are aligned to that mean and filled from that model; the held-out
+    faces are aligned to the same mean (similarity, on their own valid vertices) and
+    their missing vertices filled from the training-split model — no held-out face
+    enters the mean, the fills or the model.
+
+    Returns dict: train (n, V, 3) mm, test (m, V, 3) mm, test_valid (m, V) bool,
+    target (V, 3), model (the training-split RegionalModel).
+    """
+    p = {**DEFAULTS, **(params or {}), "qc": False}
+    held = set(test_ids)
+    if held & set(train_ids):
+        raise InputError("the held-out scans must not be in the training split")
+    res = reduce_model(load, list(train_ids), regions, reference, p, client, log)
+    target, model = res["target"], res["model"]
+    train, _ = _prepared(load, list(train_ids), target, model, p["beta"])
+    test, test_valid = _prepared(load, list(test_ids), target, model, p["beta"])
+    return {"train": train, "test": test, "test_valid": test_valid, "target": target,
+            "model": model}
+
+
+def evaluate_store(root, c_max=10, test_fraction=0.2, n_samples=100, seed=0, client=None,
+                   log=None):
+    """:func:`evaluate_faces` on the model's scans, without leaking the held-out faces.
+
+    The build's usable scans (``scans_used``) are split into train/test; the stored
+    model (fitted on all of them) is NOT used for anything but its regions and
+    parameters: :func:`split_model` rebuilds the Procrustes mean and the fill model on
+    the training split, so G(c) is measured on faces that influenced nothing it uses.
+    G is measured on the held-out faces' valid vertices only (fit to those vertices
+    only), the same vertices for the regional and the global model."""
     from pipeline.reference import load_reference
     from stages.regions import regions_from_arrays
 
@@ -653,13 +686,17 @@ def evaluate_store(root, c_max=10, test_fraction=0.2, n_samples=100, seed=0):
     train_ids, test_ids = split_train_test(ids, test_fraction)
     if len(train_ids) < 3 or not test_ids:
         raise InputError(f"evaluation needs at least 5 scans in the model, it has {len(ids)}")
-    beta = float(info.get("params", {}).get("beta", 1.0))
-    train, _ = load_training_faces(root, train_ids, model, beta)
-    test, test_valid = load_training_faces(root, test_ids, model, beta)
+    params = {k: v for k, v in (info.get("params") or {}).items() if k in DEFAULTS}
+    params["min_scans"] = min(int(params.get("min_scans", 3)), len(train_ids))
+    reference = load_reference()
     regions = regions_from_arrays(model.region_names, model.weights)
-    out = evaluate_faces(train, test, regions, load_reference().faces, c_max, test_valid,
-                         n_samples, seed)
+    split = split_model(StoreFaces(root), train_ids, test_ids, regions, reference, params,
+                        client, log)
+    out = evaluate_faces(split["train"], split["test"], regions, reference.faces, c_max,
+                         split["test_valid"], n_samples, seed)
     out["source"] = "store"
+    out["split"] = {"train": [str(i) for i in train_ids], "test": [str(i) for i in test_ids],
+                    "models_fitted_on": "training split (Procrustes mean, fills, PCA)"}
     return out
 
 

@@ -126,17 +126,21 @@ def test_qc_flags_faces_from_another_generator(ict, ref, regions):
 # The store
 
 
-def fake_store(tmp_path, ict, ref, n=16):
+def fake_store(tmp_path, ict, ref, n=16, name="mfm.zarr", edit=None):
+    """A store of n posed ICT faces (scan003 a blob), 5 % invalid vertices each;
+    ``edit(i, registered, valid)`` may change face i before it is written."""
     from pipeline.store import open_store, write_stage
 
     rng = np.random.default_rng(5)
-    root = open_store(str(tmp_path / "mfm.zarr"), mode="w")
+    root = open_store(str(tmp_path / name), mode="w")
     faces = ict_faces(ict, n, seed=5)
     faces[3] = odd_faces(ict, ref, rng)[0]
     ids = [f"scan{i:03d}" for i in range(n)]
     for i, sid in enumerate(ids):
         valid = rng.random(V) > 0.05
         reg = apply_similarity(faces[i], *random_pose(rng))
+        if edit is not None:
+            reg = edit(i, reg, valid)
         write_stage(root, sid, "resample", {"registered": reg, "valid": valid},
                     {"version": "test"}, fingerprint=f"fp-{sid}")
     return root, ids
@@ -192,3 +196,48 @@ def test_cli_evaluate_on_the_store(tmp_path, ict, ref):
     with pytest.raises(SystemExit) as e:
         main(["evaluate", "--store", str(tmp_path / "nothing.zarr")])
     assert e.value.code == 2
+
+
+def test_evaluate_does_not_leak_the_held_out_faces(tmp_path, ict, ref):
+    """G/S/C of a split depend on the held-out faces only through their valid vertices'
+    own errors: the Procrustes mean, the fills and the models come from the training
+    split. The stored model (all scans) must not enter: changing what only it sees of
+    the held-out faces (their warp fills) changes nothing, and changing the held-out
+    faces entirely leaves C and S (training split only) as they were."""
+    params = {"model": dict(PARAMS["model"], qc=False)}
+    n, test_rows = 14, (4, 9)            # split_train_test holds out every 5th scan
+
+    def evaluate(name, edit=None):
+        root, ids = fake_store(tmp_path, ict, ref, n=n, name=name, edit=edit)
+        mb.build_model(root, params, ids)
+        assert mb.split_train_test(mb.model_info(root)["scans_used"])[1] == \
+            [ids[i] for i in test_rows]
+        return mb.evaluate_store(root, c_max=3, n_samples=5)
+
+    rng = np.random.default_rng(11)
+
+    def bad_fills(i, reg, valid):        # wild warp fills of the held-out faces
+        if i in test_rows:
+            reg = reg.copy()
+            reg[~valid] += rng.normal(0, 30.0, ((~valid).sum(), 3))
+        return reg
+
+    def other_faces(i, reg, valid):      # held-out faces replaced by outliers
+        if i in test_rows:
+            c = reg.mean(axis=0)
+            reg = c + (reg - c) * np.array([1.3, 0.8, 1.2])
+        return reg
+
+    base = evaluate("a.zarr")
+    fills = evaluate("b.zarr", bad_fills)
+    other = evaluate("c.zarr", other_faces)
+    for key in ("C", "G", "S"):
+        for kind in ("regional", "global"):
+            np.testing.assert_allclose(fills[kind][key], base[kind][key], rtol=1e-9, atol=1e-12)
+    for key in ("C", "S"):
+        for kind in ("regional", "global"):
+            np.testing.assert_allclose(other[kind][key], base[kind][key], rtol=1e-9, atol=1e-12)
+    # the held-out outliers are not explained by the training split: large errors
+    for kind in ("regional", "global"):
+        assert min(other[kind]["G"]) > 3 * max(base[kind]["G"]), (kind, other[kind]["G"],
+                                                                   base[kind]["G"])
