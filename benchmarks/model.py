@@ -12,7 +12,9 @@
 3. ``figures``: C, G, S of the regional 5×c model vs a global PCA with 5c components —
    on the registered faces of a built store (``--store``), else on faces drawn from the
    ICT identity modes (200: 160 training, 40 held out), or (``--mixed``) on ICT faces
-   whose five regions come from independent identities; the JSON says which.
+   whose five regions come from independent identities; the JSON says which. On a
+   store, ``evaluate_store`` refits the Procrustes mean, the fills and both models on
+   the training split (no held-out face leaks into what evaluates it).
 
 4. ``qc`` (with ``--store`` of a synthetic database): median correspondence error of the
    scans the model used vs those its χ² QC flagged.

@@ -21,7 +21,12 @@ import click
 def command(catalog, store, as_json, png, out, c_max, test_fraction, samples):
     """Compactness C(c), generalisation G(c) (held-out faces) and specificity S(c), for
     c = 1..10 per region, beside a global PCA with the same total number of parameters
-    (5×c regional vs 5c global components). Errors are mean per-vertex distances in mm."""
+    (5×c regional vs 5c global components). Errors are mean per-vertex distances in mm.
+
+    The held-out faces influence nothing used to evaluate them: the Procrustes mean, the
+    missing-vertex fills and both models are refitted on the training split (the stored
+    model, fitted on all scans, only gives the regions and parameters); G is measured on
+    each held-out face's valid vertices, the same for the regional and global model."""
     import json
 
     from stages.errors import InputError
