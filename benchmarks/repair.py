@@ -4,6 +4,7 @@ Usage::
 
     python benchmarks/repair.py [--train 200] [--test 30] [--workers 2]
                                 [--model-source truth|registered|both] [--out benchmarks/out]
+                                [--scans 30] [--passes 2]
 
 Data: ``--train`` realistic synthetic scans (data_synth seeds 0..) give the model,
 ``--test`` further ones (seeds 100000..) the held-out faces. The model is built by
@@ -25,6 +26,14 @@ joint prior of the training parameters, what ``mfm repair`` uses on a built stor
 and two naive fills that
 also keep the measured 20%: the model mean similarity-aligned on the valid part, and
 the reference warped by a TPS (``stages.warp.fit_tps``) fitted on ≤ 300 valid vertices.
+End to end (``--scans``, seeds 200000..; no test uses them): realistic synthetic
+scans *cut* to 20% of the face — the scan's vertices whose nearest true reference
+vertex is kept (and lies within 3 mm; the truth only makes the input) with their
+triangles, both mask kinds — written to PLY and repaired as ``mfm repair`` does
+(``pipeline.appcli.register_file`` with ``partial_registration_params``, then
+``stages.applications.repair_scan``, joint prior, ``--passes``); how many register,
+and whole-face / missing-part RMS of the registered ones vs the truth, beside the
+two naive fills made from the registration's valid part.
 Fit: each full test scan is registered and fitted (``stages.applications.fit``, what
 ``mfm fit`` runs); mean per-vertex error of the reconstruction against the truth and
 the fit residual; and the fit of the true faces themselves (no registration error). Prints a table and one JSON line; writes OUT/repair.png (a
@@ -45,6 +54,8 @@ _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 
 TEST_SEED0 = 100000
+SCAN_SEED0 = 200000
+CUT_DISTANCE = 3.0
 KEEP = 0.2
 NOISE = 0.2
 
@@ -121,6 +132,75 @@ def naive_fills(model_mean, ref_v, meas, keep, rng):
     for f in (mean, tps):
         f[keep] = meas[keep]
     return mean, tps
+
+
+def cut_scan(vertices, faces, truth, keep, max_distance=CUT_DISTANCE):
+    """The part of a scan (vertices (n,3) mm, faces (m,3)) over the kept reference
+    vertices: scan vertices whose nearest true reference vertex (truth (V,3) mm) is
+    kept and within ``max_distance`` mm, and the triangles among them."""
+    from scipy.spatial import cKDTree
+
+    d, i = cKDTree(truth).query(vertices)
+    k = keep[i] & (d < max_distance)
+    f = faces[k[faces].all(1)]
+    used = np.zeros(len(vertices), bool)
+    used[f.ravel()] = True
+    return vertices[used], (np.cumsum(used) - 1)[f]
+
+
+def end_to_end(model, prior_cov, ref, n, passes, tmp):
+    """Cut scans registered and repaired as ``mfm repair`` does; rows per mask kind."""
+    from data_synth import make_scan
+    from pipeline.appcli import partial_registration_params, register_file
+    from pipeline.io import write_ply
+    from stages import applications as A
+    from stages.errors import ScanError
+
+    mb_ = A.model_basis(model)
+    params = partial_registration_params()
+    rows, example = {}, {}
+    for kind, maskfn in (("blobs", blobs_mask), ("patch", patch_mask)):
+        r = {k: [] for k in ("repair", "pass1", "mean", "tps")}
+        fails, t_cpu = [], []
+        for seed in range(SCAN_SEED0, SCAN_SEED0 + n):
+            scan = make_scan(seed, "realistic")
+            truth = scan.truth["reference_vertices"].astype(np.float64)
+            rng = np.random.default_rng(seed)
+            keep = maskfn(ref.vertices, rng)
+            v, f = cut_scan(scan.vertices, scan.faces, truth, keep)
+            path = os.path.join(tmp, f"cut_{kind}_{seed}.ply")
+            write_ply(path, v, f)
+            t0 = time.process_time()
+            try:
+                reg, _, _ = register_file(path, "mm", params)
+            except ScanError as exc:
+                fails.append(f"{seed}: {exc.stage}/{exc.reason}")
+                continue
+            rep, valid, info = A.repair_scan(model, reg.registered, reg.valid,
+                                             reg.cleaned_vertices, passes=passes, basis=mb_,
+                                             prior_cov=prior_cov)
+            p1 = A.repair(model, reg.registered, reg.valid, basis=mb_, prior_cov=prior_cov)
+            t_cpu.append(time.process_time() - t0)
+            meas = np.where(reg.valid[:, None], reg.registered, np.nan)
+            mean, tps = naive_fills(mb_.mean, ref.vertices, meas, reg.valid, rng)
+            for k, fc in (("repair", rep.vertices), ("pass1", p1.vertices), ("mean", mean),
+                          ("tps", tps)):
+                r[k].append((rms(fc, truth), rms(fc[~keep], truth[~keep])))
+            if kind not in example:
+                example[kind] = (truth, np.where(keep[:, None], truth, np.nan), rep.vertices, tps)
+        out = {"n": n, "registered": n - len(fails), "failed": fails,
+               "cpu_s_per_scan": float(np.mean(t_cpu)) if t_cpu else None}
+        for k, v in r.items():
+            if v:
+                v = np.asarray(v)
+                out[k] = {"whole_rms_mm": float(v[:, 0].mean()),
+                          "missing_rms_mm": float(v[:, 1].mean()),
+                          "whole_rms_median_mm": float(np.median(v[:, 0]))}
+        if r["repair"]:
+            better = min(out["mean"]["whole_rms_mm"], out["tps"]["whole_rms_mm"])
+            out["reduction_vs_better_naive"] = 1.0 - out["repair"]["whole_rms_mm"] / better
+        rows[kind] = out
+    return rows, example
 
 
 def build(faces, valid, ref):
@@ -245,6 +325,11 @@ def main(argv=None):
     ap.add_argument("--test", type=int, default=30)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--model-source", choices=["truth", "registered", "both"], default="both")
+    ap.add_argument("--scans", type=int, default=30,
+                    help="cut scans repaired end to end (0: skip)")
+    ap.add_argument("--passes", type=int, default=2)
+    ap.add_argument("--skip-masked", action="store_true",
+                    help="only the end-to-end cut scans (model from the truth)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out"))
     a = ap.parse_args(argv)
     from pipeline.reference import load_reference
@@ -255,9 +340,11 @@ def main(argv=None):
     t0 = time.time()
     need_reg = a.model_source in ("registered", "both")
     train = load_scans(range(a.train), cache, a.workers, do_register=need_reg)
-    tests = load_scans(range(TEST_SEED0, TEST_SEED0 + a.test), cache, a.workers)
+    tests = [] if a.skip_masked else load_scans(range(TEST_SEED0, TEST_SEED0 + a.test), cache,
+                                                a.workers)
     t_data = time.time() - t0
     sources = ["truth", "registered"] if a.model_source == "both" else [a.model_source]
+    models = {}
     report = {"train": a.train, "test": a.test, "keep": KEEP, "noise_mm": NOISE,
               "data_seconds": t_data}
     example = None
@@ -273,17 +360,33 @@ def main(argv=None):
             report["registered_train_failed"] = len(train) - len(ok)
         res = build(faces, valid, ref)
         C = joint_prior(res, faces, valid)
+        models[src] = (res["model"], C)
+        if a.skip_masked:
+            continue
         rows, ex = evaluate(res["model"], C, tests, ref)
         rows["model_seconds"] = time.time() - t1
         rows["n_train_used"] = len(res["used"])
         report[src] = rows
         if example is None:
             example = ex
-    draw(example, ref, os.path.join(a.out, "repair.png"))
+    if a.scans:
+        import tempfile
+
+        src = "registered" if "registered" in models else sources[0]
+        with tempfile.TemporaryDirectory() as tmp:
+            t1 = time.time()
+            e2e, ex = end_to_end(*models[src], ref, a.scans, a.passes, tmp)
+        e2e["model"] = src
+        e2e["passes"] = a.passes
+        e2e["seconds"] = time.time() - t1
+        report["end_to_end"] = e2e
+        draw(ex, ref, os.path.join(a.out, "repair_end_to_end.png"))
+    if example is not None:
+        draw(example, ref, os.path.join(a.out, "repair.png"))
     print(f"{a.train} training scans, {a.test} test faces, {int(KEEP * 100)}% kept, "
           f"noise {NOISE} mm (data {t_data:.0f} s)")
     print(f"{'model':<11}{'mask':<7}{'method':<14}{'whole RMS':>10}{'missing RMS':>13}")
-    for src in sources:
+    for src in ([] if a.skip_masked else sources):
         for kind in ("blobs", "patch"):
             r = report[src][kind]
             for k in ("repair_joint", "repair", "model_only", "mean", "tps"):
@@ -297,6 +400,21 @@ def main(argv=None):
         print(f"{src:<11}fit of {f['n']} full registered test scans: reconstruction mean error "
               f"{f['reconstruction_mean_error_mm']:.3f} mm, fit residual RMS {f['residual_rms_mm']:.3f} mm; "
               f"fit of the true faces (exact correspondence): mean error {f['true_face_mean_error_mm']:.3f} mm")
+    if a.scans:
+        e = report["end_to_end"]
+        print(f"end to end: {a.scans} realistic scans cut to {int(KEEP * 100)}% of the face, "
+              f"registered for a partial scan and repaired ({a.passes} passes, {e['model']} model)")
+        for kind in ("blobs", "patch"):
+            r = e[kind]
+            print(f"{'cut':<11}{kind:<7}registered {r['registered']}/{r['n']}"
+                  + (f"; failed: {', '.join(r['failed'])}" if r["failed"] else ""))
+            for k in ("repair", "pass1", "mean", "tps"):
+                if k in r:
+                    print(f"{'cut':<11}{kind:<7}{k:<14}{r[k]['whole_rms_mm']:>10.3f}"
+                          f"{r[k]['missing_rms_mm']:>13.3f}   (median whole {r[k]['whole_rms_median_mm']:.3f})")
+            if "reduction_vs_better_naive" in r:
+                print(f"{'':<18}repair vs better naive fill: {100 * r['reduction_vs_better_naive']:.1f}% "
+                      f"lower; {r['cpu_s_per_scan']:.2f} CPU s/scan")
     with open(os.path.join(a.out, "repair.json"), "w") as fh:
         json.dump(report, fh, indent=1)
     print(json.dumps(report))

@@ -26,8 +26,49 @@ def scan_stem(path):
     return os.path.splitext(os.path.basename(os.fspath(path)))[0]
 
 
-def register_file(path, units="mm"):
-    """Read and register one scan file with the default stage parameters.
+# Registration of a partial scan (``mfm repair``): a scan holding ~20% of the face
+# fails the full-scan checks by construction, so the repair path relaxes them.
+PARTIAL_DEFAULTS = {
+    "min_inlier_fraction": 0.05,   # landmarks: fraction of the reference face matched (full: 0.2)
+    "max_residual": 2.0,           # resample: median ray distance of the hits, mm (full: 1.05)
+    "min_size_mm": 30.0,           # cleanup: smallest plausible scan extent, mm (full: 100)
+    "size_ratio_min": 0.1,         # landmarks: scan / reference RMS radius, lower bound (full: 0.4)
+    "max_stretch": 3.0,            # landmarks: affine singular value ratio (full: 1.6)
+}
+
+
+def partial_registration_params(min_inlier_fraction=0.05, max_residual=2.0, min_size_mm=30.0,
+                                size_ratio_min=0.1, max_stretch=3.0):
+    """RegistrationParams for a scan with only part of the face (``mfm repair``).
+
+    From the defaults, changed (``dataclasses.replace``): cleanup keeps every
+    connected piece (``min_component_ratio=0``: the valid blobs are separate pieces)
+    and accepts extents from ``min_size_mm``; landmarks fit a rigid pose (no scale:
+    a small piece would shrink the reference onto itself), skip the affine stage
+    (it has nothing to hold it on the missing part), and accept
+    ``min_inlier_fraction`` of the reference matched, a size ratio from
+    ``size_ratio_min`` and stretch up to ``max_stretch``; resample judges the
+    median ray distance of the hits (the hit part only) against ``max_residual`` mm."""
+    from dataclasses import replace
+
+    from stages.register import RegistrationParams
+
+    d = RegistrationParams()
+    lo_r, hi_r = d.landmarks.size_ratio_range
+    return RegistrationParams(
+        cleanup=replace(d.cleanup, min_component_ratio=0.0,
+                        size_range_mm=(float(min_size_mm), float(d.cleanup.size_range_mm[1]))),
+        landmarks=replace(d.landmarks, min_inlier_fraction=float(min_inlier_fraction),
+                          rigid_model="rigid", affine_iterations=0, max_stretch=float(max_stretch),
+                          size_ratio_range=(float(size_ratio_min), float(hi_r)),
+                          init_keep=max(6, d.landmarks.init_keep)),
+        warp=d.warp,
+        resample=replace(d.resample, max_residual=float(max_residual)))
+
+
+def register_file(path, units="mm", params=None):
+    """Read and register one scan file (``params``: RegistrationParams, default the
+    stage defaults).
 
     Returns (registration, reference, scale mm-per-unit). A scan that cannot be read
     or registered raises ScanError naming the scan."""
@@ -38,7 +79,8 @@ def register_file(path, units="mm"):
     stem = scan_stem(path)
     try:
         vertices, faces = read_mesh(path, units=units)
-        reg = register(vertices, faces, load_reference(), RegistrationParams())
+        reg = register(vertices, faces, load_reference(),
+                       RegistrationParams() if params is None else params)
     except ScanError as exc:
         raise exc.with_scan(stem)
     if not np.any(reg.valid):

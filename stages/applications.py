@@ -688,3 +688,77 @@ def sample(model, n, seed=0, sigma=1.0, prior_cov=None, basis=None):
     w = sigma * z @ L.T
     faces = mb.mean[None] + (w @ mb.basis.T).reshape(int(n), -1, 3)
     return faces, w.reshape((int(n),) + mb.shape)
+
+
+# ---------------------------------------------------------------------------
+# repair of a partial scan: closest-point passes on the scan surface
+
+
+def vertex_normals(vertices, triangles):
+    """Unit area-weighted vertex normals (V, 3) of a mesh (vertices (V, 3) mm, triangles (m, 3))."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(triangles)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def scan_correspondences(face, triangles, scan_points, max_distance=3.0, max_tangential=1.5):
+    """Closest-point correspondences of a complete face estimate on a (partial) scan.
+
+    For every face vertex: the nearest scan point p; the vertex is valid when p
+    lies within ``max_distance`` mm along the vertex normal n and within
+    ``max_tangential`` mm across it (a vertex beyond the scan's border finds the
+    border point off to the side and is left out). Its measured position is the
+    point-to-plane foot f + n nᵀ(p − f) (moves along the normal only: the scan says
+    where the surface is, not which point of it is vertex i).
+
+    face : (V, 3) mm, triangles : (m, 3) int, scan_points : (n, 3) mm (same frame).
+    Returns (measured (V, 3) mm, NaN where invalid; valid (V,) bool).
+    """
+    face = np.asarray(face, np.float64)
+    pts = np.asarray(scan_points, np.float64)
+    pts = pts[np.isfinite(pts).all(1)]
+    V = len(face)
+    if len(pts) == 0:
+        return np.full((V, 3), np.nan), np.zeros(V, bool)
+    n = vertex_normals(face, triangles)
+    _, idx = cKDTree(pts).query(face)
+    d = pts[idx] - face
+    along = np.einsum("ij,ij->i", d, n)
+    across = np.linalg.norm(d - along[:, None] * n, axis=1)
+    valid = (np.abs(along) <= max_distance) & (across <= max_tangential)
+    meas = np.where(valid[:, None], face + along[:, None] * n, np.nan)
+    return meas, valid
+
+
+def repair_scan(model, registered, valid, scan_points, *, passes=2, max_distance=3.0,
+                max_tangential=1.5, **kw):
+    """Repair a partial scan in ``passes`` rounds (DESIGN.md §2.7).
+
+    Pass 1 is :func:`repair` of the registration (registered (V, 3) mm, valid (V,)).
+    Each further pass re-measures the valid part on the scan itself
+    (:func:`scan_correspondences` from the previous pass's model face — a complete,
+    better-posed face than the registration had from a small piece of scan) and
+    repairs again; the pass is kept only if it finds at least as many valid
+    vertices (a pose that lost the scan is not trusted).
+
+    scan_points : (n, 3) mm, the (cleaned) scan in the same frame.
+    Other keywords go to :func:`repair`. Returns (RepairResult, valid (V,) of the
+    last accepted pass, list of dicts per pass: n_valid, beta).
+    """
+    res = repair(model, registered, valid, **kw)
+    info = [{"pass": 1, "n_valid": int(np.sum(valid)), "beta_mm2": res.beta}]
+    cur = np.asarray(valid, bool)
+    for p in range(2, passes + 1):
+        meas, ok = scan_correspondences(res.model_face, model.faces, scan_points,
+                                        max_distance, max_tangential)
+        if ok.sum() < max(MIN_VALID, 0.8 * cur.sum()):
+            info.append({"pass": p, "n_valid": int(ok.sum()), "accepted": False})
+            break
+        res = repair(model, meas, ok, **kw)
+        cur = ok
+        info.append({"pass": p, "n_valid": int(ok.sum()), "beta_mm2": res.beta, "accepted": True})
+    return res, cur, info
