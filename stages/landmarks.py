@@ -16,12 +16,16 @@ The reference (with landmarks p_1..p_68) is moved onto the cleaned scan by
    within ``scale_range``; a fit at the bound is rejected), on a reference sample
    weighted towards the inner face;
 2. **affine** ICP ``T_a`` (12 DoF) started from ``T_r``, lightly regularised
-   towards it (with a small point-to-point term, so it cannot collapse);
+   towards it (with a small point-to-point term, so it cannot collapse), on a
+   sample of the inner face (the scan's extra or missing head/neck does not
+   bias it);
 3. a **local affine** ICP ``T_a,i`` per landmark patch ``R_i`` (reference
    vertices within ``patch_radius`` of p_i), started from ``T_a T_r``,
    Tikhonov-regularised towards the global transform, all 68 solved at once;
    a local result whose patch residual is worse than the global one is
-   rejected (identity kept).
+   rejected (identity kept); then each landmark's affine is blended with its
+   neighbours' by patch support (``blend_sigma``), so landmarks in holes or on
+   smooth areas follow well-supported neighbours.
 
 Then ``q_i = T_a,i · T_a · T_r · p_i``. Correspondences (reference -> scan
 nearest vertex) are point-to-plane with distance (multiple of the median),
@@ -35,7 +39,7 @@ from scipy.spatial import cKDTree
 from stages import icp
 from stages.errors import ScanError
 
-VERSION = "1"
+VERSION = "2"
 STAGE = "landmarks"
 
 
@@ -70,7 +74,14 @@ class LandmarkParams:
     (clamped) scale; ``init_point_weight``: point-to-point term in it.
     ``pre_patch_radii``: coarser local passes before ``patch_radius``;
     ``coverage_power``: regularise patches with little data more
-    (lambda / coverage^power). ``max_restarts``: when the fit from the best start
+    (lambda / coverage^power). ``blend_sigma`` (mm, 0 = off): after the local
+    stage each landmark's local affine is replaced by the support-weighted average
+    of its own and its neighbours' (Gaussian weight of the reference distance
+    between landmarks, own weight times ``blend_self``; support = patch inlier
+    fraction x (1 - residual / cap)), so landmarks in holes or on smooth areas
+    follow their well-supported neighbours. ``affine_points`` reference points for
+    the affine stage, ``affine_inner_fraction`` of them from the inner face (its
+    own random stream; < 0: reuse the global sample). ``max_restarts``: when the fit from the best start
     is implausible, try this many next-best starts (off by default: a rescued fit
     was sometimes wrong yet plausible).
 
@@ -126,7 +137,7 @@ class LandmarkParams:
     patch_radius: float = 15.0
     pre_patch_radii: tuple = ()
     coverage_power: float = 0.0
-    patch_points: int = 50
+    patch_points: int = 150
     local_iterations: int = 6
     local_regularization: float = 0.005
     local_point_weight: float = 0.0
@@ -142,6 +153,10 @@ class LandmarkParams:
     size_ratio_range: tuple = (0.4, 4.0)
     max_restarts: int = 0
     restart_best: bool = False
+    blend_sigma: float = 7.0
+    blend_self: float = 1.0
+    affine_inner_fraction: float = 1.0
+    affine_points: int = 1000
     seed: int = 0
 
     _TUPLES = ("init_yaws", "init_pitches", "depth_offsets", "scale_range", "pre_patch_radii",
@@ -152,7 +167,7 @@ class LandmarkParams:
                  "local_max_shift", "residual_cap", "face_inlier_distance", "max_rms",
                  "max_stretch")
     _COUNTS = ("init_rolls", "coarse_points", "coarse_keep", "init_points", "init_keep",
-               "refine_points", "global_points", "patch_points", "coarse_cap")
+               "refine_points", "global_points", "patch_points", "coarse_cap", "affine_points")
 
     def __post_init__(self):
         for name in self._TUPLES:
@@ -181,6 +196,12 @@ class LandmarkParams:
                      "affine_point_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"LandmarkParams.{name} must be >= 0")
+        if not (np.isfinite(self.blend_sigma) and self.blend_sigma >= 0):
+            raise ValueError(f"LandmarkParams.blend_sigma must be >= 0, got {self.blend_sigma!r}")
+        if not (np.isfinite(self.blend_self) and self.blend_self > 0):
+            raise ValueError(f"LandmarkParams.blend_self must be > 0, got {self.blend_self!r}")
+        if not self.affine_inner_fraction <= 1:
+            raise ValueError("LandmarkParams.affine_inner_fraction must be <= 1 (< 0: off)")
         for name in ("trim", "min_inlier_fraction", "inner_fraction"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"LandmarkParams.{name} must be in [0, 1]")
@@ -215,8 +236,8 @@ class LandmarkResult:
     landmarks : (68, 3) float
         q_i in the scan frame, mm.
     residual : (68,) float
-        RMS point-to-plane residual of each landmark's patch after its local
-        fit (truncated at ``residual_cap``), mm.
+        RMS point-to-plane residual of each landmark's patch after its (blended)
+        local fit (truncated at ``residual_cap``), mm.
     confidence : (68,) float in [0, 1]
         Patch inlier fraction x (1 - residual / residual_cap).
     rigid : (4, 4) float
@@ -224,9 +245,10 @@ class LandmarkResult:
     affine : (4, 4) float
         T_a, so that ``affine @ rigid`` is the global affine.
     local : (68, 4, 4) float
-        T_a,i (identity where the local fit was rejected).
+        T_a,i (after blending with the neighbours' when ``blend_sigma`` > 0;
+        otherwise identity where the local fit was rejected).
     local_used : (68,) bool
-        Whether the local fit was kept.
+        Whether the landmark's own local fit was kept.
     rms : float
         RMS point-to-plane residual of the global inliers after affine ICP, mm.
     inlier_fraction : float
@@ -478,6 +500,20 @@ def _global_sample(ref, p, rng):
     return np.sort(np.r_[a, b]), mask
 
 
+def _affine_sample(n_vertices, inner_mask, p):
+    """Reference vertex ids (sorted) for the affine stage: ``affine_points`` of them,
+    ``affine_inner_fraction`` from the inner face (``inner_mask`` (V,) bool), drawn
+    from their own random stream (``seed + 1``)."""
+    rng = np.random.default_rng(p.seed + 1)
+    n = min(p.affine_points, n_vertices)
+    inner = np.flatnonzero(inner_mask)
+    k = min(int(round(p.affine_inner_fraction * n)), len(inner))
+    a = rng.choice(inner, k, replace=False)
+    rest = np.setdiff1d(np.arange(n_vertices), a)
+    b = rng.choice(rest, n - k, replace=False)
+    return np.sort(np.r_[a, b])
+
+
 def _patches(ref, radius, max_points, rng):
     """Patch point ids (reference vertices within ``radius`` mm of each landmark, at
     most ``max_points`` each), sorted by landmark: (ids (k,), groups (k,))."""
@@ -535,9 +571,13 @@ def _global_stages(rv, rn, gsel, inner, target, T0, p, opts):
     T_r = rig.transform
     scale = float(np.cbrt(abs(np.linalg.det(T_r[:3, :3]))))
     # 2. affine ICP ---------------------------------------------------------------
-    xg = icp.apply_transform(T_r, rv[gsel])
+    # its own sample (a separate random stream: the start search is unchanged),
+    # mostly/only from the inner face, so that the scan's extra or missing head, neck
+    # and forehead do not bias the inner-face fit
+    asel = _affine_sample(len(rv), inner, p) if p.affine_inner_fraction >= 0 else gsel
+    xg = icp.apply_transform(T_r, rv[asel])
     Ta, _, it_aff = icp.grouped_affine_icp(
-        xg, icp.transform_normals(T_r, rn[gsel]), target,
+        xg, icp.transform_normals(T_r, rn[asel]), target,
         regularization=p.affine_regularization, point_weight=p.affine_point_weight,
         n_iter=p.affine_iterations, tol=p.tol, max_distance=p.max_distance,
         k_median=p.k_median, min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle)
@@ -756,6 +796,28 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     q = np.where(use[:, None], q_loc, q_glob)
     res = np.where(use, res1, res0)
     frac_l = np.where(use, frac1, frac0)
+    if p.blend_sigma > 0:
+        # 3b. each landmark's local affine becomes the support-weighted average of its
+        # own and its neighbours' (Gaussian in reference distance, blend_sigma): a
+        # landmark in a hole (eyes) or on a smooth area (brows), whose own patch
+        # hardly constrains its fit, takes the motion of well-supported neighbours.
+        # Support = patch inlier fraction x (1 - residual / cap); a rejected local
+        # fit (identity = the global transform) counts half.
+        P = np.asarray(reference.landmark_points, float)
+        d2 = ((P[:, None] - P[None]) ** 2).sum(-1)
+        sup = (np.where(use, frac1, 0.5 * frac0)
+               * np.clip(1.0 - res / p.residual_cap, 0.05, 1.0) + 1e-6)
+        W = np.exp(-d2 / (2 * p.blend_sigma ** 2)) * sup[None, :]
+        W[np.arange(L), np.arange(L)] *= p.blend_self
+        W /= W.sum(1, keepdims=True)
+        Tl = np.einsum("ij,jab->iab", W, Tl)        # affine combination: still affine
+        q = np.einsum("lij,lj->li", Tl[:, :3, :3], centres) + Tl[:, :3, 3]
+        xb = np.einsum("kij,kj->ki", Tl[grp, :3, :3], x0) + Tl[grp, :3, 3]
+        lin = np.linalg.inv(Tl[:, :3, :3]).transpose(0, 2, 1)
+        xnb = np.einsum("kij,kj->ki", lin[grp], xn0)
+        xnb /= np.linalg.norm(xnb, axis=1, keepdims=True)
+        res, frac_l = _truncated_residual(icp.match(target, xb, xnb, **lopts), grp, L,
+                                          p.residual_cap)
     conf = np.clip(frac_l * (1.0 - res / p.residual_cap), 0.0, 1.0)
     return LandmarkResult(
         landmarks=q, residual=res, confidence=conf, rigid=T_r, affine=T_a, local=Tl,
