@@ -363,3 +363,34 @@ def test_cli_joint_prior_from_a_built_store(ict, tmp_path, capsys):
     assert np.allclose(np.diag(C), var, rtol=0.35)
     code, out, err = run(capsys, "sample", "--model", store, "--n", 2, "--out", tmp_path / "s")
     assert code == 0 and "joint prior" in out, err
+
+
+def test_cli_repair_of_a_scan_cut_to_a_fifth_of_the_face(store, ref, tmp_path, capsys):
+    """A realistic scan cut to ~20% of the face (blobs) registers with the partial-scan
+    parameters and is repaired to a whole face near the truth; the full-scan checks
+    of `mfm register` reject the same scan (exit 2, one line)."""
+    from scipy.spatial import cKDTree
+
+    from data_synth import make_scan
+    from pipeline.io import read_mesh, write_ply
+
+    scan = make_scan(300004, "realistic")
+    truth = scan.truth["reference_vertices"]
+    keep = blobs_mask(ref, np.random.default_rng(300004))
+    d, i = cKDTree(truth).query(scan.vertices)          # the truth only makes the input
+    kv = keep[i] & (d < 3.0)
+    f = scan.faces[kv[scan.faces].all(1)]
+    used = np.zeros(len(scan.vertices), bool)
+    used[f.ravel()] = True
+    path = tmp_path / "cut.ply"
+    write_ply(path, scan.vertices[used], (np.cumsum(used) - 1)[f])
+    code, _, err = run(capsys, "repair", path, "--model", store, "--out", tmp_path / "r.ply",
+                       "--full-scan-checks")
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "registration failed" in err
+    code, out, err = run(capsys, "repair", path, "--model", store, "--out", tmp_path / "r.ply")
+    assert code == 0, err
+    rep, _ = read_mesh(tmp_path / "r.ply")
+    doc = json.loads((tmp_path / "r.json").read_text())
+    assert rep.shape == (V, 3) and np.isfinite(rep).all()
+    assert 0.1 < doc["registration_coverage"] < 0.3 and len(doc["passes"]) == 2
+    assert rms(rep, truth) < 4.0 and rms(rep[~keep], truth[~keep]) < 4.5       # mm (2.6, 2.8)
