@@ -185,3 +185,22 @@ def test_optional_refinements_run_and_stay_accurate(ict, ref):
     _check_result(r, ref)
     err = np.linalg.norm(r.landmarks - truth, axis=1)
     assert np.median(err[17:]) < 3.0
+
+
+def test_neighbour_blending_and_affine_sample_options(ict, ref):
+    """Blending of the local affines (blend_sigma) and the inner-face affine sample
+    can be switched off; every setting gives valid, accurate results; bad values raise."""
+    v, f, truth = _front_scan(ict, ref, 14, [-5.0, 15.0, -8.0])
+    errs = []
+    for p in (LandmarkParams(), LandmarkParams(blend_sigma=0.0, affine_inner_fraction=-1.0),
+              LandmarkParams(blend_sigma=20.0, blend_self=3.0, affine_inner_fraction=0.5)):
+        r = find_landmarks(v, f, ref, p)
+        _check_result(r, ref)
+        errs.append(np.median(np.linalg.norm(r.landmarks - truth, axis=1)[17:]))
+    assert max(errs) < 3.0, errs
+    with pytest.raises(ValueError, match="blend_sigma"):
+        LandmarkParams(blend_sigma=-1.0)
+    with pytest.raises(ValueError, match="blend_self"):
+        LandmarkParams(blend_self=0.0)
+    with pytest.raises(ValueError, match="affine_points"):
+        LandmarkParams(affine_points=0)
