@@ -26,16 +26,6 @@ def scan_stem(path):
     return os.path.splitext(os.path.basename(os.fspath(path)))[0]
 
 
-# Registration of a partial scan (``mfm repair``): a scan holding ~20% of the face
-# fails the full-scan checks by construction, so the repair path relaxes them.
-PARTIAL_DEFAULTS = {
-    "min_inlier_fraction": 0.05,   # landmarks: fraction of the reference face matched (full: 0.2)
-    "max_residual": 2.0,           # resample: median ray distance of the hits, mm (full: 1.05)
-    "min_size_mm": 30.0,           # cleanup: smallest plausible scan extent, mm (full: 100)
-    "size_ratio_min": 0.1,         # landmarks: scan / reference RMS radius, lower bound (full: 0.4)
-    "max_stretch": 3.0,            # landmarks: affine singular value ratio (full: 1.6)
-}
-
 
 def partial_registration_params(min_inlier_fraction=0.05, max_residual=2.0, min_size_mm=30.0,
                                 size_ratio_min=0.1, max_stretch=3.0):
