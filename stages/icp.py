@@ -17,6 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from stages.mesh import boundary_vertices, vertex_normals
+
 __all__ = [
     "check_mesh", "vertex_normals", "boundary_vertices", "apply_transform",
     "transform_normals", "similarity_matrix", "rotation_from_vector",
@@ -56,57 +58,8 @@ def check_mesh(vertices, faces, min_vertices=3):
     return v, f
 
 
-def vertex_normals(vertices, faces):
-    """Area-weighted unit vertex normals.
-
-    Parameters
-    ----------
-    vertices : (n, 3) float
-    faces : (m, 3) int
-
-    Returns
-    -------
-    (n, 3) float
-        Unit normals (right-hand rule of the face winding); vertices in no
-        (non-degenerate) face get a zero vector.
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    tri = v[f]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # |fn| = 2 area
-    idx = f.ravel()
-    vn = np.empty_like(v)
-    for c in range(3):
-        vn[:, c] = np.bincount(idx, weights=np.repeat(fn[:, c], 3), minlength=len(v))
-    norm = np.linalg.norm(vn, axis=1, keepdims=True)
-    return np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
 
 
-def boundary_vertices(faces, n_vertices):
-    """Vertices on the mesh border or on a hole rim.
-
-    A vertex is on the boundary when it belongs to an edge used by exactly one
-    face (also edges used by more than two faces are counted: non-manifold).
-
-    Returns
-    -------
-    (n_vertices,) bool
-    """
-    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    out = np.zeros(int(n_vertices), dtype=bool)
-    if len(f) == 0:
-        return out
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e.sort(axis=1)
-    key = e[:, 0] * np.int64(n_vertices) + e[:, 1]
-    key.sort()
-    # run lengths of equal keys
-    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-    counts = np.diff(np.r_[starts, len(key)])
-    bad = key[starts[counts != 2]]
-    out[bad // n_vertices] = True
-    out[bad % n_vertices] = True
-    return out
 
 
 # ---------------------------------------------------------------------- transforms

@@ -12,6 +12,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from stages.mesh import vertex_normals
+
 # reason codes written to a scan's ``flags`` (one per rule)
 REASONS = {
     "low_coverage": "fraction of reference vertices found on the scan within coverage_distance "
@@ -74,19 +76,6 @@ class QualityThresholds:
         return cls(**out)
 
 
-def vertex_normals(vertices, faces):
-    """Unit area-weighted vertex normals.
-
-    vertices (n, 3) float, faces (m, 3) int -> (n, 3) float (zero for isolated vertices).
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
-    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
 
 
 def double_surface_fraction(points, normals, scan_vertices, scan_faces, reach=80.0, gap=5.0,

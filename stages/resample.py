@@ -36,6 +36,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from stages.errors import ScanError
+from stages.mesh import _cross, boundary_vertices, face_normals, vertex_normals
 
 VERSION = "2"
 
@@ -164,58 +165,12 @@ class ResampleResult:
 
 # ----------------------------------------------------------------------------- geometry helpers
 
-def face_normals(vertices, faces):
-    """Unit face normals (m, 3) and areas (m,) (mm²); zero normal for degenerate faces."""
-    tri = vertices[faces]
-    cr = _cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    norm = np.linalg.norm(cr, axis=1)
-    out = np.zeros_like(cr)
-    ok = norm > 0
-    out[ok] = cr[ok] / norm[ok, None]
-    return out, 0.5 * norm
 
 
-def vertex_normals(vertices, faces, fnormals=None, areas=None):
-    """Area-weighted unit vertex normals (n, 3)."""
-    if fnormals is None:
-        fnormals, areas = face_normals(vertices, faces)
-    acc = np.zeros((len(vertices), 3))
-    w = fnormals * areas[:, None]
-    for c in range(3):  # bincount is much faster than np.add.at
-        acc[:, c] = (np.bincount(faces[:, 0], w[:, c], len(vertices))
-                     + np.bincount(faces[:, 1], w[:, c], len(vertices))
-                     + np.bincount(faces[:, 2], w[:, c], len(vertices)))
-    n = np.linalg.norm(acc, axis=1)
-    ok = n > 0
-    acc[ok] /= n[ok, None]
-    return acc
 
 
-def boundary_vertices(n_vertices, faces):
-    """(n,) bool: vertices on a mesh border (an edge used by exactly one face)."""
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    key = e[:, 0].astype(np.int64) * n_vertices + e[:, 1]
-    key.sort()
-    if len(key) == 0:
-        return np.zeros(n_vertices, bool)
-    # an edge key occurring once is a border edge
-    first = np.r_[True, key[1:] != key[:-1]]
-    starts = np.flatnonzero(first)
-    counts = np.diff(np.r_[starts, len(key)])
-    single = key[starts[counts == 1]]
-    out = np.zeros(n_vertices, bool)
-    out[single // n_vertices] = True
-    out[single % n_vertices] = True
-    return out
 
 
-def _cross(a, b):
-    """Row-wise cross product of (k, 3) arrays (faster than np.cross for small rows)."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
 
 
 def _line_triangle(origins, dirs, tri, eps=1e-9):
@@ -519,7 +474,7 @@ def refine_reference(reference_vertices, reference_normals, scan_vertices, scan_
     if tree is None:
         tree = cKDTree(scan_vertices)
     snormals = vertex_normals(scan_vertices, scan_faces)
-    border = boundary_vertices(len(scan_vertices), scan_faces)
+    border = boundary_vertices(scan_faces, len(scan_vertices))
     pool = X[::4]                                            # FPS on a quarter: 4x faster
     nodes = pool[_farthest_points(pool, params.refine_nodes)]
     s2 = 2.0 * params.refine_sigma ** 2

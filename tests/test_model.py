@@ -11,7 +11,7 @@ from stages import pca
 from stages.errors import InputError
 from stages.procrustes import apply_similarity, generalized_procrustes
 from stages.regions import edge_graph, regions_from_reference
-from stages.resample import boundary_vertices
+from stages.mesh import boundary_vertices
 
 from helpers import ict_faces, random_pose
 
@@ -29,7 +29,7 @@ def test_reconstructions_blend_without_seams(ict, ref, regions):
     G = edge_graph(ref.vertices, ref.faces).tocoo()
     keep = G.row < G.col
     a, b, L = G.row[keep], G.col[keep], G.data[keep]
-    bd = boundary_vertices(V, ref.faces)
+    bd = boundary_vertices(ref.faces, V)
     inner = ~bd[a] & ~bd[b]
     border = (regions.labels[a] != regions.labels[b]) & inner
 

@@ -4,7 +4,8 @@ import pytest
 
 from pipeline.reference import load_reference
 from stages.errors import ScanError
-from stages.resample import (ResampleParams, boundary_vertices, cast_normals, resample)
+from stages.mesh import boundary_vertices
+from stages.resample import ResampleParams, cast_normals, resample
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +49,7 @@ def test_flipped_winding_and_offset_surface(ref):
     n = trimesh.Trimesh(v, f, process=False).vertex_normals
     out = v + 2.0 * n
     r = resample(out, f[:, ::-1], out, ref, ResampleParams(method="paper", max_residual=0))
-    inner = ~boundary_vertices(ref.n_vertices, ref.faces)
+    inner = ~boundary_vertices(ref.faces, ref.n_vertices)
     assert r.valid[inner].mean() > 0.99
     assert np.median(np.abs(r.distance[inner & r.valid] - 2.0)) < 0.05
     # with the residual check on, a surface 2 mm off the reference fails as a poor fit
