@@ -34,7 +34,72 @@ stages:
     ball_radius_mm: 0.0      # ball-pivoting radius (0 = automatic)
     size_range_mm: [100.0, 800.0]  # plausible face-scan extent; outside → `units` failure
     min_vertices: 1000
-  landmarks: {}
+  landmarks:                 # three-stage ICP (DESIGN.md §2.2); every tunable is documented
+                             # in stages/landmarks.py (LandmarkParams) and `mfm register --help`
+    init_rolls: 12
+    pca_min_elongation: 1.12
+    pca_roll_spread: 25.0
+    init_yaws: [-45.0, -22.5, 0.0, 22.5, 45.0]
+    init_pitches: [-20.0, 0.0, 20.0]
+    both_orientations: true
+    orientation_margin: 0.01
+    voxel: 6.0
+    coarse_cap: 3
+    coarse_points: 32
+    grid_step: 24.0
+    grid_extent: 72.0
+    depth_offsets: [-15.0, 0.0, 15.0]
+    depth_quantile: 0.9
+    coarse_keep: 24
+    init_points: 200
+    init_iterations: 8
+    init_halving: true
+    init_keep: 2
+    refine_points: 300
+    refine_iterations: 8
+    init_max_distance: 40.0
+    init_scale: false
+    init_point_weight: 0.0
+    init_scale_range: [0.8, 1.25]
+    global_points: 800
+    inner_fraction: 0.4
+    rank_on_inner: false
+    inner_radius: 20.0
+    rigid_model: "similarity"
+    rigid_iterations: 15
+    affine_iterations: 10
+    affine_regularization: 0.01
+    affine_point_weight: 0.1
+    tol: 0.01
+    k_median: 3.0
+    min_cutoff: 1.5
+    max_distance: 20.0
+    max_angle: 45.0
+    trim: 0.8
+    patch_radius: 15.0
+    pre_patch_radii: []
+    coverage_power: 0.0
+    patch_points: 150
+    local_iterations: 6
+    local_regularization: 0.005
+    local_point_weight: 0.0
+    local_max_distance: 6.0
+    local_max_shift: 8.0
+    residual_cap: 3.0
+    face_inlier_distance: 2.5
+    min_inlier_fraction: 0.2
+    max_rms: 1.5
+    scale_range: [0.7, 1.45]
+    max_stretch: 1.6
+    min_vertices: 500
+    size_ratio_range: [0.4, 4.0]
+    max_restarts: 0
+    restart_best: false
+    blend_sigma: 7.0
+    blend_self: 1.0
+    affine_inner_fraction: 1.0
+    affine_points: 1000
+    seed: 0
   warp:                      # TPS warp (DESIGN.md §2.3)
     lam: 0.0                 # smoothing λ (mm); 0 interpolates the landmarks
     min_confidence: 0.0      # leave out landmarks less confident than this
