@@ -283,7 +283,7 @@ def write_database(out, n, seed=0, profile="realistic", progress=True, workers=1
         :func:`make_scan`), defects, n_vertices, n_faces.
     """
     import pandas as pd
-    from tqdm import tqdm
+    from pipeline.scheduler import Progress
 
     _profile(profile)
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
@@ -294,7 +294,9 @@ def write_database(out, n, seed=0, profile="realistic", progress=True, workers=1
     for sub in ("scans", "truth"):
         os.makedirs(os.path.join(out, sub), exist_ok=True)
     jobs = [(out, profile, int(seed), i) for i in range(int(n))]
-    bar = tqdm(total=len(jobs), desc=f"synth {profile}", unit="scan", disable=not progress)
+    # a bar on a terminal, plain lines otherwise (the same display as `mfm build`)
+    bar = Progress(len(jobs), label=f"synth {profile}", enabled=None if progress else False,
+                   unit="scan")
     rows = []
     if workers and workers > 1 and len(jobs) > 1:
         from concurrent.futures import ProcessPoolExecutor
