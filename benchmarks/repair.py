@@ -56,6 +56,8 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 TEST_SEED0 = 100000
 SCAN_SEED0 = 200000
 CUT_DISTANCE = 3.0
+PLACED_RMS = 10.0     # mm: a registered cut scan whose repair is this close to the truth was
+                      # put at the right place on the face (the others: a wrong pose)
 KEEP = 0.2
 NOISE = 0.2
 
@@ -188,7 +190,9 @@ def end_to_end(model, prior_cov, ref, n, passes, tmp):
                 r[k].append((rms(fc, truth), rms(fc[~keep], truth[~keep])))
             if kind not in example:
                 example[kind] = (truth, np.where(keep[:, None], truth, np.nan), rep.vertices, tps)
+        placed = np.array([w < PLACED_RMS for w, _ in r["repair"]], bool)
         out = {"n": n, "registered": n - len(fails), "failed": fails,
+               "placed": int(placed.sum()),
                "cpu_s_per_scan": float(np.mean(t_cpu)) if t_cpu else None}
         for k, v in r.items():
             if v:
@@ -196,6 +200,12 @@ def end_to_end(model, prior_cov, ref, n, passes, tmp):
                 out[k] = {"whole_rms_mm": float(v[:, 0].mean()),
                           "missing_rms_mm": float(v[:, 1].mean()),
                           "whole_rms_median_mm": float(np.median(v[:, 0]))}
+                if placed.any():
+                    out[k]["placed_whole_rms_mm"] = float(v[placed, 0].mean())
+                    out[k]["placed_missing_rms_mm"] = float(v[placed, 1].mean())
+        if placed.any():
+            better = min(out["mean"]["placed_whole_rms_mm"], out["tps"]["placed_whole_rms_mm"])
+            out["reduction_vs_better_naive_placed"] = 1.0 - out["repair"]["placed_whole_rms_mm"] / better
         if r["repair"]:
             better = min(out["mean"]["whole_rms_mm"], out["tps"]["whole_rms_mm"])
             out["reduction_vs_better_naive"] = 1.0 - out["repair"]["whole_rms_mm"] / better
@@ -406,15 +416,22 @@ def main(argv=None):
               f"registered for a partial scan and repaired ({a.passes} passes, {e['model']} model)")
         for kind in ("blobs", "patch"):
             r = e[kind]
-            print(f"{'cut':<11}{kind:<7}registered {r['registered']}/{r['n']}"
+            print(f"{'cut':<11}{kind:<7}registered {r['registered']}/{r['n']}, of them placed "
+                  f"right (repair RMS < {PLACED_RMS:g} mm) {r['placed']}"
                   + (f"; failed: {', '.join(r['failed'])}" if r["failed"] else ""))
+            print(f"{'':<18}{'method':<14}{'whole RMS':>10}{'missing RMS':>13}{'median whole':>14}"
+                  f"{'placed whole':>14}{'placed missing':>16}")
             for k in ("repair", "pass1", "mean", "tps"):
                 if k in r:
-                    print(f"{'cut':<11}{kind:<7}{k:<14}{r[k]['whole_rms_mm']:>10.3f}"
-                          f"{r[k]['missing_rms_mm']:>13.3f}   (median whole {r[k]['whole_rms_median_mm']:.3f})")
+                    q = r[k]
+                    print(f"{'cut':<11}{kind:<7}{k:<14}{q['whole_rms_mm']:>10.3f}"
+                          f"{q['missing_rms_mm']:>13.3f}{q['whole_rms_median_mm']:>14.3f}"
+                          f"{q.get('placed_whole_rms_mm', float('nan')):>14.3f}"
+                          f"{q.get('placed_missing_rms_mm', float('nan')):>16.3f}")
             if "reduction_vs_better_naive" in r:
                 print(f"{'':<18}repair vs better naive fill: {100 * r['reduction_vs_better_naive']:.1f}% "
-                      f"lower; {r['cpu_s_per_scan']:.2f} CPU s/scan")
+                      f"lower (placed ones: {100 * r.get('reduction_vs_better_naive_placed', float('nan')):.1f}%); "
+                      f"{r['cpu_s_per_scan']:.2f} CPU s/scan")
     with open(os.path.join(a.out, "repair.json"), "w") as fh:
         json.dump(report, fh, indent=1)
     print(json.dumps(report))
