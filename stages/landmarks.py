@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 from stages import icp
 from stages.errors import ScanError
 
-VERSION = "2"
+VERSION = "3"
 STAGE = "landmarks"
 
 
@@ -605,10 +605,12 @@ def _global_stages(rv, rn, gsel, inner, target, T0, p, opts):
         raise _fail("not_a_face", f"reference fits the scan poorly: RMS {rms:.2f} mm "
                                   f"(allowed {p.max_rms}), inliers {frac:.0%}")
     if frac < p.min_inlier_fraction:
-        raise _fail("too_little_data" if rms <= 0.5 * p.max_rms else "not_a_face",
+        # a good part of the face matches (at least half of what is needed): what is
+        # missing is data; barely anything matching (a noisy plane: ~8%) is no face
+        raise _fail("too_little_data" if frac >= 0.5 * p.min_inlier_fraction else "not_a_face",
                     f"only {frac:.0%} of the reference face matches the scan within "
-                    f"{p.face_inlier_distance} mm (need {p.min_inlier_fraction:.0%}); "
-                    f"RMS {rms:.2f} mm")
+                    f"{p.face_inlier_distance} mm (need {p.min_inlier_fraction:.0%}; "
+                    f"RMS {rms:.2f} mm): too little of the face to register")
     return T_r, T_a, G, rig.n_iterations, it_aff, frac, inner_frac, rms, scale
 
 
