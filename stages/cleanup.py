@@ -19,13 +19,14 @@ Also checks what only the geometry can tell: a point cloud without faces
 millimetres (``units``), almost nothing left (``too_little_data``) and
 degenerate input (``degenerate``).
 """
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
 from stages.errors import ScanError
+from stages.params import StageParams
 
 VERSION = "1"
 
@@ -35,7 +36,7 @@ REMOVAL_KINDS = ("duplicate_vertices", "unreferenced_vertices", "null_faces", "d
 
 
 @dataclass(frozen=True)
-class CleanupParams:
+class CleanupParams(StageParams):
     """Parameters of the cleanup stage.
 
     Attributes
@@ -98,22 +99,6 @@ class CleanupParams:
         object.__setattr__(self, "size_range_mm", (lo, hi))
         if int(self.min_vertices) != self.min_vertices or self.min_vertices < 3:
             raise ValueError(f"CleanupParams.min_vertices must be an int >= 3, got {self.min_vertices!r}")
-
-    def to_dict(self):
-        d = asdict(self)
-        d["size_range_mm"] = list(self.size_range_mm)
-        return d
-
-    @classmethod
-    def from_dict(cls, d):
-        d = dict(d or {})
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown CleanupParams parameter(s): {', '.join(sorted(unknown))}")
-        if "size_range_mm" in d:
-            d["size_range_mm"] = tuple(d["size_range_mm"])
-        return cls(**d)
 
 
 @dataclass(frozen=True, eq=False)

@@ -31,20 +31,21 @@ Then ``q_i = T_a,i · T_a · T_r · p_i``. Correspondences (reference -> scan
 nearest vertex) are point-to-plane with distance (multiple of the median),
 normal-angle and scan-boundary rejection (:mod:`stages.icp`).
 """
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from stages import icp
 from stages.errors import ScanError
+from stages.params import StageParams
 
 VERSION = "3"
 STAGE = "landmarks"
 
 
 @dataclass(frozen=True)
-class LandmarkParams:
+class LandmarkParams(StageParams):
     """Tunables of :func:`find_landmarks` (lengths in mm, angles in degrees).
 
     Initial pose: ``init_rolls`` rolls about the view direction x
@@ -209,22 +210,6 @@ class LandmarkParams:
             lo_hi = getattr(self, name)
             if len(lo_hi) != 2 or not 0 < lo_hi[0] < lo_hi[1]:
                 raise ValueError(f"LandmarkParams.{name} must be (lo, hi) with 0 < lo < hi")
-
-    def to_dict(self):
-        """Plain dict (tuples as lists) for YAML/JSON and fingerprints."""
-        d = asdict(self)
-        for name in self._TUPLES:
-            d[name] = list(d[name])
-        return d
-
-    @classmethod
-    def from_dict(cls, d):
-        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``."""
-        d = dict(d or {})
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown LandmarkParams parameter(s): {', '.join(sorted(unknown))}")
-        return cls(**d)
 
 
 @dataclass(frozen=True, eq=False)

@@ -21,19 +21,6 @@ PARAM_CLASSES = {"cleanup": CleanupParams, "landmarks": LandmarkParams, "warp": 
                  "resample": ResampleParams}
 
 
-def _params_to_dict(p):
-    if hasattr(p, "to_dict"):
-        return p.to_dict()
-    from dataclasses import asdict
-    return asdict(p)
-
-
-def _params_from_dict(cls, d):
-    if hasattr(cls, "from_dict"):
-        return cls.from_dict(d)
-    return cls(**dict(d or {}))
-
-
 @dataclass(frozen=True)
 class RegistrationParams:
     """The parameters of the four registration stages.
@@ -61,11 +48,11 @@ class RegistrationParams:
         unknown = set(d) - set(STAGES)
         if unknown:
             raise ValueError(f"unknown stage(s): {', '.join(sorted(unknown))}")
-        return cls(**{s: _params_from_dict(PARAM_CLASSES[s], d.get(s) or {}) for s in STAGES})
+        return cls(**{s: PARAM_CLASSES[s].from_dict(d.get(s) or {}) for s in STAGES})
 
     def to_dict(self):
         """Mapping stage -> {parameter: value} (plain YAML/JSON types)."""
-        return {s: _params_to_dict(getattr(self, s)) for s in STAGES}
+        return {s: getattr(self, s).to_dict() for s in STAGES}
 
 
 @dataclass(frozen=True, eq=False)

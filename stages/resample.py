@@ -31,12 +31,13 @@ least squares to point-to-plane closest points (distance, normal and border
 rejection) — and casts the rays from the moved reference. It is measured
 beside the paper's method by ``benchmarks/registration.py``.
 """
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
 from stages.errors import ScanError
 from stages.mesh import _cross, boundary_vertices, face_normals, vertex_normals
+from stages.params import StageParams
 
 VERSION = "2"
 
@@ -44,7 +45,7 @@ METHODS = ("paper", "refined")
 
 
 @dataclass(frozen=True)
-class ResampleParams:
+class ResampleParams(StageParams):
     """Parameters of the resample stage.
 
     Attributes
@@ -111,17 +112,6 @@ class ResampleParams:
             raise ValueError("ResampleParams.refine_sigma and refine_max_distance must be > 0, "
                              "refine_smooth >= 0")
 
-    def to_dict(self):
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d):
-        d = dict(d or {})
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown ResampleParams parameter(s): {', '.join(sorted(unknown))}")
-        return cls(**d)
-
 
 @dataclass(frozen=True, eq=False)
 class ResampleResult:
@@ -164,13 +154,6 @@ class ResampleResult:
 
 
 # ----------------------------------------------------------------------------- geometry helpers
-
-
-
-
-
-
-
 
 
 def _line_triangle(origins, dirs, tri, eps=1e-9):

@@ -25,17 +25,18 @@ smoothing parameter. At λ = 0 (the default) both are the same system.
 The inverse direction (a TPS fitted p -> q) carries reference points into
 the scan frame, e.g. to fill vertices the scan does not cover.
 """
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
 from stages.errors import ScanError
+from stages.params import StageParams
 
 VERSION = "2"
 
 
 @dataclass(frozen=True)
-class WarpParams:
+class WarpParams(StageParams):
     """Parameters of the warp stage.
 
     Attributes
@@ -57,22 +58,6 @@ class WarpParams:
         if not (0.0 <= self.min_confidence <= 1.0):
             raise ValueError(f"WarpParams.min_confidence must be in [0, 1], got "
                              f"{self.min_confidence!r}")
-
-    def to_dict(self):
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d):
-        return _from_dict(cls, d)
-
-
-def _from_dict(cls, d):
-    d = dict(d or {})
-    names = {f.name for f in fields(cls)}
-    unknown = set(d) - names
-    if unknown:
-        raise ValueError(f"unknown {cls.__name__} parameter(s): {', '.join(sorted(unknown))}")
-    return cls(**d)
 
 
 @dataclass(frozen=True, eq=False)

@@ -4,19 +4,15 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.reference import data_path, load_reference
+from pipeline.reference import data_path
 from stages import icp
 from stages.errors import ScanError
 from stages.landmarks import VERSION, LandmarkParams, LandmarkResult, find_landmarks
 
 
 @pytest.fixture(scope="module")
-def ref():
-    return load_reference()
-
-
-@pytest.fixture(scope="module")
 def ict():
+    """All of ict_synth_identity.npz (neutral, faces, identity_modes; 11248 vertices)."""
     with data_path("ict_synth_identity.npz").open("rb") as fh:
         d = np.load(fh)
         return {k: d[k].astype(np.float64 if k != "faces" else np.int64) for k in d.files}
