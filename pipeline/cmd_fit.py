@@ -12,15 +12,15 @@ import click
 import numpy as np
 
 from pipeline.appcli import prior_option
+from pipeline.options import model_option, units_option
 
 
 @click.command(name="fit")
 @click.argument("scan", type=click.Path(dir_okay=False))
-@click.option("--model", "store", required=True, help="Store of a build (`mfm build`) holding the model.")
+@model_option
 @click.option("--out", "out", default=None, type=click.Path(file_okay=False),
               help="Output folder (default: SCAN_STEM_fit beside the current folder).")
-@click.option("--units", type=click.Choice(["mm", "cm", "m"]), default="mm", show_default=True,
-              help="Units of the scan file's coordinates.")
+@units_option
 @prior_option
 def command(scan, store, out, units, prior):
     """Register SCAN, project it into the model and write its parameters and reconstruction."""

@@ -24,6 +24,7 @@ import time
 
 import click
 import numpy as np
+from pipeline.options import units_option
 
 
 def _attribute_docs(cls):
@@ -106,8 +107,7 @@ def write_outputs(out, reg, reference, scale, stem):
 @click.argument("scan", type=click.Path(dir_okay=False))
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False),
               help="Output folder (created).")
-@click.option("--units", type=click.Choice(["mm", "cm", "m"]), default="mm", show_default=True,
-              help="Units of the scan file's coordinates.")
+@units_option
 @_add_stage_options
 def command(scan, out, units, **stage_options):
     """Register one scan (PLY, OBJ, STL, OFF, GLB) to the reference topology.

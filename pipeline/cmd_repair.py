@@ -21,15 +21,15 @@ import os
 import click
 
 from pipeline.appcli import prior_option
+from pipeline.options import model_option, units_option
 
 
 @click.command(name="repair")
 @click.argument("scan", type=click.Path(dir_okay=False))
-@click.option("--model", "store", required=True, help="Store of a build (`mfm build`) holding the model.")
+@model_option
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False),
               help="Repaired face (PLY, reference topology, scan frame and units).")
-@click.option("--units", type=click.Choice(["mm", "cm", "m"]), default="mm", show_default=True,
-              help="Units of the scan file's coordinates.")
+@units_option
 @click.option("--beta", type=float, default=None,
               help="Prior weight β in mm² [default: chosen by cross-validation].")
 @prior_option

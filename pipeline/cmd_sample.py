@@ -10,10 +10,11 @@ import os
 import click
 
 from pipeline.appcli import prior_option
+from pipeline.options import model_option
 
 
 @click.command(name="sample")
-@click.option("--model", "store", required=True, help="Store of a build (`mfm build`) holding the model.")
+@model_option
 @click.option("--n", "n", type=int, default=8, show_default=True, help="Number of faces.")
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
