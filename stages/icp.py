@@ -247,6 +247,26 @@ def solve_similarity(src, dst, dst_normals, weights=None, *, scale=True):
     return solve_similarity_batched(src, dst, dst_normals, weights, scale=scale)[0]
 
 
+def _paired(src, dst, dst_normals, weights, groups, n_groups):
+    """Common input handling of the batched solvers: float arrays, default unit
+    weights, one group by default; groups must be sorted ascending.
+
+    Returns src, dst, normals (k, 3), weights (k,), groups (k,) int, G."""
+    src = np.asarray(src, float)
+    dst = np.asarray(dst, float)
+    n = np.asarray(dst_normals, float)
+    k = len(src)
+    w = np.ones(k) if weights is None else np.asarray(weights, float)
+    if groups is None:
+        groups, n_groups = np.zeros(k, dtype=np.int64), 1
+    groups = np.asarray(groups, dtype=np.int64)
+    if n_groups is None:
+        n_groups = int(groups.max()) + 1 if k else 0
+    if k and np.any(np.diff(groups) < 0):
+        raise ValueError("groups must be sorted ascending")
+    return src, dst, n, w, groups, int(n_groups)
+
+
 def solve_similarity_batched(src, dst, dst_normals, weights=None, *, groups=None,
                              n_groups=None, scale=True):
     """:func:`solve_similarity` for many independent groups of pairs at once.
@@ -266,15 +286,8 @@ def solve_similarity_batched(src, dst, dst_normals, weights=None, *, groups=None
     (G, 4, 4) float
         One increment per group (identity for a group without weight).
     """
-    src = np.asarray(src, float)
-    dst = np.asarray(dst, float)
-    n = np.asarray(dst_normals, float)
+    src, dst, n, w, groups, G = _paired(src, dst, dst_normals, weights, groups, n_groups)
     k = len(src)
-    w = np.ones(k) if weights is None else np.asarray(weights, float)
-    if groups is None:
-        groups, n_groups = np.zeros(k, dtype=np.int64), 1
-    groups = np.asarray(groups, dtype=np.int64)
-    G = int(groups.max()) + 1 if n_groups is None else int(n_groups)
     wsum = _group_sum(w, groups, G)
     ok = wsum > 0
     c = _group_sum(w[:, None] * src, groups, G) / np.where(ok, wsum, 1.0)[:, None]
@@ -342,20 +355,8 @@ def solve_affine(src, dst, dst_normals, weights=None, *, groups=None, n_groups=N
     (G, 4, 4) float
         The affine of each group (identity for a group without weight).
     """
-    src = np.asarray(src, float)
-    dst = np.asarray(dst, float)
-    n = np.asarray(dst_normals, float)
+    src, dst, n, w, groups, G = _paired(src, dst, dst_normals, weights, groups, n_groups)
     k = len(src)
-    w = np.ones(k) if weights is None else np.asarray(weights, float)
-    if groups is None:
-        groups = np.zeros(k, dtype=np.int64)
-        n_groups = 1
-    groups = np.asarray(groups, dtype=np.int64)
-    if n_groups is None:
-        n_groups = int(groups.max()) + 1 if k else 0
-    if k and np.any(np.diff(groups) < 0):
-        raise ValueError("groups must be sorted ascending")
-    G = n_groups
     wsum = np.bincount(groups, weights=w, minlength=G)
     safe = np.where(wsum > 0, wsum, 1.0)
     if centres is None:
