@@ -50,7 +50,7 @@ stages:
     grid_extent: 72.0
     depth_offsets: [-15.0, 0.0, 15.0]
     depth_quantile: 0.9
-    coarse_keep: 24
+    coarse_keep: 48
     init_points: 200
     init_iterations: 8
     init_halving: true
@@ -59,11 +59,15 @@ stages:
     refine_iterations: 8
     init_max_distance: 40.0
     init_scale: false
+    init_stride: 3
     init_point_weight: 0.0
     init_scale_range: [0.8, 1.25]
     global_points: 800
     inner_fraction: 0.4
     rank_on_inner: false
+    rank_two_sided: true
+    rank_stride: 8
+    rank_footprint: 8.0
     inner_radius: 20.0
     rigid_model: "similarity"
     rigid_iterations: 15
@@ -76,7 +80,7 @@ stages:
     max_distance: 20.0
     max_angle: 45.0
     trim: 0.8
-    patch_radius: 15.0
+    patch_radius: 20.0
     pre_patch_radii: []
     coverage_power: 0.0
     patch_points: 150
@@ -93,9 +97,10 @@ stages:
     max_stretch: 1.6
     min_vertices: 500
     size_ratio_range: [0.4, 4.0]
-    max_restarts: 0
+    max_restarts: 2
     restart_best: false
     blend_sigma: 7.0
+    patch_metric: "geodesic"
     blend_self: 1.0
     affine_inner_fraction: 1.0
     affine_points: 1000

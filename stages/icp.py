@@ -132,6 +132,14 @@ class Target:
         """The same target with every normal reversed."""
         return Target(self.vertices, -self.normals, self.boundary, self.tree)
 
+    def subsampled(self, stride):
+        """Every ``stride``-th vertex (a coarser, cheaper target; ``stride`` 1: self)."""
+        if stride <= 1:
+            return self
+        sl = slice(0, None, int(stride))
+        return Target(self.vertices[sl], self.normals[sl], self.boundary[sl],
+                      cKDTree(self.vertices[sl]))
+
 
 def build_target(vertices, faces, normals=None):
     """Index a mesh as an ICP :class:`Target` (normals, boundary, k-d tree)."""

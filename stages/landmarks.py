@@ -11,7 +11,10 @@ The reference (with landmarks p_1..p_68) is moved onto the cleaned scan by
    chessboard distance field of the scan (chamfer score); the best few per roll
    are refined by batched rigid point-to-plane ICP (successive halving), ranked
    by the fraction of reference points that fit (largest common pointset), and
-   the best per direction group get a short similarity ICP; the best is kept;
+   the best per direction group get a short similarity ICP; the best is kept,
+   ranked two-sidedly (reference points that fit x scan points under the
+   reference that it explains: a face shrunk onto a forehead fits one way only);
+   if its fit is implausible the next ones are tried (``max_restarts``);
 1. **rigid** (similarity) ICP ``T_r``: rotation, translation, one scale (kept
    within ``scale_range``; a fit at the bound is rejected), on a reference sample
    weighted towards the inner face;
@@ -20,7 +23,9 @@ The reference (with landmarks p_1..p_68) is moved onto the cleaned scan by
    sample of the inner face (the scan's extra or missing head/neck does not
    bias it);
 3. a **local affine** ICP ``T_a,i`` per landmark patch ``R_i`` (reference
-   vertices within ``patch_radius`` of p_i), started from ``T_a T_r``,
+   vertices within ``patch_radius`` of p_i along the reference surface: an
+   upper-lip or upper-lid patch does not reach across the opening to the lower
+   one and the blending does not pull lips or lids together), started from ``T_a T_r``,
    Tikhonov-regularised towards the global transform, all 68 solved at once;
    a local result whose patch residual is worse than the global one is
    rejected (identity kept); then each landmark's affine is blended with its
@@ -38,9 +43,10 @@ from scipy.spatial import cKDTree
 
 from stages import icp
 from stages.errors import ScanError
+from stages.mesh import boundary_vertices
 from stages.params import StageParams
 
-VERSION = "3"
+VERSION = "4"
 STAGE = "landmarks"
 
 
@@ -59,7 +65,10 @@ class LandmarkParams(StageParams):
     ``tol``. Rejection: farther than ``max(k_median * median, min_cutoff)`` or
     ``max_distance``, normals apart by more than ``max_angle``, scan boundary.
 
-    Local stage: ``patch_radius``, at most ``patch_points`` per patch,
+    Local stage: ``patch_radius`` (measured along the reference surface when
+    ``patch_metric`` is ``geodesic``, so that patches and the blending below do not
+    cross the eye and mouth openings; ``euclidean``: in space), at most
+    ``patch_points`` per patch,
     ``local_iterations``, ``local_regularization`` (Tikhonov weight on the
     difference from the global transform, see :func:`stages.icp.solve_affine`),
     ``local_point_weight`` (point-to-point term), ``local_max_distance``;
@@ -70,7 +79,12 @@ class LandmarkParams(StageParams):
 
     ``inner_fraction`` of the global sample comes from the inner face (within
     ``inner_radius`` of the inner-51 landmarks); ``rank_on_inner`` ranks start
-    poses on it only. ``init_halving``: successive halving of the start
+    poses on it only. ``rank_two_sided``: the rank of a start pose is its
+    reference-side inlier fraction times the fraction of the scan under the moved
+    reference (every ``rank_stride``-th scan vertex whose nearest reference vertex
+    is an interior one within ``rank_footprint`` mm) that lies within
+    ``face_inlier_distance`` of the reference. ``init_stride``: the start search's
+    batched ICP matches against every ``init_stride``-th scan vertex. ``init_halving``: successive halving of the start
     candidates; ``init_scale``/``init_scale_range``: let the start search fit a
     (clamped) scale; ``init_point_weight``: point-to-point term in it.
     ``pre_patch_radii``: coarser local passes before ``patch_radius``;
@@ -109,7 +123,7 @@ class LandmarkParams(StageParams):
     grid_extent: float = 72.0
     depth_offsets: tuple = (-15.0, 0.0, 15.0)
     depth_quantile: float = 0.9
-    coarse_keep: int = 24
+    coarse_keep: int = 48
     init_points: int = 200
     init_iterations: int = 8
     init_halving: bool = True
@@ -118,6 +132,10 @@ class LandmarkParams(StageParams):
     refine_iterations: int = 8
     init_max_distance: float = 40.0
     init_scale: bool = False
+    init_stride: int = 3
+    rank_two_sided: bool = True
+    rank_stride: int = 8
+    rank_footprint: float = 8.0
     init_point_weight: float = 0.0
     init_scale_range: tuple = (0.8, 1.25)
     global_points: int = 800
@@ -135,7 +153,7 @@ class LandmarkParams(StageParams):
     max_distance: float = 20.0
     max_angle: float = 45.0
     trim: float = 0.8
-    patch_radius: float = 15.0
+    patch_radius: float = 20.0
     pre_patch_radii: tuple = ()
     coverage_power: float = 0.0
     patch_points: int = 150
@@ -152,9 +170,10 @@ class LandmarkParams(StageParams):
     max_stretch: float = 1.6
     min_vertices: int = 500
     size_ratio_range: tuple = (0.4, 4.0)
-    max_restarts: int = 0
+    max_restarts: int = 2
     restart_best: bool = False
     blend_sigma: float = 7.0
+    patch_metric: str = "geodesic"
     blend_self: float = 1.0
     affine_inner_fraction: float = 1.0
     affine_points: int = 1000
@@ -163,12 +182,13 @@ class LandmarkParams(StageParams):
     _TUPLES = ("init_yaws", "init_pitches", "depth_offsets", "scale_range", "pre_patch_radii",
                "init_scale_range",
                "size_ratio_range")
-    _POSITIVE = ("voxel", "grid_step", "grid_extent", "init_max_distance", "max_distance",
+    _POSITIVE = ("voxel", "rank_footprint", "grid_step", "grid_extent", "init_max_distance", "max_distance",
                  "min_cutoff", "k_median", "tol", "patch_radius", "local_max_distance",
                  "local_max_shift", "residual_cap", "face_inlier_distance", "max_rms",
                  "max_stretch")
     _COUNTS = ("init_rolls", "coarse_points", "coarse_keep", "init_points", "init_keep",
-               "refine_points", "global_points", "patch_points", "coarse_cap", "affine_points")
+               "refine_points", "global_points", "patch_points", "coarse_cap", "affine_points",
+               "init_stride", "rank_stride")
 
     def __post_init__(self):
         for name in self._TUPLES:
@@ -199,6 +219,9 @@ class LandmarkParams(StageParams):
                 raise ValueError(f"LandmarkParams.{name} must be >= 0")
         if not (np.isfinite(self.blend_sigma) and self.blend_sigma >= 0):
             raise ValueError(f"LandmarkParams.blend_sigma must be >= 0, got {self.blend_sigma!r}")
+        if self.patch_metric not in ("geodesic", "euclidean"):
+            raise ValueError("LandmarkParams.patch_metric must be 'geodesic' or 'euclidean', "
+                             f"got {self.patch_metric!r}")
         if not (np.isfinite(self.blend_self) and self.blend_self > 0):
             raise ValueError(f"LandmarkParams.blend_self must be > 0, got {self.blend_self!r}")
         if not self.affine_inner_fraction <= 1:
@@ -468,6 +491,30 @@ def _lcp(T, src, src_n, target, p):
     return m
 
 
+def _scan_side_fraction(T, scan_pts, scan_n, ref_tree, ref_n, ref_rim, p):
+    """Fraction of the scan's points under the moved reference that it explains.
+
+    The scan points (k, 3) (and unit normals) are carried into the reference frame
+    by T^-1; those whose nearest reference vertex is an interior one within
+    ``rank_footprint`` mm lie under the reference; of them, the fraction within
+    ``face_inlier_distance`` of its tangent plane with compatible normals. A wrong
+    pose whose reference sample happens to fit (a face shrunk onto a forehead or a
+    cheek) leaves the scan's own nose, eyes and mouth unexplained here."""
+    Ti = np.linalg.inv(T)
+    x = scan_pts @ Ti[:3, :3].T + Ti[:3, 3]
+    xn = scan_n @ T[:3, :3]                  # normals move by the inverse transpose
+    xn /= np.maximum(np.linalg.norm(xn, axis=1, keepdims=True), 1e-12)
+    d, j = ref_tree.query(x, distance_upper_bound=p.rank_footprint)
+    under = np.isfinite(d)
+    j = np.where(under, j, 0)
+    under &= ~ref_rim[j]
+    if not under.any():
+        return 0.0
+    plane = np.abs(np.einsum("ij,ij->i", x - ref_tree.data[j], ref_n[j]))
+    agree = np.einsum("ij,ij->i", xn, ref_n[j]) >= np.cos(np.deg2rad(p.max_angle))
+    return float((under & (plane <= p.face_inlier_distance) & agree).sum() / under.sum())
+
+
 def _global_sample(ref, p, rng):
     """Reference vertex ids for the global stages (sorted): ``inner_fraction`` of
     them from the inner face (within ``inner_radius`` mm of the inner-51
@@ -499,11 +546,29 @@ def _affine_sample(n_vertices, inner_mask, p):
     return np.sort(np.r_[a, b])
 
 
-def _patches(ref, radius, max_points, rng):
+def _geodesic_from_landmarks(ref, limit):
+    """(L, V) float: shortest-path distance (mm) along the reference's edges from each
+    landmark vertex, ``inf`` beyond ``limit``. Holes of the reference (eyes, mouth)
+    are not crossed, so an upper-lid or upper-lip patch does not reach the lower one."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    f = np.asarray(ref.faces, dtype=np.int64)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    w = np.linalg.norm(ref.vertices[e[:, 0]] - ref.vertices[e[:, 1]], axis=1)
+    n = len(ref.vertices)
+    g = coo_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    return dijkstra(g, directed=False, indices=np.asarray(ref.landmarks), limit=limit)
+
+
+def _patches(ref, radius, max_points, rng, geodesic=None):
     """Patch point ids (reference vertices within ``radius`` mm of each landmark, at
-    most ``max_points`` each), sorted by landmark: (ids (k,), groups (k,))."""
-    tree = cKDTree(ref.vertices)
-    lists = tree.query_ball_point(ref.landmark_points, radius)
+    most ``max_points`` each), sorted by landmark: (ids (k,), groups (k,)).
+    ``geodesic`` (L, V) float: measure the radius along the surface (else in space)."""
+    if geodesic is None:
+        lists = cKDTree(ref.vertices).query_ball_point(ref.landmark_points, radius)
+    else:
+        lists = [np.flatnonzero(d <= radius) for d in geodesic]
     ids, groups = [], []
     for i, lst in enumerate(lists):
         lst = np.asarray(lst, dtype=np.int64)
@@ -675,8 +740,12 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         signs = (1.0,) if convex >= 0 else (-1.0,)
     csel = isel[np.sort(rng.choice(len(isel), min(p.coarse_points, len(isel)), replace=False))]
     cands, scores, targets, groups = [], [], [], []
+    coarse = {}        # the start search runs on every init_stride-th scan vertex
+    coarse_target = target.subsampled(p.init_stride)
     for sign in signs:
-        tg = target if sign > 0 else target.flipped()
+        full = target if sign > 0 else target.flipped()
+        tg = coarse_target if sign > 0 else coarse_target.flipped()
+        coarse[id(full)] = tg
         vw = sign * view
         rots = _start_rotations(ref_up, ref_fwd, vw, p, _pca_rolls(vs, vw, ref_up, ref_fwd, p))
         T0, s0 = _chamfer_search(rots, rv[csel], rn[csel], vs, vw, p)
@@ -697,7 +766,7 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
             keep = keep[top]
         cands.append(Ts)
         scores.append(sc)
-        targets += [tg] * len(Ts)
+        targets += [full] * len(Ts)
         # direction groups: 3 neighbouring rolls each (PCA rolls: upright / upside down)
         groups.append(len(groups) * 100 + (keep // n_tilt) // 3)
     cands = np.concatenate(cands)
@@ -713,9 +782,16 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
                 trim=p.trim)
     ranked = []
     refined = {}
+    if p.rank_two_sided:      # every rank_stride-th scan vertex, against the whole reference
+        side = np.arange(0, len(v), p.rank_stride)
+        side = side[~target.boundary[side]]
+        side_pts = v[side]
+        ref_tree = cKDTree(rv)
+        ref_rim = boundary_vertices(reference.faces, len(rv))
     for tg in {id(targets[ci]): targets[ci] for ci in order}.values():   # batched per target
         ids = [ci for ci in order if targets[ci] is tg]
-        Tr, _ = _batched_icp(cands[ids], rv[rsel], rn[rsel], tg, p.refine_iterations, p)
+        Tr, _ = _batched_icp(cands[ids], rv[rsel], rn[rsel], coarse[id(tg)],
+                             p.refine_iterations, p)
         refined.update(zip(ids, Tr))
     for ci in order:
         Tr = [refined[ci]]
@@ -725,6 +801,9 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
                     scale_bounds=p.scale_range)
         m = _lcp(r.transform, rv[rsel], rn[rsel], targets[ci], p)
         sc = m.inlier[inner[rsel]].mean() if p.rank_on_inner else m.inlier_fraction
+        if p.rank_two_sided:
+            sc *= _scan_side_fraction(r.transform, side_pts, targets[ci].normals[side],
+                                      ref_tree, rn, ref_rim, p)
         ranked.append((sc, r, targets[ci]))
     ranked.sort(key=lambda t: -t[0])
     # stages 1-2 from the best start; if the fit is implausible, from the next ones
@@ -751,10 +830,14 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
                  min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle)
     centres = icp.apply_transform(G, reference.landmark_points)
     Tl = np.tile(np.eye(4), (L, 1, 1))
+    geo = None
+    if p.patch_metric == "geodesic":
+        geo = _geodesic_from_landmarks(
+            reference, max((p.patch_radius,) + tuple(p.pre_patch_radii) + (4 * p.blend_sigma,)))
     it_local = 0
     radii = tuple(p.pre_patch_radii) + (p.patch_radius,)
     for level, radius in enumerate(radii):
-        pid, grp = _patches(reference, radius, p.patch_points, rng)
+        pid, grp = _patches(reference, radius, p.patch_points, rng, geo)
         x0 = icp.apply_transform(G, rv[pid])
         xn0 = icp.transform_normals(G, rn[pid])
         x = np.einsum("kij,kj->ki", Tl[grp, :3, :3], x0) + Tl[grp, :3, 3]
@@ -790,8 +873,11 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         # hardly constrains its fit, takes the motion of well-supported neighbours.
         # Support = patch inlier fraction x (1 - residual / cap); a rejected local
         # fit (identity = the global transform) counts half.
-        P = np.asarray(reference.landmark_points, float)
-        d2 = ((P[:, None] - P[None]) ** 2).sum(-1)
+        if geo is None:
+            P = np.asarray(reference.landmark_points, float)
+            d2 = ((P[:, None] - P[None]) ** 2).sum(-1)
+        else:                                       # along the surface (inf: weight 0)
+            d2 = geo[:, reference.landmarks] ** 2
         sup = (np.where(use, frac1, 0.5 * frac0)
                * np.clip(1.0 - res / p.residual_cap, 0.05, 1.0) + 1e-6)
         W = np.exp(-d2 / (2 * p.blend_sigma ** 2)) * sup[None, :]

@@ -549,11 +549,24 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
         if fill.shape != (V, 3):
             raise ValueError(f"fill must have shape ({V}, 3), got {fill.shape}")
 
+    ref_v = np.asarray(reference.vertices, dtype=np.float64)
+    ref_n = np.asarray(reference.normals, dtype=np.float64)
+    # only triangles that a line can reach: the reference's bounding box grown by
+    # the farthest reach of a line or fallback plus the longest scan edge (the
+    # neck, shoulders and back of the head of a scan are left out of the ray scene)
+    Fall = F
+    tri0 = W[F]
+    edge = float(np.sqrt(((tri0 - np.roll(tri0, 1, axis=1)) ** 2).sum(-1).max()))
+    reach = params.t_max + max(params.border_distance, params.backface_distance) + edge + 1.0
+    inside = ((W >= ref_v.min(0) - reach) & (W <= ref_v.max(0) + reach)).all(1)
+    kept = np.flatnonzero(inside[F].any(1))
+    if len(kept) == 0:
+        raise ScanError("resample", "too_little_data",
+                        "no triangle of the warped scan lies near the reference")
+    F = F[kept]
     fn, _ = face_normals(W, F)
     intersector = RayMeshIntersector(trimesh.Trimesh(W, F, process=False))
     tree = cKDTree(W)
-    ref_v = np.asarray(reference.vertices, dtype=np.float64)
-    ref_n = np.asarray(reference.normals, dtype=np.float64)
     # the scan's triangle winding may be either way round: orient by the nearest hits
     sub = np.arange(0, len(ref_v), 8)
     fi = np.asarray(intersector.intersects_first(ref_v[sub] - params.t_max * ref_n[sub],
@@ -586,10 +599,12 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
     tri, bary, t, kind = cast(origins, dirs)
     check(tri, t, kind)   # judged on the reference itself, before any refinement
     if params.method == "refined" and params.refine_iterations > 0:
-        origins, dirs = refine_reference(ref_v, ref_n, W, F, params, tree=tree)
+        origins, dirs = refine_reference(ref_v, ref_n, W, Fall, params, tree=tree)
         tri, bary, t, kind = cast(origins, dirs)
         check(tri, t, kind)
     valid = tri >= 0
+    tri = np.where(valid, kept[np.maximum(tri, 0)], -1)     # triangle ids of the whole scan
+    F = Fall
     registered = np.full((V, 3), np.nan)
     registered[valid] = np.einsum("ij,ijk->ik", bary[valid], S[F[tri[valid]]])
     if callable(fill):

@@ -200,3 +200,49 @@ def test_neighbour_blending_and_affine_sample_options(ict, ref):
         LandmarkParams(blend_self=0.0)
     with pytest.raises(ValueError, match="affine_points"):
         LandmarkParams(affine_points=0)
+
+
+def test_geodesic_patches_do_not_cross_the_mouth_or_eyes(ref):
+    """Patches measured along the reference surface stop at the mouth and eye openings:
+    the upper inner lip's patch holds no lower-inner-lip vertex, while a ball of the
+    same radius in space reaches across; from an upper lid to its lower lid the path
+    goes round the eye corner."""
+    from stages.landmarks import _geodesic_from_landmarks, _patches
+
+    rng = np.random.default_rng(0)
+    geo = _geodesic_from_landmarks(ref, 20.0)
+    assert geo.shape == (68, ref.n_vertices)
+    lm = ref.landmarks
+    # along the surface never shorter than straight through space
+    assert (geo[np.arange(68), lm] == 0).all()
+    straight = np.linalg.norm(ref.vertices[None] - ref.landmark_points[:, None], axis=2)
+    fin = np.isfinite(geo)
+    assert (geo[fin] >= straight[fin] - 1e-9).all()
+    ids_g, grp_g = _patches(ref, 20.0, 10 ** 6, rng, geo)
+    ids_e, grp_e = _patches(ref, 20.0, 10 ** 6, rng)
+    for upper, lower in ((62, 66), (61, 67), (63, 65)):   # inner lips, 1 mm apart in space
+        assert straight[upper, lm[lower]] < 2.0 and geo[upper, lm[lower]] > 20.0
+        assert lm[lower] not in ids_g[grp_g == upper]
+        assert lm[lower] in ids_e[grp_e == upper]
+    for upper, lower in ((43, 47), (38, 40)):               # lids: round the eye corner
+        assert geo[upper, lm[lower]] > 2 * straight[upper, lm[lower]]
+    with pytest.raises(ValueError, match="patch_metric"):
+        LandmarkParams(patch_metric="manhattan")
+
+
+def test_two_sided_rank_rejects_a_shrunk_face(ref):
+    """The scan side of the start ranking: the reference fitted onto itself explains
+    the whole scan under it; the reference shrunk to 0.75 onto the forehead explains
+    much less (its own nose and eyes are not where the scan's are)."""
+    from scipy.spatial import cKDTree
+
+    from stages.landmarks import _scan_side_fraction
+    from stages.mesh import boundary_vertices
+
+    p = LandmarkParams()
+    v, n = ref.vertices, ref.normals
+    args = (v[::4], n[::4], cKDTree(v), n, boundary_vertices(ref.faces, len(v)), p)
+    assert _scan_side_fraction(np.eye(4), *args) > 0.95
+    forehead = ref.vertices[ref.landmarks[27]] + [0.0, 40.0, 0.0]
+    T = icp.similarity_matrix(0.75, np.eye(3), 0.25 * forehead)
+    assert _scan_side_fraction(T, *args) < 0.6
