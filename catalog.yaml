@@ -111,7 +111,7 @@ stages:
   resample:                  # normal ray casting (DESIGN.md §2.4)
     t_max: 10.0              # mm, largest |t| along the reference normal
     max_angle: 60.0          # degrees between hit triangle normal and reference normal
-    border_distance: 2.0     # mm, rim of a hole/scan: take the closest point (0 = rays only)
+    border_distance: 3.0     # mm, rim of a hole/scan: take the closest point (0 = rays only)
     backface_distance: 2.0   # mm, back of a thin sheet (inner eyelid/lip) (0 = off)
     max_residual: 1.05       # mm, median |t| above this fails the scan (poor_fit; 0 = off)
     method: paper            # paper | refined (smooth non-rigid ICP before casting)

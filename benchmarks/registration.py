@@ -13,7 +13,9 @@ scan back through ``pipeline.io.read_mesh`` and runs ``stages.register.register`
 - landmark error ||q_i − q_i^true|| (mm): inner 51 (17–67) and jawline (0–16);
   median, mean, p95 over scans × landmarks;
 - correspondence error over valid ∧ covered vertices (mm): median, mean, p95;
-- coverage = |valid ∧ covered| / |covered| per scan (median, min);
+- coverage = |valid ∧ covered| / |covered| per scan (median, min); beside it the
+  price of the rim rules: the share of *uncovered* vertices marked valid (placed
+  at a hole's rim) with their error, and the error of the filled vertices;
 - failures with stage and reason; on ``hard``, scans that registered with an
   inner-51 median above 3 mm (silent bad results);
 - seconds per stage and for the four stages (median, p90), wall clock and CPU
@@ -92,6 +94,15 @@ def score(registered, valid, landmarks, truth):
     return le[17:], le[:17], corr, coverage
 
 
+def uncovered_valid(registered, valid, truth):
+    """The price of rim rules: (valid vertices whose true point is *not* on the scan
+    (k,), errors of those (k,) mm, errors of the filled (invalid) vertices (j,) mm,
+    number of uncovered vertices)."""
+    cov = truth["covered"].astype(bool)
+    e = np.linalg.norm(registered - truth["reference_vertices"], axis=1)
+    return e[valid & ~cov], e[~valid], int((~cov).sum())
+
+
 def variant_params(params):
     """The configurations compared on the same cleaned scans and landmarks."""
     rs = params.resample
@@ -126,7 +137,8 @@ def bench_profile(profile, files, db, ref, params, out_dir, n_peer):
     from data_synth.database import load_truth
 
     variants = variant_params(params)
-    acc = {v: dict(lm51=[], jaw=[], corr=[], cov=[], lm51_scan=[]) for v in variants}
+    acc = {v: dict(lm51=[], jaw=[], corr=[], cov=[], lm51_scan=[], unc_valid=[], unc_n=[],
+                   fill=[]) for v in variants}
     secs = {s: [] for s in STAGES}
     cpus = {s: [] for s in STAGES}
     total, cpu_total, wall, failures, silent, peer = [], [], [], [], [], dict(corr=[], cov=[], sec=[], ours=[])
@@ -171,6 +183,10 @@ def bench_profile(profile, files, db, ref, params, out_dir, n_peer):
                     continue
             _, _, corr, cov = score(reg_v, val_v, None, truth)
             a = acc[name]
+            uv, fe, nu = uncovered_valid(reg_v, val_v, truth)
+            a["unc_valid"].append(uv)
+            a["unc_n"].append(nu)
+            a["fill"].append(fe)
             diag = name.startswith("diag")
             a["lm51"].append(np.zeros_like(lm51) if diag else lm51)
             a["jaw"].append(np.zeros_like(jaw) if diag else jaw)
@@ -211,6 +227,13 @@ def bench_profile(profile, files, db, ref, params, out_dir, n_peer):
             landmarks_jaw=stats(np.concatenate(a["jaw"])),
             correspondence=stats(np.concatenate(a["corr"])),
             coverage=dict(median=float(np.median(a["cov"])), min=float(np.min(a["cov"]))),
+            # valid vertices whose true point is not on the scan (a rim rule placed them
+            # at the rim of a hole): their share of the uncovered vertices and error,
+            # beside the error of the filled (invalid) vertices
+            valid_uncovered=dict(
+                share=float(sum(len(x) for x in a["unc_valid"]) / max(sum(a["unc_n"]), 1)),
+                error=stats(np.concatenate(a["unc_valid"]))),
+            filled_error=stats(np.concatenate(a["fill"])),
             scans=len(a["corr"]))
     if peer["sec"]:
         res["peer_nricp_amberg"] = dict(
@@ -224,7 +247,8 @@ def bench_profile(profile, files, db, ref, params, out_dir, n_peer):
 def table(results):
     lines = []
     hdr = (f"{'profile':10s} {'method':20s} {'scans':>5s} {'lm51 med/mean/p95':>19s} "
-           f"{'jaw med/p95':>12s} {'corr med/mean/p95':>19s} {'cov med/min':>12s}")
+           f"{'jaw med/p95':>12s} {'corr med/mean/p95':>19s} {'cov med/min':>12s} "
+           f"{'valid&~cov share/med':>20s} {'fill med':>8s}")
     lines += [hdr, "-" * len(hdr)]
     for prof, r in results.items():
         for name, m in r["methods"].items():
@@ -234,7 +258,9 @@ def table(results):
                          f"{L['median']:5.2f}/{L['mean']:5.2f}/{L['p95']:5.2f} "
                          f"{J['median']:5.2f}/{J['p95']:5.2f} "
                          f"{C['median']:5.2f}/{C['mean']:5.2f}/{C['p95']:5.2f} "
-                         f"{V['median']:5.3f}/{V['min']:5.3f}")
+                         f"{V['median']:5.3f}/{V['min']:5.3f} "
+                         f"{m['valid_uncovered']['share']:13.3f}/{m['valid_uncovered']['error']['median']:5.2f} "
+                         f"{m['filled_error']['median']:8.2f}")
         if "peer_nricp_amberg" in r:
             p = r["peer_nricp_amberg"]
             C, O = p["correspondence"], p["ours_on_same_scans"]

@@ -39,7 +39,7 @@ from stages.errors import ScanError
 from stages.mesh import _cross, boundary_vertices, face_normals, vertex_normals
 from stages.params import StageParams
 
-VERSION = "2"
+VERSION = "3"
 
 METHODS = ("paper", "refined")
 
@@ -85,7 +85,7 @@ class ResampleParams(StageParams):
 
     t_max: float = 10.0
     max_angle: float = 60.0
-    border_distance: float = 2.0
+    border_distance: float = 3.0
     backface_distance: float = 2.0
     max_residual: float = 1.05
     method: str = "paper"
