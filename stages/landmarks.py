@@ -84,9 +84,10 @@ class LandmarkParams(StageParams):
     reference (every ``rank_stride``-th scan vertex whose nearest reference vertex
     is an interior one within ``rank_footprint`` mm) that lies within
     ``face_inlier_distance`` of the reference. ``init_stride``: the start search's
-    batched ICP matches against every ``init_stride``-th scan vertex. ``init_halving``: successive halving of the start
-    candidates; ``init_scale``/``init_scale_range``: let the start search fit a
-    (clamped) scale; ``init_point_weight``: point-to-point term in it.
+    batched ICP matches against every ``init_stride``-th scan vertex.
+    ``init_halving``: successive halving of the start candidates;
+    ``init_scale``/``init_scale_range``: let the start search fit a (clamped) scale;
+    ``init_point_weight``: point-to-point term in it.
     ``pre_patch_radii``: coarser local passes before ``patch_radius``;
     ``coverage_power``: regularise patches with little data more
     (lambda / coverage^power). ``blend_sigma`` (mm, 0 = off): after the local
@@ -182,9 +183,9 @@ class LandmarkParams(StageParams):
     _TUPLES = ("init_yaws", "init_pitches", "depth_offsets", "scale_range", "pre_patch_radii",
                "init_scale_range",
                "size_ratio_range")
-    _POSITIVE = ("voxel", "rank_footprint", "grid_step", "grid_extent", "init_max_distance", "max_distance",
-                 "min_cutoff", "k_median", "tol", "patch_radius", "local_max_distance",
-                 "local_max_shift", "residual_cap", "face_inlier_distance", "max_rms",
+    _POSITIVE = ("voxel", "rank_footprint", "grid_step", "grid_extent", "init_max_distance",
+                 "max_distance", "min_cutoff", "k_median", "tol", "patch_radius",
+                 "local_max_distance", "local_max_shift", "residual_cap", "face_inlier_distance", "max_rms",
                  "max_stretch")
     _COUNTS = ("init_rolls", "coarse_points", "coarse_keep", "init_points", "init_keep",
                "refine_points", "global_points", "patch_points", "coarse_cap", "affine_points",
