@@ -101,6 +101,7 @@ stages:
     restart_best: false
     blend_sigma: 7.0
     patch_metric: "geodesic"
+    jaw_base: "rigid"
     blend_self: 1.0
     affine_inner_fraction: 1.0
     affine_points: 1000

@@ -38,7 +38,7 @@ Fit: each full test scan is registered and fitted (``stages.applications.fit``, 
 ``mfm fit`` runs); mean per-vertex error of the reconstruction against the truth and
 the fit residual; and the fit of the true faces themselves (no registration error). Prints a table and one JSON line; writes OUT/repair.png (a
 repaired face beside its truth) and OUT/repair.json. Scans and registrations are
-cached in OUT/cache.
+cached in OUT/cache/<hash of the stage versions and parameters>.
 """
 import argparse
 import json
@@ -60,6 +60,19 @@ PLACED_RMS = 10.0     # mm: a registered cut scan whose repair is this close to 
                       # put at the right place on the face (the others: a wrong pose)
 KEEP = 0.2
 NOISE = 0.2
+
+
+def registration_key():
+    """Short hash of the registration code's stage versions and default parameters:
+    the cache folder, so that a changed stage never serves stale registrations."""
+    import hashlib
+
+    from stages import cleanup, landmarks, resample, warp
+    from stages.register import RegistrationParams
+
+    text = json.dumps([[m.VERSION for m in (cleanup, landmarks, warp, resample)],
+                       RegistrationParams().to_dict()], sort_keys=True, default=str)
+    return hashlib.blake2b(text.encode(), digest_size=6).hexdigest()
 
 
 def _one(args):
@@ -344,7 +357,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     from pipeline.reference import load_reference
 
-    cache = os.path.join(a.out, "cache")
+    cache = os.path.join(a.out, "cache", registration_key())
     os.makedirs(cache, exist_ok=True)
     ref = load_reference()
     t0 = time.time()

@@ -25,7 +25,9 @@ The reference (with landmarks p_1..p_68) is moved onto the cleaned scan by
 3. a **local affine** ICP ``T_a,i`` per landmark patch ``R_i`` (reference
    vertices within ``patch_radius`` of p_i along the reference surface: an
    upper-lip or upper-lid patch does not reach across the opening to the lower
-   one and the blending does not pull lips or lids together), started from ``T_a T_r``,
+   one and the blending does not pull lips or lids together), started from ``T_a T_r``
+   (the jawline patches from ``T_r``: the affine, fitted on the inner face,
+   extrapolates badly out there; ``jaw_base``),
    Tikhonov-regularised towards the global transform, all 68 solved at once;
    a local result whose patch residual is worse than the global one is
    rejected (identity kept); then each landmark's affine is blended with its
@@ -46,7 +48,7 @@ from stages.errors import ScanError
 from stages.mesh import boundary_vertices
 from stages.params import StageParams
 
-VERSION = "4"
+VERSION = "5"
 STAGE = "landmarks"
 
 
@@ -64,6 +66,9 @@ class LandmarkParams(StageParams):
     and ``affine_iterations`` at most, stop when no point moves more than
     ``tol``. Rejection: farther than ``max(k_median * median, min_cutoff)`` or
     ``max_distance``, normals apart by more than ``max_angle``, scan boundary.
+
+    ``jaw_base``: the start of the jawline patches, ``rigid`` (T_r) or ``affine``
+    (T_a T_r, like the others); the local affines stay relative to T_a T_r.
 
     Local stage: ``patch_radius`` (measured along the reference surface when
     ``patch_metric`` is ``geodesic``, so that patches and the blending below do not
@@ -175,6 +180,7 @@ class LandmarkParams(StageParams):
     restart_best: bool = False
     blend_sigma: float = 7.0
     patch_metric: str = "geodesic"
+    jaw_base: str = "rigid"
     blend_self: float = 1.0
     affine_inner_fraction: float = 1.0
     affine_points: int = 1000
@@ -220,6 +226,9 @@ class LandmarkParams(StageParams):
                 raise ValueError(f"LandmarkParams.{name} must be >= 0")
         if not (np.isfinite(self.blend_sigma) and self.blend_sigma >= 0):
             raise ValueError(f"LandmarkParams.blend_sigma must be >= 0, got {self.blend_sigma!r}")
+        if self.jaw_base not in ("rigid", "affine"):
+            raise ValueError("LandmarkParams.jaw_base must be 'rigid' or 'affine', "
+                             f"got {self.jaw_base!r}")
         if self.patch_metric not in ("geodesic", "euclidean"):
             raise ValueError("LandmarkParams.patch_metric must be 'geodesic' or 'euclidean', "
                              f"got {self.patch_metric!r}")
@@ -830,7 +839,14 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     lopts = dict(max_distance=p.local_max_distance, k_median=p.k_median,
                  min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle)
     centres = icp.apply_transform(G, reference.landmark_points)
-    Tl = np.tile(np.eye(4), (L, 1, 1))
+    # each patch starts from its base: the global affine, or for the jawline (outside
+    # the inner face the affine was fitted on, where it extrapolates) T_r when
+    # jaw_base is "rigid"; the local affines stay relative to G (q_i = T_a,i G p_i)
+    base = np.tile(np.eye(4), (L, 1, 1))
+    if p.jaw_base == "rigid":
+        jaw = np.char.startswith(np.asarray(reference.landmark_names, dtype=str), "jaw")
+        base[jaw] = T_r @ np.linalg.inv(G)
+    Tl = base.copy()
     geo = None
     if p.patch_metric == "geodesic":
         geo = _geodesic_from_landmarks(
@@ -856,14 +872,19 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
             n_iter=p.local_iterations, tol=p.tol, **lopts)
         Tl = Tn @ Tl
         it_local += it
-    m0 = icp.match(target, x0, xn0, **lopts)         # last patches, global transform
+    # last patches at their base transform
+    xb0 = np.einsum("kij,kj->ki", base[grp, :3, :3], x0) + base[grp, :3, 3]
+    lin0 = np.linalg.inv(base[:, :3, :3]).transpose(0, 2, 1)
+    xbn0 = np.einsum("kij,kj->ki", lin0[grp], xn0)
+    xbn0 /= np.linalg.norm(xbn0, axis=1, keepdims=True)
+    m0 = icp.match(target, xb0, xbn0, **lopts)
     res0, frac0 = _truncated_residual(m0, grp, L, p.residual_cap)
     res1, frac1 = _truncated_residual(m, grp, L, p.residual_cap)
-    q_glob = centres
+    q_glob = np.einsum("lij,lj->li", base[:, :3, :3], centres) + base[:, :3, 3]
     q_loc = np.einsum("lij,lj->li", Tl[:, :3, :3], centres) + Tl[:, :3, 3]
     shift = np.linalg.norm(q_loc - q_glob, axis=1)
     use = (res1 < res0) & (shift <= p.local_max_shift) & np.isfinite(q_loc).all(1)
-    Tl[~use] = np.eye(4)
+    Tl[~use] = base[~use]
     q = np.where(use[:, None], q_loc, q_glob)
     res = np.where(use, res1, res0)
     frac_l = np.where(use, frac1, frac0)

@@ -228,6 +228,8 @@ def test_geodesic_patches_do_not_cross_the_mouth_or_eyes(ref):
         assert geo[upper, lm[lower]] > 2 * straight[upper, lm[lower]]
     with pytest.raises(ValueError, match="patch_metric"):
         LandmarkParams(patch_metric="manhattan")
+    with pytest.raises(ValueError, match="jaw_base"):
+        LandmarkParams(jaw_base="local")
 
 
 def test_two_sided_rank_rejects_a_shrunk_face(ref):
