@@ -87,8 +87,9 @@ stages:
     local_iterations: 6
     local_regularization: 0.005
     local_point_weight: 0.0
-    local_max_distance: 6.0
-    local_max_shift: 8.0
+    local_max_distance: 10.0
+    local_k_median: 0.0
+    local_max_shift: 15.0
     residual_cap: 3.0
     face_inlier_distance: 2.5
     min_inlier_fraction: 0.2

@@ -48,7 +48,7 @@ from stages.errors import ScanError
 from stages.mesh import boundary_vertices
 from stages.params import StageParams
 
-VERSION = "5"
+VERSION = "6"
 STAGE = "landmarks"
 
 
@@ -76,7 +76,9 @@ class LandmarkParams(StageParams):
     ``patch_points`` per patch,
     ``local_iterations``, ``local_regularization`` (Tikhonov weight on the
     difference from the global transform, see :func:`stages.icp.solve_affine`),
-    ``local_point_weight`` (point-to-point term), ``local_max_distance``;
+    ``local_point_weight`` (point-to-point term), ``local_max_distance``,
+    ``local_k_median`` (the k x median rejection inside a patch; 0 = off: a lower
+    lip that moved 12 mm with the jaw is otherwise rejected as an outlier);
     the local result is dropped if the landmark moves more than
     ``local_max_shift`` or the patch residual is not better than the global one.
     Residuals are truncated at ``residual_cap`` (an unmatched point counts as
@@ -166,8 +168,9 @@ class LandmarkParams(StageParams):
     local_iterations: int = 6
     local_regularization: float = 0.005
     local_point_weight: float = 0.0
-    local_max_distance: float = 6.0
-    local_max_shift: float = 8.0
+    local_max_distance: float = 10.0
+    local_k_median: float = 0.0
+    local_max_shift: float = 15.0
     residual_cap: float = 3.0
     face_inlier_distance: float = 2.5
     min_inlier_fraction: float = 0.2
@@ -191,8 +194,8 @@ class LandmarkParams(StageParams):
                "size_ratio_range")
     _POSITIVE = ("voxel", "rank_footprint", "grid_step", "grid_extent", "init_max_distance",
                  "max_distance", "min_cutoff", "k_median", "tol", "patch_radius",
-                 "local_max_distance", "local_max_shift", "residual_cap", "face_inlier_distance", "max_rms",
-                 "max_stretch")
+                 "local_max_distance", "local_max_shift", "residual_cap",
+                 "face_inlier_distance", "max_rms", "max_stretch")
     _COUNTS = ("init_rolls", "coarse_points", "coarse_keep", "init_points", "init_keep",
                "refine_points", "global_points", "patch_points", "coarse_cap", "affine_points",
                "init_stride", "rank_stride")
@@ -221,7 +224,7 @@ class LandmarkParams(StageParams):
                 raise ValueError(f"LandmarkParams.{name} must be an integer in [0, 1000], "
                                  f"got {val!r}")
         for name in ("local_regularization", "local_point_weight", "affine_regularization",
-                     "affine_point_weight"):
+                     "affine_point_weight", "local_k_median"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"LandmarkParams.{name} must be >= 0")
         if not (np.isfinite(self.blend_sigma) and self.blend_sigma >= 0):
@@ -836,7 +839,8 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     # optional coarser passes (pre_patch_radii) first; each pass starts from the
     # previous one and is regularised towards it; the last uses patch_radius.
     L = len(reference.landmarks)
-    lopts = dict(max_distance=p.local_max_distance, k_median=p.k_median,
+    lopts = dict(max_distance=p.local_max_distance,
+                 k_median=p.local_k_median if p.local_k_median > 0 else np.inf,
                  min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle)
     centres = icp.apply_transform(G, reference.landmark_points)
     # each patch starts from its base: the global affine, or for the jawline (outside

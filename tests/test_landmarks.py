@@ -248,3 +248,20 @@ def test_two_sided_rank_rejects_a_shrunk_face(ref):
     forehead = ref.vertices[ref.landmarks[27]] + [0.0, 40.0, 0.0]
     T = icp.similarity_matrix(0.75, np.eye(3), 0.25 * forehead)
     assert _scan_side_fraction(T, *args) < 0.6
+
+
+def test_open_jaw_is_followed(ref):
+    """The reference with ICT's jawOpen at 0.3 (a 12 mm gap between the inner lips) as a
+    scan: the lower lip's landmarks follow it (the patches are geodesic and the local
+    stage keeps its far matches); with the k x median rejection inside the patches
+    they stay shut, about 11 mm off."""
+    from pipeline.reference import load_blendshapes
+
+    names, modes = load_blendshapes()
+    v = ref.vertices + 0.3 * modes[list(names).index("jawOpen")]
+    truth = v[ref.landmarks]
+    assert np.linalg.norm(truth[62] - truth[66]) > 10.0
+    err = np.linalg.norm(find_landmarks(v, ref.faces, ref).landmarks - truth, axis=1)
+    assert err[55:60].max() < 2.5 and err[64:68].max() < 2.5, err[55:68]
+    shut = find_landmarks(v, ref.faces, ref, LandmarkParams(local_k_median=3.0))
+    assert np.linalg.norm(shut.landmarks - truth, axis=1)[55:60].max() > 8.0
