@@ -120,3 +120,22 @@ def test_bad_inputs(ref):
         ResampleParams(method="magic")
     with pytest.raises(ValueError, match="unknown"):
         ResampleParams.from_dict({"tmax": 3})
+
+
+@pytest.mark.parametrize("method", ["paper", "refined"])
+def test_triangles_far_from_the_reference_are_left_out_but_ids_stay(ref, method):
+    """A scan whose faces start with a large sheet far from the face (a shoulder): the
+    ray scene leaves it out, and every hit still names the triangle of the *whole*
+    scan that carries it (registered = barycentric combination of that triangle)."""
+    import trimesh
+
+    sheet = trimesh.creation.box(extents=(300.0, 300.0, 1.0)).subdivide().subdivide()
+    sv = np.asarray(sheet.vertices) + [0.0, -400.0, 0.0]
+    sf = np.asarray(sheet.faces, np.int64)
+    v = np.r_[sv, ref.vertices]
+    f = np.r_[sf, ref.faces + len(sv)]
+    r = resample(v, f, v, ref, ResampleParams(method=method))
+    assert r.valid.all() and (r.triangle >= len(sf)).all()
+    np.testing.assert_allclose(r.registered, ref.vertices, atol=1e-9)
+    rebuilt = np.einsum("ij,ijk->ik", r.barycentric, v[f[r.triangle]])
+    np.testing.assert_allclose(rebuilt, r.registered, atol=1e-9)
