@@ -54,7 +54,7 @@ stages:
     init_points: 200
     init_iterations: 8
     init_halving: true
-    init_keep: 2
+    init_keep: 4
     refine_points: 300
     refine_iterations: 8
     init_max_distance: 40.0

@@ -48,7 +48,7 @@ from stages.errors import ScanError
 from stages.mesh import boundary_vertices
 from stages.params import StageParams
 
-VERSION = "6"
+VERSION = "7"
 STAGE = "landmarks"
 
 
@@ -135,7 +135,7 @@ class LandmarkParams(StageParams):
     init_points: int = 200
     init_iterations: int = 8
     init_halving: bool = True
-    init_keep: int = 2
+    init_keep: int = 4
     refine_points: int = 300
     refine_iterations: int = 8
     init_max_distance: float = 40.0
