@@ -267,7 +267,8 @@ class LandmarkResult:
         T_a, so that ``affine @ rigid`` is the global affine.
     local : (68, 4, 4) float
         T_a,i (after blending with the neighbours' when ``blend_sigma`` > 0;
-        otherwise identity where the local fit was rejected).
+        otherwise, where the local fit was rejected, its start: identity, or
+        T_r (T_a T_r)^-1 for the jawline with ``jaw_base`` ``rigid``).
     local_used : (68,) bool
         Whether the landmark's own local fit was kept.
     rms : float
