@@ -595,6 +595,15 @@ def _patches(ref, radius, max_points, rng, geodesic=None):
     return np.concatenate(ids), np.concatenate(groups)
 
 
+def _move_patches(T, groups, points, normals):
+    """Patch points (k, 3) and unit normals moved by their landmark's affine
+    T[groups] ((L, 4, 4) float; normals by the inverse transpose, renormalised)."""
+    x = np.einsum("kij,kj->ki", T[groups, :3, :3], points) + T[groups, :3, 3]
+    lin = np.linalg.inv(T[:, :3, :3]).transpose(0, 2, 1)
+    n = np.einsum("kij,kj->ki", lin[groups], normals)
+    return x, n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
 def _truncated_residual(m, groups, G, cap):
     """Per-group RMS of point-to-plane residuals truncated at cap (rejected = cap)."""
     r2 = np.where(m.inlier, np.minimum(m.residual ** 2, cap ** 2), cap ** 2)
@@ -862,10 +871,7 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         pid, grp = _patches(reference, radius, p.patch_points, rng, geo)
         x0 = icp.apply_transform(G, rv[pid])
         xn0 = icp.transform_normals(G, rn[pid])
-        x = np.einsum("kij,kj->ki", Tl[grp, :3, :3], x0) + Tl[grp, :3, 3]
-        lin = np.linalg.inv(Tl[:, :3, :3]).transpose(0, 2, 1)
-        xn = np.einsum("kij,kj->ki", lin[grp], xn0)
-        xn /= np.linalg.norm(xn, axis=1, keepdims=True)
+        x, xn = _move_patches(Tl, grp, x0, xn0)
         c_now = np.einsum("lij,lj->li", Tl[:, :3, :3], centres) + Tl[:, :3, 3]
         # patches with little data (holes, border) are held closer to the start
         _, frac_start = _truncated_residual(icp.match(target, x, xn, **lopts), grp, L,
@@ -878,10 +884,7 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         Tl = Tn @ Tl
         it_local += it
     # last patches at their base transform
-    xb0 = np.einsum("kij,kj->ki", base[grp, :3, :3], x0) + base[grp, :3, 3]
-    lin0 = np.linalg.inv(base[:, :3, :3]).transpose(0, 2, 1)
-    xbn0 = np.einsum("kij,kj->ki", lin0[grp], xn0)
-    xbn0 /= np.linalg.norm(xbn0, axis=1, keepdims=True)
+    xb0, xbn0 = _move_patches(base, grp, x0, xn0)
     m0 = icp.match(target, xb0, xbn0, **lopts)
     res0, frac0 = _truncated_residual(m0, grp, L, p.residual_cap)
     res1, frac1 = _truncated_residual(m, grp, L, p.residual_cap)
@@ -912,10 +915,7 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         W /= W.sum(1, keepdims=True)
         Tl = np.einsum("ij,jab->iab", W, Tl)        # affine combination: still affine
         q = np.einsum("lij,lj->li", Tl[:, :3, :3], centres) + Tl[:, :3, 3]
-        xb = np.einsum("kij,kj->ki", Tl[grp, :3, :3], x0) + Tl[grp, :3, 3]
-        lin = np.linalg.inv(Tl[:, :3, :3]).transpose(0, 2, 1)
-        xnb = np.einsum("kij,kj->ki", lin[grp], xn0)
-        xnb /= np.linalg.norm(xnb, axis=1, keepdims=True)
+        xb, xnb = _move_patches(Tl, grp, x0, xn0)
         res, frac_l = _truncated_residual(icp.match(target, xb, xnb, **lopts), grp, L,
                                           p.residual_cap)
     conf = np.clip(frac_l * (1.0 - res / p.residual_cap), 0.0, 1.0)
