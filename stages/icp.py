@@ -15,9 +15,9 @@ the error is measured along the target vertex normal (point-to-plane).
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from stages.mesh import boundary_vertices, vertex_normals
+from stages.nearest import KDTree
 
 __all__ = [
     "check_mesh", "vertex_normals", "boundary_vertices", "apply_transform",
@@ -120,13 +120,13 @@ class Target:
     vertices : (n, 3) float, mm
     normals : (n, 3) float, unit (zero where undefined)
     boundary : (n,) bool, vertices on a border or hole rim
-    tree : scipy.spatial.cKDTree over ``vertices``
+    tree : stages.nearest.KDTree over ``vertices``
     """
 
     vertices: np.ndarray
     normals: np.ndarray
     boundary: np.ndarray
-    tree: cKDTree
+    tree: KDTree
 
     def flipped(self):
         """The same target with every normal reversed."""
@@ -138,7 +138,7 @@ class Target:
             return self
         sl = slice(0, None, int(stride))
         return Target(self.vertices[sl], self.normals[sl], self.boundary[sl],
-                      cKDTree(self.vertices[sl]))
+                      KDTree(self.vertices[sl]))
 
 
 def build_target(vertices, faces, normals=None):
@@ -149,7 +149,7 @@ def build_target(vertices, faces, normals=None):
         raise ValueError(f"normals must have shape {v.shape}, got {n.shape}")
     b = boundary_vertices(f, len(v))
     b |= ~(np.abs(n).sum(1) > 0)  # vertices without a normal are never matched
-    return Target(v, n, b, cKDTree(v))
+    return Target(v, n, b, KDTree(v))
 
 
 @dataclass(frozen=True, eq=False)

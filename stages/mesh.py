@@ -55,9 +55,9 @@ def boundary_vertices(faces, n_vertices):
     out = np.zeros(int(n_vertices), dtype=bool)
     if len(f) == 0:
         return out
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e.sort(axis=1)
-    key = e[:, 0] * np.int64(n_vertices) + e[:, 1]
+    a = f.ravel()                                     # edge (a, b) of each corner
+    b = np.roll(f, -1, axis=1).ravel()
+    key = np.minimum(a, b) * np.int64(n_vertices) + np.maximum(a, b)
     key.sort()
     # run lengths of equal keys
     starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])

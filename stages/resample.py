@@ -8,7 +8,7 @@ kept, as (triangle, barycentric coordinates). The same triangle and
 coordinates applied to the **unwarped** scan give the registered vertex in the
 scan's own frame. Vertices without an acceptable hit are *missing*.
 
-Ray engine: trimesh + Embree (embreex). Each line is cast from p along +n and
+Ray engine: Embree (embreex, :mod:`stages.rays`). Each line is cast from p along +n and
 along −n (first hits; a hit whose normal disagrees is stepped over while
 |t| ≤ t_max). Embree works in float32 and can miss a line through an edge or a
 vertex: every hit is re-intersected in float64 (Möller–Trumbore on the hit
@@ -37,9 +37,11 @@ import numpy as np
 
 from stages.errors import ScanError
 from stages.mesh import _cross, boundary_vertices, face_normals, vertex_normals
+from stages.nearest import KDTree
+from stages.rays import RayScene
 from stages.params import StageParams
 
-VERSION = "3"
+VERSION = "4"
 
 METHODS = ("paper", "refined")
 
@@ -225,7 +227,7 @@ def _incident_triangles(faces, n_vertices):
 
 
 def _candidates(query_rows, nearest, starts, tri_ids):
-    """Pairs (row, triangle) of the triangles around each row's nearest vertices."""
+    """Unique pairs (row, triangle) of the triangles around each row's nearest vertices."""
     rows, fcs = [], []
     for j in range(nearest.shape[1]):
         vv = nearest[:, j]
@@ -237,7 +239,9 @@ def _candidates(query_rows, nearest, starts, tri_ids):
         fcs.append(tri_ids[pos])
     if not rows:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    return np.concatenate(rows), np.concatenate(fcs)  # duplicates are harmless
+    m = len(tri_ids) // 3                      # triangles (each listed at its 3 corners)
+    key = np.unique(np.concatenate(rows) * m + np.concatenate(fcs))
+    return key // m, key % m                   # unique pairs, by row then triangle
 
 
 # ----------------------------------------------------------------------------- ray casting
@@ -275,7 +279,7 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         reference vertex is on the back of a thin sheet the scanner saw from
         the front (inner eyelid, inner lip). 0 disables.
     intersector, tree, fnormals : optional
-        A prebuilt trimesh RayMeshIntersector, scipy cKDTree of mesh_vertices,
+        A prebuilt stages.rays.RayScene and stages.nearest.KDTree of mesh_vertices,
         and oriented unit face normals (m, 3), to reuse between calls.
 
     Returns
@@ -290,17 +294,13 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         0 no hit, 1 ray hit, 2 closest-point fallback at a rim, 3 back of a
         thin sheet.
     """
-    import trimesh
-    from trimesh.ray.ray_pyembree import RayMeshIntersector
-    from scipy.spatial import cKDTree
-
     V = len(origins)
     if fnormals is None:
         fnormals, _ = face_normals(mesh_vertices, faces)
     if intersector is None:
-        intersector = RayMeshIntersector(trimesh.Trimesh(mesh_vertices, faces, process=False))
+        intersector = RayScene(mesh_vertices, faces)
     if tree is None:
-        tree = cKDTree(mesh_vertices)
+        tree = KDTree(mesh_vertices)
     cos_min = np.cos(np.deg2rad(max_angle))
     tri_all = mesh_vertices[faces]
 
@@ -309,17 +309,20 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
     best_b = np.zeros((V, 3))
     kind = np.zeros(V, np.int8)
 
-    def consider(ray_idx, face_idx, facing=1.0, tlim=t_max, code=1, eps=1e-9):
+    def consider(ray_idx, face_idx, facing=1.0, tlim=t_max, code=1, eps=1e-9, hits=None):
         """Exact re-intersection of candidate (ray, face) pairs; keep the smallest |t| per ray.
 
         facing = 1: the triangle's normal must agree with n; -1: oppose it. Hits
-        Embree reported get a small tolerance ``eps`` (float32 hits on an edge)."""
+        Embree reported get a small tolerance ``eps`` (float32 hits on an edge).
+        ``hits``: the pairs' (t, barycentric, ok) of :func:`_line_triangle`, if
+        already computed. Returns t of every pair."""
         if len(ray_idx) == 0:
             return np.zeros(0)
-        o, d = origins[ray_idx], normals[ray_idx]
-        t_all, b, ok = _line_triangle(o, d, tri_all[face_idx], eps)
-        cosang = facing * np.einsum("ij,ij->i", fnormals[face_idx], d)
-        ok &= (np.abs(t_all) <= tlim) & (cosang >= cos_min)
+        if hits is None:
+            hits = _line_triangle(origins[ray_idx], normals[ray_idx], tri_all[face_idx], eps)
+        t_all, b, ok = hits
+        cosang = facing * np.einsum("ij,ij->i", fnormals[face_idx], normals[ray_idx])
+        ok = ok & (np.abs(t_all) <= tlim) & (cosang >= cos_min)
         ray_idx, face_idx, t, b = ray_idx[ok], face_idx[ok], t_all[ok], b[ok]
         if len(ray_idx) == 0:
             return t_all
@@ -333,13 +336,14 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         kind[r] = code
         return t_all
 
-    def closest(rows, fcs, facing, dlim, code):
-        """Closest point on candidate triangles within dlim (mm), normal agreeing/opposing."""
+    def closest(rows, fcs, d, b, facing, dlim, code):
+        """Of the closest points (distance d, barycentric b) of candidate (ray, face)
+        pairs, the nearest within dlim (mm) with normal agreeing/opposing, for rays
+        still without a hit."""
         if len(rows) == 0 or dlim <= 0:
             return
         keep = best_f[rows] < 0
-        rows, fcs = rows[keep], fcs[keep]
-        d, b = _closest_on_triangles(origins[rows], tri_all[fcs])
+        rows, fcs, d, b = rows[keep], fcs[keep], d[keep], b[keep]
         ok = (d <= dlim) & (facing * np.einsum("ij,ij->i", fnormals[fcs], normals[rows]) >= cos_min)
         rows, fcs, d, b = rows[ok], fcs[ok], d[ok], b[ok]
         if len(rows) == 0:
@@ -362,7 +366,7 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         for _ in range(4):
             if len(idx) == 0:
                 break
-            f = np.asarray(intersector.intersects_first(o, sgn * normals[idx]), np.int64)
+            f = intersector.first_hits(o, sgn * normals[idx])
             hit = f >= 0
             idx, f = idx[hit], f[hit]
             if len(idx) == 0:
@@ -378,25 +382,28 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
 
     miss = np.flatnonzero(best_f < 0)
     if len(miss):
-        # lines through an edge or a vertex that Embree missed: exact test nearby
+        # lines through an edge or a vertex that Embree missed: exact test against
+        # the triangles around the 6 scan vertices nearest to the origin
         starts, tri_ids = _incident_triangles(faces, len(mesh_vertices))
-        dist, nv = tree.query(origins[miss], k=min(6, len(mesh_vertices)),
-                              distance_upper_bound=t_max)
+        _, nv = tree.query(origins[miss], k=min(6, len(mesh_vertices)),
+                           distance_upper_bound=t_max)
         rows, fcs = _candidates(miss, nv.reshape(len(miss), -1), starts, tri_ids)
-        consider(rows, fcs)
+        hits = _line_triangle(origins[rows], normals[rows], tri_all[fcs])
+        consider(rows, fcs, hits=hits)
         # the back of a thin sheet (inner eyelid, inner lip) seen from the front
         if backface_distance > 0:
-            rows, fcs = rows[best_f[rows] < 0], fcs[best_f[rows] < 0]
             sel = best_f[ri] < 0
             consider(ri[sel], fi[sel], facing=-1.0, tlim=backface_distance, code=3, eps=1e-5)
-            consider(rows, fcs, facing=-1.0, tlim=backface_distance, code=3)
-        miss = np.flatnonzero(best_f < 0)
-        if len(miss) and max(border_distance, backface_distance) > 0:
-            dist, nv = tree.query(origins[miss], k=min(4, len(mesh_vertices)),
-                                  distance_upper_bound=max(border_distance, backface_distance) + 2.0)
-            rows, fcs = _candidates(miss, nv.reshape(len(miss), -1), starts, tri_ids)
-            closest(rows, fcs, 1.0, border_distance, 2)
-            closest(rows, fcs, -1.0, backface_distance, 3)
+            open_ = best_f[rows] < 0
+            consider(rows[open_], fcs[open_], facing=-1.0, tlim=backface_distance, code=3,
+                     hits=tuple(a[open_] for a in hits))
+        # rims: the closest point on the same candidate triangles
+        open_ = best_f[rows] < 0
+        if open_.any() and max(border_distance, backface_distance) > 0:
+            rows, fcs = rows[open_], fcs[open_]
+            d, b = _closest_on_triangles(origins[rows], tri_all[fcs])
+            closest(rows, fcs, d, b, 1.0, border_distance, 2)
+            closest(rows, fcs, d, b, -1.0, backface_distance, 3)
     best_t[best_f < 0] = np.nan
     best_b[best_f < 0] = 0.0
     return best_f, best_b, best_t, kind
@@ -450,12 +457,11 @@ def refine_reference(reference_vertices, reference_normals, scan_vertices, scan_
     normals : (V, 3) float
         The reference normals (the displacement is small and smooth).
     """
-    from scipy.spatial import cKDTree
     from scipy.linalg import cho_factor, cho_solve
 
     X = reference_vertices
     if tree is None:
-        tree = cKDTree(scan_vertices)
+        tree = KDTree(scan_vertices)
     snormals = vertex_normals(scan_vertices, scan_faces)
     border = boundary_vertices(scan_faces, len(scan_vertices))
     pool = X[::4]                                            # FPS on a quarter: 4x faster
@@ -527,10 +533,6 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
         (fewer than 5% of the reference vertices found a hit), ``poor_fit``
         (median ray distance above ``max_residual``).
     """
-    import trimesh
-    from trimesh.ray.ray_pyembree import RayMeshIntersector
-    from scipy.spatial import cKDTree
-
     W = np.asarray(warped_vertices, dtype=np.float64)
     S = np.asarray(vertices, dtype=np.float64)
     F = np.asarray(faces)
@@ -555,8 +557,8 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
     # the farthest reach of a line or fallback plus the longest scan edge (the
     # neck, shoulders and back of the head of a scan are left out of the ray scene)
     Fall = F
-    tri0 = W[F]
-    edge = float(np.sqrt(((tri0 - np.roll(tri0, 1, axis=1)) ** 2).sum(-1).max()))
+    a, b, c = W[F[:, 0]], W[F[:, 1]], W[F[:, 2]]
+    edge = float(np.sqrt(max(np.einsum("ij,ij->i", e, e).max() for e in (a - b, b - c, c - a))))
     reach = params.t_max + max(params.border_distance, params.backface_distance) + edge + 1.0
     inside = ((W >= ref_v.min(0) - reach) & (W <= ref_v.max(0) + reach)).all(1)
     kept = np.flatnonzero(inside[F].any(1))
@@ -565,12 +567,11 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
                         "no triangle of the warped scan lies near the reference")
     F = F[kept]
     fn, _ = face_normals(W, F)
-    intersector = RayMeshIntersector(trimesh.Trimesh(W, F, process=False))
-    tree = cKDTree(W)
+    intersector = RayScene(W, F)
+    tree = KDTree(W)
     # the scan's triangle winding may be either way round: orient by the nearest hits
     sub = np.arange(0, len(ref_v), 8)
-    fi = np.asarray(intersector.intersects_first(ref_v[sub] - params.t_max * ref_n[sub],
-                                                 ref_n[sub]), np.int64)
+    fi = intersector.first_hits(ref_v[sub] - params.t_max * ref_n[sub], ref_n[sub])
     ok = fi >= 0
     if ok.any() and np.median(np.einsum("ij,ij->i", fn[fi[ok]], ref_n[sub][ok])) < 0:
         fn = -fn
