@@ -60,6 +60,8 @@ stages:
     init_max_distance: 40.0
     init_scale: false
     init_stride: 3
+    init_eps: 0.5
+    refine_eps: 0.0
     init_point_weight: 0.0
     init_scale_range: [0.8, 1.25]
     global_points: 800
@@ -93,11 +95,12 @@ stages:
     residual_cap: 3.0
     face_inlier_distance: 2.5
     min_inlier_fraction: 0.2
+    min_side_fraction: 0.5
     max_rms: 1.5
     scale_range: [0.7, 1.45]
     max_stretch: 1.6
     min_vertices: 500
-    size_ratio_range: [0.4, 4.0]
+    size_ratio_range: [0.2, 4.0]
     max_restarts: 2
     restart_best: false
     blend_sigma: 7.0

@@ -9,9 +9,11 @@ The reference (with landmarks p_1..p_68) is moved onto the cleaned scan by
    across the view when it is elongated, else all round), and yaws/pitches of
    the face; for each rotation the best translation on a grid is found on a
    chessboard distance field of the scan (chamfer score); the best few per roll
-   are refined by batched rigid point-to-plane ICP (successive halving), ranked
-   by the fraction of reference points that fit (largest common pointset), and
-   the best per direction group get a short similarity ICP; the best is kept,
+   are refined by batched rigid point-to-plane ICP (successive halving, on a
+   subsample of the scan with approximate nearest vertices), ranked by the
+   fraction of reference points that fit (largest common pointset), and the
+   best per direction group get a short batched similarity ICP on the whole
+   scan; the best is kept,
    ranked two-sidedly (reference points that fit x scan points under the
    reference that it explains: a face shrunk onto a forehead fits one way only);
    if its fit is implausible the next ones are tried (``max_restarts``);
@@ -45,10 +47,11 @@ from scipy.spatial import cKDTree
 
 from stages import icp
 from stages.errors import ScanError
-from stages.mesh import boundary_vertices
+from stages.mesh import _cross, boundary_vertices
+from stages.nearest import KDTree
 from stages.params import StageParams
 
-VERSION = "7"
+VERSION = "8"
 STAGE = "landmarks"
 
 
@@ -59,8 +62,10 @@ class LandmarkParams(StageParams):
     Initial pose: ``init_rolls`` rolls about the view direction x
     ``init_yaws`` x (2 normal orientations if ``both_orientations``), each
     refined by ``init_iterations`` similarity steps on ``init_points`` reference
-    points; the ``init_keep`` best go on for ``refine_iterations`` steps on
-    ``refine_points`` points.
+    points; the ``init_keep`` best of each direction group go on, all together, for
+    ``refine_iterations`` rigid steps on the coarse target and as many similarity
+    steps (scale within ``scale_range``, matches within ``max_distance``) on the
+    whole scan, on ``refine_points`` points.
 
     Global stages: ``global_points`` reference points, ``rigid_iterations``
     and ``affine_iterations`` at most, stop when no point moves more than
@@ -91,7 +96,10 @@ class LandmarkParams(StageParams):
     reference (every ``rank_stride``-th scan vertex whose nearest reference vertex
     is an interior one within ``rank_footprint`` mm) that lies within
     ``face_inlier_distance`` of the reference. ``init_stride``: the start search's
-    batched ICP matches against every ``init_stride``-th scan vertex.
+    batched ICP matches against every ``init_stride``-th scan vertex, to approximate
+    nearest vertices (within 1 + ``init_eps`` times the nearest distance; 0 = exact);
+    ``refine_eps`` likewise for the first half of the refinement of the best starts
+    (on that coarse target; its second half, on the whole scan, is exact).
     ``init_halving``: successive halving of the start candidates;
     ``init_scale``/``init_scale_range``: let the start search fit a (clamped) scale;
     ``init_point_weight``: point-to-point term in it.
@@ -105,12 +113,14 @@ class LandmarkParams(StageParams):
     follow their well-supported neighbours. ``affine_points`` reference points for
     the affine stage, ``affine_inner_fraction`` of them from the inner face (its
     own random stream; < 0: reuse the global sample). ``max_restarts``: when the fit from the best start
-    is implausible, try this many next-best starts (off by default: a rescued fit
-    was sometimes wrong yet plausible).
+    is implausible, try this many next-best starts; ``restart_best``: fit from all
+    1 + ``max_restarts`` and keep the plausible fit with the most inliers.
 
     Not-a-face / too-little-data checks after the affine stage:
     ``face_inlier_distance`` (a reference point is an inlier when matched within
-    it), ``min_inlier_fraction``, ``max_rms`` (RMS point-to-plane residual of
+    it), ``min_inlier_fraction`` (below it the scan fails: ``too_little_data`` when
+    the reference explains at least ``min_side_fraction`` of the scan under it, a
+    part of a face; else ``not_a_face``), ``max_rms`` (RMS point-to-plane residual of
     inliers), ``scale_range`` (similarity scale), ``max_stretch`` (ratio of the
     affine's largest to smallest singular value), ``min_vertices``,
     ``size_ratio_range`` (scan RMS radius / reference RMS radius, to catch wrong
@@ -141,6 +151,8 @@ class LandmarkParams(StageParams):
     init_max_distance: float = 40.0
     init_scale: bool = False
     init_stride: int = 3
+    init_eps: float = 0.5
+    refine_eps: float = 0.0
     rank_two_sided: bool = True
     rank_stride: int = 8
     rank_footprint: float = 8.0
@@ -174,11 +186,12 @@ class LandmarkParams(StageParams):
     residual_cap: float = 3.0
     face_inlier_distance: float = 2.5
     min_inlier_fraction: float = 0.2
+    min_side_fraction: float = 0.5
     max_rms: float = 1.5
     scale_range: tuple = (0.7, 1.45)
     max_stretch: float = 1.6
     min_vertices: int = 500
-    size_ratio_range: tuple = (0.4, 4.0)
+    size_ratio_range: tuple = (0.2, 4.0)
     max_restarts: int = 2
     restart_best: bool = False
     blend_sigma: float = 7.0
@@ -224,7 +237,7 @@ class LandmarkParams(StageParams):
                 raise ValueError(f"LandmarkParams.{name} must be an integer in [0, 1000], "
                                  f"got {val!r}")
         for name in ("local_regularization", "local_point_weight", "affine_regularization",
-                     "affine_point_weight", "local_k_median"):
+                     "affine_point_weight", "local_k_median", "init_eps", "refine_eps"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"LandmarkParams.{name} must be >= 0")
         if not (np.isfinite(self.blend_sigma) and self.blend_sigma >= 0):
@@ -239,7 +252,7 @@ class LandmarkParams(StageParams):
             raise ValueError(f"LandmarkParams.blend_self must be > 0, got {self.blend_self!r}")
         if not self.affine_inner_fraction <= 1:
             raise ValueError("LandmarkParams.affine_inner_fraction must be <= 1 (< 0: off)")
-        for name in ("trim", "min_inlier_fraction", "inner_fraction"):
+        for name in ("trim", "min_inlier_fraction", "inner_fraction", "min_side_fraction"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"LandmarkParams.{name} must be in [0, 1]")
         for name in ("scale_range", "size_ratio_range"):
@@ -302,8 +315,9 @@ def _fail(reason, message):
 
 
 def _vector_area(v, f):
-    tri = v[f]
-    return 0.5 * np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).sum(0)
+    """Vector area (3,) of a mesh, mm²: half the sum of the face cross products."""
+    a = v[f[:, 0]]
+    return 0.5 * _cross(v[f[:, 1]] - a, v[f[:, 2]] - a).sum(0)
 
 
 def _rotation_between(a, b):
@@ -381,12 +395,15 @@ def _chamfer_search(rots, ref_pts, ref_n, scan_pts, view, p):
 
     h = p.voxel
     cap = p.coarse_cap
-    lo = scan_pts.min(0) - 2 * h
-    shape = np.ceil((scan_pts.max(0) + 2 * h - lo) / h).astype(int) + 1
+    # a margin of cap + 1 voxels: every voxel of the border is at the cap, so points
+    # outside the grid are clipped onto it (= the cap, as for far points inside)
+    pad = (cap + 1) * h
+    lo = scan_pts.min(0) - pad
+    shape = np.ceil((scan_pts.max(0) + pad - lo) / h).astype(int) + 1
     occ = np.ones(shape, dtype=bool)
     occ[tuple(np.floor((scan_pts - lo) / h).astype(int).T)] = False
     dist = np.minimum(ndimage.distance_transform_cdt(occ, metric="chessboard"), cap)
-    dist = dist.astype(np.float32).ravel()
+    dist = dist.astype(np.int16).ravel()
     e1 = np.cross(view, np.eye(3)[np.argmin(np.abs(view))])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(view, e1)
@@ -403,15 +420,15 @@ def _chamfer_search(rots, ref_pts, ref_n, scan_pts, view, p):
     t0 = sc - xc
     xd = np.quantile(x @ view, p.depth_quantile, axis=1)
     t0 += (sdepth - xd - t0 @ view)[:, None] * view
-    strides = np.array([shape[1] * shape[2], shape[2], 1])
+    dims = tuple(int(n) for n in shape)
 
     def score(xs, ts, offsets):
         """Best offset per rotation: (translation (c, 3), score (c,))."""
-        pts = (xs[:, None] + ts[:, None, None] + offsets[None, :, None] - lo) / h
-        ijk = np.floor(pts).astype(np.int64)
-        inside = ((ijk >= 0) & (ijk < shape)).all(-1)
-        flat = np.where(inside, ijk @ strides, 0)
-        d = np.where(inside, dist[flat], cap).mean(-1)                   # (c, T)
+        g = (xs - lo) / h                                                 # voxel units
+        pts = g[:, None] + ((ts[:, None] + offsets[None]) / h)[:, :, None]   # (c, T, k, 3)
+        ijk = np.floor(pts).astype(np.intp)
+        flat = np.ravel_multi_index(tuple(np.moveaxis(ijk, -1, 0)), dims, mode="clip")
+        d = dist[flat].sum(-1) / xs.shape[1]                              # (c, T)
         i = d.argmin(1)
         return ts + offsets[i], d[np.arange(len(i)), i]
 
@@ -436,16 +453,24 @@ def _chamfer_search(rots, ref_pts, ref_n, scan_pts, view, p):
     return poses, best_s
 
 
-def _batched_icp(Ts, src, src_n, target, n_iter, p, score_mask=None):
+def _batched_icp(Ts, src, src_n, target, n_iter, p, score_mask=None, scale=None,
+                 scale_range=None, cap=None, eps=0.0):
     """A few rigid ICP steps for C start poses at once.
+
+    ``scale`` (default ``init_scale``): fit a similarity, its scale clamped to
+    ``scale_range`` (default ``init_scale_range``); ``cap`` (mm, default
+    ``init_max_distance``): farthest match; ``eps``: approximate nearest vertices
+    (within 1 + eps times the nearest distance).
 
     Returns the poses (C, 4, 4) and their scores (C,): the fraction of source
     points matched within ``face_inlier_distance`` with compatible normals
     (largest-common-pointset criterion; higher is better, -1 for an
     implausible scale)."""
     C, k = len(Ts), len(src)
+    scale = p.init_scale if scale is None else scale
+    lo, hi = p.init_scale_range if scale_range is None else scale_range
     groups = np.repeat(np.arange(C), k)
-    cap = p.init_max_distance
+    cap = p.init_max_distance if cap is None else cap
     cos_max = np.cos(np.deg2rad(p.max_angle))
     for it in range(n_iter + 1):
         x = np.einsum("cij,kj->cki", Ts[:, :3, :3], src) + Ts[:, None, :3, 3]
@@ -453,7 +478,7 @@ def _batched_icp(Ts, src, src_n, target, n_iter, p, score_mask=None):
         nx = np.einsum("cij,kj->cki", lin, src_n)
         nx /= np.linalg.norm(nx, axis=2, keepdims=True)
         x, nx = x.reshape(-1, 3), nx.reshape(-1, 3)
-        d, j = target.tree.query(x, distance_upper_bound=cap)
+        d, j = target.tree.query(x, distance_upper_bound=cap, eps=eps)
         ok = np.isfinite(d)
         jj = np.where(ok, j, 0)
         ok &= ~target.boundary[jj]
@@ -477,14 +502,13 @@ def _batched_icp(Ts, src, src_n, target, n_iter, p, score_mask=None):
             ws = (w.reshape(1, C, k) * np.array([1.0, mu, mu, mu])[:, None, None]).transpose(1, 0, 2)
             D = icp.solve_similarity_batched(
                 xs.reshape(-1, 3), qs.reshape(-1, 3), ns.reshape(-1, 3), ws.reshape(-1),
-                groups=np.repeat(np.arange(C), 4 * k), n_groups=C, scale=p.init_scale)
+                groups=np.repeat(np.arange(C), 4 * k), n_groups=C, scale=scale)
         else:
             D = icp.solve_similarity_batched(x, q, qn, w, groups=groups, n_groups=C,
-                                             scale=p.init_scale)
+                                             scale=scale)
         Ts = D @ Ts
-        # keep the scale within init_scale_range (about the moved sources' centroid)
+        # keep the scale within [lo, hi] (about the moved sources' centroid)
         sc = np.cbrt(np.abs(np.linalg.det(Ts[:, :3, :3])))
-        lo, hi = p.init_scale_range
         fix = np.clip(sc, lo, hi) / sc
         if (fix != 1).any():
             cen = x.reshape(C, k, 3).mean(1)
@@ -529,14 +553,24 @@ def _scan_side_fraction(T, scan_pts, scan_n, ref_tree, ref_n, ref_rim, p):
     return float((under & (plane <= p.face_inlier_distance) & agree).sum() / under.sum())
 
 
+def _reference_frame(ref):
+    """The reference's forward (vector area) and up (longest axis, chin -> forehead,
+    orthogonal to forward) unit directions, each (3,) float."""
+    fwd = _vector_area(ref.vertices, ref.faces)
+    fwd = fwd / np.linalg.norm(fwd)
+    _, _, Vt = np.linalg.svd(ref.vertices - ref.vertices.mean(0), full_matrices=False)
+    up = Vt[0] - (Vt[0] @ fwd) * fwd
+    return fwd, up / np.linalg.norm(up)
+
+
 def _global_sample(ref, p, rng):
     """Reference vertex ids for the global stages (sorted): ``inner_fraction`` of
     them from the inner face (within ``inner_radius`` mm of the inner-51
     landmarks: eyes, nose, mouth, which pin the pose), the rest from anywhere;
     and the inner-face mask (V,) bool (start poses are ranked on it)."""
     n = min(p.global_points, len(ref.vertices))
-    d, _ = cKDTree(ref.vertices[ref.landmarks[17:]]).query(ref.vertices)
-    inner = np.flatnonzero(d <= p.inner_radius)
+    inner = ref.derived(("landmarks.inner", p.inner_radius), lambda r: np.flatnonzero(
+        cKDTree(r.vertices[r.landmarks[17:]]).query(r.vertices)[0] <= p.inner_radius))
     k = min(int(round(p.inner_fraction * n)), len(inner))
     a = rng.choice(inner, k, replace=False)
     rest = np.setdiff1d(np.arange(len(ref.vertices)), a)
@@ -634,9 +668,11 @@ def _check_inputs(vertices, faces, reference, params):
     return v, f
 
 
-def _global_stages(rv, rn, gsel, inner, target, T0, p, opts):
+def _global_stages(rv, rn, gsel, inner, target, T0, p, opts, scan_side):
     """Stages 1-2 (similarity ICP T_r, regularised affine ICP T_a) from ``T0`` and the
-    plausibility checks; raises ScanError (``not_a_face``/``too_little_data``)."""
+    plausibility checks; raises ScanError (``not_a_face``/``too_little_data``).
+    ``scan_side(T)``: the fraction of the scan under the reference moved by T that
+    it explains (:func:`_scan_side_fraction`)."""
     # 1. rigid (similarity) ICP -------------------------------------------------------
     rig = icp.icp(rv[gsel], rn[gsel], target, T0, model=p.rigid_model,
                   n_iter=p.rigid_iterations, tol=p.tol, max_distance=p.max_distance, **opts,
@@ -678,12 +714,17 @@ def _global_stages(rv, rn, gsel, inner, target, T0, p, opts):
         raise _fail("not_a_face", f"reference fits the scan poorly: RMS {rms:.2f} mm "
                                   f"(allowed {p.max_rms}), inliers {frac:.0%}")
     if frac < p.min_inlier_fraction:
-        # a good part of the face matches (at least half of what is needed): what is
-        # missing is data; barely anything matching (a noisy plane: ~8%) is no face
-        raise _fail("too_little_data" if frac >= 0.5 * p.min_inlier_fraction else "not_a_face",
+        # the scan under the reference fits it (a part of a face: 70-97% of it on crops
+        # round the nose): what is missing is data; a noisy plane or random mesh that
+        # matches a few reference points by chance is itself unexplained (6-27%)
+        side = scan_side(G)
+        raise _fail("too_little_data" if side >= p.min_side_fraction else "not_a_face",
                     f"only {frac:.0%} of the reference face matches the scan within "
                     f"{p.face_inlier_distance} mm (need {p.min_inlier_fraction:.0%}; "
-                    f"RMS {rms:.2f} mm): too little of the face to register")
+                    f"RMS {rms:.2f} mm; the reference explains {side:.0%} of the scan "
+                    f"under it): too little of "
+                    + ("the face to register" if side >= p.min_side_fraction else
+                       "a face to register"))
     return T_r, T_a, G, rig.n_iterations, it_aff, frac, inner_frac, rms, scale
 
 
@@ -744,12 +785,7 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     view = va / np.linalg.norm(va)
 
     # reference directions and samples ------------------------------------------
-    ref_fwd = _vector_area(rv, reference.faces)
-    ref_fwd /= np.linalg.norm(ref_fwd)
-    c = rv - rv.mean(0)
-    _, _, Vt = np.linalg.svd(c, full_matrices=False)
-    ref_up = Vt[0] - (Vt[0] @ ref_fwd) * ref_fwd   # longest axis (chin -> forehead)
-    ref_up /= np.linalg.norm(ref_up)
+    ref_fwd, ref_up = reference.derived("landmarks.frame", _reference_frame)
     gsel, inner = _global_sample(reference, p, rng)
     isel = gsel[np.sort(rng.choice(len(gsel), min(p.init_points, len(gsel)), replace=False))]
     rsel = gsel[np.sort(rng.choice(len(gsel), min(p.refine_points, len(gsel)), replace=False))]
@@ -781,11 +817,12 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         smask = inner[isel] if p.rank_on_inner else None
         # successive halving: all candidates for half the steps, the better half on
         n1 = p.init_iterations // 2 if p.init_halving else p.init_iterations
-        Ts, sc = _batched_icp(T0[keep], rv[isel], rn[isel], tg, n1, p, smask)
+        Ts, sc = _batched_icp(T0[keep], rv[isel], rn[isel], tg, n1, p, smask,
+                              eps=p.init_eps)
         if p.init_halving and p.init_iterations - n1 > 0:
             top = np.argsort(-sc, kind="stable")[:max(1, (len(sc) + 1) // 2)]
             Ts, sc = _batched_icp(Ts[top], rv[isel], rn[isel], tg, p.init_iterations - n1,
-                                  p, smask)
+                                  p, smask, eps=p.init_eps)
             keep = keep[top]
         cands.append(Ts)
         scores.append(sc)
@@ -805,36 +842,39 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
                 trim=p.trim)
     ranked = []
     refined = {}
-    if p.rank_two_sided:      # every rank_stride-th scan vertex, against the whole reference
-        side = np.arange(0, len(v), p.rank_stride)
-        side = side[~target.boundary[side]]
-        side_pts = v[side]
-        ref_tree = cKDTree(rv)
-        ref_rim = boundary_vertices(reference.faces, len(rv))
+    # the scan side: every rank_stride-th scan vertex, against the whole reference
+    side = np.arange(0, len(v), p.rank_stride)
+    side = side[~target.boundary[side]]
+    side_pts = v[side]
+    ref_tree = reference.derived("kdtree", lambda r: KDTree(r.vertices))
+    ref_rim = reference.derived("rim", lambda r: boundary_vertices(r.faces, len(r.vertices)))
+
+    def scan_side(T, tg):
+        return _scan_side_fraction(T, side_pts, tg.normals[side], ref_tree, rn, ref_rim, p)
+
     for tg in {id(targets[ci]): targets[ci] for ci in order}.values():   # batched per target
+        # the best starts go on together: rigid steps on the coarse target, then
+        # similarity steps (scale within scale_range) on the whole scan
         ids = [ci for ci in order if targets[ci] is tg]
         Tr, _ = _batched_icp(cands[ids], rv[rsel], rn[rsel], coarse[id(tg)],
-                             p.refine_iterations, p)
+                             p.refine_iterations, p, eps=p.refine_eps)
+        Tr, _ = _batched_icp(Tr, rv[rsel], rn[rsel], tg, p.refine_iterations, p,
+                             scale=True, scale_range=p.scale_range, cap=p.max_distance)
         refined.update(zip(ids, Tr))
-    for ci in order:
-        Tr = [refined[ci]]
-        # a short similarity ICP for each of the best starts; keep the best fit
-        r = icp.icp(rv[rsel], rn[rsel], targets[ci], Tr[0], model=p.rigid_model,
-                    n_iter=p.refine_iterations, tol=p.tol, max_distance=p.max_distance, **opts,
-                    scale_bounds=p.scale_range)
-        m = _lcp(r.transform, rv[rsel], rn[rsel], targets[ci], p)
+    for ci in order:         # rank: reference inliers x (rank_two_sided) scan inliers
+        T = refined[ci]
+        m = _lcp(T, rv[rsel], rn[rsel], targets[ci], p)
         sc = m.inlier[inner[rsel]].mean() if p.rank_on_inner else m.inlier_fraction
         if p.rank_two_sided:
-            sc *= _scan_side_fraction(r.transform, side_pts, targets[ci].normals[side],
-                                      ref_tree, rn, ref_rim, p)
-        ranked.append((sc, r, targets[ci]))
+            sc *= scan_side(T, targets[ci])
+        ranked.append((sc, T, targets[ci]))
     ranked.sort(key=lambda t: -t[0])
     # stages 1-2 from the best start; if the fit is implausible, from the next ones
     first_error, fits = None, []
-    for _, r0, tg in ranked[:1 + p.max_restarts]:
+    for _, T0, tg in ranked[:1 + p.max_restarts]:
         try:
-            fits.append(_global_stages(rv, rn, gsel, inner, tg, r0.transform, p, opts)
-                        + (tg,))
+            fits.append(_global_stages(rv, rn, gsel, inner, tg, T0, p, opts,
+                                       lambda T, tg=tg: scan_side(T, tg)) + (tg,))
             if not p.restart_best:
                 break
         except ScanError as e:
@@ -863,8 +903,9 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     Tl = base.copy()
     geo = None
     if p.patch_metric == "geodesic":
-        geo = _geodesic_from_landmarks(
-            reference, max((p.patch_radius,) + tuple(p.pre_patch_radii) + (4 * p.blend_sigma,)))
+        limit = max((p.patch_radius,) + tuple(p.pre_patch_radii) + (4 * p.blend_sigma,))
+        geo = reference.derived(("landmarks.geodesic", limit),
+                                lambda r: _geodesic_from_landmarks(r, limit))
     it_local = 0
     radii = tuple(p.pre_patch_radii) + (p.patch_radius,)
     for level, radius in enumerate(radii):

@@ -21,6 +21,10 @@ class Reference:
     landmark_names : (L, ) str
     extras : dict
         Optional named arrays shipped with the reference (e.g. region weights).
+
+    Quantities the stages derive from the reference alone (geodesic distances,
+    its k-d tree) are computed once per object by :meth:`derived`; the arrays
+    above are never changed.
     """
 
     vertices: np.ndarray
@@ -29,6 +33,25 @@ class Reference:
     landmarks: np.ndarray
     landmark_names: np.ndarray
     extras: dict = field(default_factory=dict)
+    _derived: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def derived(self, key, compute):
+        """``compute(self)``, memoised under the hashable ``key`` (which must name
+        every argument of the computation). Not pickled: a copy sent to a worker
+        recomputes its own."""
+        try:
+            return self._derived[key]
+        except KeyError:
+            value = self._derived[key] = compute(self)
+            return value
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_derived"] = {}
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
 
     @property
     def landmark_points(self):

@@ -113,6 +113,17 @@ def test_box_is_not_a_face(ref):
     assert e.value.reason == "not_a_face"
 
 
+def test_part_of_a_face_is_too_little_data_not_a_non_face(ref, ict):
+    """A crop round the nose (under 20% of the reference matches) is a part of a face
+    (the reference explains the scan under it): too_little_data, not not_a_face."""
+    v, f, truth = _front_scan(ict, ref, 3, [0.0, 0.4, 0.0])
+    keep = np.linalg.norm(v - truth[30], axis=1) < 38.0
+    with pytest.raises(ScanError) as e:
+        find_landmarks(v, f[keep[f].all(1)], ref)
+    assert e.value.reason == "too_little_data", e.value.message
+    assert "of the scan under it" in e.value.message
+
+
 def test_random_mesh_and_plane_are_not_faces(ref):
     rng = np.random.default_rng(0)
     v = rng.uniform(-100, 100, (3000, 3))
