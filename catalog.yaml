@@ -76,7 +76,7 @@ stages:
     affine_iterations: 10
     affine_regularization: 0.01
     affine_point_weight: 0.1
-    tol: 0.01
+    tol: 0.05
     k_median: 3.0
     min_cutoff: 1.5
     max_distance: 20.0

@@ -12,6 +12,7 @@ Conventions: points are ``(n, 3)`` float in mm; a transform ``T`` is a
 The source (moving) points are matched to their nearest *vertex* of the target;
 the error is measured along the target vertex normal (point-to-plane).
 """
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,14 +89,16 @@ def similarity_matrix(scale=1.0, rotation=None, translation=None):
 
 def rotation_from_vector(omega):
     """Rotation matrix ``(3, 3)`` of the rotation vector ``omega`` (axis * angle, rad; Rodrigues)."""
-    w = np.asarray(omega, dtype=np.float64)
-    theta = np.linalg.norm(w)
+    x, y, z = (float(c) for c in np.asarray(omega, dtype=np.float64).reshape(3))
+    theta = math.sqrt(x * x + y * y + z * z)
     if theta < 1e-12:
-        K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-        return np.eye(3) + K
-    k = w / theta
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K)
+        return np.array([[1.0, -z, y], [z, 1.0, -x], [-y, x, 1.0]])
+    x, y, z = x / theta, y / theta, z / theta
+    s, c = math.sin(theta), math.cos(theta)
+    C = 1.0 - c             # R = c I + s [k]x + (1 - c) k k^T
+    return np.array([[c + C * x * x, C * x * y - s * z, C * x * z + s * y],
+                     [C * x * y + s * z, c + C * y * y, C * y * z - s * x],
+                     [C * x * z - s * y, C * y * z + s * x, c + C * z * z]])
 
 
 def decompose_similarity(T):

@@ -167,7 +167,7 @@ class LandmarkParams(StageParams):
     affine_iterations: int = 10
     affine_regularization: float = 0.01
     affine_point_weight: float = 0.1
-    tol: float = 0.01
+    tol: float = 0.05
     k_median: float = 3.0
     min_cutoff: float = 1.5
     max_distance: float = 20.0
@@ -580,6 +580,35 @@ def _global_sample(ref, p, rng):
     return np.sort(np.r_[a, b]), mask
 
 
+_SAMPLE_KEYS = ("seed", "global_points", "inner_fraction", "inner_radius", "init_points",
+                "refine_points", "coarse_points", "pre_patch_radii", "patch_radius",
+                "patch_points", "patch_metric", "blend_sigma")
+
+
+def _samples(ref, p):
+    """The reference samples of :func:`find_landmarks`, drawn from one random stream
+    (``seed``) in a fixed order; they depend on the reference and the parameters in
+    ``_SAMPLE_KEYS`` only, so they are computed once per reference (``derived``).
+
+    Returns a dict: ``gsel`` global sample ids, ``inner`` (V,) bool inner-face mask,
+    ``isel``/``rsel``/``csel`` the start-search, refinement and coarse-score subsets
+    of ``gsel``, ``geodesic`` (L, V) float or None, ``patches`` [(ids, groups)] per
+    local pass (``pre_patch_radii`` then ``patch_radius``)."""
+    rng = np.random.default_rng(p.seed)
+    gsel, inner = _global_sample(ref, p, rng)
+    isel = gsel[np.sort(rng.choice(len(gsel), min(p.init_points, len(gsel)), replace=False))]
+    rsel = gsel[np.sort(rng.choice(len(gsel), min(p.refine_points, len(gsel)), replace=False))]
+    csel = isel[np.sort(rng.choice(len(isel), min(p.coarse_points, len(isel)), replace=False))]
+    geo = None
+    if p.patch_metric == "geodesic":
+        limit = max((p.patch_radius,) + tuple(p.pre_patch_radii) + (4 * p.blend_sigma,))
+        geo = _geodesic_from_landmarks(ref, limit)
+    radii = tuple(p.pre_patch_radii) + (p.patch_radius,)
+    patches = [_patches(ref, radius, p.patch_points, rng, geo) for radius in radii]
+    return dict(gsel=gsel, inner=inner, isel=isel, rsel=rsel, csel=csel, geodesic=geo,
+                patches=patches)
+
+
 def _affine_sample(n_vertices, inner_mask, p):
     """Reference vertex ids (sorted) for the affine stage: ``affine_points`` of them,
     ``affine_inner_fraction`` from the inner face (``inner_mask`` (V,) bool), drawn
@@ -760,7 +789,6 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     """
     p = params
     v, f = _check_inputs(vertices, faces, reference, p)
-    rng = np.random.default_rng(p.seed)
     rv = np.asarray(reference.vertices, float)
     rn = np.asarray(reference.normals, float)
 
@@ -786,9 +814,9 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
 
     # reference directions and samples ------------------------------------------
     ref_fwd, ref_up = reference.derived("landmarks.frame", _reference_frame)
-    gsel, inner = _global_sample(reference, p, rng)
-    isel = gsel[np.sort(rng.choice(len(gsel), min(p.init_points, len(gsel)), replace=False))]
-    rsel = gsel[np.sort(rng.choice(len(gsel), min(p.refine_points, len(gsel)), replace=False))]
+    S = reference.derived(("landmarks.samples",) + tuple(getattr(p, k) for k in _SAMPLE_KEYS),
+                          lambda r: _samples(r, p))
+    gsel, inner, isel, rsel, csel = S["gsel"], S["inner"], S["isel"], S["rsel"], S["csel"]
 
     # 0. initial pose -------------------------------------------------------------
     # outward normals: the scan lies in front of its centroid along them
@@ -797,7 +825,6 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         signs = (1.0, -1.0)
     else:
         signs = (1.0,) if convex >= 0 else (-1.0,)
-    csel = isel[np.sort(rng.choice(len(isel), min(p.coarse_points, len(isel)), replace=False))]
     cands, scores, targets, groups = [], [], [], []
     coarse = {}        # the start search runs on every init_stride-th scan vertex
     coarse_target = target.subsampled(p.init_stride)
@@ -901,23 +928,20 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         jaw = np.char.startswith(np.asarray(reference.landmark_names, dtype=str), "jaw")
         base[jaw] = T_r @ np.linalg.inv(G)
     Tl = base.copy()
-    geo = None
-    if p.patch_metric == "geodesic":
-        limit = max((p.patch_radius,) + tuple(p.pre_patch_radii) + (4 * p.blend_sigma,))
-        geo = reference.derived(("landmarks.geodesic", limit),
-                                lambda r: _geodesic_from_landmarks(r, limit))
+    geo = S["geodesic"]
     it_local = 0
     radii = tuple(p.pre_patch_radii) + (p.patch_radius,)
-    for level, radius in enumerate(radii):
-        pid, grp = _patches(reference, radius, p.patch_points, rng, geo)
+    for (pid, grp), radius in zip(S["patches"], radii):
         x0 = icp.apply_transform(G, rv[pid])
         xn0 = icp.transform_normals(G, rn[pid])
         x, xn = _move_patches(Tl, grp, x0, xn0)
         c_now = np.einsum("lij,lj->li", Tl[:, :3, :3], centres) + Tl[:, :3, 3]
         # patches with little data (holes, border) are held closer to the start
-        _, frac_start = _truncated_residual(icp.match(target, x, xn, **lopts), grp, L,
-                                            p.residual_cap)
-        lam = p.local_regularization / np.maximum(frac_start, 0.1) ** p.coverage_power
+        lam = p.local_regularization
+        if p.coverage_power:
+            _, frac_start = _truncated_residual(icp.match(target, x, xn, **lopts), grp, L,
+                                                p.residual_cap)
+            lam = lam / np.maximum(frac_start, 0.1) ** p.coverage_power
         Tn, m, it = icp.grouped_affine_icp(
             x, xn, target, grp, L, centres=c_now, radius=radius,
             regularization=lam, point_weight=p.local_point_weight,

@@ -31,8 +31,8 @@ def vertex_normals(vertices, faces):
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    tri = v[f]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # |fn| = 2 area
+    a = v[f[:, 0]]
+    fn = _cross(v[f[:, 1]] - a, v[f[:, 2]] - a)                  # |fn| = 2 area
     idx = f.ravel()
     vn = np.empty_like(v)
     for c in range(3):

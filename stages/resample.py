@@ -385,9 +385,11 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         # lines through an edge or a vertex that Embree missed: exact test against
         # the triangles around the 6 scan vertices nearest to the origin
         starts, tri_ids = _incident_triangles(faces, len(mesh_vertices))
-        _, nv = tree.query(origins[miss], k=min(6, len(mesh_vertices)),
-                           distance_upper_bound=t_max)
-        rows, fcs = _candidates(miss, nv.reshape(len(miss), -1), starts, tri_ids)
+        k, n = min(6, len(mesh_vertices)), len(mesh_vertices)
+        lim = max(border_distance, backface_distance)      # reach of the rim rules
+        dist, nv = tree.query(origins[miss], k=k, distance_upper_bound=max(t_max, lim + 2.0))
+        dist, nv = dist.reshape(len(miss), k), nv.reshape(len(miss), k)
+        rows, fcs = _candidates(miss, np.where(dist <= t_max, nv, n), starts, tri_ids)
         hits = _line_triangle(origins[rows], normals[rows], tri_all[fcs])
         consider(rows, fcs, hits=hits)
         # the back of a thin sheet (inner eyelid, inner lip) seen from the front
@@ -397,10 +399,12 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
             open_ = best_f[rows] < 0
             consider(rows[open_], fcs[open_], facing=-1.0, tlim=backface_distance, code=3,
                      hits=tuple(a[open_] for a in hits))
-        # rims: the closest point on the same candidate triangles
-        open_ = best_f[rows] < 0
-        if open_.any() and max(border_distance, backface_distance) > 0:
-            rows, fcs = rows[open_], fcs[open_]
+        # rims: the closest point on the triangles around the 4 nearest scan vertices
+        # within the rule's reach (+ 2 mm) of the origin
+        open_ = best_f[miss] < 0
+        if open_.any() and lim > 0:
+            near = np.where(dist[open_, :4] <= lim + 2.0, nv[open_, :4], n)
+            rows, fcs = _candidates(miss[open_], near, starts, tri_ids)
             d, b = _closest_on_triangles(origins[rows], tri_all[fcs])
             closest(rows, fcs, d, b, 1.0, border_distance, 2)
             closest(rows, fcs, d, b, -1.0, backface_distance, 3)
