@@ -17,12 +17,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.mesh import boundary_vertices, vertex_normals
+from stages.mesh import _cross, boundary_vertices, vertex_normals
 from stages.nearest import KDTree
 
 __all__ = [
     "check_mesh", "vertex_normals", "boundary_vertices", "apply_transform",
-    "transform_normals", "similarity_matrix", "rotation_from_vector",
+    "transform_normals", "transform_grouped", "similarity_matrix", "rotation_from_vector",
     "decompose_similarity", "Target", "build_target", "Matches", "match",
     "solve_similarity", "solve_similarity_batched", "solve_affine", "IcpResult", "icp",
     "grouped_affine_icp",
@@ -222,6 +222,25 @@ def match(target, points, normals=None, *, max_distance=np.inf, k_median=3.0,
     return Matches(j, d, ok, res)
 
 
+def transform_grouped(T, groups, points, normals):
+    """Points (k, 3) and unit normals (k, 3) moved by their group's transform
+    ``T[groups]`` (T (G, 4, 4); normals by the inverse transpose, renormalised, zero
+    if degenerate). ``groups`` (k,) int sorted ascending; equal-size groups take
+    batched matrix products."""
+    G, k = len(T), len(points)
+    A, t = T[:, :3, :3], T[:, :3, 3]
+    lin = np.linalg.inv(A)                                   # n' = A^-T n: rows n @ A^-1
+    P = k // G if G else 0
+    if G and P * G == k and groups[0] == 0 and np.array_equal(groups, np.repeat(np.arange(G), P)):
+        y = (np.matmul(points.reshape(G, P, 3), A.transpose(0, 2, 1)) + t[:, None]).reshape(k, 3)
+        yn = np.matmul(normals.reshape(G, P, 3), lin).reshape(k, 3)
+    else:
+        y = np.einsum("kij,kj->ki", A[groups], points) + t[groups]
+        yn = np.einsum("kji,kj->ki", lin[groups], normals)
+    nrm = np.sqrt(np.einsum("ij,ij->i", yn, yn))[:, None]
+    return y, np.divide(yn, nrm, out=np.zeros_like(yn), where=nrm > 0)
+
+
 # -------------------------------------------------------------------------- solvers
 def _group_sum(a, groups, G):
     """Sum rows of ``a`` (k, ...) per sorted group -> (G, ...)."""
@@ -299,21 +318,33 @@ def solve_similarity_batched(src, dst, dst_normals, weights=None, *, groups=None
     """
     src, dst, n, w, groups, G = _paired(src, dst, dst_normals, weights, groups, n_groups)
     k = len(src)
-    wsum = _group_sum(w, groups, G)
-    ok = wsum > 0
-    c = _group_sum(w[:, None] * src, groups, G) / np.where(ok, wsum, 1.0)[:, None]
-    p = src - c[groups]
-    J = np.concatenate([np.cross(p, n), n, np.einsum("ij,ij->i", p, n)[:, None]], axis=1)
-    m = 7 if scale else 6
-    J = J[:, :m]
-    b = -np.einsum("ij,ij->i", src - dst, n)
     P = k // G if G else 0
-    if G and P * G == k and np.array_equal(groups, np.repeat(np.arange(G), P)):
+    regular = bool(G and P * G == k and np.array_equal(groups, np.repeat(np.arange(G), P)))
+    if regular:                     # equal group sizes: sums over reshaped rows
+
+        def gsum(a):
+            return a.reshape((G, P) + a.shape[1:]).sum(1)
+    else:
+
+        def gsum(a):
+            return _group_sum(a, groups, G)
+    wsum = gsum(w)
+    ok = wsum > 0
+    c = gsum(w[:, None] * src) / np.where(ok, wsum, 1.0)[:, None]
+    p = src - (np.repeat(c, P, axis=0) if regular else c[groups])
+    m = 7 if scale else 6
+    J = np.empty((k, m))
+    J[:, :3] = _cross(p, n)
+    J[:, 3:6] = n
+    if scale:
+        J[:, 6] = np.einsum("ij,ij->i", p, n)
+    b = -np.einsum("ij,ij->i", src - dst, n)
+    if regular:
         Jr = J.reshape(G, P, m)
         A = np.matmul((Jr * w.reshape(G, P, 1)).transpose(0, 2, 1), Jr)
     else:
         A = _group_sum(w[:, None, None] * J[:, :, None] * J[:, None, :], groups, G)
-    rhs = _group_sum((w * b)[:, None] * J, groups, G)
+    rhs = gsum((w * b)[:, None] * J)
     tr = np.trace(A, axis1=1, axis2=2)
     A[:, np.arange(m), np.arange(m)] += (1e-9 * tr / m + 1e-12)[:, None]
     x = np.zeros((G, m))
@@ -561,11 +592,7 @@ def grouped_affine_icp(source, source_normals, target, groups=None, n_groups=Non
                 max_angle_deg=max_angle_deg, reject_boundary=reject_boundary)
 
     def moved(T):
-        y = np.einsum("kij,kj->ki", T[groups, :3, :3], x) + T[groups, :3, 3]
-        lin = np.linalg.inv(T[:, :3, :3]).transpose(0, 2, 1)
-        yn = np.einsum("kij,kj->ki", lin[groups], xn)
-        nrm = np.linalg.norm(yn, axis=1, keepdims=True)
-        return y, np.divide(yn, nrm, out=np.zeros_like(yn), where=nrm > 0)
+        return transform_grouped(T, groups, x, xn)
 
     T = np.tile(np.eye(4), (G, 1, 1))
     y, yn = x, xn

@@ -473,10 +473,9 @@ def _batched_icp(Ts, src, src_n, target, n_iter, p, score_mask=None, scale=None,
     cap = p.init_max_distance if cap is None else cap
     cos_max = np.cos(np.deg2rad(p.max_angle))
     for it in range(n_iter + 1):
-        x = np.einsum("cij,kj->cki", Ts[:, :3, :3], src) + Ts[:, None, :3, 3]
-        lin = np.linalg.inv(Ts[:, :3, :3]).transpose(0, 2, 1)
-        nx = np.einsum("cij,kj->cki", lin, src_n)
-        nx /= np.linalg.norm(nx, axis=2, keepdims=True)
+        x = np.matmul(src, Ts[:, :3, :3].transpose(0, 2, 1)) + Ts[:, None, :3, 3]   # (C, k, 3)
+        nx = np.matmul(src_n, np.linalg.inv(Ts[:, :3, :3]))    # by the inverse transpose
+        nx /= np.sqrt(np.einsum("cki,cki->ck", nx, nx))[:, :, None]
         x, nx = x.reshape(-1, 3), nx.reshape(-1, 3)
         d, j = target.tree.query(x, distance_upper_bound=cap, eps=eps)
         ok = np.isfinite(d)
@@ -661,10 +660,7 @@ def _patches(ref, radius, max_points, rng, geodesic=None):
 def _move_patches(T, groups, points, normals):
     """Patch points (k, 3) and unit normals moved by their landmark's affine
     T[groups] ((L, 4, 4) float; normals by the inverse transpose, renormalised)."""
-    x = np.einsum("kij,kj->ki", T[groups, :3, :3], points) + T[groups, :3, 3]
-    lin = np.linalg.inv(T[:, :3, :3]).transpose(0, 2, 1)
-    n = np.einsum("kij,kj->ki", lin[groups], normals)
-    return x, n / np.linalg.norm(n, axis=1, keepdims=True)
+    return icp.transform_grouped(T, groups, points, normals)
 
 
 def _truncated_residual(m, groups, G, cap):

@@ -177,3 +177,22 @@ def test_batched_solvers_equal_and_unequal_groups_agree():
             assert np.allclose(Ta[g], icp.solve_affine(src[i], dst[i], n[i], w[i],
                                                        regularization=0.1)[0])
             assert np.allclose(Ts[g], icp.solve_similarity(src[i], dst[i], n[i], w[i]))
+
+
+def test_transform_grouped_equals_per_point_transforms():
+    """Equal-size groups (batched products) and ragged groups give T_g x and A_g^-T n."""
+    rng = np.random.default_rng(3)
+    G, P = 6, 9
+    T = np.tile(np.eye(4), (G, 1, 1))
+    T[:, :3, :3] += rng.normal(0, 0.3, (G, 3, 3))
+    T[:, :3, 3] = rng.normal(0, 5, (G, 3))
+    x = rng.normal(0, 10, (G * P, 3))
+    n = rng.normal(0, 1, (G * P, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    for groups in (np.repeat(np.arange(G), P), np.sort(rng.integers(0, G, G * P))):
+        y, yn = icp.transform_grouped(T, groups, x, n)
+        for i in range(0, G * P, 5):
+            A = T[groups[i], :3, :3]
+            assert np.allclose(y[i], A @ x[i] + T[groups[i], :3, 3])
+            m = np.linalg.solve(A.T, n[i])
+            assert np.allclose(yn[i], m / np.linalg.norm(m))
