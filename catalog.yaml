@@ -95,7 +95,7 @@ stages:
     residual_cap: 3.0
     face_inlier_distance: 2.5
     min_inlier_fraction: 0.2
-    min_side_fraction: 0.5
+    min_side_fraction: 0.33
     max_rms: 1.5
     scale_range: [0.7, 1.45]
     max_stretch: 1.6

@@ -186,7 +186,7 @@ class LandmarkParams(StageParams):
     residual_cap: float = 3.0
     face_inlier_distance: float = 2.5
     min_inlier_fraction: float = 0.2
-    min_side_fraction: float = 0.5
+    min_side_fraction: float = 0.33
     max_rms: float = 1.5
     scale_range: tuple = (0.7, 1.45)
     max_stretch: float = 1.6
@@ -740,8 +740,10 @@ def _global_stages(rv, rn, gsel, inner, target, T0, p, opts, scan_side):
                                   f"(allowed {p.max_rms}), inliers {frac:.0%}")
     if frac < p.min_inlier_fraction:
         # the scan under the reference fits it (a part of a face: 70-97% of it on crops
-        # round the nose): what is missing is data; a noisy plane or random mesh that
-        # matches a few reference points by chance is itself unexplained (6-27%)
+        # round the nose; ~40% for a head whose face was cut away but its chin, the
+        # ears lying under the reference too): what is missing is data; a noisy plane
+        # or random mesh that matches a few reference points by chance is itself
+        # unexplained (6-27%)
         side = scan_side(G)
         raise _fail("too_little_data" if side >= p.min_side_fraction else "not_a_face",
                     f"only {frac:.0%} of the reference face matches the scan within "
@@ -893,7 +895,7 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         ranked.append((sc, T, targets[ci]))
     ranked.sort(key=lambda t: -t[0])
     # stages 1-2 from the best start; if the fit is implausible, from the next ones
-    first_error, fits = None, []
+    errors, fits = [], []
     for _, T0, tg in ranked[:1 + p.max_restarts]:
         try:
             fits.append(_global_stages(rv, rn, gsel, inner, tg, T0, p, opts,
@@ -901,9 +903,12 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
             if not p.restart_best:
                 break
         except ScanError as e:
-            first_error = first_error or e
+            errors.append(e)
     if not fits:
-        raise first_error
+        # every start failed: a plausible fit that lacks data says more than an
+        # implausible one (scaled to a bound, stretched) from a better-ranked start
+        short = [e for e in errors if e.reason == "too_little_data"]
+        raise (short or errors)[0]
     # restart_best: the plausible fit with the most inliers
     T_r, T_a, G, it_rig, it_aff, frac, inner_frac, rms, scale, target = max(
         fits, key=lambda t: t[5])

@@ -124,6 +124,27 @@ def test_part_of_a_face_is_too_little_data_not_a_non_face(ref, ict):
     assert "of the scan under it" in e.value.message
 
 
+def test_head_with_its_face_cut_away_is_too_little_data(ref):
+    """A realistic head scan with all of the face but a chin patch removed: every start
+    fails, and the error that says why is the plausible fit's (too little data), not
+    an implausible start's (scaled to a bound)."""
+    from scipy.spatial import cKDTree
+
+    from data_synth import make_scan
+    from stages.cleanup import cleanup
+
+    sc = make_scan(1001, "realistic")
+    truth = sc.truth["reference_vertices"]
+    d, nearest = cKDTree(truth).query(sc.vertices)
+    chin = truth[ref.landmarks[8]]
+    keep_ref = np.argsort(np.linalg.norm(truth - chin, axis=1))[: int(0.1 * len(truth))]
+    keep = (d >= 3.0) | np.isin(nearest, keep_ref)
+    cl = cleanup(sc.vertices, sc.faces[keep[sc.faces].all(1)])
+    with pytest.raises(ScanError) as e:
+        find_landmarks(cl.vertices, cl.faces, ref)
+    assert e.value.reason == "too_little_data", e.value.message
+
+
 def test_random_mesh_and_plane_are_not_faces(ref):
     rng = np.random.default_rng(0)
     v = rng.uniform(-100, 100, (3000, 3))
