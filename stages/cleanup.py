@@ -26,6 +26,7 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
 from stages.errors import ScanError
+from stages.mesh import _cross
 from stages.params import StageParams
 
 VERSION = "1"
@@ -282,13 +283,6 @@ def _bbox_per_label(vertices, label, n_comp):
 
 
 # ---------------------------------------------------------------- spikes
-
-def _cross(a, b):
-    """Row-wise cross product of (k, 3) arrays (faster than np.cross for small k)."""
-    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
-    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], 1)
-
 
 class _Rings:
     """The 1-ring planes of every vertex of a fixed mesh (positions may change).

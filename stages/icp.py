@@ -222,6 +222,16 @@ def match(target, points, normals=None, *, max_distance=np.inf, k_median=3.0,
     return Matches(j, d, ok, res)
 
 
+def _equal_groups(groups, G, k):
+    """Rows per group P when the k rows form G contiguous groups of equal size
+    (``groups`` = 0,..,0, 1,..,1, ...), else 0: such groups take reshaped, batched
+    matrix products instead of per-row gathers."""
+    P = k // G if G else 0
+    if P and P * G == k and np.array_equal(groups, np.repeat(np.arange(G), P)):
+        return P
+    return 0
+
+
 def transform_grouped(T, groups, points, normals):
     """Points (k, 3) and unit normals (k, 3) moved by their group's transform
     ``T[groups]`` (T (G, 4, 4); normals by the inverse transpose, renormalised, zero
@@ -230,8 +240,8 @@ def transform_grouped(T, groups, points, normals):
     G, k = len(T), len(points)
     A, t = T[:, :3, :3], T[:, :3, 3]
     lin = np.linalg.inv(A)                                   # n' = A^-T n: rows n @ A^-1
-    P = k // G if G else 0
-    if G and P * G == k and groups[0] == 0 and np.array_equal(groups, np.repeat(np.arange(G), P)):
+    P = _equal_groups(groups, G, k)
+    if P:
         y = (np.matmul(points.reshape(G, P, 3), A.transpose(0, 2, 1)) + t[:, None]).reshape(k, 3)
         yn = np.matmul(normals.reshape(G, P, 3), lin).reshape(k, 3)
     else:
@@ -318,8 +328,8 @@ def solve_similarity_batched(src, dst, dst_normals, weights=None, *, groups=None
     """
     src, dst, n, w, groups, G = _paired(src, dst, dst_normals, weights, groups, n_groups)
     k = len(src)
-    P = k // G if G else 0
-    regular = bool(G and P * G == k and np.array_equal(groups, np.repeat(np.arange(G), P)))
+    P = _equal_groups(groups, G, k)
+    regular = P > 0
     if regular:                     # equal group sizes: sums over reshaped rows
 
         def gsum(a):
@@ -418,8 +428,8 @@ def solve_affine(src, dst, dst_normals, weights=None, *, groups=None, n_groups=N
     def gsum(a):
         return _group_sum(a, groups, G)
 
-    P = k // G if G else 0
-    if G and P * G == k and np.array_equal(groups, np.repeat(np.arange(G), P)):
+    P = _equal_groups(groups, G, k)
+    if P:
         # equal-size contiguous groups: batched matrix products, no (k, 12, 12) temporary
         gw = (g * wn[:, None]).reshape(G, P, 12)
         A = np.matmul(gw.transpose(0, 2, 1), g.reshape(G, P, 12))
