@@ -3,11 +3,11 @@
     OMP_NUM_THREADS=1 python benchmarks/prior_diagnostic.py [--scans 20] [--train 200]
         [--components 40] [--workers 2] [--json FILE]
 
-Our registration (``stages.register.register``, defaults) lays the scan's *surface*
-over the reference well (rays hit within ~0.2 mm of the surface), but a face is
-smooth: sliding the correspondence along the surface costs almost no distance, and
-the landmark stage's error is mostly such a tangential slide (DESIGN.md §4
-correspondence error). This script asks whether the scan's geometry could pin the
+Every valid vertex of our registration (``stages.register.register``, defaults) is
+a ray hit, so it lies on the scan's surface; but a face is smooth: sliding the
+correspondence along the surface costs almost no distance, and the correspondence
+error (DESIGN.md §4) is such a tangential slide, carried from the landmarks by the
+warp. This script asks whether the scan's geometry could pin the
 correspondence down given a good enough *prior* on faces.
 
 Each scan (realistic seed 1000: the registration benchmark's scans) is registered as
