@@ -4,7 +4,7 @@ Usage::
 
     python benchmarks/repair.py [--train 200] [--test 30] [--workers 2]
                                 [--model-source truth|registered|both] [--out benchmarks/out]
-                                [--scans 30] [--passes 2]
+                                [--scans 30] [--passes 2] [--components 15,30]
 
 Data: ``--train`` realistic synthetic scans (data_synth seeds 0..) give the model,
 ``--test`` further ones (seeds 100000..) the held-out faces. The model is built by
@@ -34,6 +34,8 @@ triangles, both mask kinds — written to PLY and repaired as ``mfm repair`` doe
 ``stages.applications.repair_scan``, joint prior, ``--passes``); how many register,
 and whole-face / missing-part RMS of the registered ones vs the truth, beside the
 two naive fills made from the registration's valid part.
+``--components``: the same repair rows with models of more components per region
+(the catalog's ``model.components``), beside the default c = 5.
 Fit: each full test scan is registered and fitted (``stages.applications.fit``, what
 ``mfm fit`` runs); mean per-vertex error of the reconstruction against the truth and
 the fit residual; and the fit of the true faces themselves (no registration error). Prints a table and one JSON line; writes OUT/repair.png (a
@@ -226,11 +228,14 @@ def end_to_end(model, prior_cov, ref, n, passes, tmp):
     return rows, example
 
 
-def build(faces, valid, ref):
+def build(faces, valid, ref, components=None):
+    """The model of faces (N, V, 3) mm with the catalog defaults (``components`` per
+    region if given)."""
     from pipeline import modelbuild as mb
     from stages.regions import regions_from_reference
 
-    return mb.build_from_arrays(faces, valid, regions_from_reference(ref), ref)
+    params = None if components is None else {**mb.DEFAULTS, "components": int(components)}
+    return mb.build_from_arrays(faces, valid, regions_from_reference(ref), ref, params)
 
 
 def joint_prior(result, faces, valid):
@@ -351,6 +356,9 @@ def main(argv=None):
     ap.add_argument("--scans", type=int, default=30,
                     help="cut scans repaired end to end (0: skip)")
     ap.add_argument("--passes", type=int, default=2)
+    ap.add_argument("--components", default="",
+                    help="comma-separated c per region: also repair with models of these "
+                         "many components (the main rows keep the catalog's c = 5)")
     ap.add_argument("--skip-masked", action="store_true",
                     help="only the end-to-end cut scans (model from the truth)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out"))
@@ -360,6 +368,7 @@ def main(argv=None):
     cache = os.path.join(a.out, "cache", registration_key())
     os.makedirs(cache, exist_ok=True)
     ref = load_reference()
+    sweep = [int(c) for c in a.components.split(",") if c.strip()]
     t0 = time.time()
     need_reg = a.model_source in ("registered", "both")
     train = load_scans(range(a.train), cache, a.workers, do_register=need_reg)
@@ -392,6 +401,10 @@ def main(argv=None):
         report[src] = rows
         if example is None:
             example = ex
+        for c in sweep:
+            res_c = build(faces, valid, ref, c)
+            rows_c, _ = evaluate(res_c["model"], joint_prior(res_c, faces, valid), tests, ref)
+            report.setdefault("components", {}).setdefault(str(c), {})[src] = rows_c
     if a.scans:
         import tempfile
 
@@ -419,6 +432,12 @@ def main(argv=None):
                   f"{100 * r['reduction_vs_better_naive']:.1f}% lower (diagonal prior "
                   f"{100 * r['reduction_vs_better_naive_diagonal']:.1f}%); beta median {r['beta_median_mm2']:.3g} mm^2; "
                   f"{r['cpu_s_per_repair']:.2f} CPU s/repair")
+        for c in sweep:
+            for kind in ("blobs", "patch"):
+                r = report["components"][str(c)][src][kind]
+                print(f"{src:<11}{kind:<7}{'c = ' + str(c):<14}{r['repair_joint']['whole_rms_mm']:>10.3f}"
+                      f"{r['repair_joint']['missing_rms_mm']:>13.3f}   "
+                      f"{100 * r['reduction_vs_better_naive']:.1f}% below the better naive fill")
         f = report[src]["fit"]
         print(f"{src:<11}fit of {f['n']} full registered test scans: reconstruction mean error "
               f"{f['reconstruction_mean_error_mm']:.3f} mm, fit residual RMS {f['residual_rms_mm']:.3f} mm; "
