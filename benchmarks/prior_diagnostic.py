@@ -16,7 +16,8 @@ similarity pose is fitted to the cleaned scan's surface: robust point-to-plane
 Gauss-Newton (Levenberg-Marquardt damped; nearest scan vertex and its normal,
 residuals truncated at 1 mm, pairs beyond 5 mm or on the scan border rejected, noise
 σ = 0.3 mm) with the Gaussian prior on w, started from our registration's pose. The
-fitted model face is compared with the truth vertex by vertex (covered vertices).
+fitted model face is compared with the truth vertex by vertex (covered vertices), and
+its landmark vertices with the true landmarks (inner 51).
 Three priors:
 
 - ``generator``: the synthetic generator's own 100 identity + 53 expression modes
@@ -171,6 +172,7 @@ def main(argv=None):
     for k in ("exact", "registered"):
         priors[k] = priors[k] + (np.ones(len(priors[k][1])),)
     errs = {k: [] for k in ("ours", *priors)}
+    lm_errs = {k: [] for k in errs}               # inner-51 landmark error (mm)
     per_scan = []
     for i in range(a.scans):
         scan = make_scan(scan_seed(SCAN_SEED, i), "realistic")
@@ -180,6 +182,7 @@ def main(argv=None):
         row = {"scan": i}
         e = np.linalg.norm(reg.registered - tv, axis=1)[cov & reg.valid]
         errs["ours"].append(e)
+        lm_errs["ours"].append(np.linalg.norm(reg.landmarks - scan.truth["landmarks"], axis=1)[17:])
         row["ours"] = float(np.median(e))
         for name, (mean, modes, prior) in priors.items():
             sf = SurfaceFit(reg.cleaned_vertices, reg.cleaned_faces, mean, modes, prior)
@@ -187,25 +190,30 @@ def main(argv=None):
             X = sf.face(*sf.fit(s, R, t, np.zeros(len(modes))))
             e = np.linalg.norm(X - tv, axis=1)[cov]
             errs[name].append(e)
+            lm_errs[name].append(np.linalg.norm(X[ref.landmarks] - scan.truth["landmarks"],
+                                                axis=1)[17:])
             row[name] = float(np.median(e))
         per_scan.append(row)
         print(f"scan {i:3d}: " + "  ".join(f"{k} {v:.2f}" for k, v in row.items() if k != "scan"),
               flush=True)
     out = {"scans": a.scans, "train": len(truth), "components": a.components,
            "seconds": time.time() - t0, "rows": {k: summary(v) for k, v in errs.items()},
+           "inner51_landmarks": {k: summary(v) for k, v in lm_errs.items()},
            "per_scan_median": per_scan}
     label = {"ours": "our registration (paper method + rim rules)",
              "generator": "surface fit, generator's own modes (oracle)",
              "exact": f"surface fit, PCA-{a.components} of {len(truth)} exact faces",
              "registered": f"surface fit, PCA-{a.components} of the same faces, registered"}
     print(f"\ncorrespondence error vs truth on {a.scans} realistic scans (mm)")
-    print(f"{'':52s}{'median':>8}{'mean':>8}{'p95':>8}")
+    print(f"{'':52s}{'corr median':>12}{'mean':>6}{'p95':>6}{'inner-51 lm median':>20}{'p95':>6}")
     for k, r in out["rows"].items():
-        print(f"{label[k]:52s}{r['median']:8.2f}{r['mean']:8.2f}{r['p95']:8.2f}")
+        q = out["inner51_landmarks"][k]
+        print(f"{label[k]:52s}{r['median']:12.2f}{r['mean']:6.2f}{r['p95']:6.2f}"
+              f"{q['median']:20.2f}{q['p95']:6.2f}")
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(out, fh, indent=1)
-    print(json.dumps(out["rows"]))
+    print(json.dumps({"corr": out["rows"], "inner51_landmarks": out["inner51_landmarks"]}))
 
 
 if __name__ == "__main__":
