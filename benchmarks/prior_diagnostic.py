@@ -66,15 +66,16 @@ MAX_DISTANCE = 5.0        # mm, pairs farther apart are rejected
 
 
 def pca_prior(faces, valid, reference, k):
-    """Mean (V, 3) and modes (k, V, 3) scaled by their standard deviation (w ~ N(0, I))
-    of faces (N, V, 3) mm after generalised Procrustes on their valid vertices."""
+    """(mean (V, 3), modes (k, V, 3) scaled by their standard deviation, prior (k,) ones:
+    w ~ N(0, I)) of faces (N, V, 3) mm after generalised Procrustes on their valid
+    vertices."""
     aligned, _ = generalized_procrustes(faces, valid, n_iter=3, reference=reference)
     mean = aligned.mean(0)
     X = (aligned - mean).reshape(len(aligned), -1)
     _, S, Vt = np.linalg.svd(X, full_matrices=False)
     k = min(k, len(S))
     sd = S[:k] / np.sqrt(len(aligned) - 1)
-    return mean, (Vt[:k] * sd[:, None]).reshape(k, -1, 3)
+    return mean, (Vt[:k] * sd[:, None]).reshape(k, -1, 3), np.ones(k)
 
 
 class SurfaceFit:
@@ -169,8 +170,6 @@ def main(argv=None):
         "exact": pca_prior(truth, np.ones(truth.shape[:2], bool), ref.vertices, a.components),
         "registered": pca_prior(registered, valid, ref.vertices, a.components),
     }
-    for k in ("exact", "registered"):
-        priors[k] = priors[k] + (np.ones(len(priors[k][1])),)
     errs = {k: [] for k in ("ours", *priors)}
     lm_errs = {k: [] for k in errs}               # inner-51 landmark error (mm)
     per_scan = []
