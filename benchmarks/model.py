@@ -46,9 +46,9 @@ _ICT = None
 def ict():
     global _ICT
     if _ICT is None:
-        from pipeline.reference import data_path
+        from data_synth.face import data_path as synth_data_path
 
-        with data_path("ict_synth_identity.npz").open("rb") as fh:
+        with synth_data_path("ict_synth_identity.npz").open("rb") as fh:
             d = np.load(fh)
             _ICT = d["neutral"][:V].astype(np.float64), d["identity_modes"][:, :V].astype(np.float64)
     return _ICT

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import defects as D
+from .ply import write_ply
 from .face import N_REF, apply_pose, load_ict, neutral_face, pose_matrix
 from .scanner import range_scan
 
@@ -245,8 +246,6 @@ def save_npz(path, arrays):
 
 def _write_one(args):
     out, profile, seed, index = args
-    from pipeline.io import write_ply
-
     sid = scan_id(profile, seed, index)
     s = make_scan(scan_seed(seed, index), profile)
     write_ply(os.path.join(out, "scans", f"{sid}.ply"), s.vertices, s.faces,
@@ -282,8 +281,10 @@ def write_database(out, n, seed=0, profile="realistic", progress=True, workers=1
         The manifest: scan_id, file, truth, profile, seed (per scan: pass it to
         :func:`make_scan`), defects, n_vertices, n_faces.
     """
+    import sys
+
     import pandas as pd
-    from pipeline.scheduler import Progress
+    from tqdm import tqdm
 
     _profile(profile)
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
@@ -294,9 +295,9 @@ def write_database(out, n, seed=0, profile="realistic", progress=True, workers=1
     for sub in ("scans", "truth"):
         os.makedirs(os.path.join(out, sub), exist_ok=True)
     jobs = [(out, profile, int(seed), i) for i in range(int(n))]
-    # a bar on a terminal, plain lines otherwise (the same display as `mfm build`)
-    bar = Progress(len(jobs), label=f"synth {profile}", enabled=None if progress else False,
-                   unit="scan")
+    tty = bool(getattr(sys.stderr, "isatty", lambda: False)())
+    bar = tqdm(total=len(jobs), desc=f"synth {profile}", unit="scan", file=sys.stderr,
+               disable=not progress, dynamic_ncols=tty, mininterval=0.1 if tty else 5.0)
     rows = []
     if workers and workers > 1 and len(jobs) > 1:
         from concurrent.futures import ProcessPoolExecutor

@@ -5,6 +5,7 @@
 before any pose.
 """
 from functools import lru_cache
+from importlib import resources
 
 import numpy as np
 
@@ -12,6 +13,11 @@ N_REF = 6706      # reference template = ICT vertices [0, N_REF)
 N_SYNTH = 11248   # face + head + neck surface scanned by data_synth
 N_IDENTITY = 100
 N_EXPRESSION = 53
+
+
+def data_path(name):
+    """Path of a file shipped in ``data_synth/data`` (ICT-derived, MIT: see NOTICE.md there)."""
+    return resources.files("data_synth").joinpath("data", name)
 
 
 @lru_cache(maxsize=None)
@@ -26,8 +32,6 @@ def load_ict():
         ``expression_modes`` (53, 33744) float64 mm, ``expression_names`` (53,) str,
         ``landmarks`` (68,) int64 vertex ids (Multi-PIE order).
     """
-    from pipeline.reference import data_path, load_reference
-
     with data_path("ict_synth_identity.npz").open("rb") as fh:
         d = np.load(fh)
         neutral = d["neutral"].astype(np.float64)
@@ -37,9 +41,10 @@ def load_ict():
         e = np.load(fh)
         names = e["names"]
         exm = e["expression_modes"].astype(np.float64).reshape(N_EXPRESSION, -1)
+    with data_path("ict_synth_landmarks.npz").open("rb") as fh:
+        landmarks = np.load(fh)["landmarks"].astype(np.int64)
     out = dict(neutral=neutral, faces=faces, identity_modes=idm, expression_modes=exm,
-               expression_names=names,
-               landmarks=np.asarray(load_reference().landmarks, np.int64))
+               expression_names=names, landmarks=landmarks)
     for a in out.values():
         a.setflags(write=False)
     return out

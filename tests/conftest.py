@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from pipeline.reference import data_path, load_reference
+from data_synth.face import data_path as synth_data_path
+from pipeline.reference import load_reference
 
 V = 6706
 
@@ -16,6 +17,6 @@ def ref():
 @pytest.fixture(scope="module")
 def ict():
     """(neutral (V,3), identity modes (100,V,3)) on the reference vertices, mm."""
-    with data_path("ict_synth_identity.npz").open("rb") as fh:
+    with synth_data_path("ict_synth_identity.npz").open("rb") as fh:
         d = np.load(fh)
         return d["neutral"][:V].astype(np.float64), d["identity_modes"][:, :V].astype(np.float64)

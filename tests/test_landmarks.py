@@ -4,7 +4,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.reference import data_path
+from data_synth.face import data_path as synth_data_path
 from stages import icp
 from stages.errors import ScanError
 from stages.landmarks import VERSION, LandmarkParams, LandmarkResult, find_landmarks
@@ -13,7 +13,7 @@ from stages.landmarks import VERSION, LandmarkParams, LandmarkResult, find_landm
 @pytest.fixture(scope="module")
 def ict():
     """All of ict_synth_identity.npz (neutral, faces, identity_modes; 11248 vertices)."""
-    with data_path("ict_synth_identity.npz").open("rb") as fh:
+    with synth_data_path("ict_synth_identity.npz").open("rb") as fh:
         d = np.load(fh)
         return {k: d[k].astype(np.float64 if k != "faces" else np.int64) for k in d.files}
 
@@ -239,7 +239,7 @@ def test_geodesic_patches_do_not_cross_the_mouth_or_eyes(ref):
     the upper inner lip's patch holds no lower-inner-lip vertex, while a ball of the
     same radius in space reaches across; from an upper lid to its lower lid the path
     goes round the eye corner."""
-    from stages.landmarks import _geodesic_from_landmarks, _patches
+    from stages.landmarks._local import _geodesic_from_landmarks, _patches
 
     rng = np.random.default_rng(0)
     geo = _geodesic_from_landmarks(ref, 20.0)
@@ -270,7 +270,7 @@ def test_two_sided_rank_rejects_a_shrunk_face(ref):
     much less (its own nose and eyes are not where the scan's are)."""
     from scipy.spatial import cKDTree
 
-    from stages.landmarks import _scan_side_fraction
+    from stages.landmarks._start import _scan_side_fraction
     from stages.mesh import boundary_vertices
 
     p = LandmarkParams()

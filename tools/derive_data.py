@@ -11,9 +11,10 @@ Writes (all in millimetres, float32 where large, compressed):
   normals, the 68 Multi-PIE landmark vertex indices and their names.
 - ``pipeline/data/ict_blendshapes.npz``: the 53 ARKit-style expression
   blendshapes restricted to the reference vertices (for ``mfm animate``).
-- ``pipeline/data/ict_synth_identity.npz`` / ``ict_synth_expression.npz``: neutral,
+- ``data_synth/data/ict_synth_identity.npz`` / ``ict_synth_expression.npz``: neutral,
   100 identity modes and 53 expression modes for ICT vertices [0, 11248)
-  (face, head, neck) and their triangles, for ``data_synth``.
+  (face, head, neck) and their triangles, and ``ict_synth_landmarks.npz`` (the 68
+  landmark ids), for ``data_synth``.
 
 The content is ICT's (MIT licence, see ``pipeline/data/LICENSE-ICT``); this
 script only selects, converts units and changes the file format.
@@ -55,6 +56,8 @@ def main(ict_dir):
     ict = Path(ict_dir)
     out = Path(__file__).resolve().parents[1] / "pipeline" / "data"
     out.mkdir(parents=True, exist_ok=True)
+    synth = Path(__file__).resolve().parents[1] / "data_synth" / "data"
+    synth.mkdir(parents=True, exist_ok=True)
     d = np.load(ict / "ict_face_model_light.npz")
     tri = d["triangles"].astype(np.int64)
     lm = d["landmarks_multipie68"].astype(np.int64)
@@ -80,14 +83,16 @@ def main(ict_dir):
                         modes=expr[:, :N_REF])
     syn_f = tri[(tri < N_SYNTH).all(1)].astype(np.int32)
     np.savez_compressed(
-        out / "ict_synth_identity.npz",
+        synth / "ict_synth_identity.npz",
         neutral=neutral[:N_SYNTH].astype(np.float32),
         faces=syn_f,
         identity_modes=(d["identity_modes"][:, :N_SYNTH] * CM_TO_MM).astype(np.float32),
     )
-    np.savez_compressed(out / "ict_synth_expression.npz", names=names,
+    np.savez_compressed(synth / "ict_synth_expression.npz", names=names,
                         expression_modes=expr[:, :N_SYNTH])
-    for f in sorted(out.glob("*.npz")):
+    np.savez_compressed(synth / "ict_synth_landmarks.npz", landmarks=lm,
+                        names=np.array(LANDMARK_NAMES))
+    for f in sorted(out.glob("*.npz")) + sorted(synth.glob("*.npz")):
         print(f"{f.name}: {f.stat().st_size / 1e6:.1f} MB")
 
 
