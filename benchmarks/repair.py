@@ -139,10 +139,10 @@ def rms(a, b):
 
 def naive_fills(model_mean, ref_v, meas, keep, rng):
     """(mean fill, TPS fill), both keeping the measured valid vertices (V, 3) mm."""
-    from stages.applications import apply_similarity, similarity
+    from stages.procrustes import apply_similarity, similarity_procrustes as similarity
     from stages.warp import apply_tps, fit_tps
 
-    mean = apply_similarity(similarity(model_mean[keep], meas[keep]), model_mean)
+    mean = apply_similarity(model_mean, *similarity(model_mean[keep], meas[keep]))
     vid = np.flatnonzero(keep)
     sub = vid[rng.choice(len(vid), min(300, len(vid)), replace=False)]
     tps = apply_tps(fit_tps(ref_v[sub], meas[sub], 0.0), ref_v)
@@ -311,7 +311,7 @@ def evaluate(model, prior_cov, tests, ref, rng_seed=0):
 
 
 def draw(example, ref, path):
-    from stages.applications import apply_similarity, similarity
+    from stages.procrustes import apply_similarity, similarity_procrustes as similarity
 
     faces, titles, values = [], [], []
     for kind, (truth, scan, rep, tps) in example.items():
@@ -321,7 +321,7 @@ def draw(example, ref, path):
                         (rep, f"repaired (RMS {rms(rep, truth):.2f} mm)", None),
                         (rep, "repair error", err),
                         (tps, f"TPS fill (RMS {rms(tps, truth):.2f} mm)", None)):
-            faces.append(apply_similarity(T, f))
+            faces.append(apply_similarity(f, *T))
             titles.append(t)
             values.append(v)
     import matplotlib

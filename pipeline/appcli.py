@@ -83,10 +83,10 @@ def register_file(path, units="mm", params=None):
 def to_reference_frame(face, reference_vertices):
     """A face (V, 3) moved by the similarity that best takes it onto the reference,
     for drawing in the reference's view (+z towards the viewer)."""
-    from stages.applications import apply_similarity, similarity
+    from stages.procrustes import apply_similarity, similarity_procrustes
 
     ok = np.isfinite(face).all(1)
-    return apply_similarity(similarity(face[ok], reference_vertices[ok]), face)
+    return apply_similarity(face, *similarity_procrustes(face[ok], reference_vertices[ok]))
 
 
 def draw_faces(path, faces, triangles, titles=None, values=None, ncols=None, size=2.4,

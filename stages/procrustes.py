@@ -51,6 +51,15 @@ def apply_similarity(points, s, R, t):
     return s * np.asarray(points, dtype=np.float64) @ np.asarray(R).T + np.asarray(t)
 
 
+def invert_similarity(s, R, t):
+    """The inverse (1/s, Rᵀ, −Rᵀt/s) of x' = s R x + t, so that
+    ``apply_similarity(apply_similarity(x, s, R, t), *invert_similarity(s, R, t)) ≈ x``.
+
+    s : float > 0; R : (3, 3) rotation; t : (3,) mm. Returns (s', R' (3, 3), t' (3,) mm)."""
+    R = np.asarray(R, dtype=np.float64)
+    return 1.0 / s, R.T, -(np.asarray(t, dtype=np.float64) @ R) / s
+
+
 def generalized_procrustes(faces, valid, n_iter=5, reference=None, tol=1e-6):
     """Generalised Procrustes (similarity) of N faces on their valid vertices.
 

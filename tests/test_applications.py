@@ -12,7 +12,7 @@ from pipeline.reference import load_blendshapes
 from stages import applications as A
 from stages import pca
 from stages.errors import InputError, ScanError
-from stages.procrustes import apply_similarity
+from stages.procrustes import apply_similarity, invert_similarity, similarity_procrustes
 from stages.regions import regions_from_reference
 
 from helpers import ict_faces, random_pose
@@ -84,13 +84,13 @@ def test_fit_equals_projecting_the_aligned_face(model, ict):
     scan = apply_similarity(face, *T)
     res = A.fit(model, scan)
     mean = model.mean_face()
-    direct = pca.project(model, apply_similarity(scan, *A.similarity(scan, mean)))
+    direct = pca.project(model, apply_similarity(scan, *similarity_procrustes(scan, mean)))
     assert np.max(np.abs(res.params - direct)) < 1e-6
     # reconstruction back in the scan frame: the pose is undone exactly
-    back = apply_similarity(pca.reconstruct(model, direct), *A.invert_similarity(res.transform))
+    back = apply_similarity(pca.reconstruct(model, direct), *invert_similarity(*res.transform))
     assert np.max(np.abs(res.reconstruction - back)) < 1e-6
     # a real fit: far closer to the face than the mean face is
-    mean_scan = apply_similarity(mean, *A.invert_similarity(res.transform))
+    mean_scan = apply_similarity(mean, *invert_similarity(*res.transform))
     assert res.rms < 0.6 * rms(mean_scan, scan)
     assert res.rms == pytest.approx(rms(res.reconstruction, scan), rel=1e-9)
     assert not res.filled.any() and res.variances.shape == res.params.shape
@@ -132,7 +132,7 @@ def test_repair_from_one_patch_keeps_it_and_guesses_the_rest(model, ref):
     keep = patch_mask(ref, rng)
     res = A.repair(model, np.where(keep[:, None], truth, np.nan), keep)
     mean = model.mean_face()
-    naive = apply_similarity(mean, *A.similarity(mean[keep], truth[keep]))
+    naive = apply_similarity(mean, *similarity_procrustes(mean[keep], truth[keep]))
     assert rms(res.vertices[keep], truth[keep]) < 0.05
     assert rms(res.vertices, truth) < 0.6 * rms(naive, truth)
 
@@ -146,7 +146,7 @@ def test_repair_beats_the_aligned_mean_on_new_faces(model, ict, ref):
         meas = truth + rng.normal(0, 0.2, truth.shape)
         res = A.repair(model, np.where(keep[:, None], meas, np.nan), keep)
         mean = model.mean_face()
-        fill = apply_similarity(mean, *A.similarity(mean[keep], meas[keep]))
+        fill = apply_similarity(mean, *similarity_procrustes(mean[keep], meas[keep]))
         ours.append(rms(res.vertices[~keep], truth[~keep]))
         naive.append(rms(fill[~keep], truth[~keep]))
         assert res.beta > 1e-2                                 # real faces need the prior
@@ -321,7 +321,7 @@ def test_cli_bad_input_one_line_exit_2(store, ref, tmp_path, capsys):
 
 def test_joint_prior_sampling_and_repair(model, ict, ref):
     faces = ict_faces(ict, 80, seed=21)
-    W = np.stack([pca.project(model, apply_similarity(f, *A.similarity(f, model.mean_face())))
+    W = np.stack([pca.project(model, apply_similarity(f, *similarity_procrustes(f, model.mean_face())))
                   for f in faces])
     C = A.parameter_covariance(W)
     assert C.shape == (W[0].size,) * 2 and np.allclose(C, C.T)

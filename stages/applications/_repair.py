@@ -1,130 +1,28 @@
-"""Applications of the model: fit, repair, animate, sample (DESIGN.md §2.7, paper §1).
+"""Repair of a defective registered face (DESIGN.md §2.7 repair): the regularised
+joint pose + shape fit w = (B_vᵀ B_v + β Σ⁻¹)⁻¹ B_vᵀ (m_v − φ_v) on the blended
+basis (:mod:`._basis`), β by spatial cross-validation, and the smooth transition
+from the measured part to the model face.
 
-All functions take arrays (mm) and a :class:`stages.pca.RegionalModel`; none does
-I/O. The model lives in the *model frame* (the reference frame its training faces
-were Procrustes-aligned to); a face in a scan's frame is brought there by a
-similarity transform fitted on its valid vertices, and results go back by its
-inverse.
-
-The blended reconstruction is affine in the parameters: with W (c, K) flattened
-as ``w = W.reshape(-1)`` (index i·K + k for component i of region k),
-
-    reconstruct(W) = φ + B w,        φ (V, 3) blended mean, B (3V, cK),
-
-so the repair of DESIGN.md §2.7, w = (B_vᵀ B_v + β Σ⁻¹)⁻¹ B_vᵀ (m_v − φ_v), is solved
-on the blended basis B (rows of the valid vertices), which for non-overlapping
-regions and Σ = diag(σ²) is exactly the per-region formula of
-:func:`stages.pca.project_partial`.
+For non-overlapping regions and Σ = diag(σ²) the fit is exactly the per-region
+formula of :func:`stages.pca.project_partial`.
 """
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
-from scipy.spatial import cKDTree
 
-from stages import pca
-from stages.errors import InputError, ScanError
-from stages.procrustes import apply_similarity as _apply_similarity, similarity_procrustes
+from stages.icp import rotation_from_vector
+from stages.errors import InputError
+from stages.mesh import vertex_normals
+from stages.nearest import KDTree
+from stages.warp import apply_tps, fit_tps
+from stages.procrustes import apply_similarity, invert_similarity, similarity_procrustes
 
-MIN_VALID = 30          # fewest valid vertices a fit/repair accepts
+from ._basis import MIN_VALID, _check_face, _rows, model_basis, prior_root
+
 BETA_GRID = np.logspace(-3, 4, 29)   # candidate β in mm² for cross-validation
 BETA_POSE_GRID = np.logspace(-2, 3.5, 12)   # candidate β (mm²) of the pose-refitting CV
 BETA_START = 1.0                     # β (mm²) of the first joint fit before cross-validation
-
-
-# ---------------------------------------------------------------------------
-# similarity transforms (x' = s · x Rᵀ + t)
-
-
-def similarity(source, target, weights=None):
-    """(s, R, t) with target ≈ s · source Rᵀ + t (:func:`stages.procrustes.similarity_procrustes`).
-
-    source, target : (n, 3) float, mm; weights : (n,) float, optional."""
-    s, R, t = similarity_procrustes(source, target, weights=weights)
-    return float(s), np.asarray(R, float), np.asarray(t, float)
-
-
-def apply_similarity(T, points):
-    """s · points Rᵀ + t for T = (s, R, t); points (n, 3) mm -> (n, 3) mm."""
-    return _apply_similarity(points, *T)
-
-
-def invert_similarity(T):
-    """The inverse (s, R, t) of T: x = (x' − t) R / s."""
-    s, R, t = T
-    return 1.0 / s, R.T, -(t @ R) / s
-
-
-# ---------------------------------------------------------------------------
-# the model as an affine map
-
-
-@dataclass(frozen=True, eq=False)
-class ModelBasis:
-    """The blended model as φ + B w (see module docstring).
-
-    Attributes
-    ----------
-    mean : (V, 3) float, mm          blended mean face φ
-    basis : (3V, cK) float           B, column i·K + k = reconstruct(e_ik) − φ
-    prior_sd : (cK,) float, mm       σ of each parameter (√ of the model variances)
-    shape : (c, K)
-    """
-
-    mean: np.ndarray
-    basis: np.ndarray
-    prior_sd: np.ndarray
-    shape: tuple
-
-
-def model_basis(model):
-    """The affine map W -> reconstruct(model, W) as a :class:`ModelBasis`.
-
-    Built from ``stages.pca.reconstruct`` itself (cK + 1 calls), so it follows the
-    model's blending exactly."""
-    c, K = model.n_components, model.n_regions
-    W = np.zeros((c, K))
-    mean = pca.reconstruct(model, W)
-    B = np.empty((mean.size, c * K))
-    for i in range(c):
-        for k in range(K):
-            W[i, k] = 1.0
-            B[:, i * K + k] = (pca.reconstruct(model, W) - mean).reshape(-1)
-            W[i, k] = 0.0
-    sd = np.sqrt(np.maximum(np.stack([np.asarray(v[:c], float) for v in model.variances],
-                                     axis=1), 0.0)).reshape(-1)
-    return ModelBasis(mean, B, sd, (c, K))
-
-
-def _prior_root(mb, prior_cov):
-    """L (cK, cK) with L Lᵀ = Σ (the prior covariance of w, mm²)."""
-    if prior_cov is None:
-        return np.diag(mb.prior_sd)
-    C = np.asarray(prior_cov, float)
-    n = mb.basis.shape[1]
-    if C.shape != (n, n):
-        raise ValueError(f"prior_cov must be ({n}, {n}), got {C.shape}")
-    ev, U = np.linalg.eigh(0.5 * (C + C.T))
-    return U * np.sqrt(np.maximum(ev, 0.0))
-
-
-def parameter_covariance(W):
-    """Sample covariance (cK, cK) mm² of training parameters W (n, c, K) (flattened i·K + k).
-
-    A joint prior for :func:`repair`: the regions' parameters are correlated (a wide
-    face has a wide chin), which the per-region variances alone do not say."""
-    W = np.asarray(W, float)
-    X = W.reshape(len(W), -1)
-    X = X - X.mean(0)
-    return X.T @ X / max(len(W) - 1, 1)
-
-
-# ---------------------------------------------------------------------------
-# regularised partial fit and the choice of β
-
-
-def _rows(vertex_ids):
-    return (3 * np.asarray(vertex_ids)[:, None] + np.arange(3)).reshape(-1)
 
 
 def _spatial_folds(points, n_folds, seed=0, n_iter=10):
@@ -133,11 +31,11 @@ def _spatial_folds(points, n_folds, seed=0, n_iter=10):
     n_folds = max(2, min(n_folds, len(points) // 5))
     centres = points[rng.choice(len(points), n_folds, replace=False)]
     for _ in range(n_iter):
-        lab = cKDTree(centres).query(points)[1]
+        lab = KDTree(centres).query(points)[1]
         for f in range(n_folds):
             if np.any(lab == f):
                 centres[f] = points[lab == f].mean(0)
-    return cKDTree(centres).query(points)[1]
+    return KDTree(centres).query(points)[1]
 
 
 def choose_beta(A, r, labels, betas=BETA_GRID):
@@ -245,8 +143,6 @@ def _field(kind, par, X, d, Y):
     if kind == "none":
         return np.zeros((len(Y), 3))
     if kind == "tps":
-        from stages.warp import apply_tps, fit_tps
-
         return apply_tps(fit_tps(X, X + d, par), Y) - Y
     K = _gauss(X, X, par) + GP_NOISE * np.eye(len(X))
     alpha = scipy.linalg.cho_solve(scipy.linalg.cho_factor(K, check_finite=False), d,
@@ -331,24 +227,6 @@ def _fold_models(phi, A, r, labels, beta):
     return out
 
 
-def _check_face(model, face, valid, what):
-    face = np.asarray(face, dtype=np.float64)
-    if face.shape != (model.n_vertices, 3):
-        raise InputError(f"{what} has shape {face.shape}; the model needs "
-                         f"({model.n_vertices}, 3) vertices on the reference topology")
-    if valid is None:
-        valid = np.ones(len(face), bool)
-    valid = np.asarray(valid, bool) & np.isfinite(face).all(axis=1)
-    if valid.shape != (model.n_vertices,):
-        raise InputError(f"valid mask has shape {valid.shape}, expected ({model.n_vertices},)")
-    n = int(valid.sum())
-    if n < MIN_VALID:
-        raise ScanError("fit", "too_little_data",
-                        f"only {n} valid face vertices ({100.0 * n / len(face):.1f}% of the "
-                        f"face); at least {MIN_VALID} are needed to fit the model")
-    return np.where(valid[:, None], face, 0.0), valid
-
-
 @dataclass(frozen=True, eq=False)
 class RepairResult:
     """Result of :func:`repair`.
@@ -383,15 +261,6 @@ def _skew_rows(q):
                       np.stack([-q[:, 1], q[:, 0], z], 1)], 1)
 
 
-def _rodrigues(w):
-    th = np.linalg.norm(w)
-    if th < 1e-15:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
-
-
 def _gauss_newton(phi, A, meas, beta, s, R, t, z, n_iter, tol=1e-7):
     """Joint pose + shape fit in the scan frame (Gauss-Newton).
 
@@ -423,7 +292,7 @@ def _gauss_newton(phi, A, meas, beta, s, R, t, z, n_iter, tol=1e-7):
         H[np.arange(7), np.arange(7)] *= 1 + 1e-9
         d = np.linalg.solve(H, g)
         t = t + d[0:3]
-        R = _rodrigues(d[3:6]) @ R
+        R = rotation_from_vector(d[3:6]) @ R
         s = s * np.exp(d[6])
         z = z + d[7:]
         if np.sqrt(np.mean(np.sum((J @ d).reshape(n, 3) ** 2, 1))) < tol:
@@ -469,7 +338,7 @@ def repair(model, registered, valid, *, beta=None, keep_measured=True, transitio
     """
     x, valid = _check_face(model, registered, valid, "registered face")
     mb = model_basis(model) if basis is None else basis
-    L = _prior_root(mb, prior_cov)
+    L = prior_root(mb, prior_cov)
     vid = np.flatnonzero(valid)
     rows = _rows(vid)
     Bv = mb.basis[rows] @ L
@@ -478,7 +347,7 @@ def repair(model, registered, valid, *, beta=None, keep_measured=True, transitio
     xv = x[valid]
     z = np.zeros(m)
     # model -> scan similarity (s, R, t); start: the mean face onto the valid part
-    s_, R, t = similarity(mb.mean[valid], xv)
+    s_, R, t = similarity_procrustes(mb.mean[valid], xv)
     cv = np.zeros(0)
     # β given: one joint fit. Otherwise start with a mild prior (BETA_START), then
     # alternate β by cross-validation at the current pose and the joint fit until β
@@ -486,7 +355,7 @@ def repair(model, registered, valid, *, beta=None, keep_measured=True, transitio
     b = BETA_START if beta is None else beta
     s_, R, t, z, it = _gauss_newton(mb.mean[valid], Bv, xv, b, s_, R, t, z, n_iter)
     for rnd in range(4 if (beta is None and cv_pose == "fixed") else 0):
-        aligned = apply_similarity(invert_similarity((s_, R, t)), x)
+        aligned = apply_similarity(x, *invert_similarity(s_, R, t))
         b_new, cv = choose_beta(Bv, (aligned - mb.mean)[valid].reshape(-1), labels)
         if rnd and b_new == b:
             break
@@ -497,11 +366,11 @@ def repair(model, registered, valid, *, beta=None, keep_measured=True, transitio
         b, cv = choose_beta_posed(mb.mean[valid], Bv, xv, labels, (s_, R, t, z))
         s_, R, t, z, k = _gauss_newton(mb.mean[valid], Bv, xv, b, s_, R, t, z, n_iter)
         it += k
-    T = invert_similarity((s_, R, t))
+    T = invert_similarity(s_, R, t)
     target = mb.mean + (mb.basis @ (L @ z)).reshape(-1, 3)
-    aligned = apply_similarity(T, x)
+    aligned = apply_similarity(x, *T)
     W = (L @ z).reshape(mb.shape)
-    model_scan = apply_similarity(invert_similarity(T), target)
+    model_scan = apply_similarity(target, s_, R, t)
     choice = "none"
     if keep_measured:
         res = np.where(valid[:, None], aligned - target, 0.0)
@@ -512,197 +381,10 @@ def repair(model, registered, valid, *, beta=None, keep_measured=True, transitio
             raise InputError(f"transition must be one of {', '.join(cands)}, not {transition!r}")
         field, choice, _ = residual_field(target, valid, res, labels, folds, cands[transition],
                                           seed=seed)
-        out = apply_similarity(invert_similarity(T), target + field)
+        out = apply_similarity(target + field, s_, R, t)
     else:
         out = model_scan
     return RepairResult(out, model_scan, W, float(b), cv, T, choice, it)
-
-
-# ---------------------------------------------------------------------------
-# fit
-
-
-@dataclass(frozen=True, eq=False)
-class FitResult:
-    """Result of :func:`fit`.
-
-    Attributes
-    ----------
-    params : (c, K) float, mm        W = [P_k⁺ (m_k − φ_k)] of the aligned face
-    variances : (c, K) float, mm²    the model's σ²_k beside them
-    reconstruction : (V, 3) float    model face φ + P w, blended, in the scan frame (mm)
-    aligned : (V, 3) float           the face that was projected (model frame, mm)
-    transform : (s, R, t)            similarity scan frame -> model frame
-    residual : (V,) float, mm        |reconstruction − registered| (NaN where invalid)
-    rms : float, mm                  RMS of residual over valid vertices
-    filled : (V,) bool               vertices filled by the model before projecting
-    """
-
-    params: np.ndarray
-    variances: np.ndarray
-    reconstruction: np.ndarray
-    aligned: np.ndarray
-    transform: tuple
-    residual: np.ndarray
-    rms: float
-    filled: np.ndarray
-
-
-def fit(model, registered, valid=None, *, basis=None, prior_cov=None):
-    """Fit the model to a registered face (paper §3; DESIGN.md §2.7 fit).
-
-    The face is similarity-aligned to the model mean on its valid vertices
-    (as the training faces were), missing vertices (if any) are filled by
-    :func:`repair` (the model itself, DESIGN.md §2.5.2), and the aligned face is
-    projected: W[:, k] = P_kᵀ (m_k − φ_k) (:func:`stages.pca.project`).
-    Reconstruction g_k = φ_k + P_k w_k, blended, is returned in the scan frame.
-
-    Parameters
-    ----------
-    model : RegionalModel
-    registered : (V, 3) float, mm, scan frame
-    valid : (V,) bool, optional (default: all finite vertices)
-    prior_cov : (cK, cK) float, optional, mm² — prior of the fill (see :func:`repair`)
-    Returns
-    -------
-    FitResult
-    """
-    x, valid = _check_face(model, registered, valid, "registered face")
-    mean = pca.reconstruct(model, np.zeros((model.n_components, model.n_regions)))
-    filled = ~valid
-    if filled.any():
-        rep = repair(model, x, valid, keep_measured=False, basis=basis, prior_cov=prior_cov)
-        x = np.where(valid[:, None], x, rep.model_face)
-    T = similarity(x[valid], mean[valid])
-    aligned = apply_similarity(T, x)
-    W = pca.project(model, aligned)
-    recon = apply_similarity(invert_similarity(T), pca.reconstruct(model, W))
-    res = np.linalg.norm(recon - np.asarray(registered, float), axis=1)
-    res[~valid] = np.nan
-    c = W.shape[0]
-    var = np.stack([np.asarray(v[:c], float) for v in model.variances], axis=1)
-    return FitResult(W, var, recon, aligned, T, res, float(np.sqrt(np.nanmean(res ** 2))),
-                     filled)
-
-
-# ---------------------------------------------------------------------------
-# animate
-
-
-def expression_weights(names, spec):
-    """Blendshape weight vector from {name: weight}.
-
-    Parameters
-    ----------
-    names : (E,) str       the blendshape names (53 ICT / ARKit-style)
-    spec : dict or iterable of (name, weight)
-    Returns
-    -------
-    (E,) float in [0, 1]
-    Raises
-    ------
-    InputError  unknown name (with the closest names), weight not in [0, 1]
-    """
-    import difflib
-
-    names = [str(n) for n in names]
-    index = {n: i for i, n in enumerate(names)}
-    lower = {n.lower(): n for n in names}
-    w = np.zeros(len(names))
-    items = spec.items() if isinstance(spec, dict) else spec
-    for name, weight in items:
-        key = index.get(name, index.get(lower.get(str(name).lower(), ""), None))
-        if key is None:
-            close = difflib.get_close_matches(str(name), names, n=3, cutoff=0.5)
-            hint = f" (did you mean {', '.join(close)}?)" if close else \
-                " (`mfm animate --list` names them)"
-            raise InputError(f"unknown expression {name!r}{hint}")
-        weight = float(weight)
-        if not (np.isfinite(weight) and 0.0 <= weight <= 1.0):
-            raise InputError(f"expression {name}: weight {weight:g} is outside [0, 1]")
-        w[key] = weight
-    return w
-
-
-def animate(face, reference_vertices, modes, weights):
-    """Apply expression blendshapes to a face on the reference topology.
-
-    face' = face + s · (Σ_j w_j D_j) Rᵀ, where D_j (V, 3) are the blendshape
-    displacements defined on the neutral reference and (s, R) the similarity
-    reference -> face (least squares over all vertices): the displacements are
-    scaled to the face's size and turned into its pose.
-
-    Parameters
-    ----------
-    face : (V, 3) float, mm
-    reference_vertices : (V, 3) float, mm
-    modes : (E, V, 3) float, mm
-    weights : (E,) float
-    Returns
-    -------
-    (V, 3) float, mm
-    """
-    face = np.asarray(face, float)
-    ref = np.asarray(reference_vertices, float)
-    if face.shape != ref.shape:
-        raise InputError(f"face has {len(face)} vertices; animate needs a face on the "
-                         f"reference topology ({len(ref)} vertices), e.g. from mfm fit")
-    w = np.asarray(weights, float).reshape(-1)
-    nz = np.flatnonzero(w)
-    if not len(nz):
-        return face.copy()
-    s, R, _ = similarity(ref, face)
-    disp = np.tensordot(w[nz], np.asarray(modes, float)[nz], axes=1)
-    return face + s * disp @ R.T
-
-
-# ---------------------------------------------------------------------------
-# sample
-
-
-def sample(model, n, seed=0, sigma=1.0, prior_cov=None, basis=None):
-    """Random faces from the model (DESIGN.md §2.7 sample).
-
-    W ~ N(0, σ² Σ) with Σ = diag(σ²_k) per region (or ``prior_cov``), face =
-    φ + B w (the blended reconstruction, model frame).
-
-    Parameters
-    ----------
-    n : int
-    seed : int or numpy Generator
-    sigma : float ≥ 0   scale of the standard deviations (0 = the mean face)
-    prior_cov : (cK, cK) float, optional, mm²
-    Returns
-    -------
-    faces : (n, V, 3) float, mm
-    params : (n, c, K) float, mm
-    """
-    if int(n) < 1:
-        raise InputError(f"n must be at least 1, got {n}")
-    if not (np.isfinite(sigma) and sigma >= 0):
-        raise InputError(f"sigma must be finite and >= 0, got {sigma}")
-    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    mb = model_basis(model) if basis is None else basis
-    L = _prior_root(mb, prior_cov)
-    z = rng.standard_normal((int(n), L.shape[1]))
-    w = sigma * z @ L.T
-    faces = mb.mean[None] + (w @ mb.basis.T).reshape(int(n), -1, 3)
-    return faces, w.reshape((int(n),) + mb.shape)
-
-
-# ---------------------------------------------------------------------------
-# repair of a partial scan: closest-point passes on the scan surface
-
-
-def vertex_normals(vertices, triangles):
-    """Unit area-weighted vertex normals (V, 3) of a mesh (vertices (V, 3) mm, triangles (m, 3))."""
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(triangles)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 def scan_correspondences(face, triangles, scan_points, max_distance=3.0, max_tangential=1.5):
@@ -725,7 +407,7 @@ def scan_correspondences(face, triangles, scan_points, max_distance=3.0, max_tan
     if len(pts) == 0:
         return np.full((V, 3), np.nan), np.zeros(V, bool)
     n = vertex_normals(face, triangles)
-    _, idx = cKDTree(pts).query(face)
+    _, idx = KDTree(pts).query(face)
     d = pts[idx] - face
     along = np.einsum("ij,ij->i", d, n)
     across = np.linalg.norm(d - along[:, None] * n, axis=1)

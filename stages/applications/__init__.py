@@ -1,0 +1,24 @@
+"""Applications of the model: fit, repair, animate, sample (DESIGN.md §2.7, paper §1).
+
+All functions take arrays (mm) and a :class:`stages.pca.RegionalModel`; none does
+I/O. The model lives in the *model frame* (the reference frame its training faces
+were Procrustes-aligned to); a face in a scan's frame is brought there by a
+similarity (s, R, t) — applied, inverted and estimated by :mod:`stages.procrustes`
+(``apply_similarity(points, s, R, t)``) — and results go back by its inverse.
+
+Private modules: ``_basis`` (the model as φ + B w and its prior), ``_fit``
+(projection fit), ``_repair`` (regularised fit of a defective face, β by
+cross-validation, transition measured → model), ``_animate``, ``_sample``.
+"""
+from ._animate import animate, expression_weights
+from ._basis import MIN_VALID, ModelBasis, model_basis, parameter_covariance, prior_root
+from ._fit import FitResult, fit
+from ._repair import (BETA_GRID, BETA_POSE_GRID, TRANSITIONS, RepairResult, choose_beta,
+                      choose_beta_posed, fit_partial, repair, repair_scan, residual_field,
+                      scan_correspondences)
+from ._sample import sample
+
+__all__ = ["MIN_VALID", "ModelBasis", "model_basis", "parameter_covariance", "prior_root",
+           "FitResult", "fit", "BETA_GRID", "BETA_POSE_GRID", "TRANSITIONS", "RepairResult",
+           "choose_beta", "choose_beta_posed", "fit_partial", "repair", "repair_scan",
+           "residual_field", "scan_correspondences", "animate", "expression_weights", "sample"]
