@@ -191,6 +191,21 @@ assert tuple(s.name for s in STAGES) == STAGE_NAMES
 
 # ----------------------------------------------------------------------------- the task
 
+def _file_hash(root, scan_id, path):
+    """Content hash of the scan file, cached in the scan group's attrs
+    (``file_cache``: stat key + hash, see ``fingerprint.cached_file_hash``): read
+    and hashed only when its size, mtime or inode (an object's ETag) changed.
+    The entry is a fact about the file, right whatever happens to the build."""
+    entry = st.scan_attrs(root, scan_id).get("file_cache")
+    digest, new = fp.cached_file_hash(path, entry)
+    if new is not None:
+        try:
+            st.update_scan_attrs(root, scan_id, file_cache=new)
+        except Exception:     # a read-only store: the hash is right, only not cached
+            pass
+    return digest
+
+
 def _check(ctx, root, scan_id, path, stage, upstream):
     """Fingerprint one (scan, stage) and compare with the store.
 
@@ -205,7 +220,7 @@ def _check(ctx, root, scan_id, path, stage, upstream):
     try:
         params = _params_dict(ctx.params(stage))
         if spec.name == "cleanup":
-            inputs = {"file": fp.hash_file(path), "units": ctx.units}
+            inputs = {"file": _file_hash(root, scan_id, path), "units": ctx.units}
         else:
             inputs = {u: upstream[u]["output_hash"] for u in spec.reads}
         if spec.uses_reference:
