@@ -22,6 +22,7 @@ COMMANDS = {
     "repair": "Repair a defective scan from its valid part with the model prior.",
     "animate": "Apply ICT expression blendshapes to a registered or model face.",
     "sample": "Draw random plausible faces from the model.",
+    "calibrate": "Move the reference's landmarks to where your annotators put them (REF.npz).",
     "report": "Write the data-quality report (HTML, CSV, Parquet) of a build.",
 }
 
