@@ -12,6 +12,17 @@ pitch +-15, roll +-10 degrees, translation +-500 mm, mild expressions on ~40% of
 scans) and ``hard`` (yaw +-45, pitch/roll +-20, scale +-15%, 10-28% of the face
 occluded plus holes, 2% spikes up to 25 mm, 2-5 fragments).
 
+Defect profiles (for fit/repair tests and benchmarks), each a realistic scan
+(pose, noise, holes, drop-outs, spikes, fragments as realistic) with: ``partial``
+only a disc around a random face point keeping 20-30% of the face (head and neck
+outside it gone too); ``half`` one side of the midline missing; ``lower`` mouth,
+chin and neck missing; ``upper`` eyes, brows, forehead and scalp missing
+(:func:`data_synth.defects.region_cut`); ``corrupt`` 80% of the face measured
+wrongly (smooth bumps up to 8 mm along the ray plus 1.5 mm noise), 20% (random
+discs) error-free. The truth says which reference vertices are measured correctly
+(``measured``) and carries the true surface (``surface_vertices`` and
+``surface_faces``).
+
 Note: the ICT surface has no eyeballs and the mouth is closed, so every scan has
 holes at the eye openings, and the inner-lip and eye-corner landmarks sit at
 scan borders.

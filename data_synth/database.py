@@ -10,7 +10,7 @@ import io
 import json
 import os
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -20,6 +20,7 @@ from .face import N_REF, apply_pose, load_ict, neutral_face, pose_matrix
 from .scanner import range_scan
 
 COVER_DISTANCE = 1.5   # mm: a reference vertex is covered when scan surface is this close
+SHARED_TRUTH = ("surface_faces",)   # truth arrays equal for every scan: not written per scan
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,12 @@ class Profile:
     expression_count: tuple = (1, 3)
     expression_weight: tuple = (0.1, 0.5)
     missing: tuple = (0.0, 0.0)        # fraction of face hits missing in total (occlusion tops up)
+    cut: str = ""                      # '', 'partial', 'half', 'lower', 'upper' (defects.region_cut)
+    cut_keep: tuple = (0.20, 0.30)     # 'partial': fraction of the reference vertices kept
+    corrupt: float = 0.0               # fraction of the face measured wrongly
+    corrupt_height: float = 8.0        # largest smooth bump along the ray, mm
+    corrupt_noise: float = 1.5         # extra range noise sigma on the corrupted part, mm
+    corrupt_bumps: tuple = (20, 30)    # number of bumps, inclusive range
 
 
 PROFILES = {
@@ -60,6 +67,12 @@ PROFILES = {
         fragments=(2, 5), fragment_size=(5, 14), expression_prob=0.5,
         expression_weight=(0.1, 0.6), missing=(0.1, 0.28)),
 }
+# defect profiles for fit/repair tests and benchmarks: the realistic scan (pose, noise,
+# holes, drop-outs, spikes, fragments) with part of the face cut away or measured wrongly
+for _name in D.CUT_REGIONS:
+    PROFILES[_name] = replace(PROFILES["realistic"], name=_name, cut=_name)
+PROFILES["corrupt"] = replace(PROFILES["realistic"], name="corrupt", corrupt=0.8)
+del _name
 
 
 @dataclass
@@ -75,10 +88,16 @@ class Scan:
     truth : dict
         ``reference_vertices`` (6706, 3) true places of the reference vertices
         in the scan frame; ``landmarks`` (68, 3); ``covered`` (6706,) bool
-        (scan surface within 1.5 mm, spikes and fragments excluded);
+        (scan surface within 1.5 mm, spikes, fragments and corrupted hits
+        excluded); ``measured`` (6706,) bool (the scan measures the vertex
+        correctly: covered and not in the corrupted part of the face);
+        ``surface_vertices`` (11248, 3) the true surface the scanner saw (posed
+        ICT face, head and neck, scan frame; ``[:6706]`` is ``reference_vertices``)
+        and ``surface_faces`` (22288, 3) int its triangles (the same read-only
+        array for every scan; not written per scan, :func:`load_truth` adds it);
         ``identity`` (100,); ``expression`` (53,); ``pose`` (4, 4) neutral
         frame -> scan frame (x' = s R x + t); ``units`` ``'mm'``;
-        ``vertex_kind`` (n,) int8 (0 surface, 1 spike, 2 fragment);
+        ``vertex_kind`` (n,) int8 (0 surface, 1 spike, 2 fragment, 3 corrupted);
         ``viewpoint`` (3,) the scanner position; ``defects`` JSON string.
     meta : dict
         ``profile``, ``seed``, ``n_vertices``, ``n_faces``, ``defects`` (one-line summary).
@@ -106,7 +125,7 @@ def make_scan(seed: int, profile: str = "realistic") -> Scan:
     ----------
     seed : int
         Non-negative; the same (seed, profile) gives the same scan.
-    profile : {'clean', 'realistic', 'hard'} or Profile
+    profile : str (a key of :data:`PROFILES`) or Profile
 
     Returns
     -------
@@ -131,7 +150,8 @@ def make_scan(seed: int, profile: str = "realistic") -> Scan:
     scale = 1.0 + (rng.uniform(-spec.scale, spec.scale) if spec.scale else 0.0)
     t = rng.uniform(-spec.translation, spec.translation, 3) if spec.translation else np.zeros(3)
     pose = pose_matrix(yaw, pitch, roll, scale, t)
-    posed = apply_pose(pose, neutral_face(identity, expression))
+    neutral = neutral_face(identity, expression)
+    posed = apply_pose(pose, neutral)
     viewpoint = t + [rng.uniform(-20, 20), rng.uniform(-20, 20), rng.uniform(700, 900)]
 
     raw = range_scan(posed, src_faces, viewpoint, target_points=spec.target_points)
@@ -140,9 +160,26 @@ def make_scan(seed: int, profile: str = "realistic") -> Scan:
     nearest_src = src_faces[raw.triangle, raw.barycentric.argmax(1)]
     face_hit = nearest_src < N_REF
     record = []
+    remove = np.zeros(n, bool)
+    corrupted_ref = np.zeros(N_REF, bool)
+
+    # --- defect profiles: part of the face cut away, or measured wrongly ---
+    if spec.cut:
+        visible = np.zeros(N_REF, bool)
+        hit_corners = src_faces[raw.triangle].ravel()
+        visible[hit_corners[hit_corners < N_REF]] = True
+        cut, rec = D.region_cut(spec.cut, neutral, ict["landmarks"], rng,
+                                keep_range=spec.cut_keep, n_ref=N_REF, visible=visible)
+        remove |= cut[nearest_src]
+        record.append(rec)
+    if spec.corrupt > 0:
+        corrupted_ref = ~D.clean_blobs(neutral[:N_REF], 1.0 - spec.corrupt, rng)
+        nb = int(rng.integers(spec.corrupt_bumps[0], spec.corrupt_bumps[1] + 1))
+        bump_centres = neutral[rng.choice(np.flatnonzero(corrupted_ref), nb, replace=False)]
 
     # --- missing data: dark-area drop-outs, hole blobs, occlusion (hard) ---
-    remove, rec = D.dark_dropouts(raw, src_faces, spec.dropout, rng)
+    drop, rec = D.dark_dropouts(raw, src_faces, spec.dropout, rng)
+    remove |= drop
     record += rec
     nh = int(rng.integers(spec.holes[0], spec.holes[1] + 1))
     hole, rec = D.hole_blobs(raw.points, np.flatnonzero(face_hit & ~remove), nh, rng,
@@ -160,11 +197,23 @@ def make_scan(seed: int, profile: str = "realistic") -> Scan:
     remap = np.cumsum(used) - 1
     faces = remap[faces]
     pts, dirs = raw.points[used], raw.directions[used]
+    src_used = nearest_src[used]
     face_frac_missing = 1.0 - (face_hit & used).sum() / max(face_hit.sum(), 1)
 
     # --- range noise, spikes ---
     pts = pts + dirs * rng.normal(0.0, spec.noise, (len(pts), 1))
     kind = np.zeros(len(pts), np.int8)
+    if spec.corrupt > 0:
+        # smooth bumps (a field over the neutral face, so they move with the face) plus
+        # heavy noise, along the ray, on every hit of the corrupted part of the face
+        wrong = (src_used < N_REF) & corrupted_ref[np.minimum(src_used, N_REF - 1)]
+        bump = D.smooth_bumps(neutral[src_used[wrong]], bump_centres, rng,
+                              height=spec.corrupt_height)
+        pts[wrong] += dirs[wrong] * (bump + rng.normal(0.0, spec.corrupt_noise, wrong.sum()))[:, None]
+        kind[wrong] = D.CORRUPT
+        record.append(dict(kind="corrupt", fraction_of_face=round(float(corrupted_ref.mean()), 4),
+                           bumps=nb, height_mm=spec.corrupt_height,
+                           noise_mm=spec.corrupt_noise, hits=int(wrong.sum())))
     if spec.spikes > 0:
         si, off = D.spikes(len(pts), spec.spikes, spec.spike_length, rng)
         pts[si] += dirs[si] * off[:, None]
@@ -187,10 +236,12 @@ def make_scan(seed: int, profile: str = "realistic") -> Scan:
     ref = posed[:N_REF]
     real = faces[(kind[faces] == D.SURFACE).all(1)]
     covered = D.within_distance(ref, vertices, real, COVER_DISTANCE)
+    measured = covered & ~corrupted_ref
     record.append(dict(kind="noise", sigma_mm=spec.noise))
     summary = _summary(record, expression, face_frac_missing)
     truth = dict(
         reference_vertices=ref, landmarks=ref[ict["landmarks"]], covered=covered,
+        measured=measured, surface_vertices=posed, surface_faces=src_faces,
         identity=identity, expression=expression, pose=pose, units="mm",
         vertex_kind=kind, viewpoint=np.asarray(viewpoint, np.float64),
         defects=json.dumps(record, sort_keys=True),
@@ -214,6 +265,12 @@ def _summary(record, expression, missing):
     parts.append(f"fragments={count.get('fragment', 0)}")
     if count.get("occlusion"):
         parts.append("occlusion=yes")
+    cut = [r["region"] for r in record if r["kind"] == "cut"]
+    if cut:
+        parts.append(f"cut={cut[0]}")
+    if count.get("corrupt"):
+        parts.append("corrupt=" + str([r["fraction_of_face"] for r in record
+                                        if r["kind"] == "corrupt"][0]))
     parts.append(f"face_missing={missing:.3f}")
     parts.append(f"expression={int(np.count_nonzero(expression))}")
     parts.append(f"noise={[r['sigma_mm'] for r in record if r['kind'] == 'noise'][0]}")
@@ -250,7 +307,8 @@ def _write_one(args):
     s = make_scan(scan_seed(seed, index), profile)
     write_ply(os.path.join(out, "scans", f"{sid}.ply"), s.vertices, s.faces,
               comment=f"mfm data_synth {sid} profile={profile} units=mm")
-    save_npz(os.path.join(out, "truth", f"{sid}.npz"), s.truth)
+    save_npz(os.path.join(out, "truth", f"{sid}.npz"),
+             {k: v for k, v in s.truth.items() if k not in SHARED_TRUTH})
     return dict(scan_id=sid, file=f"scans/{sid}.ply", truth=f"truth/{sid}.npz",
                 profile=profile, seed=s.meta["seed"], defects=s.meta["defects"],
                 n_vertices=s.meta["n_vertices"], n_faces=s.meta["n_faces"])
@@ -325,11 +383,14 @@ def load_truth(path):
     dict
         The arrays of :attr:`Scan.truth`; ``units`` as str and ``defects`` parsed
         from JSON into a list of dicts (``kind``: hole, dropout, occlusion,
-        spikes, fragment, noise).
+        spikes, fragment, noise, cut, corrupt); ``surface_faces`` (the triangles of
+        ``surface_vertices``, the same for every scan) from the package data.
     """
     with np.load(path, allow_pickle=False) as d:
         out = {k: d[k] for k in d.files}
     out["units"] = str(out["units"])
     if "defects" in out:
         out["defects"] = json.loads(str(out["defects"]))
+    if "surface_vertices" in out:
+        out["surface_faces"] = load_ict()["faces"]
     return out

@@ -12,7 +12,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.spatial import cKDTree
 
-SURFACE, SPIKE, FRAGMENT = 0, 1, 2
+SURFACE, SPIKE, FRAGMENT, CORRUPT = 0, 1, 2, 3
 
 # dark areas (scanner drop-outs) as landmark neighbourhoods on the ICT surface:
 # name -> (landmark ids spanning the area, base radius mm)
@@ -315,3 +315,127 @@ def within_distance(query, vertices, faces, radius, k=16):
     if len(amb):
         out[amb] = surface_distance(query[amb], vertices, faces, k=k) <= radius
     return out
+
+
+CUT_REGIONS = ("partial", "half", "lower", "upper")
+
+
+def region_cut(region, neutral, landmarks, rng, keep_range=(0.20, 0.30), n_ref=6706,
+               visible=None):
+    """Which ICT vertices a defect profile takes away, in the neutral frame.
+
+    ``partial``: everything outside a disc around a random visible face point
+    (a reference vertex within 45 mm of the nose tip) whose radius keeps a
+    fraction drawn from ``keep_range`` of the reference vertices, counting
+    the visible ones only — head and neck outside the disc go too; ``half``: the left or right of the midline
+    (the x of the nose bridge and tip landmarks 27-30), head included;
+    ``lower``: everything below the nose base (landmark 33) less 4 mm — mouth,
+    chin, neck; ``upper``: everything above the lower eyelids (landmarks 40,
+    41, 46, 47) less 4 mm — eyes, brows, forehead, scalp.
+
+    Parameters
+    ----------
+    region : {'partial', 'half', 'lower', 'upper'}
+    neutral : (N, 3) float
+        This scan's face/head/neck in the neutral frame (mm, +y up, +z out of the face).
+    landmarks : (68,) int
+        Landmark vertex ids.
+    rng : numpy.random.Generator
+    keep_range : (2,) float
+        ``partial``: fraction of the reference vertices kept.
+    n_ref : int
+        Number of reference (face) vertices, ICT vertices [0, n_ref).
+    visible : (n_ref,) bool, optional
+        Reference vertices the scanner sees (default all).
+
+    Returns
+    -------
+    removed : (N,) bool
+    record : dict
+    """
+    x = np.asarray(neutral, np.float64)
+    lm = x[np.asarray(landmarks)]
+    rec = dict(kind="cut", region=region)
+    if region == "partial":
+        ref = x[:n_ref]
+        vis = np.ones(n_ref, bool) if visible is None else np.asarray(visible, bool)
+        near = np.flatnonzero(vis & (np.linalg.norm(ref - lm[30], axis=1) < 45.0))
+        c = ref[near[rng.integers(len(near))]]
+        keep = rng.uniform(*keep_range)
+        d_vis = np.sort(np.linalg.norm(ref[vis] - c, axis=1))
+        radius = float(d_vis[min(int(round(keep * n_ref)), len(d_vis)) - 1])
+        removed = np.linalg.norm(x - c, axis=1) > radius
+        rec.update(centre=[round(float(v), 3) for v in c], radius_mm=round(radius, 2),
+                   keep=round(float(keep), 4))
+    elif region == "half":
+        side = 1.0 if rng.random() < 0.5 else -1.0
+        mid = float(lm[27:31, 0].mean())
+        removed = side * (x[:, 0] - mid) > 0
+        rec.update(side="left" if side > 0 else "right", midline_x_mm=round(mid, 3))
+    elif region == "lower":
+        y = float(lm[33, 1] - 4.0)
+        removed = x[:, 1] < y
+        rec.update(below_y_mm=round(y, 3))
+    elif region == "upper":
+        y = float(lm[[40, 41, 46, 47], 1].min() - 4.0)
+        removed = x[:, 1] > y
+        rec.update(above_y_mm=round(y, 3))
+    else:
+        raise ValueError(f"unknown cut region {region!r} (use one of {', '.join(CUT_REGIONS)})")
+    rec["removed_reference"] = round(float(removed[:n_ref].mean()), 4)
+    return removed, rec
+
+
+def clean_blobs(reference, fraction, rng, radius_range=(10.0, 20.0)):
+    """Reference vertices left error-free by ``corrupt``: random discs until
+    ``fraction`` of them are inside one.
+
+    Parameters
+    ----------
+    reference : (V, 3) float
+        Reference vertices (any frame, mm).
+    fraction : float
+    rng : numpy.random.Generator
+    radius_range : (2,) float, mm
+
+    Returns
+    -------
+    clean : (V,) bool
+    """
+    ref = np.asarray(reference, np.float64)
+    clean = np.zeros(len(ref), bool)
+    while clean.mean() < fraction:
+        c = ref[rng.integers(len(ref))]
+        clean |= np.linalg.norm(ref - c, axis=1) < rng.uniform(*radius_range)
+    return clean
+
+
+def smooth_bumps(points, centres, rng, height=8.0, sigma_range=(12.0, 25.0)):
+    """A smooth field of Gaussian bumps, |value| < ``height`` mm.
+
+    Each bump has amplitude ±U(height/2, height) and width σ ~ U(sigma_range);
+    their sum is bounded softly, f = height · tanh(Σ / height) (smooth, peaks
+    near ``height``; on a face with 20-30 bumps the median |f| is ~3.5 mm).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    centres : (k, 3) float
+        Bump centres.
+    rng : numpy.random.Generator
+    height : float
+        Bound of |displacement|, mm.
+    sigma_range : (2,) float
+        Bump widths, mm.
+
+    Returns
+    -------
+    (n,) float64, mm
+    """
+    p = np.asarray(points, np.float64)
+    c = np.asarray(centres, np.float64)
+    amp = rng.uniform(height / 2, height, len(c)) * rng.choice([-1.0, 1.0], len(c))
+    sig = rng.uniform(*sigma_range, len(c))
+    d2 = ((p[:, None, :] - c[None]) ** 2).sum(-1)
+    field = (amp * np.exp(-0.5 * d2 / sig ** 2)).sum(1)
+    return height * np.tanh(field / height)

@@ -6,7 +6,7 @@ import click
 
 from stages.errors import InputError
 
-PROFILE_NAMES = ("clean", "realistic", "hard")
+PROFILE_NAMES = ("clean", "realistic", "hard", "partial", "half", "lower", "upper", "corrupt")
 
 
 def _check_out(out):
@@ -32,7 +32,9 @@ def _check_out(out):
 @click.option("--profile", default="realistic", show_default=True,
               help="clean (frontal, noise only) | realistic (~35k points, holes, drop-outs, "
                    "spikes, fragments, pose, mild expressions) | hard (large pose, scale, "
-                   "up to 30% of the face missing, heavy spikes).")
+                   "up to 30% of the face missing, heavy spikes) | defect profiles, realistic "
+                   "plus: partial (20-30% of the face kept), half, lower, upper (one side, mouth "
+                   "and chin, or eyes and forehead missing), corrupt (80% of the face wrong).")
 @click.option("--preview", "preview", type=click.Path(dir_okay=False), default=None,
               help="Also write a PNG of the first few scans with their true landmarks.")
 @click.option("--workers", type=int, default=1, show_default=True,

@@ -268,3 +268,100 @@ def test_cli_writes_database_and_preview(tmp_path):
     png = (tmp_path / "p.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 50000
     assert "--profile" in run_mfm("--help").stdout
+
+
+# ---- defect profiles (issue 13): the truth says which reference vertices are measured ----
+
+DEFECT_SEEDS = {"partial": 4, "half": 1, "lower": 2, "upper": 3, "corrupt": 5}
+
+
+@pytest.fixture(scope="module")
+def defect_scans():
+    return {p: ds.make_scan(s, p) for p, s in DEFECT_SEEDS.items()}
+
+
+def _neutral_ref(scan):
+    """The true reference vertices mapped back to the neutral frame (6706, 3)."""
+    return apply_pose(np.linalg.inv(scan.truth["pose"]), scan.truth["reference_vertices"])
+
+
+@pytest.mark.parametrize("profile", list(DEFECT_SEEDS))
+def test_defect_truth_surface_and_measured(defect_scans, profile):
+    s = defect_scans[profile]
+    t = s.truth
+    sv, sf = t["surface_vertices"], t["surface_faces"]
+    assert sv.shape == (11248, 3) and sf.shape == (22288, 3) and sf.max() < len(sv)
+    np.testing.assert_array_equal(sv[:6706], t["reference_vertices"])
+    m = t["measured"]
+    assert m.dtype == bool and m.shape == (6706,) and not (m & ~t["covered"]).any()
+    # measured vertices lie on the scan's undisturbed surface, the others do not
+    d = surface_distance(t["reference_vertices"][m], s.vertices, real_faces(s))
+    assert np.percentile(d, 99) < 1.5
+
+
+def test_partial_keeps_a_disc_of_20_to_30_percent(defect_scans):
+    s = defect_scans["partial"]
+    (cut,) = records(s, "cut")
+    m = s.truth["measured"]
+    assert 0.12 < m.mean() < 0.32 and 0.2 <= cut["keep"] <= 0.3
+    r = np.linalg.norm(_neutral_ref(s)[m] - cut["centre"], axis=1)
+    assert r.max() < cut["radius_mm"] + 4.0
+    assert s.truth["vertex_kind"].size == len(s.vertices) < 12000
+
+
+@pytest.mark.parametrize("profile", ["half", "lower", "upper"])
+def test_cut_profiles_remove_their_part(defect_scans, profile):
+    s = defect_scans[profile]
+    (cut,) = records(s, "cut")
+    x = _neutral_ref(s)
+    m = s.truth["measured"]
+    assert m.mean() > 0.15
+    if profile == "half":
+        side = 1.0 if cut["side"] == "left" else -1.0
+        assert (side * (x[m, 0] - cut["midline_x_mm"]) < 4.0).all()   # border triangles
+        assert (side * (x[~m, 0] - cut["midline_x_mm"]) > 0).mean() > 0.6
+    elif profile == "lower":
+        assert (x[m, 1] > cut["below_y_mm"] - 4.0).all()
+        assert not m[LM[48:68]].any() and not m[LM[6:11]].any()     # mouth, chin
+    else:
+        assert (x[m, 1] < cut["above_y_mm"] + 4.0).all()
+        assert not m[LM[17:27]].any() and not m[LM[36:48]].any()    # brows, eyes
+        assert m[LM[48:55]].mean() > 0.5                             # the mouth stays
+
+
+def test_corrupt_profile_measures_80_percent_wrongly(defect_scans):
+    from data_synth.defects import CORRUPT
+
+    s = defect_scans["corrupt"]
+    (rec,) = records(s, "corrupt")
+    assert 0.7 <= rec["fraction_of_face"] <= 0.8
+    k = s.truth["vertex_kind"]
+    wrong = k == CORRUPT
+    assert wrong.sum() > 10000
+    d = surface_distance(s.vertices[wrong], s.truth["surface_vertices"], s.truth["surface_faces"])
+    assert np.percentile(d, 90) > 3.0 and d.max() < 8.0 + 6 * 1.5
+    ok = surface_distance(s.vertices[k == SURFACE][::20], s.truth["surface_vertices"],
+                          s.truth["surface_faces"])
+    assert np.median(ok) < 0.3
+    m = s.truth["measured"]
+    assert m.mean() < 0.3 and m.sum() > 300
+
+
+def test_defect_truth_file_round_trip_and_cli_profiles(tmp_path):
+    r = subprocess.run([MFM, "synth", str(tmp_path / "db"), "--n", "1", "--profile", "lower",
+                        "--no-progress"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    lt = ds.load_truth(tmp_path / "db" / "truth" / "lower-0-0000.npz")
+    s = ds.make_scan(ds.scan_seed(0, 0), "lower")
+    for key in ("measured", "surface_vertices"):
+        np.testing.assert_array_equal(lt[key], s.truth[key])
+    np.testing.assert_array_equal(lt["surface_faces"], load_ict()["faces"])
+    with np.load(tmp_path / "db" / "truth" / "lower-0-0000.npz") as d:
+        assert "surface_faces" not in d.files          # the triangles are stored once
+
+
+def test_data_synth_does_not_import_pipeline():
+    code = ("import sys, data_synth; data_synth.make_scan(0, 'clean'); "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'pipeline'))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr
