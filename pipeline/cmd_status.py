@@ -1,22 +1,24 @@
 """``mfm status``: one row per scan of a build."""
-import os
-
 import click
 
 
 def open_from(catalog, store, mode="r"):
-    """(catalog or None, root) from the command line's CATALOG and --store."""
-    from .catalog import DEFAULT_CATALOG, load_catalog
-    from .store import open_store
-    from stages.errors import InputError
+    """(catalog or None, root) from the command line's CATALOG and --store.
 
-    cat = None
-    if catalog is not None or store is None or os.path.isfile(DEFAULT_CATALOG):
+    - CATALOG given: that catalog (``--store`` replaces its store);
+    - ``--store`` alone: that store, and the catalog its last build recorded
+      (:func:`pipeline.status.store_catalog`; None for a store without one),
+      never the ``catalog.yaml`` of the current folder;
+    - neither: ``./catalog.yaml`` and its store."""
+    from .catalog import load_catalog
+    from .status import store_catalog
+    from .store import open_store
+
+    if catalog is not None or store is None:
         cat = load_catalog(catalog, overrides=dict(store=store))
-        store = cat["store"]
-    if store is None:
-        raise InputError("no store given (--store) and no catalog")
-    return cat, open_store(store, mode=mode)
+        return cat, open_store(cat["store"], mode=mode)
+    root = open_store(store, mode=mode)
+    return store_catalog(root, store), root
 
 
 @click.command("status")
@@ -25,9 +27,10 @@ def open_from(catalog, store, mode="r"):
               "(overrides the catalog's; without a catalog, the store alone).")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON list of rows.")
 def command(catalog, store, as_json):
-    """One row per scan of the build of CATALOG (default ./catalog.yaml): scan_id,
-    status (ok / failed / flagged / pending), the last stage done, the reason,
-    seconds per stage."""
+    """One row per scan of the build of CATALOG (default ./catalog.yaml), or of the
+    store --store alone (the scans it was built from, whatever the current folder):
+    scan_id, status (ok / failed / flagged / pending), the last stage done, the
+    reason, seconds per stage."""
     import json
 
     import pandas as pd

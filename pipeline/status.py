@@ -2,7 +2,14 @@
 
 Status of a scan: ``failed`` (a failure is recorded), ``flagged`` (registered,
 but ``scans/<id>.attrs['flags']`` is non-empty: written by the model/QC code),
-``ok`` (every stage committed) or ``pending`` (not finished yet)."""
+``ok`` (every stage committed) or ``pending`` (not finished yet).
+
+A store knows what it was built from: :func:`store_catalog` reads back the
+catalog the last build recorded in its root attrs (``catalog``, ``catalog_path``,
+``scans``), so ``mfm status/report/export/evaluate --store S`` describe S
+whatever folder they run from."""
+import os
+
 import numpy as np
 
 from . import store as st
@@ -42,13 +49,40 @@ def scan_row(root, scan_id):
     return row
 
 
+def store_catalog(root, store=None):
+    """The catalog the store's last build recorded (a :class:`pipeline.catalog.Catalog`
+    with ``from_store = True``), or None for a store without one.
+
+    ``store``: where the store is now (its ``store`` entry, which may have moved
+    since the build); ``path`` is the recorded catalog file, ``folder`` its
+    folder when that path is absolute (else None)."""
+    from .catalog import SECTIONS, Catalog
+
+    data = root.attrs.get("catalog")
+    if not isinstance(data, dict):
+        return None
+    data = {k: data.get(k) for k in SECTIONS}
+    for sec in ("database", "stages", "model", "quality", "scheduler"):
+        data[sec] = dict(data[sec] or {})
+    if store is not None:
+        data["store"] = os.fspath(store)
+    path = root.attrs.get("catalog_path")
+    folder = os.path.dirname(path) if isinstance(path, str) and os.path.isabs(path) else None
+    cat = Catalog(data, path=path, folder=folder)
+    cat.from_store = True
+    return cat
+
+
 def scan_table(root, catalog=None):
     """One row per scan: scan_id, status (ok/failed/flagged/pending), last_stage,
     reason, failed_stage, message, flags, path, seconds per stage, seconds_total.
 
     Rows come from the store, plus the files the build rejected (duplicate or
-    bad ids, from the store's ``rejected`` attrs) and, with a catalog, its scans
-    not in the store yet (``pending``). Returns a pandas DataFrame."""
+    bad ids, from the store's ``rejected`` attrs), plus ``pending`` rows: the
+    scans the store's last build was given (its ``scans`` attrs) that are not
+    in the store yet and, with a catalog from a file, that catalog's scans not
+    in the store (a catalog read back from the store by :func:`store_catalog`
+    adds nothing: its scans are the ``scans`` attrs). Returns a pandas DataFrame."""
     import pandas as pd
 
     rows = [scan_row(root, sid) for sid in st.list_scans(root)]
@@ -56,10 +90,14 @@ def scan_table(root, catalog=None):
         rows.append(dict(scan_id=rej["scan_id"], status="failed", last_stage=None,
                          reason=rej["reason"], failed_stage=rej.get("stage", "read"),
                          message=rej.get("message"), flags="", path=rej.get("path")))
-    if catalog is not None:
+    have = {r["scan_id"] for r in rows}
+    for sid in root.attrs.get("scans") or []:
+        if sid not in have:
+            rows.append(dict(scan_id=sid, status="pending", path=None, flags=""))
+            have.add(sid)
+    if catalog is not None and not getattr(catalog, "from_store", False):
         from .catalog import find_scans
 
-        have = {r["scan_id"] for r in rows}
         for sid, path, problem in find_scans(catalog):
             if sid not in have and problem is None:
                 rows.append(dict(scan_id=sid, status="pending", path=path, flags=""))

@@ -1,6 +1,7 @@
 """Cleanup stage (DESIGN.md §2.1): removals counted right, fragments and spikes
 dealt with, holes left open, inputs untouched, bad input rejected with a reason."""
 import json
+import os
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from pipeline.io import read_mesh
 from stages import cleanup as C
 from stages.errors import ScanError
 
-GLB = "tests/data/lee-perry-smith/LeePerrySmith.glb"
+GLB = os.path.join(os.path.dirname(__file__), "data", "lee-perry-smith", "LeePerrySmith.glb")
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,5 @@
 """Mesh I/O: formats round-trip, every bad file gets its own reason, never a hang."""
+import os
 
 import numpy as np
 import pytest
@@ -7,7 +8,7 @@ import trimesh
 from pipeline.io import read_mesh, units_scale, write_ply
 from stages.errors import ScanError
 
-GLB = "tests/data/lee-perry-smith/LeePerrySmith.glb"
+GLB = os.path.join(os.path.dirname(__file__), "data", "lee-perry-smith", "LeePerrySmith.glb")
 
 
 @pytest.fixture(scope="module")
