@@ -8,20 +8,30 @@ upstream tasks' small result dicts (status and content hashes): arrays travel
 through the store, never through the scheduler.
 """
 import dataclasses
+import importlib
+import json
 import os
 import socket
 import time
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
 
+from stages import landmarks as L
+from stages import warp as W
 from stages.errors import InputError, MfmError, ScanError
 
+from . import __version__ as code_version
 from . import fingerprint as fp
+from . import scheduler as sch
 from . import store as st
 from .catalog import STAGES as STAGE_NAMES, find_scans, registration_params
+from .modelbuild import build_model
+from .reference import data_path, load_reference
+from .report import apply_quality_flags, report_path, write_report
 
 
 # ----------------------------------------------------------------------------- context
@@ -45,13 +55,11 @@ class BuildContext:
 
 @lru_cache(maxsize=8)
 def _params_cached(key):
-    import json
     return registration_params(json.loads(key))
 
 
 @lru_cache(maxsize=8)
 def _open_cached(url, options_json):
-    import json
     return st.open_store(url, mode="a", storage_options=json.loads(options_json))
 
 
@@ -63,8 +71,6 @@ def task_store(ctx):
 @lru_cache(maxsize=1)
 def reference_hash():
     """Content hash of the shipped reference (what the stages see of it)."""
-    from .reference import data_path
-
     with data_path("reference.npz").open("rb") as fh:
         return fp.hash_bytes(fh.read())
 
@@ -110,18 +116,12 @@ def _run_cleanup(ctx, scan_id, path, inputs):
 
 
 def _run_landmarks(ctx, scan_id, path, inputs):
-    from stages import landmarks as L
-    from .reference import load_reference
-
     c = inputs["cleanup"]
     res = L.find_landmarks(c["vertices"], c["faces"], load_reference(), ctx.params("landmarks"))
     return _split(res)
 
 
 def _run_warp(ctx, scan_id, path, inputs):
-    from stages import warp as W
-    from .reference import load_reference
-
     ref = load_reference()
     lm = inputs["landmarks"]
     res = W.warp(inputs["cleanup"]["vertices"], lm["landmarks"], ref.landmark_points,
@@ -151,7 +151,6 @@ def _run_resample(ctx, scan_id, path, inputs):
 
 def _version(module):
     def get():
-        import importlib
         return str(importlib.import_module(module).VERSION)
     return get
 
@@ -294,8 +293,6 @@ def plan_scan(ctx, root, scan_id, path):
 def plan(ctx, root, scans, threads=8):
     """Split ``scans`` into up-to-date ones (``{(sid, stage): result}``) and those
     with work to do, checking fingerprints in the driver (threads: I/O bound)."""
-    from concurrent.futures import ThreadPoolExecutor
-
     with ThreadPoolExecutor(threads) as ex:
         plans = list(ex.map(lambda sp: plan_scan(ctx, root, *sp), scans))
     done, todo = {}, []
@@ -314,7 +311,7 @@ def build_graph(ctx, scans, token):
 
     ``scans``: list of (scan_id, path). Returns ``{(scan_id, stage): Delayed}``;
     keys are ``<stage>-<scan_id>-<token>`` so two builds never share a key."""
-    from dask import delayed
+    from dask import delayed  # lazy: `mfm status` imports this module, dask is slow to load
 
     tasks = {}
     for sid, path in scans:
@@ -355,18 +352,16 @@ def prepare_database(catalog, echo=print):
     scans = find_scans(catalog)
     syn = catalog["database"].get("synthesize_if_missing")
     if not scans and syn:
-        try:
+        try:  # lazy: only when the catalog asks for a synthetic database
             from data_synth import write_database
         except ImportError as exc:
             raise InputError(f"no scans match {catalog['database']['scans']!r} and the "
                              f"synthetic data generator is not available ({exc})")
         echo(f"mfm build: no scans at {catalog['database']['scans']}; writing {syn['n']} "
              f"synthetic {syn['profile']} scans to {syn['out']}")
-        from .scheduler import default_workers
-
         write_database(syn["out"], syn["n"], seed=syn["seed"], profile=syn["profile"],
                        progress=True,
-                       workers=min(default_workers(), max(1, syn["n"] // 8)))
+                       workers=min(sch.default_workers(), max(1, syn["n"] // 8)))
         scans = find_scans(catalog)
     if not scans:
         raise InputError(f"no scan files match {catalog['database']['scans']!r}")
@@ -381,8 +376,6 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
     catalog's scheduler. ``progress``: None = bar on a TTY, plain lines otherwise;
     False = silent. ``model=False`` stops after registration (no QC flags, no
     model); ``no_report`` skips the report."""
-    from . import scheduler as sch
-
     t0 = time.perf_counter()
     found = prepare_database(catalog, echo=echo)
     url = catalog["store"]
@@ -398,7 +391,6 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
     removed = [s for s in st.list_scans(root) if s not in ids]
     for s in removed:
         st.remove_scan(root, s)
-    from . import __version__ as code_version
     root.attrs.update(st._jsonable(dict(
         code_version=code_version, catalog_path=catalog.path,
         catalog={k: v for k, v in catalog.items()}, rejected=rejected,
@@ -434,33 +426,37 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
                           removed=removed, rejected=rejected, seconds=0.0, tasks=results)
         if model:
             # QC signals and flags first (the model leaves flagged scans out), then the model
-            _hook("pipeline.report", "apply_quality_flags", res, echo, root, catalog, sorted(ok))
-            res.model = _hook("pipeline.modelbuild", "build_model", res, echo,
+            _step(res, echo, "pipeline.report.apply_quality_flags", apply_quality_flags,
+                  root, catalog, sorted(ok))
+            res.model = _step(res, echo, "pipeline.modelbuild.build_model", build_model,
                               root, catalog, sorted(ok), runner.client)
     if not no_report:
-        out = catalog["quality"].get("report") or os.path.join(catalog.folder or ".",
-                                                                "report.html")  # as mfm report
-        res.report = _hook("pipeline.report", "write_report", res, echo, root, catalog, out)
+        # catalog quality.report, else beside the store (as mfm report)
+        res.report = _step(res, echo, "pipeline.report.write_report", _write_report,
+                           root, catalog, report_path(catalog))
     res.flagged = sorted(s for s in ok if st.scan_attrs(root, s).get("flags"))
     res.seconds = time.perf_counter() - t0
     return res
 
 
-def _hook(module, name, res, echo, *args):
-    """Call ``module.name(*args)`` if that module exists; errors become one line."""
-    import importlib
+def _write_report(root, catalog, out):
+    try:
+        return write_report(root, catalog, out)
+    except OSError as exc:      # a path the user gave (or the store's folder) not writable
+        raise InputError(f"cannot write the report to {str(out)!r}: {exc.strerror or exc}")
 
+
+def _step(res, echo, name, fn, *args):
+    """Run one step after the registration (QC flags, model, report): ``fn(*args)``.
+
+    An :class:`MfmError` is a condition of the data or of the user's input (too few
+    usable scans for a model, a report path that cannot be written): the scans'
+    registrations stay valid, so it is recorded in ``res.hook_errors`` and echoed as
+    one line, and the build goes on (``--strict`` makes it exit 1). Any other
+    exception is a bug in the step and propagates: the build fails with its traceback."""
     try:
-        mod = importlib.import_module(module)
-    except ModuleNotFoundError as exc:
-        if exc.name == module:
-            return None
-        raise
-    try:
-        return getattr(mod, name)(*args)
+        return fn(*args)
     except MfmError as exc:
-        res.hook_errors.append(f"{module}.{name}: {exc}")
-    except Exception as exc:
-        res.hook_errors.append(f"{module}.{name}: {type(exc).__name__}: {exc}")
-    echo(f"mfm build: {res.hook_errors[-1]}")
-    return None
+        res.hook_errors.append(f"{name}: {exc}")
+        echo(f"mfm build: {res.hook_errors[-1]}")
+        return None

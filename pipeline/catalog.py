@@ -5,10 +5,16 @@ parameters of every stage, the model and the quality checks.
 the catalog's folder. Any problem is one clear :class:`InputError`."""
 import glob
 import os
+from dataclasses import fields
+
+import yaml
 
 from stages.errors import InputError
+from stages.quality import QualityThresholds
+from stages.register import RegistrationParams
 
 from .io import MESH_SUFFIXES, UNITS_TO_MM
+from .modelbuild import model_params
 from .store import SCAN_ID_RE, is_url
 
 SECTIONS = ("database", "reference", "store", "scheduler", "stages", "model", "quality")
@@ -47,8 +53,6 @@ def load_catalog(path=None, overrides=None):
     ``overrides`` (dict of section -> value, e.g. ``{"store": url}``) replace the
     file's values before validation; relative override paths are resolved
     against the current directory, not the catalog's."""
-    import yaml
-
     path = os.fspath(path) if path is not None else DEFAULT_CATALOG
     if not os.path.isfile(path):
         raise InputError(f"no catalog file {path!r}")
@@ -186,38 +190,36 @@ def validate(data, folder=".", path=None, overrides=None):
             raise _err(where, "quality.report must be the report's HTML path")
         out["quality"]["report"] = _resolve(folder, rep)
     cat = Catalog(out, path=path, folder=folder)
-    # the model's and the report's own checks, when that code is there
-    for module, name in (("pipeline.modelbuild", "model_params"), ("pipeline.report",
-                                                                   "thresholds")):
-        check = _optional(module, name)
-        if check is not None:
-            try:
-                check(cat)
-            except InputError as exc:
-                raise _err(where, str(exc).removeprefix("catalog "))
+    # the model: and quality: sections against their parameter classes
+    # (pipeline.modelbuild.ModelParams, stages.quality.QualityThresholds)
+    for check in (model_params, quality_thresholds):
+        try:
+            check(cat)
+        except InputError as exc:
+            raise _err(where, str(exc).removeprefix("catalog "))
     return cat
 
 
-def _optional(module, name):
-    import importlib
-
+def quality_thresholds(catalog):
+    """:class:`stages.quality.QualityThresholds` of the catalog's ``quality:`` section
+    (its ``report`` path aside); InputError if a key is unknown or a value bad."""
+    q = {k: v for k, v in ((catalog or {}).get("quality") or {}).items() if k != "report"}
+    known = [f.name for f in fields(QualityThresholds)]
+    bad = sorted(set(q) - set(known))
+    if bad:
+        raise InputError(f"catalog quality: unknown quality threshold(s): {', '.join(bad)} "
+                         f"(known: {', '.join(known)}, report)")
     try:
-        return getattr(importlib.import_module(module), name)
-    except ModuleNotFoundError as exc:
-        if exc.name != module:
-            raise
-        return None
+        return QualityThresholds(**q)
+    except ValueError as exc:
+        raise InputError(f"catalog quality: {exc}")
 
 
 def registration_params(stages):
     """The four stage parameter objects from ``catalog['stages']`` (InputError if bad).
 
-    Returns a dict stage -> params object (``stages.register.RegistrationParams``
-    when it is available)."""
-    try:
-        from stages.register import RegistrationParams
-    except ImportError:  # registration code not landed yet: keep the raw dicts
-        return {s: dict(stages.get(s) or {}) for s in STAGES}
+    Returns a dict stage -> params object (the fields of
+    ``stages.register.RegistrationParams``)."""
     try:
         rp = RegistrationParams.from_dict(stages)
     except (ValueError, TypeError) as exc:

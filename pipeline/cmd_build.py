@@ -2,6 +2,10 @@
 then build the model and write the report."""
 import click
 
+from .build import build
+from .catalog import load_catalog
+from .report import report_outputs
+
 
 @click.command("build")
 @click.argument("catalog", required=False, type=click.Path(dir_okay=False))
@@ -16,7 +20,8 @@ import click
               help="Worker processes/threads (default: one per core).")
 @click.option("--strict", is_flag=True, help="Exit with status 1 when any scan failed or "
                                              "was flagged, or the model/report step failed.")
-@click.option("--no-report", is_flag=True, help="Do not write the data-quality report.")
+@click.option("--no-report", is_flag=True, help="Do not write the data-quality report "
+              "(default: catalog quality.report, else <store>.report.html beside the store).")
 @click.option("--quiet", "-q", is_flag=True, help="No progress display.")
 def command(catalog, scans, store, scheduler, workers, strict, no_report, quiet):
     """Build the database of CATALOG (default ./catalog.yaml) into its store.
@@ -26,10 +31,9 @@ def command(catalog, scans, store, scheduler, workers, strict, no_report, quiet)
     inputs, parameters and code version, so a rerun redoes only what changed. A
     scan that fails is recorded (see `mfm status`) and the build goes on. Ends
     with a one-line summary; exit status 0 unless --strict (1 when a scan failed
-    or was flagged) or the build cannot run (2)."""
-    from .build import build
-    from .catalog import load_catalog
-
+    or was flagged) or the build cannot run (2). The paths of the outputs (the
+    store; the report, by default beside the store, and its CSV / Parquet table) are
+    printed at the end."""
     cat = load_catalog(catalog, overrides=dict(scans=scans, store=store, scheduler=scheduler,
                                                workers=workers))
     res = build(cat, echo=lambda m: click.echo(m, err=True),
@@ -41,8 +45,11 @@ def command(catalog, scans, store, scheduler, workers, strict, no_report, quiet)
     if res.removed:
         click.echo(f"removed from the store: {len(res.removed)} scan(s) no longer in the "
                    "database", err=True)
+    click.echo(f"store: {cat['store']}", err=True)
     if res.report:
-        click.echo(f"report: {res.report}", err=True)
+        html, csv, parquet = report_outputs(res.report)
+        click.echo(f"report: {html}", err=True)
+        click.echo(f"report table: {csv}, {parquet}", err=True)
     click.echo(res.summary())
     if strict and (res.failed or res.rejected or res.flagged or res.hook_errors):
         return 1

@@ -1,6 +1,13 @@
 """``mfm evaluate``: compactness, generalisation and specificity of the build's model,
 regional (5 regions × c) beside a global PCA with the same number of parameters."""
+import json
+
 import click
+
+from stages.errors import InputError
+
+from .cmd_status import open_from
+from .modelbuild import evaluate_store, plot_evaluation
 
 
 @click.command("evaluate")
@@ -27,13 +34,6 @@ def command(catalog, store, as_json, png, out, c_max, test_fraction, samples):
     missing-vertex fills and both models are refitted on the training split (the stored
     model, fitted on all scans, only gives the regions and parameters); G is measured on
     each held-out face's valid vertices, the same for the regional and global model."""
-    import json
-
-    from stages.errors import InputError
-
-    from .cmd_status import open_from
-    from .modelbuild import evaluate_store, plot_evaluation
-
     _, root = open_from(catalog, store)
     res = evaluate_store(root, c_max=c_max, test_fraction=test_fraction, n_samples=samples)
     text = json.dumps(res, indent=1)

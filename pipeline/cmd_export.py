@@ -4,19 +4,22 @@ import os
 import click
 import numpy as np
 
+from stages.register import STAGES, Registration
+
+from .cmd_status import open_from
+from .modelbuild import export_model
+from .scheduler import Progress
+from .status import scan_table
+from .store import read_stage, stage_attrs
+
 
 def registration_from_store(root, scan_id):
     """The scan's :class:`stages.register.Registration` rebuilt from its store arrays."""
-    from stages.register import STAGES, Registration
-
-    from .store import read_stage
-
     c, ca = read_stage(root, scan_id, "cleanup", ["vertices", "faces"])
     lm, la = read_stage(root, scan_id, "landmarks")
     r, ra = read_stage(root, scan_id, "resample")
     secs = {s: float(a.get("seconds", np.nan)) for s, a in
             (("cleanup", ca), ("landmarks", la), ("resample", ra))}
-    from .store import stage_attrs
     secs["warp"] = float((stage_attrs(root, scan_id, "warp") or {}).get("seconds", np.nan))
     return Registration(
         registered=r["registered"], valid=r["valid"], triangle=r["triangle"],
@@ -30,9 +33,6 @@ def registration_from_store(root, scan_id):
 def export_registered(root, out, progress=None):
     """Write ``<out>/<scan_id>.npz`` (the keys of ``mfm register``'s registration.npz)
     for every finished (ok or flagged) scan; returns the ids written."""
-    from .scheduler import Progress
-    from .status import scan_table
-
     table = scan_table(root)
     ids = table.loc[table["status"].isin(["ok", "flagged"]), "scan_id"].tolist()
     os.makedirs(out, exist_ok=True)
@@ -57,19 +57,11 @@ def export_registered(root, out, progress=None):
               help="Output folder (created).")
 def command(catalog, store, what, out):
     """Export registered faces or the model from the build of CATALOG."""
-    from stages.errors import InputError
-
-    from .cmd_status import open_from
-
     _, root = open_from(catalog, store)
     if what == "registered":
         ids = export_registered(root, out)
         click.echo(f"wrote {len(ids)} registered face(s) to {out}")
         return 0
-    try:
-        from .modelbuild import export_model
-    except ImportError:
-        raise InputError("this mfm has no model code (pipeline.modelbuild)")
     written = export_model(root, out)
     click.echo(f"wrote the model to {out}" + (f" ({len(written)} files)"
                                                 if isinstance(written, (list, tuple)) else ""))

@@ -3,6 +3,12 @@ import os
 
 import click
 
+from stages.errors import InputError
+
+from .cmd_status import open_from
+from .report import apply_quality_flags, report_path, write_report
+from .store import list_scans, open_store
+
 
 @click.command("report")
 @click.argument("catalog", required=False, type=click.Path(dir_okay=False))
@@ -10,7 +16,8 @@ import click
               "(overrides the catalog's; without a catalog, the store alone).")
 @click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
               help="The HTML file to write; report.csv/.parquet go beside it "
-                   "[default: catalog quality.report, else report.html beside the catalog].")
+                   "[default: catalog quality.report, else <store>.report.html beside the store "
+                   "(data/faces.zarr -> data/faces.report.html)].")
 @click.option("--flags/--no-flags", "flags", default=True, show_default=True,
               help="First compute the QC signals and flags of scans whose stored signals are "
                    "missing or stale (thresholds: catalog quality:); writes to the store.")
@@ -19,21 +26,11 @@ def command(catalog, store, out, flags):
     one self-contained HTML file (summary, sortable per-scan table, histograms, the
     reference coloured by missing data, per-landmark residuals, failure reasons, model
     renders, thumbnails of failed and flagged scans), plus report.csv and report.parquet."""
-    from stages.errors import InputError
-
-    from .cmd_status import open_from
-    from .report import apply_quality_flags, write_report
-    from .store import list_scans
-
     cat, root = open_from(catalog, store, mode="r")   # never creates a store
     if flags:
-        from .store import open_store
-
         root = open_store(cat["store"] if cat is not None else store, mode="a")
     if out is None:
-        q = (cat or {}).get("quality") or {}
-        folder = (cat.folder if cat is not None else None) or "."
-        out = q.get("report") or os.path.join(folder, "report.html")
+        out = str(report_path(cat, None if cat is not None else store))
     if os.path.isdir(out):
         raise InputError(f"--out {out!r} is a folder; give the HTML file's path")
     if flags:

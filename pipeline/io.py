@@ -68,7 +68,7 @@ def read_mesh(path, units="mm"):
     ValueError
         Unknown ``units``.
     """
-    import trimesh
+    import trimesh  # lazy: ~5 s to import; catalog.py (every command) imports this module
 
     scale = units_scale(units)
     path = os.fspath(path)
@@ -202,7 +202,7 @@ def _ply_header(path):
 
 def _read_ply(path):
     """Strict PLY reader (trimesh's) with a size check that catches truncation."""
-    import trimesh
+    import trimesh  # lazy: ~5 s to import; catalog.py (every command) imports this module
 
     fmt, elements, offset = _ply_header(path)
     counts = {name: count for name, count, _ in elements}

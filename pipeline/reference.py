@@ -1,9 +1,12 @@
 """Loading the shipped reference template and ICT blendshapes (package data)."""
+import json
+import os
 from functools import lru_cache
 from importlib import resources
 
 import numpy as np
 
+from stages.errors import InputError
 from stages.reference import Reference
 
 
@@ -62,9 +65,6 @@ def save_reference(path, reference, **provenance):
     provenance : JSON-able values
         Stored as the ``provenance`` entry (e.g. how the landmarks were calibrated).
     """
-    import json
-    import os
-
     arrays = {k: np.asarray(getattr(reference, k)) for k in REFERENCE_ARRAYS}
     if reference.landmark_triangles is not None:
         arrays["landmark_triangles"] = np.asarray(reference.landmark_triangles, np.int64)
@@ -82,9 +82,6 @@ def read_reference(path):
     one for ``None`` / ``"builtin"``.
 
     Raises InputError (naming the file) for a missing or malformed file."""
-    from stages.errors import InputError
-    from stages.reference import Reference
-
     if path is None or str(path) == "builtin":
         return load_reference()
     try:

@@ -13,6 +13,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from stages.mesh import vertex_normals
+from stages.params import StageParams
 
 # reason codes written to a scan's ``flags`` (one per rule)
 REASONS = {
@@ -33,10 +34,58 @@ REMOVED_VERTEX_KINDS = ("duplicate_vertices", "unreferenced_vertices", "small_co
 
 
 @dataclass(frozen=True)
-class QualityThresholds:
-    """Bounds beyond which a registered scan is ``flagged`` (catalog ``quality:``).
+class QualityThresholds(StageParams):
+    """Bounds beyond which a registered scan is ``flagged`` (catalog ``quality:``;
+    DESIGN.md §2.6), and the parameters of the double-surface rays.
 
-    Lengths in mm, fractions in [0, 1], scale as a ratio to the reference.
+    Every value is a number (a numeric string is converted; ``ray_samples`` to int).
+
+    Attributes
+    ----------
+    min_coverage : float
+        Flag ``low_coverage`` when the fraction of reference vertices found on the
+        scan within ``coverage_distance`` along their normal is below this.
+    coverage_distance : float
+        Largest distance (mm) of a resampling hit that counts for the coverage.
+    min_fit_coverage : float
+        Flag ``low_coverage`` when the fraction of reference vertices placed by the
+        global landmark fit within ``fit_coverage_distance`` of the scan is below
+        this (needs no resampling).
+    fit_coverage_distance : float
+        Largest distance (mm) of a placed reference vertex to the scan for the fit
+        coverage.
+    max_landmark_median : float
+        Flag ``landmark_residual`` when the median per-landmark ICP residual (mm)
+        is above this.
+    max_landmark_worst : float
+        Flag ``landmark_residual`` when the worst per-landmark ICP residual (mm) is
+        above this (inactive while residuals are capped at ``landmarks.residual_cap``).
+    max_registration_residual : float
+        Flag ``registration_residual`` when the median |t| (mm) of the resampling
+        hits is above this.
+    max_double_surface : float
+        Flag ``double_surface`` when the share of normal lines meeting the scan
+        twice with the same facing is above this.
+    min_scale : float
+        Flag ``scale`` when the registered face's size over the reference's is
+        below this.
+    max_scale : float
+        Flag ``scale`` when that ratio is above this.
+    max_cleanup_removed : float
+        Flag ``cleanup_removed`` when cleanup removed more than this share of the
+        scan's vertices.
+    ray_reach : float
+        Double-surface rays: half-length (mm) of the line along each normal.
+    ray_gap : float
+        Double-surface rays: smallest distance (mm) of a second hit.
+    ray_max_angle : float
+        Double-surface rays: largest angle (degrees) between the normal and a hit's
+        normal to count as the same facing.
+    ray_frontal : float
+        Double-surface rays: only points whose normal · mean normal exceeds this
+        are tested.
+    ray_samples : int
+        Double-surface rays: at most this many points are tested.
     """
 
     min_coverage: float = 0.35
@@ -50,32 +99,22 @@ class QualityThresholds:
     min_scale: float = 0.75
     max_scale: float = 1.33
     max_cleanup_removed: float = 0.5
-    # parameters of the double-surface rays
     ray_reach: float = 80.0
     ray_gap: float = 5.0
     ray_max_angle: float = 45.0
     ray_frontal: float = 0.7
     ray_samples: int = 1500
 
-    @classmethod
-    def from_mapping(cls, mapping):
-        """Thresholds from a dict (the catalog's ``quality:`` section); unknown keys raise ValueError."""
-        mapping = dict(mapping or {})
-        known = {f.name: f for f in fields(cls)}
-        bad = sorted(set(mapping) - set(known))
-        if bad:
-            raise ValueError(f"unknown quality threshold(s): {', '.join(bad)} "
-                             f"(known: {', '.join(known)})")
-        out = {}
-        for k, v in mapping.items():
-            typ = int if known[k].type in (int, "int") else float
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            typ = int if f.type in (int, "int") else float
+            if isinstance(v, bool):
+                raise ValueError(f"quality threshold {f.name} must be a number, got {v!r}")
             try:
-                out[k] = typ(v)
+                object.__setattr__(self, f.name, typ(v))
             except (TypeError, ValueError):
-                raise ValueError(f"quality threshold {k} must be a number, got {v!r}")
-        return cls(**out)
-
-
+                raise ValueError(f"quality threshold {f.name} must be a number, got {v!r}")
 
 
 def double_surface_fraction(points, normals, scan_vertices, scan_faces, reach=80.0, gap=5.0,

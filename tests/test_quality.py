@@ -136,13 +136,16 @@ def test_flag_rules_on_constructed_signals():
 
 
 def test_thresholds_from_catalog_mapping():
-    th = QualityThresholds.from_mapping({"min_coverage": "0.7", "ray_samples": 200})
+    th = QualityThresholds.from_dict({"min_coverage": "0.7", "ray_samples": 200})
     assert th.min_coverage == 0.7 and th.ray_samples == 200 and isinstance(th.ray_samples, int)
-    assert QualityThresholds.from_mapping(None) == QualityThresholds()
-    with pytest.raises(ValueError, match="unknown quality threshold"):
-        QualityThresholds.from_mapping({"min_coverge": 0.5})
+    assert QualityThresholds.from_dict(None) == QualityThresholds()
+    assert QualityThresholds.from_dict(QualityThresholds().to_dict()) == QualityThresholds()
+    with pytest.raises(ValueError, match="unknown QualityThresholds parameter"):
+        QualityThresholds.from_dict({"min_coverge": 0.5})
     with pytest.raises(ValueError, match="must be a number"):
-        QualityThresholds.from_mapping({"min_coverage": "high"})
+        QualityThresholds.from_dict({"min_coverage": "high"})
+    with pytest.raises(ValueError, match="must be a number"):
+        QualityThresholds(max_scale=None)
 
 
 def test_inputs_not_mutated(ref):

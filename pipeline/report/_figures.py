@@ -1,0 +1,247 @@
+"""The report's figures (PNG bytes, matplotlib's object API; no pyplot state)."""
+import io
+import math
+import textwrap
+from collections import Counter
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from stages.pca import reconstruct
+
+
+def _png(fig, dpi=90):
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    return buf.getvalue()
+
+
+def _figure(w, h):
+    from matplotlib.figure import Figure  # lazy: matplotlib (~1 s) only when drawing
+
+    return Figure(figsize=(w, h))
+
+
+def _shade(vertices, faces, view=(0.0, 0.0, 1.0), light=(0.3, 0.4, 1.0)):
+    """(F,) Lambert shading in [0.25, 1] of triangles seen along +``view``."""
+    v = vertices[faces]
+    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    if np.median(n @ np.asarray(view)) < 0:
+        n = -n
+    light = np.asarray(light, float) / np.linalg.norm(light)
+    return 0.25 + 0.75 * np.clip(np.abs(n @ light), 0, 1)
+
+
+def draw_mesh(ax, vertices, faces, values=None, cmap="viridis", vmin=None, vmax=None,
+              base=(0.82, 0.82, 0.82)):
+    """Draw a mesh seen along -z (x right, y up): painter-sorted shaded triangles,
+    coloured by per-vertex ``values`` when given. Returns a ScalarMappable or None."""
+    import matplotlib as mpl  # lazy: matplotlib (~1 s) only when drawing
+    from matplotlib.collections import PolyCollection
+
+    v = np.asarray(vertices, float)
+    f = np.asarray(faces, np.int64)
+    f = f[np.isfinite(v[f]).all(axis=(1, 2))]
+    shade = _shade(v, f)
+    sm = None
+    if values is not None:
+        val = np.asarray(values, float)[f].mean(1)
+        norm = mpl.colors.Normalize(vmin=np.nanmin(val) if vmin is None else vmin,
+                                    vmax=np.nanmax(val) if vmax is None else vmax)
+        cm = mpl.colormaps[cmap]
+        rgb = cm(norm(val))[:, :3]
+        sm = mpl.cm.ScalarMappable(norm=norm, cmap=cm)
+    else:
+        rgb = np.tile(base, (len(f), 1))
+    rgb = np.clip(rgb * shade[:, None], 0, 1)
+    order = np.argsort(v[f][:, :, 2].mean(1))
+    pc = PolyCollection(v[f][order][:, :, :2], facecolors=rgb[order], edgecolors="none",
+                        antialiased=False)
+    ax.add_collection(pc)
+    ok = np.isfinite(v).all(1)
+    ax.set_xlim(v[ok, 0].min(), v[ok, 0].max())
+    ax.set_ylim(v[ok, 1].min(), v[ok, 1].max())
+    ax.set_aspect("equal")
+    ax.axis("off")
+    return sm
+
+
+def fig_histograms(df, th, p_threshold):
+    """Histograms of coverage, landmark residual and outlier p-value, thresholds drawn."""
+    fig = _figure(13, 3.2)
+    axes = fig.subplots(1, 3)
+    fig.subplots_adjust(wspace=0.3)
+    spec = [("supported", f"coverage (hits ≤ {th.coverage_distance:g} mm; all valid: dashed)",
+             [th.min_coverage], False),
+            ("landmark_median", "landmark residual, mm (median; worst: dashed)",
+             [th.max_landmark_median], False),
+            ("outlier_p", "model outlier p-value (χ², log10)", [p_threshold], True)]
+    for ax, (col, title, lines, logp) in zip(axes, spec):
+        x = df[col].dropna().to_numpy(float)
+        if logp:
+            x = np.log10(np.maximum(x, 1e-300))
+            lines = [math.log10(v) for v in lines]
+        if len(x):
+            ax.hist(x, bins=min(30, max(5, len(x) // 2)), color="#4c78a8")
+        else:
+            ax.text(0.5, 0.5, "no values", ha="center", transform=ax.transAxes)
+        if col == "supported":
+            w = df["coverage"].dropna().to_numpy(float)
+            if len(w):
+                ax.hist(w, bins=min(30, max(5, len(w) // 2)), histtype="step", color="#54a24b",
+                        ls="--")
+        if col == "landmark_median":
+            w = df["landmark_worst"].dropna().to_numpy(float)
+            if len(w):
+                ax.hist(w, bins=min(30, max(5, len(w) // 2)), histtype="step", color="#f58518",
+                        ls="--")
+            top = max([th.max_landmark_median] + ([w.max()] if len(w) else []) +
+                      ([x.max()] if len(x) else [])) * 1.15
+            if th.max_landmark_worst <= top:
+                ax.axvline(th.max_landmark_worst, color="#f58518", ls=":", lw=1.5)
+            else:
+                ax.text(0.02, 0.6, f"worst bound {th.max_landmark_worst:g} mm →", ha="left",
+                        va="top", fontsize=7, color="#f58518", transform=ax.transAxes)
+            ax.set_xlim(0, top)
+        for v in lines:
+            ax.axvline(v, color="#e45756", lw=2)
+        ax.set_title(title, fontsize=9)
+        ax.set_ylabel("scans")
+    return _png(fig)
+
+
+def fig_missing(reference, valid_rate):
+    """The reference coloured by the fraction of registered scans missing each vertex."""
+    fig = _figure(4.5, 5)
+    ax = fig.subplots()
+    sm = draw_mesh(ax, reference.vertices, reference.faces, 1.0 - valid_rate, cmap="magma_r",
+                   vmin=0.0, vmax=1.0)
+    fig.colorbar(sm, ax=ax, shrink=0.7, label="fraction of scans missing the vertex")
+    ax.set_title("where the scans are missing data", fontsize=9)
+    return _png(fig)
+
+
+def fig_landmarks(reference, residuals):
+    """Median residual of each landmark over scans, drawn on the reference."""
+    fig = _figure(4.5, 5)
+    ax = fig.subplots()
+    draw_mesh(ax, reference.vertices, reference.faces)
+    p = reference.landmark_points
+    med = np.nanmedian(residuals, axis=0)
+    sc = ax.scatter(p[:, 0], p[:, 1], c=med, cmap="plasma", s=28, edgecolors="k",
+                    linewidths=0.4, zorder=3)
+    fig.colorbar(sc, ax=ax, shrink=0.7, label="median landmark residual, mm")
+    ax.set_title("per-landmark residual (median over scans)", fontsize=9)
+    return _png(fig)
+
+
+def fig_failures(df):
+    """Failure reasons by stage (and QC flag reasons), as horizontal bars."""
+    c = Counter()
+    for _, r in df.iterrows():
+        parts = [p for p in r.reasons.split("; ") if p]
+        if r.status == "failed":          # "stage: reason" first, then QC flags that explain it
+            c[f"failed · {parts[0]}"] += 1
+            for p in parts[1:]:
+                c[f"failed, QC says · {p.split(':')[0]}"] += 1
+        elif r.status == "flagged":
+            for p in parts:
+                c[f"flagged · {p.split(':')[0]}"] += 1
+    fig = _figure(7, 0.6 + 0.35 * max(len(c), 1))
+    ax = fig.subplots()
+    if c:
+        labels, counts = zip(*sorted(c.items()))
+        colors = ["#e45756" if k.startswith("failed ·") else "#b279a2" if k.startswith("failed,")
+                  else "#f2a93b" for k in labels]
+        ax.barh(range(len(labels)), counts, color=colors)
+        ax.set_yticks(range(len(labels)), labels, fontsize=8)
+        ax.invert_yaxis()
+        ax.set_xlabel("scans")
+    else:
+        ax.text(0.5, 0.5, "no failed or flagged scans", ha="center", va="center",
+                transform=ax.transAxes)
+        ax.axis("off")
+    ax.set_title("failure (stage: reason) and flag reasons", fontsize=9)
+    return _png(fig)
+
+
+def fig_model(model, n_show=1):
+    """Mean face and ±3σ of the first component(s) of each region, coloured by the
+    displacement from the mean (mm)."""
+    K, c = model.n_regions, model.n_components
+    W0 = np.zeros((c, K))
+    mean = reconstruct(model, W0)
+    rows = []
+    for k in range(K):
+        for j in range(min(n_show, c)):
+            sd = float(np.sqrt(max(model.variances[k][j], 0.0)))
+            faces = []
+            for sgn in (-3, 3):
+                W = W0.copy()
+                W[j, k] = sgn * sd
+                faces.append(reconstruct(model, W))
+            rows.append((f"{model.region_names[k]} · PC{j + 1}", faces))
+    vmax = max([np.linalg.norm(f - mean, axis=1).max() for _, fs in rows for f in fs] + [1e-9])
+    fig = _figure(2.2 * 3, 2.5 * len(rows))
+    axes = np.atleast_2d(fig.subplots(len(rows), 3))
+    for i, (name, (lo, hi)) in enumerate(rows):
+        for ax, face, lab in zip(axes[i], (lo, mean, hi), ("−3σ", "mean", "+3σ")):
+            vals = None if face is mean else np.linalg.norm(face - mean, axis=1)
+            sm = draw_mesh(ax, face, model.faces, vals, cmap="viridis", vmin=0, vmax=vmax)
+            ax.set_title(f"{name} {lab}" if face is not mean else "mean", fontsize=8)
+    if sm is not None:
+        fig.colorbar(sm, ax=axes.ravel().tolist(), shrink=0.4, label="displacement from mean, mm")
+    return _png(fig, dpi=70)
+
+
+def _frontal(vertices, faces, landmarks, reference):
+    """Rotate a scan (and its landmarks) so that it is seen frontally: by the rotation
+    of the reference landmarks onto the scan's when landmarks exist, else by PCA
+    (height = largest spread, depth = smallest, facing the viewer)."""
+    v = np.asarray(vertices, float)
+    if landmarks is not None and np.isfinite(landmarks).all():
+        p = reference.landmark_points
+        q = np.asarray(landmarks, float)
+        R, _ = Rotation.align_vectors(p - p.mean(0), q - q.mean(0))
+        c = q.mean(0)
+        return R.apply(v - c), R.apply(q - c)
+    c = v.mean(0)
+    _, _, vt = np.linalg.svd(v[:: max(1, len(v) // 5000)] - c, full_matrices=False)
+    out = ((v - c) @ vt.T)[:, [1, 0, 2]]
+    f = np.asarray(faces, np.int64)
+    n = np.cross(out[f[:, 1]] - out[f[:, 0]], out[f[:, 2]] - out[f[:, 0]])
+    if np.sum(n[:, 2]) < 0:  # look at the side the surface faces (winding assumed outward)
+        out[:, 2] *= -1
+        out[:, 0] *= -1
+    return out, None
+
+
+def fig_thumbnail(vertices, faces, landmarks, reference, title, note=None):
+    """A small render of a scan with its landmarks (red); points only when it has no
+    faces; the ``note`` (e.g. the failure message) when there is nothing to draw."""
+    fig = _figure(2.6, 2.9)
+    ax = fig.subplots()
+    if vertices is None or len(vertices) == 0:
+        ax.text(0.5, 0.5, textwrap.fill(note or "no mesh", 28), ha="center", va="center",
+                fontsize=7, transform=ax.transAxes)
+        ax.axis("off")
+    elif faces is None or len(faces) == 0:
+        v = np.asarray(vertices, float)
+        v = v[:: max(1, len(v) // 20000)]
+        c = v.mean(0)
+        _, _, vt = np.linalg.svd(v - c, full_matrices=False)
+        p = (v - c) @ vt.T
+        ax.scatter(p[:, 1], p[:, 0], s=0.3, c=p[:, 2], cmap="gray")
+        ax.set_aspect("equal")
+        ax.axis("off")
+    else:
+        f = np.asarray(faces)
+        if len(f) > 60000:
+            f = f[np.random.default_rng(0).choice(len(f), 60000, replace=False)]
+        v, lm = _frontal(vertices, f, landmarks, reference)
+        draw_mesh(ax, v, f)
+        if lm is not None:
+            ax.scatter(lm[:, 0], lm[:, 1], s=5, c="#d62728", zorder=3)
+    ax.set_title("\n".join(textwrap.fill(t, 40) for t in title.split("\n")), fontsize=7)
+    return _png(fig, dpi=72)

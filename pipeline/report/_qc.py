@@ -1,0 +1,124 @@
+"""The QC step of the build: per-scan quality signals (``stages.quality``) and flags
+written to the store's scan attrs."""
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict
+
+import numpy as np
+
+from stages.quality import REASONS, REMOVED_VERTEX_KINDS, flag_reasons, quality_signals
+
+from .. import store as S
+from ..catalog import quality_thresholds
+from ..fingerprint import hash_params
+from ..modelbuild import ModelParams, model_params
+from ..reference import load_reference
+from ._schema import STAGES
+
+QC_VERSION = "2"
+#: the model's default χ² p-value threshold (:class:`pipeline.modelbuild.ModelParams`)
+DEFAULT_OUTLIER_P = ModelParams().outlier_p
+
+
+def thresholds(catalog):
+    """:class:`stages.quality.QualityThresholds` from the catalog's ``quality:`` section
+    (InputError if bad); :func:`pipeline.catalog.quality_thresholds`."""
+    return quality_thresholds(catalog)
+
+
+def outlier_threshold(catalog):
+    """The model's χ² p-value threshold (catalog ``model.outlier_p``), for the histogram."""
+    return model_params(catalog).outlier_p
+
+
+def _committed(root, scan_id, stage):
+    return S.stage_attrs(root, scan_id, stage) is not None
+
+
+def scan_quality(root, scan_id, th, reference=None):
+    """QC signals of one scan (dict) from its committed stages; None without a cleanup.
+
+    A scan whose registration failed after cleanup gets the signals of its cleaned scan
+    (double surface, cleanup removals), which may explain the failure."""
+    if not _committed(root, scan_id, "cleanup"):
+        return None
+    ref = reference if reference is not None else load_reference()
+    kw = {}
+    cl, ca = S.read_stage(root, scan_id, "cleanup")
+    kw.update(scan_vertices=cl.get("vertices"), scan_faces=cl.get("faces"))
+    kw["removed"] = _removed_counts(cl, ca)
+    kw["n_input_vertices"] = _input_vertices(ca, cl, kw["removed"])
+    if _committed(root, scan_id, "landmarks"):
+        lm, _ = S.read_stage(root, scan_id, "landmarks")
+        kw["landmark_residual"] = lm.get("residual")
+        if lm.get("affine") is not None and lm.get("rigid") is not None:
+            kw["global_transform"] = np.asarray(lm["affine"]) @ np.asarray(lm["rigid"])
+    if _committed(root, scan_id, "resample"):
+        res, _ = S.read_stage(root, scan_id, "resample")
+        kw.update(registered=res["registered"], valid=res["valid"],
+                  distance=res.get("distance"))
+    return quality_signals(reference_vertices=ref.vertices, reference_faces=ref.faces,
+                           thresholds=th, **kw)
+
+
+def _removed_counts(arrays, attrs):
+    """Cleanup removal counts from the stage's attrs (``removed`` dict) or arrays."""
+    r = attrs.get("removed")
+    if isinstance(r, dict):
+        return {k: int(v) for k, v in r.items() if isinstance(v, (int, float))}
+    out = {k[len("removed_"):]: int(np.asarray(v).sum()) for k, v in arrays.items()
+           if k.startswith("removed_")}
+    return out or None
+
+
+def _input_vertices(attrs, arrays, removed):
+    for key in ("n_vertices_read", "n_input_vertices"):
+        if isinstance(attrs.get(key), (int, float)) and attrs[key] > 0:
+            return int(attrs[key])
+    if "vertices" in arrays and removed is not None:  # kept + removed (splits add copies)
+        n = len(arrays["vertices"]) + sum(removed.get(k, 0) for k in REMOVED_VERTEX_KINDS
+                                          if k != "spikes")
+        return int(n - removed.get("nonmanifold_vertices", 0)) or None
+    return None
+
+
+def quality_fingerprint(root, scan_id, th):
+    """Hash of what a scan's QC signals depend on: its stage fingerprints and the thresholds."""
+    fps = {s: S.stage_fingerprint(root, scan_id, s) for s in STAGES}
+    return hash_params({"stages": fps, "thresholds": asdict(th), "version": QC_VERSION})
+
+
+def apply_quality_flags(root, catalog, scan_ids, force=False, workers=None):
+    """Compute the QC signals of each scan in ``scan_ids`` and store them.
+
+    Writes ``scans/<id>.attrs['quality']`` (dict of signals, with its fingerprint) and
+    ``attrs['flags']``: the QC reason codes of :func:`stages.quality.flag_reasons` replace
+    earlier QC codes; flags of others (e.g. the model's outlier flag) are kept. Registered
+    scans get every signal; a scan that failed after cleanup gets those of its cleaned scan
+    (its status stays ``failed``, the flags explain it); a scan without a committed cleanup
+    is skipped. A scan whose stored signals match its stages and the thresholds is not
+    recomputed unless ``force``. ``workers``: threads (default: the cores, at most 4).
+    Returns {scan_id: list of QC reasons} of the scans computed."""
+    th, ref = thresholds(catalog), load_reference()
+
+    def one(sid):
+        a = S.scan_attrs(root, sid)
+        if S.stage_fingerprint(root, sid, "cleanup") is None:
+            return None
+        key = quality_fingerprint(root, sid, th)
+        if not force and (a.get("quality") or {}).get("fingerprint") == key:
+            return None
+        sig = scan_quality(root, sid, th, ref)
+        reasons = flag_reasons(sig, th)
+        old = [f for f in (a.get("flags") or []) if f not in REASONS]
+        S.update_scan_attrs(root, sid, quality=dict(sig, fingerprint=key), flags=reasons + old)
+        return reasons
+
+    ids = list(scan_ids)
+    n = workers or min(4, os.cpu_count() or 1)
+    if n > 1 and len(ids) > 1:
+        with ThreadPoolExecutor(n) as ex:
+            done = list(ex.map(one, ids))
+    else:
+        done = [one(s) for s in ids]
+    return {s: r for s, r in zip(ids, done) if r is not None}

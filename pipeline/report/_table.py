@@ -1,0 +1,76 @@
+"""The per-scan table of the report (one row per scan, the columns of :data:`SCHEMA`)."""
+import math
+
+import numpy as np
+import pandas as pd
+
+from stages.quality import flag_reasons
+
+from .. import store as S
+from ._qc import quality_fingerprint, scan_quality, thresholds
+from ._schema import SCHEMA, STAGES
+
+
+def _num(v, lo=None):
+    if v is None or isinstance(v, bool) or not isinstance(v, (int, float)):
+        return np.nan
+    v = float(v)
+    if not math.isfinite(v) or (lo is not None and v < lo):
+        return np.nan
+    return v
+
+
+def scan_rows(root, catalog=None):
+    """The per-scan table (pandas.DataFrame, columns of :data:`SCHEMA`), one row per scan:
+    the rows of :func:`pipeline.status.scan_table` joined with the QC signals and the
+    model's outlier score stored in each scan's attrs. A scan that failed after cleanup
+    and has no up-to-date stored signals gets them computed here (not stored)."""
+    # lazy: pipeline.status imports pipeline.build, which imports this package
+    from ..status import scan_table
+
+    th = thresholds(catalog)
+    base = scan_table(root, catalog if catalog and "database" in catalog else None)
+    rows = []
+    for _, b in base.iterrows():
+        a = S.scan_attrs(root, b["scan_id"]) if b["status"] != "failed" or b["last_stage"] else {}
+        flags = b["flags"] if isinstance(b["flags"], str) else ""
+        if (b["status"] == "failed" and b["last_stage"] and
+                (a.get("quality") or {}).get("fingerprint") != quality_fingerprint(
+                    root, b["scan_id"], th)):
+            sig = scan_quality(root, b["scan_id"], th)
+            if sig is not None:
+                a = dict(a, quality=sig)
+                flags = "; ".join(flag_reasons(sig, th))
+        if b["status"] == "failed":
+            reasons = "; ".join(x for x in (f"{b['failed_stage'] or 'read'}: {b['reason']}",
+                                            flags) if x)
+        else:
+            reasons = flags
+        q = a.get("quality") or {}
+        row = dict(scan_id=b["scan_id"], status=b["status"],
+                   last_stage=b["last_stage"] if isinstance(b["last_stage"], str) else None,
+                   failed_stage=b["failed_stage"] if isinstance(b["failed_stage"], str) else None,
+                   reasons=reasons,
+                   message=b["message"] if isinstance(b["message"], str) else None,
+                   cleanup_removed=_num(q.get("cleanup_removed"), 0),
+                   cleanup_removed_fraction=_num(q.get("cleanup_removed_fraction")),
+                   coverage=_num(q.get("coverage")),
+                   supported=_num(q.get("supported")),
+                   fit_coverage=_num(q.get("fit_coverage")),
+                   landmark_median=_num(q.get("landmark_median")),
+                   landmark_worst=_num(q.get("landmark_worst")),
+                   worst_landmark=_num(q.get("landmark_worst_index"), 0),
+                   registration_residual=_num(q.get("registration_residual")),
+                   double_surface=_num(q.get("double_surface")),
+                   scale=_num(q.get("scale")),
+                   outlier_chi2=_num(a.get("outlier_chi2")),
+                   outlier_p=_num(a.get("outlier_p")))
+        for st in STAGES:
+            row[f"seconds_{st}"] = _num(b.get(f"seconds_{st}"), 0)
+        row["seconds_total"] = float(np.nansum([row[f"seconds_{st}"] for st in STAGES]))
+        rows.append(row)
+    df = pd.DataFrame(rows, columns=list(SCHEMA))
+    for col, rule in SCHEMA.items():
+        df[col] = df[col].astype(object if rule["kind"] == "str" else float)
+    df["reasons"] = df["reasons"].fillna("")
+    return df
