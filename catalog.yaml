@@ -152,3 +152,4 @@ quality:
   max_scale: 1.33
   max_cleanup_removed: 0.5     # share of the scan's vertices removed by cleanup
   # report: report.html        # where `mfm build` / `mfm report` write the report
+                               # (default: beside the store, store/mfm.report.html)
