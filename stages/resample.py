@@ -58,16 +58,16 @@ class ResampleParams(StageParams):
         Largest angle (degrees) between the hit triangle's normal and the
         reference normal.
     border_distance : float
-        mm. A vertex whose line misses the scan but which lies within this
-        distance of it (the rim of a hole or of the scan) takes the closest
-        point; 0 = rays only (the paper).
+        A vertex whose line misses the scan but which lies within this distance
+        (mm) of it (the rim of a hole or of the scan) takes the closest point;
+        0 = rays only (the paper).
     backface_distance : float
-        mm. A vertex without an agreeing hit but within this distance of an
+        A vertex without an agreeing hit but within this distance (mm) of an
         opposing surface (the reference vertex lies on the back of a thin sheet
         the scanner saw from the front: inner eyelid, inner lip) takes it; 0 =
         off (the paper).
     max_residual : float
-        mm. When the median |t| of the ray hits exceeds this, the warped scan
+        When the median |t| of the ray hits exceeds this (mm), the warped scan
         does not lie on the reference (wrong landmarks, not a face): the scan
         fails with ``poor_fit``. 0 disables the check.
     method : str
@@ -246,6 +246,135 @@ def _candidates(query_rows, nearest, starts, tri_ids):
 
 # ----------------------------------------------------------------------------- ray casting
 
+class _BestHits:
+    """The best hit found so far of each of V lines origins + t·normals (mutable state
+    of :func:`cast_normals`): face ``f`` (V,) int (-1 = none), signed ``t`` (V,) mm
+    (inf = none), barycentric ``b`` (V, 3), ``kind`` (V,) int8 (see :func:`cast_normals`)."""
+
+    def __init__(self, origins, normals, tri_all, fnormals, t_max, cos_min):
+        V = len(origins)
+        self.origins, self.normals, self.tri_all, self.fnormals = origins, normals, tri_all, fnormals
+        self.t_max, self.cos_min = t_max, cos_min
+        self.t = np.full(V, np.inf)
+        self.f = np.full(V, -1, np.int64)
+        self.b = np.zeros((V, 3))
+        self.kind = np.zeros(V, np.int8)
+
+    def consider(self, ray_idx, face_idx, facing=1.0, tlim=None, code=1, eps=1e-9, hits=None):
+        """Exact re-intersection of candidate (ray, face) pairs; keep the smallest |t| per ray.
+
+        facing = 1: the triangle's normal must agree with n; -1: oppose it. Hits
+        Embree reported get a small tolerance ``eps`` (float32 hits on an edge).
+        ``tlim`` (mm, default ``t_max``): largest |t|. ``hits``: the pairs' (t,
+        barycentric, ok) of :func:`_line_triangle`, if already computed. Returns t
+        of every pair."""
+        tlim = self.t_max if tlim is None else tlim
+        if len(ray_idx) == 0:
+            return np.zeros(0)
+        if hits is None:
+            hits = _line_triangle(self.origins[ray_idx], self.normals[ray_idx],
+                                  self.tri_all[face_idx], eps)
+        t_all, b, ok = hits
+        cosang = facing * np.einsum("ij,ij->i", self.fnormals[face_idx], self.normals[ray_idx])
+        ok = ok & (np.abs(t_all) <= tlim) & (cosang >= self.cos_min)
+        ray_idx, face_idx, t, b = ray_idx[ok], face_idx[ok], t_all[ok], b[ok]
+        if len(ray_idx) == 0:
+            return t_all
+        order = np.lexsort((np.abs(t), ray_idx))  # per ray, smallest |t| first
+        ray_idx, face_idx, t, b = ray_idx[order], face_idx[order], t[order], b[order]
+        first = np.r_[True, ray_idx[1:] != ray_idx[:-1]]
+        r, f, t, b = ray_idx[first], face_idx[first], t[first], b[first]
+        better = np.abs(t) < np.abs(self.t[r])
+        r, f, t, b = r[better], f[better], t[better], b[better]
+        self.t[r], self.f[r], self.b[r] = t, f, b
+        self.kind[r] = code
+        return t_all
+
+    def closest(self, rows, fcs, d, b, facing, dlim, code):
+        """Of the closest points (distance d, barycentric b) of candidate (ray, face)
+        pairs, the nearest within dlim (mm) with normal agreeing/opposing, for rays
+        still without a hit."""
+        if len(rows) == 0 or dlim <= 0:
+            return
+        keep = self.f[rows] < 0
+        rows, fcs, d, b = rows[keep], fcs[keep], d[keep], b[keep]
+        ok = (d <= dlim) & (facing * np.einsum("ij,ij->i", self.fnormals[fcs],
+                                               self.normals[rows]) >= self.cos_min)
+        rows, fcs, d, b = rows[ok], fcs[ok], d[ok], b[ok]
+        if len(rows) == 0:
+            return
+        order = np.lexsort((d, rows))
+        rows, fcs, b = rows[order], fcs[order], b[order]
+        first = np.r_[True, rows[1:] != rows[:-1]]
+        rows, fcs, b = rows[first], fcs[first], b[first]
+        pts = np.einsum("ij,ijk->ik", b, self.tri_all[fcs])
+        self.f[rows], self.b[rows] = fcs, b
+        self.t[rows] = np.einsum("ij,ij->i", pts - self.origins[rows], self.normals[rows])
+        self.kind[rows] = code
+
+
+def _embree_hits(best, intersector, origins, normals, t_max):
+    """Embree: first hits along +n and along -n from the origin; a hit rejected by its
+    normal is stepped over (re-cast from just beyond it) while |t| <= t_max. Updates
+    ``best``; returns every (ray, face) pair Embree reported ((k,) int each)."""
+    V = len(origins)
+    seen_r, seen_f = [], []
+    for sgn in (1.0, -1.0):
+        idx = np.arange(V)
+        o = origins
+        for _ in range(4):
+            if len(idx) == 0:
+                break
+            f = intersector.first_hits(o, sgn * normals[idx])
+            hit = f >= 0
+            idx, f = idx[hit], f[hit]
+            if len(idx) == 0:
+                break
+            seen_r.append(idx)
+            seen_f.append(f)
+            t = best.consider(idx, f, eps=1e-5)
+            again = (np.abs(t) < t_max) & (best.f[idx] != f)
+            idx, t = idx[again], t[again]
+            o = origins[idx] + (t + sgn * 1e-4)[:, None] * normals[idx]
+    ri = np.concatenate(seen_r) if seen_r else np.zeros(0, np.int64)
+    fi = np.concatenate(seen_f) if seen_f else np.zeros(0, np.int64)
+    return ri, fi
+
+
+def _exact_fallbacks(best, miss, embree_pairs, mesh_vertices, faces, tree, t_max,
+                     border_distance, backface_distance):
+    """For the lines ``miss`` (k,) without a hit: the exact test against the triangles
+    around the 6 scan vertices nearest to the origin (lines through an edge or a
+    vertex that Embree missed), then the back of a thin sheet and the rim rules.
+    Updates ``best``."""
+    origins, normals, tri_all = best.origins, best.normals, best.tri_all
+    ri, fi = embree_pairs
+    starts, tri_ids = _incident_triangles(faces, len(mesh_vertices))
+    k, n = min(6, len(mesh_vertices)), len(mesh_vertices)
+    lim = max(border_distance, backface_distance)      # reach of the rim rules
+    dist, nv = tree.query(origins[miss], k=k, distance_upper_bound=max(t_max, lim + 2.0))
+    dist, nv = dist.reshape(len(miss), k), nv.reshape(len(miss), k)
+    rows, fcs = _candidates(miss, np.where(dist <= t_max, nv, n), starts, tri_ids)
+    hits = _line_triangle(origins[rows], normals[rows], tri_all[fcs])
+    best.consider(rows, fcs, hits=hits)
+    # the back of a thin sheet (inner eyelid, inner lip) seen from the front
+    if backface_distance > 0:
+        sel = best.f[ri] < 0
+        best.consider(ri[sel], fi[sel], facing=-1.0, tlim=backface_distance, code=3, eps=1e-5)
+        open_ = best.f[rows] < 0
+        best.consider(rows[open_], fcs[open_], facing=-1.0, tlim=backface_distance, code=3,
+                      hits=tuple(a[open_] for a in hits))
+    # rims: the closest point on the triangles around the 4 nearest scan vertices
+    # within the rule's reach (+ 2 mm) of the origin
+    open_ = best.f[miss] < 0
+    if open_.any() and lim > 0:
+        near = np.where(dist[open_, :4] <= lim + 2.0, nv[open_, :4], n)
+        rows, fcs = _candidates(miss[open_], near, starts, tri_ids)
+        d, b = _closest_on_triangles(origins[rows], tri_all[fcs])
+        best.closest(rows, fcs, d, b, 1.0, border_distance, 2)
+        best.closest(rows, fcs, d, b, -1.0, backface_distance, 3)
+
+
 def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, border_distance=0.0,
                  backface_distance=0.0, intersector=None, tree=None, fnormals=None):
     """Nearest acceptable hit of the lines origins + t·normals, |t| ≤ t_max (DESIGN.md §2.4).
@@ -294,123 +423,22 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         0 no hit, 1 ray hit, 2 closest-point fallback at a rim, 3 back of a
         thin sheet.
     """
-    V = len(origins)
     if fnormals is None:
         fnormals, _ = face_normals(mesh_vertices, faces)
     if intersector is None:
         intersector = RayScene(mesh_vertices, faces)
     if tree is None:
         tree = KDTree(mesh_vertices)
-    cos_min = np.cos(np.deg2rad(max_angle))
-    tri_all = mesh_vertices[faces]
-
-    best_t = np.full(V, np.inf)
-    best_f = np.full(V, -1, np.int64)
-    best_b = np.zeros((V, 3))
-    kind = np.zeros(V, np.int8)
-
-    def consider(ray_idx, face_idx, facing=1.0, tlim=t_max, code=1, eps=1e-9, hits=None):
-        """Exact re-intersection of candidate (ray, face) pairs; keep the smallest |t| per ray.
-
-        facing = 1: the triangle's normal must agree with n; -1: oppose it. Hits
-        Embree reported get a small tolerance ``eps`` (float32 hits on an edge).
-        ``hits``: the pairs' (t, barycentric, ok) of :func:`_line_triangle`, if
-        already computed. Returns t of every pair."""
-        if len(ray_idx) == 0:
-            return np.zeros(0)
-        if hits is None:
-            hits = _line_triangle(origins[ray_idx], normals[ray_idx], tri_all[face_idx], eps)
-        t_all, b, ok = hits
-        cosang = facing * np.einsum("ij,ij->i", fnormals[face_idx], normals[ray_idx])
-        ok = ok & (np.abs(t_all) <= tlim) & (cosang >= cos_min)
-        ray_idx, face_idx, t, b = ray_idx[ok], face_idx[ok], t_all[ok], b[ok]
-        if len(ray_idx) == 0:
-            return t_all
-        order = np.lexsort((np.abs(t), ray_idx))  # per ray, smallest |t| first
-        ray_idx, face_idx, t, b = ray_idx[order], face_idx[order], t[order], b[order]
-        first = np.r_[True, ray_idx[1:] != ray_idx[:-1]]
-        r, f, t, b = ray_idx[first], face_idx[first], t[first], b[first]
-        better = np.abs(t) < np.abs(best_t[r])
-        r, f, t, b = r[better], f[better], t[better], b[better]
-        best_t[r], best_f[r], best_b[r] = t, f, b
-        kind[r] = code
-        return t_all
-
-    def closest(rows, fcs, d, b, facing, dlim, code):
-        """Of the closest points (distance d, barycentric b) of candidate (ray, face)
-        pairs, the nearest within dlim (mm) with normal agreeing/opposing, for rays
-        still without a hit."""
-        if len(rows) == 0 or dlim <= 0:
-            return
-        keep = best_f[rows] < 0
-        rows, fcs, d, b = rows[keep], fcs[keep], d[keep], b[keep]
-        ok = (d <= dlim) & (facing * np.einsum("ij,ij->i", fnormals[fcs], normals[rows]) >= cos_min)
-        rows, fcs, d, b = rows[ok], fcs[ok], d[ok], b[ok]
-        if len(rows) == 0:
-            return
-        order = np.lexsort((d, rows))
-        rows, fcs, b = rows[order], fcs[order], b[order]
-        first = np.r_[True, rows[1:] != rows[:-1]]
-        rows, fcs, b = rows[first], fcs[first], b[first]
-        pts = np.einsum("ij,ijk->ik", b, tri_all[fcs])
-        best_f[rows], best_b[rows] = fcs, b
-        best_t[rows] = np.einsum("ij,ij->i", pts - origins[rows], normals[rows])
-        kind[rows] = code
-
-    # Embree: first hits along +n and along -n from the origin; a hit rejected by
-    # its normal is stepped over (re-cast from just beyond it) while |t| <= t_max
-    seen_r, seen_f = [], []
-    for sgn in (1.0, -1.0):
-        idx = np.arange(V)
-        o = origins
-        for _ in range(4):
-            if len(idx) == 0:
-                break
-            f = intersector.first_hits(o, sgn * normals[idx])
-            hit = f >= 0
-            idx, f = idx[hit], f[hit]
-            if len(idx) == 0:
-                break
-            seen_r.append(idx)
-            seen_f.append(f)
-            t = consider(idx, f, eps=1e-5)
-            again = (np.abs(t) < t_max) & (best_f[idx] != f)
-            idx, t = idx[again], t[again]
-            o = origins[idx] + (t + sgn * 1e-4)[:, None] * normals[idx]
-    ri = np.concatenate(seen_r) if seen_r else np.zeros(0, np.int64)
-    fi = np.concatenate(seen_f) if seen_f else np.zeros(0, np.int64)
-
-    miss = np.flatnonzero(best_f < 0)
+    best = _BestHits(origins, normals, mesh_vertices[faces], fnormals, t_max,
+                     np.cos(np.deg2rad(max_angle)))
+    embree_pairs = _embree_hits(best, intersector, origins, normals, t_max)
+    miss = np.flatnonzero(best.f < 0)
     if len(miss):
-        # lines through an edge or a vertex that Embree missed: exact test against
-        # the triangles around the 6 scan vertices nearest to the origin
-        starts, tri_ids = _incident_triangles(faces, len(mesh_vertices))
-        k, n = min(6, len(mesh_vertices)), len(mesh_vertices)
-        lim = max(border_distance, backface_distance)      # reach of the rim rules
-        dist, nv = tree.query(origins[miss], k=k, distance_upper_bound=max(t_max, lim + 2.0))
-        dist, nv = dist.reshape(len(miss), k), nv.reshape(len(miss), k)
-        rows, fcs = _candidates(miss, np.where(dist <= t_max, nv, n), starts, tri_ids)
-        hits = _line_triangle(origins[rows], normals[rows], tri_all[fcs])
-        consider(rows, fcs, hits=hits)
-        # the back of a thin sheet (inner eyelid, inner lip) seen from the front
-        if backface_distance > 0:
-            sel = best_f[ri] < 0
-            consider(ri[sel], fi[sel], facing=-1.0, tlim=backface_distance, code=3, eps=1e-5)
-            open_ = best_f[rows] < 0
-            consider(rows[open_], fcs[open_], facing=-1.0, tlim=backface_distance, code=3,
-                     hits=tuple(a[open_] for a in hits))
-        # rims: the closest point on the triangles around the 4 nearest scan vertices
-        # within the rule's reach (+ 2 mm) of the origin
-        open_ = best_f[miss] < 0
-        if open_.any() and lim > 0:
-            near = np.where(dist[open_, :4] <= lim + 2.0, nv[open_, :4], n)
-            rows, fcs = _candidates(miss[open_], near, starts, tri_ids)
-            d, b = _closest_on_triangles(origins[rows], tri_all[fcs])
-            closest(rows, fcs, d, b, 1.0, border_distance, 2)
-            closest(rows, fcs, d, b, -1.0, backface_distance, 3)
-    best_t[best_f < 0] = np.nan
-    best_b[best_f < 0] = 0.0
-    return best_f, best_b, best_t, kind
+        _exact_fallbacks(best, miss, embree_pairs, mesh_vertices, faces, tree, t_max,
+                         border_distance, backface_distance)
+    best.t[best.f < 0] = np.nan
+    best.b[best.f < 0] = 0.0
+    return best.f, best.b, best.t, best.kind
 
 
 # ----------------------------------------------------------------------------- refinement

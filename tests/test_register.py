@@ -178,3 +178,19 @@ def test_cli_bad_option_values(tmp_path, capsys):
     assert code == 2 and "t_max" in se and len(se.strip().splitlines()) == 1
     code, so, se = _run(["register", "--help"], capsys)
     assert code == 0 and "--warp-lam" in so and "--resample-method" in so
+
+
+def test_every_stage_option_has_help():
+    """`mfm register --help`: every --<stage>-<parameter> option says what it does (a
+    sentence from its params class's Attributes section), not just its field name or
+    a unit."""
+    import dataclasses
+
+    from pipeline.cmd_register import _option_specs
+    from stages.register import PARAM_CLASSES
+
+    specs = _option_specs()
+    assert len(specs) == sum(len(dataclasses.fields(c)) for c in PARAM_CLASSES.values())
+    for decl, stage, name, kw in specs:
+        what = kw["help"].split(": ", 1)[1].rsplit(" [default:", 1)[0]
+        assert what != name and len(what.split()) >= 4, (decl, what)

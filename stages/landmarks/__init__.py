@@ -1,0 +1,83 @@
+"""Landmarks by three-stage ICP of the annotated reference (DESIGN.md §2.2; paper §2 step 1).
+
+The reference (with landmarks p_1..p_68) is moved onto the cleaned scan by
+
+0. an **initial pose** search (:mod:`._start`): the reference's forward direction
+   onto the scan's view direction, rolls, yaws and pitches, translations scored
+   on a distance field, batched ICP of the best starts, two-sided ranking;
+1. **rigid** (similarity) ICP ``T_r`` and
+2. **affine** ICP ``T_a`` from the best start, with plausibility checks; an
+   implausible fit sends the next-ranked starts through (:mod:`._global`,
+   ``max_restarts``);
+3. a **local affine** ICP ``T_a,i`` per landmark patch, each blended with its
+   neighbours' by patch support (:mod:`._local`).
+
+Then ``q_i = T_a,i · T_a · T_r · p_i``. Correspondences (reference -> scan
+nearest vertex) are point-to-plane with distance (multiple of the median),
+normal-angle and scan-boundary rejection (:mod:`stages.icp`). The parameters are
+documented field by field in :class:`LandmarkParams`.
+"""
+import numpy as np
+
+from ._common import STAGE, _check_inputs
+from ._global import fit_from_starts
+from ._local import blend, local_stage
+from ._params import LandmarkParams, LandmarkResult
+from ._samples import reference_data
+from ._start import best_per_group, rank_starts, scan_frame, scan_side_test, start_poses
+
+__all__ = ["find_landmarks", "LandmarkParams", "LandmarkResult", "VERSION", "STAGE"]
+
+VERSION = "8"
+
+
+def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
+    """Find the reference landmarks on a cleaned scan by three-stage ICP.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+        Cleaned scan vertices, mm, any pose.
+    faces : (m, 3) int
+        Its triangles.
+    reference : stages.reference.Reference
+        The annotated reference (vertices, normals, landmarks, mm).
+    params : LandmarkParams
+
+    Returns
+    -------
+    LandmarkResult
+        ``q_i = T_a,i · T_a · T_r · p_i`` (DESIGN.md §2.2) with residuals,
+        confidences and every transform.
+
+    Raises
+    ------
+    ValueError
+        Wrong array shapes or dtypes.
+    ScanError
+        Stage ``landmarks``: ``too_little_data`` (too few vertices, or too small
+        a part of the face matched although the fit is good), ``not_a_face``
+        (no plausible fit of the reference: residual, inlier fraction, scale or
+        stretch out of bounds), ``units`` (scan size far from a face's in mm),
+        ``nan``, ``bad_faces``.
+    """
+    p = params
+    v, f = _check_inputs(vertices, faces, reference, p)
+    rv = np.asarray(reference.vertices, float)
+    rn = np.asarray(reference.normals, float)
+    scan = scan_frame(v, f, rv, p)                          # size (units), view direction
+    frame, S = reference_data(reference, p)                 # cached per reference
+    starts = start_poses(scan, rv, rn, frame, S, p)         # 0. start search
+    scan_side = scan_side_test(scan, reference, p)
+    ranked = rank_starts(starts, best_per_group(starts, p), rv, rn, S, p, scan_side)
+    fit = fit_from_starts(ranked, rv, rn, S, p, scan_side)  # 1-2, next starts if implausible
+    loc = local_stage(fit.rigid, fit.global_, fit.target, rv, rn, reference, S, p)   # 3.
+    Tl, q, res, frac_l = loc.local, loc.landmarks, loc.residual, loc.inlier_fraction
+    if p.blend_sigma > 0:                                   # 3b. support-weighted blending
+        Tl, q, res, frac_l = blend(loc, fit.target, reference, S["geodesic"], p)
+    conf = np.clip(frac_l * (1.0 - res / p.residual_cap), 0.0, 1.0)
+    return LandmarkResult(
+        landmarks=q, residual=res, confidence=conf, rigid=fit.rigid, affine=fit.affine,
+        local=Tl, local_used=loc.used, rms=fit.rms, inlier_fraction=fit.inlier_fraction,
+        inner_inlier_fraction=fit.inner_inlier_fraction, scale=fit.scale,
+        n_iterations=dict(rigid=fit.n_rigid, affine=fit.n_affine, local=loc.n_iterations))

@@ -1,0 +1,192 @@
+"""Stages 1-2 of the landmark stage (DESIGN.md §2.2): from a start pose,
+
+1. **rigid** (similarity) ICP ``T_r``: rotation, translation, one scale (kept
+   within ``scale_range``; a fit at the bound is rejected), on a reference sample
+   weighted towards the inner face;
+2. **affine** ICP ``T_a`` (12 DoF) started from ``T_r``, lightly regularised
+   towards it (with a small point-to-point term, so it cannot collapse), on a
+   sample of the inner face (the scan's extra or missing head/neck does not
+   bias it);
+
+then the plausibility checks (scale, stretch, residual, inlier fraction). When
+the fit from the best start is implausible the next-ranked starts are tried
+(``max_restarts``).
+"""
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from stages import icp
+from stages.errors import ScanError
+
+from ._common import _fail
+
+
+@dataclass(frozen=True, eq=False)
+class GlobalFit:
+    """A plausible fit of stages 1-2.
+
+    Attributes
+    ----------
+    rigid : (4, 4) float
+        T_r (similarity), reference -> scan, mm.
+    affine : (4, 4) float
+        T_a, so that ``global_ = affine @ rigid``.
+    global_ : (4, 4) float
+        G = T_a T_r.
+    n_rigid, n_affine : int
+        ICP iterations of the two stages.
+    inlier_fraction, inner_inlier_fraction : float
+        Fractions of the global sample (and of its inner-face part) matched
+        within ``face_inlier_distance``.
+    rms : float
+        RMS point-to-plane residual of those inliers, mm.
+    scale : float
+        Scale of T_r.
+    target : stages.icp.Target
+        The scan target (normal orientation) of the start.
+    """
+
+    rigid: np.ndarray
+    affine: np.ndarray
+    global_: np.ndarray
+    n_rigid: int
+    n_affine: int
+    inlier_fraction: float
+    inner_inlier_fraction: float
+    rms: float
+    scale: float
+    target: object
+
+
+def fit_from_starts(ranked, rv, rn, S, p, scan_side):
+    """Stages 1-2 from the best-ranked start; if the fit is implausible, from the next
+    ones (``max_restarts``; ``restart_best``: from all of them, keeping the plausible
+    fit with the most inliers). Returns :class:`GlobalFit`.
+
+    Raises the ScanError of the failed starts: a plausible fit that lacks data
+    (``too_little_data``) before an implausible one from a better-ranked start."""
+    gsel, inner = S["gsel"], S["inner"]
+    opts = dict(k_median=p.k_median, min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle,
+                trim=p.trim)
+    errors, fits = [], []
+    for _, T0, tg in ranked[:1 + p.max_restarts]:
+        try:
+            fits.append(_global_stages(rv, rn, gsel, inner, tg, T0, p, opts,
+                                       lambda T, tg=tg: scan_side(T, tg)))
+            if not p.restart_best:
+                break
+        except ScanError as e:
+            errors.append(e)
+    if not fits:
+        # every start failed: a plausible fit that lacks data says more than an
+        # implausible one (scaled to a bound, stretched) from a better-ranked start
+        short = [e for e in errors if e.reason == "too_little_data"]
+        raise (short or errors)[0]
+    # restart_best: the plausible fit with the most inliers
+    return max(fits, key=lambda fit: fit.inlier_fraction)
+
+
+def _global_stages(rv, rn, gsel, inner, target, T0, p, opts, scan_side):
+    """Stages 1-2 (similarity ICP T_r, regularised affine ICP T_a) from ``T0`` and the
+    plausibility checks; returns :class:`GlobalFit` or raises ScanError
+    (``not_a_face``/``too_little_data``). ``scan_side(T)``: the fraction of the scan
+    under the reference moved by T that it explains."""
+    # 1. rigid (similarity) ICP -------------------------------------------------------
+    rig = icp.icp(rv[gsel], rn[gsel], target, T0, model=p.rigid_model,
+                  n_iter=p.rigid_iterations, tol=p.tol, max_distance=p.max_distance, **opts,
+                  scale_bounds=p.scale_range)
+    T_r = rig.transform
+    scale = float(np.cbrt(abs(np.linalg.det(T_r[:3, :3]))))
+    # 2. affine ICP ---------------------------------------------------------------
+    # its own sample (a separate random stream: the start search is unchanged),
+    # mostly/only from the inner face, so that the scan's extra or missing head, neck
+    # and forehead do not bias the inner-face fit
+    asel = _affine_sample(len(rv), inner, p) if p.affine_inner_fraction >= 0 else gsel
+    xg = icp.apply_transform(T_r, rv[asel])
+    Ta, _, it_aff = icp.grouped_affine_icp(
+        xg, icp.transform_normals(T_r, rn[asel]), target,
+        regularization=p.affine_regularization, point_weight=p.affine_point_weight,
+        n_iter=p.affine_iterations, tol=p.tol, max_distance=p.max_distance,
+        k_median=p.k_median, min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle)
+    G = Ta[0] @ T_r
+    T_a = G @ np.linalg.inv(T_r)
+    frac, inner_frac, rms = _plausibility(rv, rn, gsel, inner, target, G, T_a, scale, p,
+                                          scan_side)
+    return GlobalFit(rigid=T_r, affine=T_a, global_=G, n_rigid=rig.n_iterations,
+                     n_affine=it_aff, inlier_fraction=frac, inner_inlier_fraction=inner_frac,
+                     rms=rms, scale=scale, target=target)
+
+
+def _plausibility(rv, rn, gsel, inner, target, G, T_a, scale, p, scan_side):
+    """Inlier fractions (all, inner face) and RMS of the global sample moved by G;
+    raises ScanError when the fit is implausible: scale at a bound of
+    ``scale_range``, stretch above ``max_stretch``, RMS above ``max_rms`` or inliers
+    below ``min_inlier_fraction`` (``too_little_data`` when the reference explains
+    ``min_side_fraction`` of the scan under it, else ``not_a_face``)."""
+    m = icp.match(target, icp.apply_transform(G, rv[gsel]), icp.transform_normals(G, rn[gsel]),
+                  max_distance=p.face_inlier_distance, k_median=np.inf,
+                  max_angle_deg=p.max_angle)
+    inl = m.inlier
+    frac = float(inl.mean())
+    inner_frac = float(inl[inner[gsel]].mean())
+    rms = float(np.sqrt(np.mean(m.residual[inl] ** 2))) if inl.any() else np.inf
+    sv = np.linalg.svd(T_a[:3, :3], compute_uv=False)
+    stretch = float(sv[0] / sv[-1])
+    lo, hi = p.scale_range
+    if not lo * 1.001 < scale < hi * 0.999:   # at a bound of the clamped similarity ICP
+        raise _fail("not_a_face", f"best fit needs the reference scaled by {scale:.2f} "
+                                  f"(allowed {p.scale_range[0]}-{p.scale_range[1]})")
+    if stretch > p.max_stretch:
+        raise _fail("not_a_face", f"best fit needs the reference stretched {stretch:.2f}:1 "
+                                  f"(allowed {p.max_stretch})")
+    if rms > p.max_rms:
+        raise _fail("not_a_face", f"reference fits the scan poorly: RMS {rms:.2f} mm "
+                                  f"(allowed {p.max_rms}), inliers {frac:.0%}")
+    if frac < p.min_inlier_fraction:
+        # the scan under the reference fits it (a part of a face: 70-97% of it on crops
+        # round the nose; ~40% for a head whose face was cut away but its chin, the
+        # ears lying under the reference too): what is missing is data; a noisy plane
+        # or random mesh that matches a few reference points by chance is itself
+        # unexplained (6-27%)
+        side = scan_side(G)
+        raise _fail("too_little_data" if side >= p.min_side_fraction else "not_a_face",
+                    f"only {frac:.0%} of the reference face matches the scan within "
+                    f"{p.face_inlier_distance} mm (need {p.min_inlier_fraction:.0%}; "
+                    f"RMS {rms:.2f} mm; the reference explains {side:.0%} of the scan "
+                    f"under it): too little of "
+                    + ("the face to register" if side >= p.min_side_fraction else
+                       "a face to register"))
+    return frac, inner_frac, rms
+
+
+def _global_sample(ref, p, rng):
+    """Reference vertex ids for the global stages (sorted): ``inner_fraction`` of
+    them from the inner face (within ``inner_radius`` mm of the inner-51
+    landmarks: eyes, nose, mouth, which pin the pose), the rest from anywhere;
+    and the inner-face mask (V,) bool (start poses are ranked on it)."""
+    n = min(p.global_points, len(ref.vertices))
+    inner = ref.derived(("landmarks.inner", p.inner_radius), lambda r: np.flatnonzero(
+        cKDTree(r.vertices[r.landmarks[17:]]).query(r.vertices)[0] <= p.inner_radius))
+    k = min(int(round(p.inner_fraction * n)), len(inner))
+    a = rng.choice(inner, k, replace=False)
+    rest = np.setdiff1d(np.arange(len(ref.vertices)), a)
+    b = rng.choice(rest, n - k, replace=False)
+    mask = np.zeros(len(ref.vertices), bool)
+    mask[inner] = True
+    return np.sort(np.r_[a, b]), mask
+
+
+def _affine_sample(n_vertices, inner_mask, p):
+    """Reference vertex ids (sorted) for the affine stage: ``affine_points`` of them,
+    ``affine_inner_fraction`` from the inner face (``inner_mask`` (V,) bool), drawn
+    from their own random stream (``seed + 1``)."""
+    rng = np.random.default_rng(p.seed + 1)
+    n = min(p.affine_points, n_vertices)
+    inner = np.flatnonzero(inner_mask)
+    k = min(int(round(p.affine_inner_fraction * n)), len(inner))
+    a = rng.choice(inner, k, replace=False)
+    rest = np.setdiff1d(np.arange(n_vertices), a)
+    b = rng.choice(rest, n - k, replace=False)
+    return np.sort(np.r_[a, b])
