@@ -19,7 +19,7 @@ Also checks what only the geometry can tell: a point cloud without faces
 millimetres (``units``), almost nothing left (``too_little_data``) and
 degenerate input (``degenerate``).
 """
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import sparse
@@ -29,7 +29,7 @@ from stages.errors import ScanError
 from stages.mesh import _cross
 from stages.params import StageParams
 
-VERSION = "1"
+VERSION = "2"   # 2: working copy above max_vertices
 
 REMOVAL_KINDS = ("duplicate_vertices", "unreferenced_vertices", "null_faces", "duplicate_faces",
                  "nonmanifold_edges", "nonmanifold_vertices", "small_components", "spikes",
@@ -69,6 +69,18 @@ class CleanupParams(StageParams):
         fragment removal), mm. Outside: ``units``.
     min_vertices : int
         Fewer vertices left after cleanup: ``too_little_data``.
+    max_vertices : int
+        Vertex budget of the registration (issue 15): a mesh with more vertices is
+        cleaned as its working copy, decimated by vertex clustering to at most
+        this many vertices (``stages.workcopy``); the resampling puts the result
+        back onto the full-resolution scan. 0 disables. The default, 50,000, is
+        above every scan of the default databases (34,000-39,000 vertices): they
+        are cleaned in full, exactly as before.
+    scan_tolerance_mm : float
+        With a working copy: a registered point moves onto the full-resolution
+        scan when the scan's surface lies within this distance of it, mm
+        (otherwise it keeps the cleaned working copy's position: a flattened
+        spike, a removed fragment).
     """
 
     min_component_ratio: float = 0.1
@@ -79,6 +91,8 @@ class CleanupParams(StageParams):
     ball_radius_mm: float = 0.0
     size_range_mm: tuple = (100.0, 800.0)
     min_vertices: int = 1000
+    max_vertices: int = 50_000
+    scan_tolerance_mm: float = 1.0
 
     def __post_init__(self):
         if not 0.0 <= self.min_component_ratio < 1.0:
@@ -100,6 +114,13 @@ class CleanupParams(StageParams):
         object.__setattr__(self, "size_range_mm", (lo, hi))
         if int(self.min_vertices) != self.min_vertices or self.min_vertices < 3:
             raise ValueError(f"CleanupParams.min_vertices must be an int >= 3, got {self.min_vertices!r}")
+        if int(self.max_vertices) != self.max_vertices or not (
+                self.max_vertices == 0 or self.max_vertices >= self.min_vertices):
+            raise ValueError(f"CleanupParams.max_vertices must be 0 (no working copy) or an int >= "
+                             f"min_vertices, got {self.max_vertices!r}")
+        if not (np.isfinite(self.scan_tolerance_mm) and self.scan_tolerance_mm > 0):
+            raise ValueError(f"CleanupParams.scan_tolerance_mm must be > 0, got "
+                             f"{self.scan_tolerance_mm!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,6 +156,15 @@ class CleanupResult:
     extent_mm : float
         Largest bounding-box extent of the cleaned scan, mm (before spike
         flattening; fragments excluded).
+    scan_to_work : (n,) int64 or None
+        Only for a mesh above ``max_vertices`` (cleaned as its working copy):
+        the cleaned vertex standing for each input vertex (-1: removed or
+        unused). ``vertices``/``faces`` are then the cleaned working copy, whose
+        vertices are input vertices (``kept_vertex_ids``; spikes flattened).
+    working_copy : dict or None
+        Only with a working copy: ``n_vertices``/``n_faces`` of the input,
+        ``n_working`` (vertices after clustering), ``cell_mm`` (grid cell);
+        ``removed`` then counts the working copy's removals.
     """
 
     vertices: np.ndarray
@@ -146,6 +176,8 @@ class CleanupResult:
     n_holes: int = 0
     boundary_edges: int = 0
     extent_mm: float = 0.0
+    scan_to_work: np.ndarray = None
+    working_copy: dict = None
 
 
 def _fail(reason, message):
@@ -673,6 +705,8 @@ def cleanup(vertices, faces, params=CleanupParams()):
         raise TypeError(f"params must be CleanupParams, got {type(params).__name__}")
     v, f = _check_input(vertices, faces)
     n_in = len(v)
+    if params.max_vertices and len(f) and n_in > params.max_vertices:
+        return _cleanup_working_copy(v, f, params)
     removed = dict.fromkeys(REMOVAL_KINDS, 0)
     ids = np.arange(n_in, dtype=np.int64)
     lo, hi = params.size_range_mm
@@ -737,6 +771,25 @@ def cleanup(vertices, faces, params=CleanupParams()):
     stats = _boundary_stats(topo, label)
     return CleanupResult(vertices=v, faces=f, kept_vertex_ids=ids, removed=removed,
                          extent_mm=float(extent), **stats)
+
+
+def _cleanup_working_copy(v, f, params):
+    """Cleanup of a mesh above the vertex budget: its clustered working copy
+    (``stages.workcopy.cluster_decimate``) cleaned in full, the ids mapped back
+    to the input's vertices."""
+    from stages.workcopy import cluster_decimate
+
+    wc = cluster_decimate(v, f, params.max_vertices)
+    res = cleanup(wc.vertices, wc.faces, replace(params, max_vertices=0))
+    clean_of_work = np.full(len(wc.vertices), -1, np.int64)
+    clean_of_work[res.kept_vertex_ids] = np.arange(len(res.kept_vertex_ids))
+    scan_to_work = np.full(len(v), -1, np.int64)
+    used = wc.cluster >= 0
+    scan_to_work[used] = clean_of_work[wc.cluster[used]]
+    return replace(res, kept_vertex_ids=wc.vertex_ids[res.kept_vertex_ids],
+                   scan_to_work=scan_to_work,
+                   working_copy=dict(n_vertices=int(len(v)), n_faces=int(len(f)),
+                                     n_working=int(len(wc.vertices)), cell_mm=wc.cell_mm))
 
 
 def _remove_small_components(v, f, ids, topo, ratio):

@@ -1,0 +1,144 @@
+"""The working copy of bounded size (issue 15 item 1): a scan above the vertex
+budget is cleaned, landmarked and ray cast as its vertex-clustering decimation,
+and the registered points end on the full-resolution scan with triangle +
+barycentric coordinates into the scan's own faces. Scans at or below the budget
+are cleaned exactly as before."""
+import os
+
+import numpy as np
+import pytest
+import trimesh
+
+from data_synth import make_scan
+from data_synth.defects import FRAGMENT
+from stages import cleanup as C
+from stages import workcopy as WC
+
+
+@pytest.fixture(scope="module")
+def scan():
+    return make_scan(9011, "realistic")
+
+
+@pytest.fixture(scope="module")
+def fine(scan):
+    """The scan subdivided once (4x the vertices; same surface, same truth)."""
+    return trimesh.remesh.subdivide(scan.vertices, scan.faces)
+
+
+def _edge_counts(faces):
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    return np.unique(e[:, 0] * (int(faces.max()) + 1) + e[:, 1], return_counts=True)[1]
+
+
+def test_cluster_decimate_bounded_exact_vertices_manifold(fine):
+    v, f = fine
+    wc = WC.cluster_decimate(v, f, 30_000)
+    assert 0.6 * 30_000 < len(wc.vertices) <= 30_000
+    np.testing.assert_array_equal(wc.vertices, v[wc.vertex_ids])   # scan vertices, exact
+    assert (wc.cluster >= 0).mean() > 0.99
+    ok = wc.cluster >= 0
+    # every scan vertex is represented by a working vertex of its own grid cell
+    d = np.linalg.norm(v[ok] - wc.vertices[wc.cluster[ok]], axis=1)
+    assert d.max() <= np.sqrt(3) * wc.cell_mm + 1e-9
+    assert np.all(wc.cluster[wc.vertex_ids] == np.arange(len(wc.vertex_ids)))
+    assert _edge_counts(wc.faces).max() <= 2                         # no fins
+    fs = np.sort(wc.faces, axis=1)
+    n = len(wc.vertices)
+    assert len(np.unique((fs[:, 0] * n + fs[:, 1]) * n + fs[:, 2])) == len(fs)
+    assert np.bincount(wc.faces.ravel(), minlength=len(wc.vertices)).min() > 0
+
+
+def test_below_budget_unchanged(scan):
+    a = C.cleanup(scan.vertices, scan.faces)                  # 36k < 50k: in full
+    b = C.cleanup(scan.vertices, scan.faces, C.CleanupParams(max_vertices=0))
+    assert a.scan_to_work is None and a.working_copy is None
+    for name in ("vertices", "faces", "kept_vertex_ids"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert a.removed == b.removed
+
+
+def test_cleanup_above_budget_is_bounded_and_maps_back(scan, fine):
+    v, f = fine
+    r = C.cleanup(v, f, C.CleanupParams(max_vertices=30_000))
+    assert len(r.vertices) <= 30_000 and r.working_copy["n_vertices"] == len(v)
+    # cleaned vertices are scan vertices (or flattened spikes: spikes are < 8 mm)
+    moved = np.linalg.norm(r.vertices - v[r.kept_vertex_ids], axis=1)
+    assert np.mean(moved == 0) > 0.99 and moved.max() < 12.0
+    s2w = r.scan_to_work
+    assert s2w.shape == (len(v),) and s2w.max() < len(r.vertices)
+    kept = s2w >= 0
+    np.testing.assert_array_equal(s2w[r.kept_vertex_ids[np.unique(s2w[kept])]],
+                                  np.unique(s2w[kept]))
+    # floating fragments are removed from the working copy: not mapped
+    kind = scan.truth["vertex_kind"]
+    frag = np.flatnonzero(kind == FRAGMENT)                   # original ids survive subdivision
+    assert len(frag) and (s2w[frag] == -1).mean() > 0.95
+    assert kept.mean() > 0.95
+
+
+def test_onto_scan_plane():
+    """Points near a finely meshed plane move onto it; points too far keep theirs."""
+    x, y = np.meshgrid(np.linspace(0, 100, 201), np.linspace(0, 100, 201))
+    v = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)]
+    g = np.arange(x.size).reshape(x.shape)
+    q = np.c_[g[:-1, :-1].ravel(), g[:-1, 1:].ravel(), g[1:, 1:].ravel(), g[1:, :-1].ravel()]
+    f = np.r_[q[:, [0, 1, 2]], q[:, [0, 2, 3]]]
+    wc = WC.cluster_decimate(v, f, 2000)
+    rng = np.random.default_rng(1)
+    p = np.c_[rng.uniform(10, 90, (50, 2)), np.r_[np.full(40, 0.3), np.full(10, 2.0)]]
+    # the working faces under each point (nearest working vertex's first face)
+    wt = np.array([np.flatnonzero((wc.faces == i).any(1))[0] for i in
+                   np.argmin(((p[:, None, :2] - wc.vertices[None, :, :2]) ** 2).sum(-1), 1)])
+    valid = np.ones(50, bool)
+    valid[5] = False
+    on = WC.onto_scan(p, valid, wc.faces, wt, v, f, wc.cluster, tolerance_mm=1.0)
+    near = np.arange(40) != 5
+    assert on.on_scan[:40][near].all() and not on.on_scan[40:].any() and not on.on_scan[5]
+    np.testing.assert_allclose(on.points[:40][near], np.c_[p[:40, :2], np.zeros(40)][near],
+                               atol=1e-9)
+    np.testing.assert_allclose(on.distance[:40][near], 0.3)
+    np.testing.assert_array_equal(on.points[40:], p[40:])
+    rec = np.einsum("ij,ijk->ik", on.barycentric[on.on_scan], v[f[on.triangle[on.on_scan]]])
+    np.testing.assert_allclose(rec, on.points[on.on_scan], atol=1e-12)
+    assert (on.triangle[~on.on_scan] == -1).all()
+
+
+def test_registration_of_a_fine_scan_lands_on_it(scan, fine, ref):
+    """Subdivided 4x and registered through the working copy: the landmarks keep
+    their error against the truth, the registered points lie on the fine scan."""
+    from stages.landmarks import find_landmarks
+    from stages.resample import ResampleParams, resample
+    from stages.warp import warp
+
+    def register(v, f, params):
+        cl = C.cleanup(v, f, params)
+        lm = find_landmarks(cl.vertices, cl.faces, ref)
+        wr = warp(cl.vertices, lm.landmarks, ref.landmark_points, confidence=lm.confidence)
+        rs = resample(wr.vertices, cl.faces, cl.vertices, ref, ResampleParams(method="paper"),
+                      fill=wr.to_scan)
+        return cl, lm, rs
+
+    truth = scan.truth["landmarks"]
+    _, lm0, rs0 = register(scan.vertices, scan.faces, C.CleanupParams())
+    v, f = fine
+    cl, lm, rs = register(v, f, C.CleanupParams(max_vertices=30_000))
+    assert cl.scan_to_work is not None
+    e0 = np.linalg.norm(lm0.landmarks - truth, axis=1).mean()
+    e1 = np.linalg.norm(lm.landmarks - truth, axis=1).mean()
+    assert abs(e1 - e0) < 0.3, (e0, e1)
+    assert abs(rs.valid.mean() - rs0.valid.mean()) < 0.03
+    on = WC.onto_scan(rs.registered, rs.valid, cl.faces, rs.triangle, v, f, cl.scan_to_work)
+    assert on.on_scan.sum() >= 0.99 * rs.valid.sum()
+    rec = np.einsum("ij,ijk->ik", on.barycentric[on.on_scan], v[f[on.triangle[on.on_scan]]])
+    np.testing.assert_allclose(rec, on.points[on.on_scan], atol=1e-9)
+    assert np.nanmedian(on.distance) < 0.1
+
+
+def test_params():
+    with pytest.raises(ValueError):
+        C.CleanupParams(max_vertices=10)             # below min_vertices
+    with pytest.raises(ValueError):
+        C.CleanupParams(scan_tolerance_mm=0.0)
+    assert C.CleanupParams(max_vertices=0).max_vertices == 0
+    assert C.CleanupParams.from_dict(C.CleanupParams().to_dict()) == C.CleanupParams()
