@@ -143,10 +143,30 @@ def _run_resample(ctx, scan_id, path, inputs):
     res = R.resample(w["vertices"], c["faces"], c["vertices"], load_reference(),
                      ctx.params("resample"), fill=lambda pts: apply_tps(inverse, pts))
     arrays, attrs = _split(res)
+    cattrs = st.stage_attrs(task_store(ctx), scan_id, "cleanup") or {}
+    if "scan_to_work" in (cattrs.get("arrays") or ()):
+        arrays.update(_onto_scan(ctx, scan_id, path, res, c["faces"]))
+        attrs["n_on_scan"] = int(arrays["on_scan"].sum())
     if not np.isfinite(arrays["registered"]).all():
         raise ScanError("resample", "degenerate", "the registration has non-finite vertices")
     attrs["coverage"] = float(np.mean(res.valid))
     return arrays, attrs
+
+
+def _onto_scan(ctx, scan_id, path, res, work_faces):
+    """A scan cleaned as its working copy (``cleanup/scan_to_work``): the
+    registered points moved onto the full-resolution scan (read again), triangle
+    + barycentric into the scan file's faces; the working copy's hit kept as
+    ``work_triangle``/``work_barycentric``."""
+    from stages.workcopy import onto_scan
+    from .io import read_mesh
+
+    s2w = st.read_stage(task_store(ctx), scan_id, "cleanup", ["scan_to_work"])[0]["scan_to_work"]
+    vertices, faces = read_mesh(path, units=ctx.units)
+    on = onto_scan(res.registered, res.valid, work_faces, res.triangle, vertices, faces, s2w,
+                   tolerance_mm=ctx.params("cleanup").scan_tolerance_mm)
+    return dict(registered=on.points, triangle=on.triangle, barycentric=on.barycentric,
+                on_scan=on.on_scan, work_triangle=res.triangle, work_barycentric=res.barycentric)
 
 
 def _version(module):
