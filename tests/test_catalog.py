@@ -54,6 +54,10 @@ def test_overrides_and_urls(tmp_path, monkeypatch):
     ("database: {scans: a}\nreference: my.npz\n", "reference"),
     ("database: {scans: a}\nmodel: {components: 0}\n", "model.components"),
     ("database: {scans: a}\nmodel: {bogus: 1}\n", "unknown key"),
+    ("database: {scans: a}\nmodel: {beta: -1}\n", "model.beta must be a number >= 0"),
+    ("database: {scans: a}\nquality: {min_coverge: 0.5}\n", "unknown quality threshold"),
+    ("database: {scans: a}\nquality: {min_coverage: high}\n", "min_coverage must be a number"),
+    ("database: {scans: a}\nquality: {report: 3}\n", "quality.report"),
 ])
 def test_bad_catalogs_raise_input_error(tmp_path, text, words):
     p = write(tmp_path / "bad.yaml", text)

@@ -214,3 +214,59 @@ def test_report_cli(store, tmp_path):
     assert p.returncode == 0, p.stderr
     assert out.exists() and (tmp_path / "r" / "report.parquet").exists()
     assert "<table" in out.read_text()
+    # without --out: beside the store, named after it (not in the current folder)
+    p = run("--store", str(tmp / "mfm.zarr"), "--no-flags")
+    assert p.returncode == 0, p.stderr
+    assert (tmp / "mfm.report.html").exists() and (tmp / "mfm.report.csv").exists()
+    assert str(tmp / "mfm.report.html") in p.stdout
+    assert not (tmp_path / "report.html").exists()
+
+
+def test_default_report_path(tmp_path):
+    from pipeline.catalog import validate
+    from pipeline.report import default_report_path, report_path
+
+    assert default_report_path(tmp_path / "db" / "faces.zarr") == tmp_path / "db" / "faces.report.html"
+    assert default_report_path(f"{tmp_path}/db/faces.zarr/") == tmp_path / "db" / "faces.report.html"
+    assert default_report_path("s3://bucket/x/faces.zarr", tmp_path) == tmp_path / "faces.report.html"
+    # two stores of one folder: two reports
+    cat = validate({"database": {"scans": "s/*.ply"}, "store": "st/a.zarr"}, folder=tmp_path)
+    assert report_path(cat) == tmp_path / "st" / "a.report.html"
+    assert report_path(cat, str(tmp_path / "b.zarr")) == tmp_path / "b.report.html"
+    cat = validate({"database": {"scans": "s/*.ply"}, "store": "memory://m",
+                    "quality": {"report": "out/r.html"}}, folder=tmp_path)
+    assert report_path(cat) == tmp_path / "out" / "r.html"       # the catalog's own path
+    cat = validate({"database": {"scans": "s/*.ply"}, "store": "memory://m"}, folder=tmp_path)
+    assert report_path(cat) == tmp_path / "m.report.html"        # a URL: the catalog's folder
+
+
+def test_build_steps_fail_on_bugs_and_record_input_errors(monkeypatch):
+    """The QC, model and report steps are plain calls: an MfmError (bad data or input) is
+    one recorded line and the build goes on; any other exception is a bug and propagates."""
+    from pipeline.build import BuildResult, _step
+
+    res = BuildResult([], {}, [], None, None, [], [], 0.0, {})
+    said = []
+
+    def too_few():
+        raise ScanError("model", "too_few", "the model needs at least 3 usable scans")
+
+    assert _step(res, said.append, "pipeline.modelbuild.build_model", too_few) is None
+    assert len(res.hook_errors) == 1 and said == [f"mfm build: {res.hook_errors[0]}"]
+    assert "at least 3 usable scans" in res.hook_errors[0]
+
+    def bug():
+        raise ZeroDivisionError("a bug")
+
+    with pytest.raises(ZeroDivisionError):
+        _step(res, said.append, "pipeline.report.write_report", bug)
+    assert len(res.hook_errors) == 1
+
+    def unwritable(root, catalog, out):
+        raise PermissionError(13, "Permission denied")
+
+    from pipeline import build as B
+
+    monkeypatch.setattr(B, "write_report", unwritable)     # a report path we cannot write
+    _step(res, said.append, "pipeline.report.write_report", B._write_report, None, {}, "/r.html")
+    assert "cannot write the report to '/r.html': Permission denied" in res.hook_errors[-1]
