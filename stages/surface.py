@@ -1,0 +1,294 @@
+"""Surface error of a reconstructed face against a true surface (DESIGN.md §4).
+
+The figure for every reconstruction (fit, repair, generalisation, specificity):
+each output vertex's distance to the true surface — point to triangle, as
+scan-to-mesh benchmarks measure — as RMS and p95, on the whole face and on the
+part the scan does not measure correctly; beside it the *reverse* figure,
+points sampled uniformly on the true face and their distance to the output
+surface, so that a shrunk or partial output cannot score well. Neither counts
+a slide along the surface (which geometry cannot pin and a user cannot see);
+the vertex-wise error ‖x_i − x_i^true‖ is returned beside them as a diagnostic.
+
+All lengths in mm. Pure functions on arrays; inputs are never modified.
+"""
+import numpy as np
+
+from stages.nearest import KDTree
+
+__all__ = ["point_to_surface", "sample_surface", "surface_error", "closest_on_triangles"]
+
+_K = 8   # candidate triangles per point and class (nearest centroids) in the first round
+
+
+def _check_mesh(vertices, faces):
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (m, 3), got {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"faces must be an (k, 3) integer array, got {f.shape} {f.dtype}")
+    if len(f) and (f.min() < 0 or f.max() >= len(v)):
+        raise ValueError("faces index vertices out of range")
+    rows = np.flatnonzero(np.isfinite(v[f]).all((1, 2))) if len(f) else np.zeros(0, np.int64)
+    return v, f[rows].astype(np.int64), rows
+
+
+def _dot(x, y):
+    return np.einsum("...i,...i->...", x, y)
+
+
+def closest_on_triangles(points, a, b, c):
+    """Closest point of each triangle (a, b, c) to its point (Ericson, *Real-Time
+    Collision Detection* §5.1.5: Voronoi regions of the corners, edges and face).
+
+    Parameters
+    ----------
+    points, a, b, c : (..., 3) float
+        Points and triangle corners (broadcast against each other), mm.
+
+    Returns
+    -------
+    (..., 3) float64
+        The closest point on each triangle (a degenerate triangle: on its
+        longest edge's segment or its point).
+    """
+    p = np.asarray(points, np.float64)
+    a, b, c = (np.asarray(x, np.float64) for x in (a, b, c))
+    ab, ac, ap, bp, cp = b - a, c - a, p - a, p - b, p - c
+    d1, d2 = _dot(ab, ap), _dot(ac, ap)
+    d3, d4 = _dot(ab, bp), _dot(ac, bp)
+    d5, d6 = _dot(ab, cp), _dot(ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v_ab = d1 / (d1 - d3)
+        w_ac = d2 / (d2 - d6)
+        w_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        den = 1.0 / (va + vb + vc)
+        v_in, w_in = vb * den, vc * den
+    shape = np.broadcast_shapes(p.shape, a.shape)[:-1]
+    out = a + ab * v_in[..., None] + ac * w_in[..., None]
+    # regions in Ericson's order: the first that holds wins (assigned last to first)
+    regions = (
+        (d1 <= 0) & (d2 <= 0), (d3 >= 0) & (d4 <= d3), (vc <= 0) & (d1 >= 0) & (d3 <= 0),
+        (d6 >= 0) & (d5 <= d6), (vb <= 0) & (d2 >= 0) & (d6 <= 0),
+        (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0))
+    points_of = (lambda: a, lambda: b, lambda: a + ab * v_ab[..., None], lambda: c,
+                 lambda: a + ac * w_ac[..., None], lambda: b + (c - b) * w_bc[..., None])
+    out = np.broadcast_to(out, shape + (3,)).copy()
+    for hold, at in zip(regions[::-1], points_of[::-1]):
+        hold = np.broadcast_to(hold, shape)
+        if hold.any():
+            out[hold] = np.broadcast_to(at(), shape + (3,))[hold]
+    bad = ~np.isfinite(out).all(-1)
+    if bad.any():       # degenerate triangle: the nearest of its corners and edge segments
+        pb, ab_, bb, cb = (np.broadcast_to(x, shape + (3,))[bad] for x in (p, a, b, c))
+        cands = []
+        for u, w in ((ab_, bb), (bb, cb), (cb, ab_)):
+            e = w - u
+            t = np.clip(_dot(pb - u, e) / np.maximum(_dot(e, e), 1e-300), 0.0, 1.0)
+            cands.append(u + e * t[..., None])
+        cands = np.stack(cands, 1)
+        i = np.linalg.norm(cands - pb[:, None], axis=2).argmin(1)
+        out[bad] = cands[np.arange(len(i)), i]
+    return out
+
+
+def _nearest_on(tri, points, cand):
+    """Closest distance of points (q, 3) to their candidate triangles cand (q, k)."""
+    t = tri[cand]                                   # (q, k, 3, 3)
+    pp = points[:, None, :]
+    cp = closest_on_triangles(pp, t[:, :, 0], t[:, :, 1], t[:, :, 2])
+    return np.sqrt(((cp - pp) ** 2).sum(-1)).min(1)
+
+
+def point_to_surface(points, vertices, faces):
+    """Exact distance of each point to a triangle mesh (closest point on any triangle).
+
+    Candidates come from k-d trees over the triangle centroids
+    (:mod:`stages.nearest`), one per class of triangle size (bounding radius
+    within a factor 1.5): a class is done for a point once its k-th nearest
+    centroid is farther than the best distance found plus the class's largest
+    centroid-to-corner radius (no triangle of the class can then be closer),
+    otherwise k grows. So the result is the exact point-to-triangle distance
+    (vertex, edge and interior regions, :func:`closest_on_triangles`).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        Query points, mm.
+    vertices : (m, 3) float
+        Mesh vertices, mm (triangles with a non-finite corner are ignored).
+    faces : (k, 3) int
+
+    Returns
+    -------
+    (n,) float64
+        Distances, mm (``inf`` for every point when the mesh has no triangle;
+        ``nan`` for a non-finite point).
+    """
+    p = np.asarray(points, np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must have shape (n, 3), got {p.shape}")
+    v, f, _ = _check_mesh(vertices, faces)
+    out = np.full(len(p), np.nan)
+    good = np.flatnonzero(np.isfinite(p).all(1))
+    if len(f) == 0:
+        out[good] = np.inf
+        return out
+    if len(good) == 0:
+        return out
+    # triangles with the same corners (as where a bad output folds onto itself) once
+    uv, inv = np.unique(v, axis=0, return_inverse=True)
+    tri = uv[np.unique(np.sort(inv.reshape(-1)[f], axis=1), axis=0)]
+    cen = tri.mean(1)
+    rad = np.linalg.norm(tri - cen[:, None], axis=2).max(1)
+    q = p[good]
+    # an upper bound from the nearest centroids of all triangles
+    k = min(_K, len(tri))
+    _, cand = KDTree(cen).query(q, k=k)
+    best = _nearest_on(tri, q, cand.reshape(len(q), k))
+    # then each size class until no triangle of it can be closer
+    lo = max(float(np.median(rad)) / 2, 1e-3 * float(rad.max()), 1e-9)
+    edges = [0.0] + [lo * 1.25 ** i for i in range(64) if lo * 1.25 ** (i - 1) < rad.max()]
+    edges[-1] = np.inf
+    for a, b in zip(edges[:-1], edges[1:]):
+        rows = np.flatnonzero((rad > a) & (rad <= b))
+        if len(rows) == 0:
+            continue
+        sub, r_max = tri[rows], float(rad[rows].max())
+        tree = KDTree(cen[rows])
+        pend = np.arange(len(q))
+        k = 1
+        while len(pend):
+            k = min(k, len(rows))
+            dc, c = tree.query(q[pend], k=k)
+            dc, c = dc.reshape(len(pend), k), c.reshape(len(pend), k)
+            near = dc[:, 0] - r_max < best[pend]       # the class may hold a closer triangle
+            if k > 1 or near.any():
+                idx = np.flatnonzero(near)
+                best[pend[idx]] = np.minimum(best[pend[idx]], _nearest_on(sub, q[pend[idx]], c[idx]))
+            done = (k == len(rows)) | (dc[:, -1] - r_max >= best[pend])
+            pend = pend[~done]
+            k *= 4 if k > 1 else _K
+    out[good] = best
+    return out
+
+
+def sample_surface(vertices, faces, n, seed=0):
+    """Points drawn uniformly (by area) on a triangle mesh.
+
+    Parameters
+    ----------
+    vertices : (m, 3) float
+        Mesh vertices, mm (triangles with a non-finite corner are ignored).
+    faces : (k, 3) int
+    n : int
+        Number of points.
+    seed : int
+        Seed of ``numpy.random.default_rng``: the same arguments give the same points.
+
+    Returns
+    -------
+    points : (n, 3) float64
+    triangle : (n,) int64
+        Row of ``faces`` each point lies on.
+    """
+    v, f, rows = _check_mesh(vertices, faces)
+    n = int(n)
+    if n <= 0 or len(f) == 0:
+        return np.zeros((0, 3)), np.zeros(0, np.int64)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    rng = np.random.default_rng(int(seed))
+    t = rng.choice(len(f), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    flip = r1 + r2 > 1.0
+    r1[flip], r2[flip] = 1.0 - r1[flip], 1.0 - r2[flip]
+    pts = a[t] + r1[:, None] * (b[t] - a[t]) + r2[:, None] * (c[t] - a[t])
+    return pts, rows[t]
+
+
+def _stats(d, prefix=""):
+    d = d[np.isfinite(d)]
+    if len(d) == 0:
+        return {f"{prefix}rms_mm": None, f"{prefix}p95_mm": None, f"{prefix}median_mm": None}
+    return {f"{prefix}rms_mm": float(np.sqrt(np.mean(d ** 2))),
+            f"{prefix}p95_mm": float(np.percentile(d, 95)),
+            f"{prefix}median_mm": float(np.median(d))}
+
+
+def surface_error(output_vertices, output_faces, true_vertices, true_faces, mask=None, *,
+                  n_face=None, true_reference=None, n_samples=20000, seed=0):
+    """Surface error of an output face against the true surface (DESIGN.md §4).
+
+    Parameters
+    ----------
+    output_vertices : (V, 3) float
+        The reconstruction (reference topology, the truth's frame), mm;
+        non-finite rows are left out.
+    output_faces : (F, 3) int
+        Its triangles (the reference's).
+    true_vertices : (N, 3) float
+        The true surface, mm; its first V vertices are the reference vertices
+        when ``mask`` or ``n_face`` are used (synthetic truth: the posed ICT
+        vertices [0, 11248); a registered face: its own V vertices).
+    true_faces : (T, 3) int
+    mask : (V,) bool, optional
+        The part the scan does not measure correctly (missing or corrupted):
+        the ``missing_*`` figures are over these output vertices, and the
+        reverse one over the true triangles with all corners in it.
+    n_face : int, optional
+        The true *face*: the true triangles whose corners are all < ``n_face``
+        (6706 for the synthetic truth). Default: every true triangle.
+    true_reference : (V, 3) float, optional
+        True places of the reference vertices, for the vertex-wise diagnostic.
+    n_samples : int
+        Points sampled on the true face for the reverse figure.
+    seed : int
+        Seed of those samples.
+
+    Returns
+    -------
+    dict
+        ``rms_mm``, ``p95_mm``, ``median_mm`` (output vertex → true surface,
+        whole face); ``missing_rms_mm``, ``missing_p95_mm``,
+        ``missing_median_mm`` (on ``mask``); ``reverse_rms_mm``,
+        ``reverse_p95_mm``, ``reverse_median_mm`` (true face → output surface)
+        and ``reverse_missing_*`` (true face over ``mask``); ``vertex_rms_mm``,
+        ``vertex_mean_mm``, ``vertex_median_mm`` (‖x_i − x_i^true‖, with
+        ``true_reference``); ``n_vertices``, ``n_missing`` (counts of finite
+        output vertices). Figures that have no data are ``None``.
+    """
+    out_v = np.asarray(output_vertices, np.float64)
+    tv, tf, _ = _check_mesh(true_vertices, true_faces)
+    V = len(out_v)
+    fin = np.isfinite(out_v).all(1)
+    res = {"n_vertices": int(fin.sum())}
+    d = point_to_surface(out_v, tv, tf)
+    res.update(_stats(d))
+    m = None
+    if mask is not None:
+        m = np.asarray(mask, bool).reshape(-1)
+        if m.shape != (V,):
+            raise ValueError(f"mask must have shape ({V},), got {m.shape}")
+        res["n_missing"] = int((m & fin).sum())
+        res.update(_stats(d[m], "missing_"))
+    face_tri = tf if n_face is None else tf[(tf < int(n_face)).all(1)]
+    for name, tri in (("reverse_", face_tri),
+                      ("reverse_missing_", None if m is None else
+                       face_tri[(face_tri < V).all(1) & m[np.minimum(face_tri, V - 1)].all(1)])):
+        if tri is None:
+            continue
+        pts, _ = sample_surface(tv, tri, n_samples, seed)
+        res.update(_stats(point_to_surface(pts, out_v, output_faces) if len(pts) else
+                          np.zeros(0), name))
+    if true_reference is not None:
+        tr = np.asarray(true_reference, np.float64)
+        if tr.shape != out_v.shape:
+            raise ValueError(f"true_reference must have shape {out_v.shape}, got {tr.shape}")
+        e = np.linalg.norm(out_v - tr, axis=1)
+        e = e[np.isfinite(e)]
+        res.update(vertex_rms_mm=float(np.sqrt(np.mean(e ** 2))) if len(e) else None,
+                   vertex_mean_mm=float(e.mean()) if len(e) else None,
+                   vertex_median_mm=float(np.median(e)) if len(e) else None)
+    return res
