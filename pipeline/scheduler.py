@@ -7,6 +7,7 @@ existing Dask cluster)."""
 import os
 import sys
 import time
+from contextlib import suppress
 
 from stages.errors import InputError
 
@@ -14,46 +15,99 @@ from stages.errors import InputError
 PIN_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
            "NUMEXPR_NUM_THREADS": "1", "VECLIB_MAXIMUM_THREADS": "1"}
 LOCAL = ("synchronous", "threads", "processes")
+CLOSE_TIMEOUT = 120.0   # seconds to close a local cluster (a loaded machine is slow)
+
+
+class _Lines:
+    """The text stream tqdm writes to off a terminal: each of its refreshes
+    (``\\r`` + meter) becomes one plain line, so CI logs stay readable."""
+
+    def __init__(self, stream):
+        self.stream = stream
+
+    def write(self, text):
+        text = text.replace("\r", "").strip()
+        if text:
+            print(text, file=self.stream, flush=True)
+
+    def flush(self):
+        self.stream.flush()
 
 
 class Progress:
-    """A tqdm bar on a terminal, plain ``label: i/n`` lines (every 10%) otherwise."""
+    """Progress of ``total`` items through tqdm: a bar on a terminal, a plain
+    line every 10% otherwise (``label: i/n unit (p%) [elapsed<remaining, rate]``),
+    nothing when ``enabled is False``.
+
+    ``enabled``: None = decide by the stream (bar on a TTY, lines otherwise),
+    True = lines even off a terminal, False = silent. ``stream``: default stderr."""
+
+    LINE_FORMAT = "{desc}: {n_fmt}/{total_fmt} {unit}s ({percentage:.0f}%) [{elapsed}<{remaining}, {rate_fmt}]"
 
     def __init__(self, total, label="mfm build", enabled=None, stream=None, unit="task"):
-        self.total, self.label, self.n, self.unit = total, label, 0, unit
+        from tqdm import tqdm
+
+        self.total, self.label, self.unit = total, label, unit
         self.stream = stream or sys.stderr
         self.enabled = enabled is not False
         self.tty = bool(enabled is None and getattr(self.stream, "isatty", lambda: False)())
-        self.bar = None
-        self.t0 = time.perf_counter()
-        self._next = 0
-        if self.enabled and self.tty:
-            from tqdm import tqdm
+        if not self.enabled:
+            self.bar = tqdm(total=total, disable=True)
+        elif self.tty:
             self.bar = tqdm(total=total, desc=label, unit=unit, file=self.stream,
                             dynamic_ncols=True)
+        else:   # a line at the start, then every 10% of the items, and at the end
+            self.bar = tqdm(total=total, desc=label, unit=unit, file=_Lines(self.stream),
+                            bar_format=self.LINE_FORMAT, mininterval=0, maxinterval=float("inf"),
+                            miniters=max(1, total // 10), leave=False, ascii=True)
+
+    @property
+    def n(self):
+        return self.bar.n
 
     def update(self, k=1):
-        self.n += k
-        if not self.enabled:
-            return
-        if self.bar is not None:
-            self.bar.update(k)
-        elif self.n >= self._next or self.n == self.total:
-            step = max(1, self.total // 10)
-            self._next = (self.n // step + 1) * step
-            print(f"{self.label}: {self.n}/{self.total} {self.unit}s "
-                  f"({100 * self.n / max(1, self.total):.0f}%) "
-                  f"{time.perf_counter() - self.t0:.1f} s", file=self.stream, flush=True)
+        self.bar.update(k)
+        if not self.tty and self.enabled and self.bar.n >= self.total \
+                and self.bar.last_print_n < self.bar.n:
+            self.bar.refresh()          # the last line off a terminal: i == n
 
     def close(self):
-        if self.bar is not None:
-            self.bar.close()
+        self.bar.close()
 
 
 def default_workers():
     """Number of worker processes by default: one per core."""
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                else (os.cpu_count() or 1))
+
+
+def close_local_cluster(client, cluster, timeout=CLOSE_TIMEOUT):
+    """Close a ``LocalCluster`` and its client, workers before the scheduler.
+
+    Order: the client; then the workers, each stopped by its nanny and given time
+    to finish closing (``LocalCluster.close`` gives them 4 s, then kills them:
+    ``WARNING ... Worker process still alive after 4.0 seconds, killing`` on a
+    loaded machine, and a worker that outlives that goes on heartbeating a closed
+    scheduler); then the cluster (what is left of it, and the scheduler).
+    ``timeout`` (seconds) bounds the whole. A heartbeat in flight while a worker
+    closes is silenced in the worker itself (:mod:`pipeline.workerlog`)."""
+    import asyncio
+
+    deadline = time.monotonic() + timeout
+    left = lambda: max(1.0, deadline - time.monotonic())          # noqa: E731
+    if client is not None:
+        with suppress(Exception):
+            client.close(timeout=left())
+
+    async def close_workers(wait):
+        await asyncio.gather(*(w.close(timeout=wait) for w in list(cluster.workers.values())),
+                             return_exceptions=True)
+
+    with suppress(Exception):
+        wait = left()
+        cluster.sync(close_workers, wait / 2, callback_timeout=wait)
+    with suppress(Exception):
+        cluster.close(timeout=left())
 
 
 class Runner:
@@ -70,7 +124,7 @@ class Runner:
             raise InputError(f"unknown scheduler {kind!r} (synchronous, threads, processes, "
                              "distributed or tcp://HOST:PORT)")
         self.kind, self.workers, self.echo, self.progress = kind, workers, echo, progress
-        self.client, self._own = client, []
+        self.client, self._cluster, self._own_client = client, None, False
 
     def __enter__(self):
         if self.client is not None or self.kind in LOCAL:
@@ -79,11 +133,12 @@ class Runner:
 
         if self.kind == "distributed":
             n = self.workers or default_workers()
-            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                   dashboard_address=":0", env=dict(PIN_ENV))
-            self._own.append(cluster)
-            self.client = Client(cluster)
-            self._own.insert(0, self.client)
+            self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                         dashboard_address=":0", env=dict(PIN_ENV))
+            self.client, self._own_client = Client(self._cluster), True
+            from .workerlog import QuietWorkerClose
+
+            self.client.register_plugin(QuietWorkerClose())
             self.echo(f"mfm build: local Dask cluster, {n} worker process(es) x 1 thread; "
                       f"dashboard {self.client.dashboard_link}")
         else:
@@ -92,19 +147,20 @@ class Runner:
             except (OSError, TimeoutError) as exc:
                 raise InputError(f"cannot connect to the Dask scheduler {self.kind}: "
                                  f"{type(exc).__name__}: {exc}")
-            self._own.append(self.client)
+            self._own_client = True
             n = len(self.client.scheduler_info().get("workers", {}))
             self.echo(f"mfm build: Dask cluster {self.kind}, {n} worker(s); dashboard "
                       f"{self.client.dashboard_link}")
         return self
 
     def __exit__(self, *exc):
-        for obj in self._own:
-            try:
-                obj.close()
-            except Exception:
-                pass
-        self._own.clear()
+        client, cluster = (self.client if self._own_client else None), self._cluster
+        self._cluster, self._own_client = None, False
+        if cluster is not None:
+            close_local_cluster(client, cluster)
+        elif client is not None:
+            with suppress(Exception):
+                client.close()
         return False
 
     def run(self, tasks):
