@@ -270,3 +270,30 @@ def test_build_steps_fail_on_bugs_and_record_input_errors(monkeypatch):
     monkeypatch.setattr(B, "write_report", unwritable)     # a report path we cannot write
     _step(res, said.append, "pipeline.report.write_report", B._write_report, None, {}, "/r.html")
     assert "cannot write the report to '/r.html': Permission denied" in res.hook_errors[-1]
+
+
+def test_report_is_a_step_with_a_fingerprint(store, tmp_path, monkeypatch):
+    """A report whose inputs did not change is not redrawn; a change redraws it. (The
+    pictures are stubbed: what is tested is when they are drawn.)"""
+    from pipeline.report import _html
+
+    tmp, root = store
+    drawn = []
+    for name in ("fig_histograms", "fig_missing", "fig_landmarks", "fig_failures", "fig_model",
+                 "fig_thumbnail"):
+        monkeypatch.setattr(_html, name, lambda *a, _n=name, **k: drawn.append(_n) or b"png")
+    out = tmp_path / "fp" / "mfm.report.html"
+    write_report(root, {"quality": {}}, out)
+    assert "fig_thumbnail" in drawn
+    html, drawn[:] = out.read_bytes(), []
+    write_report(root, {"quality": {}}, out)                 # nothing changed: nothing drawn
+    assert drawn == [] and out.read_bytes() == html
+    write_report(root, {"quality": {}}, out, force=True)
+    assert "fig_thumbnail" in drawn and out.read_bytes() == html   # the same report
+    drawn[:] = []
+    write_report(root, {"quality": {}, "model": {"outlier_p": 1e-3}}, out)  # the catalog changed
+    assert "fig_histograms" in drawn and out.read_bytes() != html
+    drawn[:] = []
+    out.with_suffix(".csv").unlink()                         # a table missing: rewritten
+    write_report(root, {"quality": {}, "model": {"outlier_p": 1e-3}}, out)
+    assert out.with_suffix(".csv").exists() and drawn

@@ -15,8 +15,8 @@ Modules (private; every public name is importable from ``pipeline.report``):
 """
 from ._figures import (draw_mesh, fig_failures, fig_histograms, fig_landmarks, fig_missing,
                        fig_model, fig_thumbnail)
-from ._html import (MAX_THUMBNAILS, default_report_path, report_outputs, report_path,
-                    write_report)
+from ._html import (MAX_THUMBNAILS, REPORT_VERSION, default_report_path, report_fingerprint,
+                    report_outputs, report_path, write_report)
 from ._qc import (DEFAULT_OUTLIER_P, QC_VERSION, apply_quality_flags, outlier_threshold,
                   quality_fingerprint, scan_quality, thresholds)
 from ._schema import SCHEMA, STAGES, STATUSES, SchemaError, validate_table
@@ -28,5 +28,5 @@ __all__ = [
     "quality_fingerprint", "apply_quality_flags", "scan_rows",
     "draw_mesh", "fig_histograms", "fig_missing", "fig_landmarks", "fig_failures",
     "fig_model", "fig_thumbnail",
-    "MAX_THUMBNAILS", "write_report", "default_report_path", "report_path", "report_outputs",
+    "MAX_THUMBNAILS", "REPORT_VERSION", "report_fingerprint", "write_report", "default_report_path", "report_path", "report_outputs",
 ]

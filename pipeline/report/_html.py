@@ -14,8 +14,9 @@ from stages.errors import MfmError
 from stages.quality import REASONS
 
 from .. import store as S
+from ..fingerprint import hash_bytes, hash_params
 from ..io import read_mesh
-from ..modelbuild import load_model
+from ..modelbuild import load_model, model_info
 from ..reference import load_reference
 from ._figures import (fig_failures, fig_histograms, fig_landmarks, fig_missing, fig_model,
                        fig_thumbnail)
@@ -24,6 +25,8 @@ from ._schema import STAGES, STATUSES, validate_table
 from ._table import scan_rows
 
 MAX_THUMBNAILS = 30
+REPORT_VERSION = "1"    # bump when what the report draws or writes changes
+_FP_META = '<meta name="mfm-report-fingerprint" content="{}">'
 
 
 _JS = """
@@ -116,13 +119,36 @@ def _scan_mesh(root, sid):
     return v, f, lm
 
 
-def write_report(root, catalog, out_path):
+def report_fingerprint(root, catalog, df):
+    """Hash of everything the report shows: the per-scan table ``df``, the content
+    hashes of every scan's stage outputs (the pictures read them), the model's
+    fingerprint, the catalog, the code version and :data:`REPORT_VERSION`."""
+    stages = {sid: [(S.stage_attrs(root, sid, st) or {}).get("output_hash") for st in STAGES]
+              for sid in df.scan_id}
+    return hash_params({
+        "version": REPORT_VERSION, "table": hash_bytes(df.to_csv(index=False).encode()),
+        "stages": stages, "model": (model_info(root) or {}).get("fingerprint"),
+        "catalog": json.dumps(dict(catalog), sort_keys=True, default=str),
+        "code": _code_version(root)})
+
+
+def _up_to_date(out, fingerprint):
+    """True when ``out`` and its tables exist and ``out`` was written for ``fingerprint``."""
+    if not all(p.is_file() for p in report_outputs(out)):
+        return False
+    with open(out, "rb") as fh:
+        head = fh.read(512).decode("utf-8", "replace")
+    return _FP_META.format(fingerprint) in head
+
+
+def write_report(root, catalog, out_path, force=False):
     """Write ``out_path`` (HTML) and the table beside it, as ``out_path`` with the
     suffixes ``.csv`` and ``.parquet`` (:func:`report_outputs`).
 
     ``root``: the store's root group (or a path/URL, opened read-only); ``catalog``: the
-    Catalog (dict) of the build. Returns the HTML's Path. Raises SchemaError if the
-    per-scan table breaks :data:`SCHEMA`."""
+    Catalog (dict) of the build. A report whose :func:`report_fingerprint` (kept in the
+    HTML's head) matches is not redrawn unless ``force``. Returns the HTML's Path.
+    Raises SchemaError if the per-scan table breaks :data:`SCHEMA`."""
     if not hasattr(root, "attrs"):
         root = S.open_store(root, mode="r")
     catalog = catalog or {}
@@ -130,6 +156,9 @@ def write_report(root, catalog, out_path):
     ref = load_reference()
     df = validate_table(scan_rows(root, catalog))
     out = Path(out_path)
+    key = report_fingerprint(root, catalog, df)
+    if not force and _up_to_date(out, key):
+        return out
     out.parent.mkdir(parents=True, exist_ok=True)
     df.to_csv(out.with_suffix(".csv"), index=False)
     df.to_parquet(out.with_suffix(".parquet"), index=False)
@@ -174,6 +203,7 @@ def write_report(root, catalog, out_path):
     params["quality (effective)"] = {k: getattr(th, k) for k in th.__dataclass_fields__}
     reasons_doc = "".join(f"<li><b>{k}</b>: {html.escape(v)}</li>" for k, v in REASONS.items())
     doc = f"""<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">
+{_FP_META.format(key)}
 <title>mfm data-quality report</title><style>{_CSS}</style><script>{_JS}</script></head><body>
 <h1>mfm data-quality report</h1>
 <h2>Summary</h2>
@@ -190,7 +220,9 @@ Total stage time {sum(times.values()):.1f} s. Code: {html.escape(_code_version(r
 <h2>Scans</h2><p>Click a column header to sort.</p>
 <div style="overflow-x:auto">{_table_html(df)}</div>
 </body></html>"""
-    out.write_text(doc, encoding="utf-8")
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")   # the HTML last, whole or not
+    tmp.write_text(doc, encoding="utf-8")
+    os.replace(tmp, out)
     return out
 
 
