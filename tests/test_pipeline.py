@@ -414,3 +414,111 @@ def test_build_synthesizes_a_missing_database(tmp_path, capsys):
     assert [r["scan_id"] for r in rows] == ["clean-3-0000", "clean-3-0001"]
     assert all(r["status"] in ("ok", "flagged", "failed") for r in rows)   # none pending
     assert all(r["reason"] for r in rows if r["status"] == "failed")
+
+
+def test_status_of_a_store_is_what_it_was_built_from(db, tmp_path, monkeypatch):
+    """`mfm status --store S` lists the scans S was built from (`--scans` of its own
+    database), not the catalog of the current folder; a CATALOG argument still wins
+    for what it names."""
+    import json
+
+    from click.testing import CliRunner
+    from pipeline.cli import cli
+
+    sdir, url = copy_db(db, tmp_path, scans=True)
+    # a build of the store with --scans: its catalog names another database
+    (tmp_path / "a").mkdir()
+    cat_a = write_catalog(tmp_path / "a", tmp_path / "a" / "nothing" / "*.ply", url)
+    res = build(load_catalog(cat_a, overrides=dict(scans=str(sdir / "*.ply"), store=url)),
+                echo=lambda m: None, progress=False, model=False, no_report=True)
+    assert sorted(res.ok) == ["face0", "face1", "face2"] and n_done(res) == 0
+    # another folder whose catalog.yaml names a database of four other scans
+    home = tmp_path / "home"
+    os.makedirs(home / "db")
+    for i in range(4):
+        (home / "db" / f"other{i}.ply").write_bytes(b"")
+    (home / "catalog.yaml").write_text("database: {scans: db/*.ply}\nstore: st.zarr\n")
+    monkeypatch.chdir(home)
+
+    def status(*args):
+        r = CliRunner().invoke(cli, ["status", *args])
+        assert r.exit_code == 0, r.output
+        return r.output
+
+    rows = json.loads(status("--store", url, "--json"))
+    assert [(r["scan_id"], r["status"]) for r in rows] == [(f"face{i}", "ok") for i in SEEDS]
+    assert "3 ok, 0 flagged, 0 failed, 0 pending" in status("--store", url)
+    rows = json.loads(status("catalog.yaml", "--store", url, "--json"))
+    assert [(r["scan_id"], r["status"]) for r in rows] == (
+        [(f"face{i}", "ok") for i in SEEDS] + [(f"other{i}", "pending") for i in range(4)])
+    # a scan the build was given but that is not in the store yet: pending
+    root = st.open_store(url, mode="a")
+    root.attrs["scans"] = list(root.attrs["scans"]) + ["face9"]
+    rows = json.loads(status("--store", url, "--json"))
+    assert [r["scan_id"] for r in rows if r["status"] == "pending"] == ["face9"]
+
+
+def test_distributed_build_log_is_clean(db, tmp_path):
+    """`mfm build` on a local cluster of 2 worker processes (the default scheduler)
+    run as a user runs it: no Traceback and no ERROR line, whatever the order in
+    which the cluster's processes stop."""
+    import re
+
+    sdir, url = copy_db(db, tmp_path)
+    cat = tmp_path / "catalog.yaml"
+    # the last stage with another parameter: three tasks on the cluster, then the model
+    cat.write_text(f"database: {{scans: '{sdir}/*.ply'}}\nstore: '{url}'\n"
+                   "scheduler: {kind: distributed, workers: 2}\n"
+                   "stages: {resample: {method: paper, t_max: 9.0}}\n")
+    p = subprocess.run([sys.executable, "-m", "pipeline.cli", "build", str(cat), "--no-report"],
+                       capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    log = p.stdout + p.stderr
+    assert p.returncode == 0, log
+    assert "local Dask cluster, 2 worker process(es)" in p.stderr
+    assert " 0 failed" in p.stdout.strip().splitlines()[-1], log
+    assert "Traceback" not in log and not re.search(r"\bERROR\b", log), log
+
+
+def test_progress_lines_off_a_terminal_and_silent_when_disabled():
+    """pipeline.scheduler.Progress (tqdm): off a TTY one plain line at the start, every
+    10% and at the end; nothing when disabled."""
+    import io
+
+    from pipeline.scheduler import Progress
+
+    out = io.StringIO()
+    bar = Progress(57, label="mfm test", stream=out, unit="scan")
+    for _ in range(57):
+        bar.update()
+    bar.close()
+    lines = out.getvalue().splitlines()
+    assert "\r" not in out.getvalue() and len(lines) == 1 + 57 // 5 + 1
+    assert [ln.split()[2] for ln in lines] == [f"{i}/57" for i in range(0, 57, 5)] + ["57/57"]
+    assert all(ln.startswith("mfm test: ") for ln in lines) and "(100%)" in lines[-1]
+    out = io.StringIO()
+    bar = Progress(5, stream=out, enabled=False)
+    bar.update(5)
+    bar.close()
+    assert out.getvalue() == ""
+
+
+def test_worker_log_filters_are_narrow():
+    """The heartbeat failure is dropped only while its worker closes; distributed's two
+    performance notes are dropped; any other record is kept."""
+    import logging
+    from types import SimpleNamespace
+
+    from pipeline.workerlog import DropMessages, HeartbeatOnClose, NOISE
+
+    def rec(name, msg):
+        return logging.LogRecord(name, logging.ERROR, __file__, 1, msg, (), None)
+
+    worker = SimpleNamespace(status=SimpleNamespace(name="running"))
+    f = HeartbeatOnClose(worker)
+    beat = rec("distributed.worker", "Failed to communicate with scheduler during heartbeat.")
+    assert f.filter(beat)                      # a running worker: kept
+    worker.status.name = "closing"
+    assert not f.filter(beat) and f.filter(rec("distributed.worker", "Compute Failed"))
+    core = DropMessages(NOISE["distributed.core"])
+    assert not core.filter(rec("distributed.core", "Event loop was unresponsive in %s for %.2fs"))
+    assert core.filter(rec("distributed.core", "Connection to %s has been closed."))
