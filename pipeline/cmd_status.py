@@ -23,8 +23,9 @@ def open_from(catalog, store, mode="r"):
 
 @click.command("status")
 @click.argument("catalog", required=False, type=click.Path(dir_okay=False))
-@click.option("--store", "store", metavar="PATH_OR_URL", help="The build's Zarr store "
-              "(overrides the catalog's; without a catalog, the store alone).")
+@click.option("--store", "store", metavar="PATH_OR_URL", help="The build's Zarr store. "
+              "Alone: that store and the scans it was built from, whatever the current "
+              "folder; with CATALOG: replaces the catalog's store.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON list of rows.")
 def command(catalog, store, as_json):
     """One row per scan of the build of CATALOG (default ./catalog.yaml), or of the
