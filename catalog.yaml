@@ -35,7 +35,7 @@ stages:
     size_range_mm: [100.0, 800.0]  # plausible face-scan extent; outside → `units` failure
     min_vertices: 1000
   landmarks:                 # three-stage ICP (DESIGN.md §2.2); every tunable is documented
-                             # in stages/landmarks.py (LandmarkParams) and `mfm register --help`
+                             # in stages/landmarks/_params.py (LandmarkParams) and `mfm register --help`
     init_rolls: 12
     pca_min_elongation: 1.12
     pca_roll_spread: 25.0
@@ -103,6 +103,9 @@ stages:
     size_ratio_range: [0.2, 4.0]
     max_restarts: 2
     restart_best: false
+    doubt_score: 0.3         # first fit doubted below this two-sided score: every start ranked,
+                             # wide_restarts more fitted, the best two-sided fit kept
+    wide_restarts: 4
     blend_sigma: 7.0
     patch_metric: "geodesic"
     jaw_base: "rigid"
@@ -118,7 +121,7 @@ stages:
     max_angle: 60.0          # degrees between hit triangle normal and reference normal
     border_distance: 3.0     # mm, rim of a hole/scan: take the closest point (0 = rays only)
     backface_distance: 2.0   # mm, back of a thin sheet (inner eyelid/lip) (0 = off)
-    max_residual: 1.05       # mm, median |t| above this fails the scan (poor_fit; 0 = off)
+    max_residual: 1.3        # mm, median |t| above this fails the scan (poor_fit; 0 = off)
     method: paper            # paper | refined (smooth non-rigid ICP before casting)
     refine_iterations: 4
     refine_nodes: 200

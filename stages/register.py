@@ -88,6 +88,9 @@ class Registration:
     cpu_seconds : dict
         CPU seconds of this process per stage (``time.process_time``; the
         one-core cost when BLAS runs single-threaded, robust to a busy machine).
+    kind : (V,) int8 or None
+        How each vertex was found (:attr:`stages.resample.ResampleResult.kind`:
+        0 missing, 1 ray hit, 2 rim, 3 back of a thin sheet).
     """
 
     registered: np.ndarray
@@ -106,6 +109,7 @@ class Registration:
     removed: dict
     timings: dict
     cpu_seconds: dict = field(default_factory=dict)
+    kind: np.ndarray = None
 
     @property
     def coverage(self):
@@ -183,4 +187,5 @@ def register(vertices, faces, reference, params=RegistrationParams()):
         landmark_confidence=np.asarray(getattr(lm, "confidence", np.ones(L)), dtype=np.float64),
         rigid=np.asarray(lm.rigid, dtype=np.float64), affine=np.asarray(lm.affine, dtype=np.float64),
         local=local, cleaned_vertices=cl.vertices, cleaned_faces=cl.faces,
-        removed=dict(getattr(cl, "removed", {}) or {}), timings=timings, cpu_seconds=cpu)
+        removed=dict(getattr(cl, "removed", {}) or {}), timings=timings, cpu_seconds=cpu,
+        kind=rs.kind)

@@ -41,7 +41,7 @@ from stages.nearest import KDTree
 from stages.rays import RayScene
 from stages.params import StageParams
 
-VERSION = "4"
+VERSION = "5"
 
 METHODS = ("paper", "refined")
 
@@ -89,7 +89,7 @@ class ResampleParams(StageParams):
     max_angle: float = 60.0
     border_distance: float = 3.0
     backface_distance: float = 2.0
-    max_residual: float = 1.05
+    max_residual: float = 1.3
     method: str = "paper"
     refine_iterations: int = 4
     refine_nodes: int = 200

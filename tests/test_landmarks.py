@@ -297,3 +297,21 @@ def test_open_jaw_is_followed(ref):
     assert err[55:60].max() < 2.5 and err[64:68].max() < 2.5, err[55:68]
     shut = find_landmarks(v, ref.faces, ref, LandmarkParams(local_k_median=3.0))
     assert np.linalg.norm(shut.landmarks - truth, axis=1)[55:60].max() > 8.0
+
+
+def test_doubted_first_fit_sends_the_next_hypotheses_through(ref):
+    """realistic-21-0000 of `mfm synth --seed 21` (yawed 27°, pitched -14°, four dropouts):
+    the best starts of every direction group lay the reference ~100 mm off (a face
+    turned onto the cheek; its warp then failed `poor_fit` in resample); its
+    two-sided score is low, so every start is ranked and more are fitted: the best
+    two-sided fit is the face, inner-51 landmarks within 3 mm (median) of the truth
+    (with ``wide_restarts=0``, as in landmarks v8: ~100 mm)."""
+    from data_synth import make_scan
+    from data_synth.database import scan_seed
+    from stages.cleanup import cleanup
+
+    sc = make_scan(scan_seed(21, 0), "realistic")
+    cl = cleanup(sc.vertices, sc.faces)
+    truth = sc.truth["landmarks"]
+    r = find_landmarks(cl.vertices, cl.faces, ref)
+    assert np.median(np.linalg.norm(r.landmarks - truth, axis=1)[17:]) < 3.0

@@ -8,7 +8,9 @@ The reference (with landmarks p_1..p_68) is moved onto the cleaned scan by
 1. **rigid** (similarity) ICP ``T_r`` and
 2. **affine** ICP ``T_a`` from the best start, with plausibility checks; an
    implausible fit sends the next-ranked starts through (:mod:`._global`,
-   ``max_restarts``);
+   ``max_restarts``); when none is plausible, or the first plausible one explains
+   the scan poorly (two-sided score below ``doubt_score``), every start is ranked
+   and ``wide_restarts`` more are fitted, keeping the best two-sided fit;
 3. a **local affine** ICP ``T_a,i`` per landmark patch, each blended with its
    neighbours' by patch support (:mod:`._local`).
 
@@ -20,7 +22,7 @@ documented field by field in :class:`LandmarkParams`.
 import numpy as np
 
 from ._common import STAGE, _check_inputs
-from ._global import fit_from_starts
+from ._global import choose_fit, doubtful, fit_starts, wide_search
 from ._local import blend, local_stage
 from ._params import LandmarkParams, LandmarkResult
 from ._samples import reference_data
@@ -28,7 +30,7 @@ from ._start import best_per_group, rank_starts, scan_frame, scan_side_test, sta
 
 __all__ = ["find_landmarks", "LandmarkParams", "LandmarkResult", "VERSION", "STAGE"]
 
-VERSION = "8"
+VERSION = "9"
 
 
 def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
@@ -69,8 +71,15 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     frame, S = reference_data(reference, p)                 # cached per reference
     starts = start_poses(scan, rv, rn, frame, S, p)         # 0. start search
     scan_side = scan_side_test(scan, reference, p)
-    ranked = rank_starts(starts, best_per_group(starts, p), rv, rn, S, p, scan_side)
-    fit = fit_from_starts(ranked, rv, rn, S, p, scan_side)  # 1-2, next starts if implausible
+    order = best_per_group(starts, p)
+    ranked = rank_starts(starts, order, rv, rn, S, p, scan_side)
+    fits, errors = fit_starts(ranked[:1 + p.max_restarts], rv, rn, S, p, scan_side,
+                              first_only=not p.restart_best)   # 1-2, next starts if implausible
+    wide = doubtful(fits, errors, p)
+    if wide:                                  # the next hypotheses: every start, ranked
+        fits, errors = wide_search(starts, order, ranked, fits, errors, rv, rn, S, p,
+                                   scan_side)
+    fit = choose_fit(fits, errors, p, wide)
     loc = local_stage(fit.rigid, fit.global_, fit.target, rv, rn, reference, S, p)   # 3.
     Tl, q, res, frac_l = loc.local, loc.landmarks, loc.residual, loc.inlier_fraction
     if p.blend_sigma > 0:                                   # 3b. support-weighted blending

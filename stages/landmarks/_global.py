@@ -10,7 +10,12 @@
 
 then the plausibility checks (scale, stretch, residual, inlier fraction). When
 the fit from the best start is implausible the next-ranked starts are tried
-(``max_restarts``).
+(``max_restarts``). When no start gives a plausible fit, or the first plausible
+fit explains the scan poorly (its two-sided score, reference inliers x scan
+explained, below ``doubt_score``: a wrong basin, which the resample stage would
+reject as ``poor_fit``), the next hypotheses go through as well: every start of
+the start search is refined and ranked, ``wide_restarts`` more are fitted, and
+the fit with the best two-sided score is kept.
 """
 from dataclasses import dataclass
 
@@ -21,6 +26,7 @@ from stages import icp
 from stages.errors import ScanError
 
 from ._common import _fail
+from ._start import rank_starts
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,6 +50,9 @@ class GlobalFit:
         RMS point-to-plane residual of those inliers, mm.
     scale : float
         Scale of T_r.
+    side_fraction : float
+        Fraction of the scan under the fitted reference that it explains
+        (:func:`stages.landmarks._start._scan_side_fraction`).
     target : stages.icp.Target
         The scan target (normal orientation) of the start.
     """
@@ -57,33 +66,70 @@ class GlobalFit:
     inner_inlier_fraction: float
     rms: float
     scale: float
+    side_fraction: float
     target: object
 
+    @property
+    def score(self):
+        """Two-sided score: reference inlier fraction x scan side fraction."""
+        return self.inlier_fraction * self.side_fraction
 
-def fit_from_starts(ranked, rv, rn, S, p, scan_side):
-    """Stages 1-2 from the best-ranked start; if the fit is implausible, from the next
-    ones (``max_restarts``; ``restart_best``: from all of them, keeping the plausible
-    fit with the most inliers). Returns :class:`GlobalFit`.
 
-    Raises the ScanError of the failed starts: a plausible fit that lacks data
-    (``too_little_data``) before an implausible one from a better-ranked start."""
+def fit_starts(ranked, rv, rn, S, p, scan_side, first_only):
+    """Stages 1-2 from each start of ``ranked`` [(rank, T0, target)] in turn, up to the
+    first plausible fit when ``first_only``. Returns (fits [GlobalFit], errors
+    [ScanError]) in the order tried."""
     gsel, inner = S["gsel"], S["inner"]
     opts = dict(k_median=p.k_median, min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle,
                 trim=p.trim)
     errors, fits = [], []
-    for _, T0, tg in ranked[:1 + p.max_restarts]:
+    for _, T0, tg in ranked:
         try:
             fits.append(_global_stages(rv, rn, gsel, inner, tg, T0, p, opts,
                                        lambda T, tg=tg: scan_side(T, tg)))
-            if not p.restart_best:
+            if first_only:
                 break
         except ScanError as e:
             errors.append(e)
+    return fits, errors
+
+
+def doubtful(fits, errors, p):
+    """Whether the first answer calls for the wide search: the first plausible fit's
+    two-sided score is below ``doubt_score``, or no start gave a plausible fit and
+    none of them a plausible one that lacks data (a ``too_little_data`` verdict: the
+    reference lies on face-like data and finds too little of it; a wider search
+    would only trade it for a less likely pose)."""
+    if p.wide_restarts <= 0:
+        return False
+    if fits:
+        return fits[0].score < p.doubt_score
+    return not any(e.reason == "too_little_data" for e in errors)
+
+
+def wide_search(starts, order, ranked, fits, errors, rv, rn, S, p, scan_side):
+    """The first answer is doubted: refine and rank every start of the start search
+    not ranked yet, and fit the ``wide_restarts`` best of those and of the ranked
+    starts not tried yet. Returns all fits and errors so far."""
+    tried = len(fits) + len(errors)
+    rest = [i for i in np.flatnonzero(starts.scores >= 0) if i not in set(order)]
+    more = ranked[tried:] + (rank_starts(starts, rest, rv, rn, S, p, scan_side) if rest else [])
+    more.sort(key=lambda t: -t[0])
+    f2, e2 = fit_starts(more[:p.wide_restarts], rv, rn, S, p, scan_side, first_only=False)
+    return fits + f2, errors + e2
+
+
+def choose_fit(fits, errors, p, wide):
+    """The fit kept: after the wide search (``wide``) the plausible fit with the
+    highest two-sided score; else the first plausible one (``restart_best``: the one
+    with the most inliers). Without any, raises the ScanError of the failed starts:
+    a plausible fit that lacks data (``too_little_data``) before an implausible one
+    (scaled to a bound, stretched) from a better-ranked start."""
     if not fits:
-        # every start failed: a plausible fit that lacks data says more than an
-        # implausible one (scaled to a bound, stretched) from a better-ranked start
         short = [e for e in errors if e.reason == "too_little_data"]
         raise (short or errors)[0]
+    if wide:
+        return max(fits, key=lambda fit: fit.score)
     # restart_best: the plausible fit with the most inliers
     return max(fits, key=lambda fit: fit.inlier_fraction)
 
@@ -116,7 +162,7 @@ def _global_stages(rv, rn, gsel, inner, target, T0, p, opts, scan_side):
                                           scan_side)
     return GlobalFit(rigid=T_r, affine=T_a, global_=G, n_rigid=rig.n_iterations,
                      n_affine=it_aff, inlier_fraction=frac, inner_inlier_fraction=inner_frac,
-                     rms=rms, scale=scale, target=target)
+                     rms=rms, scale=scale, side_fraction=scan_side(G), target=target)
 
 
 def _plausibility(rv, rn, gsel, inner, target, G, T_a, scale, p, scan_side):

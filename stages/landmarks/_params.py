@@ -209,6 +209,17 @@ class LandmarkParams(StageParams):
     restart_best : bool
         Fit from all 1 + ``max_restarts`` starts and keep the plausible fit with
         the most inliers (instead of the first plausible one).
+    doubt_score : float
+        Two-sided score (reference inlier fraction x fraction of the scan under the
+        fitted reference that it explains) below which the first plausible fit is
+        doubted: then every start of the start search is refined and ranked, the
+        ``wide_restarts`` best not yet tried are fitted too, and the plausible fit
+        with the highest two-sided score is kept (0-1; 0 = only when every start
+        failed).
+    wide_restarts : int
+        Number of further starts fitted when the first answer is doubted, or when
+        every start failed implausibly (none with a ``too_little_data`` verdict);
+        0 = off.
     blend_sigma : float
         Width of the Gaussian (in reference distance between landmarks) with which
         each landmark's local affine is averaged with its neighbours', weighted by
@@ -299,6 +310,8 @@ class LandmarkParams(StageParams):
     size_ratio_range: tuple = (0.2, 4.0)
     max_restarts: int = 2
     restart_best: bool = False
+    doubt_score: float = 0.3
+    wide_restarts: int = 4
     blend_sigma: float = 7.0
     patch_metric: str = "geodesic"
     jaw_base: str = "rigid"
@@ -357,7 +370,12 @@ class LandmarkParams(StageParams):
             raise ValueError(f"LandmarkParams.blend_self must be > 0, got {self.blend_self!r}")
         if not self.affine_inner_fraction <= 1:
             raise ValueError("LandmarkParams.affine_inner_fraction must be <= 1 (< 0: off)")
-        for name in ("trim", "min_inlier_fraction", "inner_fraction", "min_side_fraction"):
+        if isinstance(self.wide_restarts, bool) or int(self.wide_restarts) != self.wide_restarts \
+                or self.wide_restarts < 0:
+            raise ValueError("LandmarkParams.wide_restarts must be an integer >= 0, "
+                             f"got {self.wide_restarts!r}")
+        for name in ("trim", "min_inlier_fraction", "inner_fraction", "min_side_fraction",
+                     "doubt_score"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"LandmarkParams.{name} must be in [0, 1]")
         for name in ("scale_range", "size_ratio_range"):
