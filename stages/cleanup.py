@@ -72,10 +72,14 @@ class CleanupParams(StageParams):
     max_vertices : int
         Vertex budget of the registration (issue 15): a mesh with more vertices is
         cleaned as its working copy, decimated by vertex clustering to at most
-        this many vertices (``stages.workcopy``); the resampling puts the result
-        back onto the full-resolution scan. 0 disables. The default, 50,000, is
-        above every scan of the default databases (34,000-39,000 vertices): they
-        are cleaned in full, exactly as before.
+        ``working_vertices`` vertices (``stages.workcopy``); the resampling puts
+        the result back onto the full-resolution scan. 0 disables. The default,
+        50,000, is above every scan of the default databases (34,000-39,000
+        vertices): they are cleaned in full, exactly as before.
+    working_vertices : int
+        Vertex count the working copy is decimated to (at most; <=
+        ``max_vertices``). The default, 35,000, is the density of the default
+        scans, for which the landmark and resampling parameters are tuned.
     scan_tolerance_mm : float
         With a working copy: a registered point moves onto the full-resolution
         scan when the scan's surface lies within this distance of it, mm
@@ -92,6 +96,7 @@ class CleanupParams(StageParams):
     size_range_mm: tuple = (100.0, 800.0)
     min_vertices: int = 1000
     max_vertices: int = 50_000
+    working_vertices: int = 35_000
     scan_tolerance_mm: float = 1.0
 
     def __post_init__(self):
@@ -118,6 +123,11 @@ class CleanupParams(StageParams):
                 self.max_vertices == 0 or self.max_vertices >= self.min_vertices):
             raise ValueError(f"CleanupParams.max_vertices must be 0 (no working copy) or an int >= "
                              f"min_vertices, got {self.max_vertices!r}")
+        if int(self.working_vertices) != self.working_vertices or not (
+                self.min_vertices <= self.working_vertices
+                and (self.max_vertices == 0 or self.working_vertices <= self.max_vertices)):
+            raise ValueError(f"CleanupParams.working_vertices must be an int in [min_vertices, "
+                             f"max_vertices], got {self.working_vertices!r}")
         if not (np.isfinite(self.scan_tolerance_mm) and self.scan_tolerance_mm > 0):
             raise ValueError(f"CleanupParams.scan_tolerance_mm must be > 0, got "
                              f"{self.scan_tolerance_mm!r}")
@@ -641,7 +651,10 @@ def _check_units(extent, lo, hi, what):
                 f"{direction} ({hint})")
 
 
-def _check_input(vertices, faces):
+def _check_input(vertices, faces, copy_at_most=None):
+    """Checked float64 vertices and int64 faces: copies (inputs are never
+    mutated), except for a mesh with more than ``copy_at_most`` vertices (the
+    working-copy path reads them only)."""
     v = np.asarray(vertices)
     if v.ndim != 2 or v.shape[1] != 3:
         raise ValueError(f"vertices must have shape (n, 3), got {v.shape}")
@@ -658,11 +671,12 @@ def _check_input(vertices, faces):
         raise _fail("too_little_data", "the scan has no vertices")
     if len(v) >= 2**31 - 1:
         raise ValueError(f"{len(v)} vertices: more than PyMeshLab can index")
-    v = np.array(v, dtype=np.float64)          # a copy: inputs are never mutated
+    copy = not (copy_at_most and len(f) and len(v) > copy_at_most)
+    v = np.array(v, dtype=np.float64) if copy else np.asarray(v, dtype=np.float64)
     finite = np.isfinite(v).all(axis=1)
     if not finite.all():
         raise _fail("nan", f"{int((~finite).sum())} of {len(v)} vertices have NaN/Inf coordinates")
-    f = np.array(f, dtype=np.int64)
+    f = np.array(f, dtype=np.int64) if copy else np.asarray(f, dtype=np.int64)
     if len(f) and (f.min() < 0 or f.max() >= len(v)):
         raise _fail("bad_faces", f"face indices out of range [0, {len(v)}): "
                     f"min {int(f.min())}, max {int(f.max())}")
@@ -703,7 +717,7 @@ def cleanup(vertices, faces, params=CleanupParams()):
     """
     if not isinstance(params, CleanupParams):
         raise TypeError(f"params must be CleanupParams, got {type(params).__name__}")
-    v, f = _check_input(vertices, faces)
+    v, f = _check_input(vertices, faces, copy_at_most=params.max_vertices)
     n_in = len(v)
     if params.max_vertices and len(f) and n_in > params.max_vertices:
         return _cleanup_working_copy(v, f, params)
@@ -779,7 +793,7 @@ def _cleanup_working_copy(v, f, params):
     to the input's vertices."""
     from stages.workcopy import cluster_decimate
 
-    wc = cluster_decimate(v, f, params.max_vertices)
+    wc = cluster_decimate(v, f, params.working_vertices)
     res = cleanup(wc.vertices, wc.faces, replace(params, max_vertices=0))
     clean_of_work = np.full(len(wc.vertices), -1, np.int64)
     clean_of_work[res.kept_vertex_ids] = np.arange(len(res.kept_vertex_ids))

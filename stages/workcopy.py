@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stages.mesh import _cross
 from stages.nearest import KDTree
 
 
@@ -50,22 +51,42 @@ class WorkingCopy:
     cell_mm: float
 
 
-def _cell_keys(points, lo, hi, h):
-    """Grid cell key (n,) int64 of each point (inside the box ``lo``-``hi``) for
-    cells of side ``h``."""
-    dims = ((hi - lo) * (1.0 / h)).astype(np.int64) + 1
-    ijk = ((points - lo) * (1.0 / h)).astype(np.int64)      # >= 0: truncation is floor
-    return (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+_DENSE_CELLS = 1 << 24     # grids up to this many cells are labelled without a sort
+
+
+def _dims(lo, hi, h):
+    return ((hi - lo) * (1.0 / h)).astype(np.int64) + 1
+
+
+def _cell_keys(points, lo, dims, h):
+    """Grid cell key (n,) int64 of each point (inside the box from ``lo``) for
+    cells of side ``h``, and the points in cell units (n, 3)."""
+    t = (points - lo) * (1.0 / h)
+    ijk = t.astype(np.int64)                                  # >= 0: truncation is floor
+    return (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2], t, ijk
+
+
+def _label(key, n_cells):
+    """Occupied cells: (label (n,) in [0, k), k) with labels in key order."""
+    if n_cells <= _DENSE_CELLS:                               # linear: no sort
+        occupied = np.zeros(n_cells, bool)
+        occupied[key] = True
+        cells = np.flatnonzero(occupied)
+        lut = np.empty(n_cells, np.int32)
+        lut[cells] = np.arange(len(cells))
+        return lut[key], len(cells)
+    cells, label = np.unique(key, return_inverse=True)
+    return label.ravel(), len(cells)
 
 
 def _n_cells(points, lo, hi, h):
-    k = np.sort(_cell_keys(points, lo, hi, h))
-    return int(np.count_nonzero(k[1:] != k[:-1])) + 1
+    dims = _dims(lo, hi, h)
+    return _label(_cell_keys(points, lo, dims, h)[0], int(np.prod(dims)))[1]
 
 
 def _manifold_edges(faces, area):
     """Faces (m,3) without duplicates and with at most two faces per edge: of
-    the faces sharing an edge, the two largest are kept (vectorised; clustering
+    the faces sharing an edge, the two largest (by ``area``) are kept (vectorised; clustering
     folds thin parts into fins)."""
     fs = np.sort(faces, axis=1)
     n = np.int64(max(int(faces.max()) + 1, 1))
@@ -101,8 +122,9 @@ def cluster_decimate(vertices, faces, max_vertices):
 
     The cell side is estimated on a subsample of the vertices (occupied cells
     scale as 1 / side^2 on a surface) and grown until at most ``max_vertices``
-    cells are occupied. Each cell's representative is its vertex nearest the
-    cell's centroid; only vertices used by a face are
+    cells are occupied (cells labelled through a dense table, no sort, for
+    grids up to 2^24 cells). Each cell's representative is its vertex nearest
+    the cell's centre (ties: the lowest index); only vertices used by a face are
     clustered. Faces are renamed to the representatives; collapsed, zero-area
     and duplicate faces are dropped and, where more than two faces share an edge, the two
     largest kept.
@@ -127,48 +149,49 @@ def cluster_decimate(vertices, faces, max_vertices):
         raise ValueError("cluster_decimate needs faces and max_vertices >= 1")
     used = np.zeros(len(v), bool)
     used[f.ravel()] = True
-    uid = np.flatnonzero(used)
-    vu = v[uid]
-    lo, hi = vu.min(axis=0), vu.max(axis=0)
+    all_used = bool(used.all())
+    uid = np.arange(len(v)) if all_used else np.flatnonzero(used)
+    vu = v if all_used else v[uid]
+    lo = np.array([vu[:, k].min() for k in range(3)])         # columns: faster than axis=0
+    hi = np.array([vu[:, k].max() for k in range(3)])
     ext = float((hi - lo).max())
-    step = max(1, len(f) // 200_000)                 # area from a face subsample
-    fsub = f[::step]
-    area = 0.5 * float(np.linalg.norm(np.cross(v[fsub[:, 1]] - v[fsub[:, 0]],
-                                               v[fsub[:, 2]] - v[fsub[:, 0]]), axis=1).sum()) * step
-    h = max(np.sqrt(max(area, 1e-12) / max_vertices), ext * 1e-6, 1e-9)
+    fsub = f[::max(1, len(f) // 20_000)]                      # area from a face subsample
+    c = _cross(v[fsub[:, 1]] - v[fsub[:, 0]], v[fsub[:, 2]] - v[fsub[:, 0]])
+    area = 0.5 * float(np.sqrt(np.einsum("ij,ij->i", c, c)).sum()) * len(f) / len(fsub)
+    # a surface crosses ~1.3 area / side^2 cells
+    h = max(np.sqrt(1.3 * max(area, 1e-12) / max_vertices), ext * 1e-6, 1e-9)
     step = len(vu) // (4 * max_vertices)
     if step >= 2:                                    # side from a subsample: cheap
         sub = vu[::step]
         for _ in range(4):
             c = _n_cells(sub, lo, hi, h)
-            if c <= 0.95 * max_vertices:
+            if c <= 0.8 * max_vertices:              # a subsample misses ~15% of the cells
                 break
-            h *= np.sqrt(c / (0.95 * max_vertices)) * 1.01
+            h *= np.sqrt(c / (0.8 * max_vertices)) * 1.01
     for _ in range(50):
-        key = _cell_keys(vu, lo, hi, h)
-        order = np.argsort(key)
-        ks = key[order]
-        new = np.r_[True, ks[1:] != ks[:-1]]
-        if int(new.sum()) <= max_vertices:
+        dims = _dims(lo, hi, h)
+        key, t, ijk = _cell_keys(vu, lo, dims, h)
+        group, k = _label(key, int(np.prod(dims)))
+        if k <= max_vertices:
             break
-        h *= max(np.sqrt(new.sum() / max_vertices), 1.0) * 1.02
-    starts = np.flatnonzero(new)
-    group = np.cumsum(new) - 1
-    counts = np.diff(np.r_[starts, len(order)])
-    vs = vu[order]
-    centroid = np.add.reduceat(vs, starts, axis=0) / counts[:, None]
-    d = vs - centroid[group]
-    d2 = np.einsum("ij,ij->i", d, d)
-    best = np.minimum.reduceat(d2, starts)
-    cand = np.flatnonzero(d2 == best[group])          # sorted by group
-    first = cand[np.r_[True, group[cand][1:] != group[cand][:-1]]]
-    rep = uid[order[first]]                           # scan vertex per working vertex
+        h *= max(np.sqrt(k / max_vertices), 1.0) * 1.02
+    # representative: the vertex nearest its cell's centre (ties: the lowest index)
+    t -= ijk
+    t -= 0.5
+    d2 = np.einsum("ij,ij->i", t, t)
+    best = np.full(k, np.inf)
+    np.minimum.at(best, group, d2)
+    cand = np.flatnonzero(d2 == best[group])
+    first = np.full(k, len(uid), np.int64)
+    np.minimum.at(first, group[cand], cand)
+    rep = uid[first]                                  # scan vertex per working vertex
     cluster = np.full(len(v), -1, np.int64)
-    cluster[uid[order]] = group
+    cluster[uid] = group
     fc = cluster[f]
     fc = fc[(fc[:, 0] != fc[:, 1]) & (fc[:, 1] != fc[:, 2]) & (fc[:, 0] != fc[:, 2])]
     w = v[rep]
-    area_w = np.linalg.norm(np.cross(w[fc[:, 1]] - w[fc[:, 0]], w[fc[:, 2]] - w[fc[:, 0]]), axis=1)
+    c = _cross(w[fc[:, 1]] - w[fc[:, 0]], w[fc[:, 2]] - w[fc[:, 0]])
+    area_w = np.einsum("ij,ij->i", c, c)                     # squared: only compared
     fc = _manifold_edges(fc[area_w > 0], area_w[area_w > 0])
     used_w = np.zeros(len(rep) + 1, bool)                   # [-1]: unused scan vertex
     used_w[fc.ravel()] = True
@@ -205,13 +228,13 @@ class OntoScan:
 
 
 def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_faces, scan_to_work,
-              tolerance_mm=1.0, k=8):
+              tolerance_mm=1.0, k=6):
     """Move points on the working copy onto the full-resolution scan.
 
-    Only the scan faces around the hit working triangles (their vertices and
-    those of the working faces touching them, mapped back by ``scan_to_work``)
-    are searched: for each point its ``k`` nearest such scan vertices, their
-    faces, and the closest point on those triangles. A point farther than
+    Only the scan near the hit working triangles is searched: for each point
+    the ``k`` nearest scan vertices among those whose cell is a corner of a hit
+    triangle (``scan_to_work``), their faces, and the closest point on those
+    triangles. A point farther than
     ``tolerance_mm`` from the scan (a spike the cleanup flattened, a removed
     fragment, a hole bridged by the decimation) keeps its working-copy
     position.
@@ -253,18 +276,19 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     n_work = int(max(wf.max(), s2w.max())) + 1
     mark = np.zeros(n_work + 1, bool)                         # [-1] stays False
     mark[wf[np.asarray(work_triangle)[rows]].ravel()] = True
-    mark[wf[mark[wf].any(axis=1)].ravel()] = True            # and their 1-ring
-    cv = np.flatnonzero(mark[s2w])                            # scan vertices near the hits
+    cv = np.flatnonzero(mark[s2w])                # scan vertices of the hit triangles' cells
     if len(cv) == 0:
         return OntoScan(out_p, tri, bary, on, dist)
     kk = min(k, len(cv))
     _, near = KDTree(sv[cv]).query(p[rows], k=kk)
     near = cv[near.reshape(len(rows), kk)]                    # scan vertex ids
     # the scan faces of those vertices, as (query, face) candidate pairs
-    slot = np.full(len(sv), -1, np.int64)
     nv = np.unique(near)
+    is_near = np.zeros(len(sv), bool)
+    is_near[nv] = True
+    fsel = np.flatnonzero(is_near[sf[:, 0]] | is_near[sf[:, 1]] | is_near[sf[:, 2]])
+    slot = np.full(len(sv), -1, np.int64)
     slot[nv] = np.arange(len(nv))
-    fsel = np.flatnonzero((slot[sf] >= 0).any(axis=1))
     pv = slot[sf[fsel]].ravel()                               # (3 x faces) near slot or -1
     pf = np.repeat(fsel, 3)[pv >= 0]
     pv = pv[pv >= 0]
@@ -279,12 +303,16 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     cand = face_of[np.repeat(offset[ns], cnt) + pos]          # scan face ids
     from trimesh.triangles import closest_point, points_to_barycentric
     tris = sv[sf[cand]]
-    cp = closest_point(tris, p[rows][q])
-    d2 = np.einsum("ij,ij->i", cp - p[rows][q], cp - p[rows][q])
-    # best candidate per query (q is sorted): lexsort by (d2, candidate face)
-    o = np.lexsort((cand, d2, q))
-    firsts = o[np.r_[True, q[o][1:] != q[o][:-1]]]
-    qi = q[firsts]
+    pq = p[rows][q]
+    cp = closest_point(tris, pq)
+    d2 = np.einsum("ij,ij->i", cp - pq, cp - pq)
+    best = np.full(len(rows), np.inf)
+    np.minimum.at(best, q, d2)
+    hit = np.flatnonzero(d2 == best[q])
+    firsts = np.full(len(rows), len(q), np.int64)
+    np.minimum.at(firsts, q[hit], hit)                        # ties: the first candidate
+    qi = np.flatnonzero(firsts < len(q))
+    firsts = firsts[qi]
     d = np.sqrt(d2[firsts])
     r = rows[qi]
     dist[r] = d

@@ -60,8 +60,8 @@ def test_below_budget_unchanged(scan):
 
 def test_cleanup_above_budget_is_bounded_and_maps_back(scan, fine):
     v, f = fine
-    r = C.cleanup(v, f, C.CleanupParams(max_vertices=30_000))
-    assert len(r.vertices) <= 30_000 and r.working_copy["n_vertices"] == len(v)
+    r = C.cleanup(v, f)                                       # 140k > 50k: working copy
+    assert len(r.vertices) <= 35_000 and r.working_copy["n_vertices"] == len(v)
     # cleaned vertices are scan vertices (or flattened spikes: spikes are < 8 mm)
     moved = np.linalg.norm(r.vertices - v[r.kept_vertex_ids], axis=1)
     assert np.mean(moved == 0) > 0.99 and moved.max() < 12.0
@@ -122,7 +122,7 @@ def test_registration_of_a_fine_scan_lands_on_it(scan, fine, ref):
     truth = scan.truth["landmarks"]
     _, lm0, rs0 = register(scan.vertices, scan.faces, C.CleanupParams())
     v, f = fine
-    cl, lm, rs = register(v, f, C.CleanupParams(max_vertices=30_000))
+    cl, lm, rs = register(v, f, C.CleanupParams())
     assert cl.scan_to_work is not None
     e0 = np.linalg.norm(lm0.landmarks - truth, axis=1).mean()
     e1 = np.linalg.norm(lm.landmarks - truth, axis=1).mean()
@@ -140,5 +140,8 @@ def test_params():
         C.CleanupParams(max_vertices=10)             # below min_vertices
     with pytest.raises(ValueError):
         C.CleanupParams(scan_tolerance_mm=0.0)
+    with pytest.raises(ValueError):
+        C.CleanupParams(max_vertices=20_000)         # working_vertices 35,000 above it
     assert C.CleanupParams(max_vertices=0).max_vertices == 0
+    assert C.CleanupParams(max_vertices=20_000, working_vertices=15_000).working_vertices == 15_000
     assert C.CleanupParams.from_dict(C.CleanupParams().to_dict()) == C.CleanupParams()

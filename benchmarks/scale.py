@@ -1,0 +1,202 @@
+"""Cost of one scan's registration against the scan's size (issue 15 item 6, not a test).
+
+    python benchmarks/scale.py [--seeds 0 1 2] [--levels 0 1 2 3] [--real]
+                               [--baseline /work/baseline] [--baseline-levels 0 1 2 3]
+                               [--out results.json]
+
+Test scans are data_synth 'realistic' scans (~35,000 vertices) and, with
+``--real``, the Lee Perry-Smith head scan (GLB, 1 unit = 50 mm; 9,279 vertices),
+each subdivided ``level`` times (trimesh midpoint subdivision: 4x the vertices per
+level, the same surface, so the synthetic truth's landmarks stay valid). Every
+(scan, level, code) runs in a fresh subprocess that only loads the mesh and
+registers it as the pipeline does (cleanup -> landmarks -> warp -> resample, and
+for a working-copy scan the move onto the full-resolution scan), so its peak RSS
+(``resource.getrusage``) is the registration's. ``--baseline DIR`` runs the same
+with ``PYTHONPATH=DIR`` (e.g. the checkout of b7a67be, before the working copy).
+
+Per run (one JSON line, ``--out`` collects them): vertices, seconds and CPU
+seconds per stage (``onto_scan`` included in ``resample``), total, peak RSS (MB),
+landmark error against the truth (mean over the 68 landmarks, mm; synthetic
+scans) and the landmarks' mean distance to those found on the level-0 scan by
+the same code (``lm_vs_level0_mm``; the real scan has no truth). Then a table:
+per code and level, medians over the scans (seconds per stage, wall and CPU
+totals with their ratios to level 0), the mean landmark error and distance to
+level 0. On a shared machine the CPU seconds are the fairer figure.
+"""
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+# run as a script, this folder comes first on sys.path and benchmarks/pipeline.py
+# would shadow the ``pipeline`` package
+_here = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _here]
+
+import numpy as np  # noqa: E402
+
+ROOT = os.path.dirname(_here)
+GLB = os.path.join(ROOT, "tests", "data", "lee-perry-smith", "LeePerrySmith.glb")
+STAGES = ("cleanup", "landmarks", "warp", "resample")
+
+
+def make_meshes(seeds, levels, real, folder):
+    """Write ``<name>_L<level>.npz`` (vertices, faces, truth landmarks or empty)."""
+    import trimesh
+
+    from data_synth.database import make_scan
+    from pipeline.io import read_mesh
+
+    sources = [(f"synth{s}", lambda s=s: make_scan(s, "realistic")) for s in seeds]
+    if real:
+        sources.append(("lps", None))
+    out = []
+    for name, make in sources:
+        if make is None:
+            v, f = read_mesh(GLB, units=50.0)
+            truth = np.zeros((0, 3))
+        else:
+            sc = make()
+            v, f, truth = sc.vertices, sc.faces, sc.truth["landmarks"]
+        for level in range(max(levels) + 1):
+            path = os.path.join(folder, f"{name}_L{level}.npz")
+            if level in levels:
+                if not os.path.exists(path):
+                    np.savez(path, vertices=v, faces=f, truth=truth)
+                out.append((name, level, path))
+            if level < max(levels):
+                v, f = trimesh.remesh.subdivide(v, f)
+    return out
+
+
+def register_one(path):
+    """Register the mesh in ``path`` as the pipeline does; a dict of figures."""
+    from pipeline.reference import load_reference
+    from stages.cleanup import cleanup
+    from stages.landmarks import find_landmarks
+    from stages.resample import resample
+    from stages.warp import warp
+
+    d = np.load(path)
+    v, f, truth = d["vertices"], d["faces"], d["truth"]
+    ref = load_reference()
+    wall, cpu = {}, {}
+    clock = [time.perf_counter(), time.process_time()]
+
+    def lap(stage):
+        now = [time.perf_counter(), time.process_time()]
+        wall[stage], cpu[stage] = now[0] - clock[0], now[1] - clock[1]
+        clock[:] = now
+
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    clock[:] = [time.perf_counter(), time.process_time()]
+    cl = cleanup(v, f)
+    lap("cleanup")
+    lm = find_landmarks(cl.vertices, cl.faces, ref)
+    lap("landmarks")
+    wr = warp(cl.vertices, lm.landmarks, ref.landmark_points, confidence=lm.confidence)
+    lap("warp")
+    rs = resample(wr.vertices, cl.faces, cl.vertices, ref, fill=wr.to_scan)
+    on_scan = None
+    if getattr(cl, "scan_to_work", None) is not None:
+        from stages.workcopy import onto_scan
+        on = onto_scan(rs.registered, rs.valid, cl.faces, rs.triangle, v, f, cl.scan_to_work)
+        on_scan = float(on.on_scan.sum() / max(rs.valid.sum(), 1))
+    lap("resample")
+    q = np.asarray(lm.landmarks)
+    return dict(vertices=int(len(v)), working_vertices=int(len(cl.vertices)),
+                seconds={k: round(x, 3) for k, x in wall.items()},
+                cpu_seconds={k: round(x, 3) for k, x in cpu.items()},
+                total_s=round(sum(wall.values()), 3), total_cpu_s=round(sum(cpu.values()), 3),
+                peak_rss_mb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+                rss_before_mb=round(rss0, 1),
+                coverage=round(float(np.mean(rs.valid)), 4), on_scan=on_scan,
+                lm_error_mm=(round(float(np.linalg.norm(q - truth, axis=1).mean()), 4)
+                             if len(truth) else None),
+                landmarks=q.tolist())
+
+
+def run_child(path, code):
+    env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+    if code != ROOT:
+        env["PYTHONPATH"] = code
+    p = subprocess.run([sys.executable, os.path.abspath(__file__), "--one", path],
+                       env=env, capture_output=True, text=True, cwd="/tmp")
+    if p.returncode:
+        return dict(error=p.stderr.strip().splitlines()[-1] if p.stderr.strip() else "failed")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def table(rows):
+    lines = [f"{'code':9} {'level':>5} {'vertices':>9} {'work':>7} " +
+             " ".join(f"{s:>9}" for s in STAGES) +
+             f" {'total s':>8} {'x L0':>5} {'cpu s':>7} {'x L0':>5} {'RSS MB':>7} {'lm err':>7} {'vs L0':>6}"]
+    for code in sorted({r["code"] for r in rows}):
+        base = cbase = None
+        for level in sorted({r["level"] for r in rows if r["code"] == code}):
+            rs = [r for r in rows if r["code"] == code and r["level"] == level and "error" not in r]
+            if not rs:
+                continue
+            med = lambda k: float(np.median([r[k] for r in rs]))      # noqa: E731
+            tot, ctot = med("total_s"), med("total_cpu_s")
+            base, cbase = (tot, ctot) if level == 0 else (base, cbase)
+            errs = [r["lm_error_mm"] for r in rs if r["lm_error_mm"] is not None]
+            vs0 = [r["lm_vs_level0_mm"] for r in rs if r.get("lm_vs_level0_mm") is not None]
+            lines.append(
+                f"{code:9} {level:>5} {int(med('vertices')):>9} {int(med('working_vertices')):>7} " +
+                " ".join(f"{np.median([r['seconds'][s] for r in rs]):>9.2f}" for s in STAGES) +
+                f" {tot:>8.2f} {(tot / base if base else float('nan')):>5.2f}"
+                f" {ctot:>7.2f} {(ctot / cbase if cbase else float('nan')):>5.2f}"
+                f" {med('peak_rss_mb'):>7.0f} "
+                f"{(np.mean(errs) if errs else float('nan')):>7.3f} "
+                f"{(np.mean(vs0) if vs0 else float('nan')):>6.3f}")
+    return "\n".join(lines)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--one", help=argparse.SUPPRESS)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3])
+    ap.add_argument("--real", action="store_true", help="also the Lee Perry-Smith head scan")
+    ap.add_argument("--baseline", help="code folder run with PYTHONPATH (before/after)")
+    ap.add_argument("--baseline-levels", type=int, nargs="+", default=None)
+    ap.add_argument("--baseline-seeds", type=int, nargs="+", default=None)
+    ap.add_argument("--cache", default="/tmp/mfm-scale-meshes")
+    ap.add_argument("--out")
+    a = ap.parse_args()
+    if a.one:
+        print(json.dumps(register_one(a.one)))
+        return
+    os.makedirs(a.cache, exist_ok=True)
+    meshes = make_meshes(a.seeds, a.levels, a.real, a.cache)
+    codes = [("current", ROOT)] + ([("baseline", a.baseline)] if a.baseline else [])
+    rows = []
+    for name, level, path in meshes:
+        for code, folder in codes:
+            if code == "baseline":
+                if a.baseline_levels is not None and level not in a.baseline_levels:
+                    continue
+                if a.baseline_seeds is not None and name.startswith("synth") and \
+                        int(name[5:]) not in a.baseline_seeds:
+                    continue
+            r = dict(run_child(path, folder), scan=name, level=level, code=code)
+            if "error" not in r:
+                l0 = next((x for x in rows if x["scan"] == name and x["code"] == code
+                           and x["level"] == 0 and "landmarks" in x), None)
+                if l0 is not None:
+                    r["lm_vs_level0_mm"] = round(float(np.linalg.norm(
+                        np.asarray(r["landmarks"]) - np.asarray(l0["landmarks"]), axis=1).mean()), 4)
+            rows.append(r)
+            print(json.dumps({k: x for k, x in r.items() if k != "landmarks"}), flush=True)
+    print(table(rows))
+    if a.out:
+        with open(a.out, "w") as fh:
+            json.dump([{k: x for k, x in r.items() if k != "landmarks"} for r in rows], fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
