@@ -145,3 +145,36 @@ def test_params():
     assert C.CleanupParams(max_vertices=0).max_vertices == 0
     assert C.CleanupParams(max_vertices=20_000, working_vertices=15_000).working_vertices == 15_000
     assert C.CleanupParams.from_dict(C.CleanupParams().to_dict()) == C.CleanupParams()
+
+
+def test_pipeline_working_copy_points_into_the_scan_file(tmp_path, scan):
+    """``mfm build`` with a budget below the scan's size: the store's registration
+    lies on the file's full-resolution surface, triangle + barycentric into the
+    file's faces; the working copy's own hit is kept beside it."""
+    from pipeline import store as st
+    from pipeline.build import build
+    from pipeline.catalog import load_catalog
+    from pipeline.io import read_mesh, write_ply
+
+    os.makedirs(tmp_path / "scans")
+    write_ply(str(tmp_path / "scans" / "s1.ply"), scan.vertices, scan.faces)
+    cat = tmp_path / "catalog.yaml"
+    cat.write_text(f"database: {{scans: '{tmp_path}/scans/*.ply'}}\nstore: '{tmp_path}/s.zarr'\n"
+                   "scheduler: {kind: synchronous}\n"
+                   "stages: {cleanup: {max_vertices: 20000, working_vertices: 15000},"
+                   " resample: {method: paper}}\n")
+    res = build(load_catalog(str(cat)), echo=lambda m: None, progress=False, model=False,
+                no_report=True)
+    assert res.ok == ["s1"], res.failed
+    root = st.open_store(f"{tmp_path}/s.zarr", mode="r")
+    c, _ = st.read_stage(root, "s1", "cleanup")
+    r, ra = st.read_stage(root, "s1", "resample")
+    v, f = read_mesh(str(tmp_path / "scans" / "s1.ply"))
+    assert len(c["vertices"]) <= 15000 and c["scan_to_work"].shape == (len(v),)
+    on = r["on_scan"]
+    assert ra["n_on_scan"] == on.sum() >= 0.98 * r["valid"].sum() and not on[~r["valid"]].any()
+    rec = np.einsum("ij,ijk->ik", r["barycentric"][on], v[f[r["triangle"][on]]])
+    np.testing.assert_allclose(rec, r["registered"][on], atol=1e-9)
+    assert (r["triangle"][~on] == -1).all()
+    w = r["work_triangle"][r["valid"]]
+    assert w.min() >= 0 and w.max() < len(c["faces"])
