@@ -1,27 +1,29 @@
 """Cost of one scan's registration against the scan's size (issue 15 item 6, not a test).
 
-    python benchmarks/scale.py [--seeds 0 1 2] [--levels 0 1 2 3] [--real]
-                               [--baseline /work/baseline] [--baseline-levels 0 1 2 3]
-                               [--out results.json]
+    python benchmarks/scale.py [--seeds 0 1 2] [--levels 0 1 2 3] [--real-levels 1 2 3 4]
+                               [--baseline /work/baseline] [--baseline-levels 0 1 2]
+                               [--baseline-seeds 0] [--out results.json]
 
 Test scans are data_synth 'realistic' scans (~35,000 vertices) and, with
-``--real``, the Lee Perry-Smith head scan (GLB, 1 unit = 50 mm; 9,279 vertices),
+``--real-levels``, the Lee Perry-Smith head scan (GLB, 1 unit = 50 mm; 9,279 vertices),
 each subdivided ``level`` times (trimesh midpoint subdivision: 4x the vertices per
 level, the same surface, so the synthetic truth's landmarks stay valid). Every
 (scan, level, code) runs in a fresh subprocess that only loads the mesh and
 registers it as the pipeline does (cleanup -> landmarks -> warp -> resample, and
 for a working-copy scan the move onto the full-resolution scan), so its peak RSS
-(``resource.getrusage``) is the registration's. ``--baseline DIR`` runs the same
+(``VmHWM``, the mesh arrays and the imports included) is the registration's. ``--baseline DIR`` runs the same
 with ``PYTHONPATH=DIR`` (e.g. the checkout of b7a67be, before the working copy).
 
 Per run (one JSON line, ``--out`` collects them): vertices, seconds and CPU
 seconds per stage (``onto_scan`` included in ``resample``), total, peak RSS (MB),
 landmark error against the truth (mean over the 68 landmarks, mm; synthetic
-scans) and the landmarks' mean distance to those found on the level-0 scan by
-the same code (``lm_vs_level0_mm``; the real scan has no truth). Then a table:
-per code and level, medians over the scans (seconds per stage, wall and CPU
-totals with their ratios to level 0), the mean landmark error and distance to
-level 0. On a shared machine the CPU seconds are the fairer figure.
+scans) and the landmarks' mean distance to those the same code finds on the
+same scan at its smallest level run (``lm_vs_level0_mm``; the real scan has no
+truth). Then a table per code, kind of scan and level: medians over the scans
+(seconds per stage, wall and CPU totals with their ratios to the smallest
+level, "x L0"), the mean landmark error and distance to the smallest level. On
+a shared machine the CPU seconds are the fairer figure. The child imports
+trimesh before timing, as the pipeline has (it reads the scans with it).
 """
 import argparse
 import json
@@ -43,18 +45,18 @@ GLB = os.path.join(ROOT, "tests", "data", "lee-perry-smith", "LeePerrySmith.glb"
 STAGES = ("cleanup", "landmarks", "warp", "resample")
 
 
-def make_meshes(seeds, levels, real, folder):
+def make_meshes(seeds, levels, real_levels, folder):
     """Write ``<name>_L<level>.npz`` (vertices, faces, truth landmarks or empty)."""
     import trimesh
 
     from data_synth.database import make_scan
     from pipeline.io import read_mesh
 
-    sources = [(f"synth{s}", lambda s=s: make_scan(s, "realistic")) for s in seeds]
-    if real:
-        sources.append(("lps", None))
+    sources = [(f"synth{s}", lambda s=s: make_scan(s, "realistic"), levels) for s in seeds]
+    if real_levels:
+        sources.append(("lps", None, real_levels))
     out = []
-    for name, make in sources:
+    for name, make, levels in sources:
         if make is None:
             v, f = read_mesh(GLB, units=50.0)
             truth = np.zeros((0, 3))
@@ -72,6 +74,19 @@ def make_meshes(seeds, levels, real, folder):
     return out
 
 
+def _peak_rss_mb():
+    """Peak RSS of this process image, MB (``VmHWM``: unlike ``ru_maxrss`` it is
+    not inherited across exec from the parent that made the meshes)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def register_one(path):
     """Register the mesh in ``path`` as the pipeline does; a dict of figures."""
     from pipeline.reference import load_reference
@@ -79,6 +94,8 @@ def register_one(path):
     from stages.landmarks import find_landmarks
     from stages.resample import resample
     from stages.warp import warp
+
+    import trimesh.triangles  # noqa: F401  (loaded in the pipeline by read_mesh)
 
     d = np.load(path)
     v, f, truth = d["vertices"], d["faces"], d["truth"]
@@ -91,7 +108,7 @@ def register_one(path):
         wall[stage], cpu[stage] = now[0] - clock[0], now[1] - clock[1]
         clock[:] = now
 
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss0 = _peak_rss_mb()
     clock[:] = [time.perf_counter(), time.process_time()]
     cl = cleanup(v, f)
     lap("cleanup")
@@ -111,7 +128,7 @@ def register_one(path):
                 seconds={k: round(x, 3) for k, x in wall.items()},
                 cpu_seconds={k: round(x, 3) for k, x in cpu.items()},
                 total_s=round(sum(wall.values()), 3), total_cpu_s=round(sum(cpu.values()), 3),
-                peak_rss_mb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+                peak_rss_mb=round(_peak_rss_mb(), 1),
                 rss_before_mb=round(rss0, 1),
                 coverage=round(float(np.mean(rs.valid)), 4), on_scan=on_scan,
                 lm_error_mm=(round(float(np.linalg.norm(q - truth, axis=1).mean()), 4)
@@ -131,22 +148,23 @@ def run_child(path, code):
 
 
 def table(rows):
-    lines = [f"{'code':9} {'level':>5} {'vertices':>9} {'work':>7} " +
+    lines = [f"{'code':9} {'scans':6} {'level':>5} {'vertices':>9} {'work':>7} " +
              " ".join(f"{s:>9}" for s in STAGES) +
              f" {'total s':>8} {'x L0':>5} {'cpu s':>7} {'x L0':>5} {'RSS MB':>7} {'lm err':>7} {'vs L0':>6}"]
-    for code in sorted({r["code"] for r in rows}):
+    for code, kind in sorted({(r["code"], r["scan"].rstrip("0123456789")) for r in rows}):
         base = cbase = None
-        for level in sorted({r["level"] for r in rows if r["code"] == code}):
-            rs = [r for r in rows if r["code"] == code and r["level"] == level and "error" not in r]
+        mine = [r for r in rows if r["code"] == code and r["scan"].rstrip("0123456789") == kind]
+        for level in sorted({r["level"] for r in mine}):
+            rs = [r for r in mine if r["level"] == level and "error" not in r]
             if not rs:
                 continue
             med = lambda k: float(np.median([r[k] for r in rs]))      # noqa: E731
             tot, ctot = med("total_s"), med("total_cpu_s")
-            base, cbase = (tot, ctot) if level == 0 else (base, cbase)
+            base, cbase = (tot, ctot) if base is None else (base, cbase)
             errs = [r["lm_error_mm"] for r in rs if r["lm_error_mm"] is not None]
             vs0 = [r["lm_vs_level0_mm"] for r in rs if r.get("lm_vs_level0_mm") is not None]
             lines.append(
-                f"{code:9} {level:>5} {int(med('vertices')):>9} {int(med('working_vertices')):>7} " +
+                f"{code:9} {kind:6} {level:>5} {int(med('vertices')):>9} {int(med('working_vertices')):>7} " +
                 " ".join(f"{np.median([r['seconds'][s] for r in rs]):>9.2f}" for s in STAGES) +
                 f" {tot:>8.2f} {(tot / base if base else float('nan')):>5.2f}"
                 f" {ctot:>7.2f} {(ctot / cbase if cbase else float('nan')):>5.2f}"
@@ -161,7 +179,8 @@ def main():
     ap.add_argument("--one", help=argparse.SUPPRESS)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3])
-    ap.add_argument("--real", action="store_true", help="also the Lee Perry-Smith head scan")
+    ap.add_argument("--real-levels", type=int, nargs="*", default=[],
+                    help="levels of the Lee Perry-Smith head scan (9,279 vertices; 1 = 37k)")
     ap.add_argument("--baseline", help="code folder run with PYTHONPATH (before/after)")
     ap.add_argument("--baseline-levels", type=int, nargs="+", default=None)
     ap.add_argument("--baseline-seeds", type=int, nargs="+", default=None)
@@ -172,7 +191,7 @@ def main():
         print(json.dumps(register_one(a.one)))
         return
     os.makedirs(a.cache, exist_ok=True)
-    meshes = make_meshes(a.seeds, a.levels, a.real, a.cache)
+    meshes = make_meshes(a.seeds, a.levels, a.real_levels, a.cache)
     codes = [("current", ROOT)] + ([("baseline", a.baseline)] if a.baseline else [])
     rows = []
     for name, level, path in meshes:
@@ -186,7 +205,7 @@ def main():
             r = dict(run_child(path, folder), scan=name, level=level, code=code)
             if "error" not in r:
                 l0 = next((x for x in rows if x["scan"] == name and x["code"] == code
-                           and x["level"] == 0 and "landmarks" in x), None)
+                           and "landmarks" in x), None)          # its smallest level
                 if l0 is not None:
                     r["lm_vs_level0_mm"] = round(float(np.linalg.norm(
                         np.asarray(r["landmarks"]) - np.asarray(l0["landmarks"]), axis=1).mean()), 4)
