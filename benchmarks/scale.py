@@ -5,7 +5,8 @@
                                [--baseline-seeds 0] [--out results.json]
 
 Test scans are data_synth 'realistic' scans (~35,000 vertices) and, with
-``--real-levels``, the Lee Perry-Smith head scan (GLB, 1 unit = 50 mm; 9,279 vertices),
+``--real-levels``, the Lee Perry-Smith head scan (GLB, 1 unit = 50 mm; its face
+half, 5,455 vertices),
 each subdivided ``level`` times (trimesh midpoint subdivision: 4x the vertices per
 level, the same surface, so the synthetic truth's landmarks stay valid). Every
 (scan, level, code) runs in a fresh subprocess that only loads the mesh and
@@ -58,7 +59,14 @@ def make_meshes(seeds, levels, real_levels, folder):
     out = []
     for name, make, levels in sources:
         if make is None:
+            # the face half of the closed head (faces in front of the 40th percentile
+            # of z): a closed head has no view direction, the method registers face scans
             v, f = read_mesh(GLB, units=50.0)
+            f = f[v[f].mean(axis=1)[:, 2] > np.percentile(v[:, 2], 40)]
+            used = np.unique(f)
+            remap = np.full(len(v), -1)
+            remap[used] = np.arange(len(used))
+            v, f = v[used], remap[f]
             truth = np.zeros((0, 3))
         else:
             sc = make()
@@ -177,10 +185,11 @@ def table(rows):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--one", help=argparse.SUPPRESS)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
     ap.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3])
     ap.add_argument("--real-levels", type=int, nargs="*", default=[],
-                    help="levels of the Lee Perry-Smith head scan (9,279 vertices; 1 = 37k)")
+                    help="levels of the Lee Perry-Smith head scan's face half (5,455 "
+                         "vertices; 1 = 22k, 4 = 1.4M)")
     ap.add_argument("--baseline", help="code folder run with PYTHONPATH (before/after)")
     ap.add_argument("--baseline-levels", type=int, nargs="+", default=None)
     ap.add_argument("--baseline-seeds", type=int, nargs="+", default=None)
