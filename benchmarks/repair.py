@@ -1,53 +1,49 @@
-"""Repair and fit of new faces with the model (issue 6; DESIGN.md §2.7, §4 repair error).
+"""Repair and fit of held-out defective scans, judged on the surface (issue 13; DESIGN.md §4).
 
 Usage::
 
-    python benchmarks/repair.py [--train 200] [--test 30] [--workers 2]
-                                [--model-source truth|registered|both] [--out benchmarks/out]
-                                [--scans 30] [--passes 2] [--components 15,30]
+    python benchmarks/repair.py [--train 120] [--n 8] [--profiles partial,half,lower,upper,corrupt]
+                                [--fit-profiles realistic] [--cache /tmp/mfm-bench-repair]
+                                [--workers 2] [--samples 5000] [--out benchmarks/out] [--json PATH]
 
-Data: ``--train`` realistic synthetic scans (data_synth seeds 0..) give the model,
-``--test`` further ones (seeds 100000..) the held-out faces. The model is built by
-the pipeline's model builder (``pipeline.modelbuild.build_from_arrays``: generalised
-Procrustes, fills, incremental regional PCA, QC) from either
+Model: ``mfm build`` (``pipeline.build``, catalog defaults: 5 regions × 5 components) of
+``--train`` realistic synthetic scans (``mfm synth --seed 5``), built once and cached in
+``--cache``/model-<hash of the stage versions, registration and model parameters, n>.
+Held-out scans: ``--n`` scans of each defect profile (``data_synth`` ``partial``, ``half``,
+``lower``, ``upper``, ``corrupt``; database seed 1000, so no identity of the training set)
+go through ``mfm repair SCAN --model STORE --out OUT.ply``, and ``--n`` full ``realistic``
+scans through ``mfm fit SCAN --model STORE --out DIR`` (DIR/reconstruction.ply), called
+in-process the way the CLI runs them (:func:`run_repair`, :func:`run_fit`: the thin
+adapters to update when the commands change).
 
-- ``registered``: every training scan registered by ``stages.register.register``
-  (registered vertices, valid mask) — the real pipeline, registration errors included;
-- ``truth``: the scans' true reference-vertex positions (exact correspondence) —
-  isolates the model from the registration.
+Per profile (DESIGN.md §4; ``stages.surface.surface_error`` against the true surface the
+scanner saw, posed ICT vertices [0, 11248), the reverse figure on its face part [0, 6706)):
 
-Repair: each test face keeps only 20% of its 6706 vertices (``blobs``: random
-discs of 5-12 mm until 20%; ``patch``: the 20% nearest one random vertex), with
-0.2 mm noise (the profile's range noise) on the true positions; RMS error against
-the truth on the whole face and on the missing part, for the repair
-(``stages.applications.repair``, β by cross-validation; ``repair_joint`` with the
-joint prior of the training parameters, what ``mfm repair`` uses on a built store;
-``repair`` with the per-region variances; ``model_only`` without the measured part)
-and two naive fills that
-also keep the measured 20%: the model mean similarity-aligned on the valid part, and
-the reference warped by a TPS (``stages.warp.fit_tps``) fitted on ≤ 300 valid vertices.
-End to end (``--scans``, seeds 200000..; no test uses them): realistic synthetic
-scans *cut* to 20% of the face — the scan's vertices whose nearest true reference
-vertex is kept (and lies within 3 mm; the truth only makes the input) with their
-triangles, both mask kinds — written to PLY and repaired as ``mfm repair`` does
-(``pipeline.appcli.register_file`` with ``partial_registration_params``, then
-``stages.applications.repair_scan``, joint prior, ``--passes``); how many register,
-and whole-face / missing-part RMS of the registered ones vs the truth, beside the
-two naive fills made from the registration's valid part.
-``--components``: the same repair rows with models of more components per region
-(the catalog's ``model.components``), beside the default c = 5.
-Fit: each full test scan is registered and fitted (``stages.applications.fit``, what
-``mfm fit`` runs); mean per-vertex error of the reconstruction against the truth and
-the fit residual; and the fit of the true faces themselves (no registration error). Prints a table and one JSON line; writes OUT/repair.png (a
-repaired face beside its truth) and OUT/repair.json. Scans and registrations are
-cached in OUT/cache/<hash of the stage versions and parameters>.
+- ``placed``: share of the scans whose output's vertex-wise median error is ≤ 10 mm
+  (a failed scan is not placed);
+- surface RMS of the output (output vertex → true surface), median over scans, on the
+  whole face and on the part the scan does not measure correctly (``~truth.measured``),
+  its p95, the reverse figure (true face → output surface) and the vertex-wise median;
+- the two naive fills, both given the truth's correspondence on the measured part: the
+  model's mean face similarity-aligned (Umeyama) onto the true positions of the measured
+  reference vertices (the mean "with the true pose"), and the reference warped by a TPS
+  (``stages.warp``) fitted on ≤ 300 measured vertices' true positions;
+- ``ratio`` = median over the completed scans of (surface RMS of the output / surface RMS
+  of the aligned mean), and the same against the TPS fill;
+- CPU seconds per scan of the command (reading the store and the scan included);
+- failures with their one-line reason.
+
+Prints a table and one JSON line; writes OUT/repair.json (and ``--json`` if given).
 """
 import argparse
+import hashlib
 import json
 import os
+import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
@@ -55,418 +51,276 @@ import numpy as np
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 
-TEST_SEED0 = 100000
-SCAN_SEED0 = 200000
-CUT_DISTANCE = 3.0
-PLACED_RMS = 10.0     # mm: a registered cut scan whose repair is this close to the truth was
-                      # put at the right place on the face (the others: a wrong pose)
-KEEP = 0.2
-NOISE = 0.2
+TRAIN_SEED = 5
+TEST_SEED = 1000
+PLACED_MM = 10.0          # vertex-wise median error of a reconstruction "placed right"
+TPS_POINTS = 300
+REPAIR_PROFILES = ("partial", "half", "lower", "upper", "corrupt")
+MFM = str(Path(sys.executable).with_name("mfm"))
 
 
-def registration_key():
-    """Short hash of the registration code's stage versions and default parameters:
-    the cache folder, so that a changed stage never serves stale registrations."""
-    import hashlib
+# ---------------------------------------------------------------- the commands (adapters)
 
+def run_repair(scan, store, work):
+    """``mfm repair SCAN --model STORE --out WORK/<stem>.ply`` in this process; the
+    repaired face (V, 3) mm in the scan frame. Raises the command's MfmError."""
+    from pipeline.cmd_repair import command
+    from pipeline.io import read_mesh
+
+    out = os.path.join(work, Path(scan).stem + ".ply")
+    command.main([os.fspath(scan), "--model", store, "--out", out], standalone_mode=False)
+    return read_mesh(out)[0]
+
+
+def run_fit(scan, store, work):
+    """``mfm fit SCAN --model STORE --out WORK/<stem>_fit`` in this process; the
+    reconstruction (V, 3) mm in the scan frame. Raises the command's MfmError."""
+    from pipeline.cmd_fit import command
+    from pipeline.io import read_mesh
+
+    out = os.path.join(work, Path(scan).stem + "_fit")
+    command.main([os.fspath(scan), "--model", store, "--out", out], standalone_mode=False)
+    return read_mesh(os.path.join(out, "reconstruction.ply"))[0]
+
+
+COMMANDS = {"repair": run_repair, "fit": run_fit}
+
+
+# ---------------------------------------------------------------- data and model (cached)
+
+def model_key(n_train):
+    """Short hash of what the model depends on: stage versions, registration and model
+    parameters, the number of training scans."""
+    from pipeline.modelbuild import ModelParams
     from stages import cleanup, landmarks, resample, warp
     from stages.register import RegistrationParams
 
     text = json.dumps([[m.VERSION for m in (cleanup, landmarks, warp, resample)],
-                       RegistrationParams().to_dict()], sort_keys=True, default=str)
+                       RegistrationParams().to_dict(), str(ModelParams()), n_train, TRAIN_SEED],
+                      sort_keys=True, default=str)
     return hashlib.blake2b(text.encode(), digest_size=6).hexdigest()
 
 
-def _one(args):
-    """make_scan + register (cached): truth (V,3), registered (V,3), valid (V,), ok."""
-    seed, cache, do_register = args
-    path = os.path.join(cache, f"scan_{seed:06d}.npz")
-    if os.path.exists(path):
-        d = np.load(path)
-        if "registered" in d.files or not do_register:
-            return {k: d[k] for k in d.files}
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = "1"
-    from data_synth import make_scan
-    from pipeline.reference import load_reference
-    from stages.errors import ScanError
-    from stages.register import RegistrationParams, register
+def ensure_model(cache, n_train, workers):
+    """The store of ``mfm build`` of ``n_train`` realistic scans (built when missing)."""
+    from data_synth import write_database
 
-    scan = make_scan(seed, "realistic")
-    out = {"truth": scan.truth["reference_vertices"].astype(np.float64)}
-    if do_register:
-        t0 = time.process_time()
-        try:
-            reg = register(scan.vertices, scan.faces, load_reference(), RegistrationParams())
-            out.update(registered=reg.registered, valid=reg.valid, ok=np.array(True))
-        except ScanError as exc:
-            V = len(out["truth"])
-            out.update(registered=np.zeros((V, 3)), valid=np.zeros(V, bool), ok=np.array(False),
-                       error=np.array(str(exc)))
-        out["cpu"] = np.array(time.process_time() - t0)
-    np.savez_compressed(path + ".tmp.npz", **out)
-    os.replace(path + ".tmp.npz", path)
-    return out
+    folder = os.path.join(cache, f"model-{model_key(n_train)}")
+    store = os.path.join(folder, "store.zarr")
+    stamp = os.path.join(folder, ".complete")
+    if os.path.exists(stamp):
+        return store, None
+    os.makedirs(folder, exist_ok=True)
+    t0 = time.perf_counter()
+    db = os.path.join(folder, "train")
+    if not os.path.exists(os.path.join(db, "manifest.csv")):
+        write_database(db, n_train, seed=TRAIN_SEED, profile="realistic", progress=False,
+                       workers=workers)
+    cat = os.path.join(folder, "catalog.yaml")
+    with open(cat, "w") as fh:
+        fh.write(f"database: {{scans: '{db}/scans/*.ply', truth: '{db}/truth'}}\n"
+                 f"store: '{store}'\n")
+    r = subprocess.run([MFM, "build", cat, "--no-report", "-q", "--workers", str(workers)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"mfm build failed ({r.returncode}): {r.stderr.strip()[-2000:]}")
+    open(stamp, "w").close()
+    return store, time.perf_counter() - t0
 
 
-def load_scans(seeds, cache, workers, do_register=True):
-    jobs = [(s, cache, do_register) for s in seeds]
-    if workers <= 1:
-        return [_one(j) for j in jobs]
-    with ProcessPoolExecutor(workers) as ex:
-        return list(ex.map(_one, jobs, chunksize=2))
+def ensure_scans(cache, profile, n):
+    """``n`` held-out scans of ``profile`` (database seed TEST_SEED): folder."""
+    from data_synth import write_database
+
+    folder = os.path.join(cache, f"test-{profile}-{TEST_SEED}-{n}")
+    if not os.path.exists(os.path.join(folder, "manifest.csv")):
+        write_database(folder, n, seed=TEST_SEED, profile=profile, progress=False)
+    return folder
 
 
-def blobs_mask(ref_v, rng, frac=KEEP):
-    V = len(ref_v)
-    keep = np.zeros(V, bool)
-    while keep.mean() < frac:
-        c = ref_v[rng.integers(V)]
-        keep |= np.linalg.norm(ref_v - c, axis=1) < rng.uniform(5.0, 12.0)
-    return keep
+# ---------------------------------------------------------------- evaluation of one scan
 
-
-def patch_mask(ref_v, rng, frac=KEEP):
-    d = np.linalg.norm(ref_v - ref_v[rng.integers(len(ref_v))], axis=1)
-    keep = np.zeros(len(ref_v), bool)
-    keep[np.argsort(d)[:int(round(frac * len(ref_v)))]] = True
-    return keep
-
-
-def rms(a, b):
-    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))))
-
-
-def naive_fills(model_mean, ref_v, meas, keep, rng):
-    """(mean fill, TPS fill), both keeping the measured valid vertices (V, 3) mm."""
-    from stages.procrustes import apply_similarity, similarity_procrustes as similarity
+def naive_fills(mean_face, ref_vertices, truth_ref, measured, seed):
+    """(aligned mean, TPS fill), (V, 3) mm in the scan frame, from the true positions
+    of the measured reference vertices."""
+    from stages.procrustes import apply_similarity, similarity_procrustes
     from stages.warp import apply_tps, fit_tps
 
-    mean = apply_similarity(model_mean, *similarity(model_mean[keep], meas[keep]))
-    vid = np.flatnonzero(keep)
-    sub = vid[rng.choice(len(vid), min(300, len(vid)), replace=False)]
-    tps = apply_tps(fit_tps(ref_v[sub], meas[sub], 0.0), ref_v)
-    for f in (mean, tps):
-        f[keep] = meas[keep]
+    ids = np.flatnonzero(measured)
+    mean = apply_similarity(mean_face, *similarity_procrustes(mean_face[ids], truth_ref[ids]))
+    rng = np.random.default_rng(seed)
+    sub = ids[rng.choice(len(ids), min(TPS_POINTS, len(ids)), replace=False)]
+    tps = apply_tps(fit_tps(ref_vertices[sub], truth_ref[sub], 0.0), ref_vertices)
     return mean, tps
 
 
-def cut_scan(vertices, faces, truth, keep, max_distance=CUT_DISTANCE):
-    """The part of a scan (vertices (n,3) mm, faces (m,3)) over the kept reference
-    vertices: scan vertices whose nearest true reference vertex (truth (V,3) mm) is
-    kept and within ``max_distance`` mm, and the triangles among them."""
-    from scipy.spatial import cKDTree
+def one_scan(job):
+    """Run the command on one scan and measure its output and the naive fills."""
+    kind, scan, truth_path, store, work, samples, index, a_reverse_fills = job
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    from data_synth import load_truth
+    from pipeline.modelbuild import load_model
+    from pipeline.reference import load_reference
+    from stages.errors import MfmError
+    from stages.surface import surface_error
 
-    d, i = cKDTree(truth).query(vertices)
-    k = keep[i] & (d < max_distance)
-    f = faces[k[faces].all(1)]
-    used = np.zeros(len(vertices), bool)
-    used[f.ravel()] = True
-    return vertices[used], (np.cumsum(used) - 1)[f]
-
-
-def end_to_end(model, prior_cov, ref, n, passes, tmp):
-    """Cut scans registered and repaired as ``mfm repair`` does; rows per mask kind."""
-    from data_synth import make_scan
-    from pipeline.appcli import partial_registration_params, register_file
-    from pipeline.io import write_ply
-    from stages import applications as A
-    from stages.errors import ScanError
-
-    mb_ = A.model_basis(model)
-    params = partial_registration_params()
-    rows, example = {}, {}
-    for kind, maskfn in (("blobs", blobs_mask), ("patch", patch_mask)):
-        r = {k: [] for k in ("repair", "pass1", "mean", "tps")}
-        fails, t_cpu = [], []
-        for seed in range(SCAN_SEED0, SCAN_SEED0 + n):
-            scan = make_scan(seed, "realistic")
-            truth = scan.truth["reference_vertices"].astype(np.float64)
-            rng = np.random.default_rng(seed)
-            keep = maskfn(ref.vertices, rng)
-            v, f = cut_scan(scan.vertices, scan.faces, truth, keep)
-            path = os.path.join(tmp, f"cut_{kind}_{seed}.ply")
-            write_ply(path, v, f)
-            t0 = time.process_time()
-            try:
-                reg, _, _ = register_file(path, "mm", params)
-            except ScanError as exc:
-                fails.append(f"{seed}: {exc.stage}/{exc.reason}")
-                continue
-            rep, valid, info = A.repair_scan(model, reg.registered, reg.valid,
-                                             reg.cleaned_vertices, passes=passes, basis=mb_,
-                                             prior_cov=prior_cov)
-            p1 = A.repair(model, reg.registered, reg.valid, basis=mb_, prior_cov=prior_cov)
-            t_cpu.append(time.process_time() - t0)
-            meas = np.where(reg.valid[:, None], reg.registered, np.nan)
-            mean, tps = naive_fills(mb_.mean, ref.vertices, meas, reg.valid, rng)
-            for k, fc in (("repair", rep.vertices), ("pass1", p1.vertices), ("mean", mean),
-                          ("tps", tps)):
-                r[k].append((rms(fc, truth), rms(fc[~keep], truth[~keep])))
-            if kind not in example:
-                example[kind] = (truth, np.where(keep[:, None], truth, np.nan), rep.vertices, tps)
-        placed = np.array([w < PLACED_RMS for w, _ in r["repair"]], bool)
-        out = {"n": n, "registered": n - len(fails), "failed": fails,
-               "placed": int(placed.sum()),
-               "cpu_s_per_scan": float(np.mean(t_cpu)) if t_cpu else None}
-        for k, v in r.items():
-            if v:
-                v = np.asarray(v)
-                out[k] = {"whole_rms_mm": float(v[:, 0].mean()),
-                          "missing_rms_mm": float(v[:, 1].mean()),
-                          "whole_rms_median_mm": float(np.median(v[:, 0]))}
-                if placed.any():
-                    out[k]["placed_whole_rms_mm"] = float(v[placed, 0].mean())
-                    out[k]["placed_missing_rms_mm"] = float(v[placed, 1].mean())
-        if placed.any():
-            better = min(out["mean"]["placed_whole_rms_mm"], out["tps"]["placed_whole_rms_mm"])
-            out["reduction_vs_better_naive_placed"] = 1.0 - out["repair"]["placed_whole_rms_mm"] / better
-        if r["repair"]:
-            better = min(out["mean"]["whole_rms_mm"], out["tps"]["whole_rms_mm"])
-            out["reduction_vs_better_naive"] = 1.0 - out["repair"]["whole_rms_mm"] / better
-        rows[kind] = out
-    return rows, example
+    ref = load_reference()
+    t = load_truth(truth_path)
+    measured = t["measured"]
+    row = {"scan": Path(scan).stem, "measured": float(measured.mean())}
+    figure = dict(mask=~measured, n_face=len(ref.vertices),
+                  true_reference=t["reference_vertices"], n_samples=samples, seed=index)
+    sv, sf = t["surface_vertices"], t["surface_faces"]
+    model = load_model(store)
+    mean_face = model.mean_face() if callable(model.mean_face) else model.mean_face
+    if measured.sum() >= 4:
+        mean, tps = naive_fills(np.asarray(mean_face, np.float64), ref.vertices,
+                                t["reference_vertices"], measured, index)
+        row["mean"] = surface_error(mean, ref.faces, sv, sf, reverse=a_reverse_fills, **figure)
+        row["tps"] = surface_error(tps, ref.faces, sv, sf, reverse=a_reverse_fills, **figure)
+    t0 = time.process_time()
+    try:
+        out = COMMANDS[kind](scan, store, work)
+    except MfmError as exc:
+        row["error"] = f"{type(exc).__name__}: {exc}"
+        return row
+    except Exception as exc:       # a crash is a failure too, with its reason
+        row["error"] = f"crash {type(exc).__name__}: {exc}"
+        return row
+    row["cpu_s"] = time.process_time() - t0
+    if out.shape != ref.vertices.shape:
+        row["error"] = f"output has {len(out)} vertices, the reference {len(ref.vertices)}"
+        return row
+    row["out"] = surface_error(out, ref.faces, sv, sf, **figure)
+    return row
 
 
-def build(faces, valid, ref, components=None):
-    """The model of faces (N, V, 3) mm with the catalog defaults (``components`` per
-    region if given)."""
-    from pipeline import modelbuild as mb
-    from stages.regions import regions_from_reference
+# ---------------------------------------------------------------- summary
 
-    params = None if components is None else {**mb.DEFAULTS, "components": int(components)}
-    return mb.build_from_arrays(faces, valid, regions_from_reference(ref), ref, params)
+def _med(rows, key, fig):
+    v = [r[key][fig] for r in rows if key in r and r[key].get(fig) is not None]
+    return float(np.median(v)) if v else None
 
 
-def joint_prior(result, faces, valid):
-    """Covariance of the training parameters (cK, cK): the joint prior, computed as
-    ``pipeline.appcli.joint_prior`` does from a store (faces aligned to the Procrustes
-    mean and filled by the model builder, then projected)."""
-    from pipeline import modelbuild as mb
-    from stages import applications as A
-    from stages import pca
-
-    model, target = result["model"], result["target"]
-    ids = list(result["used"])
-    aligned, _ = mb._prepared(mb.ArrayFaces(faces, valid), ids, target, model,
-                              result["params"]["beta"])
-    return A.parameter_covariance(np.stack([pca.project(model, f) for f in aligned]))
-
-
-def evaluate(model, prior_cov, tests, ref, rng_seed=0):
-    """Repair rows per mask kind and the fit of the full test scans."""
-    from stages import applications as A
-
-    mb_ = A.model_basis(model)
-    rows = {}
-    example = {}
-    for kind, maskfn in (("blobs", blobs_mask), ("patch", patch_mask)):
-        rng = np.random.default_rng(rng_seed)
-        r = {k: [] for k in ("repair", "repair_joint", "model_only", "mean", "tps")}
-        t_rep = []
-        betas = []
-        for i, sc in enumerate(tests):
-            truth = sc["truth"]
-            keep = maskfn(ref.vertices, rng)
-            meas = truth + rng.normal(0.0, NOISE, truth.shape)
-            scan = np.where(keep[:, None], meas, np.nan)
-            t0 = time.process_time()
-            rep = A.repair(model, scan, keep, basis=mb_)
-            t_rep.append(time.process_time() - t0)
-            betas.append(rep.beta)
-            repj = A.repair(model, scan, keep, basis=mb_, prior_cov=prior_cov)
-            mean, tps = naive_fills(mb_.mean, ref.vertices, meas, keep, rng)
-            for k, f in (("repair", rep.vertices), ("repair_joint", repj.vertices),
-                         ("model_only", rep.model_face), ("mean", mean), ("tps", tps)):
-                r[k].append((rms(f, truth), rms(f[~keep], truth[~keep])))
-            if i == 0:
-                example[kind] = (truth, scan, repj.vertices, tps)
-        out = {}
-        for k, v in r.items():
-            v = np.asarray(v)
-            out[k] = {"whole_rms_mm": float(v[:, 0].mean()), "missing_rms_mm": float(v[:, 1].mean()),
-                      "whole_rms_median_mm": float(np.median(v[:, 0]))}
-        better = min(out["mean"]["whole_rms_mm"], out["tps"]["whole_rms_mm"])
-        out["reduction_vs_better_naive"] = 1.0 - out["repair_joint"]["whole_rms_mm"] / better
-        out["reduction_vs_better_naive_diagonal"] = 1.0 - out["repair"]["whole_rms_mm"] / better
-        out["beta_median_mm2"] = float(np.median(betas))
-        out["cpu_s_per_repair"] = float(np.mean(t_rep))
-        rows[kind] = out
-    # fit of the full scans (registered)
-    fit_err, fit_res, n_fail = [], [], 0
-    exact = [np.mean(np.linalg.norm(A.fit(model, sc["truth"], basis=mb_).reconstruction
-                                    - sc["truth"], axis=1)) for sc in tests]
-    for sc in tests:
-        if "registered" not in sc or not bool(sc["ok"]):
-            n_fail += 1
-            continue
-        res = A.fit(model, sc["registered"], sc["valid"], basis=mb_)
-        fit_err.append(np.mean(np.linalg.norm(res.reconstruction - sc["truth"], axis=1)))
-        fit_res.append(res.rms)
-    rows["fit"] = {"n": len(fit_err), "failed_registration": n_fail,
-                   "reconstruction_mean_error_mm": float(np.mean(fit_err)) if fit_err else None,
-                   "residual_rms_mm": float(np.mean(fit_res)) if fit_res else None,
-                   "true_face_mean_error_mm": float(np.mean(exact))}
-    return rows, example
+def summarise(kind, profile, rows):
+    done = [r for r in rows if "out" in r]
+    placed = [r for r in done if r["out"]["vertex_median_mm"] <= PLACED_MM]
+    s = {"command": kind, "profile": profile, "n": len(rows), "completed": len(done),
+         "placed": len(placed), "placed_share": len(placed) / max(1, len(rows)),
+         "failures": [f"{r['scan']}: {r['error']}" for r in rows if "error" in r],
+         "misplaced": [f"{r['scan']}: vertex median {r['out']['vertex_median_mm']:.1f} mm"
+                       for r in done if r["out"]["vertex_median_mm"] > PLACED_MM],
+         "measured_share_median": float(np.median([r["measured"] for r in rows]))}
+    for key in ("out", "mean", "tps"):
+        s[key] = {fig: _med(done, key, fig) for fig in
+                  ("rms_mm", "missing_rms_mm", "p95_mm", "reverse_rms_mm",
+                   "reverse_missing_rms_mm", "vertex_median_mm")}
+    for base in ("mean", "tps"):
+        q = [r["out"]["rms_mm"] / r[base]["rms_mm"] for r in done
+             if base in r and r[base]["rms_mm"]]
+        qm = [r["out"]["missing_rms_mm"] / r[base]["missing_rms_mm"] for r in done
+              if base in r and r[base].get("missing_rms_mm") and
+              r["out"].get("missing_rms_mm") is not None]
+        s[f"ratio_{base}"] = float(np.median(q)) if q else None
+        s[f"ratio_{base}_missing"] = float(np.median(qm)) if qm else None
+        qp = [r["out"]["rms_mm"] / r[base]["rms_mm"] for r in placed
+              if base in r and r[base]["rms_mm"]]
+        s[f"ratio_{base}_placed"] = float(np.median(qp)) if qp else None
+    cpu = [r["cpu_s"] for r in done]
+    s["cpu_s_per_scan"] = float(np.median(cpu)) if cpu else None
+    return s
 
 
-def draw(example, ref, path):
-    from stages.procrustes import apply_similarity, similarity_procrustes as similarity
+def _f(x, w=7, p=2):
+    return f"{'-':>{w}}" if x is None else f"{x:>{w}.{p}f}"
 
-    faces, titles, values = [], [], []
-    for kind, (truth, scan, rep, tps) in example.items():
-        T = similarity(truth, ref.vertices)
-        err = np.linalg.norm(rep - truth, axis=1)
-        for f, t, v in ((truth, f"truth ({kind})", None), (scan, "kept 20%", None),
-                        (rep, f"repaired (RMS {rms(rep, truth):.2f} mm)", None),
-                        (rep, "repair error", err),
-                        (tps, f"TPS fill (RMS {rms(tps, truth):.2f} mm)", None)):
-            faces.append(apply_similarity(f, *T))
-            titles.append(t)
-            values.append(v)
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from pipeline.report import draw_mesh
-
-    n = len(faces)
-    ncols = 5
-    fig, axes = plt.subplots(n // ncols, ncols, figsize=(2.6 * ncols, 3.2 * (n // ncols)),
-                             squeeze=False)
-    for ax, f, t, v in zip(axes.ravel(), faces, titles, values):
-        sm = draw_mesh(ax, f, ref.faces, values=v, cmap="magma", vmin=0.0 if v is not None else None,
-                       vmax=5.0 if v is not None else None)
-        ax.set_xlim(ref.vertices[:, 0].min() - 5, ref.vertices[:, 0].max() + 5)
-        ax.set_ylim(ref.vertices[:, 1].min() - 5, ref.vertices[:, 1].max() + 5)
-        ax.set_title(t, fontsize=8)
-        if sm is not None:
-            fig.colorbar(sm, ax=ax, shrink=0.7, label="mm")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+def print_table(summaries):
+    print(f"{'command':<8}{'profile':<10}{'n':>3}{'fail':>5}{'placed':>7}{'meas':>6}"
+          f"{'RMS':>7}{'miss':>7}{'p95':>7}{'rev':>7}{'vtx':>7} |{'mean':>7}{'miss':>7}"
+          f"{'rev':>7} |{'TPS':>7}{'miss':>7} |{'ratio':>7}{'r_miss':>7}{'r_TPS':>7}{'s/scan':>7}")
+    for s in summaries:
+        o, m, t = s["out"], s["mean"], s["tps"]
+        print(f"{s['command']:<8}{s['profile']:<10}{s['n']:>3}{len(s['failures']):>5}"
+              f"{100 * s['placed_share']:>6.0f}%{s['measured_share_median']:>6.2f}"
+              f"{_f(o['rms_mm'])}{_f(o['missing_rms_mm'])}{_f(o['p95_mm'])}"
+              f"{_f(o['reverse_rms_mm'])}{_f(o['vertex_median_mm'])} |{_f(m['rms_mm'])}"
+              f"{_f(m['missing_rms_mm'])}{_f(m['reverse_rms_mm'])} |{_f(t['rms_mm'])}"
+              f"{_f(t['missing_rms_mm'])} |{_f(s['ratio_mean'])}{_f(s['ratio_mean_missing'])}"
+              f"{_f(s['ratio_tps'])}{_f(s['cpu_s_per_scan'], p=1)}")
+    print("RMS/miss/p95: output vertex -> true surface, whole face / part not measured "
+          "correctly / p95 (mm, median over scans); rev: true face -> output surface; vtx: "
+          "vertex-wise median; mean: model mean aligned on the true measured part; TPS: "
+          "reference warped on it; ratio = median(output RMS / mean RMS); r_miss on the "
+          f"unmeasured part; placed: vertex-wise median <= {PLACED_MM:g} mm; s/scan: CPU s "
+          "of the command")
+    for s in summaries:
+        for f in s["failures"] + s["misplaced"]:
+            print(f"  {s['command']} {s['profile']}: {f}")
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--train", type=int, default=200)
-    ap.add_argument("--test", type=int, default=30)
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--model-source", choices=["truth", "registered", "both"], default="both")
-    ap.add_argument("--scans", type=int, default=30,
-                    help="cut scans repaired end to end (0: skip)")
-    ap.add_argument("--passes", type=int, default=2)
-    ap.add_argument("--components", default="",
-                    help="comma-separated c per region: also repair with models of these "
-                         "many components (the main rows keep the catalog's c = 5)")
-    ap.add_argument("--skip-masked", action="store_true",
-                    help="only the end-to-end cut scans (model from the truth)")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out"))
+    ap.add_argument("--train", type=int, default=120)
+    ap.add_argument("--n", type=int, default=8, help="held-out scans per profile")
+    ap.add_argument("--profiles", default=",".join(REPAIR_PROFILES),
+                    help="defect profiles repaired with `mfm repair` (comma-separated; '' none)")
+    ap.add_argument("--fit-profiles", default="realistic",
+                    help="profiles fitted with `mfm fit` (comma-separated; '' none)")
+    ap.add_argument("--cache", default="/tmp/mfm-bench-repair")
+    ap.add_argument("--workers", type=int, default=2, help="processes (build and scans)")
+    ap.add_argument("--samples", type=int, default=3000,
+                    help="points sampled on the true face for the reverse figure")
+    ap.add_argument("--reverse-fills", action="store_true",
+                    help="also the reverse figure of the naive fills (slower)")
+    ap.add_argument("--store", default=None,
+                    help="use this built store as the model instead of building one")
+    ap.add_argument("--model-only", action="store_true", help="build the model and stop")
+    ap.add_argument("--out", default=os.path.join(_HERE, "out"))
+    ap.add_argument("--json", default=None, help="also write the JSON here")
     a = ap.parse_args(argv)
-    from pipeline.reference import load_reference
+    os.makedirs(a.out, exist_ok=True)
+    store, build_s = (a.store, None) if a.store else ensure_model(a.cache, a.train, a.workers)
+    report = {"train": a.train, "n": a.n, "store": store, "build_seconds": build_s}
+    if a.model_only:
+        print(json.dumps(report))
+        return 0
+    import tempfile
 
-    cache = os.path.join(a.out, "cache", registration_key())
-    os.makedirs(cache, exist_ok=True)
-    ref = load_reference()
-    sweep = [int(c) for c in a.components.split(",") if c.strip()]
-    t0 = time.time()
-    need_reg = a.model_source in ("registered", "both")
-    train = load_scans(range(a.train), cache, a.workers, do_register=need_reg)
-    tests = [] if a.skip_masked else load_scans(range(TEST_SEED0, TEST_SEED0 + a.test), cache,
-                                                a.workers)
-    t_data = time.time() - t0
-    sources = ["truth", "registered"] if a.model_source == "both" else [a.model_source]
-    models = {}
-    report = {"train": a.train, "test": a.test, "keep": KEEP, "noise_mm": NOISE,
-              "data_seconds": t_data}
-    example = None
-    for src in sources:
-        t1 = time.time()
-        if src == "truth":
-            faces = np.stack([s["truth"] for s in train])
-            valid = None
-        else:
-            ok = [s for s in train if bool(s["ok"])]
-            faces = np.stack([s["registered"] for s in ok])
-            valid = np.stack([s["valid"] for s in ok])
-            report["registered_train_failed"] = len(train) - len(ok)
-        res = build(faces, valid, ref)
-        C = joint_prior(res, faces, valid)
-        models[src] = (res["model"], C)
-        if a.skip_masked:
-            continue
-        rows, ex = evaluate(res["model"], C, tests, ref)
-        rows["model_seconds"] = time.time() - t1
-        rows["n_train_used"] = len(res["used"])
-        report[src] = rows
-        if example is None:
-            example = ex
-        for c in sweep:
-            res_c = build(faces, valid, ref, c)
-            rows_c, _ = evaluate(res_c["model"], joint_prior(res_c, faces, valid), tests, ref)
-            report.setdefault("components", {}).setdefault(str(c), {})[src] = rows_c
-    if a.scans:
-        import tempfile
+    jobs, keys = [], []
+    plan = [("repair", p) for p in a.profiles.split(",") if p.strip()] + \
+           [("fit", p) for p in a.fit_profiles.split(",") if p.strip()]
+    work = tempfile.mkdtemp(prefix="mfm-bench-repair-")
+    for kind, profile in plan:
+        folder = ensure_scans(a.cache, profile, a.n)
+        import pandas as pd
 
-        src = "registered" if "registered" in models else sources[0]
-        with tempfile.TemporaryDirectory() as tmp:
-            t1 = time.time()
-            e2e, ex = end_to_end(*models[src], ref, a.scans, a.passes, tmp)
-        e2e["model"] = src
-        e2e["passes"] = a.passes
-        e2e["seconds"] = time.time() - t1
-        report["end_to_end"] = e2e
-        draw(ex, ref, os.path.join(a.out, "repair_end_to_end.png"))
-    if example is not None:
-        draw(example, ref, os.path.join(a.out, "repair.png"))
-    print(f"{a.train} training scans, {a.test} test faces, {int(KEEP * 100)}% kept, "
-          f"noise {NOISE} mm (data {t_data:.0f} s)")
-    print(f"{'model':<11}{'mask':<7}{'method':<14}{'whole RMS':>10}{'missing RMS':>13}")
-    for src in ([] if a.skip_masked else sources):
-        for kind in ("blobs", "patch"):
-            r = report[src][kind]
-            for k in ("repair_joint", "repair", "model_only", "mean", "tps"):
-                print(f"{src:<11}{kind:<7}{k:<14}{r[k]['whole_rms_mm']:>10.3f}"
-                      f"{r[k]['missing_rms_mm']:>13.3f}")
-            print(f"{'':<18}repair (joint prior) vs better naive fill: "
-                  f"{100 * r['reduction_vs_better_naive']:.1f}% lower (diagonal prior "
-                  f"{100 * r['reduction_vs_better_naive_diagonal']:.1f}%); beta median {r['beta_median_mm2']:.3g} mm^2; "
-                  f"{r['cpu_s_per_repair']:.2f} CPU s/repair")
-        for c in sweep:
-            for kind in ("blobs", "patch"):
-                r = report["components"][str(c)][src][kind]
-                print(f"{src:<11}{kind:<7}{'c = ' + str(c):<14}{r['repair_joint']['whole_rms_mm']:>10.3f}"
-                      f"{r['repair_joint']['missing_rms_mm']:>13.3f}   "
-                      f"{100 * r['reduction_vs_better_naive']:.1f}% below the better naive fill")
-        f = report[src]["fit"]
-        print(f"{src:<11}fit of {f['n']} full registered test scans: reconstruction mean error "
-              f"{f['reconstruction_mean_error_mm']:.3f} mm, fit residual RMS {f['residual_rms_mm']:.3f} mm; "
-              f"fit of the true faces (exact correspondence): mean error {f['true_face_mean_error_mm']:.3f} mm")
-    if a.scans:
-        e = report["end_to_end"]
-        print(f"end to end: {a.scans} realistic scans cut to {int(KEEP * 100)}% of the face, "
-              f"registered for a partial scan and repaired ({a.passes} passes, {e['model']} model)")
-        for kind in ("blobs", "patch"):
-            r = e[kind]
-            print(f"{'cut':<11}{kind:<7}registered {r['registered']}/{r['n']}, of them placed "
-                  f"right (repair RMS < {PLACED_RMS:g} mm) {r['placed']}"
-                  + (f"; failed: {', '.join(r['failed'])}" if r["failed"] else ""))
-            print(f"{'':<18}{'method':<14}{'whole RMS':>10}{'missing RMS':>13}{'median whole':>14}"
-                  f"{'placed whole':>14}{'placed missing':>16}")
-            for k in ("repair", "pass1", "mean", "tps"):
-                if k in r:
-                    q = r[k]
-                    print(f"{'cut':<11}{kind:<7}{k:<14}{q['whole_rms_mm']:>10.3f}"
-                          f"{q['missing_rms_mm']:>13.3f}{q['whole_rms_median_mm']:>14.3f}"
-                          f"{q.get('placed_whole_rms_mm', float('nan')):>14.3f}"
-                          f"{q.get('placed_missing_rms_mm', float('nan')):>16.3f}")
-            if "reduction_vs_better_naive" in r:
-                print(f"{'':<18}repair vs better naive fill: {100 * r['reduction_vs_better_naive']:.1f}% "
-                      f"lower (placed ones: {100 * r.get('reduction_vs_better_naive_placed', float('nan')):.1f}%); "
-                      f"{r['cpu_s_per_scan']:.2f} CPU s/scan")
-    with open(os.path.join(a.out, "repair.json"), "w") as fh:
-        json.dump(report, fh, indent=1)
-    print(json.dumps(report))
+        man = pd.read_csv(os.path.join(folder, "manifest.csv"))
+        for i, r in man.iterrows():
+            jobs.append((kind, os.path.join(folder, r.file), os.path.join(folder, r.truth),
+                         store, work, a.samples, int(i), a.reverse_fills))
+            keys.append((kind, profile))
+    t0 = time.perf_counter()
+    if a.workers > 1:
+        with ProcessPoolExecutor(a.workers) as ex:
+            rows = list(ex.map(one_scan, jobs))
+    else:
+        rows = [one_scan(j) for j in jobs]
+    report["seconds"] = time.perf_counter() - t0
+    summaries = [summarise(kind, profile, [r for r, k in zip(rows, keys) if k == (kind, profile)])
+                 for kind, profile in plan]
+    report["profiles"] = summaries
+    report["scans"] = [{"command": k[0], "profile": k[1], **r} for r, k in zip(rows, keys)]
+    print(f"model: mfm build of {a.train} realistic scans ({store}); {a.n} held-out scans per "
+          f"profile; {report['seconds']:.0f} s")
+    print_table(summaries)
+    doc = json.dumps(report, default=float)
+    for path in [os.path.join(a.out, "repair.json")] + ([a.json] if a.json else []):
+        with open(path, "w") as fh:
+            fh.write(doc)
+    print(json.dumps({k: v for k, v in report.items() if k != "scans"}, default=float))
+    return 0
 
 
 if __name__ == "__main__":

@@ -218,7 +218,7 @@ def _stats(d, prefix=""):
 
 
 def surface_error(output_vertices, output_faces, true_vertices, true_faces, mask=None, *,
-                  n_face=None, true_reference=None, n_samples=20000, seed=0):
+                  n_face=None, true_reference=None, n_samples=20000, seed=0, reverse=True):
     """Surface error of an output face against the true surface (DESIGN.md §4).
 
     Parameters
@@ -246,6 +246,8 @@ def surface_error(output_vertices, output_faces, true_vertices, true_faces, mask
         Points sampled on the true face for the reverse figure.
     seed : int
         Seed of those samples.
+    reverse : bool
+        Compute the reverse figures (False: leave them out, faster).
 
     Returns
     -------
@@ -277,7 +279,7 @@ def surface_error(output_vertices, output_faces, true_vertices, true_faces, mask
     for name, tri in (("reverse_", face_tri),
                       ("reverse_missing_", None if m is None else
                        face_tri[(face_tri < V).all(1) & m[np.minimum(face_tri, V - 1)].all(1)])):
-        if tri is None:
+        if tri is None or not reverse:
             continue
         pts, _ = sample_surface(tv, tri, n_samples, seed)
         res.update(_stats(point_to_surface(pts, out_v, output_faces) if len(pts) else
