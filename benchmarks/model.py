@@ -21,6 +21,12 @@
 5. ``ntrain``: G of the regional 5×5 vs the global 25 model against the number of
    training faces (10..160) on ICT identity-mode faces.
 
+G and S are given as the surface error (DESIGN.md §4: each reconstructed / sampled
+vertex's distance to the held-out / nearest training face's surface, point to triangle;
+``stages.model_quality`` with ``triangles``; at c = 5 per region, S over 20 samples) beside
+the vertex-wise figures (mean per-vertex distance, which also counts the slide along the
+surface).
+
 Faces from the ICT modes: neutral + Σ_i w_i mode_i, w ~ N(0, I_100), ICT vertices
 [0, 6706) (mm). They are benchmark data only: the method never sees the modes.
 """
@@ -202,8 +208,11 @@ def part_ntrain(sizes=(10, 15, 20, 30, 60, 160), n_test=40):
         tr = faces[:n]
         m = pca.fit_model(tr, reg.names, reg.vertex_ids, reg.weights, ref.faces, 5, 64)
         g = pca.global_model(tr, ref.faces, 25, 64)
-        rows.append(dict(n_train=n, G_regional_5x5_mm=float(generalisation(m, test, None, [5])["G"][0]),
-                         G_global_25_mm=float(generalisation(g, test, None, [25])["G"][0]),
+        gm = generalisation(m, test, None, [5], triangles=ref.faces)
+        gg = generalisation(g, test, None, [25], triangles=ref.faces)
+        rows.append(dict(n_train=n, G_surface_regional_5x5_mm=float(gm["G_surface"][0]),
+                         G_surface_global_25_mm=float(gg["G_surface"][0]),
+                         G_regional_5x5_mm=float(gm["G"][0]), G_global_25_mm=float(gg["G"][0]),
                          global_components_with_variance=int((g.variances[0] > 0).sum())))
     return dict(source="ICT identity-mode faces", n_test=n_test, rows=rows)
 
@@ -273,7 +282,12 @@ def main():
         i5 = f["c"].index(5) if 5 in f["c"] else None
         if i5 is not None:
             out["figures_summary"] = dict(
-                source=f["source"], G_regional_5x5_mm=f["regional"]["G"][i5],
+                source=f["source"],
+                G_surface_regional_5x5_mm=f["regional"]["surface"]["G"],
+                G_surface_global_25_mm=f["global"]["surface"]["G"],
+                S_surface_regional_5x5_mm=f["regional"]["surface"]["S"],
+                S_surface_global_25_mm=f["global"]["surface"]["S"],
+                G_regional_5x5_mm=f["regional"]["G"][i5],
                 G_global_25_mm=f["global"]["G"][i5], S_regional_5x5_mm=f["regional"]["S"][i5],
                 S_global_25_mm=f["global"]["S"][i5], C_regional_5x5=f["regional"]["C"][i5],
                 C_global_25=f["global"]["C"][i5])

@@ -54,4 +54,7 @@ def command(catalog, store, as_json, png, out, c_max, test_fraction, samples):
     for i, c in enumerate(res["c"]):
         click.echo(f"{c:>3} {res['params'][i]:>6} | {r['C'][i]:6.3f} {g['C'][i]:6.3f} | "
                    f"{r['G'][i]:8.3f} {g['G'][i]:9.3f} | {r['S'][i]:8.3f} {g['S'][i]:9.3f}")
+    rs, gs = r["surface"], g["surface"]
+    click.echo(f"surface error (point to surface, DESIGN.md §4) at c = {rs['c']}: G reg "
+               f"{rs['G']:.3f} mm, glob {gs['G']:.3f} mm; S reg {rs['S']:.3f} mm, glob {gs['S']:.3f} mm")
     return 0

@@ -18,6 +18,7 @@ from scipy.stats import beta as beta_dist
 from scipy.stats import chi2, f as f_dist
 
 from .pca import project, project_partial, reconstruct, sample_parameters, truncate, whitened
+from .surface import point_to_surface
 
 
 def whitened_parameters(model, faces):
@@ -86,7 +87,17 @@ def compactness(variances, total_variance, c_max):
     return np.cumsum(v) / total_variance if total_variance > 0 else np.ones(c_max)
 
 
-def generalisation(model, faces, valid=None, c_values=(5,), regions=None):
+def _surface_mean(points, face, triangles, valid=None):
+    """Mean distance (mm) of points (V, 3) to the surface of ``face`` (V, 3) with
+    ``triangles`` (its triangles with an invalid corner left out), over ``valid``."""
+    f = np.asarray(face, np.float64)
+    if valid is not None and not np.all(valid):
+        f = np.where(np.asarray(valid)[:, None], f, np.nan)
+    d = point_to_surface(points if valid is None else points[valid], f, triangles)
+    return float(np.mean(d))
+
+
+def generalisation(model, faces, valid=None, c_values=(5,), regions=None, triangles=None):
     """G(c): mean per-vertex error (mm) of reconstructing held-out faces.
 
     Faces (N, V, 3) are aligned to the model frame; each is projected with the
@@ -95,55 +106,80 @@ def generalisation(model, faces, valid=None, c_values=(5,), regions=None):
     and reconstructed (blended); the error is the mean over faces of the mean
     per-vertex distance on its valid vertices.
     ``regions`` (list of vertex-id arrays) also gives per-region errors.
+    ``triangles`` (F, 3) also gives the surface error (DESIGN.md §4): the mean distance
+    of the reconstruction's valid vertices to the held-out face's surface (point to
+    triangle), which does not count a slide along the surface.
 
-    Returns dict: 'G' (len(c_values),) and, with ``regions``, 'G_region' (len(c), R).
+    Returns dict: 'G' (len(c_values),), with ``regions`` 'G_region' (len(c), R), with
+    ``triangles`` 'G_surface' (len(c_values),).
     """
     faces = np.asarray(faces, dtype=np.float64)
     valid = np.ones(faces.shape[:2], bool) if valid is None else np.asarray(valid, bool)
     G = np.zeros(len(c_values))
     GR = np.zeros((len(c_values), len(regions) if regions else 0))
+    GS = np.zeros(len(c_values))
     for j, c in enumerate(c_values):
         m = truncate(model, c)
-        errs, rerrs = [], []
+        errs, rerrs, serrs = [], [], []
         for f, v in zip(faces, valid):
             W = project(m, f) if v.all() else project_partial(m, f, v, beta=1e-9)
-            d = np.linalg.norm(reconstruct(m, W) - f, axis=1)
+            r = reconstruct(m, W)
+            d = np.linalg.norm(r - f, axis=1)
             errs.append(d[v].mean())
+            if triangles is not None:
+                serrs.append(_surface_mean(r, f, triangles, v))
             if regions:
                 rerrs.append([d[ids][v[ids]].mean() if v[ids].any() else np.nan
                               for ids in regions])
         G[j] = np.mean(errs)
+        if triangles is not None:
+            GS[j] = np.mean(serrs)
         if regions:
             GR[j] = np.nanmean(np.asarray(rerrs), axis=0)
     out = {"G": G}
     if regions:
         out["G_region"] = GR
+    if triangles is not None:
+        out["G_surface"] = GS
     return out
 
 
-def specificity(model, train_faces, c_values=(5,), n_samples=100, seed=0, regions=None):
+def specificity(model, train_faces, c_values=(5,), n_samples=100, seed=0, regions=None,
+                triangles=None, surface_candidates=3):
     """S(c): mean over random model samples of the mean per-vertex distance (mm) to the
     nearest training face (faces (N, V, 3) in the model frame).
 
-    Returns dict: 'S' (len(c_values),) and, with ``regions``, 'S_region' (len(c), R)
-    (nearest training face per region)."""
+    With ``triangles`` (F, 3), also the surface figure (DESIGN.md §4): the mean distance
+    of the sample's vertices to the nearest training face's surface, the nearest among
+    the ``surface_candidates`` training faces nearest per vertex.
+
+    Returns dict: 'S' (len(c_values),), with ``regions`` 'S_region' (len(c), R)
+    (nearest training face per region), with ``triangles`` 'S_surface' (len(c_values),)."""
     T = np.asarray(train_faces, dtype=np.float64)
     S = np.zeros(len(c_values))
     SR = np.zeros((len(c_values), len(regions) if regions else 0))
+    SS = np.zeros(len(c_values))
     for j, c in enumerate(c_values):
         m = truncate(model, c)
         Ws = sample_parameters(m, n_samples, np.random.default_rng(seed))
-        dmin, rmin = [], []
+        dmin, rmin, smin = [], [], []
         for W in Ws:
             g = reconstruct(m, W)
             d = np.linalg.norm(T - g[None], axis=2)              # (N, V)
             dmin.append(d.mean(axis=1).min())
+            if triangles is not None:
+                near = np.argsort(d.mean(axis=1))[:surface_candidates]
+                smin.append(min(_surface_mean(g, T[i], triangles) for i in near))
             if regions:
                 rmin.append([d[:, ids].mean(axis=1).min() for ids in regions])
         S[j] = np.mean(dmin)
+        if triangles is not None:
+            SS[j] = np.mean(smin)
         if regions:
             SR[j] = np.mean(rmin, axis=0)
     out = {"S": S}
     if regions:
         out["S_region"] = SR
+    if triangles is not None:
+        out["S_surface"] = SS
     return out

@@ -131,3 +131,22 @@ def test_sample_surface_uniform_by_area_and_deterministic():
     assert abs(np.mean(tri == 1) - 3.0 / 3.5) < 0.02
     assert point_to_surface(p, v, f).max() < 1e-12
     np.testing.assert_allclose(p[tri == 0, 2], 0.0)
+
+
+def test_surface_G_and_S_never_exceed_the_vertex_wise_figures(ict, ref):
+    """Vertex i of the truth lies on the true surface, so the surface distance of a
+    reconstructed vertex is at most its vertex-wise error: G_surface <= G, S_surface <= S;
+    and a slide along the surface is not counted (G_surface clearly below G)."""
+    from stages import pca
+    from stages.model_quality import generalisation, specificity
+    from stages.regions import regions_from_reference
+
+    neutral, modes = ict
+    reg = regions_from_reference(ref)
+    w = np.random.default_rng(4).standard_normal((23, len(modes)))
+    faces = neutral + np.einsum("nm,mvk->nvk", w, modes)
+    m = pca.fit_model(faces[:20], reg.names, reg.vertex_ids, reg.weights, ref.faces, 3, 19)
+    g = generalisation(m, faces[20:], None, [3], triangles=ref.faces)
+    assert 0 < g["G_surface"][0] < 0.9 * g["G"][0]
+    s = specificity(m, faces[:20], [3], n_samples=3, triangles=ref.faces)
+    assert 0 < s["S_surface"][0] <= s["S"][0]

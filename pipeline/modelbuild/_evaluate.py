@@ -29,8 +29,10 @@ def evaluate_faces(train, test, regions, triangles, c_max=10, test_valid=None,
 
     Returns
     -------
-    dict (JSON-able): c, params, regional {C, G, S, C_region, G_region, S_region},
-    global {components, C, G, S}.
+    dict (JSON-able): c, params, regional {C, G, S, C_region, G_region, S_region,
+    surface}, global {components, C, G, S, surface}; ``surface`` = {c, G, S}: the
+    surface-error G and S (mm, ``stages.model_quality`` with triangles) at c = 5 per
+    region (global: 5K components).
     """
     train = np.asarray(train, dtype=np.float64)
     K = len(regions.names)
@@ -49,6 +51,15 @@ def evaluate_faces(train, test, regions, triangles, c_max=10, test_valid=None,
     Gg = generalisation(glo, test, test_valid, [K * c for c in cs], regions=regions.vertex_ids)
     Sr = specificity(reg, train, cs, n_samples, seed, regions=regions.vertex_ids)
     Sg = specificity(glo, train, [K * c for c in cs], n_samples, seed, regions=regions.vertex_ids)
+    # surface error (DESIGN.md §4) at c = 5 per region (or c_max): G to the held-out face's
+    # surface, S to the nearest training face's surface (20 samples; it costs more)
+    cS = min(5, c_max)
+    surf = {name: {"c": c, "G": float(generalisation(m, test, test_valid, [c], triangles=triangles)
+                                      ["G_surface"][0]),
+                   "S": float(specificity(m, train, [c], min(n_samples, 20), seed,
+                                          triangles=triangles, surface_candidates=1)
+                              ["S_surface"][0])}
+            for name, m, c in (("regional", reg, cS), ("global", glo, K * cS))}
     names = [str(n) for n in regions.names]
 
     def per_region(A):
@@ -59,10 +70,10 @@ def evaluate_faces(train, test, regions, triangles, c_max=10, test_valid=None,
         "n_test": int(len(test)), "regions": names,
         "regional": {"C": Cpool.tolist(), "G": Gr["G"].tolist(), "S": Sr["S"].tolist(),
                      "C_region": per_region(Ck), "G_region": per_region(Gr["G_region"]),
-                     "S_region": per_region(Sr["S_region"])},
+                     "S_region": per_region(Sr["S_region"]), "surface": surf["regional"]},
         "global": {"components": [K * c for c in cs], "C": Cg[[K * c - 1 for c in cs]].tolist(),
                    "G": Gg["G"].tolist(), "S": Sg["S"].tolist(),
-                   "G_region": per_region(Gg["G_region"])},
+                   "G_region": per_region(Gg["G_region"]), "surface": surf["global"]},
     }
 
 
