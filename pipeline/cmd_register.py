@@ -24,7 +24,7 @@ import time
 
 import click
 import numpy as np
-from pipeline.options import units_option
+from pipeline.options import reference_option, units_option
 
 
 def _attribute_docs(cls):
@@ -108,15 +108,16 @@ def write_outputs(out, reg, reference, scale, stem):
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False),
               help="Output folder (created).")
 @units_option
+@reference_option
 @_add_stage_options
-def command(scan, out, units, **stage_options):
+def command(scan, out, units, reference, **stage_options):
     """Register one scan (PLY, OBJ, STL, OFF, GLB) to the reference topology.
 
     Writes OUT/registered.ply, OUT/registration.npz and OUT/landmarks.csv."""
     import yaml
 
     from pipeline.io import read_mesh, units_scale
-    from pipeline.reference import load_reference
+    from pipeline.reference import read_reference
     from stages.errors import InputError, ScanError
     from stages.register import RegistrationParams, register
 
@@ -134,13 +135,14 @@ def command(scan, out, units, **stage_options):
         params = RegistrationParams.from_dict(d)
     except (ValueError, TypeError) as exc:
         raise InputError(f"bad stage parameter: {exc}")
+    ref = read_reference(reference)
     t0 = time.perf_counter()
     try:
         vertices, faces = read_mesh(scan, units=units)
-        reg = register(vertices, faces, load_reference(), params)
+        reg = register(vertices, faces, ref, params)
     except ScanError as exc:
         raise exc.with_scan(stem)
-    write_outputs(out, reg, load_reference(), units_scale(units), stem)
+    write_outputs(out, reg, ref, units_scale(units), stem)
     t = reg.timings
     click.echo(f"{stem}: {int(reg.valid.sum())}/{len(reg.valid)} vertices valid "
                f"({100 * reg.coverage:.1f}%), landmark residual median "

@@ -7,6 +7,7 @@ import pytest
 from click.testing import CliRunner
 
 from pipeline.annotations import read_annotation, write_annotation_csv
+from pipeline.cli import cli
 from pipeline.reference import load_reference, read_reference, save_reference
 from stages import calibrate as C
 from stages.errors import InputError
@@ -144,15 +145,21 @@ def annotated(tmp_path_factory):
     return root, surface_points(REF.vertices, REF.faces, tri_c, bary_c)
 
 
-def test_mfm_calibrate_moves_landmarks_towards_the_annotators(annotated):
-    from pipeline.cli import cli
-
-    root, want = annotated
+@pytest.fixture(scope="module")
+def calibrated(annotated):
+    """`mfm calibrate` run once on the annotated scans: (root, REF.npz, its output)."""
+    root, _ = annotated
     out = root / "ref.npz"
     r = CliRunner().invoke(cli, ["calibrate", "--scans", str(root / "db" / "scans" / "*.ply"),
                                  "--annotations", str(root / "ann"), "--out", str(out)])
     assert r.exit_code == 0, r.output
-    assert "inner51" in r.output and (root / "ref.png").is_file()
+    return root, out, r.output
+
+
+def test_mfm_calibrate_moves_landmarks_towards_the_annotators(annotated, calibrated):
+    _, want = annotated
+    root, out, output = calibrated
+    assert "inner51" in output and (root / "ref.png").is_file()
     cal = read_reference(str(out))
     before = np.linalg.norm(REF.landmark_points - want, axis=1)
     after = np.linalg.norm(cal.landmark_points - want, axis=1)
@@ -173,3 +180,19 @@ def test_mfm_calibrate_names_an_annotation_in_another_unit(annotated, tmp_path):
         main(["calibrate", "--scans", str(root / "db" / "scans"), "--annotations", str(ann),
               "--out", str(tmp_path / "r.npz")])
     assert e.value.code == 2
+
+
+def test_mfm_register_with_the_calibrated_reference(calibrated, tmp_path):
+    """`mfm register --reference REF.npz` puts its landmarks where the annotators did."""
+    root, ref, _ = calibrated
+    scan = sorted((root / "db" / "scans").glob("*.ply"))[0]
+    ann = read_annotation(str(root / "ann" / (scan.stem + ".csv")), NAMES)
+    errs = {}
+    for name, r in (("builtin", "builtin"), ("calibrated", str(ref))):
+        out = tmp_path / name
+        res = CliRunner().invoke(cli, ["register", str(scan), "--out", str(out),
+                                               "--reference", r])
+        assert res.exit_code == 0, res.output
+        got = read_annotation(str(out / "landmarks.csv"), NAMES)
+        errs[name] = np.median(np.linalg.norm(got - ann, axis=1)[17:])
+    assert errs["calibrated"] < 0.7 * errs["builtin"], errs
