@@ -174,3 +174,137 @@ def load_prior(kind, store, model):
         if C is not None:
             return C, "joint"
     return None, "diagonal"
+
+
+def check_topology(model, store):
+    """InputError unless the model is on the reference topology (vertices and triangles)."""
+    from pipeline.reference import load_reference
+
+    ref = load_reference()
+    if model.n_vertices != len(ref.vertices) or np.asarray(model.faces).shape != ref.faces.shape \
+            or not np.array_equal(np.asarray(model.faces), ref.faces):
+        raise InputError(f"the model in {store!r} has {model.n_vertices} vertices and "
+                         f"{len(model.faces)} triangles, not the reference topology "
+                         f"({len(ref.vertices)} vertices, {len(ref.faces)} triangles)")
+    return ref
+
+
+def prepare_scan(path, units="mm", params=None):
+    """Read, clean and register a scan for a surface fit.
+
+    Returns dict: stem, scale (mm per unit), vertices/faces (cleaned, mm), registration
+    (or None when a stage after cleanup failed) and why (the failure, '' if none).
+    A scan that cannot be read or cleaned raises ScanError naming the scan."""
+    from pipeline.io import read_mesh, units_scale
+    from pipeline.reference import load_reference
+    from stages.cleanup import cleanup
+    from stages.register import RegistrationParams, register
+
+    stem = scan_stem(path)
+    params = RegistrationParams() if params is None else params
+    try:
+        vertices, faces = read_mesh(path, units=units)
+    except ScanError as exc:
+        raise exc.with_scan(stem)
+    reg, why = None, ""
+    try:
+        reg = register(vertices, faces, load_reference(), params)
+        cv, cf = reg.cleaned_vertices, reg.cleaned_faces
+    except ScanError as exc:
+        why = f"{exc.stage}: {exc.message} [{exc.reason}]"
+        try:
+            cl = cleanup(vertices, faces, params.cleanup)
+        except ScanError as exc2:
+            raise exc2.with_scan(stem)
+        cv, cf = cl.vertices, cl.faces
+    return dict(stem=stem, scale=units_scale(units), vertices=cv, faces=cf, registration=reg,
+                why=why)
+
+
+def start_pose(reg, basis):
+    """The landmark stage's start for the surface fit: the similarity model frame -> scan
+    that takes the model mean onto the registration's valid vertices, or None."""
+    from stages.procrustes import similarity_procrustes
+
+    if reg is None or int(np.sum(reg.valid)) < 3:
+        return None
+    ok = np.asarray(reg.valid, bool)
+    return similarity_procrustes(basis.mean[ok], reg.registered[ok]), None
+
+
+def fit_document(stem, res, model, prior, why, scale):
+    """The JSON of `mfm fit` / `mfm repair` for a :class:`stages.applications.ScanFit`."""
+    s, R, t = res.pose
+    names = [str(n) for n in model.region_names]
+    sf = res.surface
+    hy = res.hypotheses
+    return {
+        "scan": stem,
+        "regions": names,
+        "n_components": int(res.params.shape[0]),
+        "parameters": {n: res.params[:, k].tolist() for k, n in enumerate(names)},
+        "parameter_matrix": res.params.tolist(),
+        "parameter_matrix_layout": "rows = components, columns = regions (mm)",
+        "model_to_scan": {"scale": float(s), "rotation": np.asarray(R).tolist(),
+                          "translation_mm": (np.asarray(t) / scale).tolist(),
+                          "translation_units": "scan units"},
+        "robust_residual_mm": sf.robust_rms,
+        "inlier_scale_mm": sf.sigma,
+        "inlier_share": sf.inlier_share,
+        "scan_used": sf.scan_used,
+        "measured_share": float(res.measured.mean()),
+        "chi2": sf.chi2, "chi2_dof": int(sf.z.size), "chi2_p": sf.p,
+        "prior": prior,
+        "start": "landmarks" if res.plausible_start is not None else "pose search",
+        "landmark_stage": why or "ok",
+        "landmark_start_plausible": res.plausible_start,
+        "chosen": hy[0],
+        "runner_up": hy[1] if len(hy) > 1 else None,
+        "hypotheses_tried": len(hy),
+        "hypotheses": hy,
+        "filled_vertices": np.flatnonzero(~res.measured).tolist(),
+    }
+
+
+def scan_distance(face, vertices):
+    """Distance (V,) mm of each face vertex to the nearest scan vertex."""
+    from stages.nearest import KDTree
+
+    return KDTree(vertices).query(face)[0]
+
+
+def draw_fit(path, scan_vertices, scan_faces, face, triangles, measured, pose, title):
+    """PNG: the scan, the result (grey measured, orange filled by the model) and the
+    result coloured by its distance to the scan, all in the model frame."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pipeline.report import draw_mesh
+    from stages.procrustes import apply_similarity, invert_similarity
+
+    inv = invert_similarity(*pose)
+    sv = apply_similarity(scan_vertices, *inv)
+    fv = apply_similarity(face, *inv)
+    fig, axes = plt.subplots(1, 3, figsize=(8.4, 3.4))
+    draw_mesh(axes[0], sv, scan_faces)
+    axes[0].set_title("scan", fontsize=8)
+    draw_mesh(axes[1], fv, triangles, values=(~measured).astype(float), cmap="Oranges",
+              vmin=-0.5, vmax=1.5)
+    axes[1].set_title("result (orange: filled by the model)", fontsize=8)
+    d = scan_distance(face, scan_vertices)
+    m = draw_mesh(axes[2], fv, triangles, values=np.minimum(d, 10.0), cmap="magma", vmin=0,
+                  vmax=10.0)
+    axes[2].set_title("distance to the scan (mm)", fontsize=8)
+    fig.colorbar(m, ax=axes[2], shrink=0.7, label="mm")
+    lo, hi = np.nanmin(fv, 0), np.nanmax(fv, 0)
+    for ax in axes:
+        ax.set_xlim(lo[0] - 10, hi[0] + 10)
+        ax.set_ylim(lo[1] - 10, hi[1] + 10)
+        ax.set_aspect("equal")
+        ax.axis("off")
+    fig.suptitle(title, fontsize=9)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,8 +1,16 @@
-"""``mfm fit SCAN --model STORE [--out DIR]``: register a new scan and fit the model.
+"""``mfm fit SCAN --model STORE [--out DIR] [--png]``: fit the model to a scan's surface.
 
-Writes DIR/params.json (the c × K parameter matrix W per region with the model's
-component variances, the similarity scan -> model frame and the fit residual),
-DIR/reconstruction.ply (the model face in the scan's frame and units) and
+The scan is registered (the landmark stage gives the start pose); the model's pose and
+its c × K parameters are then fitted to the scan's surface
+(:func:`stages.applications.fit_scan`: robust point-to-plane in both directions under
+the model's prior). Where the landmark stage fails or its pose is implausible, a
+model-based pose search from the scan's shape gives the hypotheses.
+
+Writes DIR/reconstruction.ply (the model face in the scan's frame and units; vertex
+colours: grey measured by the scan, orange filled by the model), DIR/params.json
+(pose, parameters, robust residual, share of the scan used, χ² and p, the hypotheses
+tried with the chosen one and the runner-up, the filled vertices), DIR/fit.npz
+(face, measured mask, parameters) and, when the registration succeeded,
 DIR/registration.npz, registered.ply, landmarks.csv (as ``mfm register`` writes them).
 """
 import json
@@ -22,45 +30,49 @@ from pipeline.options import model_option, units_option
               help="Output folder (default: SCAN_STEM_fit beside the current folder).")
 @units_option
 @prior_option
-def command(scan, store, out, units, prior):
-    """Register SCAN, project it into the model and write its parameters and reconstruction."""
-    from pipeline.appcli import load_model, load_prior, register_file, scan_stem
+@click.option("--search", type=click.Choice(["auto", "always", "never"]), default="auto",
+              show_default=True,
+              help="Model-based pose search: when the landmark start fails or is implausible "
+                   "(auto), always, or never.")
+@click.option("--png", is_flag=True, help="Also write DIR/fit.png: the scan, the result and its "
+                                          "distance to the scan.")
+def command(scan, store, out, units, prior, search, png):
+    """Fit the model's pose and parameters to the surface of SCAN and write the face."""
+    from pipeline.appcli import (check_topology, draw_fit, fit_document, load_model, load_prior,
+                                 prepare_scan, start_pose)
     from pipeline.cmd_register import write_outputs
     from pipeline.io import write_ply
-    from stages.applications import fit
+    from stages.applications import fit_scan, model_basis
+    from stages.errors import ScanError
 
     model = load_model(store)
-    stem = scan_stem(scan)
+    reference = check_topology(model, store)
+    sc = prepare_scan(scan, units)
+    stem = sc["stem"]
     out = out or f"{stem}_fit"
-    reg, reference, scale = register_file(scan, units)
-    prior_cov, prior = (None, "diagonal") if reg.valid.all() else load_prior(prior, store, model)
-    res = fit(model, reg.registered, reg.valid, prior_cov=prior_cov)
+    prior_cov, prior = load_prior(prior, store, model)
+    mb = model_basis(model)
+    try:
+        res = fit_scan(model, sc["vertices"], sc["faces"], start_pose(sc["registration"], mb),
+                       basis=mb, prior_cov=prior_cov, search=search)
+    except ScanError as exc:
+        raise exc.with_scan(stem)
     os.makedirs(out, exist_ok=True)
-    write_outputs(out, reg, reference, scale, stem)
-    write_ply(os.path.join(out, "reconstruction.ply"), res.reconstruction / scale, model.faces,
-              comment=f"mfm fit of {stem}: model reconstruction, scan frame and units")
-    names = [str(n) for n in model.region_names]
-    s, R, t = res.transform
-    valid_res = res.residual[np.isfinite(res.residual)]
-    doc = {
-        "scan": stem,
-        "units": units,
-        "regions": names,
-        "n_components": int(res.params.shape[0]),
-        "parameters": {n: res.params[:, k].tolist() for k, n in enumerate(names)},
-        "variances": {n: res.variances[:, k].tolist() for k, n in enumerate(names)},
-        "parameter_matrix": res.params.tolist(),
-        "parameter_matrix_layout": "rows = components, columns = regions (mm)",
-        "residual_rms_mm": res.rms,
-        "residual_median_mm": float(np.median(valid_res)),
-        "residual_p95_mm": float(np.percentile(valid_res, 95)),
-        "coverage": float(np.mean(reg.valid)),
-        "n_filled": int(res.filled.sum()),
-        "fill_prior": prior,
-        "scan_to_model": {"scale": s, "rotation": R.tolist(), "translation_mm": t.tolist()},
-    }
+    if sc["registration"] is not None:
+        write_outputs(out, sc["registration"], reference, sc["scale"], stem)
+    col = np.where(res.measured[:, None], [[200, 200, 200]], [[240, 140, 40]]).astype(np.uint8)
+    write_ply(os.path.join(out, "reconstruction.ply"), res.face / sc["scale"], model.faces,
+              vertex_colors=col, comment=f"mfm fit of {stem}: model face, scan frame and units; "
+                                         "grey measured, orange filled by the model")
+    np.savez_compressed(os.path.join(out, "fit.npz"), face=res.face, measured=res.measured,
+                        params=res.params)
+    doc = fit_document(stem, res, model, prior, sc["why"], sc["scale"])
+    doc["units"] = units
     with open(os.path.join(out, "params.json"), "w") as fh:
         json.dump(doc, fh, indent=1)
-    click.echo(f"{stem}: coverage {100 * doc['coverage']:.1f}%, fit residual RMS {res.rms:.3f} mm "
-               f"(median {doc['residual_median_mm']:.3f} mm) over valid vertices, "
-               f"{doc['n_filled']} vertices filled by the model -> {out}")
+    if png:
+        draw_fit(os.path.join(out, "fit.png"), sc["vertices"], sc["faces"], res.face, model.faces,
+                 res.measured, res.pose, f"mfm fit of {stem}")
+    click.echo(f"{stem}: {res.chosen} pose, scale {res.pose[0]:.3f}, robust residual "
+               f"{doc['robust_residual_mm']:.3f} mm, {100 * doc['measured_share']:.1f}% of the "
+               f"face measured, chi2 p {doc['chi2_p']:.3g} -> {out}")

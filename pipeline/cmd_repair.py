@@ -1,24 +1,28 @@
-"""``mfm repair SCAN --model STORE --out OUT.ply``: complete a defective scan.
+"""``mfm repair SCAN --model STORE --out OUT.ply [--png]``: complete a defective scan.
 
-The scan is registered as far as it goes; the model is fitted to the valid
-vertices only with the prior (β by spatial cross-validation over the valid
-vertices unless ``--beta`` is given), the whole face is reconstructed in the
-scan's frame, and the valid part keeps its measured positions with a smooth
-transition to the model. OUT.json beside OUT.ply records β, coverage and the
-parameters.
+The model's pose and parameters are fitted to what the scan measures of the face
+(:func:`stages.applications.fit_scan`: robust point-to-plane correspondences in both
+directions, so a piece of a face pulls only where it has data, and an outlier scale
+estimated from the data, so a scan of which only 20% is right still fits). The start
+is the landmark stage's pose — registered with parameters for partial scans
+(``pipeline.appcli.partial_registration_params``; ``--full-scan-checks`` restores
+those of ``mfm register``) — where that succeeds and is plausible, else a model-based
+pose search from the scan's shape. The whole face is reconstructed in the scan's
+frame; the trusted measured part keeps its geometry with a smooth transition to the
+model face (``--model-only``: the model face alone).
 
-Registration uses parameters for partial scans (``pipeline.appcli.
-partial_registration_params``; ``--full-scan-checks`` restores the defaults of
-``mfm register``): a scan with ~20% of the face fails the full-scan checks by
-construction. ``--passes 2`` (default) repairs once from the registration, then
-re-measures the valid part on the scan from the repaired (complete, better posed)
-face and repairs again. A scan that still cannot be registered (no face, nothing
-left) exits with status 2 and one line naming the failed check.
+Writes OUT.ply (reference topology, scan frame and units; vertex colours: grey
+measured, orange filled by the model), OUT.json (pose, parameters, robust residual,
+share of the scan used, χ² and p, hypotheses with the chosen one and the runner-up,
+the filled vertices) and, with ``--png``, OUT.png (the scan, the result, its distance
+to the scan). A scan with no face, or with less than 5% of a face, exits with status 2
+and one line naming the scan and the reason.
 """
 import json
 import os
 
 import click
+import numpy as np
 
 from pipeline.appcli import prior_option
 from pipeline.options import model_option, units_option
@@ -30,66 +34,75 @@ from pipeline.options import model_option, units_option
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False),
               help="Repaired face (PLY, reference topology, scan frame and units).")
 @units_option
-@click.option("--beta", type=float, default=None,
-              help="Prior weight β in mm² [default: chosen by cross-validation].")
 @prior_option
+@click.option("--search", type=click.Choice(["auto", "always", "never"]), default="auto",
+              show_default=True,
+              help="Model-based pose search: when the landmark start fails or is implausible "
+                   "(auto), always, or never.")
 @click.option("--min-inlier-fraction", type=float, default=0.05, show_default=True,
               help="Landmarks: least fraction of the reference face matched by the scan "
                    "(mfm register: 0.2).")
 @click.option("--max-residual", type=float, default=2.0, show_default=True,
               help="Resample: largest median ray distance of the hit vertices, mm (mfm register: 1.05).")
-@click.option("--passes", type=click.IntRange(1, 5), default=2, show_default=True,
-              help="Repair passes; from the 2nd the valid part is re-measured on the scan from "
-                   "the previous repaired face.")
+@click.option("--transition-mm", type=float, default=8.0, show_default=True,
+              help="Length of the smooth transition from the measured part to the model face.")
 @click.option("--full-scan-checks", is_flag=True,
               help="Register with the full-scan defaults of `mfm register` instead.")
 @click.option("--model-only", is_flag=True,
-              help="Output the model face alone (valid vertices do not keep their measurement).")
-def command(scan, store, out, units, beta, prior, min_inlier_fraction, max_residual, passes,
-            full_scan_checks, model_only):
-    """Repair SCAN from its valid part with the model prior and write the whole face."""
-    from pipeline.appcli import (load_model, load_prior, partial_registration_params,
-                                 register_file, scan_stem)
+              help="Output the model face alone (the measured part does not keep its geometry).")
+@click.option("--png", is_flag=True, help="Also write OUT.png: the scan, the result and its "
+                                          "distance to the scan.")
+def command(scan, store, out, units, prior, search, min_inlier_fraction, max_residual,
+            transition_mm, full_scan_checks, model_only, png):
+    """Repair SCAN from what it measures of the face with the model and write the whole face."""
+    from pipeline.appcli import (check_topology, draw_fit, fit_document, load_model, load_prior,
+                                 partial_registration_params, prepare_scan, start_pose)
     from pipeline.io import write_ply
-    from stages.applications import repair_scan
+    from stages.applications import fit_scan, keep_measured, model_basis
     from stages.errors import InputError, ScanError
 
-    if beta is not None and not (beta >= 0):
-        raise InputError(f"--beta must be >= 0, got {beta}")
     if not (0 <= min_inlier_fraction <= 1):
         raise InputError(f"--min-inlier-fraction must be in [0, 1], got {min_inlier_fraction}")
     if not (max_residual >= 0):
         raise InputError(f"--max-residual must be >= 0, got {max_residual}")
+    if not (transition_mm > 0):
+        raise InputError(f"--transition-mm must be > 0, got {transition_mm}")
     params = None if full_scan_checks else partial_registration_params(
         min_inlier_fraction=min_inlier_fraction, max_residual=max_residual)
     model = load_model(store)
+    check_topology(model, store)
     prior_cov, prior = load_prior(prior, store, model)
-    stem = scan_stem(scan)
+    sc = prepare_scan(scan, units, params)
+    stem = sc["stem"]
+    if full_scan_checks and sc["registration"] is None:
+        raise ScanError("register", "failed", f"registration failed with the full-scan checks: "
+                        f"{sc['why']}", stem)
+    mb = model_basis(model)
     try:
-        reg, reference, scale = register_file(scan, units, params)
-    except ScanError as exc:
-        raise ScanError(exc.stage, exc.reason, "registration failed, so the scan cannot be "
-                        f"repaired: {exc.message}", exc.scan)
-    try:
-        res, valid, pass_info = repair_scan(
-            model, reg.registered, reg.valid, reg.cleaned_vertices, passes=passes, beta=beta,
-            keep_measured=not model_only, prior_cov=prior_cov)
+        res = fit_scan(model, sc["vertices"], sc["faces"], start_pose(sc["registration"], mb),
+                       basis=mb, prior_cov=prior_cov, search=search)
     except ScanError as exc:
         raise exc.with_scan(stem)
-    out_dir = os.path.dirname(os.path.abspath(out))
-    os.makedirs(out_dir, exist_ok=True)
-    write_ply(out, res.vertices / scale, model.faces,
-              comment=f"mfm repair of {stem}: reference topology, scan frame and units")
-    cov = float(valid.mean())
-    doc = {"scan": stem, "coverage": cov, "n_valid": int(valid.sum()),
-           "registration_coverage": float(reg.valid.mean()), "passes": pass_info,
-           "registration_params": "full-scan defaults" if full_scan_checks else "partial scan",
-           "beta_mm2": res.beta, "beta_chosen_by": "given" if beta is not None else
-           "spatial cross-validation over the valid vertices",
-           "transition": res.transition, "prior": prior, "iterations": res.iterations,
-           "regions": [str(n) for n in model.region_names],
-           "parameter_matrix": res.params.tolist()}
-    with open(os.path.splitext(out)[0] + ".json", "w") as fh:
+    vertices = res.face if model_only else keep_measured(res.face, res.measured,
+                                                         res.surface.foot, transition_mm,
+                                                         max_points=1000)
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    col = np.where(res.measured[:, None], [[200, 200, 200]], [[240, 140, 40]]).astype(np.uint8)
+    write_ply(out, vertices / sc["scale"], model.faces, vertex_colors=col,
+              comment=f"mfm repair of {stem}: reference topology, scan frame and units; grey "
+                      "measured, orange filled by the model")
+    doc = fit_document(stem, res, model, prior, sc["why"], sc["scale"])
+    doc.update(units=units, transition="model face only" if model_only else
+               f"measured geometry kept, Gaussian-process transition {transition_mm:g} mm",
+               registration_params="full-scan defaults" if full_scan_checks else "partial scan",
+               registration_coverage=(float(sc["registration"].valid.mean())
+                                      if sc["registration"] is not None else None))
+    base = os.path.splitext(out)[0]
+    with open(base + ".json", "w") as fh:
         json.dump(doc, fh, indent=1)
-    click.echo(f"{stem}: {100 * cov:.1f}% of the face valid, beta {res.beta:.3g} mm^2, "
-               f"{prior} prior, transition {res.transition} -> {out}")
+    if png:
+        draw_fit(base + ".png", sc["vertices"], sc["faces"], vertices, model.faces, res.measured,
+                 res.pose, f"mfm repair of {stem}")
+    click.echo(f"{stem}: {res.chosen} pose ({len(res.hypotheses)} hypotheses), "
+               f"{100 * doc['measured_share']:.1f}% of the face measured, robust residual "
+               f"{doc['robust_residual_mm']:.3f} mm, chi2 p {doc['chi2_p']:.3g} -> {out}")

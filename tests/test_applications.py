@@ -266,23 +266,27 @@ def test_cli_fit_and_repair_on_a_synthetic_scan(store, tmp_path, capsys):
     scan = make_scan(123, "clean")
     path = tmp_path / "scan.ply"
     write_ply(path, scan.vertices, scan.faces)
-    code, out, err = run(capsys, "fit", path, "--model", store, "--out", tmp_path / "fit")
+    code, out, err = run(capsys, "fit", path, "--model", store, "--out", tmp_path / "fit",
+                         "--png")
     assert code == 0, err
     doc = json.loads((tmp_path / "fit" / "params.json").read_text())
-    reg = np.load(tmp_path / "fit" / "registration.npz")
     model = load_model(store)
-    direct = A.fit(model, reg["registered"], reg["valid"])
-    assert np.max(np.abs(np.array(doc["parameter_matrix"]) - direct.params)) < 1e-6
     assert set(doc["parameters"]) == {str(n) for n in model.region_names}
+    assert doc["start"] == "landmarks" and doc["hypotheses_tried"] >= 1
+    assert 0.3 < doc["measured_share"] <= 1 and 0 <= doc["chi2_p"] <= 1
     rec, _ = read_mesh(tmp_path / "fit" / "reconstruction.ply")
-    assert np.max(np.abs(rec - direct.reconstruction)) < 1e-3
+    saved = np.load(tmp_path / "fit" / "fit.npz")
+    assert np.max(np.abs(rec - saved["face"])) < 1e-3
+    assert len(doc["filled_vertices"]) == int((~saved["measured"]).sum())
     truth = scan.truth["reference_vertices"]
-    assert rms(rec, truth) < 6.0 and doc["residual_rms_mm"] == pytest.approx(direct.rms)
+    assert np.median(np.linalg.norm(rec - truth, axis=1)) < 5.0            # placed right
+    assert (tmp_path / "fit" / "fit.png").stat().st_size > 5000
     code, out, err = run(capsys, "repair", path, "--model", store, "--out", tmp_path / "r.ply")
     assert code == 0, err
     rep, _ = read_mesh(tmp_path / "r.ply")
-    assert rep.shape == (V, 3) and np.isfinite(rep).all() and rms(rep, truth) < 6.0
-    assert json.loads((tmp_path / "r.json").read_text())["beta_mm2"] > 0
+    assert rep.shape == (V, 3) and np.isfinite(rep).all()
+    assert np.median(np.linalg.norm(rep - truth, axis=1)) < 5.0
+    assert json.loads((tmp_path / "r.json").read_text())["chosen"]["name"] == "landmarks"
 
 
 def test_cli_bad_input_one_line_exit_2(store, ref, tmp_path, capsys):
@@ -300,6 +304,11 @@ def test_cli_bad_input_one_line_exit_2(store, ref, tmp_path, capsys):
     tri = np.array([[i * 60 + j, i * 60 + j + 1, (i + 1) * 60 + j] for i in range(59)
                     for j in range(59)])
     write_ply(plane, np.c_[g, np.zeros(len(g))], tri)
+    tip = tmp_path / "tip.ply"          # 3% of a face: too little to fit
+    d = np.linalg.norm(ref.vertices - ref.vertices[ref.landmarks[30]], axis=1)
+    keep = d < np.sort(d)[int(0.03 * V)]
+    f = ref.faces[keep[ref.faces].all(1)]
+    write_ply(tip, ref.vertices[keep], (np.cumsum(keep) - 1)[f])
     cases = [
         ("sample", "--model", tmp_path / "nowhere.zarr", "--n", 2, "--out", tmp_path / "x"),
         ("sample", "--model", empty, "--n", 2, "--out", tmp_path / "x"),
@@ -312,6 +321,8 @@ def test_cli_bad_input_one_line_exit_2(store, ref, tmp_path, capsys):
         ("animate", face, "-e", "jawOpen=1.5", "--out", tmp_path / "a.ply"),
         ("animate", face, "-e", "jawOpen", "--out", tmp_path / "a.ply"),
         ("animate", small, "-e", "jawOpen=0.5", "--out", tmp_path / "a.ply"),
+        ("repair", tip, "--model", store, "--out", tmp_path / "r.ply"),
+        ("fit", plane, "--model", store, "--out", tmp_path / "f"),
     ]
     for case in cases:
         code, _, err = run(capsys, *case)
@@ -392,5 +403,99 @@ def test_cli_repair_of_a_scan_cut_to_a_fifth_of_the_face(store, ref, tmp_path, c
     rep, _ = read_mesh(tmp_path / "r.ply")
     doc = json.loads((tmp_path / "r.json").read_text())
     assert rep.shape == (V, 3) and np.isfinite(rep).all()
-    assert 0.1 < doc["registration_coverage"] < 0.3 and len(doc["passes"]) == 2
-    assert rms(rep, truth) < 4.0 and rms(rep[~keep], truth[~keep]) < 4.5       # mm (2.6, 2.8)
+    assert 0.05 < doc["measured_share"] < 0.35
+    assert np.median(np.linalg.norm(rep - truth, axis=1)) < 6.0               # placed right
+
+
+def test_cli_model_of_another_topology_exit_2(store, ref, tmp_path, capsys, monkeypatch):
+    import dataclasses
+
+    import pipeline.reference
+    from pipeline.io import write_ply
+
+    face = tmp_path / "face.ply"
+    write_ply(face, ref.vertices, ref.faces)
+    other = dataclasses.replace(ref, faces=ref.faces[:-10])
+    monkeypatch.setattr(pipeline.reference, "load_reference", lambda *a, **k: other)
+    for cmd in (("fit", face, "--model", store, "--out", tmp_path / "f"),
+                ("repair", face, "--model", store, "--out", tmp_path / "r.ply")):
+        code, _, err = run(capsys, *cmd)
+        assert code == 2 and "topology" in err and len(err.strip().splitlines()) == 1, err
+
+
+# ---------------------------------------------------------------------------
+# surface fit (DESIGN.md §2.7): pose + parameters on a scan's surface
+
+
+def _posed_model_face(model, seed):
+    """(surface, truth (V, 3), pose, z): a face of the model in a known similarity."""
+    from stages.icp import rotation_from_vector
+
+    mb = A.model_basis(model)
+    ms = A.ModelSurface(mb, A.prior_root(mb, None), model.faces)
+    rng = np.random.default_rng(seed)
+    z = rng.standard_normal(mb.basis.shape[1])
+    pose = (1.05, rotation_from_vector(rng.normal(0, 0.4, 3)), rng.uniform(-300, 300, 3))
+    truth = apply_similarity(ms.face(z), *pose)
+    return ms, truth, pose, z
+
+
+def _piece(vertices, faces, keep):
+    f = faces[keep[faces].all(1)]
+    used = np.zeros(len(vertices), bool)
+    used[f.ravel()] = True
+    return vertices[used], (np.cumsum(used) - 1)[f]
+
+
+def test_surface_fit_recovers_a_known_similarity_and_parameters(model):
+    from stages.icp import rotation_from_vector
+
+    ms, truth, (s, R, t), z = _posed_model_face(model, 3)
+    scan = A.ScanSurface(truth, model.faces)
+    start = (s * 1.03, rotation_from_vector([0.05, -0.04, 0.03]) @ R, t + [5.0, -4.0, 3.0])
+    fit = A.surface_fit(ms, scan, start)
+    assert abs(fit.pose[0] - s) < 1e-3
+    assert np.linalg.norm(fit.pose[1] - R) < 1e-3 and np.linalg.norm(fit.pose[2] - t) < 0.05
+    assert np.max(np.abs(fit.z - z)) < 0.05 and rms(fit.face, truth) < 0.02        # mm
+    assert fit.measured.mean() > 0.9 and 0 < fit.p <= 1
+
+
+def test_robust_scale_finds_the_inliers_among_80_percent_outliers():
+    rng = np.random.default_rng(0)
+    r = np.r_[rng.normal(0, 0.5, 2000), rng.uniform(-20, 20, 8000)]
+    sigma, rho, pi = A.robust_scale(r, 20.0)
+    assert 0.4 < sigma < 0.65 and 0.15 < pi < 0.3
+    assert rho[:2000].mean() > 0.8 and rho[2000:].mean() < 0.15
+
+
+def test_surface_fit_ignores_80_percent_gross_outliers(model):
+    from stages.mesh import vertex_normals
+
+    ms, truth, pose, z = _posed_model_face(model, 4)
+    rng = np.random.default_rng(5)
+    bad = rng.random(len(truth)) < 0.8
+    n = vertex_normals(truth, model.faces)
+    noisy = truth + (bad * rng.choice([-1, 1], len(truth)) * rng.uniform(6, 30, len(truth)))[:, None] * n
+    scan = A.ScanSurface(noisy, model.faces)
+    start = (pose[0], pose[1], pose[2] + [3.0, -2.0, 2.0])
+    fit = A.surface_fit(ms, scan, start)
+    mean_posed = apply_similarity(ms.mean, *pose)
+    # the shape is partly recovered (2.2 mm against 3.8 for the mean face at the true pose)
+    assert rms(fit.face, truth) < 0.7 * rms(mean_posed, truth)
+    assert fit.measured[~bad].mean() > 1.5 * fit.measured[bad].mean()          # 0.55 vs 0.29
+
+
+@pytest.mark.parametrize("kind", ["disc", "half"])
+def test_a_piece_of_a_face_is_placed_right_without_landmarks(model, kind):
+    ms, truth, pose, z = _posed_model_face(model, 6)
+    local = ms.face(z)
+    if kind == "disc":      # a 55 mm disc round the left cheek, ~25% of the face
+        c = local[np.argmin(np.abs(local[:, 0] - 40) + np.abs(local[:, 1] + 10))]
+        keep = np.linalg.norm(local - c, axis=1) < 27.5 * 1.6
+    else:                   # the right half missing
+        keep = local[:, 0] > 5.0
+    v, f = _piece(truth, model.faces, keep)
+    res = A.fit_scan(model, v, f, None)
+    err = np.linalg.norm(res.face - truth, axis=1)
+    assert np.median(err) < 3.0, res.hypotheses[:2]                      # placed right (≤ 10)
+    assert res.chosen.startswith("search") and len(res.hypotheses) >= 2

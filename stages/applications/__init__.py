@@ -7,18 +7,24 @@ similarity (s, R, t) — applied, inverted and estimated by :mod:`stages.procrus
 (``apply_similarity(points, s, R, t)``) — and results go back by its inverse.
 
 Private modules: ``_basis`` (the model as φ + B w and its prior), ``_fit``
-(projection fit), ``_repair`` (regularised fit of a defective face, β by
+(projection fit and the fit of a scan's surface), ``_surface`` (the robust
+surface fit), ``_pose`` (pose search from a piece of a face), ``_repair`` (regularised fit of a defective face, β by
 cross-validation, transition measured → model), ``_animate``, ``_sample``.
 """
 from ._animate import animate, expression_weights
 from ._basis import MIN_VALID, ModelBasis, model_basis, parameter_covariance, prior_root
-from ._fit import FitResult, fit
+from ._fit import FitResult, ScanFit, fit, fit_scan, plausible
+from ._pose import PoseSearchParams, search_pose
 from ._repair import (BETA_GRID, BETA_POSE_GRID, TRANSITIONS, RepairResult, choose_beta,
-                      choose_beta_posed, fit_partial, repair, repair_scan, residual_field,
+                      choose_beta_posed, fit_partial, keep_measured, repair, repair_scan, residual_field,
                       scan_correspondences)
 from ._sample import sample
+from ._surface import (Level, ModelSurface, ScanSurface, SurfaceFit, SurfaceFitParams,
+                       robust_scale, surface_fit)
 
 __all__ = ["MIN_VALID", "ModelBasis", "model_basis", "parameter_covariance", "prior_root",
-           "FitResult", "fit", "BETA_GRID", "BETA_POSE_GRID", "TRANSITIONS", "RepairResult",
-           "choose_beta", "choose_beta_posed", "fit_partial", "repair", "repair_scan",
+           "FitResult", "fit", "ScanFit", "fit_scan", "plausible", "PoseSearchParams",
+           "search_pose", "Level", "ModelSurface", "ScanSurface", "SurfaceFit", "SurfaceFitParams",
+           "robust_scale", "surface_fit", "BETA_GRID", "BETA_POSE_GRID", "TRANSITIONS", "RepairResult",
+           "choose_beta", "choose_beta_posed", "fit_partial", "keep_measured", "repair", "repair_scan",
            "residual_field", "scan_correspondences", "animate", "expression_weights", "sample"]

@@ -1,14 +1,20 @@
-"""Fit of the model to a registered face (DESIGN.md §2.7 fit, projection form):
-W = [P_k⁺ (m_k − φ_k)] of the face aligned to the model frame."""
+"""Fit of the model (DESIGN.md §2.7 fit): to a registered face by projection,
+W = [P_k⁺ (m_k − φ_k)] of the face aligned to the model frame (:func:`fit`), and to a
+scan's surface, pose + parameters from the landmark start or a pose search
+(:func:`fit_scan`)."""
 from dataclasses import dataclass
 
 import numpy as np
 
 from stages import pca
+from stages.errors import InputError, ScanError
+from stages.mesh import face_normals
 from stages.procrustes import apply_similarity, invert_similarity, similarity_procrustes
 
-from ._basis import _check_face
+from ._basis import _check_face, model_basis, prior_root
+from ._pose import PoseSearchParams, hypothesis_score, search_pose
 from ._repair import repair
+from ._surface import ModelSurface, ScanSurface, SurfaceFitParams, surface_fit
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,3 +80,129 @@ def fit(model, registered, valid=None, *, basis=None, prior_cov=None):
                      filled)
 
 
+
+
+# ---------------------------------------------------------------------------
+# fit of a scan's surface (DESIGN.md §2.7 fit: pose + parameters on the surface)
+
+SCALE_RANGE = (0.75, 1.33)   # plausible scale of the model in a scan (model frame = reference size)
+MIN_P = 1e-4                 # χ² upper-tail probability below which parameters are implausible
+MIN_FACE_SHARE = 0.05        # least share of the face a scan must measure
+
+
+@dataclass(frozen=True, eq=False)
+class ScanFit:
+    """Result of :func:`fit_scan`.
+
+    Attributes
+    ----------
+    face : (V, 3) float, mm       the model face in the scan frame
+    params : (c, K) float, mm     W
+    pose : (s, R, t)              similarity model frame -> scan frame
+    measured : (V,) bool          vertices the scan measures (inlier matches)
+    surface : SurfaceFit          the chosen refined hypothesis
+    chosen : str                  its name ('landmarks' or 'search k')
+    hypotheses : list of dict     every hypothesis tried, best first: name, score, data,
+                                  chi2, p, scale, robust_rms_mm, measured_share
+    plausible_start : bool or None  whether the landmark start was plausible (None: none given)
+    """
+
+    face: np.ndarray
+    params: np.ndarray
+    pose: tuple
+    measured: np.ndarray
+    surface: object
+    chosen: str
+    hypotheses: list
+    plausible_start: object
+
+
+def plausible(fit):
+    """Whether a refined pose is plausible under the model: scale in SCALE_RANGE, χ² p ≥ MIN_P."""
+    return bool(SCALE_RANGE[0] <= fit.pose[0] <= SCALE_RANGE[1] and fit.p >= MIN_P)
+
+
+def _summary(name, fit, score, parts):
+    return dict(name=name, score=float(score), data=float(parts["data"]), chi2=fit.chi2,
+                p=fit.p, scale=float(fit.pose[0]), robust_rms_mm=fit.robust_rms,
+                sigma_mm=fit.sigma, measured_share=float(fit.measured.mean()),
+                scan_used=fit.scan_used)
+
+
+def _check_scan(vertices, faces):
+    v = np.asarray(vertices, float)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    if len(v) < 30 or len(f) < 30 or not np.isfinite(v).all():
+        raise ScanError("fit", "too_little_data",
+                        f"the scan has {len(v)} vertices and {len(f)} triangles; a surface fit "
+                        "needs a meshed piece of a face")
+    n, area = face_normals(v, f)
+    M = (n * area[:, None]).T @ n / max(area.sum(), 1e-12)
+    ev = np.linalg.eigvalsh(M)
+    if ev[1] < 2e-3:
+        raise ScanError("fit", "not_a_face",
+                        f"the scan is flat (normal spread {ev[1]:.1e}): no face to fit")
+    return v, f
+
+
+def fit_scan(model, scan_vertices, scan_faces, start=None, *, basis=None, prior_cov=None,
+             search="auto", params=None, search_params=None):
+    """Fit the model to a scan's surface: pose + 5×5 parameters (DESIGN.md §2.7 fit).
+
+    The start is the landmark stage's pose (``start`` = (s, R, t) model -> scan, with
+    optional whitened parameters: ``((s, R, t), z)``); the surface fit
+    (:func:`._surface.surface_fit`) refines it, and when there is none, or its result
+    is implausible (:func:`plausible`), or ``search='always'``, the model-based pose
+    search (:func:`._pose.search_pose`) adds hypotheses from the scan's shape; all are
+    ranked by :func:`._pose.hypothesis_score`.
+
+    Parameters
+    ----------
+    model : RegionalModel
+    scan_vertices : (n, 3) float, mm;  scan_faces : (m, 3) int
+    start : ((s, R, t), z or None) or None
+    basis : ModelBasis, optional;  prior_cov : (cK, cK) float, optional, mm²
+    search : {'auto', 'always', 'never'}
+    Returns
+    -------
+    ScanFit
+    Raises
+    ------
+    ScanError  ``too_little_data`` (no meshed scan, or < MIN_FACE_SHARE of the face
+    measured by the best hypothesis), ``not_a_face`` (a flat scan)
+    """
+    if search not in ("auto", "always", "never"):
+        raise InputError(f"search must be auto, always or never, not {search!r}")
+    v, f = _check_scan(scan_vertices, scan_faces)
+    params = SurfaceFitParams() if params is None else params
+    search_params = PoseSearchParams() if search_params is None else search_params
+    mb = model_basis(model) if basis is None else basis
+    ms = ModelSurface(mb, prior_root(mb, prior_cov), model.faces)
+    scan = ScanSurface(v, f)
+    hyps, ok_start = [], None
+    if start is not None:
+        pose, z = start
+        sf = surface_fit(ms, scan, pose, z, params)
+        rng = np.random.default_rng(params.seed)
+        usable = np.flatnonzero(~scan.border)
+        ids = usable[rng.choice(len(usable), min(3000, len(usable)), replace=False)]
+        score, parts = hypothesis_score(ms, scan, sf, ids, search_params, params.data_weight,
+                                        params.scale_sd)
+        hyps.append(dict(name="landmarks", fit=sf, score=float(score), parts=parts))
+        ok_start = plausible(sf)
+    if search == "always" or (search == "auto" and not ok_start):
+        hyps += search_pose(ms, scan, search_params, params)
+        hyps.sort(key=lambda h: (not plausible(h["fit"]), h["score"]))
+    if not hyps:
+        raise ScanError("fit", "no_start", "no start pose: the landmark stage gave none and "
+                        "the pose search is off")
+    best = hyps[0]["fit"]
+    share = float(best.measured.mean())
+    if share < MIN_FACE_SHARE:
+        raise ScanError("fit", "too_little_data",
+                        f"the best model fit measures {100 * share:.1f}% of the face on the scan "
+                        f"(at least {100 * MIN_FACE_SHARE:.0f}% needed)")
+    return ScanFit(face=best.face, params=best.params, pose=best.pose, measured=best.measured,
+                   surface=best, chosen=hyps[0]["name"],
+                   hypotheses=[_summary(h["name"], h["fit"], h["score"], h["parts"]) for h in hyps],
+                   plausible_start=ok_start)

@@ -444,3 +444,25 @@ def repair_scan(model, registered, valid, scan_points, *, passes=2, max_distance
         cur = ok
         info.append({"pass": p, "n_valid": int(ok.sum()), "beta_mm2": res.beta, "accepted": True})
     return res, cur, info
+
+
+def keep_measured(face, measured, foot, length_mm=8.0, max_points=FIELD_MAX_POINTS, seed=0):
+    """The measured geometry kept where trusted, with a smooth transition to the model face.
+
+    d_i = foot_i − face_i (the point-to-plane foot of vertex i on the scan minus the
+    model face) on the trusted vertices becomes a field over the face by the Gaussian
+    process of :func:`residual_field` (length ``length_mm``): the trusted part moves
+    onto the scan, the rest follows smoothly and returns to the model face a few
+    lengths away from the data.
+
+    face : (V, 3) float, mm; measured : (V,) bool; foot : (V, 3) float, mm (NaN elsewhere).
+    Returns (V, 3) float, mm (same frame as face).
+    """
+    face = np.asarray(face, float)
+    measured = np.asarray(measured, bool) & np.isfinite(foot).all(1)
+    if measured.sum() < 3:
+        return face.copy()
+    res = np.where(measured[:, None], np.asarray(foot, float) - face, 0.0)
+    field, _, _ = residual_field(face, measured, res, np.zeros(int(measured.sum()), int), None,
+                                 (("gp", float(length_mm)),), max_points=max_points, seed=seed)
+    return face + field

@@ -1,0 +1,222 @@
+"""Pose of the model on a scan from a piece of a face (DESIGN.md §2.7 fit, item 3 of
+issue 13): hypotheses, each refined by the surface fit and ranked.
+
+Where the landmark stage fails or gives an implausible pose (scale, χ²), the pose is
+searched with the model's mean face: the scan (or the piece of a face it holds) is
+matched against patches of the mean face around anchors spread over it — the
+scan's vector-area normal onto the patch's mean normal (both orientations, since a
+scan's winding is arbitrary), rolls about it, centroid onto the patch centroid, at
+the model's size — every hypothesis is scored by a truncated point-to-plane residual
+of the scan points against the mean face, the best are polished by a few rigid
+point-to-plane ICP steps and refined by :func:`._surface.surface_fit`, and the
+results are ranked by :func:`hypothesis_score`: robust residual of the scan and prior
+plausibility (χ² of the parameters, log-scale prior).
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+from stages.icp import rotation_from_vector
+from stages.mesh import vertex_normals
+from stages.nearest import KDTree
+from stages.procrustes import invert_similarity
+
+from ._surface import SurfaceFitParams, robust_scale, surface_fit
+
+
+@dataclass(frozen=True)
+class PoseSearchParams:
+    """Parameters of :func:`search_pose`.
+
+    n_anchors : int         anchors on the mean face (farthest-point spread)
+    n_seeds : int           patches of the scan (farthest-point spread seeds)
+    patch_mm : float        radius of the scan's and the mean face's patches
+    n_rolls : int           rolls about the patch normal per seed, anchor and orientation
+    search_points : int     scan points that score a hypothesis
+    n_polish : int          best hypotheses polished by rigid ICP
+    polish_iterations : int
+    n_refine : int          distinct polished hypotheses refined by the surface fit
+    score_sigma_mm : float  σ₀ of the truncated score residual
+    score_cap : float       truncation τ (in σ₀) of a point's score; unmatched points count τ²
+    distinct_mm : float     hypotheses whose posed mean faces differ by less (RMS) are one
+    """
+
+    n_anchors: int = 24
+    n_seeds: int = 8
+    patch_mm: float = 30.0
+    n_rolls: int = 8
+    search_points: int = 200
+    n_polish: int = 48
+    polish_iterations: int = 8
+    n_refine: int = 6
+    score_sigma_mm: float = 1.0
+    score_cap: float = 3.0
+    distinct_mm: float = 8.0
+
+
+def _farthest_points(points, k, seed=0):
+    """Indices (k,) of a farthest-point sample of points (n, 3)."""
+    rng = np.random.default_rng(seed)
+    idx = [int(rng.integers(len(points)))]
+    d = np.linalg.norm(points - points[idx[0]], axis=1)
+    for _ in range(1, min(k, len(points))):
+        i = int(np.argmax(d))
+        idx.append(i)
+        d = np.minimum(d, np.linalg.norm(points - points[i], axis=1))
+    return np.array(idx)
+
+
+def _rotation_between(a, b):
+    """Rotation (3, 3) taking unit a onto unit b (the shortest arc)."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    sn = np.linalg.norm(v)
+    if sn < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        axis = np.cross(a, np.eye(3)[np.argmin(np.abs(a))])
+        return rotation_from_vector(axis / np.linalg.norm(axis) * np.pi)
+    return rotation_from_vector(v / sn * np.arctan2(sn, c))
+
+
+def _score_points(tree, normals, border, pts, cap_mm, sigma, tau):
+    """Truncated point-to-plane cost (n,) of points (n, 3) against a surface given by
+    its vertices' KDTree, normals and border mask (model frame)."""
+    d, k = tree.query(pts, distance_upper_bound=cap_mm)
+    ok = np.isfinite(d)
+    k = np.where(ok, k, 0)
+    ok &= ~border[k]
+    r = np.einsum("ij,ij->i", normals[k], pts - tree.data[k])
+    e = np.minimum((r / sigma) ** 2, tau * tau)
+    return np.where(ok, e, tau * tau), ok, k, r
+
+
+def hypothesis_score(ms, scan, fit, scan_ids, params=PoseSearchParams(),
+                     data_weight=SurfaceFitParams.data_weight, scale_sd=SurfaceFitParams.scale_sd):
+    """Rank value of a refined hypothesis (lower is better).
+
+    ν V / n Σ_i min(r_i²/σ₀², τ²) + ‖z‖² + (log s / σ_s)²: the scan points ``scan_ids``
+    against the fitted face (unmatched or on its border: τ²), as the surface fit weighs
+    its data, plus the prior. Returns (score, dict of its parts)."""
+    s, R, t = fit.pose
+    si, Ri, ti = invert_similarity(s, R, t)
+    face = ms.face(fit.z)
+    pts = si * scan.vertices[scan_ids] @ Ri.T + ti             # scan -> model frame
+    tree = KDTree(face)
+    nrm = vertex_normals(face, ms.triangles)
+    e, ok, _, _ = _score_points(tree, nrm, ms.border, pts, params.score_cap * params.score_sigma_mm
+                                * 3, params.score_sigma_mm / s, params.score_cap)
+    data = data_weight * len(face) / max(len(scan_ids), 1) * float(e.sum())
+    prior = fit.chi2 + (np.log(s) / scale_sd) ** 2
+    return data + prior, dict(data=data, chi2=fit.chi2, log_scale=float(np.log(s)),
+                              explained=float(np.mean(e < 1.0)))
+
+
+def _polish(tree, normals, border, pts, R, t, n_iter, cap):
+    """Rigid point-to-plane ICP of pts (n, 3) (scan) onto the mean face: x -> R x + t."""
+    for _ in range(n_iter):
+        x = pts @ R.T + t
+        d, k = tree.query(x, distance_upper_bound=cap)
+        ok = np.isfinite(d)
+        k = np.where(ok, k, 0)
+        ok &= ~border[k]
+        if ok.sum() < 10:
+            break
+        xo, n, y = x[ok], normals[k[ok]], tree.data[k[ok]]
+        r = np.einsum("ij,ij->i", n, xo - y)
+        sig, rho, _ = robust_scale(r, cap, 0.3, n_iter=10)
+        c = xo.mean(0)
+        J = np.c_[n, np.cross(xo - c, n)]
+        w = rho
+        H = J.T @ (J * w[:, None]) + 1e-6 * np.eye(6)
+        dlt = np.linalg.solve(H, -J.T @ (w * r))
+        Rd = rotation_from_vector(dlt[3:])
+        t = Rd @ (t - c) + c + dlt[:3]
+        R = Rd @ R
+    return R, t
+
+
+def search_pose(ms, scan, params=PoseSearchParams(), fit_params=SurfaceFitParams(),
+                extra=()):
+    """Model-based pose hypotheses for a scan that holds (a piece of) a face.
+
+    Parameters
+    ----------
+    ms : ModelSurface
+    scan : ScanSurface
+    extra : iterable of (name, (s, R, t), z or None)  further starts (e.g. the landmark
+        stage's pose), refined and ranked with the others
+    Returns
+    -------
+    list of dict (best first): name, fit (SurfaceFit), score, parts
+    """
+    rng = np.random.default_rng(fit_params.seed)
+    sv, sn = scan.vertices, scan.normals
+    usable = np.flatnonzero(~scan.border)
+    if len(usable) < 10:
+        usable = np.arange(len(sv))
+    sub = usable[rng.choice(len(usable), min(params.search_points, len(usable)), replace=False)]
+    score_ids = usable[rng.choice(len(usable), min(3000, len(usable)), replace=False)]
+    mean = ms.mean
+    mn = vertex_normals(mean, ms.triangles)
+    interior = np.flatnonzero(~ms.border)
+    anchors = interior[_farthest_points(mean[interior], params.n_anchors)]
+    tree = KDTree(mean)
+    # scan seeds: the scan may hold much more than the face (hair, neck) or only a piece
+    # of it; each seed's patch (radius patch_mm) is matched against the anchors' patches
+    seeds = usable[_farthest_points(sv[usable], params.n_seeds, fit_params.seed)]
+    scan_tree = KDTree(sv[usable])
+    apatch = []
+    for a in anchors:
+        near = np.linalg.norm(mean - mean[a], axis=1) < params.patch_mm
+        na = mn[near].sum(0)
+        apatch.append((na / max(np.linalg.norm(na), 1e-12), mean[near].mean(0)))
+    cands = []
+    for sd in seeds:
+        ids = usable[scan_tree.query(sv[sd][None], k=min(400, len(usable)))[1].reshape(-1)]
+        ids = ids[np.linalg.norm(sv[ids] - sv[sd], axis=1) < params.patch_mm]
+        if len(ids) < 10:
+            continue
+        vs = sn[ids].sum(0)
+        view = vs / max(np.linalg.norm(vs), 1e-12)
+        c_scan = sv[ids].mean(0)
+        for na, ca in apatch:
+            for sign in (1.0, -1.0):
+                R0 = _rotation_between(sign * view, na)          # scan -> model
+                for roll in np.linspace(0, 2 * np.pi, params.n_rolls, endpoint=False):
+                    R = rotation_from_vector(na * roll) @ R0
+                    cands.append((R, ca - c_scan @ R.T))
+    Rs = np.array([c[0] for c in cands])
+    ts = np.array([c[1] for c in cands])
+    X = np.einsum("hab,nb->hna", Rs, sv[sub]) + ts[:, None]
+    cap = 3 * params.score_cap * params.score_sigma_mm * 3
+    e, _, _, _ = _score_points(tree, mn, ms.border, X.reshape(-1, 3), cap,
+                               3 * params.score_sigma_mm, params.score_cap)
+    e = e.reshape(len(cands), -1).mean(1)
+    best = np.argsort(e)[:params.n_polish]
+    polished = []
+    for h in best:
+        R, t = _polish(tree, mn, ms.border, sv[sub], Rs[h], ts[h], params.polish_iterations, 15.0)
+        x = sv[sub] @ R.T + t
+        sc, _, _, _ = _score_points(tree, mn, ms.border, x, cap, params.score_sigma_mm * 2,
+                                    params.score_cap)
+        polished.append((float(sc.mean()), R, t))
+    polished.sort(key=lambda p: p[0])
+    chosen = []
+    for sc, R, t in polished:
+        pose = invert_similarity(1.0, R, t)                    # model -> scan
+        face = pose[0] * mean @ pose[1].T + pose[2]
+        if all(np.sqrt(np.mean(np.sum((face - f) ** 2, 1))) > params.distinct_mm
+               for _, f, _ in chosen):
+            chosen.append((sc, face, pose))
+        if len(chosen) >= params.n_refine:
+            break
+    starts = [(f"search {i + 1}", p, None) for i, (_, _, p) in enumerate(chosen)]
+    out = []
+    for name, pose, z in list(extra) + starts:
+        fit = surface_fit(ms, scan, pose, z, fit_params)
+        score, parts = hypothesis_score(ms, scan, fit, score_ids, params, fit_params.data_weight,
+                                        fit_params.scale_sd)
+        out.append(dict(name=name, fit=fit, score=float(score), parts=parts))
+    out.sort(key=lambda h: h["score"])
+    return out

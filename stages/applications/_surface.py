@@ -1,0 +1,358 @@
+"""Model-based surface fit (DESIGN.md §2.7 fit / repair): the model's similarity pose and
+its 5×5 regional parameters fitted to a scan's *surface*.
+
+The model face in the scan frame is
+
+    q_i(θ) = s R (φ_i + B_i L z) + t,     θ = (t, ω, log s, z),  w = L z,
+
+and the fit minimises, by Gauss-Newton / IRLS,
+
+    E(θ) = Σ_{d ∈ {A, B}} (ν / n_d) Σ_{i ∈ d} ρ_i r_i² / σ²  +  ‖z‖²  +  (log s / σ_s)²
+
+over point-to-plane residuals in both directions:
+
+- A (model → scan): each used model vertex q_i against its nearest scan vertex p,
+  r = n_iᵀ(q_i − p) (model normal n_i: a noisy scan's normals are not trusted; the scan's
+  smoothed normal only checks the orientation); a match on the scan's border is
+  dropped, so a partial scan pulls only where it has data;
+- B (scan → model): each used scan vertex p against its nearest model vertex q_k,
+  r = n_kᵀ(q_k − p) (model normal); a match on the model's border is dropped (hair,
+  neck, ears beyond the face).
+
+ρ_i is the posterior probability that residual i is an inlier of a Gaussian N(0, σ²)
+against a uniform outlier density on [−c, c] (c the capture distance of the level);
+σ and the inlier share are estimated from the residuals themselves by EM
+(:func:`robust_scale`), so a scan of which only 20% is right still pins σ to the right
+part. ν is the effective number of independent measurements of a direction (the
+residuals of neighbouring vertices are correlated; ``ParamsSurfaceFit.data_weight``).
+The fit runs coarse to fine: few points and a wide capture distance first (pose only),
+then more points, the shape parameters, and a tighter capture distance.
+"""
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import stats
+
+from stages.icp import rotation_from_vector
+from stages.mesh import boundary_vertices, vertex_normals
+from stages.nearest import KDTree
+
+
+@dataclass(frozen=True)
+class Level:
+    """One coarse-to-fine level of :func:`surface_fit`.
+
+    model_stride : int     every k-th model vertex is used in direction A
+    scan_points : int      at most this many scan vertices are used in direction B
+    capture_mm : float     correspondences farther than this are dropped (the outlier range c)
+    iterations : int       Gauss-Newton steps
+    shape : bool           fit the shape parameters z (else the pose only)
+    """
+
+    model_stride: int
+    scan_points: int
+    capture_mm: float
+    iterations: int
+    shape: bool = True
+
+
+DEFAULT_LEVELS = (Level(8, 800, 20.0, 6, False), Level(4, 2000, 10.0, 6, True),
+                  Level(2, 4000, 6.0, 5, True), Level(1, 8000, 4.0, 4, True))
+
+
+@dataclass(frozen=True)
+class SurfaceFitParams:
+    """Parameters of :func:`surface_fit`.
+
+    levels : tuple of Level     coarse to fine schedule
+    data_weight : float         ν / n: effective independent measurements per used point
+                                (correlation of neighbouring residuals); weighs data
+                                against the prior ‖z‖²
+    scale_sd : float            σ_s of the prior on log s (the model frame has the
+                                reference's size; faces differ by ~10%)
+    min_sigma_mm : float        floor of the inlier scale σ (scan noise)
+    outlier_range_mm : float    half-width c of the uniform outlier density (at least the
+                                level's capture distance)
+    normal_cos : float          matches whose normals make a larger angle are dropped
+    seed : int                  the random subset of scan points
+    """
+
+    levels: tuple = DEFAULT_LEVELS
+    data_weight: float = 0.05
+    scale_sd: float = 0.1
+    min_sigma_mm: float = 0.15
+    outlier_range_mm: float = 0.0
+    normal_cos: float = 0.5
+    seed: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class SurfaceFit:
+    """Result of :func:`surface_fit` (model frame -> scan frame).
+
+    Attributes
+    ----------
+    pose : (s, R (3, 3), t (3,))     similarity model frame -> scan frame
+    z : (cK,) float                  whitened parameters (w = L z)
+    params : (c, K) float, mm        W
+    face : (V, 3) float, mm          model face in the scan frame
+    normals : (V, 3) float           its unit vertex normals
+    measured : (V,) bool             model vertices whose scan match is an inlier (ρ > ½)
+    foot : (V, 3) float, mm          their point-to-plane foot on the scan (NaN elsewhere)
+    sigma : float, mm                robust inlier scale of the last level
+    inlier_share : float             estimated share of inlier residuals (both directions)
+    scan_used : float                share of the scan vertices used in B that are inliers
+    robust_rms : float, mm           RMS of the inlier residuals (weighted by ρ)
+    chi2 : float                     ‖z‖² (χ² with cK degrees of freedom under the prior)
+    p : float                        its upper-tail probability
+    cost : float                     final value of E
+    """
+
+    pose: tuple
+    z: np.ndarray
+    params: np.ndarray
+    face: np.ndarray
+    normals: np.ndarray
+    measured: np.ndarray
+    foot: np.ndarray
+    sigma: float
+    inlier_share: float
+    scan_used: float
+    robust_rms: float
+    chi2: float
+    p: float
+    cost: float
+    history: list = field(default_factory=list)
+
+
+def robust_scale(r, capture, min_sigma=0.15, n_iter=30):
+    """Inlier scale and weights of residuals r by EM of a Gaussian + uniform mixture.
+
+    p(r) = π N(r; 0, σ²) + (1 − π) / (2c) on [−c, c]. Starts from σ of the shortest
+    interval that holds 20% of the residuals (robust to 80% outliers), then alternates ρ_i = π N / (π N + (1 − π)/2c) and
+    σ² = Σ ρ r² / Σ ρ (at most 1.5× the start), π = mean ρ.
+
+    r : (n,) float, mm; capture : float c, mm.
+    Returns sigma (mm), rho (n,) in [0, 1], pi.
+    """
+    r = np.asarray(r, float)
+    if len(r) == 0:
+        return float(capture), np.zeros(0), 0.0
+    # start: the shortest interval holding 20% of the residuals (the right part may be as
+    # little as 20% of the points; a Gaussian's central 20% spans ±0.2533 σ)
+    rs = np.sort(r)
+    k = max(int(0.2 * len(rs)), 2)
+    if len(rs) > k:
+        width = float(np.min(rs[k:] - rs[:-k]))
+        sigma = max(width / (2 * 0.2533), min_sigma)
+    else:
+        sigma = max(1.4826 * np.median(np.abs(r)), min_sigma)
+    # outliers concentrated in a band (not uniform) would let EM widen σ over them: σ
+    # stays within 1.5× the start
+    sigma_cap = 1.5 * sigma
+    pi = 0.5
+    out = 1.0 / (2.0 * capture)
+    rho = np.ones_like(r)
+    for _ in range(n_iter):
+        pin = pi * np.exp(-0.5 * (r / sigma) ** 2) / (np.sqrt(2 * np.pi) * sigma)
+        rho = pin / (pin + (1.0 - pi) * out)
+        sw = rho.sum()
+        if sw <= 1e-9:
+            break
+        new = min(max(np.sqrt(np.sum(rho * r * r) / sw), min_sigma), sigma_cap)
+        pi = float(np.clip(sw / len(r), 1e-3, 1 - 1e-3))
+        if abs(new - sigma) < 1e-4 * sigma:
+            sigma = new
+            break
+        sigma = new
+    return float(sigma), rho, float(pi)
+
+
+def _skew(q):
+    """(n, 3) -> (n, 3, 3): d(ω × q)/dω = −[q]×."""
+    z = np.zeros(len(q))
+    return -np.stack([np.stack([z, -q[:, 2], q[:, 1]], 1),
+                      np.stack([q[:, 2], z, -q[:, 0]], 1),
+                      np.stack([-q[:, 1], q[:, 0], z], 1)], 1)
+
+
+def _smoothed_normals(vertices, faces, passes):
+    """Vertex normals (n, 3) averaged ``passes`` times over the faces' corners (a noisy
+    scan's normals are only used to check that a match faces the same way)."""
+    n = vertex_normals(vertices, faces)
+    for _ in range(passes):
+        fn = n[faces].sum(1)
+        acc = np.zeros_like(n)
+        for c in range(3):
+            acc[:, c] = np.bincount(faces.ravel(), weights=np.repeat(fn[:, c], 3),
+                                    minlength=len(n))
+        norm = np.linalg.norm(acc, axis=1, keepdims=True)
+        n = np.divide(acc, norm, out=np.zeros_like(acc), where=norm > 0)
+    return n
+
+
+class ScanSurface:
+    """A scan indexed for :func:`surface_fit`: vertices (n, 3) mm, faces (m, 3) int.
+
+    Attributes: vertices, normals (n, 3) (smoothed, for the orientation check), border
+    (n,) bool, tree (KDTree)."""
+
+    def __init__(self, vertices, faces, smooth_passes=2):
+        self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
+        f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+        self.faces = f
+        self.normals = _smoothed_normals(self.vertices, f, smooth_passes)
+        used = np.zeros(len(self.vertices), bool)
+        used[f.ravel()] = True
+        self.border = boundary_vertices(f, len(self.vertices)) | ~used
+        self.tree = KDTree(self.vertices)
+
+
+class ModelSurface:
+    """The model as a posable surface: mean (V, 3), whitened basis A = B L (3V, m),
+    triangles, border (V,) bool. ``face(z)`` -> (V, 3) model frame."""
+
+    def __init__(self, mb, L, triangles):
+        self.mean = mb.mean
+        self.L = L
+        self.A = mb.basis @ L
+        self.shape = mb.shape
+        self.triangles = np.asarray(triangles, dtype=np.int64)
+        self.border = boundary_vertices(self.triangles, len(self.mean))
+
+    def face(self, z):
+        return self.mean + (self.A @ z).reshape(-1, 3)
+
+
+def _pose_face(ms, pose, z):
+    s, R, t = pose
+    return s * ms.face(z) @ R.T + t
+
+
+def _correspondences(ms, scan, q, nq, model_ids, scan_ids, cap, normal_cos):
+    """Both directions' matches at the posed model face q (V, 3) with normals nq.
+
+    Returns (ia, pa, na), (kb, pb, nb): model vertex ids, scan points and the plane
+    normal of each residual r = nᵀ(q_i − p)."""
+    d, j = scan.tree.query(q[model_ids], distance_upper_bound=cap)
+    ok = np.isfinite(d)
+    j = np.where(ok, j, 0)
+    ok &= ~scan.border[j]
+    ns = scan.normals[j]
+    ok &= np.abs(np.einsum("ij,ij->i", ns, nq[model_ids])) > normal_cos
+    A = (model_ids[ok], scan.vertices[j[ok]], nq[model_ids[ok]])
+    tree = KDTree(q)
+    p = scan.vertices[scan_ids]
+    d, k = tree.query(p, distance_upper_bound=cap)
+    ok = np.isfinite(d)
+    k = np.where(ok, k, 0)
+    ok &= ~ms.border[k]
+    ok &= np.abs(np.einsum("ij,ij->i", scan.normals[scan_ids], nq[k])) > normal_cos
+    B = (k[ok], p[ok], nq[k[ok]])
+    return A, B
+
+
+def surface_fit(ms, scan, pose, z=None, params=SurfaceFitParams()):
+    """Fit the model's pose and parameters to a scan's surface (module docstring).
+
+    Parameters
+    ----------
+    ms : ModelSurface
+    scan : ScanSurface
+    pose : (s, R, t)        start similarity model frame -> scan frame
+    z : (m,) float, optional  start whitened parameters (default 0: the mean face)
+    params : SurfaceFitParams
+    Returns
+    -------
+    SurfaceFit
+    """
+    s, R, t = float(pose[0]), np.array(pose[1], float), np.array(pose[2], float)
+    m = ms.A.shape[1]
+    z = np.zeros(m) if z is None else np.array(z, float)
+    V = len(ms.mean)
+    rng = np.random.default_rng(params.seed)
+    order = rng.permutation(len(scan.vertices))
+    A3 = ms.A.reshape(V, 3, m)
+    history = []
+    sigma, rho_all, pi, cost = np.inf, np.zeros(0), 0.0, np.inf
+    for lev in params.levels:
+        model_ids = np.arange(0, V, lev.model_stride)
+        scan_ids = order[:lev.scan_points]
+        for it in range(lev.iterations):
+            y = ms.face(z)
+            q = s * y @ R.T + t
+            nq = vertex_normals(q, ms.triangles)
+            (ia, pa, na), (kb, pb, nb) = _correspondences(ms, scan, q, nq, model_ids, scan_ids,
+                                                          lev.capture_mm, params.normal_cos)
+            ids = np.r_[ia, kb]
+            nrm = np.r_[na, nb]
+            r = np.einsum("ij,ij->i", nrm, q[ids] - np.r_[pa, pb])
+            if len(r) < 12:
+                break
+            sigma, rho, pi = robust_scale(r, max(lev.capture_mm, params.outlier_range_mm),
+                                          params.min_sigma_mm)
+            # ν / n_d: a direction's weight per used point is ν V / (points queried), so the
+            # weight of the data does not depend on the level's subsampling
+            wdir = np.r_[np.full(len(ia), params.data_weight * V / len(model_ids)),
+                         np.full(len(kb), params.data_weight * V / max(len(scan_ids), 1))]
+            w = rho * wdir / sigma ** 2
+            c = q.mean(0)
+            qc = q[ids] - c
+            n_par = 7 + (m if lev.shape else 0)
+            J = np.empty((len(ids), n_par))
+            J[:, 0:3] = nrm                                            # δt
+            J[:, 3:6] = np.einsum("na,nab->nb", nrm, _skew(qc))          # δω about c
+            J[:, 6] = np.einsum("na,na->n", nrm, qc)                     # δ log s about c
+            if lev.shape:
+                J[:, 7:] = s * np.einsum("na,ab,nbm->nm", nrm, R, A3[ids])
+            H = J.T @ (J * w[:, None])
+            g = -J.T @ (w * r)
+            logs = np.log(s)
+            H[6, 6] += 1.0 / params.scale_sd ** 2
+            g[6] -= logs / params.scale_sd ** 2
+            if lev.shape:
+                H[7:, 7:] += np.eye(m)
+                g[7:] -= z
+            cost = float(np.sum(w * r * r) + z @ z + (logs / params.scale_sd) ** 2)
+            H[np.diag_indices(n_par)] *= 1.0 + 1e-6
+            H[np.diag_indices(n_par)] += 1e-9
+            d = np.linalg.solve(H, g)
+            Rd = rotation_from_vector(d[3:6])
+            e = np.exp(d[6])
+            t = e * (Rd @ (t - c)) + c + d[0:3]
+            R = Rd @ R
+            s = s * e
+            if lev.shape:
+                z = z + d[7:]
+            rho_all = rho
+            step = np.sqrt(np.sum(d[0:3] ** 2) + np.sum((d[3:6] * 80.0) ** 2)
+                           + (d[6] * 80.0) ** 2)
+            history.append(dict(level=lev.capture_mm, n_a=int(len(ia)), n_b=int(len(kb)),
+                                sigma=sigma, inliers=pi, cost=cost, step_mm=float(step)))
+            if step < 0.01 and (not lev.shape or np.linalg.norm(d[7:]) < 1e-3):
+                break
+    # final correspondences at full resolution
+    y = ms.face(z)
+    q = s * y @ R.T + t
+    nq = vertex_normals(q, ms.triangles)
+    cap = params.levels[-1].capture_mm
+    model_ids = np.arange(V)
+    scan_ids = order[:params.levels[-1].scan_points]
+    (ia, pa, na), (kb, pb, nb) = _correspondences(ms, scan, q, nq, model_ids, scan_ids, cap,
+                                                  params.normal_cos)
+    r = np.einsum("ij,ij->i", np.r_[na, nb], q[np.r_[ia, kb]] - np.r_[pa, pb])
+    sigma, rho, pi = robust_scale(r, max(cap, params.outlier_range_mm), params.min_sigma_mm)
+    ra = r[:len(ia)]
+    inl = rho[:len(ia)] > 0.5
+    measured = np.zeros(V, bool)
+    measured[ia[inl]] = True
+    foot = np.full((V, 3), np.nan)
+    foot[ia[inl]] = q[ia[inl]] - ra[inl, None] * na[inl]
+    scan_used = float(np.mean(rho[len(ia):] > 0.5)) if len(kb) else 0.0
+    scan_used *= len(kb) / max(len(scan_ids), 1)
+    rr = float(np.sqrt(np.sum(rho * r * r) / max(rho.sum(), 1e-9))) if len(r) else np.inf
+    chi2 = float(z @ z)
+    return SurfaceFit(pose=(s, R, t), z=z, params=(ms.L @ z).reshape(ms.shape), face=q,
+                      normals=nq, measured=measured, foot=foot, sigma=sigma, inlier_share=pi,
+                      scan_used=scan_used, robust_rms=rr, chi2=chi2,
+                      p=float(stats.chi2.sf(chi2, m)), cost=cost, history=history)
