@@ -16,7 +16,8 @@ database:
     profile: realistic
     seed: 0
 
-reference: builtin     # the shipped ICT narrow-face template (6706 vertices, 68 landmarks)
+reference: builtin     # the shipped ICT narrow-face template (6706 vertices, 68 landmarks),
+                       # or a REF.npz of `mfm calibrate` (same mesh, your landmark convention)
 
 store: store/mfm.zarr  # Zarr v3 store: local path or fsspec URL (s3://bucket/path, memory://...)
 

@@ -30,7 +30,7 @@ from . import scheduler as sch
 from . import store as st
 from .catalog import STAGES as STAGE_NAMES, find_scans, registration_params
 from .modelbuild import build_model
-from .reference import data_path, load_reference
+from .reference import data_path, read_reference
 from .report import apply_quality_flags, report_path, write_report
 
 
@@ -44,6 +44,7 @@ class BuildContext:
     units: str = "mm"
     stages: dict = field(default_factory=dict)   # stage -> plain parameter dict
     storage_options: dict = None
+    reference: str = "builtin"   # the catalog's reference: builtin or a REF.npz path
 
     def params(self, stage):
         """The stage's parameter object (from ``stages.register`` when available)."""
@@ -68,11 +69,19 @@ def task_store(ctx):
     return _open_cached(ctx.store, fp.canonical_json(ctx.storage_options))
 
 
-@lru_cache(maxsize=1)
-def reference_hash():
-    """Content hash of the shipped reference (what the stages see of it)."""
-    with data_path("reference.npz").open("rb") as fh:
+@lru_cache(maxsize=8)
+def reference_hash(reference="builtin"):
+    """Content hash of the reference file (the shipped one for ``builtin``): what
+    the stages see of it; a change of reference reruns what depends on it."""
+    f = data_path("reference.npz") if reference == "builtin" else None
+    with (f.open("rb") if f is not None else open(reference, "rb")) as fh:
         return fp.hash_bytes(fh.read())
+
+
+@lru_cache(maxsize=8)
+def task_reference(reference="builtin"):
+    """The reference a task uses (read once per process)."""
+    return read_reference(reference)
 
 
 # ----------------------------------------------------------------------------- adapters
@@ -117,12 +126,13 @@ def _run_cleanup(ctx, scan_id, path, inputs):
 
 def _run_landmarks(ctx, scan_id, path, inputs):
     c = inputs["cleanup"]
-    res = L.find_landmarks(c["vertices"], c["faces"], load_reference(), ctx.params("landmarks"))
+    res = L.find_landmarks(c["vertices"], c["faces"], task_reference(ctx.reference),
+                           ctx.params("landmarks"))
     return _split(res)
 
 
 def _run_warp(ctx, scan_id, path, inputs):
-    ref = load_reference()
+    ref = task_reference(ctx.reference)
     lm = inputs["landmarks"]
     res = W.warp(inputs["cleanup"]["vertices"], lm["landmarks"], ref.landmark_points,
                  ctx.params("warp"), confidence=lm.get("confidence"))
@@ -134,13 +144,11 @@ def _run_warp(ctx, scan_id, path, inputs):
 def _run_resample(ctx, scan_id, path, inputs):
     from stages import resample as R
     from stages.warp import TPS, apply_tps
-    from .reference import load_reference
-
     c, w = inputs["cleanup"], inputs["warp"]
     # as stages.register.register: missing vertices are their ray origins carried
     # back into the scan frame by the inverse warp (rebuilt from the warp's arrays)
     inverse = TPS(w["inverse_centers"], w["inverse_weights"], w["inverse_affine"])
-    res = R.resample(w["vertices"], c["faces"], c["vertices"], load_reference(),
+    res = R.resample(w["vertices"], c["faces"], c["vertices"], task_reference(ctx.reference),
                      ctx.params("resample"), fill=lambda pts: apply_tps(inverse, pts))
     arrays, attrs = _split(res)
     cattrs = st.stage_attrs(task_store(ctx), scan_id, "cleanup") or {}
@@ -243,7 +251,7 @@ def _check(ctx, root, scan_id, path, stage, upstream):
         else:
             inputs = {u: upstream[u]["output_hash"] for u in spec.reads}
         if spec.uses_reference:
-            inputs["reference"] = reference_hash()
+            inputs["reference"] = reference_hash(ctx.reference)
         key = fp.stage_fingerprint(stage, spec.code_version(), params, inputs)
     except Exception as exc:     # unreadable file, bad parameter, missing stage code
         fail = st.record_failure(root, scan_id, stage, exc)
@@ -414,10 +422,12 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
     root.attrs.update(st._jsonable(dict(
         code_version=code_version, catalog_path=catalog.path,
         catalog={k: v for k, v in catalog.items()}, rejected=rejected,
-        scans=sorted(ids))))
+        scans=sorted(ids), reference=catalog["reference"],
+        reference_hash=reference_hash(catalog["reference"]))))
 
     ctx = BuildContext(store=url, units=catalog["database"]["units"],
-                       stages=catalog["stages"], storage_options=storage_options)
+                       stages=catalog["stages"], storage_options=storage_options,
+                       reference=catalog["reference"])
     token = fp.hash_bytes(f"{time.time_ns()}-{os.getpid()}".encode())[:10]
     results, todo = plan(ctx, root, scans)   # nothing to do -> no cluster is started
     tasks = build_graph(ctx, todo, token)

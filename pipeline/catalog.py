@@ -7,6 +7,7 @@ import glob
 import os
 from dataclasses import fields
 
+import numpy as np
 import yaml
 
 from stages.errors import InputError
@@ -15,6 +16,7 @@ from stages.register import RegistrationParams
 
 from .io import MESH_SUFFIXES, UNITS_TO_MM
 from .modelbuild import model_params
+from .reference import load_reference, read_reference
 from .store import SCAN_ID_RE, is_url
 
 SECTIONS = ("database", "reference", "store", "scheduler", "stages", "model", "quality")
@@ -73,6 +75,19 @@ def load_catalog(path=None, overrides=None):
                     overrides=overrides)
 
 
+def _check_reference(where, path):
+    """InputError unless ``path`` is a reference on the shipped topology (a REF.npz
+    written by ``mfm calibrate``)."""
+    if not os.path.isfile(path):
+        raise _err(where, f"reference {path!r}: no such file")
+    ref, builtin = read_reference(path), load_reference()
+    if ref.vertices.shape != builtin.vertices.shape or \
+            not np.array_equal(ref.faces, builtin.faces):
+        raise _err(where, f"reference {path!r} is a template of another topology "
+                          f"({len(ref.vertices)} vertices): a build needs the shipped ICT "
+                          "topology, with landmarks of your own (mfm calibrate)")
+
+
 def validate(data, folder=".", path=None, overrides=None):
     """Validate a catalog mapping, resolve its paths; returns a :class:`Catalog`."""
     where = repr(path) if path else "(mapping)"
@@ -127,9 +142,14 @@ def validate(data, folder=".", path=None, overrides=None):
         db["synthesize_if_missing"] = syn
     out["database"] = db
 
-    ref = out["reference"] if out["reference"] is not None else "builtin"
+    ref_override = ov.pop("reference", None)        # --reference: relative to the cwd
+    ref = ref_override or out["reference"]
+    ref = "builtin" if ref is None else ref
     if ref != "builtin":
-        raise _err(where, f"reference must be 'builtin' (the shipped ICT template), not {ref!r}")
+        if not isinstance(ref, str) or not ref:
+            raise _err(where, f"reference must be 'builtin' or the path of a REF.npz, not {ref!r}")
+        ref = _resolve(cwd if ref_override else folder, ref)
+        _check_reference(where, ref)
     out["reference"] = ref
 
     store = ov.pop("store", None)

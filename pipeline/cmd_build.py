@@ -24,7 +24,10 @@ from .workerlog import quiet_dask_logs
 @click.option("--no-report", is_flag=True, help="Do not write the data-quality report "
               "(default: catalog quality.report, else <store>.report.html beside the store).")
 @click.option("--quiet", "-q", is_flag=True, help="No progress display.")
-def command(catalog, scans, store, scheduler, workers, strict, no_report, quiet):
+@click.option("--reference", default=None,
+              help="A REF.npz from `mfm calibrate` (overrides the catalog's reference:; "
+                   "`builtin` = the shipped template). Changing it reruns landmarks onwards.")
+def command(catalog, scans, store, scheduler, workers, strict, no_report, quiet, reference):
     """Build the database of CATALOG (default ./catalog.yaml) into its store.
 
     Every scan goes through cleanup -> landmarks -> warp -> resample as Dask tasks;
@@ -37,7 +40,7 @@ def command(catalog, scans, store, scheduler, workers, strict, no_report, quiet)
     printed at the end."""
     quiet_dask_logs()       # two performance notes of distributed (pipeline/workerlog.py)
     cat = load_catalog(catalog, overrides=dict(scans=scans, store=store, scheduler=scheduler,
-                                               workers=workers))
+                                               workers=workers, reference=reference))
     res = build(cat, echo=lambda m: click.echo(m, err=True),
                 progress=False if quiet else None, no_report=no_report)
     for sid, reason in sorted(res.failed.items()):

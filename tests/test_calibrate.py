@@ -11,7 +11,7 @@ from pipeline.cli import cli
 from pipeline.reference import load_reference, read_reference, save_reference
 from stages import calibrate as C
 from stages.errors import InputError
-from stages.reference import surface_points, with_surface_landmarks
+from stages.reference import Reference, surface_points, with_surface_landmarks
 
 REF = load_reference()
 NAMES = [str(n) for n in REF.landmark_names]
@@ -196,3 +196,47 @@ def test_mfm_register_with_the_calibrated_reference(calibrated, tmp_path):
         got = read_annotation(str(out / "landmarks.csv"), NAMES)
         errs[name] = np.median(np.linalg.norm(got - ann, axis=1)[17:])
     assert errs["calibrated"] < 0.7 * errs["builtin"], errs
+
+
+def test_build_with_a_calibrated_reference_reruns_landmarks_onwards(calibrated, tmp_path):
+    """`reference: REF.npz` in the catalog: recorded in the store, and a change of
+    reference reruns landmarks, warp and resample, not cleanup."""
+    from pipeline import store as st
+    from pipeline.build import build
+    from pipeline.catalog import load_catalog
+
+    root, ref, _ = calibrated
+    scan = sorted((root / "db" / "scans").glob("*.ply"))[0]
+    store = tmp_path / "s.zarr"
+    cat = tmp_path / "catalog.yaml"
+
+    def run(reference):
+        cat.write_text(f"database: {{scans: '{scan}'}}\nstore: '{store}'\nreference: {reference}\n"
+                       "scheduler: {kind: synchronous}\n")
+        return build(load_catalog(str(cat)), echo=lambda m: None, progress=False, model=False,
+                     no_report=True)
+
+    first = run("builtin")
+    assert first.ok == [scan.stem]
+    again = run(str(ref))
+    assert dict(again.executed) == {"landmarks": 1, "warp": 1, "resample": 1}, again.executed
+    attrs = st.open_store(str(store), mode="r").attrs
+    assert attrs["reference"] == str(ref) and len(attrs["reference_hash"]) > 16
+    assert sum(run(str(ref)).executed.values()) == 0          # nothing changed: nothing reruns
+
+
+def test_catalog_rejects_a_reference_of_another_topology(tmp_path):
+    from pipeline.catalog import load_catalog
+
+    small = with_surface_landmarks(REF, *_convention())
+    other = Reference(vertices=small.vertices[:100], faces=small.faces[:10],
+                      normals=small.normals[:100], landmarks=np.zeros(68, np.int64),
+                      landmark_names=small.landmark_names)
+    save_reference(tmp_path / "other.npz", other)
+    cat = tmp_path / "catalog.yaml"
+    cat.write_text("database: {scans: 'x/*.ply'}\nreference: other.npz\n")
+    with pytest.raises(InputError, match="another topology"):
+        load_catalog(str(cat))
+    cat.write_text("database: {scans: 'x/*.ply'}\nreference: missing.npz\n")
+    with pytest.raises(InputError, match="no such file"):
+        load_catalog(str(cat))
