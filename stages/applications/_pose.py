@@ -46,9 +46,9 @@ class PoseSearchParams:
     patch_mm: float = 30.0
     n_rolls: int = 8
     search_points: int = 200
-    n_polish: int = 48
+    n_polish: int = 24
     polish_iterations: int = 8
-    n_refine: int = 6
+    n_refine: int = 4
     score_sigma_mm: float = 1.0
     score_cap: float = 3.0
     distinct_mm: float = 8.0
