@@ -308,6 +308,9 @@ def main(argv=None):
     else:
         rows = [one_scan(j) for j in jobs]
     report["seconds"] = time.perf_counter() - t0
+    import shutil
+
+    shutil.rmtree(work, ignore_errors=True)
     summaries = [summarise(kind, profile, [r for r, k in zip(rows, keys) if k == (kind, profile)])
                  for kind, profile in plan]
     report["profiles"] = summaries
