@@ -192,7 +192,9 @@ def fit_scan(model, scan_vertices, scan_faces, start=None, *, basis=None, prior_
         ok_start = plausible(sf)
     if search == "always" or (search == "auto" and not ok_start):
         hyps += search_pose(ms, scan, search_params, params)
-        hyps.sort(key=lambda h: (not plausible(h["fit"]), h["score"]))
+        # ranked by score alone: it holds the prior (χ², log-scale); plausibility only
+        # decides whether to search (a strict χ² cut would drop a right but unusual face)
+        hyps.sort(key=lambda h: h["score"])
     if not hyps:
         raise ScanError("fit", "no_start", "no start pose: the landmark stage gave none and "
                         "the pose search is off")
