@@ -133,7 +133,35 @@ def run_peer(reg, ref, truth):
     return dt, corr, coverage
 
 
-def bench_profile(profile, files, db, ref, params, out_dir, n_peer):
+def _peers():
+    """benchmarks/peers.py (this folder is not an import path: see the top)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("mfm_bench_peers", os.path.join(HERE, "peers.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def group_stats(errors):
+    """{group: median/mean/p95} of (k, 68) landmark errors, groups of stages.calibrate."""
+    from stages.calibrate import GROUPS
+
+    e = np.asarray(errors, float)
+    return {g: stats(e[:, list(r)].ravel()) for g, r in GROUPS.items()} | {
+        "inner51": stats(e[:, 17:].ravel())}
+
+
+def run_meshmonk_peer(reg, ref, truth):
+    """MeshMonk from the 5 true start landmarks: (68,) landmark errors, corr, coverage, s."""
+    registered, dt = _peers().run_meshmonk(ref, reg.cleaned_vertices, reg.cleaned_faces,
+                                           truth["landmarks"])
+    le = np.linalg.norm(registered[ref.landmarks] - truth["landmarks"], axis=1)
+    _, _, corr, cov = score(registered, np.ones(len(registered), bool), None, truth)
+    return le, corr, cov, dt
+
+
+def bench_profile(profile, files, db, ref, params, out_dir, n_peer, n_meshmonk=0):
     from data_synth.database import load_truth
 
     variants = variant_params(params)
@@ -142,6 +170,7 @@ def bench_profile(profile, files, db, ref, params, out_dir, n_peer):
     secs = {s: [] for s in STAGES}
     cpus = {s: [] for s in STAGES}
     total, cpu_total, wall, failures, silent, peer = [], [], [], [], [], dict(corr=[], cov=[], sec=[], ours=[])
+    mm = dict(lm=[], corr=[], cov=[], sec=[], ours_lm=[], ours_corr=[])
     for i, path in enumerate(files):
         sid = os.path.splitext(os.path.basename(path))[0]
         truth = load_truth(os.path.join(db, "truth", sid + ".npz"))
@@ -201,6 +230,14 @@ def bench_profile(profile, files, db, ref, params, out_dir, n_peer):
             peer["corr"].append(corr)
             peer["cov"].append(cov)
             peer["ours"].append(acc["default"]["corr"][-1])
+        if profile == "realistic" and len(mm["sec"]) < n_meshmonk:
+            le, corr, cov, dt = run_meshmonk_peer(reg, ref, truth)
+            mm["lm"].append(le)
+            mm["corr"].append(corr)
+            mm["cov"].append(cov)
+            mm["sec"].append(dt)
+            mm["ours_lm"].append(np.linalg.norm(reg.landmarks - truth["landmarks"], axis=1))
+            mm["ours_corr"].append(acc["default"]["corr"][-1])
         print(f"  {profile} {i + 1}/{len(files)} {sid}: lm51 med {np.median(lm51):.2f} "
               f"corr med {np.median(acc['default']['corr'][-1]):.2f} "
               f"cov {acc['default']['cov'][-1]:.3f} {total[-1]:.2f}s", file=sys.stderr, flush=True)
@@ -241,6 +278,14 @@ def bench_profile(profile, files, db, ref, params, out_dir, n_peer):
             correspondence=stats(np.concatenate(peer["corr"])),
             coverage=dict(median=float(np.median(peer["cov"]))),
             ours_on_same_scans=stats(np.concatenate(peer["ours"])))
+    if mm["sec"]:
+        res["peer_meshmonk"] = dict(
+            scans=len(mm["sec"]), start="similarity on the 5 true landmarks 39, 42, 30, 48, 54",
+            cpu_seconds_median=float(np.median(mm["sec"])),
+            landmarks=group_stats(mm["lm"]), correspondence=stats(np.concatenate(mm["corr"])),
+            coverage=dict(median=float(np.median(mm["cov"]))),
+            ours_on_same_scans=dict(landmarks=group_stats(mm["ours_lm"]),
+                                    correspondence=stats(np.concatenate(mm["ours_corr"]))))
     return res
 
 
@@ -268,6 +313,16 @@ def table(results):
                          f"{C['median']:5.2f}/{C['mean']:5.2f}/{C['p95']:5.2f} "
                          f"{p['coverage']['median']:5.3f}/  -    ({p['seconds_median']:.1f} s/scan; "
                          f"ours on the same scans {O['median']:.2f}/{O['mean']:.2f}/{O['p95']:.2f})")
+        if "peer_meshmonk" in r:
+            p = r["peer_meshmonk"]
+            for who, d in (("peer meshmonk", p), ("ours, same scans", p["ours_on_same_scans"])):
+                L = d["landmarks"]
+                lines.append(f"{prof:10s} {who:20s} {p['scans']:5d} landmark medians: "
+                             + ", ".join(f"{g} {L[g]['median']:.2f}" for g in L)
+                             + f"; corr {d['correspondence']['median']:.2f}/"
+                             f"{d['correspondence']['p95']:.2f}")
+            lines.append(f"{prof:10s} {'':20s}       (meshmonk {p['cpu_seconds_median']:.1f} CPU s/scan, "
+                         f"started from the 5 true landmarks)")
     lines.append("")
     for prof, r in results.items():
         s = r["seconds"]
@@ -300,6 +355,9 @@ def main(argv=None):
                     help="also write OUT/<profile>/<id>/registration.npz and <id>.seconds")
     ap.add_argument("--peer", type=int, default=4,
                     help="realistic scans on which to run nricp_amberg (default 4; 0 = off)")
+    ap.add_argument("--meshmonk", type=int, default=0,
+                    help="realistic scans on which to run the MeshMonk peer (pip install "
+                         "'.[bench]'; ~13 CPU s per scan; default 0 = off)")
     ap.add_argument("--json", default=None, help="also write the JSON summary here")
     a = ap.parse_args(argv)
     ref = load_reference()
@@ -309,7 +367,8 @@ def main(argv=None):
         if n <= 0:
             continue
         db, files = ensure_database(a.db, profile, n)
-        results[profile] = bench_profile(profile, files, db, ref, params, a.out, a.peer)
+        results[profile] = bench_profile(profile, files, db, ref, params, a.out, a.peer,
+                                         a.meshmonk)
     summary = dict(params=params.to_dict(), results=results)
     text = json.dumps(summary, indent=1)
     print(text)
