@@ -232,6 +232,19 @@ def start_pose(reg, basis):
     return similarity_procrustes(basis.mean[ok], reg.registered[ok]), None
 
 
+def fit_prepared(model, sc, prior_cov=None, search="auto"):
+    """:func:`stages.applications.fit_scan` of a scan read by :func:`prepare_scan`,
+    started from its registration; a ScanError names the scan."""
+    from stages.applications import fit_scan, model_basis
+
+    mb = model_basis(model)
+    try:
+        return fit_scan(model, sc["vertices"], sc["faces"], start_pose(sc["registration"], mb),
+                        basis=mb, prior_cov=prior_cov, search=search)
+    except ScanError as exc:
+        raise exc.with_scan(sc["stem"])
+
+
 def fit_document(stem, res, model, prior, why, scale):
     """The JSON of `mfm fit` / `mfm repair` for a :class:`stages.applications.ScanFit`."""
     s, R, t = res.pose

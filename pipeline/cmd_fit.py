@@ -38,12 +38,10 @@ from pipeline.options import model_option, units_option
                                           "distance to the scan.")
 def command(scan, store, out, units, prior, search, png):
     """Fit the model's pose and parameters to the surface of SCAN and write the face."""
-    from pipeline.appcli import (check_topology, draw_fit, fit_document, load_model, load_prior,
-                                 prepare_scan, start_pose)
+    from pipeline.appcli import (check_topology, draw_fit, fit_document, fit_prepared,
+                                 load_model, load_prior, prepare_scan)
     from pipeline.cmd_register import write_outputs
     from pipeline.io import write_ply
-    from stages.applications import fit_scan, model_basis
-    from stages.errors import ScanError
 
     model = load_model(store)
     reference = check_topology(model, store)
@@ -51,12 +49,7 @@ def command(scan, store, out, units, prior, search, png):
     stem = sc["stem"]
     out = out or f"{stem}_fit"
     prior_cov, prior = load_prior(prior, store, model)
-    mb = model_basis(model)
-    try:
-        res = fit_scan(model, sc["vertices"], sc["faces"], start_pose(sc["registration"], mb),
-                       basis=mb, prior_cov=prior_cov, search=search)
-    except ScanError as exc:
-        raise exc.with_scan(stem)
+    res = fit_prepared(model, sc, prior_cov=prior_cov, search=search)
     os.makedirs(out, exist_ok=True)
     if sc["registration"] is not None:
         write_outputs(out, sc["registration"], reference, sc["scale"], stem)

@@ -55,10 +55,11 @@ from pipeline.options import model_option, units_option
 def command(scan, store, out, units, prior, search, min_inlier_fraction, max_residual,
             transition_mm, full_scan_checks, model_only, png):
     """Repair SCAN from what it measures of the face with the model and write the whole face."""
-    from pipeline.appcli import (check_topology, draw_fit, fit_document, load_model, load_prior,
-                                 partial_registration_params, prepare_scan, start_pose)
+    from pipeline.appcli import (check_topology, draw_fit, fit_document, fit_prepared,
+                                 load_model, load_prior, partial_registration_params,
+                                 prepare_scan)
     from pipeline.io import write_ply
-    from stages.applications import fit_scan, keep_measured, model_basis
+    from stages.applications import keep_measured
     from stages.errors import InputError, ScanError
 
     if not (0 <= min_inlier_fraction <= 1):
@@ -77,12 +78,7 @@ def command(scan, store, out, units, prior, search, min_inlier_fraction, max_res
     if full_scan_checks and sc["registration"] is None:
         raise ScanError("register", "failed", f"registration failed with the full-scan checks: "
                         f"{sc['why']}", stem)
-    mb = model_basis(model)
-    try:
-        res = fit_scan(model, sc["vertices"], sc["faces"], start_pose(sc["registration"], mb),
-                       basis=mb, prior_cov=prior_cov, search=search)
-    except ScanError as exc:
-        raise exc.with_scan(stem)
+    res = fit_prepared(model, sc, prior_cov=prior_cov, search=search)
     vertices = res.face if model_only else keep_measured(res.face, res.measured,
                                                          res.surface.foot, transition_mm,
                                                          max_points=1000)
