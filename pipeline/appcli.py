@@ -56,9 +56,9 @@ def partial_registration_params(min_inlier_fraction=0.05, max_residual=2.0, min_
         resample=replace(d.resample, max_residual=float(max_residual)))
 
 
-def register_file(path, units="mm", params=None):
+def register_file(path, units="mm", params=None, reference=None):
     """Read and register one scan file (``params``: RegistrationParams, default the
-    stage defaults).
+    stage defaults) to ``reference`` (default the shipped one).
 
     Returns (registration, reference, scale mm-per-unit). A scan that cannot be read
     or registered raises ScanError naming the scan."""
@@ -69,7 +69,8 @@ def register_file(path, units="mm", params=None):
     stem = scan_stem(path)
     try:
         vertices, faces = read_mesh(path, units=units)
-        reg = register(vertices, faces, load_reference(),
+        reference = reference or load_reference()
+        reg = register(vertices, faces, reference,
                        RegistrationParams() if params is None else params)
     except ScanError as exc:
         raise exc.with_scan(stem)
@@ -77,7 +78,7 @@ def register_file(path, units="mm", params=None):
         raise ScanError("resample", "too_little_data",
                         "registration found 0% of the face (no reference vertex hits the scan)",
                         stem)
-    return reg, load_reference(), units_scale(units)
+    return reg, reference, units_scale(units)
 
 
 def to_reference_frame(face, reference_vertices):
@@ -177,20 +178,23 @@ def load_prior(kind, store, model):
 
 
 def check_topology(model, store):
-    """InputError unless the model is on the reference topology (vertices and triangles)."""
-    from pipeline.reference import load_reference
+    """The reference the store was built with (:func:`pipeline.reference.store_reference`);
+    InputError unless the model is on its topology (vertices and triangles)."""
+    from pipeline.reference import store_reference
 
-    ref = load_reference()
+    ref = store_reference(store)
     if model.n_vertices != len(ref.vertices) or np.asarray(model.faces).shape != ref.faces.shape \
             or not np.array_equal(np.asarray(model.faces), ref.faces):
         raise InputError(f"the model in {store!r} has {model.n_vertices} vertices and "
-                         f"{len(model.faces)} triangles, not the reference topology "
-                         f"({len(ref.vertices)} vertices, {len(ref.faces)} triangles)")
+                         f"{len(model.faces)} triangles, not the topology of the reference it "
+                         f"was built with ({len(ref.vertices)} vertices, {len(ref.faces)} "
+                         "triangles)")
     return ref
 
 
-def prepare_scan(path, units="mm", params=None):
-    """Read, clean and register a scan for a surface fit.
+def prepare_scan(path, units="mm", params=None, reference=None):
+    """Read, clean and register a scan for a surface fit (to ``reference``, default
+    the shipped one: the model's, from :func:`check_topology`).
 
     Returns dict: stem, scale (mm per unit), vertices/faces (cleaned, mm), registration
     (or None when a stage after cleanup failed) and why (the failure, '' if none).
@@ -208,7 +212,7 @@ def prepare_scan(path, units="mm", params=None):
         raise exc.with_scan(stem)
     reg, why = None, ""
     try:
-        reg = register(vertices, faces, load_reference(), params)
+        reg = register(vertices, faces, reference or load_reference(), params)
         cv, cf = reg.cleaned_vertices, reg.cleaned_faces
     except ScanError as exc:
         why = f"{exc.stage}: {exc.message} [{exc.reason}]"

@@ -30,7 +30,7 @@ from . import scheduler as sch
 from . import store as st
 from .catalog import STAGES as STAGE_NAMES, find_scans, registration_params
 from .modelbuild import build_model
-from .reference import data_path, read_reference
+from .reference import data_path, read_reference, using_reference
 from .report import apply_quality_flags, report_path, write_report
 
 
@@ -218,12 +218,28 @@ assert tuple(s.name for s in STAGES) == STAGE_NAMES
 
 # ----------------------------------------------------------------------------- the task
 
-def _file_hash(root, scan_id, path):
+class _Truth:
+    """The per-scan groups, read one look-up at a time (a task's view of the store);
+    :class:`pipeline.store.ScanIndex` has the same two methods from the index."""
+
+    def __init__(self, root):
+        self.root = root
+
+    def attrs(self, scan_id):
+        return st.scan_attrs(self.root, scan_id)
+
+    def stage(self, scan_id, stage):
+        return st.stage_attrs(self.root, scan_id, stage)
+
+
+def _file_hash(root, scan_id, path, view=None):
     """Content hash of the scan file, cached in the scan group's attrs
     (``file_cache``: stat key + hash, see ``fingerprint.cached_file_hash``): read
     and hashed only when its size, mtime or inode (an object's ETag) changed.
-    The entry is a fact about the file, right whatever happens to the build."""
-    entry = st.scan_attrs(root, scan_id).get("file_cache")
+    The entry is a fact about the file, right whatever happens to the build.
+    ``view``: where the cached entry is read (default: the scan group)."""
+    view = view if view is not None else _Truth(root)
+    entry = view.attrs(scan_id).get("file_cache")
     digest, new = fp.cached_file_hash(path, entry)
     if new is not None:
         try:
@@ -233,13 +249,16 @@ def _file_hash(root, scan_id, path):
     return digest
 
 
-def _check(ctx, root, scan_id, path, stage, upstream):
-    """Fingerprint one (scan, stage) and compare with the store.
+def _check(ctx, root, scan_id, path, stage, upstream, view=None):
+    """Fingerprint one (scan, stage) and compare with the store (``view``: the
+    :class:`pipeline.store.ScanIndex` the driver plans from; default: the scan's
+    groups, one look-up each).
 
     Returns ``(out, params, inputs, key)``; ``out["status"]`` is ``skipped`` (up to
     date), ``failed`` (a cached deterministic failure, or the inputs cannot be
     hashed), ``blocked`` (an upstream stage did not finish) or None (must run)."""
     spec = STAGE_INDEX[stage]
+    view = view if view is not None else _Truth(root)
     out = dict(scan=scan_id, stage=stage, status="blocked", output_hash=None,
                seconds=0.0, fingerprint=None, reason=None)
     if any(u is None or u.get("status") not in ("done", "skipped") for u in upstream.values()):
@@ -247,7 +266,7 @@ def _check(ctx, root, scan_id, path, stage, upstream):
     try:
         params = _params_dict(ctx.params(stage))
         if spec.name == "cleanup":
-            inputs = {"file": _file_hash(root, scan_id, path), "units": ctx.units}
+            inputs = {"file": _file_hash(root, scan_id, path, view), "units": ctx.units}
         else:
             inputs = {u: upstream[u]["output_hash"] for u in spec.reads}
         if spec.uses_reference:
@@ -258,12 +277,12 @@ def _check(ctx, root, scan_id, path, stage, upstream):
         out.update(status="failed", reason=fail["reason"])
         return out, None, None, None
     out.update(fingerprint=key, status=None)
-    attrs = st.stage_attrs(root, scan_id, stage)
+    attrs = view.stage(scan_id, stage)
     if attrs is not None and attrs.get("fingerprint") == key:
         out.update(status="skipped", output_hash=attrs["output_hash"],
                    seconds=attrs.get("seconds", 0.0))
         return out, params, inputs, key
-    failure = st.scan_failure(root, scan_id)
+    failure = view.attrs(scan_id).get("failure")
     if failure is not None and failure.get("task") == stage and \
             failure.get("fingerprint") == key and failure.get("reason") != "exception":
         out.update(status="failed", reason=failure["reason"], cached=True)
@@ -305,24 +324,33 @@ def run_task(ctx, scan_id, path, stage, upstream):
     return out
 
 
-def plan_scan(ctx, root, scan_id, path):
+def plan_scan(ctx, root, scan_id, path, index=None):
     """The results of a scan's stages if nothing needs to run (every stage up to
-    date, or a cached failure), else None. Cheap: file hash + attrs reads."""
+    date, or a cached failure), else None. Cheap: a stat of the file (hashed only
+    when it changed) and the entry of ``index`` (a :class:`pipeline.store.ScanIndex`;
+    default: the scan's groups, ~6 look-ups)."""
     results = {}
     for spec in STAGES:
         up = {u: results[u] for u in spec.reads}
-        out, *_ = _check(ctx, root, scan_id, path, spec.name, up)
+        out, *_ = _check(ctx, root, scan_id, path, spec.name, up, index)
         if out["status"] is None:
             return None
         results[spec.name] = out
     return results
 
 
-def plan(ctx, root, scans, threads=8):
+def plan(ctx, root, scans, threads=8, index=None):
     """Split ``scans`` into up-to-date ones (``{(sid, stage): result}``) and those
-    with work to do, checking fingerprints in the driver (threads: I/O bound)."""
-    with ThreadPoolExecutor(threads) as ex:
-        plans = list(ex.map(lambda sp: plan_scan(ctx, root, *sp), scans))
+    with work to do, checking fingerprints in the driver against ``index`` (a
+    :class:`pipeline.store.ScanIndex`; default: :func:`pipeline.store.load_index`:
+    a few requests for the whole store). Threads: the file stats are I/O bound."""
+    if index is None:
+        index = st.load_index(root)
+    if threads > 1 and len(scans) > 64:
+        with ThreadPoolExecutor(threads) as ex:
+            plans = list(ex.map(lambda sp: plan_scan(ctx, root, *sp, index), scans))
+    else:
+        plans = [plan_scan(ctx, root, *sp, index) for sp in scans]
     done, todo = {}, []
     for (sid, path), p in zip(scans, plans):
         if p is None:
@@ -398,6 +426,15 @@ def prepare_database(catalog, echo=print):
 
 def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
           model=True, storage_options=None):
+    """Build the catalog's database into its store; returns a :class:`BuildResult`
+    (:func:`_build`, with the catalog's reference as the one QC, model and report use)."""
+    with using_reference(task_reference(catalog["reference"])):
+        return _build(catalog, echo=echo, progress=progress, client=client,
+                      no_report=no_report, model=model, storage_options=storage_options)
+
+
+def _build(catalog, *, echo=print, progress=None, client=None, no_report=False,
+           model=True, storage_options=None):
     """Build the catalog's database into its store; returns a :class:`BuildResult`.
 
     ``client``: an existing ``distributed.Client`` to use instead of the
@@ -429,7 +466,8 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
                        stages=catalog["stages"], storage_options=storage_options,
                        reference=catalog["reference"])
     token = fp.hash_bytes(f"{time.time_ns()}-{os.getpid()}".encode())[:10]
-    results, todo = plan(ctx, root, scans)   # nothing to do -> no cluster is started
+    index = st.load_index(root)              # a few requests, whatever the number of scans
+    results, todo = plan(ctx, root, scans, index=index)   # nothing to do -> no cluster
     tasks = build_graph(ctx, todo, token)
     with sch.Runner(kind if tasks else "synchronous", catalog["scheduler"]["workers"],
                     client=client, echo=echo, progress=progress) as runner:
@@ -454,24 +492,28 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
         skipped = Counter(r["stage"] for r in results.values() if r["status"] == "skipped")
         res = BuildResult(ok=ok, failed=failed, flagged=[], executed=executed, skipped=skipped,
                           removed=removed, rejected=rejected, seconds=0.0, tasks=results)
+        st.update_index(root, index)      # what the tasks wrote (their dirty markers)
         if model:
-            # QC signals and flags first (the model leaves flagged scans out), then the model
+            # QC signals and flags first (the model leaves flagged scans out), then the model;
+            # a scan that failed after cleanup gets the signals of its cleaned scan
             _step(res, echo, "pipeline.report.apply_quality_flags", apply_quality_flags,
-                  root, catalog, sorted(ok))
+                  root, catalog, sorted(ids), False, None, index)
+            st.update_index(root, index)
             res.model = _step(res, echo, "pipeline.modelbuild.build_model", build_model,
-                              root, catalog, sorted(ok), runner.client)
+                              root, catalog, sorted(ok), runner.client, None, None, index)
+            st.update_index(root, index)
     if not no_report:
         # catalog quality.report, else beside the store (as mfm report)
         res.report = _step(res, echo, "pipeline.report.write_report", _write_report,
-                           root, catalog, report_path(catalog))
-    res.flagged = sorted(s for s in ok if st.scan_attrs(root, s).get("flags"))
+                           root, catalog, report_path(catalog), index)
+    res.flagged = sorted(s for s in ok if index.attrs(s).get("flags"))
     res.seconds = time.perf_counter() - t0
     return res
 
 
-def _write_report(root, catalog, out):
+def _write_report(root, catalog, out, index=None):
     try:
-        return write_report(root, catalog, out)
+        return write_report(root, catalog, out, index=index)
     except OSError as exc:      # a path the user gave (or the store's folder) not writable
         raise InputError(f"cannot write the report to {str(out)!r}: {exc.strerror or exc}")
 

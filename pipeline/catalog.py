@@ -7,7 +7,6 @@ import glob
 import os
 from dataclasses import fields
 
-import numpy as np
 import yaml
 
 from stages.errors import InputError
@@ -16,7 +15,7 @@ from stages.register import RegistrationParams
 
 from .io import MESH_SUFFIXES, UNITS_TO_MM
 from .modelbuild import model_params
-from .reference import load_reference, read_reference
+from .reference import read_reference
 from .store import SCAN_ID_RE, is_url
 
 SECTIONS = ("database", "reference", "store", "scheduler", "stages", "model", "quality")
@@ -76,16 +75,14 @@ def load_catalog(path=None, overrides=None):
 
 
 def _check_reference(where, path):
-    """InputError unless ``path`` is a reference on the shipped topology (a REF.npz
-    written by ``mfm calibrate``)."""
+    """InputError unless ``path`` is a readable reference (a REF.npz written by
+    ``mfm calibrate`` or ``mfm reference``: the shipped topology or the user's own)."""
     if not os.path.isfile(path):
         raise _err(where, f"reference {path!r}: no such file")
-    ref, builtin = read_reference(path), load_reference()
-    if ref.vertices.shape != builtin.vertices.shape or \
-            not np.array_equal(ref.faces, builtin.faces):
-        raise _err(where, f"reference {path!r} is a template of another topology "
-                          f"({len(ref.vertices)} vertices): a build needs the shipped ICT "
-                          "topology, with landmarks of your own (mfm calibrate)")
+    try:
+        read_reference(path)
+    except InputError as exc:
+        raise _err(where, f"reference: {exc}")
 
 
 def validate(data, folder=".", path=None, overrides=None):

@@ -23,6 +23,7 @@ COMMANDS = {
     "animate": "Apply ICT expression blendshapes to a registered or model face.",
     "sample": "Draw random plausible faces from the model.",
     "calibrate": "Move the reference's landmarks to where your annotators put them (REF.npz).",
+    "reference": "Prepare your own template (mesh + 68 landmarks) as a reference (REF.npz).",
     "report": "Write the data-quality report (HTML, CSV, Parquet) of a build.",
 }
 

@@ -40,7 +40,7 @@ def command(face, expressions, out, strip, frames, units, list_):
     import numpy as np
 
     from pipeline.io import read_mesh, units_scale, write_ply
-    from pipeline.reference import load_blendshapes, load_reference
+    from pipeline.reference import builtin_reference, load_blendshapes
     from stages.applications import animate, expression_weights
     from stages.errors import InputError
 
@@ -55,12 +55,15 @@ def command(face, expressions, out, strip, frames, units, list_):
     if not expressions:
         raise InputError("give at least one --expression NAME=WEIGHT (`mfm animate --list`)")
     w = expression_weights(names, _parse(expressions))
-    ref = load_reference()
+    ref = builtin_reference()           # the blendshapes are on the ICT topology
     scale = units_scale(units)
     v, f = read_mesh(face, units=units)
-    if len(v) != ref.n_vertices:
-        raise InputError(f"{face} has {len(v)} vertices; animate needs a face on the reference "
-                         f"topology ({ref.n_vertices} vertices), e.g. from mfm fit or mfm sample")
+    if len(v) != ref.n_vertices or (len(f) and (f.shape != ref.faces.shape
+                                                or not np.array_equal(f, ref.faces))):
+        raise InputError(f"{face}: mfm animate needs a face on the ICT topology of the built-in "
+                         f"reference ({ref.n_vertices} vertices, {len(ref.faces)} triangles: the "
+                         f"blendshapes are defined on it), not one with {len(v)} vertices and "
+                         f"{len(f)} triangles (a face on your own template cannot be animated)")
     tri = f if len(f) else ref.faces
     moved = animate(v, ref.vertices, modes, w)
     write_ply(out, moved / scale, tri, comment="mfm animate: " + " ".join(expressions))

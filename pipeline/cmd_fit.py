@@ -45,7 +45,7 @@ def command(scan, store, out, units, prior, search, png):
 
     model = load_model(store)
     reference = check_topology(model, store)
-    sc = prepare_scan(scan, units)
+    sc = prepare_scan(scan, units, reference=reference)
     stem = sc["stem"]
     out = out or f"{stem}_fit"
     prior_cov, prior = load_prior(prior, store, model)

@@ -39,7 +39,7 @@ def draw_regions(reference, regions, path):
         ax.set_title(title)
         ax.axis("off")
         if c is not None:
-            lm = X[reference.landmarks]
+            lm = np.asarray(reference.landmark_points)
             ax.plot(-lm[:, a] if depth == 0 else lm[:, a], lm[:, b], "k.", ms=2)
     axes[0].legend(handles=[Patch(color=PALETTE.get(n, (0.5,) * 3), label=n) for n in regions.names],
                    loc="lower left", fontsize=8)
@@ -56,15 +56,19 @@ def draw_regions(reference, regions, path):
 @click.option("--png", "png", type=click.Path(dir_okay=False), default=None,
               help="Write a PNG of the regions and their overlap bands.")
 @click.option("--json", "as_json", is_flag=True, help="Print the per-region vertex counts as JSON.")
-def command(png, as_json):
+@click.option("--reference", "reference", default="builtin", show_default=True,
+              help="The reference: `builtin`, or a REF.npz (`mfm reference`, `mfm calibrate`).")
+@click.option("--store", "store", default=None, metavar="PATH_OR_URL",
+              help="Show the regions of the reference this build's store was made with.")
+def command(png, as_json, reference, store):
     """Show the five model regions (eyes, nose, mouth, chin, rest) on the reference face:
     vertex counts per region and in overlaps; optionally a PNG."""
     import json
 
-    from pipeline.reference import load_reference
+    from pipeline.reference import read_reference, store_reference
     from stages.regions import regions_from_reference
 
-    ref = load_reference()
+    ref = store_reference(store) if store else read_reference(reference)
     regions = regions_from_reference(ref)
     rows = {}
     for k, n in enumerate(regions.names):

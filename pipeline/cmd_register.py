@@ -3,7 +3,8 @@
 Runs cleanup -> landmarks -> warp -> resample (:func:`stages.register.register`)
 and writes
 
-- ``DIR/registered.ply``: the 6706 registered vertices in reference order, in the
+- ``DIR/registered.ply``: the registered vertices in reference order (6706 for the
+  built-in reference, the template's own with ``--reference REF.npz``), in the
   scan's own frame and units, with the reference triangles (missing vertices
   filled from the inverse warp, flagged in the npz);
 - ``DIR/registration.npz`` (arrays in **mm**, scan frame): ``registered`` (V,3),

@@ -71,9 +71,9 @@ def command(scan, store, out, units, prior, search, min_inlier_fraction, max_res
     params = None if full_scan_checks else partial_registration_params(
         min_inlier_fraction=min_inlier_fraction, max_residual=max_residual)
     model = load_model(store)
-    check_topology(model, store)
+    reference = check_topology(model, store)
     prior_cov, prior = load_prior(prior, store, model)
-    sc = prepare_scan(scan, units, params)
+    sc = prepare_scan(scan, units, params, reference=reference)
     stem = sc["stem"]
     if full_scan_checks and sc["registration"] is None:
         raise ScanError("register", "failed", f"registration failed with the full-scan checks: "

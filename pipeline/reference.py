@@ -1,4 +1,11 @@
-"""Loading the shipped reference template and ICT blendshapes (package data)."""
+"""The reference template: the shipped one (ICT face, with its blendshapes), a REF.npz
+(``mfm calibrate``, ``mfm reference``), the one a store was built with.
+
+:func:`load_reference` is the reference of the command being run: the shipped one,
+unless the command selected another with :func:`using_reference` (``mfm build`` and
+``mfm report`` select the store's, so QC and the report draw on its topology)."""
+import contextlib
+import contextvars
 import json
 import os
 from functools import lru_cache
@@ -15,8 +22,40 @@ def data_path(name):
     return resources.files("pipeline").joinpath("data", name)
 
 
-@lru_cache(maxsize=None)
+_ACTIVE = contextvars.ContextVar("mfm_reference", default=None)
+
+
 def load_reference():
+    """The reference of the running command (:func:`using_reference`), by default
+    the shipped template (:func:`builtin_reference`)."""
+    ref = _ACTIVE.get()
+    return builtin_reference() if ref is None else ref
+
+
+@contextlib.contextmanager
+def using_reference(reference):
+    """Within the block, :func:`load_reference` returns ``reference`` (a Reference,
+    or a REF.npz path / ``builtin`` read by :func:`read_reference`)."""
+    if not isinstance(reference, Reference):
+        reference = read_reference(reference)
+    token = _ACTIVE.set(reference)
+    try:
+        yield reference
+    finally:
+        _ACTIVE.reset(token)
+
+
+def is_builtin_topology(reference):
+    """Whether ``reference`` has the shipped template's vertices count and triangles
+    (the ICT topology the blendshapes are defined on)."""
+    b = builtin_reference()
+    return (len(reference.vertices) == len(b.vertices)
+            and np.asarray(reference.faces).shape == b.faces.shape
+            and np.array_equal(np.asarray(reference.faces), b.faces))
+
+
+@lru_cache(maxsize=None)
+def builtin_reference():
     """The shipped reference template as a :class:`stages.reference.Reference`.
 
     Region weights (``regions.npz``, when present) go to ``extras``."""
@@ -83,7 +122,16 @@ def read_reference(path):
 
     Raises InputError (naming the file) for a missing or malformed file."""
     if path is None or str(path) == "builtin":
-        return load_reference()
+        return builtin_reference()
+    return _read_file(os.path.abspath(os.fspath(path)), os.path.getmtime(path)
+                      if os.path.isfile(path) else None)
+
+
+@lru_cache(maxsize=8)
+def _read_file(path, mtime):
+    """:func:`read_reference` of a file, cached per path and modification time."""
+    if mtime is None:
+        raise InputError(f"{path}: no such reference file")
     try:
         with np.load(path, allow_pickle=False) as d:
             missing = [k for k in REFERENCE_ARRAYS if k not in d.files]
@@ -105,3 +153,42 @@ def read_reference(path):
     for a in ref.values():
         a.setflags(write=False)
     return Reference(**ref, extras=extras)
+
+
+def reference_hash(reference="builtin"):
+    """Content hash of a reference file (the shipped one for ``builtin``): what the
+    stages see of it; the store records it (a change of reference reruns what depends
+    on it)."""
+    from .fingerprint import hash_bytes
+
+    f = data_path("reference.npz") if str(reference) == "builtin" else None
+    try:
+        with (f.open("rb") if f is not None else open(reference, "rb")) as fh:
+            return hash_bytes(fh.read())
+    except OSError as exc:
+        raise InputError(f"cannot read the reference {reference!r}: {exc.strerror or exc}")
+
+
+def store_reference(store):
+    """The reference a store was built with (root attrs ``reference`` and
+    ``reference_hash``; ``builtin`` for a store that names none).
+
+    ``store``: the root group, or a path/URL (opened read-only). A store built with
+    ``builtin`` gets :func:`load_reference` (the shipped one). Raises InputError
+    when that REF.npz is gone or its content changed since the build."""
+    root = store
+    if not hasattr(root, "attrs"):
+        from .store import open_store
+        root = open_store(store, mode="r")
+    a = root.attrs.asdict() if hasattr(root.attrs, "asdict") else dict(root.attrs)
+    name = a.get("reference") or "builtin"
+    if str(name) == "builtin":
+        return load_reference()
+    if not os.path.isfile(name):
+        raise InputError(f"the store was built with the reference {name!r}, which no longer "
+                         "exists (put it back, or rebuild with `mfm build --reference`)")
+    want = a.get("reference_hash")
+    if want and reference_hash(name) != want:
+        raise InputError(f"the reference {name!r} changed since the store was built "
+                         "(rebuild with `mfm build`)")
+    return read_reference(name)

@@ -133,3 +133,157 @@ def with_surface_landmarks(reference, triangles, barycentric):
                      normals=reference.normals, landmarks=nearest,
                      landmark_names=reference.landmark_names, extras=reference.extras,
                      landmark_triangles=tri, landmark_barycentric=bary)
+
+
+def vertex_normals(vertices, faces):
+    """Area-weighted unit vertex normals (right-hand rule on the triangle winding).
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    faces : (F, 3) int
+
+    Returns
+    -------
+    normals : (V, 3) float
+        Unit length; a vertex in no (non-degenerate) triangle gets (0, 0, 0).
+    """
+    X = np.asarray(vertices, np.float64)
+    F = np.asarray(faces, np.int64)
+    fn = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])   # 2 x area x unit normal
+    n = np.zeros_like(X)
+    for k in range(3):
+        np.add.at(n, F[:, k], fn)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+
+
+def geodesic_from_points(vertices, faces, sources, limit=np.inf):
+    """(n, V) float: shortest-path distance (mm) along the mesh edges from each source
+    vertex, ``inf`` beyond ``limit`` (holes of the mesh are not crossed).
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    faces : (F, 3) int
+    sources : (n, ) int
+        Source vertex ids.
+    limit : float
+        Largest distance computed (mm).
+    """
+    from scipy.sparse.csgraph import dijkstra
+
+    from stages.regions import edge_graph
+
+    G = edge_graph(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
+    return dijkstra(G, directed=False, indices=np.asarray(sources, np.int64), limit=limit)
+
+
+#: the landmark a template is oriented by (Multi-PIE 30, the nose tip: in front)
+_NOSE_TIP = 30
+
+
+def prepare_reference(vertices, faces, landmark_points, landmark_names, *, max_offset=5.0,
+                      patch_radius=20.0, min_patch_vertices=12, band=12.0):
+    """A user's own template as a :class:`Reference` (``mfm reference``).
+
+    The landmarks (68 Multi-PIE positions in mm) are snapped to the closest points of
+    the template surface (triangle + barycentric, ``Reference.landmark_triangles``);
+    the normals are area-weighted vertex normals, the winding turned when needed so
+    that they point out of the face (towards the side of the nose tip); the five
+    regions (:func:`stages.regions.define_regions`, geodesic, band ``band`` mm) go to
+    ``extras`` as for the built-in reference.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+        Template vertices in mm (their order is the order of every registered face).
+    faces : (F, 3) int
+    landmark_points : (68, 3) float
+        The template's landmarks in mm (on or near its surface).
+    landmark_names : (68, ) str
+    max_offset : float
+        A landmark farther than this (mm) from the surface is an error (wrong file or units).
+    patch_radius : float
+        Geodesic radius (mm) of the landmark stage's patches (``LandmarkParams.patch_radius``).
+    min_patch_vertices : int
+        Least number of template vertices within ``patch_radius`` of each landmark.
+    band : float
+        Half-width (mm) of the regions' overlap bands.
+
+    Returns
+    -------
+    reference : Reference
+    info : dict
+        ``flipped`` (the winding was turned), ``landmark_offset_mm`` (68,) distance of
+        each given landmark to the surface, ``patch_vertices`` (68,) template vertices
+        in each landmark's geodesic patch, ``edge_length_mm`` (median edge length).
+
+    Raises
+    ------
+    ValueError
+        With a one-line message for a template that cannot serve (no triangles, NaN,
+        unused vertices, wrong landmark count, a landmark off the surface, a patch
+        with too few vertices).
+    """
+    from stages.calibrate import closest_surface_points
+    from stages.regions import define_regions
+
+    X = np.asarray(vertices, np.float64)
+    F = np.asarray(faces, np.int64)
+    P = np.asarray(landmark_points, np.float64)
+    names = np.asarray(landmark_names)
+    if X.ndim != 2 or X.shape[1] != 3 or len(X) < 100:
+        raise ValueError(f"the template needs at least 100 vertices (V, 3), got {X.shape}")
+    if not np.isfinite(X).all():
+        raise ValueError("the template has NaN or infinite vertex coordinates")
+    if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
+        raise ValueError("the template has no triangles (a point cloud cannot be a template)")
+    used = np.zeros(len(X), bool)
+    used[F.ravel()] = True
+    if not used.all():
+        raise ValueError(f"{int((~used).sum())} template vertices are in no triangle "
+                         "(remove them: every template vertex must lie on its surface)")
+    if P.shape != (len(names), 3) or len(names) != 68:
+        raise ValueError(f"expected the 68 Multi-PIE landmarks, got {P.shape[0]} points")
+    missing = np.flatnonzero(~np.isfinite(P).all(axis=1))
+    if len(missing):
+        raise ValueError(f"{len(missing)} landmarks are not given (e.g. {names[missing[0]]}, "
+                         f"index {missing[0]}): a template needs all 68")
+    tri, bary, dist = closest_surface_points(X, F, P)
+    far = np.flatnonzero(dist > max_offset)
+    if len(far):
+        i = far[np.argmax(dist[far])]
+        raise ValueError(f"{len(far)} landmarks lie more than {max_offset:g} mm from the template "
+                         f"surface (worst {names[i]}: {dist[i]:.1f} mm; wrong file or units?)")
+    normals = vertex_normals(X, F)
+    nose = surface_points(X, F, tri[[_NOSE_TIP]], bary[[_NOSE_TIP]])[0]
+    area = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]]).sum(axis=0)
+    flipped = bool(np.dot(area, nose - P.mean(axis=0)) < 0)
+    if flipped:                       # winding towards the back of the head
+        F = F[:, ::-1].copy()
+        normals = -normals
+    for a in (X, F, normals):
+        a.setflags(write=False)
+    base = Reference(vertices=X, faces=F, normals=normals,
+                     landmarks=np.zeros(68, np.int64), landmark_names=names)
+    ref = with_surface_landmarks(base, tri, bary)
+    geo = geodesic_from_points(X, F, ref.landmarks, limit=patch_radius)
+    counts = np.isfinite(geo).sum(axis=1)
+    thin = np.flatnonzero(counts < min_patch_vertices)
+    if len(thin):
+        i = thin[np.argmin(counts[thin])]
+        raise ValueError(f"{len(thin)} landmark patches hold fewer than {min_patch_vertices} "
+                         f"template vertices within {patch_radius:g} mm (worst {names[i]}: "
+                         f"{counts[i]}): the template is too coarse or not in mm")
+    regions = define_regions(ref, band=band, metric="geodesic")
+    extras = dict(regions.to_arrays(), region_band_mm=np.float64(band),
+                  region_metric=np.array("geodesic"))
+    ref = Reference(vertices=ref.vertices, faces=ref.faces, normals=ref.normals,
+                    landmarks=ref.landmarks, landmark_names=ref.landmark_names, extras=extras,
+                    landmark_triangles=ref.landmark_triangles,
+                    landmark_barycentric=ref.landmark_barycentric)
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    info = dict(flipped=flipped, landmark_offset_mm=dist, patch_vertices=counts,
+                edge_length_mm=float(np.median(np.linalg.norm(X[e[:, 0]] - X[e[:, 1]], axis=1))))
+    return ref, info

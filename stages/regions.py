@@ -127,7 +127,8 @@ def define_regions(reference, band=12.0, radii=None, metric="geodesic"):
     Parameters
     ----------
     reference : stages.reference.Reference
-        vertices (V, 3) mm, faces (F, 3), landmarks (68,) Multi-PIE vertex ids.
+        vertices (V, 3) mm, faces (F, 3), the 68 Multi-PIE landmarks
+        (``landmark_points``: vertices, or surface points of a calibrated or own template).
     band : float
         b, half-width (mm) of the overlap band around each region border.
     radii : dict, optional
@@ -141,13 +142,13 @@ def define_regions(reference, band=12.0, radii=None, metric="geodesic"):
     """
     if metric not in ("geodesic", "euclidean"):
         raise ValueError(f"metric must be 'geodesic' or 'euclidean', not {metric!r}")
-    if len(reference.landmarks) != 68:
+    if len(reference.landmark_names) != 68:
         raise ValueError("define_regions needs the 68 Multi-PIE landmarks")
     radii = {**_RADII, **(radii or {})}
     X = np.asarray(reference.vertices, dtype=np.float64)
     V = len(X)
     graph = edge_graph(X, np.asarray(reference.faces)) if metric == "geodesic" else None
-    lp = X[reference.landmarks]
+    lp = np.asarray(reference.landmark_points, dtype=np.float64)
     feats = REGION_NAMES[:-1]
     score = np.full((V, len(REGION_NAMES)), np.inf)
     for k, name in enumerate(feats):

@@ -225,7 +225,9 @@ def test_build_with_a_calibrated_reference_reruns_landmarks_onwards(calibrated, 
     assert sum(run(str(ref)).executed.values()) == 0          # nothing changed: nothing reruns
 
 
-def test_catalog_rejects_a_reference_of_another_topology(tmp_path):
+def test_catalog_takes_a_reference_of_another_topology(tmp_path):
+    """An own template (another topology) is taken; a missing or malformed file is
+    one clear error (the build with an own template: tests/test_reference.py)."""
     from pipeline.catalog import load_catalog
 
     small = with_surface_landmarks(REF, *_convention())
@@ -235,8 +237,11 @@ def test_catalog_rejects_a_reference_of_another_topology(tmp_path):
     save_reference(tmp_path / "other.npz", other)
     cat = tmp_path / "catalog.yaml"
     cat.write_text("database: {scans: 'x/*.ply'}\nreference: other.npz\n")
-    with pytest.raises(InputError, match="another topology"):
-        load_catalog(str(cat))
+    assert load_catalog(str(cat))["reference"] == str(tmp_path / "other.npz")
     cat.write_text("database: {scans: 'x/*.ply'}\nreference: missing.npz\n")
     with pytest.raises(InputError, match="no such file"):
+        load_catalog(str(cat))
+    np.savez(tmp_path / "bad.npz", vertices=REF.vertices)
+    cat.write_text("database: {scans: 'x/*.ply'}\nreference: bad.npz\n")
+    with pytest.raises(InputError, match="not an mfm reference"):
         load_catalog(str(cat))

@@ -8,7 +8,7 @@ from stages.errors import InputError
 from stages.model_quality import compactness, generalisation, specificity
 from stages.regions import regions_from_arrays
 
-from ..reference import load_reference
+from ..reference import store_reference
 from ._params import ModelParams, as_model_params
 from ._reduce import StoreFaces, _prepared, reduce_model
 from ._store import load_model, model_info
@@ -135,7 +135,7 @@ def evaluate_store(root, c_max=10, test_fraction=0.2, n_samples=100, seed=0, cli
     known = {f.name for f in dataclasses.fields(ModelParams)}
     params = {k: v for k, v in (info.get("params") or {}).items() if k in known}
     params["min_scans"] = min(int(params.get("min_scans", 3)), len(train_ids))
-    reference = load_reference()
+    reference = store_reference(root)
     regions = regions_from_arrays(model.region_names, model.weights)
     split = split_model(StoreFaces(root), train_ids, test_ids, regions, reference, params,
                         client, log)

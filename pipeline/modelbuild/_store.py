@@ -9,7 +9,7 @@ from stages.errors import InputError
 from stages.regions import regions_from_reference
 
 from ..fingerprint import hash_arrays, hash_params
-from ..reference import load_reference
+from ..reference import store_reference
 from ..store import (_jsonable, open_store, scan_attrs, stage_fingerprint,
                      update_scan_attrs)
 from ._params import MODEL_FLAG, VERSION, model_params
@@ -20,15 +20,17 @@ def _regions_hash(regions):
     return hash_arrays({"names": np.asarray(regions.names), "weights": regions.weights})
 
 
-def usable_scans(root, scan_ids):
+def usable_scans(root, scan_ids, index=None):
     """(id, resample fingerprint) of scans with a committed resample stage, no
-    failure and no flag other than the model's own: list of pairs."""
+    failure and no flag other than the model's own: list of pairs. ``index``: a
+    :class:`pipeline.store.ScanIndex` to read them from (default: the scan groups)."""
     out = []
     for sid in scan_ids:
-        fp = stage_fingerprint(root, sid, "resample")
+        fp = (index.fingerprint(sid, "resample") if index is not None
+              else stage_fingerprint(root, sid, "resample"))
         if fp is None:
             continue
-        a = scan_attrs(root, sid)
+        a = index.attrs(sid) if index is not None else scan_attrs(root, sid)
         if a.get("failure"):
             continue
         other = [f for f in (a.get("flags") or []) if not str(f).startswith(MODEL_FLAG)]
@@ -92,7 +94,7 @@ def _update_flags(root, result, ids):
         update_scan_attrs(root, sid, flags=flags, **vals)
 
 
-def build_model(root, catalog, scan_ids, client=None, reference=None, log=None):
+def build_model(root, catalog, scan_ids, client=None, reference=None, log=None, index=None):
     """Build (or skip, when up to date) the model of the store's usable scans.
 
     Parameters
@@ -101,15 +103,19 @@ def build_model(root, catalog, scan_ids, client=None, reference=None, log=None):
     catalog : Catalog or dict (its ``model:`` section)
     scan_ids : iterable of str (the scans of the build)
     client : dask.distributed.Client, optional
+    index : pipeline.store.ScanIndex, optional (where the usable scans are read)
+    reference : stages.reference.Reference, optional
+        The template the scans were registered to (default: the store's, root attrs
+        ``reference`` / ``reference_hash``).
 
     Returns
     -------
     dict: skipped (bool), fingerprint, n_used, flagged, c, r.
     """
     params = model_params(catalog)
-    reference = reference or load_reference()
+    reference = reference or store_reference(root)
     regions = regions_from_reference(reference)
-    usable = usable_scans(root, list(scan_ids))
+    usable = usable_scans(root, list(scan_ids), index)
     fp = model_fingerprint(usable, params.to_dict(), regions)
     old = _model_attrs(root)
     if old and old.get("fingerprint") == fp:
