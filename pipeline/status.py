@@ -20,17 +20,27 @@ COLUMNS = (["scan_id", "status", "last_stage", "reason", "failed_stage", "messag
             "path"] + [f"seconds_{s}" for s in STAGE_NAMES] + ["seconds_total"])
 
 
-def scan_row(root, scan_id):
-    """The status row (dict) of one scan in the store."""
-    sattrs = st.scan_attrs(root, scan_id)
+def scan_row(root, scan_id, index=None):
+    """The status row (dict) of one scan in the store (read from ``index``, a
+    :class:`pipeline.store.ScanIndex`, when given, else from the scan's groups)."""
+    if index is None:
+        index = st.ScanIndex({}).refresh(root, [scan_id], threads=1)
+    return _row(scan_id, index.entries.get(scan_id) or {"attrs": {}, "stages": {}})
+
+
+def _row(scan_id, entry):
+    sattrs, stages = entry["attrs"], entry["stages"]
     failure = sattrs.get("failure")
     flags = [str(f) for f in (sattrs.get("flags") or [])]
     row = dict(scan_id=scan_id, last_stage=None, reason=None, failed_stage=None, message=None,
                flags="; ".join(flags), path=sattrs.get("source"))
     chain = True            # last_stage: the end of the unbroken run of committed stages
+    secs = []
     for s in STAGE_NAMES:
-        a = st.stage_attrs(root, scan_id, s)
-        row[f"seconds_{s}"] = float(a["seconds"]) if a and "seconds" in a else np.nan
+        a = stages.get(s)
+        v = a.get("seconds") if a else None
+        row[f"seconds_{s}"] = float(v) if isinstance(v, (int, float)) else np.nan
+        secs.append(row[f"seconds_{s}"])
         chain = chain and a is not None
         if chain:
             row["last_stage"] = s
@@ -44,8 +54,8 @@ def scan_row(root, scan_id):
         row["status"] = "ok"
     else:
         row["status"] = "pending"
-    secs = [row[f"seconds_{s}"] for s in STAGE_NAMES]
-    row["seconds_total"] = float(np.nansum(secs)) if not np.all(np.isnan(secs)) else np.nan
+    known = [x for x in secs if x == x]
+    row["seconds_total"] = float(sum(known)) if known else np.nan
     return row
 
 
@@ -73,7 +83,7 @@ def store_catalog(root, store=None):
     return cat
 
 
-def scan_table(root, catalog=None):
+def scan_table(root, catalog=None, index=None):
     """One row per scan: scan_id, status (ok/failed/flagged/pending), last_stage,
     reason, failed_stage, message, flags, path, seconds per stage, seconds_total.
 
@@ -82,10 +92,14 @@ def scan_table(root, catalog=None):
     scans the store's last build was given (its ``scans`` attrs) that are not
     in the store yet and, with a catalog from a file, that catalog's scans not
     in the store (a catalog read back from the store by :func:`store_catalog`
-    adds nothing: its scans are the ``scans`` attrs). Returns a pandas DataFrame."""
+    adds nothing: its scans are the ``scans`` attrs). The scans' rows come from
+    ``index`` (default: :func:`pipeline.store.load_index`, a few requests).
+    Returns a pandas DataFrame."""
     import pandas as pd
 
-    rows = [scan_row(root, sid) for sid in st.list_scans(root)]
+    if index is None:
+        index = st.load_index(root)
+    rows = [_row(sid, index.entries[sid]) for sid in index.scan_ids()]
     for rej in root.attrs.get("rejected") or []:
         rows.append(dict(scan_id=rej["scan_id"], status="failed", last_stage=None,
                          reason=rej["reason"], failed_stage=rej.get("stage", "read"),

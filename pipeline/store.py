@@ -7,15 +7,33 @@ and the build's metadata. Layout (also in README ``## Store layout``)::
                            stage attrs: fingerprint, version, params, seconds,
                            output_hash, committed (the commit marker, written last)
     /model/                the model (written by pipeline.modelbuild)
+    /index/                the consolidated index (see :func:`load_index`): attrs format;
+                           ``index/rows.json.gz`` one gzip JSON object (every scan's
+                           attrs and committed stages' fingerprint, output_hash,
+                           seconds) and ``index/dirty/<scan_id>`` markers
 
 A stage's output is visible only once its ``committed`` attribute is true: the
 arrays are written first and the commit marker last, so a write interrupted at any
 moment leaves the stage invisible (``stage_fingerprint`` -> None) and it is redone.
+
+The per-scan groups are the truth; the index is a cache of them that planning,
+``mfm status`` and the report read in a few requests instead of ~16 per scan. Every
+writer of a scan's state here (:func:`write_stage`, :func:`update_scan_attrs`,
+:func:`remove_stage`, :func:`remove_scan`, ...) first writes the scan's dirty marker
+``index/dirty/<scan_id>``; :func:`load_index` reads the index blob, lists the markers
+and the scans, and reads back from their groups the scans that are marked, new,
+or missing from it (all of them when the blob is absent, unreadable or of another
+format: :func:`rebuild_index`); :func:`save_index` writes the blob whole (one
+object, gzip-checked) and only then deletes the markers it covers. So a build killed
+at any moment leaves an index that is right once its markers are applied.
 """
+import gzip
+import json
 import os
 import re
 import shutil
 import traceback as _tb
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -117,6 +135,7 @@ def write_stage(root, scan_id, stage, arrays, attrs, fingerprint):
     the stage, if any, is first made invisible, then replaced."""
     if not isinstance(fingerprint, str) or not fingerprint:
         raise ValueError("fingerprint must be a non-empty string")
+    mark_dirty(root, scan_id)
     scan = _scan_group(root, scan_id, create=True)
     grp = scan.require_group(stage)
     grp.attrs.put({"committed": False})          # invisible from here on
@@ -174,11 +193,10 @@ def read_stage(root, scan_id, stage, names=None):
 
 
 def list_scans(root):
-    """Sorted ids of every scan present in the store (whatever its state)."""
-    try:
-        return sorted(root["scans"].group_keys())
-    except KeyError:
-        return []
+    """Sorted ids of every scan present in the store (whatever its state): one
+    listing of ``scans/`` (not one metadata read per scan, as ``group_keys``)."""
+    return sorted(k for k in _list_dir(root, "scans") if k != "zarr.json" and
+                  SCAN_ID_RE.match(k) and k not in (".", ".."))
 
 
 def scan_attrs(root, scan_id):
@@ -189,6 +207,7 @@ def scan_attrs(root, scan_id):
 
 def update_scan_attrs(root, scan_id, **values):
     """Merge ``values`` into the scan group's attrs (creating the group)."""
+    mark_dirty(root, scan_id)
     grp = _scan_group(root, scan_id, create=True)
     grp.attrs.update(_jsonable(values))
 
@@ -215,6 +234,7 @@ def clear_failure(root, scan_id):
     """Forget a recorded failure of ``scan_id`` (it is being rebuilt)."""
     grp = _scan_group(root, scan_id)
     if grp is not None and "failure" in grp.attrs:
+        mark_dirty(root, scan_id)
         del grp.attrs["failure"]
 
 
@@ -231,6 +251,7 @@ def remove_stage(root, scan_id, stage):
     """Delete one (scan, stage) output."""
     grp = _scan_group(root, scan_id)
     if grp is not None and stage in grp:
+        mark_dirty(root, scan_id)
         del grp[stage]
 
 
@@ -242,6 +263,7 @@ def remove_scan(root, scan_id):
     except KeyError:
         return
     if scan_id in scans:
+        mark_dirty(root, scan_id)
         del scans[scan_id]
         _rmtree_local(root, f"scans/{scan_id}")
 
@@ -269,3 +291,218 @@ def _jsonable(obj):
     if isinstance(obj, float) and not np.isfinite(obj):
         return None if np.isnan(obj) else (1e308 if obj > 0 else -1e308)
     return obj
+
+
+# ----------------------------------------------------------------------------- the index
+
+INDEX_FORMAT = 1
+INDEX_BLOB = "index/rows.json.gz"
+INDEX_DIRTY = "index/dirty"
+#: the stage attrs an index entry keeps (what planning, status and the report read)
+INDEX_STAGE_KEYS = ("fingerprint", "output_hash", "seconds")
+
+
+def _key(root, path):
+    return f"{root.path}/{path}" if root.path else path
+
+
+def _sync(coro):
+    from zarr.core.sync import sync
+    return sync(coro)
+
+
+def _list_dir(root, path):
+    """Names directly under ``path`` (one listing request; [] when absent)."""
+    async def go():
+        return [k.rstrip("/") async for k in root.store.list_dir(_key(root, path))]
+    try:
+        return _sync(go())
+    except FileNotFoundError:
+        return []
+
+
+def _get_bytes(root, path):
+    from zarr.core.buffer import default_buffer_prototype
+    buf = _sync(root.store.get(_key(root, path), prototype=default_buffer_prototype()))
+    return None if buf is None else buf.to_bytes()
+
+
+def _set_bytes(root, path, data):
+    from zarr.core.buffer import default_buffer_prototype
+    _sync(root.store.set(_key(root, path), default_buffer_prototype().buffer.from_bytes(data)))
+
+
+def _delete_keys(root, paths):
+    """Delete raw keys, concurrently (a handful of requests for thousands of keys)."""
+    import asyncio
+
+    store, paths = root.store, [_key(root, p) for p in paths]
+
+    async def go():
+        for i in range(0, len(paths), 64):
+            await asyncio.gather(*(store.delete(p) for p in paths[i:i + 64]))
+    if paths:
+        _sync(go())
+
+
+def mark_dirty(root, scan_id):
+    """Write the marker ``index/dirty/<scan_id>``: the index entry of the scan may be
+    stale (called by every writer of this module before it changes the scan)."""
+    if getattr(root.store, "read_only", False):
+        return
+    _set_bytes(root, f"{INDEX_DIRTY}/{check_scan_id(scan_id)}", b"1")
+
+
+def dirty_scans(root):
+    """Ids of the scans marked dirty (one listing)."""
+    return set(_list_dir(root, INDEX_DIRTY))
+
+
+def scan_entry(root, scan_id):
+    """The index entry of one scan, read from its group (the truth), or None when the
+    scan is not in the store: ``{"attrs": scan attrs (a failure without its
+    traceback), "stages": {stage: {fingerprint, output_hash, seconds}}}`` with only
+    the committed stages."""
+    try:
+        grp = root[f"scans/{check_scan_id(scan_id)}"]
+        attrs = grp.attrs.asdict()
+        stages = {}
+        for name, g in grp.groups():
+            a = g.attrs.asdict()
+            if a.get("committed") is True:
+                stages[name] = {k: a.get(k) for k in INDEX_STAGE_KEYS}
+    except KeyError:
+        return None
+    if isinstance(attrs.get("failure"), dict):
+        attrs["failure"] = {k: v for k, v in attrs["failure"].items() if k != "traceback"}
+    return _jsonable({"attrs": attrs, "stages": stages})
+
+
+class ScanIndex:
+    """Every scan's attrs and committed stages' summary, in memory (see
+    :func:`load_index`). ``entries``: scan_id -> entry (:func:`scan_entry`);
+    ``generation``: how many times the blob was saved; ``refreshed``: the ids read
+    back from their groups when it was loaded; ``covered``: the dirty markers the
+    entries account for (deleted by :func:`save_index`)."""
+
+    def __init__(self, entries, generation=0, refreshed=(), covered=(), rebuilt=False):
+        self.entries, self.generation = dict(entries), generation
+        self.refreshed, self.covered, self.rebuilt = set(refreshed), set(covered), rebuilt
+
+    def __contains__(self, scan_id):
+        return scan_id in self.entries
+
+    def __len__(self):
+        return len(self.entries)
+
+    def scan_ids(self):
+        """Sorted ids of the scans in the store."""
+        return sorted(self.entries)
+
+    def attrs(self, scan_id):
+        """The scan's attrs (source, failure without traceback, flags, quality, ...)."""
+        e = self.entries.get(scan_id)
+        return e["attrs"] if e else {}
+
+    def stage(self, scan_id, stage):
+        """``{fingerprint, output_hash, seconds}`` of a committed stage, else None."""
+        e = self.entries.get(scan_id)
+        return (e["stages"].get(stage) if e else None)
+
+    def fingerprint(self, scan_id, stage):
+        """Fingerprint of the committed (scan, stage) output, None unless committed."""
+        s = self.stage(scan_id, stage)
+        return s.get("fingerprint") if s else None
+
+    def refresh(self, root, scan_ids, threads=16):
+        """Read ``scan_ids`` back from their groups (absent ones are dropped)."""
+        ids = sorted(set(scan_ids))
+        for sid, e in zip(ids, _map(lambda s: scan_entry(root, s), ids, threads)):
+            if e is None:
+                self.entries.pop(sid, None)
+            else:
+                self.entries[sid] = e
+        self.refreshed |= set(ids)
+        return self
+
+
+def _map(fn, items, threads):
+    items = list(items)
+    if threads > 1 and len(items) > 1:
+        with ThreadPoolExecutor(min(threads, len(items))) as ex:
+            return list(ex.map(fn, items))
+    return [fn(x) for x in items]
+
+
+def _read_blob(root):
+    """(entries, generation) of the saved index, or None (absent, torn, other format)."""
+    try:
+        data = _get_bytes(root, INDEX_BLOB)
+        if data is None:
+            return None
+        doc = json.loads(gzip.decompress(data))
+    except Exception:       # a torn write: the gzip CRC / length or the JSON breaks
+        return None
+    if not isinstance(doc, dict) or doc.get("format") != INDEX_FORMAT or \
+            not isinstance(doc.get("scans"), dict):
+        return None
+    return doc["scans"], int(doc.get("generation", 0))
+
+
+def rebuild_index(root, threads=16):
+    """The index read from every scan group (the truth): a :class:`ScanIndex`."""
+    dirty = dirty_scans(root)
+    return ScanIndex({}, covered=dirty, rebuilt=True).refresh(root, list_scans(root), threads)
+
+
+def load_index(root, threads=16, save=None):
+    """The store's :class:`ScanIndex`, up to date: the saved blob (1 request), the
+    dirty markers (1 listing) and the scans (1 listing); the marked, new and vanished
+    scans are read back from their groups; without a readable blob every scan is
+    (:func:`rebuild_index`). ``save``: write the repaired index back when anything was
+    read back (default: when the store is writable)."""
+    dirty = dirty_scans(root)
+    blob = _read_blob(root)
+    present = set(list_scans(root))
+    if blob is None:
+        index = ScanIndex({}, covered=dirty, rebuilt=True).refresh(root, present, threads)
+    else:
+        entries, gen = blob
+        index = ScanIndex(entries, gen, covered=dirty)
+        gone = set(entries) - present
+        for sid in gone:
+            index.entries.pop(sid, None)
+        stale = (dirty & present) | (present - set(entries))
+        index.refresh(root, stale, threads)
+        if gone:
+            index.refreshed |= gone
+    if save is None:
+        save = not getattr(root.store, "read_only", False)
+    if save and (index.refreshed or index.covered or blob is None):
+        save_index(root, index)
+    return index
+
+
+def save_index(root, index):
+    """Write ``index`` as the store's blob (one object, whole), then delete the dirty
+    markers it covers. Returns the new generation."""
+    root.require_group("index").attrs.put({"format": INDEX_FORMAT, "blob": INDEX_BLOB})
+    index.generation += 1
+    doc = {"format": INDEX_FORMAT, "generation": index.generation, "n_scans": len(index),
+           "scans": index.entries}
+    data = gzip.compress(json.dumps(doc, separators=(",", ":")).encode(), compresslevel=3)
+    _set_bytes(root, INDEX_BLOB, data)
+    _delete_keys(root, [f"{INDEX_DIRTY}/{s}" for s in sorted(index.covered)])
+    index.covered = set()
+    return index.generation
+
+
+def update_index(root, index, exclude=(), threads=16):
+    """Apply the dirty markers written since ``index`` was loaded (e.g. by a build's
+    tasks) except those of ``exclude`` (scans still being written), then save."""
+    dirty = dirty_scans(root) - set(exclude)
+    if dirty or index.covered:
+        index.refresh(root, dirty, threads)
+        index.covered |= dirty
+        save_index(root, index)
+    return index

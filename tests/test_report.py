@@ -262,7 +262,7 @@ def test_build_steps_fail_on_bugs_and_record_input_errors(monkeypatch):
         _step(res, said.append, "pipeline.report.write_report", bug)
     assert len(res.hook_errors) == 1
 
-    def unwritable(root, catalog, out):
+    def unwritable(root, catalog, out, index=None):
         raise PermissionError(13, "Permission denied")
 
     from pipeline import build as B
@@ -297,3 +297,60 @@ def test_report_is_a_step_with_a_fingerprint(store, tmp_path, monkeypatch):
     out.with_suffix(".csv").unlink()                         # a table missing: rewritten
     write_report(root, {"quality": {}, "model": {"outlier_p": 1e-3}}, out)
     assert out.with_suffix(".csv").exists() and drawn
+
+
+def _dump(url, profile):
+    flags = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+             "--no-first-run", "--disable-background-networking", "--disable-component-update",
+             "--disable-sync", f"--user-data-dir={profile}", "--dump-dom", url]
+    return subprocess.run(flags, capture_output=True, text=True, timeout=120).stdout
+
+
+def _shown(dom):
+    """(status, [data-v of each cell]) of the table rows the page shows."""
+    body = dom.split('<table id="scans">', 1)[1].split("</table>", 1)[0]
+    return [(c, re.findall(r'<td data-v="([^"]*)"', cells))
+            for c, cells in re.findall(r'<tr class="(\w+)">(.*?)</tr>', body)]
+
+
+@pytest.mark.skipif(not os.path.exists(CHROMIUM),
+                    reason=f"{CHROMIUM} absent (apt-get install chromium; .ci/run installs it)")
+def test_report_of_10000_rows_pages_sorts_and_filters(store, tmp_path):
+    """A report of 10,000 rows (the 8 real rows repeated under new ids, with a shuffled
+    column to sort by), 30 thumbnails: at most 20 MB; Chromium shows one page of it,
+    sorted and filtered as the URL's fragment asks."""
+    from pipeline.report import MAX_THUMBNAILS, thresholds
+    from pipeline.report._html import report_html
+
+    tmp, root = store
+    real = scan_rows(root, {"quality": {}})
+    n = 10_000
+    df = pd.concat([real] * (n // len(real) + 1), ignore_index=True).iloc[:n].copy()
+    df["scan_id"] = [f"scan{i:05d}" for i in range(n)]
+    rng = np.random.default_rng(0)
+    df["landmark_median"] = rng.permutation(n) / 1000.0          # distinct, to sort by
+    validate_table(df)
+    # stand-ins for the pictures, larger than the real ones (benchmarks/store_scale.py
+    # measures a real report): 4 figures of 300 kB, the most thumbnails, 80 kB each
+    figs = [(name, rng.bytes(300_000)) for name in ("histograms", "missing", "landmarks",
+                                                     "failures")]
+    thumbs = [(s, rng.bytes(80_000)) for s in df.scan_id[:MAX_THUMBNAILS]]
+    doc = report_html(df, {"quality": {}}, thresholds(None), "test", figures=figs,
+                      thumbnails=thumbs)
+    out = tmp_path / "big.html"
+    out.write_text(doc, encoding="utf-8")
+    assert out.stat().st_size <= 20e6
+    assert "http://" not in doc and "https://" not in doc
+    col = list(SCHEMA).index("landmark_median")
+
+    # one page of the failed rows, sorted by a column, descending: filter, sort, paginate
+    failed = df[df.status == "failed"].sort_values("landmark_median", ascending=False)
+    dom = _dump(out.as_uri() + "#status=failed&sort=-landmark_median&page=3&size=25",
+                tmp_path / "p")
+    rows = _shown(dom)
+    assert len(rows) == 25 and {c for c, _ in rows} == {"failed"}
+    assert [cells[0] for _, cells in rows] == list(failed.scan_id[50:75])
+    assert [float(cells[col]) for _, cells in rows] == list(failed.landmark_median[50:75])
+    pages = -(-len(failed) // 25)
+    assert f"rows 51–75 of {len(failed)} (filtered from 10000), page 3 of {pages}" in dom
+    assert '<th data-asc="0">landmark_median</th>' in dom          # the sorted column's arrow

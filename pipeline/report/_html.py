@@ -24,26 +24,64 @@ from ._qc import _committed, outlier_threshold, thresholds
 from ._schema import STAGES, STATUSES, validate_table
 from ._table import scan_rows
 
-MAX_THUMBNAILS = 30
-REPORT_VERSION = "1"    # bump when what the report draws or writes changes
+MAX_THUMBNAILS = 30     # at most this many thumbnails (failed and flagged scans)
+REPORT_VERSION = "2"    # bump when what the report draws or writes changes
 _FP_META = '<meta name="mfm-report-fingerprint" content="{}">'
 
 
-_JS = """
-function sortTable(th){const t=th.closest('table'),i=[...th.parentNode.children].indexOf(th),
-b=t.tBodies[0],asc=th.dataset.asc!=='1';[...t.tHead.rows[0].cells].forEach(c=>c.dataset.asc='');
-th.dataset.asc=asc?'1':'0';const key=r=>{const s=r.cells[i].dataset.v??r.cells[i].textContent;
-const x=parseFloat(s);return isNaN(x)?s.toLowerCase():x};[...b.rows].sort((a,c)=>{const x=key(a),
-y=key(c);const n=(typeof x==='number')&&(typeof y==='number');return (n?x-y:String(x).
-localeCompare(String(y)))*(asc?1:-1)}).forEach(r=>b.appendChild(r));}
+# The per-scan table: the rows are JSON in the page (one array per row), the table shows
+# one page of them, sorted and filtered in the browser (plain JS, no network). The state
+# (sort, filter, page) can be given in the URL's fragment: report.html#sort=-coverage&
+# status=failed&q=face1&page=2&size=50 (what the Chromium test uses).
+_JS = r"""
+const S={sort:null,asc:true,q:'',status:'',page:1,size:100};let D,V;
+function num(x){return typeof x==='number'}
+function cmp(a,b){const x=a[S.sort],y=b[S.sort];if(x===null&&y===null)return 0;
+if(x===null)return 1;if(y===null)return -1;const r=(num(x)&&num(y))?x-y:String(x).localeCompare(String(y));
+return S.asc?r:-r}
+function view(){const q=S.q.toLowerCase(),c=D.columns,text=[c.indexOf('scan_id'),
+c.indexOf('status'),c.indexOf('reasons'),c.indexOf('message'),c.indexOf('failed_stage')];
+let v=D.rows.filter(r=>(!S.status||r[1]===S.status)&&(!q||text.some(i=>r[i]!==null&&
+String(r[i]).toLowerCase().includes(q))));if(S.sort!==null)v=v.slice().sort(cmp);return v}
+function fmt(x,col){if(x===null)return '';if(!num(x))return x;if(col==='outlier_p')return x.toExponential(2);
+if(col==='worst_landmark')return String(Math.round(x));return String(Number(x.toPrecision(3)))}
+function cell(x,col){const td=document.createElement('td'),t=fmt(x,col);td.dataset.v=x===null?'':x;
+if(col==='message'&&t.length>60){td.className='msg';td.title=t;td.textContent=t.slice(0,57)+'\u2026'}
+else td.textContent=t;return td}
+function render(){V=view();const n=V.length,pages=Math.max(1,Math.ceil(n/S.size));
+S.page=Math.min(Math.max(1,S.page),pages);const lo=(S.page-1)*S.size,hi=Math.min(n,lo+S.size);
+const tb=document.querySelector('#scans tbody'),f=document.createDocumentFragment();
+for(let k=lo;k<hi;k++){const r=V[k],tr=document.createElement('tr');tr.className=r[1];
+r.forEach((x,i)=>tr.appendChild(cell(x,D.columns[i])));f.appendChild(tr)}
+tb.replaceChildren(f);document.getElementById('pageinfo').textContent=
+(n?`rows ${lo+1}\u2013${hi} of ${n}`:'no rows')+(n<D.rows.length?` (filtered from ${D.rows.length})`:'')+
+`, page ${S.page} of ${pages}`;document.querySelectorAll('#scans th').forEach((th,i)=>
+th.dataset.asc=i===S.sort?(S.asc?'1':'0'):'');document.getElementById('q').value=S.q;
+document.getElementById('status').value=S.status;document.getElementById('size').value=String(S.size)}
+function sortBy(i){if(S.sort===i)S.asc=!S.asc;else{S.sort=i;S.asc=true}S.page=1;render()}
+function go(d){S.page+=d;render()}
+function fromHash(){const h=new URLSearchParams(location.hash.slice(1));if(h.has('sort')){
+const s=h.get('sort'),i=D.columns.indexOf(s.replace(/^-/,''));if(i>=0){S.sort=i;S.asc=!s.startsWith('-')}}
+if(h.has('q'))S.q=h.get('q');if(h.has('status'))S.status=h.get('status');
+if(h.has('size'))S.size=Math.max(1,parseInt(h.get('size'))||100);
+if(h.has('page'))S.page=parseInt(h.get('page'))||1}
+document.addEventListener('DOMContentLoaded',()=>{D=JSON.parse(document.getElementById('scan-data').textContent);
+const hr=document.querySelector('#scans thead tr');D.columns.forEach((c,i)=>{const th=document.createElement('th');
+th.textContent=c;th.onclick=()=>sortBy(i);hr.appendChild(th)});
+document.getElementById('q').oninput=e=>{S.q=e.target.value;S.page=1;render()};
+document.getElementById('status').onchange=e=>{S.status=e.target.value;S.page=1;render()};
+document.getElementById('size').onchange=e=>{S.size=parseInt(e.target.value);S.page=1;render()};
+fromHash();render()});
 """
 
 _CSS = """
 body{font-family:system-ui,Arial,sans-serif;margin:24px;color:#222}
 table{border-collapse:collapse;font-size:12px}td,th{border:1px solid #ccc;padding:3px 6px}
-th{background:#eee;cursor:pointer;position:sticky;top:0}
+th{background:#eee;cursor:pointer;position:sticky;top:0}th[data-asc="1"]::after{content:" \\25B2"}
+th[data-asc="0"]::after{content:" \\25BC"}
 tr.failed td{background:#fde2e1}td.msg{min-width:24em}tr.flagged td{background:#fff3d6}
 .figs img{max-width:100%;margin:6px}.thumbs img{margin:4px;border:1px solid #ddd}
+.controls{margin:8px 0}.controls *{margin-right:8px}
 pre{background:#f6f6f6;padding:8px;font-size:11px;max-height:300px;overflow:auto}
 """
 
@@ -53,33 +91,42 @@ def _img(png, alt):
             f'{base64.b64encode(png).decode()}">')
 
 
-def _fmt(v, col):
+def _value(v):
+    """A table value as JSON: None for a blank, floats to 6 significant digits (the CSV
+    and Parquet beside the page keep every digit)."""
     if v is None or (isinstance(v, float) and math.isnan(v)):
-        return "", ""
-    if isinstance(v, float):
-        if col == "outlier_p":
-            return f"{v:.2e}", repr(v)
-        if col == "worst_landmark":
-            return str(int(v)), str(int(v))
-        return f"{v:.3g}", repr(v)
-    return html.escape(str(v)), html.escape(str(v))
+        return None
+    if isinstance(v, (float, np.floating)):
+        return float(f"{float(v):.6g}")
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    return str(v)
 
 
-def _cell(v, col):
-    text, key = _fmt(v, col)
-    if col == "message" and len(text) > 60:  # the full message on hover
-        return f'<td class="msg" data-v="{key}" title="{text}">{text[:57]}…</td>'
-    return f'<td data-v="{key}">{text}</td>'
+def _table_data(df):
+    """The table as JSON text safe inside a <script> element: {columns, rows}; the
+    status is each row's second value."""
+    cols = list(df.columns)
+    assert cols[:2] == ["scan_id", "status"]
+    rows = [[_value(v) for v in r] for r in df.itertuples(index=False, name=None)]
+    text = json.dumps({"columns": cols, "rows": rows}, separators=(",", ":"),
+                      ensure_ascii=False, allow_nan=False)
+    return text.replace("</", "<\\/")
 
 
 def _table_html(df):
-    head = "".join(f'<th onclick="sortTable(this)">{html.escape(c)}</th>' for c in df.columns)
-    body = []
-    for _, r in df.iterrows():
-        cells = "".join(_cell(r[c], c) for c in df.columns)
-        body.append(f'<tr class="{r.status}">{cells}</tr>')
-    return (f'<table id="scans"><thead><tr>{head}</tr></thead><tbody>{"".join(body)}'
-            "</tbody></table>")
+    """The per-scan table: its controls, an empty table the script fills one page at a
+    time, and the rows as JSON."""
+    opts = "".join(f'<option value="{s}">{s}</option>' for s in STATUSES)
+    sizes = "".join(f'<option value="{n}">{n} rows</option>' for n in (25, 100, 500, 1000))
+    return (f'<div class="controls"><input id="q" type="search" placeholder="filter: id, '
+            f'reason, message" size="30"><select id="status"><option value="">every status'
+            f'</option>{opts}</select><select id="size">{sizes}</select>'
+            '<button id="prev" onclick="go(-1)">&larr; previous</button>'
+            '<button id="next" onclick="go(1)">next &rarr;</button>'
+            '<span id="pageinfo"></span></div>'
+            '<table id="scans"><thead><tr></tr></thead><tbody></tbody></table>'
+            f'<script type="application/json" id="scan-data">{_table_data(df)}</script>')
 
 
 def _code_version(root):
@@ -119,11 +166,13 @@ def _scan_mesh(root, sid):
     return v, f, lm
 
 
-def report_fingerprint(root, catalog, df):
+def report_fingerprint(root, catalog, df, index=None):
     """Hash of everything the report shows: the per-scan table ``df``, the content
     hashes of every scan's stage outputs (the pictures read them), the model's
-    fingerprint, the catalog, the code version and :data:`REPORT_VERSION`."""
-    stages = {sid: [(S.stage_attrs(root, sid, st) or {}).get("output_hash") for st in STAGES]
+    fingerprint, the catalog, the code version and :data:`REPORT_VERSION`. The
+    hashes are read from ``index`` (default: :func:`pipeline.store.load_index`)."""
+    index = index if index is not None else S.load_index(root)
+    stages = {sid: [(index.stage(sid, st) or {}).get("output_hash") for st in STAGES]
               for sid in df.scan_id}
     return hash_params({
         "version": REPORT_VERSION, "table": hash_bytes(df.to_csv(index=False).encode()),
@@ -141,36 +190,55 @@ def _up_to_date(out, fingerprint):
     return _FP_META.format(fingerprint) in head
 
 
-def write_report(root, catalog, out_path, force=False):
+def _per_scan(root, registered, ref, threads=16):
+    """(sum of the registered scans' ``valid`` masks, their landmark residuals): read
+    concurrently (an object store answers many requests at once)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(sid):
+        v = S.read_stage(root, sid, "resample", names=["valid"])[0]["valid"]
+        r = None
+        if _committed(root, sid, "landmarks"):
+            r = S.read_stage(root, sid, "landmarks", names=["residual"])[0]["residual"]
+        return v, r
+
+    valid_sum, lm_res = np.zeros(ref.n_vertices), []
+    with ThreadPoolExecutor(max(1, min(threads, len(registered)))) as ex:
+        for v, r in ex.map(one, registered):
+            valid_sum += v
+            if r is not None and r.shape == (len(ref.landmarks),):
+                lm_res.append(r)
+    return valid_sum, lm_res
+
+
+def write_report(root, catalog, out_path, force=False, index=None):
     """Write ``out_path`` (HTML) and the table beside it, as ``out_path`` with the
     suffixes ``.csv`` and ``.parquet`` (:func:`report_outputs`).
 
     ``root``: the store's root group (or a path/URL, opened read-only); ``catalog``: the
-    Catalog (dict) of the build. A report whose :func:`report_fingerprint` (kept in the
-    HTML's head) matches is not redrawn unless ``force``. Returns the HTML's Path.
-    Raises SchemaError if the per-scan table breaks :data:`SCHEMA`."""
+    Catalog (dict) of the build; ``index``: the store's :class:`pipeline.store.ScanIndex`
+    (default: :func:`pipeline.store.load_index`). A report whose
+    :func:`report_fingerprint` (kept in the HTML's head) matches is not redrawn unless
+    ``force``. Thumbnails: the first :data:`MAX_THUMBNAILS` failed and flagged scans.
+    Returns the HTML's Path. Raises SchemaError if the per-scan table breaks
+    :data:`SCHEMA`."""
     if not hasattr(root, "attrs"):
         root = S.open_store(root, mode="r")
     catalog = catalog or {}
+    index = index if index is not None else S.load_index(root)
     th, p_thr = thresholds(catalog), outlier_threshold(catalog)
-    ref = load_reference()
-    df = validate_table(scan_rows(root, catalog))
+    df = validate_table(scan_rows(root, catalog, index))
     out = Path(out_path)
-    key = report_fingerprint(root, catalog, df)
+    key = report_fingerprint(root, catalog, df, index)
     if not force and _up_to_date(out, key):
         return out
+    ref = load_reference()
     out.parent.mkdir(parents=True, exist_ok=True)
     df.to_csv(out.with_suffix(".csv"), index=False)
     df.to_parquet(out.with_suffix(".parquet"), index=False)
 
     registered = df.scan_id[df.status.isin(["ok", "flagged"])].tolist()
-    valid_sum, lm_res = np.zeros(ref.n_vertices), []
-    for sid in registered:
-        valid_sum += S.read_stage(root, sid, "resample", names=["valid"])[0]["valid"]
-        if _committed(root, sid, "landmarks"):
-            r = S.read_stage(root, sid, "landmarks", names=["residual"])[0]["residual"]
-            if r.shape == (len(ref.landmarks),):
-                lm_res.append(r)
+    valid_sum, lm_res = _per_scan(root, registered, ref) if registered else (None, [])
     figs = [("histograms", fig_histograms(df, th, p_thr))]
     if registered:
         figs.append(("missing", fig_missing(ref, valid_sum / len(registered))))
@@ -189,11 +257,26 @@ def write_report(root, catalog, out_path, force=False):
     for _, r in bad.head(MAX_THUMBNAILS).iterrows():
         v, f, lm = _scan_mesh(root, r.scan_id)
         note = r.message if isinstance(r.message, str) else None
-        thumbs.append(_img(fig_thumbnail(v, f, lm, ref, f"{r.scan_id}\n{r.status}: {r.reasons}",
-                                         note), f"thumbnail {r.scan_id}"))
-    more = (f"<p>… and {len(bad) - MAX_THUMBNAILS} more (see the table).</p>"
-            if len(bad) > MAX_THUMBNAILS else "")
+        thumbs.append(fig_thumbnail(v, f, lm, ref, f"{r.scan_id}\n{r.status}: {r.reasons}",
+                                    note))
+    doc = report_html(df, catalog, th, key, figures=figs, model_html=model_html,
+                      thumbnails=list(zip(bad.scan_id.head(MAX_THUMBNAILS), thumbs)),
+                      code=_code_version(root))
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")   # the HTML last, whole or not
+    tmp.write_text(doc, encoding="utf-8")
+    os.replace(tmp, out)
+    return out
 
+
+def report_html(df, catalog, th, fingerprint, figures=(), model_html="", thumbnails=(),
+                code="mfm"):
+    """The report page (str) of the per-scan table ``df`` (columns of :data:`SCHEMA`):
+    ``figures`` (name, PNG bytes), ``thumbnails`` (scan_id, PNG bytes; the failed and
+    flagged scans beyond them are counted, not drawn), the QC thresholds ``th``."""
+    n_bad = int(df.status.isin(["failed", "flagged"]).sum())
+    thumbs = [_img(png, f"thumbnail {sid}") for sid, png in thumbnails]
+    more = (f"<p>… and {n_bad - len(thumbs)} more (see the table, status filter).</p>"
+            if n_bad > len(thumbs) else "")
     counts = {s: int((df.status == s).sum()) for s in STATUSES}
     times = {s: float(np.nansum(df[f"seconds_{s}"])) for s in STAGES}
     stage_rows = "".join(f"<tr><td>{s}</td><td>{times[s]:.1f}</td><td>"
@@ -202,28 +285,25 @@ def write_report(root, catalog, out_path, force=False):
     params = {k: v for k, v in dict(catalog).items()}
     params["quality (effective)"] = {k: getattr(th, k) for k in th.__dataclass_fields__}
     reasons_doc = "".join(f"<li><b>{k}</b>: {html.escape(v)}</li>" for k, v in REASONS.items())
-    doc = f"""<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">
-{_FP_META.format(key)}
+    return f"""<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">
+{_FP_META.format(fingerprint)}
 <title>mfm data-quality report</title><style>{_CSS}</style><script>{_JS}</script></head><body>
 <h1>mfm data-quality report</h1>
 <h2>Summary</h2>
 <p id="counts"><b>{len(df)}</b> scans: <b>{counts['ok']}</b> ok, <b>{counts['flagged']}</b> flagged,
 <b>{counts['failed']}</b> failed, <b>{counts['pending']}</b> pending.
-Total stage time {sum(times.values()):.1f} s. Code: {html.escape(_code_version(root))}.</p>
+Total stage time {sum(times.values()):.1f} s. Code: {html.escape(code)}.</p>
 <table><thead><tr><th>stage</th><th>total s</th><th>median s per scan</th></tr></thead>
 <tbody>{stage_rows}</tbody></table>
 <h3>Flag rules</h3><ul>{reasons_doc}</ul>
 <details><summary>Catalog parameters</summary><pre>{html.escape(json.dumps(params, indent=1, default=str))}</pre></details>
-<h2>Pictures</h2><div class="figs">{''.join(_img(p, n) for n, p in figs)}</div>
+<h2>Pictures</h2><div class="figs">{''.join(_img(p, n) for n, p in figures)}</div>
 <h2>Model</h2>{model_html}
 <h2>Failed and flagged scans</h2><div class="thumbs">{''.join(thumbs) or '<p>none</p>'}</div>{more}
-<h2>Scans</h2><p>Click a column header to sort.</p>
+<h2>Scans</h2><p>Click a column header to sort (again: reverse); filter by text or status;
+{len(df)} rows, one page at a time (also in the CSV and Parquet files beside this page).</p>
 <div style="overflow-x:auto">{_table_html(df)}</div>
 </body></html>"""
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")   # the HTML last, whole or not
-    tmp.write_text(doc, encoding="utf-8")
-    os.replace(tmp, out)
-    return out
 
 
 def default_report_path(store, folder=None):

@@ -82,13 +82,16 @@ def _input_vertices(attrs, arrays, removed):
     return None
 
 
-def quality_fingerprint(root, scan_id, th):
-    """Hash of what a scan's QC signals depend on: its stage fingerprints and the thresholds."""
-    fps = {s: S.stage_fingerprint(root, scan_id, s) for s in STAGES}
+def quality_fingerprint(root, scan_id, th, index=None):
+    """Hash of what a scan's QC signals depend on: its stage fingerprints and the thresholds
+    (read from ``index``, a :class:`pipeline.store.ScanIndex`, when given)."""
+    get = index.fingerprint if index is not None else (lambda sid, s: S.stage_fingerprint(
+        root, sid, s))
+    fps = {s: get(scan_id, s) for s in STAGES}
     return hash_params({"stages": fps, "thresholds": asdict(th), "version": QC_VERSION})
 
 
-def apply_quality_flags(root, catalog, scan_ids, force=False, workers=None):
+def apply_quality_flags(root, catalog, scan_ids, force=False, workers=None, index=None):
     """Compute the QC signals of each scan in ``scan_ids`` and store them.
 
     Writes ``scans/<id>.attrs['quality']`` (dict of signals, with its fingerprint) and
@@ -98,23 +101,27 @@ def apply_quality_flags(root, catalog, scan_ids, force=False, workers=None):
     (its status stays ``failed``, the flags explain it); a scan without a committed cleanup
     is skipped. A scan whose stored signals match its stages and the thresholds is not
     recomputed unless ``force``. ``workers``: threads (default: the cores, at most 4).
+    ``index``: the :class:`pipeline.store.ScanIndex` the stored signals and stage
+    fingerprints are read from (default: :func:`pipeline.store.load_index`); only the
+    scans to recompute are read from their groups.
     Returns {scan_id: list of QC reasons} of the scans computed."""
-    th, ref = thresholds(catalog), load_reference()
+    th = thresholds(catalog)
+    index = index if index is not None else S.load_index(root)
+    keys = {s: quality_fingerprint(root, s, th, index) for s in scan_ids
+            if index.fingerprint(s, "cleanup") is not None}
+    ids = [s for s, k in keys.items()
+           if force or (index.attrs(s).get("quality") or {}).get("fingerprint") != k]
+    ref = load_reference() if ids else None
 
     def one(sid):
-        a = S.scan_attrs(root, sid)
-        if S.stage_fingerprint(root, sid, "cleanup") is None:
-            return None
-        key = quality_fingerprint(root, sid, th)
-        if not force and (a.get("quality") or {}).get("fingerprint") == key:
-            return None
+        a = S.scan_attrs(root, sid)      # the truth: the flags of others are kept
         sig = scan_quality(root, sid, th, ref)
         reasons = flag_reasons(sig, th)
         old = [f for f in (a.get("flags") or []) if f not in REASONS]
-        S.update_scan_attrs(root, sid, quality=dict(sig, fingerprint=key), flags=reasons + old)
+        S.update_scan_attrs(root, sid, quality=dict(sig, fingerprint=keys[sid]),
+                            flags=reasons + old)
         return reasons
 
-    ids = list(scan_ids)
     n = workers or min(4, os.cpu_count() or 1)
     if n > 1 and len(ids) > 1:
         with ThreadPoolExecutor(n) as ex:

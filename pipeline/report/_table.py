@@ -20,23 +20,25 @@ def _num(v, lo=None):
     return v
 
 
-def scan_rows(root, catalog=None):
+def scan_rows(root, catalog=None, index=None):
     """The per-scan table (pandas.DataFrame, columns of :data:`SCHEMA`), one row per scan:
     the rows of :func:`pipeline.status.scan_table` joined with the QC signals and the
     model's outlier score stored in each scan's attrs. A scan that failed after cleanup
-    and has no up-to-date stored signals gets them computed here (not stored)."""
+    and has no up-to-date stored signals gets them computed here (not stored).
+    Everything is read from ``index`` (default: :func:`pipeline.store.load_index`)."""
     # lazy: pipeline.status imports pipeline.build, which imports this package
     from ..status import scan_table
 
     th = thresholds(catalog)
-    base = scan_table(root, catalog if catalog and "database" in catalog else None)
+    index = index if index is not None else S.load_index(root)
+    base = scan_table(root, catalog if catalog and "database" in catalog else None, index)
     rows = []
-    for _, b in base.iterrows():
-        a = S.scan_attrs(root, b["scan_id"]) if b["status"] != "failed" or b["last_stage"] else {}
+    for b in base.to_dict(orient="records"):
+        a = index.attrs(b["scan_id"]) if b["status"] != "failed" or b["last_stage"] else {}
         flags = b["flags"] if isinstance(b["flags"], str) else ""
-        if (b["status"] == "failed" and b["last_stage"] and
+        if (b["status"] == "failed" and isinstance(b["last_stage"], str) and
                 (a.get("quality") or {}).get("fingerprint") != quality_fingerprint(
-                    root, b["scan_id"], th)):
+                    root, b["scan_id"], th, index)):
             sig = scan_quality(root, b["scan_id"], th)
             if sig is not None:
                 a = dict(a, quality=sig)

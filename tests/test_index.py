@@ -1,0 +1,205 @@
+"""The store's consolidated index (pipeline.store.load_index): it equals the per-scan
+groups whatever was written since it was saved (dirty markers), survives a killed
+build and a torn blob, and lets a no-op rebuild skip every step; touching one scan's
+file reruns exactly that scan's tasks and the steps that depend on it.
+
+The builds here use stand-in stage adapters (small arrays derived from the file's
+bytes and the reference): what is tested is what is planned and rerun, not the
+registration (tests/test_pipeline.py runs the real stages)."""
+import dataclasses
+import gzip
+import os
+import time
+
+import numpy as np
+import pytest
+
+from pipeline import build as B
+from pipeline import store as st
+from pipeline.catalog import load_catalog
+from pipeline.io import write_ply
+from pipeline.reference import load_reference
+from pipeline.report import _html, _qc
+
+N = 6
+
+
+def _fill(root, sid, fp="a", seconds=1.0):
+    for k, s in enumerate(("cleanup", "landmarks", "warp", "resample")):
+        st.write_stage(root, sid, s, {"x": np.arange(3) + k}, {"seconds": seconds,
+                                                               "output_hash": f"h{k}{fp}"},
+                       f"{s}-{fp}")
+    st.update_scan_attrs(root, sid, source=f"/db/{sid}.ply", flags=[])
+
+
+def _truth(root):
+    return st.rebuild_index(root).entries
+
+
+def test_index_follows_the_scan_groups(tmp_path, monkeypatch):
+    root = st.open_store(str(tmp_path / "s.zarr"), mode="w")
+    for i in range(5):
+        _fill(root, f"s{i}")
+    assert len(st.dirty_scans(root)) == 5
+    idx = st.load_index(root)                         # no blob yet: rebuilt and saved
+    assert idx.rebuilt and idx.entries == _truth(root) and st.dirty_scans(root) == set()
+    assert idx.fingerprint("s1", "warp") == "warp-a" and idx.stage("s1", "resample")["seconds"] == 1
+    gen = idx.generation
+
+    # a saved index and no marker: not one scan group is read
+    def no_reads(*a):
+        raise AssertionError("read a scan group")
+    with monkeypatch.context() as m:
+        m.setattr(st, "scan_entry", no_reads)
+        again = st.load_index(root)
+    assert again.entries == idx.entries and again.generation == gen and not again.refreshed
+
+    # writes after the save (a build killed before it saved the index): the markers say so
+    st.write_stage(root, "s2", "resample", {"x": np.zeros(2)}, {"seconds": 9.0}, "resample-b")
+    st.record_failure(root, "s3", "warp", ValueError("boom"))
+    st.remove_stage(root, "s4", "warp")
+    _fill(root, "s9")
+    st.remove_scan(root, "s0")
+    ro = st.open_store(str(tmp_path / "s.zarr"), mode="r")
+    seen = st.load_index(ro)                          # read-only: repaired in memory only
+    assert seen.entries == _truth(root) and seen.refreshed == {"s0", "s2", "s3", "s4", "s9"}
+    assert seen.fingerprint("s2", "resample") == "resample-b" and "s0" not in seen
+    assert "traceback" not in seen.attrs("s3")["failure"]
+    assert seen.stage("s4", "warp") is None and len(st.dirty_scans(root)) == 5
+    fixed = st.load_index(root)
+    assert fixed.entries == _truth(root) and st.dirty_scans(root) == set()
+    assert fixed.generation == gen + 1
+
+    # a torn blob (a write killed half-way): rebuilt from the groups
+    blob = tmp_path / "s.zarr" / "index" / "rows.json.gz"
+    data = blob.read_bytes()
+    blob.write_bytes(data[: len(data) // 2])
+    torn = st.load_index(root)
+    assert torn.rebuilt and torn.entries == _truth(root)
+    assert gzip.decompress(blob.read_bytes())       # saved whole again
+
+    # a scan group written by code that knows nothing of the index (no marker)
+    root.require_group("scans/s7").attrs.update({"source": "/db/s7.ply"})
+    assert st.load_index(root).attrs("s7") == {"source": "/db/s7.ply"}
+
+
+# ----------------------------------------------------------------------------- builds
+
+def _adapters(calls):
+    """Stand-in stage adapters: cheap arrays of the right kinds, from the file's bytes."""
+    ref = load_reference()
+
+    def cleanup(ctx, sid, path, inputs):
+        calls.append(("cleanup", sid))
+        with open(path, "rb") as fh:
+            seed = int.from_bytes(B.fp.hash_bytes(fh.read()).encode()[:8], "little")
+        rng = np.random.default_rng(seed)
+        v = ref.vertices + rng.normal(0, 0.3, ref.vertices.shape)
+        return ({"vertices": v, "faces": ref.faces},
+                {"removed": {"spikes": 1}, "n_vertices_read": len(v) + 1})
+
+    def landmarks(ctx, sid, path, inputs):
+        calls.append(("landmarks", sid))
+        v = inputs["cleanup"]["vertices"]
+        return ({"landmarks": v[ref.landmarks], "residual": np.full(68, 0.5),
+                 "confidence": np.ones(68), "rigid": np.eye(4), "affine": np.eye(4)}, {})
+
+    def warp(ctx, sid, path, inputs):
+        calls.append(("warp", sid))
+        return {"vertices": inputs["cleanup"]["vertices"], "inverse_centers": np.zeros((1, 3)),
+                "inverse_weights": np.zeros((1, 3)), "inverse_affine": np.eye(4)}, {}
+
+    def resample(ctx, sid, path, inputs):
+        calls.append(("resample", sid))
+        v = inputs["cleanup"]["vertices"]
+        return ({"registered": v, "valid": np.ones(len(v), bool),
+                 "distance": np.full(len(v), 0.1)}, {})
+
+    return {"cleanup": cleanup, "landmarks": landmarks, "warp": warp, "resample": resample}
+
+
+@pytest.fixture
+def fake_build(tmp_path, monkeypatch):
+    calls = []
+    fakes = _adapters(calls)
+    stages = tuple(dataclasses.replace(s, run=fakes[s.name]) for s in B.STAGES)
+    monkeypatch.setattr(B, "STAGES", stages)
+    monkeypatch.setattr(B, "STAGE_INDEX", {s.name: s for s in stages})
+    drawn = []
+    for name in ("fig_histograms", "fig_missing", "fig_landmarks", "fig_failures", "fig_model",
+                 "fig_thumbnail"):
+        monkeypatch.setattr(_html, name, lambda *a, _n=name, **k: drawn.append(_n) or b"png")
+    qc = []
+    real_quality = _qc.scan_quality
+    monkeypatch.setattr(_qc, "scan_quality", lambda root, sid, *a: qc.append(sid) or
+                        real_quality(root, sid, *a))
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    rng = np.random.default_rng(1)
+    for i in range(N):
+        write_ply(scans / f"f{i}.ply", rng.normal(size=(4, 3)), np.array([[0, 1, 2], [1, 2, 3]]))
+    cat = tmp_path / "catalog.yaml"
+    cat.write_text(f"database: {{scans: '{scans}/*.ply'}}\nstore: '{tmp_path / 's.zarr'}'\n"
+                   f"scheduler: {{kind: synchronous}}\nquality: {{report: '{tmp_path / 'r.html'}'}}\n"
+                   "model: {components: 2, rank: 4, qc: false, fill_rounds: 1, "
+                   "procrustes_rounds: 1}\n")
+
+    def run():
+        calls.clear(), drawn.clear(), qc.clear()
+        return B.build(load_catalog(str(cat)), echo=lambda m: None, progress=False)
+    return dict(run=run, calls=calls, drawn=drawn, qc=qc, scans=scans, tmp=tmp_path)
+
+
+def test_noop_rebuild_and_one_touched_scan(fake_build):
+    fb = fake_build
+    res = fb["run"]()
+    assert len(res.ok) == N and res.executed == {s: N for s in ("cleanup", "landmarks", "warp",
+                                                                "resample")}
+    assert res.model and not res.model["skipped"] and fb["drawn"] and len(fb["qc"]) == N
+    root = st.open_store(str(fb["tmp"] / "s.zarr"), mode="r")
+    assert st.dirty_scans(root) == set() and st.load_index(root).entries == _truth(root)
+    html = (fb["tmp"] / "r.html").read_bytes()
+
+    time.sleep(0.01)
+    res = fb["run"]()                                       # nothing changed: nothing at all
+    assert res.executed == {} and fb["calls"] == [] and fb["qc"] == [] and fb["drawn"] == []
+    assert res.model["skipped"] and (fb["tmp"] / "r.html").read_bytes() == html
+
+    f = fb["scans"] / "f3.ply"
+    st_ = os.stat(f)
+    os.utime(f, ns=(st_.st_atime_ns, st_.st_mtime_ns + 10**9))     # touched, same bytes
+    res = fb["run"]()
+    assert res.executed == {} and fb["calls"] == [] and res.model["skipped"]
+
+    rng = np.random.default_rng(7)                          # new bytes: f3 and what needs it
+    write_ply(f, rng.normal(size=(4, 3)), np.array([[0, 1, 2], [1, 2, 3]]))
+    res = fb["run"]()
+    assert sorted(fb["calls"]) == sorted((s, "f3") for s in ("cleanup", "landmarks", "warp",
+                                                               "resample"))
+    assert res.executed == {"cleanup": 1, "landmarks": 1, "warp": 1, "resample": 1}
+    assert res.skipped == {s: N - 1 for s in ("cleanup", "landmarks", "warp", "resample")}
+    assert fb["qc"] == ["f3"] and not res.model["skipped"] and "fig_histograms" in fb["drawn"]
+    assert st.dirty_scans(root) == set() and st.load_index(root).entries == _truth(root)
+
+
+def test_killed_build_leaves_a_right_index(fake_build, monkeypatch):
+    """The tasks' writes are seen by the next build even when the build died before
+    it saved the index (here: at its first save)."""
+    fb = fake_build
+    calls = []
+    real = st.update_index
+
+    def die(*a, **k):
+        calls.append(1)
+        raise KeyboardInterrupt
+    monkeypatch.setattr(st, "update_index", die)
+    with pytest.raises(KeyboardInterrupt):
+        fb["run"]()
+    assert calls == [1]
+    root = st.open_store(str(fb["tmp"] / "s.zarr"), mode="r")
+    assert len(st.dirty_scans(root)) == N                     # the tasks' markers are there
+    monkeypatch.setattr(st, "update_index", real)
+    res = fb["run"]()
+    assert res.executed == {} and fb["calls"] == [] and len(res.ok) == N
+    assert len(fb["qc"]) == N and res.model and not res.model["skipped"]
+    assert st.dirty_scans(root) == set() and st.load_index(root).entries == _truth(root)
