@@ -25,7 +25,8 @@ from .workerlog import quiet_dask_logs
               "(default: catalog quality.report, else <store>.report.html beside the store).")
 @click.option("--quiet", "-q", is_flag=True, help="No progress display.")
 @click.option("--reference", default=None,
-              help="A REF.npz from `mfm calibrate` (overrides the catalog's reference:; "
+              help="A REF.npz from `mfm calibrate` or `mfm reference` (your own template; "
+                   "overrides the catalog's reference:; "
                    "`builtin` = the shipped template). Changing it reruns landmarks onwards.")
 def command(catalog, scans, store, scheduler, workers, strict, no_report, quiet, reference):
     """Build the database of CATALOG (default ./catalog.yaml) into its store.

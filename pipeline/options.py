@@ -12,8 +12,10 @@ units_option = click.option(
 model_option = click.option(
     "--model", "store", required=True, help="Store of a build (`mfm build`) holding the model.")
 
-#: ``--reference REF.npz``: a reference written by ``mfm calibrate`` (or ``builtin``).
+#: ``--reference REF.npz``: a reference written by ``mfm calibrate`` or ``mfm reference``
+#: (or ``builtin``).
 reference_option = click.option(
     "--reference", "reference", default="builtin", show_default=True,
-    help="The reference template: `builtin` (the shipped ICT face) or a REF.npz written "
-         "by `mfm calibrate` (the same mesh, landmarks where your annotators put them).")
+    help="The reference template: `builtin` (the shipped ICT face), a REF.npz written "
+         "by `mfm calibrate` (the same mesh, landmarks where your annotators put them) or "
+         "by `mfm reference` (your own template mesh and landmarks).")
