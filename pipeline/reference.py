@@ -45,15 +45,6 @@ def using_reference(reference):
         _ACTIVE.reset(token)
 
 
-def is_builtin_topology(reference):
-    """Whether ``reference`` has the shipped template's vertices count and triangles
-    (the ICT topology the blendshapes are defined on)."""
-    b = builtin_reference()
-    return (len(reference.vertices) == len(b.vertices)
-            and np.asarray(reference.faces).shape == b.faces.shape
-            and np.array_equal(np.asarray(reference.faces), b.faces))
-
-
 @lru_cache(maxsize=None)
 def builtin_reference():
     """The shipped reference template as a :class:`stages.reference.Reference`.

@@ -6,12 +6,14 @@ import numpy as np
 
 @dataclass(frozen=True, eq=False)
 class Reference:
-    """The annotated reference face (ICT narrow face area, mm).
+    """The annotated reference face (mm): the shipped ICT narrow face area, or a
+    user's own template (:func:`prepare_reference`, any vertex count and order).
 
     Attributes
     ----------
     vertices : (V, 3) float
-        Reference vertices in mm (V = 6706 for the shipped template).
+        Reference vertices in mm (V = 6706 for the shipped template; an own
+        template's own count and order).
     faces : (F, 3) int
         Triangles among the vertices.
     normals : (V, 3) float
