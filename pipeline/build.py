@@ -213,7 +213,7 @@ STAGES = (
           _run_resample, _version("stages.resample")),
 )
 STAGE_INDEX = {s.name: s for s in STAGES}
-assert tuple(s.name for s in STAGES) == STAGE_NAMES
+assert tuple(s.name for s in STAGES) == STAGE_NAMES == st.STAGE_NAMES
 
 
 # ----------------------------------------------------------------------------- the task
@@ -367,6 +367,8 @@ def build_graph(ctx, scans, token):
 
     ``scans``: list of (scan_id, path). Returns ``{(scan_id, stage): Delayed}``;
     keys are ``<stage>-<scan_id>-<token>`` so two builds never share a key."""
+    if not scans:
+        return {}
     from dask import delayed  # lazy: `mfm status` imports this module, dask is slow to load
 
     tasks = {}

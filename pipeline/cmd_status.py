@@ -38,7 +38,13 @@ def command(catalog, store, as_json):
 
     from .status import counts, scan_table
 
-    cat, root = open_from(catalog, store)
+    if catalog is None and store is not None:
+        # the store alone: the catalog its build recorded adds no rows (its scans are the
+        # store's ``scans`` attrs), so it is not read (nor the catalog code imported)
+        from .store import open_store
+        cat, root = None, open_store(store, mode="r")
+    else:
+        cat, root = open_from(catalog, store)
     table = scan_table(root, cat)
     if as_json:
         rows = [{k: (None if (isinstance(v, float) and pd.isna(v)) or v is pd.NA else v)

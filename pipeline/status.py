@@ -13,9 +13,8 @@ import os
 import numpy as np
 
 from . import store as st
-from .build import STAGES
 
-STAGE_NAMES = [s.name for s in STAGES]
+STAGE_NAMES = list(st.STAGE_NAMES)    # light: `mfm status` does not import the build
 COLUMNS = (["scan_id", "status", "last_stage", "reason", "failed_stage", "message", "flags",
             "path"] + [f"seconds_{s}" for s in STAGE_NAMES] + ["seconds_total"])
 

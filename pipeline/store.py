@@ -40,6 +40,8 @@ import numpy as np
 from stages.errors import InputError, ScanError
 
 STORE_FORMAT = 1
+#: the stage groups of a scan, in the order the build runs them (pipeline.build.STAGES)
+STAGE_NAMES = ("cleanup", "landmarks", "warp", "resample")
 SCAN_ID_RE = re.compile(r"^[A-Za-z0-9._-]+$")
 
 
