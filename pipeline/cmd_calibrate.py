@@ -19,8 +19,8 @@ import numpy as np
 
 from pipeline.annotations import find_annotation, read_annotation
 from pipeline.io import read_mesh
-from pipeline.options import units_option
-from pipeline.reference import load_reference, save_reference
+from pipeline.options import reference_option, units_option
+from pipeline.reference import read_reference, save_reference, store_reference
 from stages import calibrate as C
 from stages.errors import InputError, ScanError
 from stages.reference import surface_points, with_surface_landmarks
@@ -108,15 +108,16 @@ def plot_offsets(reference, new_points, path):
               help="The calibrated reference to write (REF.npz).")
 @click.option("--store", default=None,
               help="Reuse the registrations of this build's store (else each annotated scan "
-                   "is registered here).")
+                   "is registered here); its reference is the one calibrated.")
 @units_option
+@reference_option
 @click.option("--annotation-units", default=None,
               help="Units of the annotation files (default: the scans' --units).")
 @click.option("--png", default=None, type=click.Path(dir_okay=False),
               help="Picture of the offsets on the reference (default: REF.png beside --out).")
 @click.option("--min-scans", default=2, show_default=True, type=click.IntRange(1),
               help="A landmark annotated on fewer scans keeps its builtin place.")
-def command(pattern, ann_dir, out, store, units, annotation_units, png, min_scans):
+def command(pattern, ann_dir, out, store, units, reference, annotation_units, png, min_scans):
     """Calibrate the reference's landmarks on annotated scans; write REF.npz.
 
     Use the result with `--reference REF.npz` (or `reference: REF.npz` in the catalog)."""
@@ -124,7 +125,7 @@ def command(pattern, ann_dir, out, store, units, annotation_units, png, min_scan
 
     if not os.path.isdir(ann_dir):
         raise InputError(f"{ann_dir}: no such annotation folder")
-    ref = load_reference()
+    ref = store_reference(store) if store else read_reference(reference)
     scans = _scans(pattern)
     if not scans:
         raise InputError(f"no scan files match {pattern!r}")

@@ -246,3 +246,24 @@ def test_store_with_a_changed_reference_is_one_clear_error(built, tmp_path):
     os.remove(copy)
     with pytest.raises(InputError, match="no longer exists"):
         store_reference(str(store))
+
+
+def test_calibrate_an_own_template_from_its_store(built, tmp_path):
+    """`mfm calibrate --store` calibrates the reference the store was built with."""
+    from pipeline.annotations import write_annotation_csv
+
+    ann = tmp_path / "ann"
+    os.makedirs(ann)
+    for sid, t in built["truth"].items():
+        write_annotation_csv(ann / f"{sid}.csv", t["landmarks"], REF.landmark_names)
+    out = tmp_path / "cal.npz"
+    r = CliRunner().invoke(cli, ["calibrate", "--scans", str(built["dir"] / "scans"),
+                                 "--annotations", str(ann), "--out", str(out),
+                                 "--store", built["store"]])
+    assert r.exit_code == 0, r.output
+    cal = read_reference(str(out))
+    assert cal.n_vertices == built["ref"].n_vertices
+    np.testing.assert_array_equal(cal.faces, built["ref"].faces)
+    # the truth's own convention is the template's: the landmarks hardly move
+    shift = np.linalg.norm(cal.landmark_points - built["ref"].landmark_points, axis=1)
+    assert np.median(shift[17:]) < 1.5, np.median(shift[17:])
