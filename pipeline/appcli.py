@@ -142,6 +142,13 @@ def joint_prior(store, model, max_scans=300):
     from stages.applications import parameter_covariance
 
     root = open_store(store, mode="r")
+    try:                          # written by the model build (pipeline.modelbuild v2)
+        C = np.asarray(root["model/prior_cov"][...], dtype=np.float64)
+    except KeyError:
+        C = None
+    n = model.n_components * model.n_regions
+    if C is not None and C.shape == (n, n) and np.isfinite(C).all():
+        return C
     info = model_info(root) or {}
     ids = list(info.get("scans_used") or [])
     need = model.n_components * model.n_regions + 1

@@ -242,8 +242,16 @@ def test_cli_sample_and_animate(store, ref, tmp_path, capsys):
                        tmp_path / "s", "--seed", 3)
     assert code == 0
     v, f = read_mesh(tmp_path / "s" / "sample_001.ply")
-    faces, _ = A.sample(load_model(store), 4, seed=3)
+    # the default --prior joint: the covariance the model build stored with the model
+    from pipeline.store import open_store
+    cov = np.asarray(open_store(store, mode="r")["model/prior_cov"][...])
+    faces, _ = A.sample(load_model(store), 4, seed=3, prior_cov=cov)
     assert np.max(np.abs(v - faces[1])) < 1e-3 and f.shape == ref.faces.shape
+    code, _, _ = run(capsys, "sample", "--model", store, "--n", 4, "--out", tmp_path / "d",
+                     "--seed", 3, "--prior", "diagonal")
+    faces, _ = A.sample(load_model(store), 4, seed=3)
+    assert code == 0 and np.max(np.abs(read_mesh(tmp_path / "d" / "sample_001.ply")[0]
+                                        - faces[1])) < 1e-3
     assert (tmp_path / "s" / "contact_sheet.png").stat().st_size > 5000
     code, out, _ = run(capsys, "animate", "--list")
     assert code == 0 and len(out.split()) == 53 and "jawOpen" in out.split()

@@ -5,7 +5,7 @@ from dataclasses import dataclass, fields
 from stages.errors import InputError
 from stages.params import StageParams
 
-VERSION = "1"
+VERSION = "2"   # 2: model/prior_cov (the joint prior of fit, repair, sample)
 MODEL_FLAG = "model_outlier"
 
 _INT_FIELDS = ("components", "rank", "chunk", "procrustes_rounds", "fill_rounds", "min_scans")

@@ -263,10 +263,13 @@ def reduce_model(load, ids, regions, reference, params=None, client=None, log=No
                         client)
         Z = np.stack([z for _, z, _ in rows])
         d2, pv, dof = outlier_scores(Z, [i not in exclude for i, _, _ in rows])
+        zs.clear()
+        zs.update({i: z for i, z, _ in rows})
         return {i: (float(s), float(q), n) for (i, _, n), s, q in zip(rows, d2, pv)}, dof
 
     flagged = []
     scores = {}
+    zs = {}                     # id -> whitened parameters under the last scored model
     dof = int(model.n_components * model.n_regions)
     if p.qc:
         scores, dof = score(model, set())
@@ -278,8 +281,28 @@ def reduce_model(load, ids, regions, reference, params=None, client=None, log=No
             model = build(model, flagged)
             scores, dof = score(model, set(flagged))
     used = [i for i in ids if i not in set(flagged)]
+    if not zs:
+        score(model, set())
     return {"model": model, "target": target, "scores": scores, "flagged": flagged,
-            "used": used, "dof": dof, "params": p.to_dict()}
+            "used": used, "dof": dof, "params": p.to_dict(),
+            "prior_cov": _prior_covariance(model, [zs[i] for i in used])}
+
+
+def _prior_covariance(model, Z):
+    """The joint prior Σ (cK, cK) mm² of the parameters W (flattened i·K + k): the sample
+    covariance of the training faces' parameters (:func:`stages.applications.parameter_covariance`),
+    from their whitened parameters Z (n, K·c) region-major (z[k·c + j] = W[j, k] / σ_kj);
+    None with fewer than cK + 1 faces (fit / repair / sample then use the per-region
+    variances)."""
+    from stages.applications import parameter_covariance
+
+    c, K = model.n_components, model.n_regions
+    if len(Z) < c * K + 1:          # too few faces for a covariance of full rank: none
+        return None
+    sd = np.sqrt(np.maximum(np.stack([np.asarray(v[:c], float) for v in model.variances],
+                                     axis=1), 0.0))            # (c, K)
+    W = np.stack([np.asarray(z, float).reshape(K, c).T * sd for z in Z])
+    return parameter_covariance(W)
 
 
 def build_from_arrays(faces, valid, regions, reference, params=None, client=None):

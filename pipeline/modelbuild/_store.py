@@ -64,6 +64,8 @@ def write_model(root, result, fingerprint):
     _write_array(grp, "weights", m.weights.astype(np.float64))
     _write_array(grp, "faces", np.asarray(m.faces, dtype=np.int64))
     _write_array(grp, "procrustes_mean", result["target"])
+    if result.get("prior_cov") is not None:     # joint prior of fit / repair / sample
+        _write_array(grp, "prior_cov", result["prior_cov"])
     for k, name in enumerate(m.region_names):
         g = grp.require_group(f"regions/{name}")
         _write_array(g, "vertex_ids", m.vertex_ids[k])

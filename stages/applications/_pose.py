@@ -4,15 +4,15 @@ issue 13): hypotheses, each refined by the surface fit and ranked.
 Where the landmark stage fails or gives an implausible pose (scale, χ²), the pose is
 searched with the model's mean face: the scan (or the piece of a face it holds) is
 matched against patches of the mean face around anchors spread over it — the
-scan's vector-area normal onto the patch's mean normal (both orientations, since a
-scan's winding is arbitrary), rolls about it, centroid onto the patch centroid, at
+scan's vector-area normal onto the patch's mean normal (the outward one when the
+scan's winding is known, :func:`._surface.outward_orientation`, else both), rolls about it, centroid onto the patch centroid, at
 the model's size — every hypothesis is scored by a truncated point-to-plane residual
 of the scan points against the mean face, the best are polished by a few rigid
 point-to-plane ICP steps and refined by :func:`._surface.surface_fit`, and the
 results are ranked by :func:`hypothesis_score`: robust residual of the scan and prior
 plausibility (χ² of the parameters, log-scale prior).
 """
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -35,22 +35,31 @@ class PoseSearchParams:
     search_points : int     scan points that score a hypothesis
     n_polish : int          best hypotheses polished by rigid ICP
     polish_iterations : int
-    n_refine : int          distinct polished hypotheses refined by the surface fit
-    score_sigma_mm : float  σ₀ of the truncated score residual
+    n_refine : int          distinct polished hypotheses refined by the surface fit's
+                            first ``quick_levels`` levels
+    quick_levels : int      levels of that quick refinement
+    n_full : int            best quick ones refined by the remaining levels
+    score_sigma_mm : float  σ₀ of the truncated residual of the coarse search
     score_cap : float       truncation τ (in σ₀) of a point's score; unmatched points count τ²
+    rank_sigma_mm : float   σ₀ of :func:`hypothesis_score` (a face placed right fits its
+                            scan to the noise and the model's error, ~0.5 mm; one placed
+                            on the side of a head or a neck only loosely)
     distinct_mm : float     hypotheses whose posed mean faces differ by less (RMS) are one
     """
 
     n_anchors: int = 24
-    n_seeds: int = 8
+    n_seeds: int = 16
     patch_mm: float = 30.0
     n_rolls: int = 8
     search_points: int = 200
     n_polish: int = 24
     polish_iterations: int = 8
-    n_refine: int = 4
+    n_refine: int = 6
+    quick_levels: int = 2
+    n_full: int = 2
     score_sigma_mm: float = 1.0
     score_cap: float = 3.0
+    rank_sigma_mm: float = 0.5
     distinct_mm: float = 8.0
 
 
@@ -79,13 +88,17 @@ def _rotation_between(a, b):
     return rotation_from_vector(v / sn * np.arctan2(sn, c))
 
 
-def _score_points(tree, normals, border, pts, cap_mm, sigma, tau):
+def _score_points(tree, normals, border, pts, cap_mm, sigma, tau, pts_normals=None):
     """Truncated point-to-plane cost (n,) of points (n, 3) against a surface given by
-    its vertices' KDTree, normals and border mask (model frame)."""
+    its vertices' KDTree, normals and border mask (model frame). With ``pts_normals``
+    (n, 3) (an oriented scan's outward normals in the model frame) a point whose normal
+    faces away from the surface's is unmatched: the model would sit inside out."""
     d, k = tree.query(pts, distance_upper_bound=cap_mm)
     ok = np.isfinite(d)
     k = np.where(ok, k, 0)
     ok &= ~border[k]
+    if pts_normals is not None:
+        ok &= np.einsum("ij,ij->i", normals[k], pts_normals) > 0.0
     r = np.einsum("ij,ij->i", normals[k], pts - tree.data[k])
     e = np.minimum((r / sigma) ** 2, tau * tau)
     return np.where(ok, e, tau * tau), ok, k, r
@@ -104,22 +117,26 @@ def hypothesis_score(ms, scan, fit, scan_ids, params=PoseSearchParams(),
     pts = si * scan.vertices[scan_ids] @ Ri.T + ti             # scan -> model frame
     tree = KDTree(face)
     nrm = vertex_normals(face, ms.triangles)
-    e, ok, _, _ = _score_points(tree, nrm, ms.border, pts, params.score_cap * params.score_sigma_mm
-                                * 3, params.score_sigma_mm / s, params.score_cap)
+    e, ok, _, _ = _score_points(tree, nrm, ms.border, pts, params.score_cap * params.rank_sigma_mm
+                                * 3, params.rank_sigma_mm / s, params.score_cap,
+                                scan.normals[scan_ids] @ Ri.T if scan.oriented else None)
     data = data_weight * len(face) / max(len(scan_ids), 1) * float(e.sum())
     prior = fit.chi2 + (np.log(s) / scale_sd) ** 2
     return data + prior, dict(data=data, chi2=fit.chi2, log_scale=float(np.log(s)),
                               explained=float(np.mean(e < 1.0)))
 
 
-def _polish(tree, normals, border, pts, R, t, n_iter, cap):
-    """Rigid point-to-plane ICP of pts (n, 3) (scan) onto the mean face: x -> R x + t."""
+def _polish(tree, normals, border, pts, R, t, n_iter, cap, pts_normals=None):
+    """Rigid point-to-plane ICP of pts (n, 3) (scan) onto the mean face: x -> R x + t
+    (``pts_normals``: an oriented scan's normals, matches facing away are dropped)."""
     for _ in range(n_iter):
         x = pts @ R.T + t
         d, k = tree.query(x, distance_upper_bound=cap)
         ok = np.isfinite(d)
         k = np.where(ok, k, 0)
         ok &= ~border[k]
+        if pts_normals is not None:
+            ok &= np.einsum("ij,ij->i", normals[k], pts_normals @ R.T) > 0.0
         if ok.sum() < 10:
             break
         xo, n, y = x[ok], normals[k[ok]], tree.data[k[ok]]
@@ -181,7 +198,7 @@ def search_pose(ms, scan, params=PoseSearchParams(), fit_params=SurfaceFitParams
         view = vs / max(np.linalg.norm(vs), 1e-12)
         c_scan = sv[ids].mean(0)
         for na, ca in apatch:
-            for sign in (1.0, -1.0):
+            for sign in ((1.0,) if scan.oriented else (1.0, -1.0)):   # outward known?
                 R0 = _rotation_between(sign * view, na)          # scan -> model
                 for roll in np.linspace(0, 2 * np.pi, params.n_rolls, endpoint=False):
                     R = rotation_from_vector(na * roll) @ R0
@@ -190,16 +207,19 @@ def search_pose(ms, scan, params=PoseSearchParams(), fit_params=SurfaceFitParams
     ts = np.array([c[1] for c in cands])
     X = np.einsum("hab,nb->hna", Rs, sv[sub]) + ts[:, None]
     cap = 3 * params.score_cap * params.score_sigma_mm * 3
+    NX = np.einsum("hab,nb->hna", Rs, sn[sub]).reshape(-1, 3) if scan.oriented else None
     e, _, _, _ = _score_points(tree, mn, ms.border, X.reshape(-1, 3), cap,
-                               3 * params.score_sigma_mm, params.score_cap)
+                               3 * params.score_sigma_mm, params.score_cap, NX)
     e = e.reshape(len(cands), -1).mean(1)
     best = np.argsort(e)[:params.n_polish]
     polished = []
     for h in best:
-        R, t = _polish(tree, mn, ms.border, sv[sub], Rs[h], ts[h], params.polish_iterations, 15.0)
+        nsub = sn[sub] if scan.oriented else None
+        R, t = _polish(tree, mn, ms.border, sv[sub], Rs[h], ts[h], params.polish_iterations, 15.0,
+                       nsub)
         x = sv[sub] @ R.T + t
         sc, _, _, _ = _score_points(tree, mn, ms.border, x, cap, params.score_sigma_mm * 2,
-                                    params.score_cap)
+                                    params.score_cap, None if nsub is None else nsub @ R.T)
         polished.append((float(sc.mean()), R, t))
     polished.sort(key=lambda p: p[0])
     chosen = []
@@ -212,11 +232,19 @@ def search_pose(ms, scan, params=PoseSearchParams(), fit_params=SurfaceFitParams
         if len(chosen) >= params.n_refine:
             break
     starts = [(f"search {i + 1}", p, None) for i, (_, _, p) in enumerate(chosen)]
-    out = []
-    for name, pose, z in list(extra) + starts:
-        fit = surface_fit(ms, scan, pose, z, fit_params)
+
+    def refined(name, pose, z, levels):
+        fit = surface_fit(ms, scan, pose, z, replace(fit_params, levels=levels))
         score, parts = hypothesis_score(ms, scan, fit, score_ids, params, fit_params.data_weight,
                                         fit_params.scale_sd)
-        out.append(dict(name=name, fit=fit, score=float(score), parts=parts))
+        return dict(name=name, fit=fit, score=float(score), parts=parts)
+
+    # every start through the first levels, the best ones through the rest (coarse to fine)
+    quick, rest = fit_params.levels[:params.quick_levels], fit_params.levels[params.quick_levels:]
+    out = sorted((refined(name, pose, z, quick) for name, pose, z in list(extra) + starts),
+                 key=lambda h: h["score"])
+    if rest:
+        out[:params.n_full] = [refined(h["name"], h["fit"].pose, h["fit"].z, rest)
+                               for h in out[:params.n_full]]
     out.sort(key=lambda h: h["score"])
     return out

@@ -24,18 +24,22 @@ against a uniform outlier density on [−c, c] (c the capture distance of the le
 σ and the inlier share are estimated from the residuals themselves by EM
 (:func:`robust_scale`), so a scan of which only 20% is right still pins σ to the right
 part. ν is the effective number of independent measurements of a direction (the
-residuals of neighbouring vertices are correlated; ``ParamsSurfaceFit.data_weight``).
+residuals of neighbouring vertices are correlated; ``SurfaceFitParams.data_weight``).
 The fit runs coarse to fine: few points and a wide capture distance first (pose only),
 then more points, the shape parameters, and a tighter capture distance.
 """
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats
+from scipy.spatial import cKDTree
+from scipy.special import chdtrc
 
 from stages.icp import rotation_from_vector
 from stages.mesh import boundary_vertices, vertex_normals
 from stages.nearest import KDTree
+
+ORIENTATION_CONFIDENCE = 0.2   # |o| of :func:`outward_orientation` that fixes a scan's winding
+ORIENTATION_RADIUS_MM = 30.0   # its neighbourhood (the scale of a face's parts)
 
 
 @dataclass(frozen=True)
@@ -106,6 +110,7 @@ class SurfaceFit:
     chi2 : float                     ‖z‖² (χ² with cK degrees of freedom under the prior)
     p : float                        its upper-tail probability
     cost : float                     final value of E
+    history : list of dict           per Gauss-Newton step: level, counts, σ, cost, step
     """
 
     pose: tuple
@@ -191,17 +196,42 @@ def _smoothed_normals(vertices, faces, passes):
     return n
 
 
+def outward_orientation(vertices, normals, radius_mm=ORIENTATION_RADIUS_MM, n_points=600,
+                        confident=ORIENTATION_CONFIDENCE):
+    """+1 / −1 when the normals (n, 3) of a scan's vertices (n, 3) mm point mostly out of /
+    into the surface's convex side, 0 when neither is clear.
+
+    A face is convex at the scale of its parts (forehead, cheeks, nose, chin; the eye
+    sockets are smaller), so an outward normal points away from the centroid c_i of the
+    scan within ``radius_mm`` of vertex i: o = Σ nᵢᵀ(vᵢ − cᵢ) / Σ |nᵢᵀ(vᵢ − cᵢ)| over
+    ``n_points`` vertices. The sign of o is the winding (scanners and exporters differ);
+    |o| ≥ ``confident`` makes it usable (0.28–0.9 on face scans, pieces and halves
+    included)."""
+    rng = np.random.default_rng(0)
+    sub = rng.choice(len(vertices), min(n_points, len(vertices)), replace=False)
+    nb = cKDTree(vertices).query_ball_point(vertices[sub], radius_mm)
+    c = np.array([vertices[i].mean(0) for i in nb])
+    d = np.einsum("ij,ij->i", normals[sub], vertices[sub] - c)
+    o = float(d.sum() / max(np.abs(d).sum(), 1e-12))
+    return int(np.sign(o)) if abs(o) >= confident else 0
+
+
 class ScanSurface:
     """A scan indexed for :func:`surface_fit`: vertices (n, 3) mm, faces (m, 3) int.
 
-    Attributes: vertices, normals (n, 3) (smoothed, for the orientation check), border
-    (n,) bool, tree (KDTree)."""
+    Attributes: vertices, normals (n, 3) (smoothed; outward when ``oriented``), oriented
+    (bool: :func:`outward_orientation` was clear, so the pose search can tell a model
+    placed inside out: :mod:`._pose`), border (n,) bool, tree (KDTree). The fit itself
+    only checks that matched normals are parallel (a noisy scan's normals are unsure)."""
 
     def __init__(self, vertices, faces, smooth_passes=2):
         self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
         f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
         self.faces = f
-        self.normals = _smoothed_normals(self.vertices, f, smooth_passes)
+        n = _smoothed_normals(self.vertices, f, smooth_passes)
+        o = outward_orientation(self.vertices, n)
+        self.oriented = o != 0
+        self.normals = -n if o < 0 else n
         used = np.zeros(len(self.vertices), bool)
         used[f.ravel()] = True
         self.border = boundary_vertices(f, len(self.vertices)) | ~used
@@ -238,8 +268,7 @@ def _correspondences(ms, scan, q, nq, model_ids, scan_ids, cap, normal_cos):
     ok = np.isfinite(d)
     j = np.where(ok, j, 0)
     ok &= ~scan.border[j]
-    ns = scan.normals[j]
-    ok &= np.abs(np.einsum("ij,ij->i", ns, nq[model_ids])) > normal_cos
+    ok &= np.abs(np.einsum("ij,ij->i", scan.normals[j], nq[model_ids])) > normal_cos
     A = (model_ids[ok], scan.vertices[j[ok]], nq[model_ids[ok]])
     tree = KDTree(q)
     p = scan.vertices[scan_ids]
@@ -250,6 +279,120 @@ def _correspondences(ms, scan, q, nq, model_ids, scan_ids, cap, normal_cos):
     ok &= np.abs(np.einsum("ij,ij->i", scan.normals[scan_ids], nq[k])) > normal_cos
     B = (k[ok], p[ok], nq[k[ok]])
     return A, B
+
+
+def _linearize(ms, scan, A3, pose, z, model_ids, scan_ids, capture, params, shape):
+    """Correspondences, residuals, IRLS weights and Jacobian at (pose, z) (module docstring).
+
+    Returns dict: q (V, 3) posed face, nq its normals, ia / kb (model vertex of each
+    residual, directions A / B), ids (n,) model vertex of every residual, r (n,) mm,
+    rho (n,), sigma, pi, wdir (n,) ν / n_d, c (3,) centre of the pose update, J (n, 7 [+ m])."""
+    s, R, t = pose
+    V, m = len(ms.mean), A3.shape[2]
+    q = s * ms.face(z) @ R.T + t
+    nq = vertex_normals(q, ms.triangles)
+    (ia, pa, na), (kb, pb, nb) = _correspondences(ms, scan, q, nq, model_ids, scan_ids,
+                                                  capture, params.normal_cos)
+    ids = np.r_[ia, kb]
+    nrm = np.r_[na, nb]
+    r = np.einsum("ij,ij->i", nrm, q[ids] - np.r_[pa, pb])
+    out = dict(q=q, nq=nq, ia=ia, kb=kb, ids=ids, r=r, foot_a=pa, na=na)
+    if len(r) < 12:
+        return out
+    sigma, rho, pi = robust_scale(r, max(capture, params.outlier_range_mm), params.min_sigma_mm)
+    # ν / n_d: a direction's weight per used point is ν V / (points queried), so the
+    # weight of the data does not depend on the level's subsampling
+    wdir = np.r_[np.full(len(ia), V / len(model_ids)),
+                 np.full(len(kb), V / max(len(scan_ids), 1))]
+    c = q.mean(0)
+    qc = q[ids] - c
+    J = np.empty((len(ids), 7 + (m if shape else 0)))
+    J[:, 0:3] = nrm                                            # δt
+    J[:, 3:6] = np.einsum("na,nab->nb", nrm, _skew(qc))          # δω about c
+    J[:, 6] = np.einsum("na,na->n", nrm, qc)                     # δ log s about c
+    if shape:
+        J[:, 7:] = s * np.einsum("na,ab,nbm->nm", nrm, R, A3[ids])
+    out.update(sigma=sigma, rho=rho, pi=pi, wdir=wdir, c=c, J=J)
+    return out
+
+
+def _weights(lin, params):
+    """IRLS weight (n,) of each residual: (ν / n_d) ρ_i / σ²."""
+    return params.data_weight * lin["rho"] * lin["wdir"] / lin["sigma"] ** 2
+
+
+def _normal_equations(lin, pose, z, params):
+    """Gauss-Newton normal equations (H, g) of E at the linearization ``lin``."""
+    J, r = lin["J"], lin["r"]
+    w = _weights(lin, params)
+    H = J.T @ (J * w[:, None])
+    g = -J.T @ (w * r)
+    logs = np.log(pose[0])
+    H[6, 6] += 1.0 / params.scale_sd ** 2
+    g[6] -= logs / params.scale_sd ** 2
+    if J.shape[1] > 7:
+        H[7:, 7:] += np.eye(len(z))
+        g[7:] -= z
+    H[np.diag_indices(len(H))] *= 1.0 + 1e-6
+    H[np.diag_indices(len(H))] += 1e-9
+    return H, g
+
+
+def _update(pose, z, d, c):
+    """The pose and parameters after the step d (δt, δω, δ log s about c [, δz])."""
+    s, R, t = pose
+    Rd = rotation_from_vector(d[3:6])
+    e = np.exp(d[6])
+    pose = (s * e, Rd @ R, e * (Rd @ (t - c)) + c + d[0:3])
+    return pose, (z + d[7:] if len(d) > 7 else z)
+
+
+def _iterate(ms, scan, A3, pose, z, model_ids, scan_ids, lev, params, history):
+    """``lev.iterations`` Gauss-Newton / IRLS steps at one level; returns pose, z, cost."""
+    cost = np.inf
+    for _ in range(lev.iterations):
+        lin = _linearize(ms, scan, A3, pose, z, model_ids, scan_ids, lev.capture_mm, params,
+                         lev.shape)
+        if "J" not in lin:
+            break
+        H, g = _normal_equations(lin, pose, z, params)
+        w = _weights(lin, params)
+        cost = float(np.sum(w * lin["r"] ** 2) + z @ z
+                     + (np.log(pose[0]) / params.scale_sd) ** 2)
+        d = np.linalg.solve(H, g)
+        pose, z = _update(pose, z, d, lin["c"])
+        step = np.sqrt(np.sum(d[0:3] ** 2) + np.sum((d[3:6] * 80.0) ** 2)
+                       + (d[6] * 80.0) ** 2)
+        history.append(dict(level=lev.capture_mm, n_a=int(len(lin["ia"])),
+                            n_b=int(len(lin["kb"])), sigma=lin["sigma"], inliers=lin["pi"],
+                            cost=cost, step_mm=float(step)))
+        if step < 0.01 and (not lev.shape or np.linalg.norm(d[7:]) < 1e-3):
+            break
+    return pose, z, cost
+
+
+def _finish(ms, scan, pose, z, params, scan_ids, cost, history):
+    """The :class:`SurfaceFit` at (pose, z): final correspondences at full resolution."""
+    V, m = len(ms.mean), ms.A.shape[1]
+    cap = params.levels[-1].capture_mm
+    lin = _linearize(ms, scan, ms.A.reshape(V, 3, m), pose, z, np.arange(V), scan_ids, cap,
+                     params, False)
+    q, nq, ia, kb, r = lin["q"], lin["nq"], lin["ia"], lin["kb"], lin["r"]
+    sigma, rho, pi = robust_scale(r, max(cap, params.outlier_range_mm), params.min_sigma_mm)
+    ra = r[:len(ia)]
+    inl = rho[:len(ia)] > 0.5
+    measured = np.zeros(V, bool)
+    measured[ia[inl]] = True
+    foot = np.full((V, 3), np.nan)
+    foot[ia[inl]] = q[ia[inl]] - ra[inl, None] * lin["na"][inl]
+    scan_used = float(np.mean(rho[len(ia):] > 0.5)) if len(kb) else 0.0
+    scan_used *= len(kb) / max(len(scan_ids), 1)
+    rr = float(np.sqrt(np.sum(rho * r * r) / max(rho.sum(), 1e-9))) if len(r) else np.inf
+    chi2 = float(z @ z)
+    return SurfaceFit(pose=pose, z=z, params=(ms.L @ z).reshape(ms.shape), face=q,
+                      normals=nq, measured=measured, foot=foot, sigma=sigma, inlier_share=pi,
+                      scan_used=scan_used, robust_rms=rr, chi2=chi2,
+                      p=float(chdtrc(m, chi2)), cost=cost, history=history)
 
 
 def surface_fit(ms, scan, pose, z=None, params=SurfaceFitParams()):
@@ -266,93 +409,15 @@ def surface_fit(ms, scan, pose, z=None, params=SurfaceFitParams()):
     -------
     SurfaceFit
     """
-    s, R, t = float(pose[0]), np.array(pose[1], float), np.array(pose[2], float)
+    pose = (float(pose[0]), np.array(pose[1], float), np.array(pose[2], float))
     m = ms.A.shape[1]
     z = np.zeros(m) if z is None else np.array(z, float)
     V = len(ms.mean)
-    rng = np.random.default_rng(params.seed)
-    order = rng.permutation(len(scan.vertices))
+    order = np.random.default_rng(params.seed).permutation(len(scan.vertices))
     A3 = ms.A.reshape(V, 3, m)
-    history = []
-    sigma, rho_all, pi, cost = np.inf, np.zeros(0), 0.0, np.inf
+    history, cost = [], np.inf
     for lev in params.levels:
-        model_ids = np.arange(0, V, lev.model_stride)
-        scan_ids = order[:lev.scan_points]
-        for it in range(lev.iterations):
-            y = ms.face(z)
-            q = s * y @ R.T + t
-            nq = vertex_normals(q, ms.triangles)
-            (ia, pa, na), (kb, pb, nb) = _correspondences(ms, scan, q, nq, model_ids, scan_ids,
-                                                          lev.capture_mm, params.normal_cos)
-            ids = np.r_[ia, kb]
-            nrm = np.r_[na, nb]
-            r = np.einsum("ij,ij->i", nrm, q[ids] - np.r_[pa, pb])
-            if len(r) < 12:
-                break
-            sigma, rho, pi = robust_scale(r, max(lev.capture_mm, params.outlier_range_mm),
-                                          params.min_sigma_mm)
-            # ν / n_d: a direction's weight per used point is ν V / (points queried), so the
-            # weight of the data does not depend on the level's subsampling
-            wdir = np.r_[np.full(len(ia), params.data_weight * V / len(model_ids)),
-                         np.full(len(kb), params.data_weight * V / max(len(scan_ids), 1))]
-            w = rho * wdir / sigma ** 2
-            c = q.mean(0)
-            qc = q[ids] - c
-            n_par = 7 + (m if lev.shape else 0)
-            J = np.empty((len(ids), n_par))
-            J[:, 0:3] = nrm                                            # δt
-            J[:, 3:6] = np.einsum("na,nab->nb", nrm, _skew(qc))          # δω about c
-            J[:, 6] = np.einsum("na,na->n", nrm, qc)                     # δ log s about c
-            if lev.shape:
-                J[:, 7:] = s * np.einsum("na,ab,nbm->nm", nrm, R, A3[ids])
-            H = J.T @ (J * w[:, None])
-            g = -J.T @ (w * r)
-            logs = np.log(s)
-            H[6, 6] += 1.0 / params.scale_sd ** 2
-            g[6] -= logs / params.scale_sd ** 2
-            if lev.shape:
-                H[7:, 7:] += np.eye(m)
-                g[7:] -= z
-            cost = float(np.sum(w * r * r) + z @ z + (logs / params.scale_sd) ** 2)
-            H[np.diag_indices(n_par)] *= 1.0 + 1e-6
-            H[np.diag_indices(n_par)] += 1e-9
-            d = np.linalg.solve(H, g)
-            Rd = rotation_from_vector(d[3:6])
-            e = np.exp(d[6])
-            t = e * (Rd @ (t - c)) + c + d[0:3]
-            R = Rd @ R
-            s = s * e
-            if lev.shape:
-                z = z + d[7:]
-            rho_all = rho
-            step = np.sqrt(np.sum(d[0:3] ** 2) + np.sum((d[3:6] * 80.0) ** 2)
-                           + (d[6] * 80.0) ** 2)
-            history.append(dict(level=lev.capture_mm, n_a=int(len(ia)), n_b=int(len(kb)),
-                                sigma=sigma, inliers=pi, cost=cost, step_mm=float(step)))
-            if step < 0.01 and (not lev.shape or np.linalg.norm(d[7:]) < 1e-3):
-                break
-    # final correspondences at full resolution
-    y = ms.face(z)
-    q = s * y @ R.T + t
-    nq = vertex_normals(q, ms.triangles)
-    cap = params.levels[-1].capture_mm
-    model_ids = np.arange(V)
-    scan_ids = order[:params.levels[-1].scan_points]
-    (ia, pa, na), (kb, pb, nb) = _correspondences(ms, scan, q, nq, model_ids, scan_ids, cap,
-                                                  params.normal_cos)
-    r = np.einsum("ij,ij->i", np.r_[na, nb], q[np.r_[ia, kb]] - np.r_[pa, pb])
-    sigma, rho, pi = robust_scale(r, max(cap, params.outlier_range_mm), params.min_sigma_mm)
-    ra = r[:len(ia)]
-    inl = rho[:len(ia)] > 0.5
-    measured = np.zeros(V, bool)
-    measured[ia[inl]] = True
-    foot = np.full((V, 3), np.nan)
-    foot[ia[inl]] = q[ia[inl]] - ra[inl, None] * na[inl]
-    scan_used = float(np.mean(rho[len(ia):] > 0.5)) if len(kb) else 0.0
-    scan_used *= len(kb) / max(len(scan_ids), 1)
-    rr = float(np.sqrt(np.sum(rho * r * r) / max(rho.sum(), 1e-9))) if len(r) else np.inf
-    chi2 = float(z @ z)
-    return SurfaceFit(pose=(s, R, t), z=z, params=(ms.L @ z).reshape(ms.shape), face=q,
-                      normals=nq, measured=measured, foot=foot, sigma=sigma, inlier_share=pi,
-                      scan_used=scan_used, robust_rms=rr, chi2=chi2,
-                      p=float(stats.chi2.sf(chi2, m)), cost=cost, history=history)
+        pose, z, cost = _iterate(ms, scan, A3, pose, z, np.arange(0, V, lev.model_stride),
+                                 order[:lev.scan_points], lev, params, history)
+    return _finish(ms, scan, pose, z, params, order[:params.levels[-1].scan_points], cost,
+                   history)
