@@ -1,10 +1,12 @@
 """Benchmark of an own template (issue 14, item 4; not a test). Prints a table and JSON.
 
     OMP_NUM_THREADS=1 python benchmarks/template.py [--n 20] [--seed 0] [--vertices 4000]
-                                                    [--db DB] [--json OUT]
+                                                    [--method decimate|isotropic|permute] [--db DB] [--json OUT]
 
-The own template: the built-in reference decimated (PyMeshLab quadric edge collapse,
-boundaries kept) to ~``--vertices`` vertices, its vertices put in a random order, its
+The own template: the built-in reference remeshed to ~``--vertices`` vertices
+(``--method decimate``: PyMeshLab quadric edge collapse, boundaries kept;
+``isotropic``: explicit isotropic remeshing; ``permute``: not remeshed, a control of
+what the vertex order alone changes — the landmark stage's random samples), its vertices put in a random order, its
 landmarks given as positions (the built-in landmark positions, ``.csv``), prepared by
 ``mfm reference`` (:func:`pipeline.cmd_reference.prepare`). The same ``--n``
 realistic synthetic scans are registered (``stages.register.register``, default
@@ -27,9 +29,12 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 import numpy as np  # noqa: E402
 
 
-def own_template(folder, n_vertices=4000, seed=0):
-    """Write ``folder/own.ply`` (the built-in reference decimated to ~n_vertices, vertices
+def own_template(folder, n_vertices=4000, seed=0, method="decimate"):
+    """Write ``folder/own.ply`` (the built-in reference remeshed to ~n_vertices, vertices
     in a random order) and ``folder/own.csv`` (the built-in landmark positions).
+    ``method``: ``decimate`` (quadric edge collapse, boundaries kept), ``isotropic``
+    (explicit isotropic remeshing at the edge length that gives ~n_vertices) or
+    ``permute`` (no remeshing: the built-in mesh, only in another vertex order).
 
     Returns (mesh path, landmarks path, permutation (V,) int: new vertex i = decimated
     vertex perm[i])."""
@@ -43,11 +48,23 @@ def own_template(folder, n_vertices=4000, seed=0):
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(np.asarray(ref.vertices, np.float64),
                                np.asarray(ref.faces, np.int32)))
-    # a closed manifold's F ≈ 2V; this open face with eye/mouth holes: F ≈ 1.93 V
-    ms.meshing_decimation_quadric_edge_collapse(
-        targetfacenum=int(round(n_vertices * len(ref.faces) / len(ref.vertices))),
-        preserveboundary=True, boundaryweight=2.0, preservenormal=True,
-        preservetopology=True, optimalplacement=True, planarquadric=True, qualitythr=0.5)
+    if method == "decimate":
+        # a closed manifold's F ≈ 2V; this open face with eye/mouth holes: F ≈ 1.93 V
+        ms.meshing_decimation_quadric_edge_collapse(
+            targetfacenum=int(round(n_vertices * len(ref.faces) / len(ref.vertices))),
+            preserveboundary=True, boundaryweight=2.0, preservenormal=True,
+            preservetopology=True, optimalplacement=True, planarquadric=True, qualitythr=0.5)
+    elif method == "isotropic":
+        # equilateral triangles of edge e: ~2 / (sqrt(3) e^2) vertices per mm^2
+        X, F = np.asarray(ref.vertices), np.asarray(ref.faces)
+        area = np.linalg.norm(np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]]),
+                              axis=1).sum() / 2
+        e = float(np.sqrt(2 * area / (np.sqrt(3) * n_vertices)))
+        ms.meshing_isotropic_explicit_remeshing(
+            iterations=6, targetlen=pymeshlab.PureValue(e), featuredeg=30,
+            checksurfdist=True, maxsurfdist=pymeshlab.PureValue(0.2))
+    elif method != "permute":
+        raise ValueError(f"method must be decimate, isotropic or permute, not {method!r}")
     m = ms.current_mesh()
     v, f = m.vertex_matrix(), m.face_matrix().astype(np.int64)
     perm = np.random.default_rng(seed).permutation(len(v))
@@ -65,6 +82,9 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=20, help="realistic scans (default 20)")
     ap.add_argument("--seed", type=int, default=0, help="database seed (default 0)")
     ap.add_argument("--vertices", type=int, default=4000, help="own template size (default 4000)")
+    ap.add_argument("--method", choices=["decimate", "isotropic", "permute"], default="decimate",
+                    help="remeshing of the own template (default: quadric decimation; permute: "
+                         "the built-in mesh in another vertex order, a control)")
     ap.add_argument("--db", default="/tmp/mfm-bench-template/db", help="synthetic database")
     ap.add_argument("--json", default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
@@ -83,7 +103,7 @@ def main(argv=None):
     ids = sorted(os.path.splitext(os.path.basename(p))[0]
                  for p in glob.glob(os.path.join(args.db, "scans", "*.ply")))[:args.n]
     folder = os.path.join(os.path.dirname(args.db), "template")
-    mesh, lms, _ = own_template(folder, args.vertices)
+    mesh, lms, _ = own_template(folder, args.vertices, method=args.method)
     t0 = time.perf_counter()
     own, prov, _ = prepare(mesh, lms, os.path.join(folder, "own.npz"), force=True)
     t_prep = time.perf_counter() - t0
@@ -117,7 +137,7 @@ def main(argv=None):
                           coverage=float(np.mean(cov[k])) if cov[k] else float("nan"),
                           seconds_per_scan=secs[k] / len(ids), failed=failed[k])
     keys = ["inner51_median", "inner51_p95"] + list(C.GROUPS)
-    print(f"{len(ids)} realistic scans (seed {args.seed}); own template "
+    print(f"{len(ids)} realistic scans (seed {args.seed}); own template ({args.method}) "
           f"{prov['n_vertices']} vertices, {prov['n_faces']} triangles, landmarks "
           f"{prov['landmark_offset_max_mm']:.2f} mm max off its surface, prepared in {t_prep:.1f} s")
     print(f"{'landmark error (mm)':22s}" + "".join(f"{h:>15s}" for h in keys + ["coverage", "s/scan"]))
@@ -130,7 +150,7 @@ def main(argv=None):
     print(f"bar (own within 10% of builtin on inner-51 median and p95): worst ratio "
           f"{worst:.3f} -> {'met' if worst <= 1.10 else 'NOT met'}; failed: builtin "
           f"{len(failed['builtin'])}, own {len(failed['own'])}")
-    doc = dict(n=len(ids), seed=args.seed, template=prov, figures=summary, ratio=ratio,
+    doc = dict(n=len(ids), seed=args.seed, method=args.method, template=prov, figures=summary, ratio=ratio,
                bar_met=bool(worst <= 1.10))
     print(json.dumps(doc, indent=1))
     if args.json:
