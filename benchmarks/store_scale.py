@@ -14,12 +14,14 @@ these are the metadata figures). No index is written: the first build rebuilds i
 from the per-scan groups. Then, for each backend (local disk; with ``--s3`` the
 S3-compatible moto server in a subprocess, every request delayed ``--latency-ms``,
 the store imported into it server-side without the chunks above 64 kB, which only
-the thumbnails read):
+the thumbnails read; above ``--s3-full-max`` scans the light measure, see
+:func:`measure`, with the index saved from the local groups):
 
 - ``first``: ``mfm build -q`` (CLI, wall seconds): the index rebuilt from the groups;
 - ``noop``: ``mfm build -q`` again, nothing changed (the bar: <= 10 s at 10,000
   locally, <= 30 s on S3 at 10 ms per request);
-- ``status``: ``mfm status --store S`` (CLI; bar <= 3 s at 10,000);
+- ``status``: ``mfm status --store S`` (CLI; bar <= 3 s at 10,000); ``status_catalog``:
+  ``mfm status CATALOG`` (reads the catalog, so imports the catalog code);
 - ``index_load`` / ``index_rebuild``: in-process seconds of ``load_index`` and
   ``rebuild_index`` (the blob vs ~6 look-ups per scan);
 - ``report``: ``write_report(force=True)`` in-process seconds and the HTML's size
@@ -304,25 +306,42 @@ def blob_reads(root, index, repeat=3):
     return out
 
 
-def measure(cat, store_url, scans, n, backend, env=None):
+def measure(cat, store_url, scans, n, backend, env=None, full=True, count=None):
+    """The figures of one (backend, N); ``full=False`` (S3 at 10,000: moto answers
+    some 30 requests/s on this machine, so the ~11 requests per scan of an index
+    rebuild and the ~6 per registered scan of drawing the report would take an hour):
+    the index is there already, the builds run with ``--no-report``, and neither the
+    report nor the changed scan is measured."""
     from pipeline import store as st
     from pipeline.build import build
     from pipeline.catalog import load_catalog
     from pipeline.report import write_report
 
-    r = dict(backend=backend, n=n)
-    r["first"], _ = timed(MFM + ["build", cat, "-q"], env)
-    r["noop"], _ = timed(MFM + ["build", cat, "-q"], env)
+    r = dict(backend=backend, n=n, full=full)
+    opts = [] if full else ["--no-report"]
+    r["first"], _ = timed(MFM + ["build", cat, "-q"] + opts, env)
+    count = count or (lambda: None)
+    count()
+    r["noop"], _ = timed(MFM + ["build", cat, "-q"] + opts, env)
+    r["noop_requests"] = count()
     r["status"], out = timed(MFM + ["status", "--store", store_url], env)
+    r["status_requests"] = count()
     r["status_counts"] = out.strip().splitlines()[-1]
+    r["status_catalog"], _ = timed(MFM + ["status", cat], env)     # with the catalog
     root = st.open_store(store_url, mode="a")
     t0 = time.perf_counter()
     idx = st.load_index(root)
     r["index_load"] = time.perf_counter() - t0
+    r["blob_read"] = blob_reads(root, idx)
+    if not full:
+        f = os.path.join(scans, "x00003.ply")
+        s = os.stat(f)
+        os.utime(f, ns=(s.st_atime_ns, s.st_mtime_ns + 10 ** 9))
+        r["touched"], _ = timed(MFM + ["build", cat, "-q"] + opts, env)
+        return r
     t0 = time.perf_counter()
     st.rebuild_index(root)
     r["index_rebuild"] = time.perf_counter() - t0
-    r["blob_read"] = blob_reads(root, idx)
     catalog = load_catalog(cat)
     out_html = os.path.join(os.path.dirname(cat), f"report-{backend}.html")
     t0 = time.perf_counter()
@@ -352,6 +371,8 @@ def main():
     ap.add_argument("--s3", action="store_true")
     ap.add_argument("--no-local", action="store_true")
     ap.add_argument("--latency-ms", type=float, default=10.0)
+    ap.add_argument("--s3-full-max", type=int, default=1000,
+                    help="above this N, the light S3 measure (see measure())")
     ap.add_argument("--work", default="/tmp/mfm-store-scale")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -370,30 +391,36 @@ def main():
                               max=BIG_CHUNK)
                 print(f"imported {imp} in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
                 url = f"s3://mfm/n{n}.zarr"
+                full = n <= args.s3_full_max
+                if not full:      # the index as the local groups give it, one object
+                    from pipeline import store as st
+                    idx = st.rebuild_index(st.open_store(store, mode="r"))
+                    st.save_index(st.open_store(url, mode="a"), idx)
                 s3cat = cat.replace(".yaml", "-s3.yaml")
                 write_catalog(s3cat, scans, url, os.path.join(os.path.dirname(cat), "r-s3.html"))
                 s3.call("latency", ms=args.latency_ms)
                 s3.call("count")
                 r = measure(s3cat, url, scans, n, f"s3+{args.latency_ms:g}ms",
-                            dict(os.environ, **s3.env))
+                            dict(os.environ, **s3.env), full,
+                            count=lambda: s3.call("count")["requests"])
                 r["requests"] = s3.call("count")["requests"]
                 rows.append(r)
                 print(json.dumps(r), flush=True)
             finally:
                 s3.close()
-            # the S3 run changed a scan file of the database: fabricate again for local
-            shutil.rmtree(os.path.dirname(cat))
-            cat, store, scans = fabricate(src, args.work, n)
+            if full:    # the S3 run changed a scan file of the database: fabricate again
+                shutil.rmtree(os.path.dirname(cat))
+                cat, store, scans = fabricate(src, args.work, n)
         if not args.no_local:
             r = measure(cat, store, scans, n, "local")
             rows.append(r)
             print(json.dumps(r), flush=True)
-    cols = ("backend", "n", "first", "noop", "status", "index_load", "index_rebuild", "report",
+    cols = ("backend", "n", "first", "noop", "status", "status_catalog", "index_load", "index_rebuild", "report",
             "report_mb", "touched", "changed")
     print(" ".join(f"{c:>13}" for c in cols))
     for r in rows:
-        print(" ".join(f"{r[c]:>13.2f}" if isinstance(r[c], float) else f"{r[c]:>13}"
-                       for c in cols))
+        print(" ".join(f"{r[c]:>13.2f}" if isinstance(r.get(c), float) else
+                       f"{r.get(c, '-'):>13}" for c in cols))
     if args.out:
         with open(args.out, "w") as fh:
             json.dump(rows, fh, indent=1)

@@ -11,6 +11,7 @@ import dataclasses
 import importlib
 import json
 import os
+import re
 import socket
 import time
 from collections import Counter
@@ -51,12 +52,43 @@ class BuildContext:
         return _params_cached(self._key())[stage]
 
     def _key(self):
-        return fp.canonical_json(self.stages)
+        k = self.__dict__.get("_key_json")
+        if k is None:      # computed once per context (frozen: set behind its back)
+            k = fp.canonical_json(self.stages)
+            object.__setattr__(self, "_key_json", k)
+        return k
 
 
 @lru_cache(maxsize=8)
 def _params_cached(key):
     return registration_params(json.loads(key))
+
+
+@lru_cache(maxsize=64)
+def _stage_static(key, stage):
+    """(params dict, its canonical JSON, code version) of a stage: what its fingerprint
+    hashes besides the inputs, computed once per parameter set (planning 10,000 scans
+    fingerprints 40,000 (scan, stage) pairs)."""
+    params = _params_dict(_params_cached(key)[stage])
+    version = STAGE_INDEX[stage].code_version()
+    tail = (f',"params":{fp.canonical_json(params)},"stage":{fp.canonical_json(stage)},'
+            f'"version":{fp.canonical_json(str(version))}}}')
+    return params, tail, version
+
+
+_PLAIN = re.compile(r"^[A-Za-z0-9._-]*$")
+
+
+def _fingerprint(tail, inputs):
+    """``fingerprint.stage_fingerprint(stage, version, params, inputs)``, the same
+    string (canonical JSON, sorted keys: inputs, params, stage, version), with the
+    part after the inputs given (:func:`_stage_static`)."""
+    if all(isinstance(v, str) and _PLAIN.match(v) and _PLAIN.match(k) for k, v in inputs.items()):
+        head = ",".join(f'"{k}":"{inputs[k]}"' for k in sorted(inputs))
+        head = f'{{"inputs":{{{head}}}'
+    else:
+        head = f'{{"inputs":{fp.canonical_json(inputs)}'
+    return fp.hash_bytes((head + tail).encode())
 
 
 @lru_cache(maxsize=8)
@@ -264,14 +296,16 @@ def _check(ctx, root, scan_id, path, stage, upstream, view=None):
     if any(u is None or u.get("status") not in ("done", "skipped") for u in upstream.values()):
         return out, None, None, None
     try:
-        params = _params_dict(ctx.params(stage))
+        params, tail, version = _stage_static(ctx._key(), stage)
         if spec.name == "cleanup":
             inputs = {"file": _file_hash(root, scan_id, path, view), "units": ctx.units}
         else:
             inputs = {u: upstream[u]["output_hash"] for u in spec.reads}
         if spec.uses_reference:
             inputs["reference"] = reference_hash(ctx.reference)
-        key = fp.stage_fingerprint(stage, spec.code_version(), params, inputs)
+        if not all(isinstance(v, str) for v in inputs.values()):
+            raise TypeError("inputs must map names to content-hash strings")
+        key = _fingerprint(tail, inputs)
     except Exception as exc:     # unreadable file, bad parameter, missing stage code
         fail = st.record_failure(root, scan_id, stage, exc)
         out.update(status="failed", reason=fail["reason"])
@@ -343,10 +377,11 @@ def plan(ctx, root, scans, threads=8, index=None):
     """Split ``scans`` into up-to-date ones (``{(sid, stage): result}``) and those
     with work to do, checking fingerprints in the driver against ``index`` (a
     :class:`pipeline.store.ScanIndex`; default: :func:`pipeline.store.load_index`:
-    a few requests for the whole store). Threads: the file stats are I/O bound."""
+    a few requests for the whole store). Threads for scan files behind URLs (their stats
+    are requests); a local file's stat takes microseconds."""
     if index is None:
         index = st.load_index(root)
-    if threads > 1 and len(scans) > 64:
+    if threads > 1 and len(scans) > 64 and any(st.is_url(p) for _, p in scans):
         with ThreadPoolExecutor(threads) as ex:
             plans = list(ex.map(lambda sp: plan_scan(ctx, root, *sp, index), scans))
     else:

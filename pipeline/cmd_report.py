@@ -24,8 +24,8 @@ from .store import list_scans, open_store
                    "missing or stale (thresholds: catalog quality:); writes to the store.")
 def command(catalog, store, out, flags):
     """Write the data-quality report of the build of CATALOG (default ./catalog.yaml):
-    one self-contained HTML file (summary, sortable per-scan table, histograms, the
-    reference coloured by missing data, per-landmark residuals, failure reasons, model
+    one self-contained HTML file (summary, per-scan table: paginated, sortable, filterable;
+    histograms, the reference coloured by missing data, per-landmark residuals, failure reasons, model
     renders, thumbnails of failed and flagged scans), plus report.csv and report.parquet."""
     cat, root = open_from(catalog, store, mode="r")   # never creates a store
     if flags:

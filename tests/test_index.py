@@ -203,3 +203,15 @@ def test_killed_build_leaves_a_right_index(fake_build, monkeypatch):
     assert res.executed == {} and fb["calls"] == [] and len(res.ok) == N
     assert len(fb["qc"]) == N and res.model and not res.model["skipped"]
     assert st.dirty_scans(root) == set() and st.load_index(root).entries == _truth(root)
+
+
+def test_planning_fingerprint_is_the_stage_fingerprint():
+    """The planner's fast fingerprint is fingerprint.stage_fingerprint, byte for byte."""
+    ctx = B.BuildContext(store="memory://x", stages={"resample": {"method": "paper"}})
+    for stage in ("cleanup", "resample"):
+        params, tail, version = B._stage_static(ctx._key(), stage)
+        for inputs in ({"file": "ab12", "units": "mm", "reference": "cd"},
+                       {"file": "ab12", "units": "50.0"}, {"x\"y": "é\\n"}):
+            assert B._fingerprint(tail, inputs) == B.fp.stage_fingerprint(stage, version,
+                                                                           params, inputs)
+    assert st.STAGE_NAMES == tuple(s.name for s in B.STAGES)

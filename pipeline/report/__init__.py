@@ -5,7 +5,7 @@ registered scan and writes ``attrs['quality']`` and ``attrs['flags']`` of
 ``scans/<id>``. :func:`write_report` gathers one row per scan (status, reasons,
 QC signals, the model's χ² outlier p-value, seconds per stage), validates the table
 against :data:`SCHEMA`, and writes the HTML page (self-contained: PNGs embedded
-as base64, a sortable table, no network) and the table as CSV and Parquet beside it
+as base64, a paginated, sortable and filterable table, no network) and the table as CSV and Parquet beside it
 (by default beside the store: :func:`default_report_path`).
 
 Modules (private; every public name is importable from ``pipeline.report``):

@@ -175,10 +175,18 @@ def report_fingerprint(root, catalog, df, index=None):
     stages = {sid: [(index.stage(sid, st) or {}).get("output_hash") for st in STAGES]
               for sid in df.scan_id}
     return hash_params({
-        "version": REPORT_VERSION, "table": hash_bytes(df.to_csv(index=False).encode()),
+        "version": REPORT_VERSION, "table": _table_hash(df),
         "stages": stages, "model": (model_info(root) or {}).get("fingerprint"),
         "catalog": json.dumps(dict(catalog), sort_keys=True, default=str),
         "code": _code_version(root)})
+
+
+def _table_hash(df):
+    """Content hash of the table: its columns and pandas' fixed-key hash of every row."""
+    import pandas as pd
+
+    rows = pd.util.hash_pandas_object(df, index=False).to_numpy()
+    return hash_bytes(json.dumps(list(df.columns)).encode() + rows.tobytes())
 
 
 def _up_to_date(out, fingerprint):

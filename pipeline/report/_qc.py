@@ -88,7 +88,16 @@ def quality_fingerprint(root, scan_id, th, index=None):
     get = index.fingerprint if index is not None else (lambda sid, s: S.stage_fingerprint(
         root, sid, s))
     fps = {s: get(scan_id, s) for s in STAGES}
-    return hash_params({"stages": fps, "thresholds": asdict(th), "version": QC_VERSION})
+    return hash_params({"stages": fps, "thresholds": _th_dict(th), "version": QC_VERSION})
+
+
+def _th_dict(th, _cache={}):
+    """``asdict(th)``, once per thresholds object (it is hashed for every scan)."""
+    key = repr(th)
+    if key not in _cache:
+        _cache.clear()
+        _cache[key] = asdict(th)
+    return _cache[key]
 
 
 def apply_quality_flags(root, catalog, scan_ids, force=False, workers=None, index=None):

@@ -69,7 +69,8 @@ def scan_rows(root, catalog=None, index=None):
                    outlier_p=_num(a.get("outlier_p")))
         for st in STAGES:
             row[f"seconds_{st}"] = _num(b.get(f"seconds_{st}"), 0)
-        row["seconds_total"] = float(np.nansum([row[f"seconds_{st}"] for st in STAGES]))
+        row["seconds_total"] = float(sum(x for x in (row[f"seconds_{st}"] for st in STAGES)
+                                         if x == x))
         rows.append(row)
     df = pd.DataFrame(rows, columns=list(SCHEMA))
     for col, rule in SCHEMA.items():
