@@ -4,7 +4,8 @@ Usage::
 
     python benchmarks/repair.py [--train 120] [--n 8] [--profiles partial,half,lower,upper,corrupt]
                                 [--fit-profiles realistic] [--cache /tmp/mfm-bench-repair]
-                                [--workers 2] [--samples 5000] [--out benchmarks/out] [--json PATH]
+                                [--workers 2] [--samples 5000] [--oracle] [--out benchmarks/out]
+                                [--json PATH]
 
 Model: ``mfm build`` (``pipeline.build``, catalog defaults: 5 regions × 5 components) of
 ``--train`` realistic synthetic scans (``mfm synth --seed 5``), built once and cached in
@@ -31,6 +32,8 @@ scanner saw, posed ICT vertices [0, 11248), the reverse figure on its face part 
 - ``ratio`` = median over the completed scans of (surface RMS of the output / surface RMS
   of the aligned mean), and the same against the TPS fill;
 - CPU seconds per scan of the command (reading the store and the scan included);
+- with ``--oracle``, the model's floors (:func:`oracle_fills`): the ratio of the model
+  fitted to the true positions of the measured reference vertices, and of all of them;
 - failures with their one-line reason.
 
 Prints a table and one JSON line; writes OUT/repair.json (and ``--json`` if given).
@@ -154,9 +157,29 @@ def naive_fills(mean_face, ref_vertices, truth_ref, measured, seed):
     return mean, tps
 
 
+def oracle_fills(store, truth_ref, measured):
+    """The model's floors on a scan, from the truth (not a method: what no fit of this
+    model can beat): the joint-prior fit (``stages.applications.repair``, pose and
+    parameters, β by cross-validation) to the *true* positions of the measured reference
+    vertices (``measured``: the best use of what the scan holds, with the true
+    correspondence), and to all of them (``full``: the model's own limit). (V, 3) mm each."""
+    from pipeline.appcli import joint_prior
+    from pipeline.modelbuild import load_model
+    from stages.applications import model_basis, repair
+
+    model = load_model(store)
+    mb = model_basis(model)
+    cov = joint_prior(store, model)
+    out = {}
+    for name, valid in (("measured", measured), ("full", np.ones(len(measured), bool))):
+        out[name] = repair(model, truth_ref, valid, keep_measured=False, prior_cov=cov,
+                           basis=mb, cv_pose="fixed").vertices
+    return out
+
+
 def one_scan(job):
     """Run the command on one scan and measure its output and the naive fills."""
-    kind, scan, truth_path, store, work, samples, index, a_reverse_fills = job
+    kind, scan, truth_path, store, work, samples, index, a_reverse_fills, oracle = job
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     from data_synth import load_truth
@@ -179,6 +202,10 @@ def one_scan(job):
                                 t["reference_vertices"], measured, index)
         row["mean"] = surface_error(mean, ref.faces, sv, sf, reverse=a_reverse_fills, **figure)
         row["tps"] = surface_error(tps, ref.faces, sv, sf, reverse=a_reverse_fills, **figure)
+        if oracle:
+            for name, face in oracle_fills(store, t["reference_vertices"], measured).items():
+                row[f"floor_{name}"] = surface_error(face, ref.faces, sv, sf, reverse=False,
+                                                     **figure)
     t0 = time.process_time()
     try:
         out = COMMANDS[kind](scan, store, work)
@@ -216,6 +243,10 @@ def summarise(kind, profile, rows):
         s[key] = {fig: _med(done, key, fig) for fig in
                   ("rms_mm", "missing_rms_mm", "p95_mm", "reverse_rms_mm",
                    "reverse_missing_rms_mm", "vertex_median_mm")}
+    for key in ("floor_measured", "floor_full"):          # ratios of the floors themselves
+        q = [r[key]["rms_mm"] / r["mean"]["rms_mm"] for r in rows
+             if key in r and "mean" in r and r["mean"]["rms_mm"]]
+        s[f"ratio_{key}"] = float(np.median(q)) if q else None
     for base in ("mean", "tps"):
         q = [r["out"]["rms_mm"] / r[base]["rms_mm"] for r in done
              if base in r and r[base]["rms_mm"]]
@@ -239,7 +270,8 @@ def _f(x, w=7, p=2):
 def print_table(summaries):
     print(f"{'command':<8}{'profile':<10}{'n':>3}{'fail':>5}{'placed':>7}{'meas':>6}"
           f"{'RMS':>7}{'miss':>7}{'p95':>7}{'rev':>7}{'vtx':>7} |{'mean':>7}{'miss':>7}"
-          f"{'rev':>7} |{'TPS':>7}{'miss':>7} |{'ratio':>7}{'r_miss':>7}{'r_TPS':>7}{'s/scan':>7}")
+          f"{'rev':>7} |{'TPS':>7}{'miss':>7} |{'ratio':>7}{'r_miss':>7}{'r_TPS':>7}{'s/scan':>7}"
+          f"{'floor':>7}{'f_full':>7}")
     for s in summaries:
         o, m, t = s["out"], s["mean"], s["tps"]
         print(f"{s['command']:<8}{s['profile']:<10}{s['n']:>3}{len(s['failures']):>5}"
@@ -248,13 +280,16 @@ def print_table(summaries):
               f"{_f(o['reverse_rms_mm'])}{_f(o['vertex_median_mm'])} |{_f(m['rms_mm'])}"
               f"{_f(m['missing_rms_mm'])}{_f(m['reverse_rms_mm'])} |{_f(t['rms_mm'])}"
               f"{_f(t['missing_rms_mm'])} |{_f(s['ratio_mean'])}{_f(s['ratio_mean_missing'])}"
-              f"{_f(s['ratio_tps'])}{_f(s['cpu_s_per_scan'], p=1)}")
+              f"{_f(s['ratio_tps'])}{_f(s['cpu_s_per_scan'], p=1)}"
+              f"{_f(s.get('ratio_floor_measured'))}{_f(s.get('ratio_floor_full'))}")
     print("RMS/miss/p95: output vertex -> true surface, whole face / part not measured "
           "correctly / p95 (mm, median over scans); rev: true face -> output surface; vtx: "
           "vertex-wise median; mean: model mean aligned on the true measured part; TPS: "
           "reference warped on it; ratio = median(output RMS / mean RMS); r_miss on the "
           f"unmeasured part; placed: vertex-wise median <= {PLACED_MM:g} mm; s/scan: CPU s "
-          "of the command")
+          "of the command; floor / f_full (--oracle): ratio of the model fitted to the true "
+          "positions of the measured / of all reference vertices (what no fit of this model "
+          "can beat)")
     for s in summaries:
         for f in s["failures"] + s["misplaced"]:
             print(f"  {s['command']} {s['profile']}: {f}")
@@ -274,6 +309,9 @@ def main(argv=None):
                     help="points sampled on the true face for the reverse figure")
     ap.add_argument("--reverse-fills", action="store_true",
                     help="also the reverse figure of the naive fills (slower)")
+    ap.add_argument("--oracle", action="store_true",
+                    help="also the model's floors from the truth (fit to the true positions "
+                         "of the measured / all reference vertices)")
     ap.add_argument("--store", default=None,
                     help="use this built store as the model instead of building one")
     ap.add_argument("--model-only", action="store_true", help="build the model and stop")
@@ -299,7 +337,7 @@ def main(argv=None):
         man = pd.read_csv(os.path.join(folder, "manifest.csv"))
         for i, r in man.iterrows():
             jobs.append((kind, os.path.join(folder, r.file), os.path.join(folder, r.truth),
-                         store, work, a.samples, int(i), a.reverse_fills))
+                         store, work, a.samples, int(i), a.reverse_fills, a.oracle))
             keys.append((kind, profile))
     t0 = time.perf_counter()
     if a.workers > 1:

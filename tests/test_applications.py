@@ -503,7 +503,36 @@ def test_a_piece_of_a_face_is_placed_right_without_landmarks(model, kind):
     else:                   # the right half missing
         keep = local[:, 0] > 5.0
     v, f = _piece(truth, model.faces, keep)
+    if kind == "half":      # a scan wound the other way: its outward side is found all the same
+        f = f[:, ::-1]
     res = A.fit_scan(model, v, f, None)
     err = np.linalg.norm(res.face - truth, axis=1)
     assert np.median(err) < 3.0, res.hypotheses[:2]                      # placed right (≤ 10)
     assert res.chosen.startswith("search") and len(res.hypotheses) >= 2
+
+
+def test_outward_orientation_of_a_face_its_flipped_winding_and_a_plane(model, ref):
+    from stages.applications._surface import _smoothed_normals, outward_orientation
+
+    v = np.asarray(ref.vertices, float)
+    n = _smoothed_normals(v, ref.faces, 2)
+    assert outward_orientation(v, n) == 1 and outward_orientation(v, -n) == -1
+    assert A.ScanSurface(v, ref.faces[:, ::-1]).oriented
+    flipped = A.ScanSurface(v, ref.faces[:, ::-1]).normals
+    assert np.mean(np.einsum("ij,ij->i", flipped, n) > 0) > 0.99      # turned outward again
+    g = np.stack(np.meshgrid(np.arange(0, 150, 3.0), np.arange(0, 150, 3.0)), -1).reshape(-1, 2)
+    plane = np.c_[g, np.zeros(len(g))]
+    assert outward_orientation(plane, np.tile([0.0, 0.0, 1.0], (len(g), 1))) == 0
+
+
+def test_a_start_is_plausible_only_at_a_face_size_that_fits_its_scan_closely(model):
+    ms, truth, pose, z = _posed_model_face(model, 3)
+    fit = A.surface_fit(ms, A.ScanSurface(truth, model.faces), pose)
+    assert A.plausible(fit) and fit.sigma < 0.3
+    rng = np.random.default_rng(1)
+    loose = A.surface_fit(ms, A.ScanSurface(truth + rng.normal(0, 2.0, truth.shape), model.faces),
+                          pose)
+    assert loose.sigma > 1.0 and not A.plausible(loose)      # lies on the scan only loosely
+    big = A.ScanSurface(apply_similarity(truth, 1.6, np.eye(3), np.zeros(3)), model.faces)
+    s, R, t = pose
+    assert not A.plausible(A.surface_fit(ms, big, (1.6 * s, R, 1.6 * t)))   # scale 1.68

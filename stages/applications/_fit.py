@@ -86,7 +86,8 @@ def fit(model, registered, valid=None, *, basis=None, prior_cov=None):
 # fit of a scan's surface (DESIGN.md §2.7 fit: pose + parameters on the surface)
 
 SCALE_RANGE = (0.75, 1.33)   # plausible scale of the model in a scan (model frame = reference size)
-MIN_P = 1e-4                 # χ² upper-tail probability below which parameters are implausible
+MIN_P = 1e-6                 # χ² upper-tail probability below which parameters are implausible
+MAX_SIGMA_MM = 1.0           # robust inlier scale above which the face does not sit on the scan
 MIN_FACE_SHARE = 0.05        # least share of the face a scan must measure
 
 
@@ -118,8 +119,13 @@ class ScanFit:
 
 
 def plausible(fit):
-    """Whether a refined pose is plausible under the model: scale in SCALE_RANGE, χ² p ≥ MIN_P."""
-    return bool(SCALE_RANGE[0] <= fit.pose[0] <= SCALE_RANGE[1] and fit.p >= MIN_P)
+    """Whether a refined pose is plausible: scale in SCALE_RANGE, χ² p ≥ MIN_P under the
+    model's prior, and a robust inlier scale ≤ MAX_SIGMA_MM (a face placed right fits its
+    scan to the noise and the model's error, 0.3–0.8 mm on held-out scans; one placed on
+    the side of a head or a neck only loosely, 1.1–2.4 mm). A held-out face with an
+    expression is unusual under a neutral model (p ~1e-5), not misplaced."""
+    return bool(SCALE_RANGE[0] <= fit.pose[0] <= SCALE_RANGE[1] and fit.p >= MIN_P
+                and fit.sigma <= MAX_SIGMA_MM)
 
 
 def _summary(name, fit, score, parts):

@@ -1,7 +1,7 @@
 """Pose of the model on a scan from a piece of a face (DESIGN.md §2.7 fit, item 3 of
 issue 13): hypotheses, each refined by the surface fit and ranked.
 
-Where the landmark stage fails or gives an implausible pose (scale, χ²), the pose is
+Where the landmark stage fails or gives an implausible pose (scale, χ², loose fit), the pose is
 searched with the model's mean face: the scan (or the piece of a face it holds) is
 matched against patches of the mean face around anchors spread over it — the
 scan's vector-area normal onto the patch's mean normal (the outward one when the
