@@ -8,6 +8,7 @@ import numpy as np
 
 from stages import pca
 from stages.errors import InputError, ScanError
+from stages.icp import rotation_from_vector
 from stages.mesh import face_normals
 from stages.procrustes import apply_similarity, invert_similarity, similarity_procrustes
 
@@ -88,6 +89,7 @@ def fit(model, registered, valid=None, *, basis=None, prior_cov=None):
 SCALE_RANGE = (0.75, 1.33)   # plausible scale of the model in a scan (model frame = reference size)
 MIN_P = 1e-6                 # χ² upper-tail probability below which parameters are implausible
 MAX_SIGMA_MM = 1.0           # robust inlier scale above which the face does not sit on the scan
+LANDMARK_MARGIN = 0.03       # share of the score a search hypothesis must gain over the landmark ones
 MIN_FACE_SHARE = 0.05        # least share of the face a scan must measure
 
 
@@ -126,6 +128,21 @@ def plausible(fit):
     expression is unusual under a neutral model (p ~1e-5), not misplaced."""
     return bool(SCALE_RANGE[0] <= fit.pose[0] <= SCALE_RANGE[1] and fit.p >= MIN_P
                 and fit.sigma <= MAX_SIGMA_MM)
+
+
+def start_turns(ms, pose, turn_deg):
+    """Starts (name, (s, R, t), None) near a doubtful landmark pose (s, R, t): the posed mean
+    face turned by ±``turn_deg`` about each axis of the scan's frame through its centroid
+    (a landmark stage misled by a piece of a face is often a turn of the head away)."""
+    s, R, t = pose
+    c = s * ms.mean.mean(0) @ R.T + t
+    out = []
+    for k, axis in enumerate("xyz"):
+        for sign in (1.0, -1.0):
+            Rd = rotation_from_vector(np.eye(3)[k] * sign * np.radians(turn_deg))
+            out.append((f"landmarks turned {'+' if sign > 0 else '-'}{turn_deg:g} deg about {axis}",
+                        (s, Rd @ R, Rd @ (t - c) + c), None))
+    return out if turn_deg > 0 else []
 
 
 def _summary(name, fit, score, parts):
@@ -197,10 +214,18 @@ def fit_scan(model, scan_vertices, scan_faces, start=None, *, basis=None, prior_
         hyps.append(dict(name="landmarks", fit=sf, score=float(score), parts=parts))
         ok_start = plausible(sf)
     if search == "always" or (search == "auto" and not ok_start):
-        hyps += search_pose(ms, scan, search_params, params)
-        # ranked by score alone: it holds the prior (χ², log-scale); plausibility only
-        # decides whether to search (a strict χ² cut would drop a right but unusual face)
+        turned = [] if start is None else start_turns(ms, start[0], search_params.turn_deg)
+        hyps += search_pose(ms, scan, search_params, params, extra=turned)
+        # ranked by score: it holds the prior (χ², log-scale); plausibility only decides
+        # whether to search (a strict χ² cut would drop a right but unusual face). The
+        # landmark stage is evidence of its own: a search hypothesis wins over the landmark
+        # ones only by a margin (on 80% corrupted data a wrong place can score as well)
         hyps.sort(key=lambda h: h["score"])
+        lm = [h for h in hyps if h["name"].startswith("landmarks")]
+        if lm and not hyps[0]["name"].startswith("landmarks") and \
+                hyps[0]["score"] > (1.0 - LANDMARK_MARGIN) * lm[0]["score"]:
+            hyps.remove(lm[0])
+            hyps.insert(0, lm[0])
     if not hyps:
         raise ScanError("fit", "no_start", "no start pose: the landmark stage gave none and "
                         "the pose search is off")

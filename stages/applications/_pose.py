@@ -45,6 +45,8 @@ class PoseSearchParams:
                             scan to the noise and the model's error, ~0.5 mm; one placed
                             on the side of a head or a neck only loosely)
     distinct_mm : float     hypotheses whose posed mean faces differ by less (RMS) are one
+    turn_deg : float        a doubtful landmark start also tried turned by ± this about each
+                            axis (:func:`._fit.start_turns`; 0 = not)
     """
 
     n_anchors: int = 24
@@ -61,6 +63,7 @@ class PoseSearchParams:
     score_cap: float = 3.0
     rank_sigma_mm: float = 0.5
     distinct_mm: float = 8.0
+    turn_deg: float = 30.0
 
 
 def _farthest_points(points, k, seed=0):
