@@ -221,7 +221,8 @@ def test_neighbour_blending_and_affine_sample_options(ict, ref):
     v, f, truth = _front_scan(ict, ref, 14, [-5.0, 15.0, -8.0])
     errs = []
     for p in (LandmarkParams(), LandmarkParams(blend_sigma=0.0, affine_inner_fraction=-1.0),
-              LandmarkParams(blend_sigma=20.0, blend_self=3.0, affine_inner_fraction=0.5)):
+              LandmarkParams(blend_sigma=20.0, blend_self=3.0, affine_inner_fraction=0.5),
+              LandmarkParams(local_normal_weight=0.0, blend_sigma=7.0)):   # landmarks v9
         r = find_landmarks(v, f, ref, p)
         _check_result(r, ref)
         errs.append(np.median(np.linalg.norm(r.landmarks - truth, axis=1)[17:]))
@@ -230,6 +231,40 @@ def test_neighbour_blending_and_affine_sample_options(ict, ref):
         LandmarkParams(blend_sigma=-1.0)
     with pytest.raises(ValueError, match="blend_self"):
         LandmarkParams(blend_self=0.0)
+    with pytest.raises(ValueError, match="local_normal_weight"):
+        LandmarkParams(local_normal_weight=-1.0)
+
+
+def test_oriented_correspondences_pair_points_of_the_same_orientation():
+    """The local stage's oriented matching (local_normal_weight kappa): on a cylinder of
+    radius 10 mm, a point on the surface at 0 degrees carrying the normal of the 20-degree
+    line pairs with the nearest vertex in space when kappa is 0 (stages.icp.match) and
+    with a vertex of its own orientation (within 5 degrees) when kappa is large; a point
+    beyond local_max_distance, or whose normal is more than max_angle off, is rejected."""
+    from stages.landmarks._local import _oriented_match, _oriented_tree
+
+    ang = np.deg2rad(np.arange(-60.0, 61.0, 2.5))
+    ys = np.arange(-10.0, 10.1, 2.5)
+    A, Y = np.meshgrid(ang, ys, indexing="ij")
+    v = np.stack([10 * np.sin(A), Y, 10 * np.cos(A)], -1).reshape(-1, 3)
+    nrm = v * [1.0, 0.0, 1.0] / 10.0
+    na, ny = len(ang), len(ys)
+    idx = np.arange(na * ny).reshape(na, ny)
+    q = np.c_[idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()]
+    r = np.c_[idx[:-1, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()]
+    target = icp.build_target(v, np.r_[q, r], normals=nrm)
+    t20 = np.deg2rad(20.0)
+    pts = np.array([[0.0, 0.0, 10.0], [0.0, 0.0, 25.0], [0.0, 0.0, 10.0]])
+    pn = np.array([[np.sin(t20), 0.0, np.cos(t20)], [np.sin(t20), 0.0, np.cos(t20)],
+                   [0.0, 1.0, 0.0]])
+    m0 = icp.match(target, pts[:1], pn[:1], k_median=np.inf, max_angle_deg=45.0)
+    assert m0.inlier[0] and abs(target.normals[m0.index[0]][0]) < 1e-9     # 0 degrees
+    p = LandmarkParams(local_normal_weight=30.0, local_max_distance=10.0, max_angle=45.0)
+    m = _oriented_match(target, _oriented_tree(target, p.local_normal_weight), pts, pn, p)
+    got = np.rad2deg(np.arctan2(*target.normals[m.index[0], [0, 2]]))
+    assert m.inlier[0] and abs(got - 20.0) <= 5.0, got
+    assert abs(m.residual[0]) < 1.0 and m.distance[0] > 1.0
+    assert not m.inlier[1] and not m.inlier[2]     # 15 mm off; normal 90 degrees off
     with pytest.raises(ValueError, match="affine_points"):
         LandmarkParams(affine_points=0)
 

@@ -30,7 +30,7 @@ from ._start import best_per_group, rank_starts, scan_frame, scan_side_test, sta
 
 __all__ = ["find_landmarks", "LandmarkParams", "LandmarkResult", "VERSION", "STAGE"]
 
-VERSION = "9"
+VERSION = "10"
 
 
 def find_landmarks(vertices, faces, reference, params=LandmarkParams()):

@@ -103,15 +103,20 @@ def local_stage(T_r, G, target, rv, rn, reference, S, p):
             _, frac_start = _truncated_residual(icp.match(target, x, xn, **lopts), grp, L,
                                                 p.residual_cap)
             lam = lam / np.maximum(frac_start, 0.1) ** p.coverage_power
-        Tn, m, it = icp.grouped_affine_icp(
-            x, xn, target, grp, L, centres=c_now, radius=radius,
-            regularization=lam, point_weight=p.local_point_weight,
-            n_iter=p.local_iterations, tol=p.tol, **lopts)
+        if p.local_normal_weight > 0:
+            Tn, m, it = _oriented_affine_icp(x, xn, target, grp, L, c_now, radius, lam, p)
+        else:
+            Tn, m, it = icp.grouped_affine_icp(
+                x, xn, target, grp, L, centres=c_now, radius=radius,
+                regularization=lam, point_weight=p.local_point_weight,
+                n_iter=p.local_iterations, tol=p.tol, **lopts)
         Tl = Tn @ Tl
         it_local += it
-    # last patches at their base transform
+    # last patches at their base transform and at the local fit, matched in space
     xb0, xbn0 = _move_patches(base, grp, x0, xn0)
     m0 = icp.match(target, xb0, xbn0, **lopts)
+    if p.local_normal_weight > 0:
+        m = icp.match(target, *_move_patches(Tn, grp, x, xn), **lopts)
     res0, frac0 = _truncated_residual(m0, grp, L, p.residual_cap)
     res1, frac1 = _truncated_residual(m, grp, L, p.residual_cap)
     q_glob = np.einsum("lij,lj->li", base[:, :3, :3], centres) + base[:, :3, 3]
@@ -125,6 +130,67 @@ def local_stage(T_r, G, target, rv, rn, reference, S, p):
     return LocalFit(local=Tl, landmarks=q, residual=res, inlier_fraction=frac_l, used=use,
                     n_iterations=it_local, groups=grp, points=x0, normals=xn0,
                     centres=centres, residual_start=res0, inlier_fraction_start=frac0)
+
+
+def _oriented_affine_icp(x, xn, target, groups, L, centres, radius, lam, p):
+    """The local stage's batched affine ICP (:func:`stages.icp.grouped_affine_icp`)
+    with *oriented* correspondences: each patch point (k, 3), with its unit normal,
+    is paired with the scan vertex nearest in (position, kappa * normal) space,
+    kappa = ``local_normal_weight`` mm, instead of the nearest in space. On curved
+    parts (lids, brow ridge, lips, nose wings) a point then pairs with scan points of
+    the same orientation, which pins the patch along the surface where plain
+    nearest vertices let it slide (Rusinkiewicz & Levoy 2001, normal
+    compatibility). The same rejections as :func:`stages.icp.match` (distance in
+    space, normal angle, scan boundary); point-to-plane affine solves with
+    Tikhonov weight ``lam`` towards the start (:func:`stages.icp.solve_affine`).
+    Returns (T (L, 4, 4), Matches at T, iterations)."""
+    tree = _oriented_tree(target, p.local_normal_weight)
+    T = np.tile(np.eye(4), (L, 1, 1))
+    y, yn = x, xn
+    m = _oriented_match(target, tree, y, yn, p)
+    it = 0
+    for it in range(1, p.local_iterations + 1):
+        j = np.where(m.inlier, m.index, 0)
+        Tn = icp.solve_affine(x, target.vertices[j], target.normals[j], m.inlier.astype(float),
+                              groups=groups, n_groups=L, centres=centres, radius=radius,
+                              regularization=lam, point_weight=p.local_point_weight)
+        y_new, yn = _move_patches(Tn, groups, x, xn)
+        step = np.abs(y_new - y).max() if len(x) else 0.0
+        T, y = Tn, y_new
+        m = _oriented_match(target, tree, y, yn, p)
+        if step < p.tol:
+            break
+    return T, m, it
+
+
+def _oriented_tree(target, kappa):
+    """k-d tree (scipy cKDTree) of the scan's vertices and scaled unit normals, (n, 6)."""
+    return cKDTree(np.concatenate([target.vertices, kappa * target.normals], axis=1))
+
+
+def _oriented_match(target, tree, points, normals, p):
+    """:class:`stages.icp.Matches` of points (k, 3) with unit normals (k, 3) to the scan
+    vertex nearest in (position, ``local_normal_weight`` * normal); rejected: farther
+    than ``local_max_distance`` in space, normals more than ``max_angle`` apart, a scan
+    boundary vertex, and (``local_k_median`` > 0) beyond that multiple of the median
+    distance."""
+    kappa = p.local_normal_weight
+    pts = np.asarray(points, float)
+    nrm = np.asarray(normals, float)
+    ub = float(np.hypot(p.local_max_distance, 2.0 * kappa))
+    d6, j = tree.query(np.concatenate([pts, kappa * nrm], axis=1), k=1,
+                       distance_upper_bound=ub)
+    found = np.isfinite(d6)
+    jj = np.where(found, j, 0)
+    d = np.where(found, np.linalg.norm(pts - target.vertices[jj], axis=1), np.inf)
+    tn = target.normals[jj]
+    ok = found & ~target.boundary[jj] & (d <= p.local_max_distance)
+    ok &= np.einsum("ij,ij->i", nrm, tn) >= np.cos(np.deg2rad(p.max_angle))
+    if p.local_k_median > 0 and ok.any():
+        ok &= d <= max(p.local_k_median * float(np.median(d[ok])), p.min_cutoff)
+    res = np.einsum("ij,ij->i", pts - target.vertices[jj], tn)
+    res[~found] = np.inf
+    return icp.Matches(np.where(found, j, len(target.vertices)), d, ok, res)
 
 
 def blend(loc, target, reference, geodesic, p):

@@ -166,6 +166,12 @@ class LandmarkParams(StageParams):
         (see :func:`stages.icp.solve_affine`; dimensionless).
     local_point_weight : float
         Weight of a point-to-point term in the local stage (0 = point-to-plane only).
+    local_normal_weight : float
+        Weight kappa of the normals in the local stage's correspondence search: a
+        patch point pairs with the scan vertex nearest in (position, kappa x unit
+        normal), so that on curved parts (lids, brow ridge, lips) it pairs with scan
+        points of the same orientation and the patch slides less along the surface
+        (mm per unit of normal difference; 0 = the nearest vertex in space).
     local_max_distance : float
         Farthest match accepted in the local stage (mm).
     local_k_median : float
@@ -296,6 +302,7 @@ class LandmarkParams(StageParams):
     local_iterations: int = 6
     local_regularization: float = 0.005
     local_point_weight: float = 0.0
+    local_normal_weight: float = 3.0
     local_max_distance: float = 10.0
     local_k_median: float = 0.0
     local_max_shift: float = 15.0
@@ -312,7 +319,7 @@ class LandmarkParams(StageParams):
     restart_best: bool = False
     doubt_score: float = 0.3
     wide_restarts: int = 4
-    blend_sigma: float = 7.0
+    blend_sigma: float = 10.0
     patch_metric: str = "geodesic"
     jaw_base: str = "rigid"
     blend_self: float = 1.0
@@ -354,7 +361,8 @@ class LandmarkParams(StageParams):
             if isinstance(val, bool) or int(val) != val or not 0 <= val <= 1000:
                 raise ValueError(f"LandmarkParams.{name} must be an integer in [0, 1000], "
                                  f"got {val!r}")
-        for name in ("local_regularization", "local_point_weight", "affine_regularization",
+        for name in ("local_regularization", "local_point_weight", "local_normal_weight",
+                     "affine_regularization",
                      "affine_point_weight", "local_k_median", "init_eps", "refine_eps"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"LandmarkParams.{name} must be >= 0")
