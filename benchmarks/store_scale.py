@@ -114,6 +114,32 @@ def _copy_tree(src, dst, fix=None, tree=None):
             fh.write(data)
 
 
+def file_cache(path):
+    """The file cache entry of a scan file (its mtime is older than the racy window now)."""
+    from pipeline import fingerprint as fp
+
+    digest, entry = fp.cached_file_hash(path)
+    assert entry is not None, path
+    return entry
+
+
+def add_file_cache(store, scans):
+    """Give every scan of a fabricated store the file cache entry of its file."""
+    cache = {}
+    for sid in sorted(os.listdir(os.path.join(store, "scans"))):
+        p = os.path.join(store, "scans", sid, "zarr.json")
+        if not os.path.isfile(p):
+            continue
+        doc = json.load(open(p))
+        a = doc.setdefault("attributes", {})
+        src = os.path.realpath(os.path.join(scans, f"{sid}.ply"))
+        ino = os.stat(src).st_ino
+        if ino not in cache:
+            cache[ino] = file_cache(src)
+        a["file_cache"] = cache[ino]
+        json.dump(doc, open(p, "w"))
+
+
 def fabricate(src, work, n):
     """(catalog, store, scans folder) of a fabricated store of ``n`` scans."""
     from pipeline import store as st
@@ -141,6 +167,7 @@ def fabricate(src, work, n):
     flag = next(iter(REASONS))
     src_path = {k: st.scan_attrs(sroot, k)["source"] for k in sources}
     src_lm = {k: st.stage_attrs(sroot, k, "landmarks")["fingerprint"] for k in sources}
+    src_cache = {k: file_cache(p) for k, p in src_path.items()}
     trees = {k: _tree(os.path.join(sstore, "scans", k)) for k in sources}
     t0 = time.perf_counter()
     failed = []
@@ -154,6 +181,7 @@ def fabricate(src, work, n):
             if rel == "zarr.json":
                 a = doc.setdefault("attributes", {})
                 a["source"] = path
+                a["file_cache"] = src_cache[k]   # a hard link: the same stat key and hash
                 if fail:
                     lm = src_lm[k]
                     a["failure"] = dict(stage="landmarks", task="landmarks",
@@ -306,7 +334,8 @@ def blob_reads(root, index, repeat=3):
     return out
 
 
-def measure(cat, store_url, scans, n, backend, env=None, full=True, count=None):
+def measure(cat, store_url, scans, n, backend, env=None, full=True, count=None,
+            touch="x00003"):
     """The figures of one (backend, N); ``full=False`` (S3 at 10,000: moto answers
     some 30 requests/s on this machine, so the ~11 requests per scan of an index
     rebuild and the ~6 per registered scan of drawing the report would take an hour):
@@ -334,7 +363,7 @@ def measure(cat, store_url, scans, n, backend, env=None, full=True, count=None):
     r["index_load"] = time.perf_counter() - t0
     r["blob_read"] = blob_reads(root, idx)
     if not full:
-        f = os.path.join(scans, "x00003.ply")
+        f = os.path.join(scans, f"{touch}.ply")
         s = os.stat(f)
         os.utime(f, ns=(s.st_atime_ns, s.st_mtime_ns + 10 ** 9))
         r["touched"], _ = timed(MFM + ["build", cat, "-q"] + opts, env)
@@ -402,7 +431,7 @@ def main():
                 s3.call("count")
                 r = measure(s3cat, url, scans, n, f"s3+{args.latency_ms:g}ms",
                             dict(os.environ, **s3.env), full,
-                            count=lambda: s3.call("count")["requests"])
+                            count=lambda: s3.call("count")["requests"], touch="x00005")
                 r["requests"] = s3.call("count")["requests"]
                 rows.append(r)
                 print(json.dumps(r), flush=True)
