@@ -90,6 +90,7 @@ stages:
     local_iterations: 6
     local_regularization: 0.005
     local_point_weight: 0.0
+    local_normal_weight: 3.0    # local matches: nearest in (position, 3 mm x normal); 0 = in space
     local_max_distance: 10.0
     local_k_median: 0.0
     local_max_shift: 15.0
@@ -107,7 +108,7 @@ stages:
     doubt_score: 0.3         # first fit doubted below this two-sided score: every start ranked,
                              # wide_restarts more fitted, the best two-sided fit kept
     wide_restarts: 4
-    blend_sigma: 7.0
+    blend_sigma: 10.0
     patch_metric: "geodesic"
     jaw_base: "rigid"
     blend_self: 1.0
