@@ -3,6 +3,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from stages.mesh import vertex_normals
+
 
 @dataclass(frozen=True, eq=False)
 class Reference:
@@ -135,29 +137,6 @@ def with_surface_landmarks(reference, triangles, barycentric):
                      normals=reference.normals, landmarks=nearest,
                      landmark_names=reference.landmark_names, extras=reference.extras,
                      landmark_triangles=tri, landmark_barycentric=bary)
-
-
-def vertex_normals(vertices, faces):
-    """Area-weighted unit vertex normals (right-hand rule on the triangle winding).
-
-    Parameters
-    ----------
-    vertices : (V, 3) float
-    faces : (F, 3) int
-
-    Returns
-    -------
-    normals : (V, 3) float
-        Unit length; a vertex in no (non-degenerate) triangle gets (0, 0, 0).
-    """
-    X = np.asarray(vertices, np.float64)
-    F = np.asarray(faces, np.int64)
-    fn = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])   # 2 x area x unit normal
-    n = np.zeros_like(X)
-    for k in range(3):
-        np.add.at(n, F[:, k], fn)
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
-    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
 
 
 def geodesic_from_points(vertices, faces, sources, limit=np.inf):
