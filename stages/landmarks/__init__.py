@@ -16,7 +16,8 @@ The reference (with landmarks p_1..p_68) is moved onto the cleaned scan by
 
 Then ``q_i = T_a,i · T_a · T_r · p_i``. Correspondences (reference -> scan
 nearest vertex) are point-to-plane with distance (multiple of the median),
-normal-angle and scan-boundary rejection (:mod:`stages.icp`). The parameters are
+normal-angle and scan-boundary rejection (:mod:`stages.icp`); in the local stage
+the nearest in (position, ``local_normal_weight`` x normal). The parameters are
 documented field by field in :class:`LandmarkParams`.
 """
 import numpy as np

@@ -6,7 +6,10 @@ reference surface (an upper-lip or upper-lid patch does not reach across the
 opening to the lower one, and the blending does not pull lips or lids
 together). Each starts from ``T_a T_r`` (the jawline patches from ``T_r``: the
 affine, fitted on the inner face, extrapolates badly out there; ``jaw_base``),
-Tikhonov-regularised towards the global transform, all 68 solved at once; a
+Tikhonov-regularised towards the global transform, all 68 solved at once, each
+patch point paired with the scan vertex nearest in (position, kappa x normal)
+(``local_normal_weight``: oriented correspondences, which slide less along the
+surface than the nearest vertex in space); a
 local result whose patch residual is worse than the global one is rejected
 (identity kept). Then each landmark's affine is blended with its neighbours' by
 patch support (``blend_sigma``), so landmarks in holes or on smooth areas follow
