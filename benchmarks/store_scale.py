@@ -399,6 +399,8 @@ def main():
     ap.add_argument("--source", type=int, default=4)
     ap.add_argument("--s3", action="store_true")
     ap.add_argument("--no-local", action="store_true")
+    ap.add_argument("--light", action="store_true",
+                    help="locally too, the light measure (no report, no changed scan)")
     ap.add_argument("--latency-ms", type=float, default=10.0)
     ap.add_argument("--s3-full-max", type=int, default=1000,
                     help="above this N, the light S3 measure (see measure())")
@@ -441,7 +443,7 @@ def main():
                 shutil.rmtree(os.path.dirname(cat))
                 cat, store, scans = fabricate(src, args.work, n)
         if not args.no_local:
-            r = measure(cat, store, scans, n, "local")
+            r = measure(cat, store, scans, n, "local", full=not args.light)
             rows.append(r)
             print(json.dumps(r), flush=True)
     cols = ("backend", "n", "first", "noop", "status", "status_catalog", "index_load", "index_rebuild", "report",
