@@ -105,17 +105,13 @@ def command(mesh, landmarks, out, units, png, force):
     `mfm build --reference REF.npz` (or `reference: REF.npz` in the catalog) and
     `mfm register --reference REF.npz`; the store records it and fit, repair, sample,
     evaluate and report then work on its topology (`mfm animate` needs the ICT one)."""
-    from stages.errors import InputError
     from stages.regions import regions_from_reference
 
     ref, prov, up_to_date = prepare(mesh, landmarks, out, units=units, force=force)
     regions = regions_from_reference(ref)
     if png:
         from pipeline.cmd_regions import draw_regions
-        try:
-            draw_regions(ref, regions, png)
-        except OSError as exc:
-            raise InputError(f"cannot write {png}: {exc.strerror or exc}")
+        draw_regions(ref, regions, png)
     if up_to_date:
         click.echo(f"mfm reference: {out} is up to date (same mesh and landmarks)"
                    + (f"; wrote {png}" if png else ""))

@@ -9,7 +9,8 @@ PALETTE = {"eyes": (0.12, 0.47, 0.71), "nose": (1.0, 0.5, 0.05), "mouth": (0.84,
 
 def draw_regions(reference, regions, path):
     """Write a PNG: frontal and side views coloured by the blended region colours, and
-    the overlap bands (number of regions with weight > 0 per vertex)."""
+    the overlap bands (number of regions with weight > 0 per vertex). A path that cannot
+    be written raises InputError."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -48,8 +49,12 @@ def draw_regions(reference, regions, path):
                    loc="lower left", fontsize=8)
     fig.suptitle("mfm regions: blend weights on the reference (colours mixed by weight)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        fig.savefig(path, dpi=110)
+    except OSError as exc:
+        raise InputError(f"cannot write {path}: {exc.strerror or exc}")
+    finally:
+        plt.close(fig)
 
 
 @click.command(name="regions")
@@ -77,10 +82,7 @@ def command(png, as_json, reference, store):
                    "blend": int(((w > 0) & (w < 0.999)).sum())}
     overlap = int(((regions.weights > 0).sum(axis=1) > 1).sum())
     if png:
-        try:
-            draw_regions(ref, regions, png)
-        except OSError as exc:
-            raise InputError(f"cannot write {png}: {exc.strerror or exc}")
+        draw_regions(ref, regions, png)
     if as_json:
         click.echo(json.dumps({"regions": rows, "overlap_vertices": overlap,
                                "n_vertices": int(ref.n_vertices), "png": png}, indent=2))
