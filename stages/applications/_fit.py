@@ -134,6 +134,8 @@ def start_turns(ms, pose, turn_deg):
     """Starts (name, (s, R, t), None) near a doubtful landmark pose (s, R, t): the posed mean
     face turned by ±``turn_deg`` about each axis of the scan's frame through its centroid
     (a landmark stage misled by a piece of a face is often a turn of the head away)."""
+    if turn_deg <= 0:
+        return []
     s, R, t = pose
     c = s * ms.mean.mean(0) @ R.T + t
     out = []
@@ -142,7 +144,7 @@ def start_turns(ms, pose, turn_deg):
             Rd = rotation_from_vector(np.eye(3)[k] * sign * np.radians(turn_deg))
             out.append((f"landmarks turned {'+' if sign > 0 else '-'}{turn_deg:g} deg about {axis}",
                         (s, Rd @ R, Rd @ (t - c) + c), None))
-    return out if turn_deg > 0 else []
+    return out
 
 
 def _summary(name, fit, score, parts):

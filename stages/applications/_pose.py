@@ -1,12 +1,12 @@
 """Pose of the model on a scan from a piece of a face (DESIGN.md §2.7 fit, item 3 of
 issue 13): hypotheses, each refined by the surface fit and ranked.
 
-Where the landmark stage fails or gives an implausible pose (scale, χ², loose fit), the pose is
-searched with the model's mean face: the scan (or the piece of a face it holds) is
-matched against patches of the mean face around anchors spread over it — the
-scan's vector-area normal onto the patch's mean normal (the outward one when the
-scan's winding is known, :func:`._surface.outward_orientation`, else both), rolls about it, centroid onto the patch centroid, at
-the model's size — every hypothesis is scored by a truncated point-to-plane residual
+Where the landmark stage fails or gives an implausible pose (scale, χ², loose fit),
+the pose is searched with the model's mean face: the scan (or the piece of a face it
+holds) is matched against patches of the mean face around anchors spread over it —
+the scan's vector-area normal onto the patch's mean normal (the outward one when the
+scan's winding is known, :func:`._surface.outward_orientation`, else both), rolls
+about it, centroid onto the patch centroid, at the model's size — every hypothesis is scored by a truncated point-to-plane residual
 of the scan points against the mean face, the best are polished by a few rigid
 point-to-plane ICP steps and refined by :func:`._surface.surface_fit`, and the
 results are ranked by :func:`hypothesis_score`: robust residual of the scan and prior
@@ -216,8 +216,8 @@ def search_pose(ms, scan, params=PoseSearchParams(), fit_params=SurfaceFitParams
     e = e.reshape(len(cands), -1).mean(1)
     best = np.argsort(e)[:params.n_polish]
     polished = []
+    nsub = sn[sub] if scan.oriented else None
     for h in best:
-        nsub = sn[sub] if scan.oriented else None
         R, t = _polish(tree, mn, ms.border, sv[sub], Rs[h], ts[h], params.polish_iterations, 15.0,
                        nsub)
         x = sv[sub] @ R.T + t

@@ -296,7 +296,7 @@ def _linearize(ms, scan, A3, pose, z, model_ids, scan_ids, capture, params, shap
     ids = np.r_[ia, kb]
     nrm = np.r_[na, nb]
     r = np.einsum("ij,ij->i", nrm, q[ids] - np.r_[pa, pb])
-    out = dict(q=q, nq=nq, ia=ia, kb=kb, ids=ids, r=r, foot_a=pa, na=na)
+    out = dict(q=q, nq=nq, ia=ia, kb=kb, ids=ids, r=r, na=na)
     if len(r) < 12:
         return out
     sigma, rho, pi = robust_scale(r, max(capture, params.outlier_range_mm), params.min_sigma_mm)
@@ -378,7 +378,10 @@ def _finish(ms, scan, pose, z, params, scan_ids, cost, history):
     lin = _linearize(ms, scan, ms.A.reshape(V, 3, m), pose, z, np.arange(V), scan_ids, cap,
                      params, False)
     q, nq, ia, kb, r = lin["q"], lin["nq"], lin["ia"], lin["kb"], lin["r"]
-    sigma, rho, pi = robust_scale(r, max(cap, params.outlier_range_mm), params.min_sigma_mm)
+    if "rho" in lin:            # the linearization's own robust scale of these residuals
+        sigma, rho, pi = lin["sigma"], lin["rho"], lin["pi"]
+    else:
+        sigma, rho, pi = robust_scale(r, max(cap, params.outlier_range_mm), params.min_sigma_mm)
     ra = r[:len(ia)]
     inl = rho[:len(ia)] > 0.5
     measured = np.zeros(V, bool)
