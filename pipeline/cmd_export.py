@@ -1,4 +1,20 @@
-"""``mfm export``: registered faces or the model out of a build's store."""
+"""``mfm export``: registered faces or the model out of a build's store.
+
+``--what registered`` writes ``<scan_id>.npz`` per finished scan with the keys of
+``mfm register``'s ``registration.npz`` (mm, scan frame). ``triangle`` +
+``barycentric`` locate each valid registered vertex on a mesh, which depends on how
+the scan was cleaned:
+
+- a scan of at most ``cleanup.max_vertices`` vertices: the cleaned scan (the store's
+  ``cleanup/vertices``/``faces``), ``triangle`` -1 exactly where ``valid`` is False;
+- a scan above it (cleaned as its working copy, ``stages.workcopy``): the scan *file*
+  as read (its faces in file order). A valid vertex whose point was not found on the
+  full-resolution scan within ``cleanup.scan_tolerance_mm`` keeps the working copy's
+  position in ``registered`` and has ``triangle`` -1, ``barycentric`` 0; such an npz
+  has three more keys: ``on_scan`` (V,) bool (``triangle`` >= 0), and
+  ``work_triangle`` (V,) / ``work_barycentric`` (V,3), the hit on the cleaned working
+  copy (``cleanup/faces``; -1 where not valid).
+"""
 import os
 
 import click
@@ -12,33 +28,64 @@ from .scheduler import Progress
 from .status import scan_table
 from .store import read_stage, stage_attrs
 
-
-def registration_from_store(root, scan_id):
-    """The scan's :class:`stages.register.Registration` rebuilt from its store arrays."""
+def _from_store(root, scan_id):
     c, ca = read_stage(root, scan_id, "cleanup", ["vertices", "faces"])
     lm, la = read_stage(root, scan_id, "landmarks")
     r, ra = read_stage(root, scan_id, "resample")
     secs = {s: float(a.get("seconds", np.nan)) for s, a in
             (("cleanup", ca), ("landmarks", la), ("resample", ra))}
     secs["warp"] = float((stage_attrs(root, scan_id, "warp") or {}).get("seconds", np.nan))
-    return Registration(
-        registered=r["registered"], valid=r["valid"], triangle=r["triangle"],
-        barycentric=r["barycentric"], distance=r["distance"], landmarks=lm["landmarks"],
+    work = "work_triangle" in r          # working copy: resample/triangle is into the file
+    reg = Registration(
+        registered=r["registered"], valid=r["valid"],
+        triangle=r["work_triangle"] if work else r["triangle"],
+        barycentric=r["work_barycentric"] if work else r["barycentric"],
+        distance=r["distance"], landmarks=lm["landmarks"],
         landmark_residual=lm["residual"], landmark_confidence=lm["confidence"],
         rigid=lm["rigid"], affine=lm["affine"], local=lm["local"],
         cleaned_vertices=c["vertices"], cleaned_faces=c["faces"],
         removed=dict(ca.get("removed") or {}), timings={s: secs[s] for s in STAGES})
+    return reg, r
+
+
+def registration_from_store(root, scan_id):
+    """The scan's :class:`stages.register.Registration` rebuilt from its store arrays.
+
+    Its ``triangle``/``barycentric`` index ``cleaned_faces`` (the store's
+    ``cleanup/faces``; -1 where not valid) for every scan: for a working-copy scan
+    they are the working copy's hit (``resample/work_triangle``), while
+    ``registered`` is that point moved onto the full-resolution scan (within
+    ``cleanup.scan_tolerance_mm``); the triangle in the scan file's faces is
+    :func:`registered_arrays`' ``triangle``."""
+    return _from_store(root, scan_id)[0]
+
+
+def registered_arrays(root, scan_id):
+    """The arrays of ``<scan_id>.npz`` (module docstring): the Registration's
+    :meth:`~stages.register.Registration.arrays`; for a working-copy scan
+    ``triangle``/``barycentric`` into the scan file's faces (the store's
+    ``resample/triangle``: -1 / 0 where ``on_scan`` is False) and ``on_scan``,
+    ``work_triangle``, ``work_barycentric``."""
+    reg, r = _from_store(root, scan_id)
+    arrays = reg.arrays()
+    if "work_triangle" in r:
+        arrays.update(triangle=np.asarray(r["triangle"], np.int64),
+                      barycentric=np.asarray(r["barycentric"], np.float64),
+                      on_scan=np.asarray(r["on_scan"], bool),
+                      work_triangle=np.asarray(reg.triangle, np.int64),
+                      work_barycentric=np.asarray(reg.barycentric, np.float64))
+    return arrays
 
 
 def export_registered(root, out, progress=None):
-    """Write ``<out>/<scan_id>.npz`` (the keys of ``mfm register``'s registration.npz)
-    for every finished (ok or flagged) scan; returns the ids written."""
+    """Write ``<out>/<scan_id>.npz`` (:func:`registered_arrays`) for every finished
+    (ok or flagged) scan; returns the ids written."""
     table = scan_table(root)
     ids = table.loc[table["status"].isin(["ok", "flagged"]), "scan_id"].tolist()
     os.makedirs(out, exist_ok=True)
     bar = Progress(len(ids), label="mfm export", enabled=progress, unit="scan")
     for sid in ids:
-        arrays = registration_from_store(root, sid).arrays()
+        arrays = registered_arrays(root, sid)
         tmp = os.path.join(out, f".{sid}.{os.getpid()}.npz")
         np.savez_compressed(tmp, **arrays)
         os.replace(tmp, os.path.join(out, f"{sid}.npz"))
@@ -56,7 +103,17 @@ def export_registered(root, out, progress=None):
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False),
               help="Output folder (created).")
 def command(catalog, store, what, out):
-    """Export registered faces or the model from the build of CATALOG."""
+    """Export registered faces or the model from the build of CATALOG.
+
+    \b
+    --what registered: OUT/<scan_id>.npz, the keys of `mfm register`'s
+    registration.npz (mm, scan frame). triangle + barycentric index the
+    cleaned scan's faces (store cleanup/faces; -1 = not valid), except for a
+    scan above cleanup.max_vertices (cleaned as its working copy): there they
+    index the scan FILE's faces, and a valid vertex not found on the file within
+    cleanup.scan_tolerance_mm has triangle -1 (its `registered` is the working
+    copy's point); its npz adds on_scan (V,) bool and work_triangle /
+    work_barycentric into cleanup/faces."""
     _, root = open_from(catalog, store)
     if what == "registered":
         ids = export_registered(root, out)
