@@ -1,4 +1,5 @@
-"""Nearest-neighbour queries on 3D points: the k-d tree of the ICP and the resampling.
+"""Nearest-neighbour queries on 3D points (and the landmark stage's 6-D oriented points):
+the k-d tree of the ICP and the resampling.
 
 A thin wrapper over pykdtree's ``KDTree`` with scipy's ``cKDTree.query``
 conventions (float64 distances, int64 indices, ``len(points)`` and ``inf``
@@ -14,18 +15,18 @@ __all__ = ["KDTree"]
 
 
 class KDTree:
-    """k-d tree over ``points`` (n, 3) float.
+    """k-d tree over ``points`` (n, 3) float, or (n, ``dim``) with ``dim`` given.
 
     Attributes
     ----------
-    data : (n, 3) float64, the indexed points (not copied when already float64
+    data : (n, dim) float64, the indexed points (not copied when already float64
         and C-contiguous)
     """
 
-    def __init__(self, points):
+    def __init__(self, points, dim=3):
         pts = np.ascontiguousarray(points, dtype=np.float64)
-        if pts.ndim != 2 or pts.shape[1] != 3:
-            raise ValueError(f"points must have shape (n, 3), got {pts.shape}")
+        if pts.ndim != 2 or pts.shape[1] != dim:
+            raise ValueError(f"points must have shape (n, {dim}), got {pts.shape}")
         if len(pts) == 0:
             raise ValueError("cannot index zero points")
         self.data = pts
@@ -35,7 +36,7 @@ class KDTree:
         return len(self.data)
 
     def query(self, points, k=1, distance_upper_bound=np.inf, eps=0.0):
-        """The ``k`` nearest indexed points of each of ``points`` (q, 3).
+        """The ``k`` nearest indexed points of each of ``points`` (q, dim).
 
         ``eps`` > 0: approximate, each returned point is within (1 + eps) times the
         distance of the true nearest one (faster).
@@ -45,7 +46,7 @@ class KDTree:
         distance : (q,) or (q, k) float, mm (``inf`` if none within the bound)
         index : (q,) or (q, k) int64 (``len(self)`` if none)
         """
-        q = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        q = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, self.data.shape[1])
         if len(q) == 0:
             shape = (0,) if k == 1 else (0, k)
             return np.zeros(shape), np.zeros(shape, np.int64)

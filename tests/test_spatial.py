@@ -34,6 +34,22 @@ def test_kdtree_matches_brute_force_with_bound_and_k():
         KDTree(np.zeros((5, 2)))
 
 
+def test_kdtree_in_six_dimensions_matches_brute_force():
+    """The landmark stage's oriented points (position, kappa x normal): (n, 6)."""
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-50, 50, (1500, 6))
+    q = rng.uniform(-60, 60, (300, 6))
+    d_all = np.linalg.norm(q[:, None] - pts[None], axis=2)
+    tree = KDTree(pts, dim=6)
+    d, i = tree.query(q, distance_upper_bound=30.0)
+    far = d_all.min(1) > 30.0
+    assert far.any() and (~far).any()
+    assert np.array_equal(i[~far], d_all.argmin(1)[~far]) and (i[far] == len(pts)).all()
+    assert np.allclose(d[~far], d_all.min(1)[~far]) and np.isinf(d[far]).all()
+    with pytest.raises(ValueError, match=r"\(n, 6\)"):
+        KDTree(pts[:, :3], dim=6)
+
+
 def test_ray_scene_first_hits_match_exact_intersection():
     rng = np.random.default_rng(1)
     # a wavy height field of triangles, rays from above and below, any direction

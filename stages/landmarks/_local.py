@@ -21,6 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from stages import icp
+from stages.nearest import KDTree
 
 
 @dataclass(frozen=True, eq=False)
@@ -167,8 +168,10 @@ def _oriented_affine_icp(x, xn, target, groups, L, centres, radius, lam, p):
 
 
 def _oriented_tree(target, kappa):
-    """k-d tree (scipy cKDTree) of the scan's vertices and scaled unit normals, (n, 6)."""
-    return cKDTree(np.concatenate([target.vertices, kappa * target.normals], axis=1))
+    """k-d tree (:mod:`stages.nearest`, pykdtree: the same nearest points as scipy's
+    cKDTree at ~0.6 of its time here) of the scan's vertices and scaled unit normals,
+    (n, 6)."""
+    return KDTree(np.concatenate([target.vertices, kappa * target.normals], axis=1), dim=6)
 
 
 def _oriented_match(target, tree, points, normals, p):
