@@ -18,6 +18,7 @@ from stages.nearest import KDTree
 __all__ = ["point_to_surface", "sample_surface", "surface_error", "closest_on_triangles"]
 
 _K = 8   # candidate triangles per point and class (nearest centroids) in the first round
+_FLAT = 1e-12   # |ab x ac|^2 <= _FLAT * longest edge^4: a flat triangle (height <= 1e-6 edge)
 
 
 def _check_mesh(vertices, faces):
@@ -41,6 +42,12 @@ def closest_on_triangles(points, a, b, c):
     """Closest point of each triangle (a, b, c) to its point (Ericson, *Real-Time
     Collision Detection* §5.1.5: Voronoi regions of the corners, edges and face).
 
+    A *flat* triangle — twice its area at most 1e-6 times its longest edge squared
+    (``_FLAT``: height <= 1e-6 of the longest edge; coincident or collinear corners,
+    as where registered vertices meet at a hole rim) — is taken as its three edge
+    segments: there Ericson's region tests compare rounding noise and the face term
+    divides by a zero area, so they may pick a wrong region or give inf - inf.
+
     Parameters
     ----------
     points, a, b, c : (..., 3) float
@@ -49,38 +56,46 @@ def closest_on_triangles(points, a, b, c):
     Returns
     -------
     (..., 3) float64
-        The closest point on each triangle (a degenerate triangle: on its
-        longest edge's segment or its point).
+        The closest point on each triangle (a flat triangle: the nearest point of
+        its edge segments, at most 1e-6 of its longest edge from the exact one).
     """
     p = np.asarray(points, np.float64)
     a, b, c = (np.asarray(x, np.float64) for x in (a, b, c))
     ab, ac, ap, bp, cp = b - a, c - a, p - a, p - b, p - c
+    shape = np.broadcast_shapes(p.shape, a.shape, b.shape, c.shape)[:-1]
+    n = np.stack([ab[..., 1] * ac[..., 2] - ab[..., 2] * ac[..., 1],
+                  ab[..., 2] * ac[..., 0] - ab[..., 0] * ac[..., 2],
+                  ab[..., 0] * ac[..., 1] - ab[..., 1] * ac[..., 0]], -1)
+    longest = np.maximum(np.maximum(_dot(ab, ab), _dot(ac, ac)), _dot(c - b, c - b))
+    flat = np.broadcast_to(_dot(n, n) <= _FLAT * longest * longest, shape)
     d1, d2 = _dot(ab, ap), _dot(ac, ap)
     d3, d4 = _dot(ab, bp), _dot(ac, bp)
     d5, d6 = _dot(ab, cp), _dot(ac, cp)
     va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
-    with np.errstate(divide="ignore", invalid="ignore"):
+    # flat triangles are done below (their values here are discarded: the errstate);
+    # the others have every edge > 1e-6 of the longest and a positive area term, so
+    # a non-finite value needs a point absurdly far (the fallback below, as before)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         v_ab = d1 / (d1 - d3)
         w_ac = d2 / (d2 - d6)
         w_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        den = 1.0 / (va + vb + vc)
+        den = np.where(flat, 0.0, 1.0 / np.where(flat, 1.0, va + vb + vc))
         v_in, w_in = vb * den, vc * den
-    shape = np.broadcast_shapes(p.shape, a.shape)[:-1]
-    out = a + ab * v_in[..., None] + ac * w_in[..., None]
-    # regions in Ericson's order: the first that holds wins (assigned last to first)
-    regions = (
-        (d1 <= 0) & (d2 <= 0), (d3 >= 0) & (d4 <= d3), (vc <= 0) & (d1 >= 0) & (d3 <= 0),
-        (d6 >= 0) & (d5 <= d6), (vb <= 0) & (d2 >= 0) & (d6 <= 0),
-        (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0))
-    points_of = (lambda: a, lambda: b, lambda: a + ab * v_ab[..., None], lambda: c,
-                 lambda: a + ac * w_ac[..., None], lambda: b + (c - b) * w_bc[..., None])
-    out = np.broadcast_to(out, shape + (3,)).copy()
-    for hold, at in zip(regions[::-1], points_of[::-1]):
-        hold = np.broadcast_to(hold, shape)
-        if hold.any():
-            out[hold] = np.broadcast_to(at(), shape + (3,))[hold]
-    bad = ~np.isfinite(out).all(-1)
-    if bad.any():       # degenerate triangle: the nearest of its corners and edge segments
+        out = a + ab * v_in[..., None] + ac * w_in[..., None]
+        # regions in Ericson's order: the first that holds wins (assigned last to first)
+        regions = (
+            (d1 <= 0) & (d2 <= 0), (d3 >= 0) & (d4 <= d3), (vc <= 0) & (d1 >= 0) & (d3 <= 0),
+            (d6 >= 0) & (d5 <= d6), (vb <= 0) & (d2 >= 0) & (d6 <= 0),
+            (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0))
+        points_of = (lambda: a, lambda: b, lambda: a + ab * v_ab[..., None], lambda: c,
+                     lambda: a + ac * w_ac[..., None], lambda: b + (c - b) * w_bc[..., None])
+        out = np.broadcast_to(out, shape + (3,)).copy()
+        for hold, at in zip(regions[::-1], points_of[::-1]):
+            hold = np.broadcast_to(hold, shape) & ~flat
+            if hold.any():
+                out[hold] = np.broadcast_to(at(), shape + (3,))[hold]
+    bad = flat | ~np.isfinite(out).all(-1)
+    if bad.any():       # flat triangle: the nearest of its corners and edge segments
         pb, ab_, bb, cb = (np.broadcast_to(x, shape + (3,))[bad] for x in (p, a, b, c))
         cands = []
         for u, w in ((ab_, bb), (bb, cb), (cb, ab_)):
