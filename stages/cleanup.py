@@ -639,16 +639,29 @@ _UNIT_HINTS = {3: "metres read as mm? try --units m", 1: "cm read as mm? try --u
                -2: "cm read as m? try --units cm"}
 
 
+_TYPICAL_HEAD_MM = (150.0, 500.0)   # a face or head scan's extent, for the unit hints
+
+
 def _check_units(extent, lo, hi, what):
+    """ScanError ``units`` unless lo <= extent <= hi mm. The message names the unit
+    mix-up (mm / cm / m) that would bring the extent to a typical head's, else says the
+    scan is too small (a piece of a face) or too large for a face scan."""
     if lo <= extent <= hi:
         return
-    factor = np.sqrt(lo * hi) / max(extent, 1e-300)
-    power = int(np.round(np.log10(factor)))
-    direction = "small" if factor > 1 else "large"
-    hint = _UNIT_HINTS.get(power, f"rescale by 1e{power}")
-    raise _fail("units", f"{what} spans {extent:.3g} mm but a face scan spans "
-                f"{lo:g}-{hi:g} mm: its coordinates look ~{10.0 ** abs(power):g}x too "
-                f"{direction} ({hint})")
+    direction = "small" if extent < lo else "large"
+    head = f"{what} spans {extent:.3g} mm but a face scan spans {lo:g}-{hi:g} mm: "
+    for power in (1, 3, -1, -3, 2, -2):
+        if _TYPICAL_HEAD_MM[0] <= extent * 10.0 ** power <= _TYPICAL_HEAD_MM[1]:
+            hint = _UNIT_HINTS.get(power, f"rescale by 1e{power}")
+            raise _fail("units", f"{head}its coordinates look ~{10.0 ** abs(power):g}x too "
+                        f"{direction} ({hint})")
+    if lo / 3 <= extent <= 3 * hi:
+        hint = ("a piece of a face? `mfm repair` takes pieces" if extent < lo else
+                "more than a head? crop it to the head")
+        raise _fail("units", f"{head}too {direction} for a face scan ({hint})")
+    power = int(np.round(np.log10(np.sqrt(lo * hi) / max(extent, 1e-300))))
+    raise _fail("units", f"{head}its coordinates look ~{10.0 ** abs(power):g}x too "
+                f"{direction} (rescale by 1e{power})")
 
 
 def _check_input(vertices, faces, copy_at_most=None):

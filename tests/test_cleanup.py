@@ -209,6 +209,9 @@ def test_bad_inputs(clean):
     assert e.reason == "units" and "units cm" in e.message
     e = _bad(v * 1000.0, f)                       # mm read as m
     assert e.reason == "units" and "too large" in e.message
+    e = _bad(v * (80.0 / np.ptp(v, axis=0).max()), f)   # right units, a piece of a face
+    assert e.reason == "units" and "too small for a face scan" in e.message, e.message
+    assert "mfm repair" in e.message and "1x" not in e.message and "1e0" not in e.message
     bad = v.copy()
     bad[5, 1] = np.nan
     assert _bad(bad, f).reason == "nan"
