@@ -13,11 +13,8 @@ All lengths in mm. Pure functions on arrays; inputs are never modified.
 """
 import numpy as np
 
-from stages.nearest import KDTree
-
 __all__ = ["point_to_surface", "sample_surface", "surface_error", "closest_on_triangles"]
 
-_K = 8   # candidate triangles per point and class (nearest centroids) in the first round
 _FLAT = 1e-12   # |ab x ac|^2 <= _FLAT * longest edge^4: a flat triangle (height <= 1e-6 edge)
 
 
@@ -108,24 +105,13 @@ def closest_on_triangles(points, a, b, c):
     return out
 
 
-def _nearest_on(tri, points, cand):
-    """Closest distance of points (q, 3) to their candidate triangles cand (q, k)."""
-    t = tri[cand]                                   # (q, k, 3, 3)
-    pp = points[:, None, :]
-    cp = closest_on_triangles(pp, t[:, :, 0], t[:, :, 1], t[:, :, 2])
-    return np.sqrt(((cp - pp) ** 2).sum(-1)).min(1)
-
-
 def point_to_surface(points, vertices, faces):
     """Exact distance of each point to a triangle mesh (closest point on any triangle).
 
-    Candidates come from k-d trees over the triangle centroids
-    (:mod:`stages.nearest`), one per class of triangle size (bounding radius
-    within a factor 1.5): a class is done for a point once its k-th nearest
-    centroid is farther than the best distance found plus the class's largest
-    centroid-to-corner radius (no triangle of the class can then be closer),
-    otherwise k grows. So the result is the exact point-to-triangle distance
-    (vertex, edge and interior regions, :func:`closest_on_triangles`).
+    libigl's AABB tree (``igl.point_mesh_squared_distance``): the exact
+    point-to-triangle distance (vertex, edge and interior regions, as
+    :func:`closest_on_triangles`), ~15x faster than k-d trees over triangle
+    centroids on a 6,706-vertex face.
 
     Parameters
     ----------
@@ -152,39 +138,11 @@ def point_to_surface(points, vertices, faces):
         return out
     if len(good) == 0:
         return out
-    # triangles with the same corners (as where a bad output folds onto itself) once
-    uv, inv = np.unique(v, axis=0, return_inverse=True)
-    tri = uv[np.unique(np.sort(inv.reshape(-1)[f], axis=1), axis=0)]
-    cen = tri.mean(1)
-    rad = np.linalg.norm(tri - cen[:, None], axis=2).max(1)
-    q = p[good]
-    # an upper bound from the nearest centroids of all triangles
-    k = min(_K, len(tri))
-    _, cand = KDTree(cen).query(q, k=k)
-    best = _nearest_on(tri, q, cand.reshape(len(q), k))
-    # then each size class until no triangle of it can be closer
-    lo = max(float(np.median(rad)) / 2, 1e-3 * float(rad.max()), 1e-9)
-    edges = [0.0] + [lo * 1.25 ** i for i in range(64) if lo * 1.25 ** (i - 1) < rad.max()]
-    edges[-1] = np.inf
-    for a, b in zip(edges[:-1], edges[1:]):
-        rows = np.flatnonzero((rad > a) & (rad <= b))
-        if len(rows) == 0:
-            continue
-        sub, r_max = tri[rows], float(rad[rows].max())
-        tree = KDTree(cen[rows])
-        pend = np.arange(len(q))
-        k = 1
-        while len(pend):
-            k = min(k, len(rows))
-            dc, c = tree.query(q[pend], k=k)
-            dc, c = dc.reshape(len(pend), k), c.reshape(len(pend), k)
-            near = dc[:, 0] - r_max < best[pend]       # the class may hold a closer triangle
-            if k > 1 or near.any():
-                idx = np.flatnonzero(near)
-                best[pend[idx]] = np.minimum(best[pend[idx]], _nearest_on(sub, q[pend[idx]], c[idx]))
-            done = (k == len(rows)) | (dc[:, -1] - r_max >= best[pend])
-            pend = pend[~done]
-            k *= 4 if k > 1 else _K
+    import igl          # libigl (imported here: commands that never measure surfaces skip it)
+
+    vv = np.where(np.isfinite(v), v, 0.0)        # non-finite corners: no triangle uses them
+    d2, _, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(p[good]), vv, f)
+    best = np.sqrt(np.maximum(np.asarray(d2, np.float64).reshape(-1), 0.0))
     out[good] = best
     return out
 
