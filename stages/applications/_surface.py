@@ -197,7 +197,7 @@ def _smoothed_normals(vertices, faces, passes):
 
 
 def outward_orientation(vertices, normals, radius_mm=ORIENTATION_RADIUS_MM, n_points=600,
-                        confident=ORIENTATION_CONFIDENCE, n_pool=4000):
+                        confident=ORIENTATION_CONFIDENCE, n_pool=1000):
     """+1 / −1 when the normals (n, 3) of a scan's vertices (n, 3) mm point mostly out of /
     into the surface's convex side, 0 when neither is clear.
 
@@ -207,7 +207,8 @@ def outward_orientation(vertices, normals, radius_mm=ORIENTATION_RADIUS_MM, n_po
     ``n_points`` vertices. The sign of o is the winding (scanners and exporters differ);
     |o| ≥ ``confident`` makes it usable (0.28–0.9 on face scans, pieces and halves
     included). Each c_i is the mean of a random pool of ``n_pool`` scan vertices within
-    the ball (the same figure to ~0.01 at a tenth of the cost of every vertex)."""
+    the ball (the same o to ~0.02 on scans of every defect profile, at a tenth or less
+    of the cost of every vertex)."""
     rng = np.random.default_rng(0)
     sub = rng.choice(len(vertices), min(n_points, len(vertices)), replace=False)
     pool = vertices[rng.choice(len(vertices), min(n_pool, len(vertices)), replace=False)]
