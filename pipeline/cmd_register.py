@@ -12,7 +12,12 @@ and writes
   ``barycentric`` (V,3), ``landmarks`` (68,3), ``landmark_residual`` (68,),
   ``transforms`` (70,4,4) = [rigid, affine, 68 local affines], and the same as
   ``rigid`` (4,4), ``affine`` (4,4), ``local`` (68,4,4); ``timings`` (4,) seconds
-  of cleanup, landmarks, warp, resample;
+  of cleanup, landmarks, warp, resample. A scan above ``cleanup.max_vertices`` is
+  registered on its working copy and its points are then moved onto the scan
+  itself: ``triangle``/``barycentric`` index the scan file's own faces (-1 / 0 for
+  a valid vertex not within ``cleanup.scan_tolerance_mm`` of it, which keeps the
+  working copy's point), with ``on_scan`` (V,), ``work_triangle`` (V,) and
+  ``work_barycentric`` (V,3) (the hit on the cleaned working copy), as ``mfm export``;
 - ``DIR/landmarks.csv``: index, name, x, y, z (scan units), residual.
 
 Every stage parameter is an option ``--<stage>-<parameter>`` generated from the

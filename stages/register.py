@@ -15,6 +15,7 @@ from stages.errors import ScanError
 from stages.landmarks import LandmarkParams, find_landmarks
 from stages.resample import ResampleParams, resample
 from stages.warp import WarpParams, warp
+from stages.workcopy import onto_scan
 
 STAGES = ("cleanup", "landmarks", "warp", "resample")
 PARAM_CLASSES = {"cleanup": CleanupParams, "landmarks": LandmarkParams, "warp": WarpParams,
@@ -67,7 +68,9 @@ class Registration:
     valid : (V,) bool
         Vertices found on the scan by the ray cast.
     triangle : (V,) int
-        Hit triangle in ``faces`` of the *cleaned* scan (-1 when missing).
+        Hit triangle in ``faces`` of the *cleaned* scan (-1 when missing); for a
+        scan cleaned as its working copy (``stages.workcopy``), in the working
+        copy's faces (``cleaned_faces``).
     barycentric : (V, 3) float
     distance : (V,) float
         Signed ray distance t (mm, warped frame; NaN when missing).
@@ -91,6 +94,11 @@ class Registration:
     kind : (V,) int8 or None
         How each vertex was found (:attr:`stages.resample.ResampleResult.kind`:
         0 missing, 1 ray hit, 2 rim, 3 back of a thin sheet).
+    scan_triangle, scan_barycentric, on_scan : (V,) int, (V, 3) float, (V,) bool or None
+        Only for a scan cleaned as its working copy: ``registered`` is then each
+        point moved onto the full-resolution scan (:func:`stages.workcopy.onto_scan`,
+        within ``cleanup.scan_tolerance_mm``) and these locate it in the scan's *own*
+        faces (-1 / 0 where ``on_scan`` is False: the working copy's point is kept).
     """
 
     registered: np.ndarray
@@ -110,6 +118,9 @@ class Registration:
     timings: dict
     cpu_seconds: dict = field(default_factory=dict)
     kind: np.ndarray = None
+    scan_triangle: np.ndarray = None
+    scan_barycentric: np.ndarray = None
+    on_scan: np.ndarray = None
 
     @property
     def coverage(self):
@@ -124,13 +135,23 @@ class Registration:
     def arrays(self):
         """The arrays of ``registration.npz`` (mm): registered, valid, triangle,
         barycentric, landmarks, landmark_residual, transforms, rigid, affine,
-        local, timings (seconds in STAGES order)."""
-        return dict(registered=self.registered, valid=self.valid,
-                    triangle=self.triangle.astype(np.int64), barycentric=self.barycentric,
-                    landmarks=self.landmarks, landmark_residual=self.landmark_residual,
-                    transforms=self.transforms, rigid=self.rigid, affine=self.affine,
-                    local=self.local,
-                    timings=np.array([self.timings.get(s, np.nan) for s in STAGES]))
+        local, timings (seconds in STAGES order). For a scan cleaned as its working
+        copy (``on_scan`` set), as ``mfm export``: triangle / barycentric into the
+        scan's own faces, plus on_scan, work_triangle, work_barycentric (the hit on
+        ``cleaned_faces``)."""
+        out = dict(registered=self.registered, valid=self.valid,
+                   triangle=self.triangle.astype(np.int64), barycentric=self.barycentric,
+                   landmarks=self.landmarks, landmark_residual=self.landmark_residual,
+                   transforms=self.transforms, rigid=self.rigid, affine=self.affine,
+                   local=self.local,
+                   timings=np.array([self.timings.get(s, np.nan) for s in STAGES]))
+        if self.on_scan is not None:
+            out.update(triangle=np.asarray(self.scan_triangle, np.int64),
+                       barycentric=np.asarray(self.scan_barycentric, np.float64),
+                       on_scan=np.asarray(self.on_scan, bool),
+                       work_triangle=self.triangle.astype(np.int64),
+                       work_barycentric=np.asarray(self.barycentric, np.float64))
+        return out
 
 
 def register(vertices, faces, reference, params=RegistrationParams()):
@@ -175,17 +196,25 @@ def register(vertices, faces, reference, params=RegistrationParams()):
     # carried back into the scan frame by the inverse warp
     rs = resample(wr.vertices, cl.faces, cl.vertices, reference, params.resample,
                   fill=wr.to_scan)
+    registered, on = rs.registered, None
+    if getattr(cl, "scan_to_work", None) is not None:      # a working copy: onto the scan
+        on = onto_scan(rs.registered, rs.valid, cl.faces, rs.triangle, vertices,
+                       np.zeros((0, 3), np.int64) if faces is None else faces,
+                       cl.scan_to_work, tolerance_mm=params.cleanup.scan_tolerance_mm)
+        registered = on.points
     lap("resample")
-    if not np.isfinite(rs.registered).all():
+    if not np.isfinite(registered).all():
         raise ScanError("resample", "degenerate", "the registration has non-finite vertices")
     L = len(q)
     local = np.asarray(getattr(lm, "local", np.tile(np.eye(4), (L, 1, 1))), dtype=np.float64)
     return Registration(
-        registered=rs.registered, valid=rs.valid, triangle=rs.triangle,
+        registered=registered, valid=rs.valid, triangle=rs.triangle,
         barycentric=rs.barycentric, distance=rs.distance, landmarks=q,
         landmark_residual=np.asarray(lm.residual, dtype=np.float64),
         landmark_confidence=np.asarray(getattr(lm, "confidence", np.ones(L)), dtype=np.float64),
         rigid=np.asarray(lm.rigid, dtype=np.float64), affine=np.asarray(lm.affine, dtype=np.float64),
         local=local, cleaned_vertices=cl.vertices, cleaned_faces=cl.faces,
         removed=dict(getattr(cl, "removed", {}) or {}), timings=timings, cpu_seconds=cpu,
-        kind=rs.kind)
+        kind=rs.kind, scan_triangle=None if on is None else on.triangle,
+        scan_barycentric=None if on is None else on.barycentric,
+        on_scan=None if on is None else on.on_scan)

@@ -105,34 +105,35 @@ def test_onto_scan_plane():
 
 
 def test_registration_of_a_fine_scan_lands_on_it(scan, fine, ref):
-    """Subdivided 4x and registered through the working copy: the landmarks keep
-    their error against the truth, the registered points lie on the fine scan."""
-    from stages.landmarks import find_landmarks
-    from stages.resample import ResampleParams, resample
-    from stages.warp import warp
+    """Subdivided 4x and registered (stages.register.register) through the working
+    copy: the landmarks keep their error against the truth, the registered points lie
+    on the fine scan, located in its own faces (as the pipeline's store and mfm
+    export), the working copy's hit beside them."""
+    from stages.register import RegistrationParams, register
+    from stages.resample import ResampleParams
 
-    def register(v, f, params):
-        cl = C.cleanup(v, f, params)
-        lm = find_landmarks(cl.vertices, cl.faces, ref)
-        wr = warp(cl.vertices, lm.landmarks, ref.landmark_points, confidence=lm.confidence)
-        rs = resample(wr.vertices, cl.faces, cl.vertices, ref, ResampleParams(method="paper"),
-                      fill=wr.to_scan)
-        return cl, lm, rs
-
+    params = RegistrationParams(resample=ResampleParams(method="paper"))
     truth = scan.truth["landmarks"]
-    _, lm0, rs0 = register(scan.vertices, scan.faces, C.CleanupParams())
+    reg0 = register(scan.vertices, scan.faces, ref, params)
     v, f = fine
-    cl, lm, rs = register(v, f, C.CleanupParams())
-    assert cl.scan_to_work is not None
-    e0 = np.linalg.norm(lm0.landmarks - truth, axis=1).mean()
-    e1 = np.linalg.norm(lm.landmarks - truth, axis=1).mean()
+    reg = register(v, f, ref, params)
+    assert reg0.on_scan is None and "on_scan" not in reg0.arrays()
+    assert reg.on_scan is not None
+    e0 = np.linalg.norm(reg0.landmarks - truth, axis=1).mean()
+    e1 = np.linalg.norm(reg.landmarks - truth, axis=1).mean()
     assert abs(e1 - e0) < 0.3, (e0, e1)
-    assert abs(rs.valid.mean() - rs0.valid.mean()) < 0.03
-    on = WC.onto_scan(rs.registered, rs.valid, cl.faces, rs.triangle, v, f, cl.scan_to_work)
-    assert on.on_scan.sum() >= 0.99 * rs.valid.sum()
-    rec = np.einsum("ij,ijk->ik", on.barycentric[on.on_scan], v[f[on.triangle[on.on_scan]]])
-    np.testing.assert_allclose(rec, on.points[on.on_scan], atol=1e-9)
-    assert np.nanmedian(on.distance) < 0.1
+    assert abs(reg.valid.mean() - reg0.valid.mean()) < 0.03
+    a = reg.arrays()
+    on = a["on_scan"]
+    assert on.sum() >= 0.99 * reg.valid.sum() and not on[~reg.valid].any()
+    rec = np.einsum("ij,ijk->ik", a["barycentric"][on], v[f[a["triangle"][on]]])
+    np.testing.assert_allclose(rec, reg.registered[on], atol=1e-9)
+    assert (a["triangle"][~on] == -1).all()
+    # the working copy's hit, on the cleaned working copy, within the tolerance
+    ok = reg.valid
+    cw = reg.cleaned_vertices[reg.cleaned_faces[a["work_triangle"][ok]]]
+    hit = np.einsum("ij,ijk->ik", a["work_barycentric"][ok], cw)
+    assert np.median(np.linalg.norm(hit - reg.registered[ok], axis=1)) < 0.1
 
 
 def test_params():
