@@ -11,7 +11,6 @@ import dataclasses
 import importlib
 import json
 import os
-import re
 import socket
 import time
 from collections import Counter
@@ -21,8 +20,6 @@ from functools import lru_cache
 
 import numpy as np
 
-from stages import landmarks as L
-from stages import warp as W
 from stages.errors import InputError, MfmError, ScanError
 
 from . import __version__ as code_version
@@ -76,7 +73,7 @@ def _stage_static(key, stage):
     return params, tail, version
 
 
-_PLAIN = re.compile(r"^[A-Za-z0-9._-]*$")
+_PLAIN = fp.PLAIN
 
 
 def _fingerprint(tail, inputs):
@@ -157,6 +154,8 @@ def _run_cleanup(ctx, scan_id, path, inputs):
 
 
 def _run_landmarks(ctx, scan_id, path, inputs):
+    from stages import landmarks as L
+
     c = inputs["cleanup"]
     res = L.find_landmarks(c["vertices"], c["faces"], task_reference(ctx.reference),
                            ctx.params("landmarks"))
@@ -164,6 +163,8 @@ def _run_landmarks(ctx, scan_id, path, inputs):
 
 
 def _run_warp(ctx, scan_id, path, inputs):
+    from stages import warp as W
+
     ref = task_reference(ctx.reference)
     lm = inputs["landmarks"]
     res = W.warp(inputs["cleanup"]["vertices"], lm["landmarks"], ref.landmark_points,
@@ -373,19 +374,76 @@ def plan_scan(ctx, root, scan_id, path, index=None):
     return results
 
 
+class _UpToDate:
+    """The common case of planning, fast: a scan whose file's stat key is the one cached
+    in its index entry and whose four stages are committed with the fingerprints
+    :func:`_check` would compute (the same strings as :func:`_fingerprint`, from a
+    format made once per stage). Anything else (a changed or new file, a failure, a
+    stage to run) is left to :func:`plan_scan`; nothing is hashed or written here."""
+
+    def __init__(self, ctx, index):
+        self.index, self.units = index, ctx.units
+        self.ref = reference_hash(ctx.reference)
+        # _check's way with a non-string unit is a failure: plan_scan's business
+        self.off = not (isinstance(ctx.units, str) and _PLAIN.match(ctx.units) and
+                        _PLAIN.match(self.ref))
+        self.specs = []
+        for spec in STAGES:
+            tail = _stage_static(ctx._key(), spec.name)[1]
+            names = sorted(set(spec.reads) | ({"file", "units"} if spec.name == "cleanup"
+                                              else set()) |
+                           ({"reference"} if spec.uses_reference else set()))
+            head = ",".join(f'"{k}":"%s"' for k in names)
+            self.specs.append((spec.name, names, '{"inputs":{' + head + "}" +
+                               tail.replace("%", "%%")))
+
+    def __call__(self, scan_id, path):
+        e = None if self.off else self.index.entries.get(scan_id)
+        cache = e["attrs"].get("file_cache") if e else None
+        if not isinstance(cache, dict) or not isinstance(cache.get("hash"), str) or \
+                not _PLAIN.match(cache["hash"]):
+            return None
+        try:
+            if fp.file_stat_key(path) != cache.get("stat"):
+                return None
+        except Exception:         # gone or unreadable: plan_scan records why
+            return None
+        known = {"file": cache["hash"], "units": self.units, "reference": self.ref}
+        results, stages = {}, e["stages"]
+        for name, names, form in self.specs:
+            key = fp.hash_bytes((form % tuple(known[k] for k in names)).encode())
+            done = stages.get(name)
+            if done is None or done.get("fingerprint") != key:
+                return None
+            out = done.get("output_hash")
+            if not isinstance(out, str) or not _PLAIN.match(out):
+                return None
+            known[name] = out
+            results[name] = dict(scan=scan_id, stage=name, status="skipped", output_hash=out,
+                                 seconds=done.get("seconds", 0.0), fingerprint=key,
+                                 reason=None)
+        return results
+
+
 def plan(ctx, root, scans, threads=8, index=None):
     """Split ``scans`` into up-to-date ones (``{(sid, stage): result}``) and those
     with work to do, checking fingerprints in the driver against ``index`` (a
     :class:`pipeline.store.ScanIndex`; default: :func:`pipeline.store.load_index`:
-    a few requests for the whole store). Threads for scan files behind URLs (their stats
-    are requests); a local file's stat takes microseconds."""
+    a few requests for the whole store). An unchanged scan costs a stat of its file
+    and four short hashes (:class:`_UpToDate`); the others go through
+    :func:`plan_scan`. Threads for scan files behind URLs (their stats are
+    requests); a local file's stat takes microseconds."""
     if index is None:
         index = st.load_index(root)
+    fast = _UpToDate(ctx, index)
+
+    def one(sid, path):
+        return fast(sid, path) or plan_scan(ctx, root, sid, path, index)
     if threads > 1 and len(scans) > 64 and any(st.is_url(p) for _, p in scans):
         with ThreadPoolExecutor(threads) as ex:
-            plans = list(ex.map(lambda sp: plan_scan(ctx, root, *sp, index), scans))
+            plans = list(ex.map(lambda sp: one(*sp), scans))
     else:
-        plans = [plan_scan(ctx, root, *sp, index) for sp in scans]
+        plans = [one(*sp) for sp in scans]
     done, todo = {}, []
     for (sid, path), p in zip(scans, plans):
         if p is None:
@@ -490,20 +548,24 @@ def _build(catalog, *, echo=print, progress=None, client=None, no_report=False,
     rejected = [dict(scan_id=sid, path=p, stage="read", reason=problem[0], message=problem[1])
                 for sid, p, problem in found if problem is not None]
     ids = {sid for sid, _ in scans}
-    removed = [s for s in st.list_scans(root) if s not in ids]
+    present = st.list_scans(root)            # one listing, for the removals and the index
+    removed = [s for s in present if s not in ids]
     for s in removed:
         st.remove_scan(root, s)
-    root.attrs.update(st._jsonable(dict(
+    meta = st._jsonable(dict(
         code_version=code_version, catalog_path=catalog.path,
         catalog={k: v for k, v in catalog.items()}, rejected=rejected,
         scans=sorted(ids), reference=catalog["reference"],
-        reference_hash=reference_hash(catalog["reference"]))))
+        reference_hash=reference_hash(catalog["reference"])))
+    now = root.attrs.asdict()
+    if any(now.get(k) != v for k, v in meta.items()):     # a rebuild: often the same
+        root.attrs.update(meta)
 
     ctx = BuildContext(store=url, units=catalog["database"]["units"],
                        stages=catalog["stages"], storage_options=storage_options,
                        reference=catalog["reference"])
     token = fp.hash_bytes(f"{time.time_ns()}-{os.getpid()}".encode())[:10]
-    index = st.load_index(root)              # a few requests, whatever the number of scans
+    index = st.load_index(root, present=[s for s in present if s in ids])   # a few requests
     results, todo = plan(ctx, root, scans, index=index)   # nothing to do -> no cluster
     tasks = build_graph(ctx, todo, token)
     with sch.Runner(kind if tasks else "synchronous", catalog["scheduler"]["workers"],
@@ -542,15 +604,15 @@ def _build(catalog, *, echo=print, progress=None, client=None, no_report=False,
     if not no_report:
         # catalog quality.report, else beside the store (as mfm report)
         res.report = _step(res, echo, "pipeline.report.write_report", _write_report,
-                           root, catalog, report_path(catalog), index)
+                           root, catalog, report_path(catalog), index, found)
     res.flagged = sorted(s for s in ok if index.attrs(s).get("flags"))
     res.seconds = time.perf_counter() - t0
     return res
 
 
-def _write_report(root, catalog, out, index=None):
+def _write_report(root, catalog, out, index=None, found=None):
     try:
-        return write_report(root, catalog, out, index=index)
+        return write_report(root, catalog, out, index=index, scans=found)
     except OSError as exc:      # a path the user gave (or the store's folder) not writable
         raise InputError(f"cannot write the report to {str(out)!r}: {exc.strerror or exc}")
 

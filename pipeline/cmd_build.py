@@ -5,7 +5,6 @@ import click
 from .build import build
 from .catalog import load_catalog
 from .report import report_outputs
-from .workerlog import quiet_dask_logs
 
 
 @click.command("build")
@@ -39,7 +38,6 @@ def command(catalog, scans, store, scheduler, workers, strict, no_report, quiet,
     or was flagged) or the build cannot run (2). The paths of the outputs (the
     store; the report, by default beside the store, and its CSV / Parquet table) are
     printed at the end."""
-    quiet_dask_logs()       # two performance notes of distributed (pipeline/workerlog.py)
     cat = load_catalog(catalog, overrides=dict(scans=scans, store=store, scheduler=scheduler,
                                                workers=workers, reference=reference))
     res = build(cat, echo=lambda m: click.echo(m, err=True),

@@ -2,22 +2,27 @@
 import click
 
 
-def open_from(catalog, store, mode="r"):
+def open_from(catalog, store, mode="r", metadata=False):
     """(catalog or None, root) from the command line's CATALOG and --store.
 
     - CATALOG given: that catalog (``--store`` replaces its store);
     - ``--store`` alone: that store, and the catalog its last build recorded
       (:func:`pipeline.status.store_catalog`; None for a store without one),
       never the ``catalog.yaml`` of the current folder;
-    - neither: ``./catalog.yaml`` and its store."""
+    - neither: ``./catalog.yaml`` and its store.
+
+    ``metadata``: the store read-only for its attrs and index only
+    (:func:`pipeline.store.open_metadata`: a local one without importing zarr)."""
     from .catalog import load_catalog
     from .status import store_catalog
-    from .store import open_store
+    from .store import open_metadata, open_store
 
+    def opened(url):
+        return open_metadata(url) if metadata else open_store(url, mode=mode)
     if catalog is not None or store is None:
         cat = load_catalog(catalog, overrides=dict(store=store))
-        return cat, open_store(cat["store"], mode=mode)
-    root = open_store(store, mode=mode)
+        return cat, opened(cat["store"])
+    root = opened(store)
     return store_catalog(root, store), root
 
 
@@ -34,29 +39,41 @@ def command(catalog, store, as_json):
     reason, seconds per stage."""
     import json
 
-    import pandas as pd
-
-    from .status import counts, scan_table
+    from .status import counts, scan_records
 
     if catalog is None and store is not None:
         # the store alone: the catalog its build recorded adds no rows (its scans are the
         # store's ``scans`` attrs), so it is not read (nor the catalog code imported)
-        from .store import open_store
-        cat, root = None, open_store(store, mode="r")
+        from .store import open_metadata
+        cat, root = None, open_metadata(store)
     else:
-        cat, root = open_from(catalog, store)
-    table = scan_table(root, cat)
+        cat, root = open_from(catalog, store, metadata=True)
+    rows = scan_records(root, cat)
     if as_json:
-        rows = [{k: (None if (isinstance(v, float) and pd.isna(v)) or v is pd.NA else v)
-                 for k, v in r.items()} for r in table.to_dict(orient="records")]
-        click.echo(json.dumps(rows, indent=1))
+        click.echo(json.dumps([{k: (None if isinstance(v, float) and v != v else v)
+                                for k, v in r.items()} for r in rows], indent=1))
         return 0
-    show = table[["scan_id", "status", "last_stage", "reason"]
-                 + [c for c in table.columns if c.startswith("seconds_")]].copy()
-    show.columns = [c.replace("seconds_", "s_") for c in show.columns]
-    with pd.option_context("display.max_rows", None, "display.width", 200):
-        click.echo(show.to_string(index=False, na_rep="-", float_format=lambda x: f"{x:.2f}")
-                   if len(show) else "no scans in the store")
-    c = counts(table)
+    click.echo(format_rows(rows) if rows else "no scans in the store")
+    c = counts(rows)
     click.echo(", ".join(f"{v} {k}" for k, v in c.items()))
     return 0
+
+
+def format_rows(rows):
+    """The text table of ``mfm status``: scan_id, status, last_stage, reason and the
+    seconds per stage (``s_<stage>``, two decimals), right-justified columns one space
+    apart, ``-`` for a blank: the text pandas' ``to_string(index=False)`` gave, without
+    importing pandas (10,000 rows in a few hundredths of a second)."""
+    keys = ["scan_id", "status", "last_stage", "reason"] + [k for k in rows[0]
+                                                            if k.startswith("seconds_")]
+    cols = []
+    for k in keys:
+        head, number = k.replace("seconds_", "s_"), k.startswith("seconds_")
+        if number:
+            cells = ["-" if v != v else f"{v:.2f}" for v in (r[k] for r in rows)]
+        else:
+            cells = ["-" if v is None or v != v else str(v) for v in (r[k] for r in rows)]
+        # a number column's header gets one more space (pandas' room for a sign)
+        width = max(len(head) + number, max(map(len, cells)))
+        cols.append([head.rjust(width)] + [c.rjust(width) for c in cells])
+    return "\n".join(" ".join(line) for line in zip(*cols))

@@ -7,11 +7,15 @@ invalidate what follows it."""
 import hashlib
 import json
 import os
+import re
 import time
 
 import numpy as np
 
 _DIGEST = 20  # bytes of blake2b: 160-bit hex fingerprints
+#: strings JSON writes as they are (no escapes): hex hashes, scan ids, units; what lets
+#: the fingerprints of planning and QC be formatted directly (the same canonical JSON)
+PLAIN = re.compile(r"^[A-Za-z0-9._-]*$")
 
 
 def _hasher():

@@ -131,13 +131,18 @@ class Runner:
             return self
         from distributed import Client, LocalCluster
 
+        from .workerlog import QuietWorkerClose, quiet_dask_logs
+
+        # two performance notes of distributed, in this process (it runs the local
+        # cluster's scheduler); here, not at `mfm build`'s start: a build with nothing to
+        # run never imports distributed
+        quiet_dask_logs()
+
         if self.kind == "distributed":
             n = self.workers or default_workers()
             self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                          dashboard_address=":0", env=dict(PIN_ENV))
             self.client, self._own_client = Client(self._cluster), True
-            from .workerlog import QuietWorkerClose
-
             self.client.register_plugin(QuietWorkerClose())
             self.echo(f"mfm build: local Dask cluster, {n} worker process(es) x 1 thread; "
                       f"dashboard {self.client.dashboard_link}")

@@ -82,45 +82,70 @@ def store_catalog(root, store=None):
     return cat
 
 
-def scan_table(root, catalog=None, index=None):
-    """One row per scan: scan_id, status (ok/failed/flagged/pending), last_stage,
-    reason, failed_stage, message, flags, path, seconds per stage, seconds_total.
+def scan_records(root, catalog=None, index=None, found=None):
+    """One row (dict, the keys of :data:`COLUMNS`) per scan: scan_id, status (ok/failed/
+    flagged/pending), last_stage, reason, failed_stage, message, flags, path, seconds
+    per stage (NaN when not run), seconds_total; sorted by scan_id (then path, None last).
 
     Rows come from the store, plus the files the build rejected (duplicate or
     bad ids, from the store's ``rejected`` attrs), plus ``pending`` rows: the
     scans the store's last build was given (its ``scans`` attrs) that are not
     in the store yet and, with a catalog from a file, that catalog's scans not
     in the store (a catalog read back from the store by :func:`store_catalog`
-    adds nothing: its scans are the ``scans`` attrs). The scans' rows come from
-    ``index`` (default: :func:`pipeline.store.load_index`, a few requests).
-    Returns a pandas DataFrame."""
-    import pandas as pd
-
+    adds nothing: its scans are the ``scans`` attrs; ``found``: its
+    :func:`pipeline.catalog.find_scans` when the caller has it). The scans' rows come
+    from ``index`` (default: :func:`pipeline.store.load_index`, a few requests). Plain
+    Python: ``mfm status`` does not import pandas."""
     if index is None:
         index = st.load_index(root)
     rows = [_row(sid, index.entries[sid]) for sid in index.scan_ids()]
-    for rej in root.attrs.get("rejected") or []:
+    attrs = root.attrs.asdict()
+    for rej in attrs.get("rejected") or []:
         rows.append(dict(scan_id=rej["scan_id"], status="failed", last_stage=None,
                          reason=rej["reason"], failed_stage=rej.get("stage", "read"),
                          message=rej.get("message"), flags="", path=rej.get("path")))
     have = {r["scan_id"] for r in rows}
-    for sid in root.attrs.get("scans") or []:
+    for sid in attrs.get("scans") or []:
         if sid not in have:
             rows.append(dict(scan_id=sid, status="pending", path=None, flags=""))
             have.add(sid)
     if catalog is not None and not getattr(catalog, "from_store", False):
-        from .catalog import find_scans
+        if found is None:
+            from .catalog import find_scans
 
-        for sid, path, problem in find_scans(catalog):
+            found = find_scans(catalog)
+        for sid, path, problem in found:
             if sid not in have and problem is None:
                 rows.append(dict(scan_id=sid, status="pending", path=path, flags=""))
-    df = pd.DataFrame(rows, columns=COLUMNS)
+    nan = float("nan")
+    out = []
+    for r in rows:
+        full = {c: r.get(c) for c in COLUMNS}
+        for s in STAGE_NAMES + ["total"]:
+            v = full[f"seconds_{s}"]
+            full[f"seconds_{s}"] = nan if v is None else float(v)
+        out.append(full)
+    out.sort(key=lambda r: (r["scan_id"], r["path"] is None, r["path"] or ""))
+    return out
+
+
+def scan_table(root, catalog=None, index=None, found=None):
+    """:func:`scan_records` as a pandas DataFrame (columns :data:`COLUMNS`)."""
+    import pandas as pd
+
+    df = pd.DataFrame(scan_records(root, catalog, index, found), columns=COLUMNS)
     for s in STAGE_NAMES + ["total"]:
         df[f"seconds_{s}"] = df[f"seconds_{s}"].astype(float)
-    return df.sort_values(["scan_id", "path"], kind="stable").reset_index(drop=True)
+    return df
 
 
 def counts(table):
-    """``{status: count}`` for ok, flagged, failed, pending."""
-    vc = table["status"].value_counts()
+    """``{status: count}`` for ok, flagged, failed, pending (``table``: a DataFrame or
+    :func:`scan_records`' rows)."""
+    if isinstance(table, list):
+        from collections import Counter
+
+        vc = Counter(r["status"] for r in table)
+    else:
+        vc = table["status"].value_counts()
     return {k: int(vc.get(k, 0)) for k in ("ok", "flagged", "failed", "pending")}

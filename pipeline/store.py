@@ -39,6 +39,8 @@ import numpy as np
 
 from stages.errors import InputError, ScanError
 
+from .fingerprint import canonical_json, hash_bytes
+
 STORE_FORMAT = 1
 #: the stage groups of a scan, in the order the build runs them (pipeline.build.STAGES)
 STAGE_NAMES = ("cleanup", "landmarks", "warp", "resample")
@@ -297,7 +299,7 @@ def _jsonable(obj):
 
 # ----------------------------------------------------------------------------- the index
 
-INDEX_FORMAT = 1
+INDEX_FORMAT = 2          # 2: + every entry's digest (1: read, the digests computed)
 INDEX_BLOB = "index/rows.json.gz"
 INDEX_DIRTY = "index/dirty"
 #: the stage attrs an index entry keeps (what planning, status and the report read)
@@ -313,8 +315,26 @@ def _sync(coro):
     return sync(coro)
 
 
+def _local_dir(root):
+    """The folder of a local store's root group, or None (an object store)."""
+    if isinstance(root, MetadataView):
+        return root.folder
+    from zarr.storage import LocalStore
+
+    if isinstance(root.store, LocalStore):
+        return os.path.join(str(root.store.root), root.path)
+    return None
+
+
 def _list_dir(root, path):
     """Names directly under ``path`` (one listing request; [] when absent)."""
+    folder = _local_dir(root)
+    if folder is not None:                  # 10,000 names: os.listdir 15x faster
+        try:
+            return os.listdir(os.path.join(folder, path))
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+
     async def go():
         return [k.rstrip("/") async for k in root.store.list_dir(_key(root, path))]
     try:
@@ -324,9 +344,62 @@ def _list_dir(root, path):
 
 
 def _get_bytes(root, path):
+    folder = _local_dir(root)
+    if folder is not None:
+        try:
+            with open(os.path.join(folder, path), "rb") as fh:
+                return fh.read()
+        except (FileNotFoundError, NotADirectoryError):
+            return None
     from zarr.core.buffer import default_buffer_prototype
     buf = _sync(root.store.get(_key(root, path), prototype=default_buffer_prototype()))
     return None if buf is None else buf.to_bytes()
+
+
+class _Attrs(dict):
+    """A group's attrs as read from its ``zarr.json`` (``asdict`` as zarr's)."""
+
+    def asdict(self):
+        return dict(self)
+
+
+class MetadataView:
+    """A local store opened for reading its root attrs, its index and listings with
+    plain file reads, without importing zarr (~0.5 s of `mfm status`): ``attrs``, and
+    ``view[path]`` (a scan group that must be read back, say) from the zarr group,
+    opened then. Made by :func:`open_metadata`."""
+
+    path = ""
+
+    def __init__(self, folder, attrs):
+        self.folder, self.attrs = folder, _Attrs(attrs)
+        self.store = self           # read_only, as a zarr store says it
+        self.read_only = True
+        self._group = None
+
+    def __getitem__(self, key):
+        if self._group is None:
+            self._group = open_store(self.folder, mode="r")
+        return self._group[key]
+
+
+def open_metadata(url, storage_options=None):
+    """The store read-only for what planning-free readers use (its attrs and index,
+    :func:`load_index`, :func:`list_scans`): a :class:`MetadataView` of a local store,
+    else :func:`open_store` ``(url, "r")``. Raises InputError as :func:`open_store`."""
+    if is_url(url):
+        return open_store(url, mode="r", storage_options=storage_options)
+    folder = _local(os.fspath(url))
+    try:
+        with open(os.path.join(folder, "zarr.json"), "rb") as fh:
+            meta = json.loads(fh.read())
+    except (OSError, ValueError):
+        return open_store(url, mode="r")          # its errors, word for word
+    attrs = meta.get("attributes") if isinstance(meta, dict) else None
+    if meta.get("zarr_format") != 3 or meta.get("node_type") != "group" or \
+            not isinstance(attrs, dict) or attrs.get("mfm_store") != STORE_FORMAT:
+        return open_store(url, mode="r")
+    return MetadataView(folder, attrs)
 
 
 def _set_bytes(root, path, data):
@@ -380,16 +453,30 @@ def scan_entry(root, scan_id):
     return _jsonable({"attrs": attrs, "stages": stages})
 
 
+def entry_digest(entry):
+    """Content hash of an index entry without the scan file's cache entry (``file_cache``:
+    a fact about the file that nothing shown or built from the scan depends on; a touched
+    file changes it and nothing else): what a step that reads the index, the report,
+    can compare instead of the entries themselves."""
+    attrs = entry["attrs"]
+    if "file_cache" in attrs:
+        attrs = {k: v for k, v in attrs.items() if k != "file_cache"}
+    return hash_bytes(canonical_json({"attrs": attrs, "stages": entry["stages"]}).encode())
+
+
 class ScanIndex:
     """Every scan's attrs and committed stages' summary, in memory (see
     :func:`load_index`). ``entries``: scan_id -> entry (:func:`scan_entry`);
     ``generation``: how many times the blob was saved; ``refreshed``: the ids read
     back from their groups when it was loaded; ``covered``: the dirty markers the
-    entries account for (deleted by :func:`save_index`)."""
+    entries account for (deleted by :func:`save_index`); ``digests``: scan_id ->
+    :func:`entry_digest` of its entry (saved with the blob, computed when missing)."""
 
-    def __init__(self, entries, generation=0, refreshed=(), covered=(), rebuilt=False):
+    def __init__(self, entries, generation=0, refreshed=(), covered=(), rebuilt=False,
+                 digests=None):
         self.entries, self.generation = dict(entries), generation
         self.refreshed, self.covered, self.rebuilt = set(refreshed), set(covered), rebuilt
+        self.digests = {k: v for k, v in (digests or {}).items() if k in self.entries}
 
     def __contains__(self, scan_id):
         return scan_id in self.entries
@@ -416,10 +503,25 @@ class ScanIndex:
         s = self.stage(scan_id, stage)
         return s.get("fingerprint") if s else None
 
+    def digest(self, scan_id):
+        """:func:`entry_digest` of the scan's entry (None for a scan not in the index)."""
+        d = self.digests.get(scan_id)
+        if d is None and scan_id in self.entries:
+            d = self.digests[scan_id] = entry_digest(self.entries[scan_id])
+        return d
+
+    def content_key(self, scan_ids=None):
+        """One hash of the entries of ``scan_ids`` (default: every scan), file caches
+        aside: equal keys, equal entries (a step reading only these entries has nothing
+        to redo). Microseconds per scan: the entries' digests are kept."""
+        ids = sorted(self.entries if scan_ids is None else scan_ids)
+        return hash_bytes("\n".join(f"{s} {self.digest(s)}" for s in ids).encode())
+
     def refresh(self, root, scan_ids, threads=16):
         """Read ``scan_ids`` back from their groups (absent ones are dropped)."""
         ids = sorted(set(scan_ids))
         for sid, e in zip(ids, _map(lambda s: scan_entry(root, s), ids, threads)):
+            self.digests.pop(sid, None)
             if e is None:
                 self.entries.pop(sid, None)
             else:
@@ -437,7 +539,8 @@ def _map(fn, items, threads):
 
 
 def _read_blob(root):
-    """(entries, generation) of the saved index, or None (absent, torn, other format)."""
+    """(entries, generation, digests) of the saved index (digests None in a blob of
+    format 1), or None (absent, torn, other format)."""
     try:
         data = _get_bytes(root, INDEX_BLOB)
         if data is None:
@@ -445,10 +548,12 @@ def _read_blob(root):
         doc = json.loads(gzip.decompress(data))
     except Exception:       # a torn write: the gzip CRC / length or the JSON breaks
         return None
-    if not isinstance(doc, dict) or doc.get("format") != INDEX_FORMAT or \
+    if not isinstance(doc, dict) or doc.get("format") not in (1, INDEX_FORMAT) or \
             not isinstance(doc.get("scans"), dict):
         return None
-    return doc["scans"], int(doc.get("generation", 0))
+    digests = doc.get("digests") if doc.get("format") == INDEX_FORMAT else None
+    return doc["scans"], int(doc.get("generation", 0)), \
+        digests if isinstance(digests, dict) else None
 
 
 def rebuild_index(root, threads=16):
@@ -457,30 +562,32 @@ def rebuild_index(root, threads=16):
     return ScanIndex({}, covered=dirty, rebuilt=True).refresh(root, list_scans(root), threads)
 
 
-def load_index(root, threads=16, save=None):
+def load_index(root, threads=16, save=None, present=None):
     """The store's :class:`ScanIndex`, up to date: the saved blob (1 request), the
-    dirty markers (1 listing) and the scans (1 listing); the marked, new and vanished
+    dirty markers (1 listing) and the scans (1 listing; ``present``: that listing,
+    :func:`list_scans`, when the caller has it); the marked, new and vanished
     scans are read back from their groups; without a readable blob every scan is
     (:func:`rebuild_index`). ``save``: write the repaired index back when anything was
     read back (default: when the store is writable)."""
     dirty = dirty_scans(root)
     blob = _read_blob(root)
-    present = set(list_scans(root))
+    present = set(list_scans(root) if present is None else present)
     if blob is None:
         index = ScanIndex({}, covered=dirty, rebuilt=True).refresh(root, present, threads)
     else:
-        entries, gen = blob
-        index = ScanIndex(entries, gen, covered=dirty)
+        entries, gen, digests = blob
+        index = ScanIndex(entries, gen, covered=dirty, digests=digests)
         gone = set(entries) - present
         for sid in gone:
             index.entries.pop(sid, None)
+            index.digests.pop(sid, None)
         stale = (dirty & present) | (present - set(entries))
         index.refresh(root, stale, threads)
         if gone:
             index.refreshed |= gone
     if save is None:
         save = not getattr(root.store, "read_only", False)
-    if save and (index.refreshed or index.covered or blob is None):
+    if save and (index.refreshed or index.covered or blob is None or blob[2] is None):
         save_index(root, index)
     return index
 
@@ -491,7 +598,7 @@ def save_index(root, index):
     root.require_group("index").attrs.put({"format": INDEX_FORMAT, "blob": INDEX_BLOB})
     index.generation += 1
     doc = {"format": INDEX_FORMAT, "generation": index.generation, "n_scans": len(index),
-           "scans": index.entries}
+           "scans": index.entries, "digests": {s: index.digest(s) for s in index.entries}}
     data = gzip.compress(json.dumps(doc, separators=(",", ":")).encode(), compresslevel=3)
     _set_bytes(root, INDEX_BLOB, data)
     _delete_keys(root, [f"{INDEX_DIRTY}/{s}" for s in sorted(index.covered)])

@@ -13,7 +13,6 @@ from ..reference import store_reference
 from ..store import (_jsonable, open_store, scan_attrs, stage_fingerprint,
                      update_scan_attrs)
 from ._params import MODEL_FLAG, VERSION, model_params
-from ._reduce import StoreFaces, _prepared, reduce_model
 
 
 def _regions_hash(regions):
@@ -127,6 +126,9 @@ def build_model(root, catalog, scan_ids, client=None, reference=None, log=None, 
     url = (catalog or {}).get("store") if client is not None else None
     if url is not None and "://" in str(url) and str(url).startswith("memory://"):
         url = None
+    # lazy: the reduction imports scipy.stats (~1.5 s); an up-to-date model never needs it
+    from ._reduce import StoreFaces, reduce_model
+
     result = reduce_model(StoreFaces(root, url), ids, regions, reference, params, client, log)
     write_model(root, result, fp)
     _update_flags(root, result, ids)
@@ -186,4 +188,6 @@ def load_training_faces(root, ids, model=None, beta=1.0, target=None):
     vertices from the warp, then from ``model`` when given."""
     if target is None:
         target = np.asarray(root["model/procrustes_mean"][...], dtype=np.float64)
+    from ._reduce import StoreFaces, _prepared
+
     return _prepared(StoreFaces(root), list(ids), target, model, beta)

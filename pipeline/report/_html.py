@@ -14,7 +14,7 @@ from stages.errors import MfmError
 from stages.quality import REASONS
 
 from .. import store as S
-from ..fingerprint import hash_bytes, hash_params
+from ..fingerprint import hash_params
 from ..io import read_mesh
 from ..modelbuild import load_model, model_info
 from ..reference import load_reference
@@ -166,27 +166,32 @@ def _scan_mesh(root, sid):
     return v, f, lm
 
 
-def report_fingerprint(root, catalog, df, index=None):
-    """Hash of everything the report shows: the per-scan table ``df``, the content
-    hashes of every scan's stage outputs (the pictures read them), the model's
-    fingerprint, the catalog, the code version and :data:`REPORT_VERSION`. The
-    hashes are read from ``index`` (default: :func:`pipeline.store.load_index`)."""
+def report_fingerprint(root, catalog, index=None, scans=None):
+    """Hash of everything the report is drawn from, computed without tabulating or
+    drawing it: every scan's index entry (:meth:`pipeline.store.ScanIndex.content_key`:
+    status, failure, flags, QC signals, outlier scores, seconds, and the content hashes
+    of the stage outputs the pictures read), the store's ``rejected``, ``scans`` and
+    reference hash, the catalog's scans not in the store (``scans``: its
+    :func:`pipeline.catalog.find_scans`, read when not given), the model's fingerprint,
+    the catalog, the code version and :data:`REPORT_VERSION`. The index defaults to
+    :func:`pipeline.store.load_index`."""
     index = index if index is not None else S.load_index(root)
-    stages = {sid: [(index.stage(sid, st) or {}).get("output_hash") for st in STAGES]
-              for sid in df.scan_id}
+    attrs = root.attrs.asdict()
+    pending = None
+    if catalog and "database" in catalog and not getattr(catalog, "from_store", False):
+        if scans is None:
+            from ..catalog import find_scans
+
+            scans = find_scans(catalog)
+        pending = [[sid, path] for sid, path, problem in scans
+                   if problem is None and sid not in index]
     return hash_params({
-        "version": REPORT_VERSION, "table": _table_hash(df),
-        "stages": stages, "model": (model_info(root) or {}).get("fingerprint"),
+        "version": REPORT_VERSION, "scans": index.content_key(),
+        "rejected": attrs.get("rejected"), "store_scans": attrs.get("scans"),
+        "reference": attrs.get("reference_hash"), "pending": pending,
+        "model": (model_info(root) or {}).get("fingerprint"),
         "catalog": json.dumps(dict(catalog), sort_keys=True, default=str),
         "code": _code_version(root)})
-
-
-def _table_hash(df):
-    """Content hash of the table: its columns and pandas' fixed-key hash of every row."""
-    import pandas as pd
-
-    rows = pd.util.hash_pandas_object(df, index=False).to_numpy()
-    return hash_bytes(json.dumps(list(df.columns)).encode() + rows.tobytes())
 
 
 def _up_to_date(out, fingerprint):
@@ -219,27 +224,29 @@ def _per_scan(root, registered, ref, threads=16):
     return valid_sum, lm_res
 
 
-def write_report(root, catalog, out_path, force=False, index=None):
+def write_report(root, catalog, out_path, force=False, index=None, scans=None):
     """Write ``out_path`` (HTML) and the table beside it, as ``out_path`` with the
     suffixes ``.csv`` and ``.parquet`` (:func:`report_outputs`).
 
     ``root``: the store's root group (or a path/URL, opened read-only); ``catalog``: the
     Catalog (dict) of the build; ``index``: the store's :class:`pipeline.store.ScanIndex`
-    (default: :func:`pipeline.store.load_index`). A report whose
+    (default: :func:`pipeline.store.load_index`); ``scans``: the catalog's
+    :func:`pipeline.catalog.find_scans` when the caller has it. A report whose
     :func:`report_fingerprint` (kept in the HTML's head) matches is not redrawn unless
-    ``force``. Thumbnails: the first :data:`MAX_THUMBNAILS` failed and flagged scans.
+    ``force``: that check reads only the index and a few attrs (no table, no pandas).
+    Thumbnails: the first :data:`MAX_THUMBNAILS` failed and flagged scans.
     Returns the HTML's Path. Raises SchemaError if the per-scan table breaks
     :data:`SCHEMA`."""
     if not hasattr(root, "attrs"):
         root = S.open_store(root, mode="r")
     catalog = catalog or {}
     index = index if index is not None else S.load_index(root)
-    th, p_thr = thresholds(catalog), outlier_threshold(catalog)
-    df = validate_table(scan_rows(root, catalog, index))
     out = Path(out_path)
-    key = report_fingerprint(root, catalog, df, index)
+    key = report_fingerprint(root, catalog, index, scans)
     if not force and _up_to_date(out, key):
         return out
+    th, p_thr = thresholds(catalog), outlier_threshold(catalog)
+    df = validate_table(scan_rows(root, catalog, index, scans))
     ref = load_reference()
     out.parent.mkdir(parents=True, exist_ok=True)
     df.to_csv(out.with_suffix(".csv"), index=False)

@@ -10,7 +10,7 @@ from stages.quality import REASONS, REMOVED_VERTEX_KINDS, flag_reasons, quality_
 
 from .. import store as S
 from ..catalog import quality_thresholds
-from ..fingerprint import hash_params
+from ..fingerprint import PLAIN, canonical_json, hash_bytes
 from ..modelbuild import ModelParams, model_params
 from ..reference import load_reference
 from ._schema import STAGES
@@ -84,19 +84,33 @@ def _input_vertices(attrs, arrays, removed):
 
 def quality_fingerprint(root, scan_id, th, index=None):
     """Hash of what a scan's QC signals depend on: its stage fingerprints and the thresholds
-    (read from ``index``, a :class:`pipeline.store.ScanIndex`, when given)."""
+    (read from ``index``, a :class:`pipeline.store.ScanIndex`, when given):
+    ``hash_params({"stages": ..., "thresholds": asdict(th), "version": QC_VERSION})``, the
+    same string formatted directly (the QC step fingerprints every scan on each build)."""
     get = index.fingerprint if index is not None else (lambda sid, s: S.stage_fingerprint(
         root, sid, s))
-    fps = {s: get(scan_id, s) for s in STAGES}
-    return hash_params({"stages": fps, "thresholds": _th_dict(th), "version": QC_VERSION})
+    fps = [get(scan_id, s) for s in _SORTED]
+    form, tail = _forms(th)
+    if all(v is None or (isinstance(v, str) and PLAIN.match(v)) for v in fps):
+        text = form % tuple("null" if v is None else f'"{v}"' for v in fps)
+    else:
+        text = f'{{"stages":{canonical_json(dict(zip(_SORTED, fps)))}{tail}'
+    return hash_bytes(text.encode())
 
 
-def _th_dict(th, _cache={}):
-    """``asdict(th)``, once per thresholds object (it is hashed for every scan)."""
+_SORTED = tuple(sorted(STAGES))
+
+
+def _forms(th, _cache={}):
+    """(format of the whole JSON text with one ``%s`` per stage, the text after the
+    stages) of ``quality_fingerprint``, once per thresholds object."""
     key = repr(th)
     if key not in _cache:
         _cache.clear()
-        _cache[key] = asdict(th)
+        tail = (f',"thresholds":{canonical_json(asdict(th))},'
+                f'"version":{canonical_json(QC_VERSION)}}}')
+        head = ",".join(f'"{s}":%s' for s in _SORTED)
+        _cache[key] = ('{"stages":{' + head + "}" + tail.replace("%", "%%"), tail)
     return _cache[key]
 
 

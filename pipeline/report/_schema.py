@@ -1,6 +1,5 @@
 """The per-scan table's schema (:data:`SCHEMA`) and its check."""
 import numpy as np
-import pandas as pd
 
 from stages.errors import InputError
 
@@ -41,6 +40,8 @@ SCHEMA = {
 def validate_table(df, schema=SCHEMA):
     """Check ``df`` against ``schema`` (columns, kinds, nulls, ranges, allowed values,
     uniqueness, pattern); raises :class:`SchemaError` naming the column and a bad row."""
+    import pandas as pd   # lazy: a build whose report is up to date never loads pandas
+
     missing = [c for c in schema if c not in df.columns]
     if missing:
         raise SchemaError(f"report table lacks column(s) {', '.join(missing)}")

@@ -2,7 +2,6 @@
 import math
 
 import numpy as np
-import pandas as pd
 
 from stages.quality import flag_reasons
 
@@ -20,20 +19,24 @@ def _num(v, lo=None):
     return v
 
 
-def scan_rows(root, catalog=None, index=None):
+def scan_rows(root, catalog=None, index=None, scans=None):
     """The per-scan table (pandas.DataFrame, columns of :data:`SCHEMA`), one row per scan:
-    the rows of :func:`pipeline.status.scan_table` joined with the QC signals and the
+    the rows of :func:`pipeline.status.scan_records` joined with the QC signals and the
     model's outlier score stored in each scan's attrs. A scan that failed after cleanup
     and has no up-to-date stored signals gets them computed here (not stored).
-    Everything is read from ``index`` (default: :func:`pipeline.store.load_index`)."""
+    Everything is read from ``index`` (default: :func:`pipeline.store.load_index`);
+    ``scans``: the catalog's :func:`pipeline.catalog.find_scans` when the caller has it."""
+    import pandas as pd   # lazy: a build whose report is up to date never loads pandas
+
     # lazy: pipeline.status imports pipeline.build, which imports this package
-    from ..status import scan_table
+    from ..status import scan_records
 
     th = thresholds(catalog)
     index = index if index is not None else S.load_index(root)
-    base = scan_table(root, catalog if catalog and "database" in catalog else None, index)
+    base = scan_records(root, catalog if catalog and "database" in catalog else None, index,
+                        scans)
     rows = []
-    for b in base.to_dict(orient="records"):
+    for b in base:
         a = index.attrs(b["scan_id"]) if b["status"] != "failed" or b["last_stage"] else {}
         flags = b["flags"] if isinstance(b["flags"], str) else ""
         if (b["status"] == "failed" and isinstance(b["last_stage"], str) and
