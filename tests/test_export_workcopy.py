@@ -3,36 +3,23 @@ as its working copy): triangle + barycentric of the npz index the scan FILE's fa
 and reproduce ``registered`` there; a valid vertex not found on the file within
 ``cleanup.scan_tolerance_mm`` has triangle -1, is marked (``on_scan`` False) and keeps
 the working copy's point; the working copy's own hit indexes ``cleanup/faces``."""
-import os
 
 import numpy as np
 import pytest
 
 from data_synth import make_scan
+from helpers import build_working_copy_store
 
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     from pipeline import store as st
-    from pipeline.build import build
-    from pipeline.catalog import load_catalog
     from pipeline.cli import main
-    from pipeline.io import write_ply
 
     d = tmp_path_factory.mktemp("export_workcopy")
-    scan = make_scan(9011, "realistic")                        # ~36k vertices
-    os.makedirs(d / "scans")
-    write_ply(str(d / "scans" / "s1.ply"), scan.vertices, scan.faces)
-    cat = d / "catalog.yaml"
-    # budget below the scan's size: a working copy; a tight tolerance so that some
+    # ~36k vertices, a budget below: a working copy; a tight tolerance so that some
     # valid vertices are not put back on the file (the -1 case)
-    cat.write_text(f"database: {{scans: '{d}/scans/*.ply'}}\nstore: '{d}/s.zarr'\n"
-                   "scheduler: {kind: synchronous}\n"
-                   "stages: {cleanup: {max_vertices: 20000, working_vertices: 15000,"
-                   " scan_tolerance_mm: 0.1}, resample: {method: paper}}\n")
-    res = build(load_catalog(str(cat)), echo=lambda m: None, progress=False, model=False,
-                no_report=True)
-    assert res.ok == ["s1"], res.failed
+    build_working_copy_store(d, make_scan(9011, "realistic"), tolerance_mm=0.1)
     with pytest.raises(SystemExit) as e:
         main(["export", "--store", f"{d}/s.zarr", "--what", "registered", "--out", str(d / "ex")])
     assert e.value.code == 0

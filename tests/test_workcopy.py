@@ -3,13 +3,13 @@ budget is cleaned, landmarked and ray cast as its vertex-clustering decimation,
 and the registered points end on the full-resolution scan with triangle +
 barycentric coordinates into the scan's own faces. Scans at or below the budget
 are cleaned exactly as before."""
-import os
 
 import numpy as np
 import pytest
 import trimesh
 
 from data_synth import make_scan
+from helpers import build_working_copy_store
 from data_synth.defects import FRAGMENT
 from stages import cleanup as C
 from stages import workcopy as WC
@@ -153,20 +153,9 @@ def test_pipeline_working_copy_points_into_the_scan_file(tmp_path, scan):
     lies on the file's full-resolution surface, triangle + barycentric into the
     file's faces; the working copy's own hit is kept beside it."""
     from pipeline import store as st
-    from pipeline.build import build
-    from pipeline.catalog import load_catalog
-    from pipeline.io import read_mesh, write_ply
+    from pipeline.io import read_mesh
 
-    os.makedirs(tmp_path / "scans")
-    write_ply(str(tmp_path / "scans" / "s1.ply"), scan.vertices, scan.faces)
-    cat = tmp_path / "catalog.yaml"
-    cat.write_text(f"database: {{scans: '{tmp_path}/scans/*.ply'}}\nstore: '{tmp_path}/s.zarr'\n"
-                   "scheduler: {kind: synchronous}\n"
-                   "stages: {cleanup: {max_vertices: 20000, working_vertices: 15000},"
-                   " resample: {method: paper}}\n")
-    res = build(load_catalog(str(cat)), echo=lambda m: None, progress=False, model=False,
-                no_report=True)
-    assert res.ok == ["s1"], res.failed
+    build_working_copy_store(tmp_path, scan)
     root = st.open_store(f"{tmp_path}/s.zarr", mode="r")
     c, _ = st.read_stage(root, "s1", "cleanup")
     r, ra = st.read_stage(root, "s1", "resample")
