@@ -1,7 +1,7 @@
 """Cost of the store's metadata against the number of scans (issue 15, not a test).
 
     OMP_NUM_THREADS=1 python benchmarks/store_scale.py [--n 1000 10000] [--source 4]
-        [--s3] [--latency-ms 10] [--work DIR] [--out results.json]
+        [--light] [--s3] [--latency-ms 10] [--work DIR] [--out results.json]
 
 A store of N scans is fabricated from a real build of ``--source`` realistic
 data_synth scans (registered with the real stages): every new scan id gets the
@@ -15,20 +15,26 @@ from the per-scan groups. Then, for each backend (local disk; with ``--s3`` the
 S3-compatible moto server in a subprocess, every request delayed ``--latency-ms``,
 the store imported into it server-side without the chunks above 64 kB, which only
 the thumbnails read; above ``--s3-full-max`` scans the light measure, see
-:func:`measure`, with the index saved from the local groups):
+:func:`measure`, with the index saved from the local groups and, of every scan but
+the touched one, only its group metadata: a no-op build reads no scan's arrays):
 
 - ``first``: ``mfm build -q`` (CLI, wall seconds): the index rebuilt from the groups;
 - ``noop``: ``mfm build -q`` again, nothing changed (the bar: <= 10 s at 10,000
-  locally, <= 30 s on S3 at 10 ms per request);
+  locally, <= 30 s on S3 at 10 ms per request); locally with the report (its no-op
+  check), on S3 in the light measure with ``--no-report``;
 - ``status``: ``mfm status --store S`` (CLI; bar <= 3 s at 10,000); ``status_catalog``:
   ``mfm status CATALOG`` (reads the catalog, so imports the catalog code);
 - ``index_load`` / ``index_rebuild``: in-process seconds of ``load_index`` and
   ``rebuild_index`` (the blob vs ~6 look-ups per scan);
 - ``report``: ``write_report(force=True)`` in-process seconds and the HTML's size
   (bar <= 20 MB at 10,000);
-- ``touched``: one scan file's mtime changed (same bytes): ``mfm build`` (re-hashed,
-  nothing rerun); ``changed``: one scan file replaced by other bytes: ``build(model=
-  False)`` in-process, with the number of tasks that ran (must be 4).
+- ``touched``: one scan file given its own inode and its mtime changed (same bytes,
+  :func:`touch_file`): ``mfm build`` (re-hashed, nothing rerun, the report not redrawn);
+  ``changed``: one scan file replaced by other bytes: ``build(model=False)`` in-process,
+  with the number of tasks that ran (must be 4).
+- ``*_requests`` (S3): the requests the server answered during that command; moto is
+  CPU-bound here (~30 requests/s), so ``requests x latency`` + the local time is the
+  figure for a server that is not the bottleneck.
 - ``blob_read``: seconds to read the index blob (gzip JSON object) against the same
   content as the attrs of a Zarr group (``zarr.json``) and as a uint8 Zarr array.
 
@@ -245,9 +251,15 @@ def wrapped(environ, start_response):
             d = s3_backends[DEFAULT_ACCOUNT_ID]
             b = d["aws"] if "aws" in d else d["global"]
             n = skipped = 0
+            full = set(filter(None, q.get("full", "").split(",")))
             for d, _, files in os.walk(q["src"]):
                 for f in files:
                     p = os.path.join(d, f)
+                    rel = os.path.relpath(p, q["src"]).split(os.sep)
+                    if q.get("groups") and rel[0] == "scans" and len(rel) > 2 and \
+                            rel[1] not in full and not (f == "zarr.json" and len(rel) <= 4):
+                        skipped += 1    # a scan's arrays: only its group metadata
+                        continue
                     if f != "zarr.json" and os.path.getsize(p) > int(q["max"]):
                         skipped += 1
                         continue
@@ -334,25 +346,40 @@ def blob_reads(root, index, repeat=3):
     return out
 
 
+def touch_file(scans, sid):
+    """Touch one scan file (same bytes, mtime + 1 s) after giving it its own inode (a
+    copy, same bytes and mtime): the fabricated files are hard links of ``--source``
+    files, so touching the link would touch a quarter of the database (the 64 s of
+    the first 10,000-scan run)."""
+    f = os.path.join(scans, f"{sid}.ply")
+    shutil.copy2(f, f + ".copy")
+    os.replace(f + ".copy", f)
+    s = os.stat(f)
+    os.utime(f, ns=(s.st_atime_ns, s.st_mtime_ns + 10 ** 9))
+
+
 def measure(cat, store_url, scans, n, backend, env=None, full=True, count=None,
-            touch="x00003"):
-    """The figures of one (backend, N); ``full=False`` (S3 at 10,000: moto answers
-    some 30 requests/s on this machine, so the ~11 requests per scan of an index
-    rebuild and the ~6 per registered scan of drawing the report would take an hour):
-    the index is there already, the builds run with ``--no-report``, and neither the
-    report nor the changed scan is measured."""
+            touch="x00003", report=True):
+    """The figures of one (backend, N); ``full=False`` (the light measure: S3 at 10,000,
+    where moto answers some 30 requests/s on this machine, so the ~11 requests per scan
+    of an index rebuild and the ~6 per registered scan of drawing the report would take
+    an hour; ``--light`` locally): neither the report's drawing time nor the changed scan
+    is measured, and with ``report=False`` (S3) the builds run with ``--no-report``.
+    Locally the builds write the report (the no-op build checks it is up to date)."""
     from pipeline import store as st
     from pipeline.build import build
     from pipeline.catalog import load_catalog
     from pipeline.report import write_report
 
-    r = dict(backend=backend, n=n, full=full)
-    opts = [] if full else ["--no-report"]
-    r["first"], _ = timed(MFM + ["build", cat, "-q"] + opts, env)
+    r = dict(backend=backend, n=n, full=full, report=report)
+    opts = [] if report else ["--no-report"]
+    r["first"], out = timed(MFM + ["build", cat, "-q"] + opts, env)
+    r["first_summary"] = out.strip().splitlines()[-1]
     count = count or (lambda: None)
     count()
-    r["noop"], _ = timed(MFM + ["build", cat, "-q"] + opts, env)
+    r["noop"], out = timed(MFM + ["build", cat, "-q"] + opts, env)
     r["noop_requests"] = count()
+    r["noop_summary"] = out.strip().splitlines()[-1]
     r["status"], out = timed(MFM + ["status", "--store", store_url], env)
     r["status_requests"] = count()
     r["status_counts"] = out.strip().splitlines()[-1]
@@ -363,10 +390,10 @@ def measure(cat, store_url, scans, n, backend, env=None, full=True, count=None,
     r["index_load"] = time.perf_counter() - t0
     r["blob_read"] = blob_reads(root, idx)
     if not full:
-        f = os.path.join(scans, f"{touch}.ply")
-        s = os.stat(f)
-        os.utime(f, ns=(s.st_atime_ns, s.st_mtime_ns + 10 ** 9))
+        touch_file(scans, touch)
+        count()
         r["touched"], _ = timed(MFM + ["build", cat, "-q"] + opts, env)
+        r["touched_requests"] = count()
         return r
     t0 = time.perf_counter()
     st.rebuild_index(root)
@@ -377,9 +404,8 @@ def measure(cat, store_url, scans, n, backend, env=None, full=True, count=None,
     write_report(root, catalog, out_html, force=True)
     r["report"] = time.perf_counter() - t0
     r["report_mb"] = os.path.getsize(out_html) / 1e6
-    f = os.path.join(scans, "x00003.ply")
-    s = os.stat(f)
-    os.utime(f, ns=(s.st_atime_ns, s.st_mtime_ns + 10 ** 9))
+    f = os.path.join(scans, f"{touch}.ply")
+    touch_file(scans, touch)
     r["touched"], _ = timed(MFM + ["build", cat, "-q"], env)
     srcs = sorted({os.path.realpath(p) for p in glob.glob(os.path.join(scans, "*.ply"))})
     other = st.scan_attrs(root, "x00004")["source"]
@@ -418,11 +444,16 @@ def main():
                 import boto3
                 boto3.client("s3", endpoint_url=s3.endpoint).create_bucket(Bucket="mfm")
                 t0 = time.perf_counter()
-                imp = s3.call("import", src=store, bucket="mfm", prefix=f"n{n}.zarr",
-                              max=BIG_CHUNK)
-                print(f"imported {imp} in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
-                url = f"s3://mfm/n{n}.zarr"
                 full = n <= args.s3_full_max
+                # the light measure: of every scan but the touched one, only the scan's and
+                # its stages' group metadata (what listing and the index read back need);
+                # a no-op that read a scan's arrays would fail, and its summary would differ
+                imp = s3.call("import", src=store, bucket="mfm", prefix=f"n{n}.zarr",
+                              max=BIG_CHUNK, **({} if full else dict(groups=1,
+                                                                       full="x00005")))
+                r_import = time.perf_counter() - t0
+                print(f"imported {imp} in {r_import:.1f} s", file=sys.stderr)
+                url = f"s3://mfm/n{n}.zarr"
                 if not full:      # the index as the local groups give it, one object
                     from pipeline import store as st
                     idx = st.rebuild_index(st.open_store(store, mode="r"))
@@ -433,8 +464,10 @@ def main():
                 s3.call("count")
                 r = measure(s3cat, url, scans, n, f"s3+{args.latency_ms:g}ms",
                             dict(os.environ, **s3.env), full,
-                            count=lambda: s3.call("count")["requests"], touch="x00005")
+                            count=lambda: s3.call("count")["requests"], touch="x00005",
+                            report=full)
                 r["requests"] = s3.call("count")["requests"]
+                r["imported"], r["import_seconds"] = imp, r_import
                 rows.append(r)
                 print(json.dumps(r), flush=True)
             finally:

@@ -611,8 +611,9 @@ def _build(catalog, *, echo=print, progress=None, client=None, no_report=False,
 
 
 def _write_report(root, catalog, out, index=None, found=None):
+    kw = {} if found is None else {"scans": found}       # the catalog's scans, when known
     try:
-        return write_report(root, catalog, out, index=index, scans=found)
+        return write_report(root, catalog, out, index=index, **kw)
     except OSError as exc:      # a path the user gave (or the store's folder) not writable
         raise InputError(f"cannot write the report to {str(out)!r}: {exc.strerror or exc}")
 
