@@ -262,7 +262,7 @@ def test_build_steps_fail_on_bugs_and_record_input_errors(monkeypatch):
         _step(res, said.append, "pipeline.report.write_report", bug)
     assert len(res.hook_errors) == 1
 
-    def unwritable(root, catalog, out, index=None):
+    def unwritable(root, catalog, out, **kwargs):
         raise PermissionError(13, "Permission denied")
 
     from pipeline import build as B
