@@ -280,9 +280,10 @@ srv.serve_forever()
 
 
 class S3:
-    def __init__(self):
+    def __init__(self, log=None):
+        self.log = open(log, "w") if log else subprocess.DEVNULL   # the server's stderr
         self.p = subprocess.Popen([sys.executable, "-c", SERVER], stdout=subprocess.PIPE,
-                                  stderr=subprocess.DEVNULL, text=True)
+                                  stderr=self.log, text=True)
         self.endpoint = f"http://127.0.0.1:{int(self.p.stdout.readline())}"
         self.env = dict(AWS_ACCESS_KEY_ID="test", AWS_SECRET_ACCESS_KEY="test",
                         AWS_DEFAULT_REGION="us-east-1", AWS_ENDPOINT_URL=self.endpoint)
@@ -297,6 +298,8 @@ class S3:
     def close(self):
         self.p.terminate()
         self.p.wait(10)
+        if self.log is not subprocess.DEVNULL:
+            self.log.close()
 
 
 # ----------------------------------------------------------------------------- measure
@@ -439,12 +442,15 @@ def main():
     for n in args.n:
         cat, store, scans = fabricate(src, args.work, n)
         if args.s3:
-            s3 = S3()
+            full = n <= args.s3_full_max
+            if not full:          # the index as the local groups give it (before the server)
+                from pipeline import store as st
+                idx = st.rebuild_index(st.open_store(store, mode="r"))
+            s3 = S3(os.path.join(args.work, f"moto-{n}.log"))
             try:
                 import boto3
                 boto3.client("s3", endpoint_url=s3.endpoint).create_bucket(Bucket="mfm")
                 t0 = time.perf_counter()
-                full = n <= args.s3_full_max
                 # the light measure: of every scan but the touched one, only the scan's and
                 # its stages' group metadata (what listing and the index read back need);
                 # a no-op that read a scan's arrays would fail, and its summary would differ
@@ -454,9 +460,7 @@ def main():
                 r_import = time.perf_counter() - t0
                 print(f"imported {imp} in {r_import:.1f} s", file=sys.stderr)
                 url = f"s3://mfm/n{n}.zarr"
-                if not full:      # the index as the local groups give it, one object
-                    from pipeline import store as st
-                    idx = st.rebuild_index(st.open_store(store, mode="r"))
+                if not full:      # one object
                     st.save_index(st.open_store(url, mode="a"), idx)
                 s3cat = cat.replace(".yaml", "-s3.yaml")
                 write_catalog(s3cat, scans, url, os.path.join(os.path.dirname(cat), "r-s3.html"))
