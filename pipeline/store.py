@@ -25,7 +25,10 @@ and the scans, and reads back from their groups the scans that are marked, new,
 or missing from it (all of them when the blob is absent, unreadable or of another
 format: :func:`rebuild_index`); :func:`save_index` writes the blob whole (one
 object, gzip-checked) and only then deletes the markers it covers. So a build killed
-at any moment leaves an index that is right once its markers are applied.
+at any moment leaves an index that is right once its markers are applied. The blob
+also keeps every entry's :func:`entry_digest` (what the report's no-op check hashes,
+:meth:`ScanIndex.content_key`); :func:`open_metadata` reads a local store's attrs and
+index without importing zarr (``mfm status``).
 """
 import gzip
 import json
@@ -396,8 +399,8 @@ def open_metadata(url, storage_options=None):
     except (OSError, ValueError):
         return open_store(url, mode="r")          # its errors, word for word
     attrs = meta.get("attributes") if isinstance(meta, dict) else None
-    if meta.get("zarr_format") != 3 or meta.get("node_type") != "group" or \
-            not isinstance(attrs, dict) or attrs.get("mfm_store") != STORE_FORMAT:
+    if not isinstance(attrs, dict) or meta.get("zarr_format") != 3 or \
+            meta.get("node_type") != "group" or attrs.get("mfm_store") != STORE_FORMAT:
         return open_store(url, mode="r")
     return MetadataView(folder, attrs)
 
@@ -568,7 +571,7 @@ def load_index(root, threads=16, save=None, present=None):
     :func:`list_scans`, when the caller has it); the marked, new and vanished
     scans are read back from their groups; without a readable blob every scan is
     (:func:`rebuild_index`). ``save``: write the repaired index back when anything was
-    read back (default: when the store is writable)."""
+    read back or the blob is of format 1 (default: when the store is writable)."""
     dirty = dirty_scans(root)
     blob = _read_blob(root)
     present = set(list_scans(root) if present is None else present)
