@@ -536,3 +536,9 @@ def test_a_start_is_plausible_only_at_a_face_size_that_fits_its_scan_closely(mod
     big = A.ScanSurface(apply_similarity(truth, 1.6, np.eye(3), np.zeros(3)), model.faces)
     s, R, t = pose
     assert not A.plausible(A.surface_fit(ms, big, (1.6 * s, R, 1.6 * t)))   # scale 1.68
+    # close where it matches, but a quarter of the matches are outliers: a doubtful start
+    from dataclasses import replace
+
+    assert fit.inlier_share > 0.95
+    assert not A.plausible(replace(fit, inlier_share=0.7))
+    assert A.plausible(replace(fit, inlier_share=0.85))

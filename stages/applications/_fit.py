@@ -89,7 +89,8 @@ def fit(model, registered, valid=None, *, basis=None, prior_cov=None):
 SCALE_RANGE = (0.75, 1.33)   # plausible scale of the model in a scan (model frame = reference size)
 MIN_P = 1e-6                 # χ² upper-tail probability below which parameters are implausible
 MAX_SIGMA_MM = 1.0           # robust inlier scale above which the face does not sit on the scan
-LANDMARK_MARGIN = 0.03       # share of the score a search hypothesis must gain over the landmark ones
+MIN_INLIER_SHARE = 0.8       # least share of inlier residuals of a face that sits on its scan
+LANDMARK_MARGIN = 0.03       # share of the score any other hypothesis must gain over the landmark pose
 MIN_FACE_SHARE = 0.05        # least share of the face a scan must measure
 
 
@@ -122,12 +123,15 @@ class ScanFit:
 
 def plausible(fit):
     """Whether a refined pose is plausible: scale in SCALE_RANGE, χ² p ≥ MIN_P under the
-    model's prior, and a robust inlier scale ≤ MAX_SIGMA_MM (a face placed right fits its
+    model's prior, a robust inlier scale ≤ MAX_SIGMA_MM (a face placed right fits its
     scan to the noise and the model's error, 0.3–0.8 mm on held-out scans; one placed on
-    the side of a head or a neck only loosely, 1.1–2.4 mm). A held-out face with an
-    expression is unusual under a neutral model (p ~1e-5), not misplaced."""
+    the side of a head or a neck only loosely, 1.1–2.4 mm) and an inlier share ≥
+    MIN_INLIER_SHARE (0.89–1.0 on every plausible start placed right among the 73
+    landmark starts of 78 held-out scans of every profile; 0.71 on a piece of a face
+    fitted 15 mm off, whose σ and p looked right). A held-out face with an expression is
+    unusual under a neutral model (p ~1e-5), not misplaced."""
     return bool(SCALE_RANGE[0] <= fit.pose[0] <= SCALE_RANGE[1] and fit.p >= MIN_P
-                and fit.sigma <= MAX_SIGMA_MM)
+                and fit.sigma <= MAX_SIGMA_MM and fit.inlier_share >= MIN_INLIER_SHARE)
 
 
 def start_turns(ms, pose, turn_deg):
@@ -220,11 +224,13 @@ def fit_scan(model, scan_vertices, scan_faces, start=None, *, basis=None, prior_
         hyps += search_pose(ms, scan, search_params, params, extra=turned)
         # ranked by score: it holds the prior (χ², log-scale); plausibility only decides
         # whether to search (a strict χ² cut would drop a right but unusual face). The
-        # landmark stage is evidence of its own: a search hypothesis wins over the landmark
-        # ones only by a margin (on 80% corrupted data a wrong place can score as well)
+        # landmark stage's pose is evidence of its own: any other hypothesis (searched, or
+        # the landmark pose turned) wins over it only by a margin (on 80% corrupted data a
+        # wrong place can score as well: a turn that put the face 33 mm off scored 0.7%
+        # better; turns that fixed a misplaced start gained 9-63%)
         hyps.sort(key=lambda h: h["score"])
-        lm = [h for h in hyps if h["name"].startswith("landmarks")]
-        if lm and not hyps[0]["name"].startswith("landmarks") and \
+        lm = [h for h in hyps if h["name"] == "landmarks"]
+        if lm and hyps[0] is not lm[0] and \
                 hyps[0]["score"] > (1.0 - LANDMARK_MARGIN) * lm[0]["score"]:
             hyps.remove(lm[0])
             hyps.insert(0, lm[0])
