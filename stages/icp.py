@@ -563,7 +563,8 @@ def icp(source, source_normals, target, T0=None, *, model="similarity", n_iter=3
 def grouped_affine_icp(source, source_normals, target, groups=None, n_groups=None, *,
                        centres=None, radius=None, regularization=0.0, point_weight=0.0,
                        n_iter=10, tol=1e-3, max_distance=np.inf, k_median=3.0,
-                       min_cutoff=1.0, max_angle_deg=45.0, reject_boundary=True):
+                       min_cutoff=1.0, max_angle_deg=45.0, reject_boundary=True,
+                       matcher=None):
     """Regularised affine ICP of one or many groups of points at once.
 
     Each group ``g`` gets its own affine ``T_g`` (about ``c_g``, see
@@ -584,6 +585,9 @@ def grouped_affine_icp(source, source_normals, target, groups=None, n_groups=Non
         At most ``n_iter`` iterations; stop when no point moved more than ``tol`` mm.
     max_distance, k_median, min_cutoff, max_angle_deg, reject_boundary :
         Rejection rules, see :func:`match`.
+    matcher : callable (points (k, 3), normals (k, 3)) -> Matches, optional
+        The correspondences at each iterate instead of :func:`match` with the rules
+        above (the landmark stage's oriented matching).
 
     Returns
     -------
@@ -600,13 +604,16 @@ def grouped_affine_icp(source, source_normals, target, groups=None, n_groups=Non
     G = int(groups.max()) + 1 if n_groups is None else int(n_groups)
     opts = dict(max_distance=max_distance, k_median=k_median, min_cutoff=min_cutoff,
                 max_angle_deg=max_angle_deg, reject_boundary=reject_boundary)
+    if matcher is None:
+        def matcher(points, normals):
+            return match(target, points, normals, **opts)
 
     def moved(T):
         return transform_grouped(T, groups, x, xn)
 
     T = np.tile(np.eye(4), (G, 1, 1))
     y, yn = x, xn
-    m = match(target, y, yn, **opts)
+    m = matcher(y, yn)
     it = 0
     for it in range(1, n_iter + 1):
         j = np.where(m.inlier, m.index, 0)
@@ -616,7 +623,7 @@ def grouped_affine_icp(source, source_normals, target, groups=None, n_groups=Non
         y_new, yn = moved(Tn)
         step = np.abs(y_new - y).max() if k else 0.0
         T, y = Tn, y_new
-        m = match(target, y, yn, **opts)
+        m = matcher(y, yn)
         if step < tol:
             break
     return T, m, it

@@ -138,33 +138,18 @@ def local_stage(T_r, G, target, rv, rn, reference, S, p):
 
 def _oriented_affine_icp(x, xn, target, groups, L, centres, radius, lam, p):
     """The local stage's batched affine ICP (:func:`stages.icp.grouped_affine_icp`)
-    with *oriented* correspondences: each patch point (k, 3), with its unit normal,
-    is paired with the scan vertex nearest in (position, kappa * normal) space,
-    kappa = ``local_normal_weight`` mm, instead of the nearest in space. On curved
-    parts (lids, brow ridge, lips, nose wings) a point then pairs with scan points of
-    the same orientation, which pins the patch along the surface where plain
-    nearest vertices let it slide (Rusinkiewicz & Levoy 2001, normal
-    compatibility). The same rejections as :func:`stages.icp.match` (distance in
-    space, normal angle, scan boundary); point-to-plane affine solves with
-    Tikhonov weight ``lam`` towards the start (:func:`stages.icp.solve_affine`).
-    Returns (T (L, 4, 4), Matches at T, iterations)."""
+    with *oriented* correspondences (:func:`_oriented_match`): each patch point (k, 3),
+    with its unit normal, is paired with the scan vertex nearest in (position,
+    kappa * normal) space, kappa = ``local_normal_weight`` mm, instead of the nearest
+    in space. On curved parts (lids, brow ridge, lips, nose wings) a point then pairs
+    with scan points of the same orientation, which pins the patch along the surface
+    where plain nearest vertices let it slide (Rusinkiewicz & Levoy 2001, normal
+    compatibility). Returns (T (L, 4, 4), Matches at T, iterations)."""
     tree = _oriented_tree(target, p.local_normal_weight)
-    T = np.tile(np.eye(4), (L, 1, 1))
-    y, yn = x, xn
-    m = _oriented_match(target, tree, y, yn, p)
-    it = 0
-    for it in range(1, p.local_iterations + 1):
-        j = np.where(m.inlier, m.index, 0)
-        Tn = icp.solve_affine(x, target.vertices[j], target.normals[j], m.inlier.astype(float),
-                              groups=groups, n_groups=L, centres=centres, radius=radius,
-                              regularization=lam, point_weight=p.local_point_weight)
-        y_new, yn = _move_patches(Tn, groups, x, xn)
-        step = np.abs(y_new - y).max() if len(x) else 0.0
-        T, y = Tn, y_new
-        m = _oriented_match(target, tree, y, yn, p)
-        if step < p.tol:
-            break
-    return T, m, it
+    return icp.grouped_affine_icp(
+        x, xn, target, groups, L, centres=centres, radius=radius, regularization=lam,
+        point_weight=p.local_point_weight, n_iter=p.local_iterations, tol=p.tol,
+        matcher=lambda y, yn: _oriented_match(target, tree, y, yn, p))
 
 
 def _oriented_tree(target, kappa):
