@@ -6,8 +6,9 @@ the pose is searched with the model's mean face: the scan (or the piece of a fac
 holds) is matched against patches of the mean face around anchors spread over it —
 the scan's vector-area normal onto the patch's mean normal (the outward one when the
 scan's winding is known, :func:`._surface.outward_orientation`, else both), rolls
-about it, centroid onto the patch centroid, at the model's size — every hypothesis is scored by a truncated point-to-plane residual
-of the scan points against the mean face, the best are polished by a few rigid
+about it, centroid onto the patch centroid, at the model's size — every hypothesis is
+scored by a truncated point-to-plane residual of the scan points against the mean
+face, the best are polished by a few rigid
 point-to-plane ICP steps and refined by :func:`._surface.surface_fit`, and the
 results are ranked by :func:`hypothesis_score`: robust residual of the scan and prior
 plausibility (χ² of the parameters, log-scale prior).
