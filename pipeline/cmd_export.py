@@ -28,26 +28,6 @@ from .scheduler import Progress
 from .status import scan_table
 from .store import read_stage, stage_attrs
 
-def _from_store(root, scan_id):
-    c, ca = read_stage(root, scan_id, "cleanup", ["vertices", "faces"])
-    lm, la = read_stage(root, scan_id, "landmarks")
-    r, ra = read_stage(root, scan_id, "resample")
-    secs = {s: float(a.get("seconds", np.nan)) for s, a in
-            (("cleanup", ca), ("landmarks", la), ("resample", ra))}
-    secs["warp"] = float((stage_attrs(root, scan_id, "warp") or {}).get("seconds", np.nan))
-    work = "work_triangle" in r          # working copy: resample/triangle is into the file
-    reg = Registration(
-        registered=r["registered"], valid=r["valid"],
-        triangle=r["work_triangle"] if work else r["triangle"],
-        barycentric=r["work_barycentric"] if work else r["barycentric"],
-        distance=r["distance"], landmarks=lm["landmarks"],
-        landmark_residual=lm["residual"], landmark_confidence=lm["confidence"],
-        rigid=lm["rigid"], affine=lm["affine"], local=lm["local"],
-        cleaned_vertices=c["vertices"], cleaned_faces=c["faces"],
-        removed=dict(ca.get("removed") or {}), timings={s: secs[s] for s in STAGES})
-    return reg, r
-
-
 def registration_from_store(root, scan_id):
     """The scan's :class:`stages.register.Registration` rebuilt from its store arrays.
 
@@ -55,26 +35,35 @@ def registration_from_store(root, scan_id):
     ``cleanup/faces``; -1 where not valid) for every scan: for a working-copy scan
     they are the working copy's hit (``resample/work_triangle``), while
     ``registered`` is that point moved onto the full-resolution scan (within
-    ``cleanup.scan_tolerance_mm``); the triangle in the scan file's faces is
-    :func:`registered_arrays`' ``triangle``."""
-    return _from_store(root, scan_id)[0]
+    ``cleanup.scan_tolerance_mm``) and ``scan_triangle``/``scan_barycentric``/
+    ``on_scan`` locate it in the scan file's faces (as :func:`stages.register.register`)."""
+    c, ca = read_stage(root, scan_id, "cleanup", ["vertices", "faces"])
+    lm, la = read_stage(root, scan_id, "landmarks")
+    r, ra = read_stage(root, scan_id, "resample")
+    secs = {s: float(a.get("seconds", np.nan)) for s, a in
+            (("cleanup", ca), ("landmarks", la), ("resample", ra))}
+    secs["warp"] = float((stage_attrs(root, scan_id, "warp") or {}).get("seconds", np.nan))
+    work = "work_triangle" in r          # working copy: resample/triangle is into the file
+    return Registration(
+        registered=r["registered"], valid=r["valid"],
+        triangle=r["work_triangle"] if work else r["triangle"],
+        barycentric=r["work_barycentric"] if work else r["barycentric"],
+        distance=r["distance"], landmarks=lm["landmarks"],
+        landmark_residual=lm["residual"], landmark_confidence=lm["confidence"],
+        rigid=lm["rigid"], affine=lm["affine"], local=lm["local"],
+        cleaned_vertices=c["vertices"], cleaned_faces=c["faces"],
+        removed=dict(ca.get("removed") or {}), timings={s: secs[s] for s in STAGES},
+        scan_triangle=r["triangle"] if work else None,
+        scan_barycentric=r["barycentric"] if work else None,
+        on_scan=r["on_scan"] if work else None)
 
 
 def registered_arrays(root, scan_id):
     """The arrays of ``<scan_id>.npz`` (module docstring): the Registration's
-    :meth:`~stages.register.Registration.arrays`; for a working-copy scan
-    ``triangle``/``barycentric`` into the scan file's faces (the store's
-    ``resample/triangle``: -1 / 0 where ``on_scan`` is False) and ``on_scan``,
-    ``work_triangle``, ``work_barycentric``."""
-    reg, r = _from_store(root, scan_id)
-    arrays = reg.arrays()
-    if "work_triangle" in r:
-        arrays.update(triangle=np.asarray(r["triangle"], np.int64),
-                      barycentric=np.asarray(r["barycentric"], np.float64),
-                      on_scan=np.asarray(r["on_scan"], bool),
-                      work_triangle=np.asarray(reg.triangle, np.int64),
-                      work_barycentric=np.asarray(reg.barycentric, np.float64))
-    return arrays
+    :meth:`~stages.register.Registration.arrays` (for a working-copy scan
+    ``triangle``/``barycentric`` into the scan file's faces, -1 / 0 where ``on_scan``
+    is False, and ``on_scan``, ``work_triangle``, ``work_barycentric``)."""
+    return registration_from_store(root, scan_id).arrays()
 
 
 def export_registered(root, out, progress=None):
