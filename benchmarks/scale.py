@@ -1,6 +1,7 @@
 """Cost of one scan's registration against the scan's size (issue 15 item 6, not a test).
 
     python benchmarks/scale.py [--seeds 0 1 2] [--levels 0 1 2 3] [--real-levels 1 2 3 4]
+                               [--points 36500 1560000] [--profile]
                                [--baseline /work/baseline] [--baseline-levels 0 1 2]
                                [--baseline-seeds 0] [--out results.json]
 
@@ -8,7 +9,13 @@ Test scans are data_synth 'realistic' scans (~35,000 vertices) and, with
 ``--real-levels``, the Lee Perry-Smith head scan (GLB, 1 unit = 50 mm; its face
 half, 5,455 vertices),
 each subdivided ``level`` times (trimesh midpoint subdivision: 4x the vertices per
-level, the same surface, so the synthetic truth's landmarks stay valid). Every
+level, the same surface, so the synthetic truth's landmarks stay valid), and, with
+``--points N ...``, *natively dense* realistic scans (``native<seed>``): the
+'realistic' profile with ``target_points=N`` (its own is 36,500: 35.6k vertices),
+noise, holes, spikes and fragments at full density, the same face, pose and truth
+landmarks as the seed's 35k scan but another realization of the defects (a
+subdivided mesh is too regular to be the honest test). ``--levels`` with no value
+skips the subdivided synthetic scans. Every
 (scan, level, code) runs in a fresh subprocess that only loads the mesh and
 registers it as the pipeline does (cleanup -> landmarks -> warp -> resample, and
 for a working-copy scan the move onto the full-resolution scan), so its peak RSS
@@ -19,7 +26,7 @@ Per run (one JSON line, ``--out`` collects them): vertices, seconds and CPU
 seconds per stage (``onto_scan`` included in ``resample``), total, peak RSS (MB),
 landmark error against the truth (mean over the 68 landmarks, mm; synthetic
 scans) and the landmarks' mean distance to those the same code finds on the
-same scan at its smallest level run (``lm_vs_level0_mm``; the real scan has no
+same scan at its smallest level or size run (``lm_vs_level0_mm``; the real scan has no
 truth). Then a table per code, kind of scan and level: medians over the scans
 (seconds per stage, wall and CPU totals with their ratios to the smallest
 level, "x L0"), the mean landmark error and distance to the smallest level. On
@@ -46,6 +53,27 @@ GLB = os.path.join(ROOT, "tests", "data", "lee-perry-smith", "LeePerrySmith.glb"
 STAGES = ("cleanup", "landmarks", "warp", "resample")
 
 
+def make_native(seeds, points, folder):
+    """Write ``native<seed>_P<N>.npz``: the 'realistic' scan of each seed made
+    directly at ~N vertices (``target_points=N``); made here, in the parent, once
+    (1.5M vertices: ~17 s and ~1.3 GB), not in the measured child."""
+    import dataclasses
+
+    from data_synth.database import PROFILES, make_scan
+
+    out = []
+    for s in seeds:
+        for n in points:
+            path = os.path.join(folder, f"native{s}_P{n}.npz")
+            if not os.path.exists(path):
+                sc = make_scan(s, dataclasses.replace(PROFILES["realistic"], target_points=int(n)))
+                np.savez(path, vertices=sc.vertices, faces=sc.faces,
+                         truth=sc.truth["landmarks"])
+                del sc
+            out.append((f"native{s}", int(n), path))
+    return out
+
+
 def make_meshes(seeds, levels, real_levels, folder):
     """Write ``<name>_L<level>.npz`` (vertices, faces, truth landmarks or empty)."""
     import trimesh
@@ -53,7 +81,8 @@ def make_meshes(seeds, levels, real_levels, folder):
     from data_synth.database import make_scan
     from pipeline.io import read_mesh
 
-    sources = [(f"synth{s}", lambda s=s: make_scan(s, "realistic"), levels) for s in seeds]
+    sources = [(f"synth{s}", lambda s=s: make_scan(s, "realistic"), levels)
+               for s in seeds] if levels else []
     if real_levels:
         sources.append(("lps", None, real_levels))
     out = []
@@ -125,10 +154,12 @@ def register_one(path):
     wr = warp(cl.vertices, lm.landmarks, ref.landmark_points, confidence=lm.confidence)
     lap("warp")
     rs = resample(wr.vertices, cl.faces, cl.vertices, ref, fill=wr.to_scan)
-    on_scan = None
+    on_scan = onto_cpu = None
     if getattr(cl, "scan_to_work", None) is not None:
         from stages.workcopy import onto_scan
+        c0 = time.process_time()
         on = onto_scan(rs.registered, rs.valid, cl.faces, rs.triangle, v, f, cl.scan_to_work)
+        onto_cpu = round(time.process_time() - c0, 3)
         on_scan = float(on.on_scan.sum() / max(rs.valid.sum(), 1))
     lap("resample")
     q = np.asarray(lm.landmarks)
@@ -139,31 +170,40 @@ def register_one(path):
                 peak_rss_mb=round(_peak_rss_mb(), 1),
                 rss_before_mb=round(rss0, 1),
                 coverage=round(float(np.mean(rs.valid)), 4), on_scan=on_scan,
+                onto_scan_cpu_s=onto_cpu,
                 lm_error_mm=(round(float(np.linalg.norm(q - truth, axis=1).mean()), 4)
                              if len(truth) else None),
                 landmarks=q.tolist())
 
 
-def run_child(path, code):
+def run_child(path, code, profile=False):
     env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
     if code != ROOT:
         env["PYTHONPATH"] = code
-    p = subprocess.run([sys.executable, os.path.abspath(__file__), "--one", path],
+    p = subprocess.run([sys.executable, os.path.abspath(__file__), "--one", path] +
+                       (["--profile"] if profile else []),
                        env=env, capture_output=True, text=True, cwd="/tmp")
     if p.returncode:
         return dict(error=p.stderr.strip().splitlines()[-1] if p.stderr.strip() else "failed")
+    if profile:
+        print(p.stderr, file=sys.stderr, flush=True)
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+def _size(r):
+    """A row's size key: the subdivision level, or a native scan's target_points."""
+    return r["target_points"] if r.get("target_points") is not None else r["level"]
+
+
 def table(rows):
-    lines = [f"{'code':9} {'scans':6} {'level':>5} {'vertices':>9} {'work':>7} " +
+    lines = [f"{'code':9} {'scans':6} {'size':>7} {'vertices':>9} {'work':>7} " +
              " ".join(f"{s:>9}" for s in STAGES) +
              f" {'total s':>8} {'x L0':>5} {'cpu s':>7} {'x L0':>5} {'RSS MB':>7} {'lm err':>7} {'vs L0':>6}"]
     for code, kind in sorted({(r["code"], r["scan"].rstrip("0123456789")) for r in rows}):
         base = cbase = None
         mine = [r for r in rows if r["code"] == code and r["scan"].rstrip("0123456789") == kind]
-        for level in sorted({r["level"] for r in mine}):
-            rs = [r for r in mine if r["level"] == level and "error" not in r]
+        for level in sorted({_size(r) for r in mine}):
+            rs = [r for r in mine if _size(r) == level and "error" not in r]
             if not rs:
                 continue
             med = lambda k: float(np.median([r[k] for r in rs]))      # noqa: E731
@@ -172,7 +212,7 @@ def table(rows):
             errs = [r["lm_error_mm"] for r in rs if r["lm_error_mm"] is not None]
             vs0 = [r["lm_vs_level0_mm"] for r in rs if r.get("lm_vs_level0_mm") is not None]
             lines.append(
-                f"{code:9} {kind:6} {level:>5} {int(med('vertices')):>9} {int(med('working_vertices')):>7} " +
+                f"{code:9} {kind:6} {level:>7} {int(med('vertices')):>9} {int(med('working_vertices')):>7} " +
                 " ".join(f"{np.median([r['seconds'][s] for r in rs]):>9.2f}" for s in STAGES) +
                 f" {tot:>8.2f} {(tot / base if base else float('nan')):>5.2f}"
                 f" {ctot:>7.2f} {(ctot / cbase if cbase else float('nan')):>5.2f}"
@@ -186,10 +226,16 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--one", help=argparse.SUPPRESS)
     ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
-    ap.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3])
+    ap.add_argument("--levels", type=int, nargs="*", default=[0, 1, 2, 3],
+                    help="subdivision levels of the synthetic scans (none: no such scans)")
     ap.add_argument("--real-levels", type=int, nargs="*", default=[],
                     help="levels of the Lee Perry-Smith head scan's face half (5,455 "
                          "vertices; 1 = 22k, 4 = 1.4M)")
+    ap.add_argument("--points", type=int, nargs="*", default=[],
+                    help="natively dense realistic scans of ~N vertices per seed "
+                         "(target_points; 36500 is the profile's own, 1560000 gives >= 1.5M)")
+    ap.add_argument("--profile", action="store_true",
+                    help="cProfile each child; its top functions go to stderr")
     ap.add_argument("--baseline", help="code folder run with PYTHONPATH (before/after)")
     ap.add_argument("--baseline-levels", type=int, nargs="+", default=None)
     ap.add_argument("--baseline-seeds", type=int, nargs="+", default=None)
@@ -197,21 +243,36 @@ def main():
     ap.add_argument("--out")
     a = ap.parse_args()
     if a.one:
-        print(json.dumps(register_one(a.one)))
+        if a.profile:
+            import cProfile
+            import pstats
+            prof = cProfile.Profile()
+            r = prof.runcall(register_one, a.one)
+            st = pstats.Stats(prof, stream=sys.stderr)
+            st.sort_stats("cumulative").print_stats(40)
+            st.sort_stats("tottime").print_stats(25)
+        else:
+            r = register_one(a.one)
+        print(json.dumps(r))
         return
     os.makedirs(a.cache, exist_ok=True)
-    meshes = make_meshes(a.seeds, a.levels, a.real_levels, a.cache)
+    meshes = [(name, level, None, path) for name, level, path in
+              make_meshes(a.seeds, a.levels, a.real_levels, a.cache)]
+    meshes += [(name, None, n, path) for name, n, path in make_native(a.seeds, a.points, a.cache)]
     codes = [("current", ROOT)] + ([("baseline", a.baseline)] if a.baseline else [])
     rows = []
-    for name, level, path in meshes:
+    for name, level, points, path in meshes:
         for code, folder in codes:
             if code == "baseline":
-                if a.baseline_levels is not None and level not in a.baseline_levels:
+                if a.baseline_levels is not None and level is not None and \
+                        level not in a.baseline_levels:
                     continue
-                if a.baseline_seeds is not None and name.startswith("synth") and \
-                        int(name[5:]) not in a.baseline_seeds:
+                if a.baseline_seeds is not None and name.startswith(("synth", "native")) and \
+                        int(name.lstrip("synthative")) not in a.baseline_seeds:
                     continue
-            r = dict(run_child(path, folder), scan=name, level=level, code=code)
+            r = dict(run_child(path, folder, a.profile), scan=name, level=level, code=code)
+            if points is not None:
+                r["target_points"] = points
             if "error" not in r:
                 l0 = next((x for x in rows if x["scan"] == name and x["code"] == code
                            and "landmarks" in x), None)          # its smallest level
