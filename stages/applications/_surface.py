@@ -158,27 +158,21 @@ def robust_scale(r, capture, min_sigma=0.15, n_iter=30):
     pi = 0.5
     out = 1.0 / (2.0 * capture)
     rho = np.ones_like(r)
+    r2 = r * r
     for _ in range(n_iter):
-        pin = pi * np.exp(-0.5 * (r / sigma) ** 2) / (np.sqrt(2 * np.pi) * sigma)
+        pin = np.exp(r2 * (-0.5 / sigma ** 2))
+        pin *= pi / (np.sqrt(2 * np.pi) * sigma)
         rho = pin / (pin + (1.0 - pi) * out)
         sw = rho.sum()
         if sw <= 1e-9:
             break
-        new = min(max(np.sqrt(np.sum(rho * r * r) / sw), min_sigma), sigma_cap)
-        pi = float(np.clip(sw / len(r), 1e-3, 1 - 1e-3))
+        new = min(max(np.sqrt(rho @ r2 / sw), min_sigma), sigma_cap)
+        pi = min(max(sw / len(r), 1e-3), 1 - 1e-3)
         if abs(new - sigma) < 1e-4 * sigma:
             sigma = new
             break
         sigma = new
     return float(sigma), rho, float(pi)
-
-
-def _skew(q):
-    """(n, 3) -> (n, 3, 3): d(ω × q)/dω = −[q]×."""
-    z = np.zeros(len(q))
-    return -np.stack([np.stack([z, -q[:, 2], q[:, 1]], 1),
-                      np.stack([q[:, 2], z, -q[:, 0]], 1),
-                      np.stack([-q[:, 1], q[:, 0], z], 1)], 1)
 
 
 def _smoothed_normals(vertices, faces, passes):
@@ -262,9 +256,12 @@ def _pose_face(ms, pose, z):
     return s * ms.face(z) @ R.T + t
 
 
-def _correspondences(ms, scan, q, nq, model_ids, scan_ids, cap, normal_cos):
+def _correspondences(ms, scan, q, nq, model_ids, scan_ids, cap, normal_cos, rigid=None):
     """Both directions' matches at the posed model face q (V, 3) with normals nq.
 
+    ``rigid`` = (KDTree of the unposed face, pose): q is that face posed, so direction B
+    queries the scan points moved into the model frame instead of a tree of q (the same
+    nearest vertices: a similarity keeps distance order).
     Returns (ia, pa, na), (kb, pb, nb): model vertex ids, scan points and the plane
     normal of each residual r = nᵀ(q_i − p)."""
     d, j = scan.tree.query(q[model_ids], distance_upper_bound=cap)
@@ -273,9 +270,12 @@ def _correspondences(ms, scan, q, nq, model_ids, scan_ids, cap, normal_cos):
     ok &= ~scan.border[j]
     ok &= np.abs(np.einsum("ij,ij->i", scan.normals[j], nq[model_ids])) > normal_cos
     A = (model_ids[ok], scan.vertices[j[ok]], nq[model_ids[ok]])
-    tree = KDTree(q)
     p = scan.vertices[scan_ids]
-    d, k = tree.query(p, distance_upper_bound=cap)
+    if rigid is None:
+        d, k = KDTree(q).query(p, distance_upper_bound=cap)
+    else:
+        tree, (s, R, t) = rigid
+        d, k = tree.query((p - t) @ R / s, distance_upper_bound=cap / s)
     ok = np.isfinite(d)
     k = np.where(ok, k, 0)
     ok &= ~ms.border[k]
@@ -284,18 +284,27 @@ def _correspondences(ms, scan, q, nq, model_ids, scan_ids, cap, normal_cos):
     return A, B
 
 
-def _linearize(ms, scan, A3, pose, z, model_ids, scan_ids, capture, params, shape):
+def _linearize(ms, scan, A3, pose, z, model_ids, scan_ids, capture, params, shape,
+               fixed=None):
     """Correspondences, residuals, IRLS weights and Jacobian at (pose, z) (module docstring).
 
+    ``fixed`` = (face (V, 3), its normals, its KDTree) at this z, for a pose-only level
+    (:func:`_fixed_face`: computed once, posed here).
     Returns dict: q (V, 3) posed face, nq its normals, ia / kb (model vertex of each
     residual, directions A / B), ids (n,) model vertex of every residual, r (n,) mm,
     rho (n,), sigma, pi, wdir (n,) ν / n_d, c (3,) centre of the pose update, J (n, 7 [+ m])."""
     s, R, t = pose
     V, m = len(ms.mean), A3.shape[2]
-    q = s * ms.face(z) @ R.T + t
-    nq = vertex_normals(q, ms.triangles)
+    if fixed is None:
+        q = s * ms.face(z) @ R.T + t
+        nq = vertex_normals(q, ms.triangles)
+        rigid = None
+    else:                       # normals of a similarity-posed face are the rotated ones
+        q = s * fixed[0] @ R.T + t
+        nq = fixed[1] @ R.T
+        rigid = (fixed[2], pose)
     (ia, pa, na), (kb, pb, nb) = _correspondences(ms, scan, q, nq, model_ids, scan_ids,
-                                                  capture, params.normal_cos)
+                                                  capture, params.normal_cos, rigid)
     ids = np.r_[ia, kb]
     nrm = np.r_[na, nb]
     r = np.einsum("ij,ij->i", nrm, q[ids] - np.r_[pa, pb])
@@ -311,10 +320,10 @@ def _linearize(ms, scan, A3, pose, z, model_ids, scan_ids, capture, params, shap
     qc = q[ids] - c
     J = np.empty((len(ids), 7 + (m if shape else 0)))
     J[:, 0:3] = nrm                                            # δt
-    J[:, 3:6] = np.einsum("na,nab->nb", nrm, _skew(qc))          # δω about c
+    J[:, 3:6] = np.cross(qc, nrm)                                # δω about c: nᵀ(δω × q)
     J[:, 6] = np.einsum("na,na->n", nrm, qc)                     # δ log s about c
     if shape:
-        J[:, 7:] = s * np.einsum("na,ab,nbm->nm", nrm, R, A3[ids])
+        J[:, 7:] = s * np.einsum("nb,nbm->nm", nrm @ R, A3[ids])
     out.update(sigma=sigma, rho=rho, pi=pi, wdir=wdir, c=c, J=J)
     return out
 
@@ -350,12 +359,19 @@ def _update(pose, z, d, c):
     return pose, (z + d[7:] if len(d) > 7 else z)
 
 
+def _fixed_face(ms, z):
+    """The model face (V, 3) at z, its vertex normals and KDTree (model frame)."""
+    face = ms.face(z)
+    return face, vertex_normals(face, ms.triangles), KDTree(face)
+
+
 def _iterate(ms, scan, A3, pose, z, model_ids, scan_ids, lev, params, history):
     """``lev.iterations`` Gauss-Newton / IRLS steps at one level; returns pose, z, cost."""
     cost = np.inf
+    fixed = None if lev.shape else _fixed_face(ms, z)
     for _ in range(lev.iterations):
         lin = _linearize(ms, scan, A3, pose, z, model_ids, scan_ids, lev.capture_mm, params,
-                         lev.shape)
+                         lev.shape, fixed)
         if "J" not in lin:
             break
         H, g = _normal_equations(lin, pose, z, params)
