@@ -686,8 +686,8 @@ def _check_input(vertices, faces, copy_at_most=None):
         raise ValueError(f"{len(v)} vertices: more than PyMeshLab can index")
     copy = not (copy_at_most and len(f) and len(v) > copy_at_most)
     v = np.array(v, dtype=np.float64) if copy else np.asarray(v, dtype=np.float64)
-    finite = np.isfinite(v).all(axis=1)
-    if not finite.all():
+    if not np.isfinite(v).all():                  # one pass; rows counted only on failure
+        finite = np.isfinite(v).all(axis=1)
         raise _fail("nan", f"{int((~finite).sum())} of {len(v)} vertices have NaN/Inf coordinates")
     f = np.array(f, dtype=np.int64) if copy else np.asarray(f, dtype=np.int64)
     if len(f) and (f.min() < 0 or f.max() >= len(v)):

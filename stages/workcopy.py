@@ -52,6 +52,24 @@ class WorkingCopy:
 
 
 _DENSE_CELLS = 1 << 24     # grids up to this many cells are labelled without a sort
+_SUB_TARGET = 0.93         # a ~8-per-cell subsample's cells, as a share of the budget, ...
+_SUB_BAND = 0.97           # ... aimed at within this band
+_OUTLIER_SHARE = 0.1       # a cell with fewer vertices than this share of a typical cell's ...
+_TYPICAL_MIN = 10          # ... is an outlier's, when a typical cell holds more than this
+_HOLE_EDGES = 6            # boundary loops of at most this many edges are closed
+
+
+def _bounds(points):
+    """Per-axis min and max (3,) of points (n, 3): reduced as rows of 16 points
+    (numpy reduces an (n, 3) array along axis 0 slowly, 3 wide)."""
+    n = len(points) // 16 * 16
+    b = points[:n].reshape(-1, 48)
+    lo = b.min(axis=0).reshape(16, 3).min(axis=0) if n else np.full(3, np.inf)
+    hi = b.max(axis=0).reshape(16, 3).max(axis=0) if n else np.full(3, -np.inf)
+    if n < len(points):
+        lo = np.minimum(lo, points[n:].min(axis=0))
+        hi = np.maximum(hi, points[n:].max(axis=0))
+    return lo, hi
 
 
 def _dims(lo, hi, h):
@@ -60,74 +78,308 @@ def _dims(lo, hi, h):
 
 def _cell_keys(points, lo, dims, h):
     """Grid cell key (n,) int64 of each point (inside the box from ``lo``) for
-    cells of side ``h``, and the points in cell units (n, 3)."""
-    t = (points - lo) * (1.0 / h)
-    ijk = t.astype(np.int64)                                  # >= 0: truncation is floor
-    return (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2], t, ijk
+    cells of side ``h``, the points in cell units (n, 3) float64 and their cells'
+    integer coordinates (n, 3) int32."""
+    t = points - lo
+    t *= 1.0 / h
+    ijk = t.astype(np.int32)                                  # >= 0: truncation is floor
+    key = ijk[:, 0].astype(np.int64)
+    key *= int(dims[1])
+    key += ijk[:, 1]
+    key *= int(dims[2])
+    key += ijk[:, 2]
+    return key, t, ijk
 
 
-def _label(key, n_cells):
-    """Occupied cells: (label (n,) in [0, k), k) with labels in key order."""
+def _label(key, n_cells, table=False):
+    """Occupied cells: (label (n,) int32 in [0, k), k) with labels in key order;
+    with ``table``, also the occupied cells' keys (k,) sorted and, for a grid of at
+    most ``_DENSE_CELLS`` cells, the label of every cell (n_cells,) int32 (-1:
+    empty), else None."""
     if n_cells <= _DENSE_CELLS:                               # linear: no sort
         occupied = np.zeros(n_cells, bool)
         occupied[key] = True
         cells = np.flatnonzero(occupied)
-        lut = np.empty(n_cells, np.int32)
-        lut[cells] = np.arange(len(cells))
-        return lut[key], len(cells)
+        lut = np.full(n_cells, -1, np.int32) if table else np.empty(n_cells, np.int32)
+        lut[cells] = np.arange(len(cells), dtype=np.int32)
+        return (np.take(lut, key), len(cells)) + ((cells, lut) if table else ())
     cells, label = np.unique(key, return_inverse=True)
-    return label.ravel(), len(cells)
+    return (label.ravel().astype(np.int32), len(cells)) + ((cells, None) if table else ())
 
 
-def _n_cells(points, lo, hi, h):
+def _n_cells(points, lo, hi, h, inliers=False):
+    """Occupied cells of side ``h``; with ``inliers``, those :func:`_inlier_cells` keeps."""
     dims = _dims(lo, hi, h)
-    return _label(_cell_keys(points, lo, dims, h)[0], int(np.prod(dims)))[1]
+    group, k = _label(_cell_keys(points, lo, dims, h)[0], int(np.prod(dims)))
+    if not inliers:
+        return k
+    inlier = _inlier_cells(np.bincount(group, minlength=k), typical_min=1)
+    return k if inlier is None else int(inlier.sum())
 
 
-def _manifold_edges(faces, area):
-    """Faces (m,3) without duplicates and with at most two faces per edge: of
-    the faces sharing an edge, the two largest (by ``area``) are kept (vectorised; clustering
-    folds thin parts into fins)."""
-    fs = np.sort(faces, axis=1)
-    n = np.int64(max(int(faces.max()) + 1, 1))
-    tkey = (fs[:, 0] * n + fs[:, 1]) * n + fs[:, 2]
-    o = np.argsort(tkey)
-    ts = tkey[o]
-    keep = np.zeros(len(faces), bool)
-    keep[o[np.r_[True, ts[1:] != ts[:-1]]]] = True
-    for _ in range(3):
-        idx = np.flatnonzero(keep)
-        f = faces[idx]
-        a, b = f.ravel(), f[:, [1, 2, 0]].ravel()
-        key = np.minimum(a, b) * n + np.maximum(a, b)
-        o = np.argsort(key)
-        ks = key[o]
-        start = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-        count = np.diff(np.r_[start, len(ks)])
-        if not (count > 2).any():
+def _typical_count(count):
+    """Vertex count of a typical vertex's cell: the median of the cells' counts
+    weighted by those counts (outlier cells, a vertex each, do not pull it down)."""
+    c = np.sort(count)
+    cum = np.cumsum(c)
+    return float(c[np.searchsorted(cum, 0.5 * cum[-1])])
+
+
+def _inlier_cells(count, typical_min=_TYPICAL_MIN):
+    """Cells (k,) bool holding at least ``_OUTLIER_SHARE`` of a typical cell's
+    vertices, or None (every cell) when a typical cell holds at most
+    ``_TYPICAL_MIN``: on a scan many times denser than the budget, a cell with a
+    vertex or two is a spike's or a speck's (a spike is one vertex displaced
+    along the ray: kept, it would be a working vertex of its own, its fan a tent
+    over the surface)."""
+    typical = _typical_count(count)
+    if typical <= typical_min:
+        return None
+    return count >= _OUTLIER_SHARE * typical
+
+
+def _voronoi_labels(t, ijk, cell, dims, cells, lut, group, rep_t):
+    """Each clustered vertex's nearest representative among its own cell's and the
+    six face-neighbour cells' (positions ``t``, ``rep_t`` in cell units; ``cell``
+    (n,) the vertex's grid cell, ``group`` (k,) the working vertex of each cell,
+    -1 for an outlier's): labels (n,) int32, -1 for the vertices of outlier cells.
+
+    The clusters become (nearly) the Voronoi regions of the representatives on
+    the surface, whose borders are bisectors of neighbouring representatives,
+    across the surface: noise along the surface normal does not move a vertex
+    into another cluster. The grid's own planes cut a noisy surface lying along
+    them into islands, whose renamed faces overlap (holes and fins in the working
+    copy of a dense noisy scan). A neighbour's representative is only measured
+    for the vertices whose distance to it along the axis (to the shared face plus
+    the representative's depth beyond it) is below their best so far (exact)."""
+    k = len(cells)
+    strides = (int(dims[1] * dims[2]), int(dims[2]), 1)
+    rp = rep_t.astype(np.float32)
+    rf = rp - np.floor(rp)                                   # representatives in their cells
+    # the working vertex of each cell's six neighbours (k, 6), -1: none, and how far
+    # into that cell its representative lies across the shared face (cell units)
+    nb = np.empty((6, k), np.intp)
+    depth = np.full((6, k), np.inf, np.float32)
+    for axis, stride in enumerate(strides):
+        for j, sign in enumerate((-1, 1)):
+            q = cells + sign * stride
+            if lut is not None:
+                lab = lut[np.clip(q, 0, len(lut) - 1)]
+            else:
+                i = np.minimum(np.searchsorted(cells, q), k - 1)
+                lab = np.where(cells[i] == q, i, -1).astype(np.int32)
+            w = np.where(lab >= 0, group[np.maximum(lab, 0)], -1)
+            nb[2 * axis + j] = w
+            has = w >= 0
+            x = rf[w[has], axis]
+            depth[2 * axis + j, has] = (1.0 - x) if sign < 0 else x
+    cell = cell.astype(np.intp)                              # np.take's own index type
+    own = np.take(group.astype(np.intp), cell)
+    rows = np.flatnonzero(own >= 0)
+    all_rows = len(rows) == len(own)
+    p = (t if all_rows else np.take(t, rows, axis=0)).astype(np.float32)
+    fr = p - (ijk if all_rows else np.take(ijk, rows, axis=0)).astype(np.float32)   # in [0, 1)
+    fr = [np.ascontiguousarray(fr[:, i]) for i in range(3)]
+    rc = cell if all_rows else np.take(cell, rows)
+    lab_best = own if all_rows else np.take(own, rows)
+    d = p - np.take(rp, lab_best, axis=0)
+    best = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
+    for axis in range(3):
+        for j, sign in enumerate((-1, 1)):
+            # a lower bound of the distance to the neighbour's representative
+            gap = np.take(depth[2 * axis + j], rc)
+            gap += fr[axis] if sign < 0 else 1.0 - fr[axis]
+            gap *= gap
+            sel = np.flatnonzero(gap < best)
+            lab = np.take(nb[2 * axis + j], np.take(rc, sel))
+            ok = lab >= 0
+            sel, lab = sel[ok], lab[ok]
+            d = np.take(p, sel, axis=0) - np.take(rp, lab, axis=0)
+            d = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
+            better = d < np.take(best, sel)
+            sel = sel[better]
+            best[sel] = d[better]
+            lab_best[sel] = lab[better]
+    if all_rows:
+        return lab_best
+    own[rows] = lab_best
+    return own
+
+
+def _adopt_outliers(fc, f, cluster, rounds=3):
+    """Renamed faces (m, 3) with the vertices of outlier cells (-1 in ``cluster``)
+    given a face neighbour's working vertex (the largest), so that their faces
+    still join the clusters around them (a spike dropped with its fan leaves a
+    hole where its neighbours fall in three clusters); ``cluster`` (n,) is updated
+    in place. Vertices with no clustered neighbour after ``rounds`` stay -1: the
+    faces still holding one are returned too, (q,) row indices."""
+    rows = np.flatnonzero((fc[:, 0] < 0) | (fc[:, 1] < 0) | (fc[:, 2] < 0))
+    for _ in range(rounds):
+        if len(rows) == 0:
             break
-        e = np.repeat(count > 2, count)                     # entries of crowded edges
-        face = idx[o[e] // 3]
-        grp = np.repeat(np.arange(len(count)), count)[e]
-        oo = np.lexsort((-area[face], grp))                 # per edge, largest first
-        g = grp[oo]
-        first = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
-        rank = np.arange(len(g)) - np.repeat(first, np.diff(np.r_[first, len(g)]))
-        keep[face[oo[rank >= 2]]] = False
-    return faces[keep]
+        sub, ids = np.take(fc, rows, axis=0), np.take(f, rows, axis=0)
+        top = np.maximum(np.maximum(sub[:, 0], sub[:, 1]), sub[:, 2])   # the largest
+        adopt = np.full(len(cluster), -1, cluster.dtype)
+        for i in range(3):
+            m = (sub[:, i] < 0) & (top >= 0)
+            np.maximum.at(adopt, ids[m, i], top[m])
+        got = np.flatnonzero(adopt >= 0)
+        if len(got) == 0:
+            break
+        cluster[got] = adopt[got]
+        sub = np.take(cluster, ids)
+        fc[rows] = sub
+        rows = rows[(sub[:, 0] < 0) | (sub[:, 1] < 0) | (sub[:, 2] < 0)]
+    return fc, rows
+
+
+def _consistent_faces(faces, area):
+    """Renamed faces (m, 3) reduced to an oriented manifold: each directed edge in
+    at most one face (so at most two faces per edge, turned the same way).
+
+    Faces are first merged by their vertex set; the ``support`` of a merged face
+    is the number of scan faces renamed to it, its orientation theirs (the
+    majority). Where the clusters of a 4-cluster junction are joined both ways
+    across (the four triangles of a tetrahedron, each edge of the square crowded)
+    the faces sharing a directed edge compete and the one of highest support
+    (then area, then the earlier face) wins, in rounds: a face the best on its
+    three directed edges is kept and its rivals dropped -- one diagonal's pair,
+    not the per-edge choice that leaves a hole. Vectorised.
+
+    Returns
+    -------
+    (k, 3) int64
+        Kept faces, in the order of their first renamed scan face.
+    """
+    f = np.asarray(faces, np.int64)
+    n = np.int64(max(int(f.max()) + 1, 1))
+    # oriented key: the face rotated to start at its smallest vertex
+    a0, a1, a2 = f[:, 0], f[:, 1], f[:, 2]
+    r0 = (a0 <= a1) & (a0 <= a2)
+    r1 = ~r0 & (a1 <= a2)
+    fr = np.where(r0[:, None], f, np.where(r1[:, None], f[:, [1, 2, 0]], f[:, [2, 0, 1]]))
+    okey = (fr[:, 0] * n + fr[:, 1]) * n + fr[:, 2]
+    _, first, support = np.unique(okey, return_index=True, return_counts=True)
+    fo = fr[first]
+    lo_, hi_ = np.minimum(fo[:, 1], fo[:, 2]), np.maximum(fo[:, 1], fo[:, 2])
+    skey = (fo[:, 0] * n + lo_) * n + hi_
+    # one orientation per vertex set: the larger support (then the earlier face)
+    o = np.lexsort((first, -support, skey))
+    ks = skey[o]
+    o = o[np.r_[True, ks[1:] != ks[:-1]]]
+    fo, support, first = fo[o], support[o], first[o]
+    a = area[first]
+    m = len(fo)
+    de = np.concatenate([fo[:, 0] * n + fo[:, 1], fo[:, 1] * n + fo[:, 2],
+                         fo[:, 2] * n + fo[:, 0]])
+    _, eid, ecount = np.unique(de, return_inverse=True, return_counts=True)
+    eid = eid.ravel().reshape(3, m).T                        # (m, 3) directed edge ids
+    keep = np.ones(m, bool)
+    crowded = ecount[eid] > 1
+    und = np.flatnonzero(crowded[:, 0] | crowded[:, 1] | crowded[:, 2])
+    if len(und):
+        order = und[np.lexsort((first[und], -a[und], -support[und]))]   # best first
+        rank = np.zeros(m, np.int64)
+        rank[order] = np.arange(len(und), 0, -1)             # best: the largest rank
+        keep[und] = False
+        taken = np.zeros(len(ecount), bool)
+        while len(und):
+            e = eid[und]
+            best = np.zeros(len(ecount), np.int64)
+            np.maximum.at(best, e.ravel(), np.repeat(rank[und], 3))
+            b = best[e] == rank[und][:, None]
+            tk = taken[e]
+            win = b[:, 0] & b[:, 1] & b[:, 2] & ~(tk[:, 0] | tk[:, 1] | tk[:, 2])
+            keep[und[win]] = True
+            taken[e[win].ravel()] = True
+            tk = taken[e]
+            und = und[~win & ~(tk[:, 0] | tk[:, 1] | tk[:, 2])]
+    o = np.argsort(first[keep], kind="stable")
+    return fo[keep][o]
+
+
+def _fill_small_holes(faces, vertices, max_edges=_HOLE_EDGES):
+    """Faces (m, 3) of an oriented manifold on ``vertices`` (n, 3) with its
+    boundary loops of at most ``max_edges`` edges closed: fans from the loop's
+    smallest vertex, turned as the faces around, of non-zero area. A loop through
+    a vertex with two boundary edges out, a lone face's, or one whose fan would
+    repeat an edge is left open. Such loops in a working copy are junctions the
+    renamed faces missed, a cell or two across, not the scan's holes (a scan hole
+    that small is below the working copy's resolution)."""
+    f = np.asarray(faces, np.int64)
+    if len(f) == 0:
+        return f
+    n = np.int64(len(vertices))
+    src = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    dst = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    ukey = np.minimum(src, dst) * n + np.maximum(src, dst)
+    ekey, inv, cnt = np.unique(ukey, return_inverse=True, return_counts=True)
+    bnd = np.flatnonzero(cnt[inv.ravel()] == 1)              # one face: a boundary edge
+    if len(bnd) == 0:
+        return f
+    # the hole runs against its faces: hole edge dst -> src
+    hs, hd, hf = dst[bnd], src[bnd], bnd % len(f)
+    out = np.bincount(hs, minlength=int(n))
+    one = out[hs] == 1
+    nxt = np.full(int(n), -1, np.int64)
+    nxt[hs[one]] = hd[one]
+    face_of = np.full(int(n), -1, np.int64)                  # face of the hole edge out
+    face_of[hs[one]] = hf[one]
+    start = hs[one]
+    path = [start]
+    length = np.zeros(len(start), np.int64)
+    cur = start
+    for step in range(1, max_edges + 1):
+        cur = np.where(cur >= 0, nxt[np.maximum(cur, 0)], -1)
+        length[(cur == start) & (length == 0)] = step
+        path.append(cur)
+    P = np.stack(path[:-1], axis=1)                          # (s, max_edges) loop vertices
+    inloop = np.arange(max_edges)[None, :] < length[:, None]
+    big = np.where(inloop, P, np.iinfo(np.int64).max)
+    ok = (length >= 3) & (start == big.min(axis=1))          # each loop once, from its smallest
+    new = []
+    for L in range(3, max_edges + 1):
+        rows = np.flatnonzero(ok & (length == L))
+        if len(rows) == 0:
+            continue
+        loop = P[rows, :L]
+        if L == 3:                                           # not a lone face's own edges
+            fl = face_of[loop]
+            loop = loop[~((fl[:, 0] == fl[:, 1]) & (fl[:, 1] == fl[:, 2]))]
+        else:                                                # the fan's inner edges are new
+            inner_a = np.repeat(loop[:, 0], L - 3)
+            inner_b = loop[:, 2:L - 1].ravel()
+            ik = np.minimum(inner_a, inner_b) * n + np.maximum(inner_a, inner_b)
+            j = np.minimum(np.searchsorted(ekey, ik), len(ekey) - 1)
+            loop = loop[(ekey[j] != ik).reshape(len(loop), L - 3).all(axis=1)]
+        fan = np.stack([np.repeat(loop[:, 0], L - 2), loop[:, 1:L - 1].ravel(),
+                        loop[:, 2:L].ravel()], axis=1)
+        new.append(fan)
+    if not new:
+        return f
+    new = np.concatenate(new)
+    w = vertices
+    c = _cross(w[new[:, 1]] - w[new[:, 0]], w[new[:, 2]] - w[new[:, 0]])
+    return np.concatenate([f, new[np.einsum("ij,ij->i", c, c) > 0]])
 
 
 def cluster_decimate(vertices, faces, max_vertices):
     """Decimate a mesh by vertex clustering to at most ``max_vertices`` vertices.
 
-    The cell side is estimated on a subsample of the vertices (occupied cells
-    scale as 1 / side^2 on a surface) and grown until at most ``max_vertices``
-    cells are occupied (cells labelled through a dense table, no sort, for
-    grids up to 2^24 cells). Each cell's representative is its vertex nearest
+    The cell side is estimated from the surface area, then on a subsample of the
+    vertices (occupied cells scale as 1 / side^2 on a surface), and grown until
+    at most ``max_vertices`` cells are occupied (cells labelled through a dense
+    table, no sort, for grids up to 2^24 cells). On a scan many times denser than
+    the budget (a typical cell holding more than ``_TYPICAL_MIN`` vertices) cells
+    with fewer than ``_OUTLIER_SHARE`` of a typical cell's vertices -- spikes,
+    specks -- are not clustered: their vertices take a face neighbour's cluster
+    (:func:`_adopt_outliers`). Each cell's representative is its vertex nearest
     the cell's centre (ties: the lowest index); only vertices used by a face are
-    clustered. Faces are renamed to the representatives; collapsed, zero-area
-    and duplicate faces are dropped and, where more than two faces share an edge, the two
-    largest kept.
+    clustered, each to its nearest representative among its own and the six
+    face-neighbour cells' (:func:`_voronoi_labels`). Faces are renamed to the
+    representatives; collapsed and zero-area faces are dropped, the rest reduced
+    to an oriented manifold (:func:`_consistent_faces`) and boundary loops of at
+    most ``_HOLE_EDGES`` edges closed (:func:`_fill_small_holes`).
 
     Parameters
     ----------
@@ -141,7 +393,9 @@ def cluster_decimate(vertices, faces, max_vertices):
     Returns
     -------
     WorkingCopy
-        ``cluster`` is -1 for scan vertices used by no face.
+        ``cluster`` is -1 for scan vertices used by no face (or an outlier's with
+        no clustered neighbour); a scan vertex's working vertex is of its own or a
+        face-neighbour cell (an outlier's: of a mesh neighbour's).
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
@@ -151,18 +405,26 @@ def cluster_decimate(vertices, faces, max_vertices):
     used[f.ravel()] = True
     all_used = bool(used.all())
     uid = np.arange(len(v)) if all_used else np.flatnonzero(used)
-    vu = v if all_used else v[uid]
-    lo = np.array([vu[:, k].min() for k in range(3)])         # columns: faster than axis=0
-    hi = np.array([vu[:, k].max() for k in range(3)])
+    vu = v if all_used else np.take(v, uid, axis=0)
+    lo, hi = _bounds(vu)
     ext = float((hi - lo).max())
     fsub = f[::max(1, len(f) // 20_000)]                      # area from a face subsample
     c = _cross(v[fsub[:, 1]] - v[fsub[:, 0]], v[fsub[:, 2]] - v[fsub[:, 0]])
     area = 0.5 * float(np.sqrt(np.einsum("ij,ij->i", c, c)).sum()) * len(f) / len(fsub)
     # a surface crosses ~1.3 area / side^2 cells
     h = max(np.sqrt(1.3 * max(area, 1e-12) / max_vertices), ext * 1e-6, 1e-9)
-    step = len(vu) // (4 * max_vertices)
-    if step >= 2:                                    # side from a subsample: cheap
-        sub = vu[::step]
+    if len(vu) >= 16 * max_vertices:
+        # side from a subsample of ~8 vertices per cell, corrected both ways (a noisy
+        # dense scan's triangle area overstates its surface's: the side from the area
+        # alone is too large)
+        sub = vu[::len(vu) // (8 * max_vertices)]
+        for _ in range(6):
+            r = _n_cells(sub, lo, hi, h, inliers=True) / (_SUB_TARGET * max_vertices)
+            if _SUB_BAND <= r <= 1.0:
+                break
+            h *= np.sqrt(r) * (1.01 if r > 1.0 else 1.0)
+    elif len(vu) // (4 * max_vertices) >= 2:         # side from a subsample: cheap
+        sub = vu[::len(vu) // (4 * max_vertices)]
         for _ in range(4):
             c = _n_cells(sub, lo, hi, h)
             if c <= 0.8 * max_vertices:              # a subsample misses ~15% of the cells
@@ -171,28 +433,44 @@ def cluster_decimate(vertices, faces, max_vertices):
     for _ in range(50):
         dims = _dims(lo, hi, h)
         key, t, ijk = _cell_keys(vu, lo, dims, h)
-        group, k = _label(key, int(np.prod(dims)))
-        if k <= max_vertices:
+        group, k, cells, lut = _label(key, int(np.prod(dims)), table=True)
+        inlier = _inlier_cells(np.bincount(group, minlength=k))
+        k_in = k if inlier is None else int(inlier.sum())
+        if k_in <= max_vertices:
             break
-        h *= max(np.sqrt(k / max_vertices), 1.0) * 1.02
+        h *= max(np.sqrt(k_in / max_vertices), 1.0) * 1.02
     # representative: the vertex nearest its cell's centre (ties: the lowest index)
-    t -= ijk
-    t -= 0.5
-    d2 = np.einsum("ij,ij->i", t, t)
+    c = t - ijk
+    c -= 0.5
+    d2 = np.einsum("ij,ij->i", c, c)
+    del c
     best = np.full(k, np.inf)
     np.minimum.at(best, group, d2)
     cand = np.flatnonzero(d2 == best[group])
     first = np.full(k, len(uid), np.int64)
     np.minimum.at(first, group[cand], cand)
+    label = np.arange(k, dtype=np.int32)
+    if inlier is not None:                            # outlier cells: not clustered
+        label = np.full(k, -1, np.int32)
+        label[inlier] = np.arange(k_in, dtype=np.int32)
+        first = first[inlier]
+    group = _voronoi_labels(t, ijk, group, dims, cells, lut, label, t[first])
+    del t, ijk, key, lut
     rep = uid[first]                                  # scan vertex per working vertex
-    cluster = np.full(len(v), -1, np.int64)
+    cluster = np.full(len(v), -1, np.int32)
     cluster[uid] = group
-    fc = cluster[f]
-    fc = fc[(fc[:, 0] != fc[:, 1]) & (fc[:, 1] != fc[:, 2]) & (fc[:, 0] != fc[:, 2])]
+    fc = np.take(cluster, f)
+    if inlier is not None:
+        fc, unadopted = _adopt_outliers(fc, f, cluster)
+    keep = (fc[:, 0] != fc[:, 1]) & (fc[:, 1] != fc[:, 2]) & (fc[:, 0] != fc[:, 2])
+    if inlier is not None:                            # faces of unadopted outliers
+        keep[unadopted] = False
+    fc = fc[keep].astype(np.int64)
     w = v[rep]
     c = _cross(w[fc[:, 1]] - w[fc[:, 0]], w[fc[:, 2]] - w[fc[:, 0]])
     area_w = np.einsum("ij,ij->i", c, c)                     # squared: only compared
-    fc = _manifold_edges(fc[area_w > 0], area_w[area_w > 0])
+    fc = _consistent_faces(fc[area_w > 0], area_w[area_w > 0])
+    fc = _fill_small_holes(fc, w)
     used_w = np.zeros(len(rep) + 1, bool)                   # [-1]: unused scan vertex
     used_w[fc.ravel()] = True
     remap = np.cumsum(used_w[:-1]) - 1
@@ -232,8 +510,8 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     """Move points on the working copy onto the full-resolution scan.
 
     Only the scan near the hit working triangles is searched: for each point
-    the ``k`` nearest scan vertices among those whose cell is a corner of a hit
-    triangle (``scan_to_work``), their faces, and the closest point on those
+    the ``k`` nearest scan vertices among those whose cluster is a corner of a
+    hit triangle (``scan_to_work``), their faces, and the closest point on those
     triangles. A point farther than
     ``tolerance_mm`` from the scan (a spike the cleanup flattened, a removed
     fragment, a hole bridged by the decimation) keeps its working-copy
@@ -276,20 +554,22 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     n_work = int(max(wf.max(), s2w.max())) + 1
     mark = np.zeros(n_work + 1, bool)                         # [-1] stays False
     mark[wf[np.asarray(work_triangle)[rows]].ravel()] = True
-    cv = np.flatnonzero(mark[s2w])                # scan vertices of the hit triangles' cells
+    cv = np.flatnonzero(np.take(mark, s2w))                # scan vertices of the hit triangles' cells
     if len(cv) == 0:
         return OntoScan(out_p, tri, bary, on, dist)
     kk = min(k, len(cv))
-    _, near = KDTree(sv[cv]).query(p[rows], k=kk)
+    dn, near = KDTree(np.take(sv, cv, axis=0)).query(p[rows], k=kk)
     near = cv[near.reshape(len(rows), kk)]                    # scan vertex ids
+    dn = dn.reshape(len(rows), kk)[:, 0]                      # to the nearest: on the scan
     # the scan faces of those vertices, as (query, face) candidate pairs
     nv = np.unique(near)
     is_near = np.zeros(len(sv), bool)
     is_near[nv] = True
-    fsel = np.flatnonzero(is_near[sf[:, 0]] | is_near[sf[:, 1]] | is_near[sf[:, 2]])
+    g = np.take(is_near, sf)
+    fsel = np.flatnonzero(g[:, 0] | g[:, 1] | g[:, 2])
     slot = np.full(len(sv), -1, np.int64)
     slot[nv] = np.arange(len(nv))
-    pv = slot[sf[fsel]].ravel()                               # (3 x faces) near slot or -1
+    pv = np.take(slot, np.take(sf, fsel, axis=0)).ravel()                               # (3 x faces) near slot or -1
     pf = np.repeat(fsel, 3)[pv >= 0]
     pv = pv[pv >= 0]
     o = np.argsort(pv, kind="stable")
@@ -301,9 +581,21 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     before = np.cumsum(cnt) - cnt
     pos = np.arange(int(cnt.sum())) - np.repeat(before, cnt)
     cand = face_of[np.repeat(offset[ns], cnt) + pos]          # scan face ids
+    # each (point, face) pair once (neighbouring vertices share faces), in order
+    _, once = np.unique(q * np.int64(len(sf)) + cand, return_index=True)
+    once.sort()
+    q, cand = q[once], cand[once]
     from trimesh.triangles import closest_point, points_to_barycentric
-    tris = sv[sf[cand]]
+    tris = np.take(sv, np.take(sf, cand, axis=0), axis=0)
     pq = p[rows][q]
+    # a face farther than the nearest vertex (which lies on the scan) cannot hold
+    # the closest point: |point - centroid| - the face's radius > that distance
+    cen = (tris[:, 0] + tris[:, 1] + tris[:, 2]) / 3.0
+    r2 = [np.einsum("ij,ij->i", tris[:, i] - cen, tris[:, i] - cen) for i in range(3)]
+    rad = np.sqrt(np.maximum(np.maximum(r2[0], r2[1]), r2[2]))
+    lb = np.sqrt(np.einsum("ij,ij->i", pq - cen, pq - cen)) - rad
+    near_enough = np.flatnonzero(lb <= dn[q] * (1 + 1e-9) + 1e-12)
+    q, cand, tris, pq = q[near_enough], cand[near_enough], tris[near_enough], pq[near_enough]
     cp = closest_point(tris, pq)
     d2 = np.einsum("ij,ij->i", cp - pq, cp - pq)
     best = np.full(len(rows), np.inf)
