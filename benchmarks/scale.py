@@ -1,7 +1,7 @@
 """Cost of one scan's registration against the scan's size (issue 15 item 6, not a test).
 
     python benchmarks/scale.py [--seeds 0 1 2] [--levels 0 1 2 3] [--real-levels 1 2 3 4]
-                               [--points 36500 1560000] [--profile]
+                               [--points 36500 1560000] [--repeat 3] [--profile]
                                [--baseline /work/baseline] [--baseline-levels 0 1 2]
                                [--baseline-seeds 0] [--out results.json]
 
@@ -30,7 +30,8 @@ same scan at its smallest level or size run (``lm_vs_level0_mm``; the real scan 
 truth). Then a table per code, kind of scan and level: medians over the scans
 (seconds per stage, wall and CPU totals with their ratios to the smallest
 level, "x L0"), the mean landmark error and distance to the smallest level. On
-a shared machine the CPU seconds are the fairer figure. The child imports
+a shared machine the CPU seconds are the fairer figure; ``--repeat N`` runs N
+children per scan and keeps the one with the least CPU (``cpu_runs_s`` lists all). The child imports
 trimesh before timing, as the pipeline has (it reads the scans with it).
 """
 import argparse
@@ -176,18 +177,27 @@ def register_one(path):
                 landmarks=q.tolist())
 
 
-def run_child(path, code, profile=False):
+def run_child(path, code, profile=False, repeat=1):
+    """The figures of one fresh child registering ``path``; with ``repeat`` > 1,
+    of the run with the least CPU among ``repeat`` children (on a shared machine
+    the others' load only adds)."""
     env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
     if code != ROOT:
         env["PYTHONPATH"] = code
-    p = subprocess.run([sys.executable, os.path.abspath(__file__), "--one", path] +
-                       (["--profile"] if profile else []),
-                       env=env, capture_output=True, text=True, cwd="/tmp")
-    if p.returncode:
-        return dict(error=p.stderr.strip().splitlines()[-1] if p.stderr.strip() else "failed")
-    if profile:
-        print(p.stderr, file=sys.stderr, flush=True)
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    runs = []
+    for _ in range(max(1, repeat)):
+        p = subprocess.run([sys.executable, os.path.abspath(__file__), "--one", path] +
+                           (["--profile"] if profile else []),
+                           env=env, capture_output=True, text=True, cwd="/tmp")
+        if p.returncode:
+            return dict(error=p.stderr.strip().splitlines()[-1] if p.stderr.strip() else "failed")
+        if profile:
+            print(p.stderr, file=sys.stderr, flush=True)
+        runs.append(json.loads(p.stdout.strip().splitlines()[-1]))
+    best = min(runs, key=lambda r: r["total_cpu_s"])
+    if len(runs) > 1:
+        best["cpu_runs_s"] = [r["total_cpu_s"] for r in runs]
+    return best
 
 
 def _size(r):
@@ -234,6 +244,8 @@ def main():
     ap.add_argument("--points", type=int, nargs="*", default=[],
                     help="natively dense realistic scans of ~N vertices per seed "
                          "(target_points; 36500 is the profile's own, 1560000 gives >= 1.5M)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="children per scan; the figures of the one with the least CPU")
     ap.add_argument("--profile", action="store_true",
                     help="cProfile each child; its top functions go to stderr")
     ap.add_argument("--baseline", help="code folder run with PYTHONPATH (before/after)")
@@ -270,7 +282,8 @@ def main():
                 if a.baseline_seeds is not None and name.startswith(("synth", "native")) and \
                         int(name.lstrip("synthative")) not in a.baseline_seeds:
                     continue
-            r = dict(run_child(path, folder, a.profile), scan=name, level=level, code=code)
+            r = dict(run_child(path, folder, a.profile, a.repeat), scan=name, level=level,
+                     code=code)
             if points is not None:
                 r["target_points"] = points
             if "error" not in r:
