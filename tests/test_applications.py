@@ -476,6 +476,50 @@ def test_robust_scale_finds_the_inliers_among_80_percent_outliers():
     assert rho[:2000].mean() > 0.8 and rho[2000:].mean() < 0.15
 
 
+def test_robust_scale_rows_is_robust_scale_of_each_row():
+    from stages.applications._pose import _robust_scale_rows
+
+    rng = np.random.default_rng(1)
+    r = np.r_["1", rng.normal(0, 0.5, (5, 300)), rng.uniform(-15, 15, (5, 700))]
+    r[2] *= 3.0
+    ok = rng.random(r.shape) < 0.9
+    sigma, rho = _robust_scale_rows(r, ok, 15.0, 0.15, 30)
+    for h in range(len(r)):
+        s1, rho1, _ = A.robust_scale(r[h, ok[h]], 15.0)
+        assert abs(sigma[h] - s1) < 1e-9 and np.abs(rho[h, ok[h]] - rho1).max() < 1e-9
+        assert not rho[h, ~ok[h]].any()
+
+
+def test_batched_polish_recovers_each_hypothesis_rigid_offset(model):
+    """Rigid ICP of many poses at once: each offset scan piece goes back onto the mean."""
+    from stages.applications._pose import _polish
+    from stages.icp import rotation_from_vector
+    from stages.mesh import boundary_vertices, vertex_normals
+    from stages.nearest import KDTree
+
+    mb = A.model_basis(model)
+    mean = mb.mean
+    mn = vertex_normals(mean, model.faces)
+    border = boundary_vertices(model.faces, len(mean))
+    rng = np.random.default_rng(2)
+    ids = rng.choice(np.flatnonzero(~border), 400, replace=False)
+    pts = mean[ids]
+    Rt = [rotation_from_vector(rng.normal(0, 0.06, 3)) for _ in range(6)]   # ~5 degrees
+    tt = rng.normal(0, 3.0, (6, 3))
+    # scan points = the truth moved away: x = Rᵀ(p − t), so R x + t = p on the mean
+    scan = [(pts - t) @ R for R, t in zip(Rt, tt)]
+    out = [_polish(KDTree(mean), mn, border, x, np.eye(3)[None], np.zeros((1, 3)), 30, 15.0)
+           for x in scan]
+    batch_R, batch_t = _polish(KDTree(mean), mn, border, scan[0],
+                               np.stack([np.eye(3), Rt[0] @ rotation_from_vector([0.05, 0, 0])]),
+                               np.stack([np.zeros(3), tt[0] + 1.0]), 30, 15.0)
+    for (R1, t1), x, R, t in zip(out, scan, Rt, tt):
+        assert np.sqrt(np.mean(np.sum((x @ R1[0].T + t1[0] - pts) ** 2, 1))) < 0.05   # mm
+    for h in range(2):                # two starts of one piece, polished together
+        moved = scan[0] @ batch_R[h].T + batch_t[h]
+        assert np.sqrt(np.mean(np.sum((moved - pts) ** 2, 1))) < 0.05
+
+
 def test_surface_fit_ignores_80_percent_gross_outliers(model):
     from stages.mesh import vertex_normals
 

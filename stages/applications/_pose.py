@@ -8,8 +8,9 @@ the scan's vector-area normal onto the patch's mean normal (the outward one when
 scan's winding is known, :func:`._surface.outward_orientation`, else both), rolls
 about it, centroid onto the patch centroid, at the model's size — every hypothesis is
 scored by a truncated point-to-plane residual of the scan points against the mean
-face, the best are polished by a few rigid
-point-to-plane ICP steps and refined by :func:`._surface.surface_fit`, and the
+face, the best overall and the best of every scan seed are polished together by a few
+rigid point-to-plane ICP steps (batched over the hypotheses), the best distinct ones
+are refined by :func:`._surface.surface_fit`, and the
 results are ranked by :func:`hypothesis_score`: robust residual of the scan and prior
 plausibility (χ² of the parameters, log-scale prior).
 """
@@ -35,6 +36,7 @@ class PoseSearchParams:
     n_rolls : int           rolls about the patch normal per seed, anchor and orientation
     search_points : int     scan points that score a hypothesis
     n_polish : int          best hypotheses polished by rigid ICP
+    per_seed_polish : int   and the best of each scan seed's
     polish_iterations : int
     n_refine : int          distinct polished hypotheses refined by the surface fit's
                             first ``quick_levels`` levels
@@ -56,6 +58,7 @@ class PoseSearchParams:
     n_rolls: int = 8
     search_points: int = 200
     n_polish: int = 24
+    per_seed_polish: int = 16
     polish_iterations: int = 8
     n_refine: int = 6
     quick_levels: int = 2
@@ -130,31 +133,84 @@ def hypothesis_score(ms, scan, fit, scan_ids, params=PoseSearchParams(),
                               explained=float(np.mean(e < 1.0)))
 
 
-def _polish(tree, normals, border, pts, R, t, n_iter, cap, pts_normals=None):
-    """Rigid point-to-plane ICP of pts (n, 3) (scan) onto the mean face: x -> R x + t
-    (``pts_normals``: an oriented scan's normals, matches facing away are dropped)."""
+def _robust_scale_rows(r, ok, capture, min_sigma, n_iter):
+    """:func:`._surface.robust_scale` of every row of r (H, n) over its ``ok`` (H, n)
+    entries at once: sigma (H,), rho (H, n) (0 where not ok)."""
+    H = len(r)
+    sigma = np.empty(H)
+    for h in range(H):                       # the start: shortest interval of 20%
+        rs = np.sort(r[h, ok[h]])
+        k = max(int(0.2 * len(rs)), 2)
+        sigma[h] = max(float(np.min(rs[k:] - rs[:-k])) / (2 * 0.2533), min_sigma) \
+            if len(rs) > k else max(1.4826 * float(np.median(np.abs(rs))) if len(rs) else
+                                    capture, min_sigma)
+    cap = 1.5 * sigma
+    pi = np.full(H, 0.5)
+    out = 1.0 / (2.0 * capture)
+    r2 = r * r
+    cnt = np.maximum(ok.sum(1), 1)
+    rho = np.zeros_like(r)
+    live = np.ones(H, bool)
     for _ in range(n_iter):
-        x = pts @ R.T + t
-        d, k = tree.query(x, distance_upper_bound=cap)
+        pin = np.exp(r2 * (-0.5 / sigma[:, None] ** 2)) * (pi / (np.sqrt(2 * np.pi) * sigma))[:, None]
+        new_rho = np.where(ok, pin / (pin + (1.0 - pi[:, None]) * out), 0.0)
+        rho[live] = new_rho[live]
+        sw = rho.sum(1)
+        live &= sw > 1e-9
+        new = np.minimum(np.maximum(np.sqrt(np.einsum("hn,hn->h", rho, r2) / np.maximum(sw, 1e-12)),
+                                    min_sigma), cap)
+        pi = np.where(live, np.clip(sw / cnt, 1e-3, 1 - 1e-3), pi)
+        done = np.abs(new - sigma) < 1e-4 * sigma
+        sigma = np.where(live, new, sigma)
+        live &= ~done
+        if not live.any():
+            break
+    return sigma, rho
+
+
+def _rotations(omega):
+    """Rotation matrices (H, 3, 3) of rotation vectors (H, 3) (Rodrigues)."""
+    th = np.linalg.norm(omega, axis=1)
+    k = omega / np.maximum(th, 1e-12)[:, None]
+    K = np.zeros((len(omega), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K = K - K.transpose(0, 2, 1)
+    s, c = np.sin(th)[:, None, None], np.cos(th)[:, None, None]
+    return np.eye(3) + s * K + (1 - c) * (K @ K)
+
+
+def _polish(tree, normals, border, pts, Rs, ts, n_iter, cap, pts_normals=None):
+    """Rigid point-to-plane ICP of pts (n, 3) (scan) onto the mean face for H poses at
+    once: x -> R_h x + t_h, Rs (H, 3, 3), ts (H, 3); robust weights per hypothesis
+    (:func:`_robust_scale_rows`). ``pts_normals``: an oriented scan's normals, matches
+    facing away are dropped. Returns the polished Rs, ts."""
+    Rs, ts = np.array(Rs, float), np.array(ts, float)
+    H, n = len(Rs), len(pts)
+    live = np.ones(H, bool)
+    for _ in range(n_iter):
+        x = np.einsum("hab,nb->hna", Rs, pts) + ts[:, None]
+        d, k = tree.query(x.reshape(-1, 3), distance_upper_bound=cap)
         ok = np.isfinite(d)
         k = np.where(ok, k, 0)
         ok &= ~border[k]
+        nk = normals[k].reshape(H, n, 3)
+        ok = ok.reshape(H, n)
         if pts_normals is not None:
-            ok &= np.einsum("ij,ij->i", normals[k], pts_normals @ R.T) > 0.0
-        if ok.sum() < 10:
+            ok &= np.einsum("hna,hab,nb->hn", nk, Rs, pts_normals) > 0.0
+        live &= ok.sum(1) >= 10
+        if not live.any():
             break
-        xo, n, y = x[ok], normals[k[ok]], tree.data[k[ok]]
-        r = np.einsum("ij,ij->i", n, xo - y)
-        sig, rho, _ = robust_scale(r, cap, 0.3, n_iter=10)
-        c = xo.mean(0)
-        J = np.c_[n, np.cross(xo - c, n)]
-        w = rho
-        H = J.T @ (J * w[:, None]) + 1e-6 * np.eye(6)
-        dlt = np.linalg.solve(H, -J.T @ (w * r))
-        Rd = rotation_from_vector(dlt[3:])
-        t = Rd @ (t - c) + c + dlt[:3]
-        R = Rd @ R
-    return R, t
+        r = np.where(ok, np.einsum("hna,hna->hn", nk, x - tree.data[k].reshape(H, n, 3)), 0.0)
+        _, w = _robust_scale_rows(r, ok, cap, 0.3, 10)
+        c = np.einsum("hn,hna->ha", ok, x) / np.maximum(ok.sum(1), 1)[:, None]
+        J = np.concatenate([nk, np.cross(x - c[:, None], nk)], axis=2)        # (H, n, 6)
+        A = np.einsum("hni,hn,hnj->hij", J, w, J) + 1e-6 * np.eye(6)
+        dlt = np.linalg.solve(A, -np.einsum("hni,hn->hi", J, w * r)[..., None])[..., 0]
+        dlt[~live] = 0.0
+        Rd = _rotations(dlt[:, 3:])
+        ts = np.einsum("hab,hb->ha", Rd, ts - c) + c + dlt[:, :3]
+        Rs = Rd @ Rs
+    return Rs, ts
 
 
 def search_pose(ms, scan, params=PoseSearchParams(), fit_params=SurfaceFitParams(),
@@ -192,7 +248,7 @@ def search_pose(ms, scan, params=PoseSearchParams(), fit_params=SurfaceFitParams
         near = np.linalg.norm(mean - mean[a], axis=1) < params.patch_mm
         na = mn[near].sum(0)
         apatch.append((na / max(np.linalg.norm(na), 1e-12), mean[near].mean(0)))
-    cands = []
+    cands, seed_of = [], []
     for sd in seeds:
         ids = usable[scan_tree.query(sv[sd][None], k=min(400, len(usable)))[1].reshape(-1)]
         ids = ids[np.linalg.norm(sv[ids] - sv[sd], axis=1) < params.patch_mm]
@@ -207,6 +263,7 @@ def search_pose(ms, scan, params=PoseSearchParams(), fit_params=SurfaceFitParams
                 for roll in np.linspace(0, 2 * np.pi, params.n_rolls, endpoint=False):
                     R = rotation_from_vector(na * roll) @ R0
                     cands.append((R, ca - c_scan @ R.T))
+                    seed_of.append(sd)
     Rs = np.array([c[0] for c in cands])
     ts = np.array([c[1] for c in cands])
     X = np.einsum("hab,nb->hna", Rs, sv[sub]) + ts[:, None]
@@ -215,17 +272,24 @@ def search_pose(ms, scan, params=PoseSearchParams(), fit_params=SurfaceFitParams
     e, _, _, _ = _score_points(tree, mn, ms.border, X.reshape(-1, 3), cap,
                                3 * params.score_sigma_mm, params.score_cap, NX)
     e = e.reshape(len(cands), -1).mean(1)
-    best = np.argsort(e)[:params.n_polish]
-    polished = []
+    # polished: the best overall and the best of every scan seed (a piece of a face far
+    # from the scan's bulk, e.g. half a face beside a head, has its right pose among
+    # its own seeds' best, not among the best of the whole scan)
+    seed_of = np.asarray(seed_of)
+    best = set(np.argsort(e, kind="stable")[:params.n_polish].tolist())
+    for sd in np.unique(seed_of):
+        ids = np.flatnonzero(seed_of == sd)
+        best.update(ids[np.argsort(e[ids], kind="stable")[:params.per_seed_polish]].tolist())
+    best = np.array(sorted(best))
     nsub = sn[sub] if scan.oriented else None
-    for h in best:
-        R, t = _polish(tree, mn, ms.border, sv[sub], Rs[h], ts[h], params.polish_iterations, 15.0,
-                       nsub)
-        x = sv[sub] @ R.T + t
-        sc, _, _, _ = _score_points(tree, mn, ms.border, x, cap, params.score_sigma_mm * 2,
-                                    params.score_cap, None if nsub is None else nsub @ R.T)
-        polished.append((float(sc.mean()), R, t))
-    polished.sort(key=lambda p: p[0])
+    PR, PT = _polish(tree, mn, ms.border, sv[sub], Rs[best], ts[best], params.polish_iterations,
+                     15.0, nsub)
+    x = np.einsum("hab,nb->hna", PR, sv[sub]) + PT[:, None]
+    NP = None if nsub is None else np.einsum("hab,nb->hna", PR, nsub).reshape(-1, 3)
+    sc, _, _, _ = _score_points(tree, mn, ms.border, x.reshape(-1, 3), cap,
+                                params.score_sigma_mm * 2, params.score_cap, NP)
+    sc = sc.reshape(len(best), -1).mean(1)
+    polished = sorted(zip(sc.tolist(), PR, PT), key=lambda p: p[0])
     chosen = []
     for sc, R, t in polished:
         pose = invert_similarity(1.0, R, t)                    # model -> scan
