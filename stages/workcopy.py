@@ -78,17 +78,22 @@ def _dims(lo, hi, h):
 
 def _cell_keys(points, lo, dims, h):
     """Grid cell key (n,) int64 of each point (inside the box from ``lo``) for
-    cells of side ``h``, the points in cell units (n, 3) float64 and their cells'
-    integer coordinates (n, 3) int32."""
-    t = points - lo
-    t *= 1.0 / h
-    ijk = t.astype(np.int32)                                  # >= 0: truncation is floor
-    key = ijk[:, 0].astype(np.int64)
-    key *= int(dims[1])
-    key += ijk[:, 1]
-    key *= int(dims[2])
-    key += ijk[:, 2]
-    return key, t, ijk
+    cells of side ``h``, and each point's position in its cell (n, 3) float32 in
+    [0, 1) (cell units; float32: 1e-4 mm on a 4 mm cell)."""
+    n = len(points)
+    frac = np.empty((n, 3), np.float32)
+    key = np.zeros(n, np.int64)
+    for axis in range(3):
+        x = points[:, axis] - lo[axis]
+        x *= 1.0 / h
+        i = x.astype(np.int64)                                # >= 0: truncation is floor
+        x -= i
+        frac[:, axis] = x
+        if axis:
+            key *= int(dims[axis])
+        key += i
+    np.clip(frac, 0.0, np.nextafter(np.float32(1), np.float32(0)), out=frac)
+    return key, frac
 
 
 def _label(key, n_cells, table=False):
@@ -138,11 +143,15 @@ def _inlier_cells(count, typical_min=_TYPICAL_MIN):
     return count >= _OUTLIER_SHARE * typical
 
 
-def _voronoi_labels(t, ijk, cell, dims, cells, lut, group, rep_t):
+def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac):
     """Each clustered vertex's nearest representative among its own cell's and the
-    six face-neighbour cells' (positions ``t``, ``rep_t`` in cell units; ``cell``
-    (n,) the vertex's grid cell, ``group`` (k,) the working vertex of each cell,
-    -1 for an outlier's): labels (n,) int32, -1 for the vertices of outlier cells.
+    six face-neighbour cells' representatives: labels (n,) int32, -1 for the
+    vertices of outlier cells.
+
+    ``frac`` (n, 3) float32 is each vertex's position in its cell (cell units),
+    ``cell`` (n,) its cell (an index into ``cells``, the occupied cells' keys),
+    ``label`` (k,) the working vertex of each cell (-1: an outlier's), ``rep_frac``
+    (k', 3) each representative's position in its own cell.
 
     The clusters become (nearly) the Voronoi regions of the representatives on
     the surface, whose borders are bisectors of neighbouring representatives,
@@ -154,9 +163,7 @@ def _voronoi_labels(t, ijk, cell, dims, cells, lut, group, rep_t):
     the representative's depth beyond it) is below their best so far (exact)."""
     k = len(cells)
     strides = (int(dims[1] * dims[2]), int(dims[2]), 1)
-    rp = rep_t.astype(np.float32)
-    rf = rp - np.floor(rp)                                   # representatives in their cells
-    # the working vertex of each cell's six neighbours (k, 6), -1: none, and how far
+    # the working vertex of each cell's six neighbours (6, k), -1: none, and how far
     # into that cell its representative lies across the shared face (cell units)
     nb = np.empty((6, k), np.intp)
     depth = np.full((6, k), np.inf, np.float32)
@@ -167,22 +174,20 @@ def _voronoi_labels(t, ijk, cell, dims, cells, lut, group, rep_t):
                 lab = lut[np.clip(q, 0, len(lut) - 1)]
             else:
                 i = np.minimum(np.searchsorted(cells, q), k - 1)
-                lab = np.where(cells[i] == q, i, -1).astype(np.int32)
-            w = np.where(lab >= 0, group[np.maximum(lab, 0)], -1)
+                lab = np.where(cells[i] == q, i, -1)
+            w = np.where(lab >= 0, label[np.maximum(lab, 0)], -1)
             nb[2 * axis + j] = w
             has = w >= 0
-            x = rf[w[has], axis]
+            x = rep_frac[w[has], axis]
             depth[2 * axis + j, has] = (1.0 - x) if sign < 0 else x
-    cell = cell.astype(np.intp)                              # np.take's own index type
-    own = np.take(group.astype(np.intp), cell)
+    own = np.take(label.astype(np.intp), cell)
     rows = np.flatnonzero(own >= 0)
     all_rows = len(rows) == len(own)
-    p = (t if all_rows else np.take(t, rows, axis=0)).astype(np.float32)
-    fr = p - (ijk if all_rows else np.take(ijk, rows, axis=0)).astype(np.float32)   # in [0, 1)
-    fr = [np.ascontiguousarray(fr[:, i]) for i in range(3)]
-    rc = cell if all_rows else np.take(cell, rows)
+    p = frac if all_rows else np.take(frac, rows, axis=0)
+    fr = [np.ascontiguousarray(p[:, i]) for i in range(3)]
+    rc = cell.astype(np.intp) if all_rows else np.take(cell, rows).astype(np.intp)
     lab_best = own if all_rows else np.take(own, rows)
-    d = p - np.take(rp, lab_best, axis=0)
+    d = p - np.take(rep_frac, lab_best, axis=0)
     best = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
     for axis in range(3):
         for j, sign in enumerate((-1, 1)):
@@ -194,16 +199,17 @@ def _voronoi_labels(t, ijk, cell, dims, cells, lut, group, rep_t):
             lab = np.take(nb[2 * axis + j], np.take(rc, sel))
             ok = lab >= 0
             sel, lab = sel[ok], lab[ok]
-            d = np.take(p, sel, axis=0) - np.take(rp, lab, axis=0)
+            d = np.take(p, sel, axis=0) - np.take(rep_frac, lab, axis=0)
+            d[:, axis] -= sign                               # the neighbour cell's offset
             d = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
             better = d < np.take(best, sel)
             sel = sel[better]
             best[sel] = d[better]
             lab_best[sel] = lab[better]
-    if all_rows:
-        return lab_best
-    own[rows] = lab_best
-    return own
+    if not all_rows:
+        own[rows] = lab_best
+        lab_best = own
+    return lab_best.astype(np.int32)
 
 
 def _adopt_outliers(fc, f, cluster, rounds=3):
@@ -404,7 +410,7 @@ def cluster_decimate(vertices, faces, max_vertices):
     used = np.zeros(len(v), bool)
     used[f.ravel()] = True
     all_used = bool(used.all())
-    uid = np.arange(len(v)) if all_used else np.flatnonzero(used)
+    uid = None if all_used else np.flatnonzero(used)
     vu = v if all_used else np.take(v, uid, axis=0)
     lo, hi = _bounds(vu)
     ext = float((hi - lo).max())
@@ -432,7 +438,7 @@ def cluster_decimate(vertices, faces, max_vertices):
             h *= np.sqrt(c / (0.8 * max_vertices)) * 1.01
     for _ in range(50):
         dims = _dims(lo, hi, h)
-        key, t, ijk = _cell_keys(vu, lo, dims, h)
+        key, frac = _cell_keys(vu, lo, dims, h)
         group, k, cells, lut = _label(key, int(np.prod(dims)), table=True)
         inlier = _inlier_cells(np.bincount(group, minlength=k))
         k_in = k if inlier is None else int(inlier.sum())
@@ -440,32 +446,34 @@ def cluster_decimate(vertices, faces, max_vertices):
             break
         h *= max(np.sqrt(k_in / max_vertices), 1.0) * 1.02
     # representative: the vertex nearest its cell's centre (ties: the lowest index)
-    c = t - ijk
-    c -= 0.5
-    d2 = np.einsum("ij,ij->i", c, c)
+    c = frac - np.float32(0.5)
+    d2 = c[:, 0] * c[:, 0] + c[:, 1] * c[:, 1] + c[:, 2] * c[:, 2]
     del c
-    best = np.full(k, np.inf)
+    best = np.full(k, np.inf, np.float32)
     np.minimum.at(best, group, d2)
-    cand = np.flatnonzero(d2 == best[group])
-    first = np.full(k, len(uid), np.int64)
+    cand = np.flatnonzero(d2 == np.take(best, group))
+    first = np.full(k, len(vu), np.int64)
     np.minimum.at(first, group[cand], cand)
     label = np.arange(k, dtype=np.int32)
     if inlier is not None:                            # outlier cells: not clustered
         label = np.full(k, -1, np.int32)
         label[inlier] = np.arange(k_in, dtype=np.int32)
         first = first[inlier]
-    group = _voronoi_labels(t, ijk, group, dims, cells, lut, label, t[first])
-    del t, ijk, key, lut
-    rep = uid[first]                                  # scan vertex per working vertex
-    cluster = np.full(len(v), -1, np.int32)
-    cluster[uid] = group
+    group = _voronoi_labels(frac, group, dims, cells, lut, label, np.take(frac, first, axis=0))
+    del frac, key, lut
+    rep = first if all_used else uid[first]           # scan vertex per working vertex
+    if all_used:
+        cluster = group
+    else:
+        cluster = np.full(len(v), -1, np.int32)
+        cluster[uid] = group
     fc = np.take(cluster, f)
     if inlier is not None:
         fc, unadopted = _adopt_outliers(fc, f, cluster)
     keep = (fc[:, 0] != fc[:, 1]) & (fc[:, 1] != fc[:, 2]) & (fc[:, 0] != fc[:, 2])
     if inlier is not None:                            # faces of unadopted outliers
         keep[unadopted] = False
-    fc = fc[keep].astype(np.int64)
+    fc = np.compress(keep, fc, axis=0).astype(np.int64)
     w = v[rep]
     c = _cross(w[fc[:, 1]] - w[fc[:, 0]], w[fc[:, 2]] - w[fc[:, 0]])
     area_w = np.einsum("ij,ij->i", c, c)                     # squared: only compared
@@ -476,7 +484,7 @@ def cluster_decimate(vertices, faces, max_vertices):
     remap = np.cumsum(used_w[:-1]) - 1
     remap = np.r_[np.where(used_w[:-1], remap, -1), -1]
     return WorkingCopy(vertices=w[used_w[:-1]], faces=remap[fc], vertex_ids=rep[used_w[:-1]],
-                       cluster=remap[cluster], cell_mm=float(h))
+                       cluster=np.take(remap, cluster), cell_mm=float(h))
 
 
 @dataclass(frozen=True, eq=False)

@@ -58,6 +58,46 @@ def test_below_budget_unchanged(scan):
     assert a.removed == b.removed
 
 
+def _noisy_plane(seed=0, n=201, size=100.0, noise=0.2, tilt=0.02, spikes=100):
+    """A natively dense scan's stand-in: a gently tilted plane (100 mm, 0.5 mm
+    spacing) with 0.2 mm noise along its normal, crossing the grid's z planes over
+    bands ~20 mm wide, and single-vertex spikes 8 mm high (plus one unreferenced
+    vertex)."""
+    rng = np.random.default_rng(seed)
+    x, y = np.meshgrid(np.linspace(0, size, n), np.linspace(0, size, n))
+    v = np.c_[x.ravel(), y.ravel(), (tilt * x + rng.normal(0, noise, x.shape)).ravel()]
+    g = np.arange(x.size).reshape(x.shape)
+    q = np.c_[g[:-1, :-1].ravel(), g[:-1, 1:].ravel(), g[1:, 1:].ravel(), g[1:, :-1].ravel()]
+    f = np.r_[q[:, [0, 1, 2]], q[:, [0, 2, 3]]]
+    inner = np.flatnonzero((np.abs(v[:, 0] - 50) < 45) & (np.abs(v[:, 1] - 50) < 45))
+    spike = rng.choice(inner, spikes, replace=False)
+    v[spike, 2] += 8.0
+    return np.r_[v, [[50.0, 50.0, 30.0]]], f, spike
+
+
+def test_cluster_decimate_of_a_dense_noisy_scan_is_a_clean_sheet():
+    """~100 scan vertices per cell: spikes are adopted by their neighbours' clusters
+    (none is a working vertex), the noise along the normal does not cut the sheet
+    into islands, and the renamed faces form an oriented manifold with nearly no
+    holes: Euler characteristic -1 (a disk: 1; the previous clustering: -19, with
+    28 spike vertices kept, 14 directed edges twice, 253 of 400 vertices)."""
+    v, f, spike = _noisy_plane()
+    wc = WC.cluster_decimate(v, f, 400)
+    assert 0.85 * 400 <= len(wc.vertices) <= 400
+    np.testing.assert_array_equal(wc.vertices, v[wc.vertex_ids])
+    assert not np.isin(wc.vertex_ids, spike).any()
+    assert (wc.cluster[spike] >= 0).all() and wc.cluster[-1] == -1     # unreferenced
+    assert (wc.cluster[:-1] >= 0).all()
+    assert np.abs(wc.vertices[:, 2] - 0.02 * wc.vertices[:, 0]).max() < 1.0
+    # every directed edge once: an oriented manifold, each edge in at most two faces
+    e = np.concatenate([wc.faces[:, [0, 1]], wc.faces[:, [1, 2]], wc.faces[:, [2, 0]]])
+    n = len(wc.vertices)
+    assert len(np.unique(e[:, 0] * n + e[:, 1])) == len(e)
+    assert _edge_counts(wc.faces).max() <= 2
+    # a sheet with a hole or two at most
+    assert trimesh.Trimesh(wc.vertices, wc.faces, process=False).euler_number >= -1
+
+
 def test_cleanup_above_budget_is_bounded_and_maps_back(scan, fine):
     v, f = fine
     r = C.cleanup(v, f)                                       # 140k > 50k: working copy
