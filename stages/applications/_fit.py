@@ -221,7 +221,8 @@ def fit_scan(model, scan_vertices, scan_faces, start=None, *, basis=None, prior_
         ok_start = plausible(sf)
     if search == "always" or (search == "auto" and not ok_start):
         turned = [] if start is None else start_turns(ms, start[0], search_params.turn_deg)
-        hyps += search_pose(ms, scan, search_params, params, extra=turned)
+        hyps += search_pose(ms, scan, search_params, params, extra=turned,
+                            known=[h["fit"].face for h in hyps])
         # ranked by score: it holds the prior (χ², log-scale); plausibility only decides
         # whether to search (a strict χ² cut would drop a right but unusual face). The
         # landmark stage's pose is evidence of its own: any other hypothesis (searched, or

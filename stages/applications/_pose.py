@@ -23,7 +23,7 @@ from stages.mesh import vertex_normals
 from stages.nearest import KDTree
 from stages.procrustes import invert_similarity
 
-from ._surface import SurfaceFitParams, robust_scale, surface_fit
+from ._surface import SurfaceFitParams, _pose_face, refine, surface_fit
 
 
 @dataclass(frozen=True)
@@ -214,7 +214,7 @@ def _polish(tree, normals, border, pts, Rs, ts, n_iter, cap, pts_normals=None):
 
 
 def search_pose(ms, scan, params=PoseSearchParams(), fit_params=SurfaceFitParams(),
-                extra=()):
+                extra=(), known=()):
     """Model-based pose hypotheses for a scan that holds (a piece of) a face.
 
     Parameters
@@ -223,6 +223,8 @@ def search_pose(ms, scan, params=PoseSearchParams(), fit_params=SurfaceFitParams
     scan : ScanSurface
     extra : iterable of (name, (s, R, t), z or None)  further starts (e.g. the landmark
         stage's pose), refined and ranked with the others
+    known : iterable of (V, 3) float  posed faces of hypotheses refined already: a start
+        whose first level lands within ``distinct_mm`` (RMS) of one is not refined further
     Returns
     -------
     list of dict (best first): name, fit (SurfaceFit), score, parts
@@ -307,9 +309,18 @@ def search_pose(ms, scan, params=PoseSearchParams(), fit_params=SurfaceFitParams
                                         fit_params.scale_sd)
         return dict(name=name, fit=fit, score=float(score), parts=parts)
 
-    # every start through the first levels, the best ones through the rest (coarse to fine)
+    # every start through the first level; those that land where an earlier one (or a
+    # ``known`` face) did are dropped (a turned landmark start often turns back); the rest
+    # through the first levels, the best ones through the rest (coarse to fine)
     quick, rest = fit_params.levels[:params.quick_levels], fit_params.levels[params.quick_levels:]
-    out = sorted((refined(name, pose, z, quick) for name, pose, z in list(extra) + starts),
+    kept, faces = [], [np.asarray(f) for f in known]
+    for name, pose, z in list(extra) + starts:
+        pose, z, _ = refine(ms, scan, pose, z, replace(fit_params, levels=quick[:1]))
+        face = _pose_face(ms, pose, z)
+        if all(np.sqrt(np.mean(np.sum((face - f) ** 2, 1))) > params.distinct_mm for f in faces):
+            kept.append((name, pose, z))
+            faces.append(face)
+    out = sorted((refined(name, pose, z, quick[1:] or quick) for name, pose, z in kept),
                  key=lambda h: h["score"])
     if rest:
         out[:params.n_full] = [refined(h["name"], h["fit"].pose, h["fit"].z, rest)

@@ -431,15 +431,25 @@ def surface_fit(ms, scan, pose, z=None, params=SurfaceFitParams()):
     -------
     SurfaceFit
     """
+    history = []
+    pose, z, cost = refine(ms, scan, pose, z, params, history)
+    order = np.random.default_rng(params.seed).permutation(len(scan.vertices))
+    return _finish(ms, scan, pose, z, params, order[:params.levels[-1].scan_points], cost,
+                   history)
+
+
+def refine(ms, scan, pose, z=None, params=SurfaceFitParams(), history=None):
+    """The Gauss-Newton / IRLS levels of :func:`surface_fit` without its final full-resolution
+    correspondences: (pose (s, R, t), z (m,), cost); ``history`` (a list) gets the steps."""
     pose = (float(pose[0]), np.array(pose[1], float), np.array(pose[2], float))
     m = ms.A.shape[1]
     z = np.zeros(m) if z is None else np.array(z, float)
     V = len(ms.mean)
     order = np.random.default_rng(params.seed).permutation(len(scan.vertices))
     A3 = ms.A.reshape(V, 3, m)
-    history, cost = [], np.inf
+    history = [] if history is None else history
+    cost = np.inf
     for lev in params.levels:
         pose, z, cost = _iterate(ms, scan, A3, pose, z, np.arange(0, V, lev.model_stride),
                                  order[:lev.scan_points], lev, params, history)
-    return _finish(ms, scan, pose, z, params, order[:params.levels[-1].scan_points], cost,
-                   history)
+    return pose, z, cost
