@@ -56,6 +56,7 @@ _SUB_TARGET = 0.93         # a ~8-per-cell subsample's cells, as a share of the 
 _SUB_BAND = 0.97           # ... aimed at within this band
 _OUTLIER_SHARE = 0.1       # a cell with fewer vertices than this share of a typical cell's ...
 _TYPICAL_MIN = 10          # ... is an outlier's, when a typical cell holds more than this
+_SPIKE_VERTICES = 2        # (with at most this many vertices, or beside a full cell)
 _HOLE_EDGES = 6            # boundary loops of at most this many edges are closed
 
 
@@ -115,10 +116,11 @@ def _label(key, n_cells, table=False):
 def _n_cells(points, lo, hi, h, inliers=False):
     """Occupied cells of side ``h``; with ``inliers``, those :func:`_inlier_cells` keeps."""
     dims = _dims(lo, hi, h)
-    group, k = _label(_cell_keys(points, lo, dims, h)[0], int(np.prod(dims)))
+    group, k, cells, lut = _label(_cell_keys(points, lo, dims, h)[0], int(np.prod(dims)),
+                                  table=True)
     if not inliers:
         return k
-    inlier = _inlier_cells(np.bincount(group, minlength=k), typical_min=1)
+    inlier = _inlier_cells(np.bincount(group, minlength=k), cells, lut, dims, typical_min=1)
     return k if inlier is None else int(inlier.sum())
 
 
@@ -130,17 +132,43 @@ def _typical_count(count):
     return float(c[np.searchsorted(cum, 0.5 * cum[-1])])
 
 
-def _inlier_cells(count, typical_min=_TYPICAL_MIN):
-    """Cells (k,) bool holding at least ``_OUTLIER_SHARE`` of a typical cell's
-    vertices, or None (every cell) when a typical cell holds at most
-    ``_TYPICAL_MIN``: on a scan many times denser than the budget, a cell with a
-    vertex or two is a spike's or a speck's (a spike is one vertex displaced
-    along the ray: kept, it would be a working vertex of its own, its fan a tent
-    over the surface)."""
+def _neighbour_max(count, cells, lut, dims):
+    """Largest vertex count (k,) among each occupied cell's 26 neighbours (0: none)."""
+    k = len(cells)
+    out = np.zeros(k, count.dtype)
+    sx, sy = int(dims[1] * dims[2]), int(dims[2])
+    for a in (-1, 0, 1):
+        for b in (-1, 0, 1):
+            for c in (-1, 0, 1):
+                if a == b == c == 0:
+                    continue
+                q = cells + (a * sx + b * sy + c)
+                if lut is not None:
+                    lab = lut[np.clip(q, 0, len(lut) - 1)]
+                else:
+                    i = np.minimum(np.searchsorted(cells, q), k - 1)
+                    lab = np.where(cells[i] == q, i, -1)
+                np.maximum(out, np.where(lab >= 0, count[np.maximum(lab, 0)], 0), out=out)
+    return out
+
+
+def _inlier_cells(count, cells, lut, dims, typical_min=_TYPICAL_MIN):
+    """Cells (k,) bool not an outlier's, or None (every cell) when a typical cell
+    holds at most ``typical_min`` vertices. On a scan many times denser than the
+    budget, a cell with fewer than ``_OUTLIER_SHARE`` of a typical cell's vertices
+    is an outlier's if it holds at most ``_SPIKE_VERTICES`` or fewer than that share
+    of the fullest of its 26 neighbours': a spike's or a speck's (a spike is one
+    vertex displaced along the ray: kept, it would be a working vertex of its own,
+    its fan a tent over the surface). Sparse cells among sparse ones stay: a mesh
+    of uneven density (coarse where the surface is flat) keeps its coarse parts."""
     typical = _typical_count(count)
     if typical <= typical_min:
         return None
-    return count >= _OUTLIER_SHARE * typical
+    few = count < _OUTLIER_SHARE * typical
+    if not few.any():
+        return ~few
+    ref = _neighbour_max(count, cells, lut, dims)
+    return ~(few & ((count <= _SPIKE_VERTICES) | (count < _OUTLIER_SHARE * ref)))
 
 
 def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac):
@@ -376,10 +404,9 @@ def cluster_decimate(vertices, faces, max_vertices):
     vertices (occupied cells scale as 1 / side^2 on a surface), and grown until
     at most ``max_vertices`` cells are occupied (cells labelled through a dense
     table, no sort, for grids up to 2^24 cells). On a scan many times denser than
-    the budget (a typical cell holding more than ``_TYPICAL_MIN`` vertices) cells
-    with fewer than ``_OUTLIER_SHARE`` of a typical cell's vertices -- spikes,
-    specks -- are not clustered: their vertices take a face neighbour's cluster
-    (:func:`_adopt_outliers`). Each cell's representative is its vertex nearest
+    the budget (a typical cell holding more than ``_TYPICAL_MIN`` vertices) the
+    cells of spikes and specks (:func:`_inlier_cells`) are not clustered: their
+    vertices take a face neighbour's cluster (:func:`_adopt_outliers`). Each cell's representative is its vertex nearest
     the cell's centre (ties: the lowest index); only vertices used by a face are
     clustered, each to its nearest representative among its own and the six
     face-neighbour cells' (:func:`_voronoi_labels`). Faces are renamed to the
@@ -440,7 +467,7 @@ def cluster_decimate(vertices, faces, max_vertices):
         dims = _dims(lo, hi, h)
         key, frac = _cell_keys(vu, lo, dims, h)
         group, k, cells, lut = _label(key, int(np.prod(dims)), table=True)
-        inlier = _inlier_cells(np.bincount(group, minlength=k))
+        inlier = _inlier_cells(np.bincount(group, minlength=k), cells, lut, dims)
         k_in = k if inlier is None else int(inlier.sum())
         if k_in <= max_vertices:
             break
