@@ -120,7 +120,8 @@ def _n_cells(points, lo, hi, h, inliers=False):
                                   table=True)
     if not inliers:
         return k
-    inlier = _inlier_cells(np.bincount(group, minlength=k), cells, lut, dims, typical_min=1)
+    inlier = _inlier_cells(np.bincount(group, minlength=k), cells, lut, dims, typical_min=1,
+                           alone=False)
     return k if inlier is None else int(inlier.sum())
 
 
@@ -152,7 +153,7 @@ def _neighbour_max(count, cells, lut, dims):
     return out
 
 
-def _inlier_cells(count, cells, lut, dims, typical_min=_TYPICAL_MIN):
+def _inlier_cells(count, cells, lut, dims, typical_min=_TYPICAL_MIN, alone=True):
     """Cells (k,) bool not an outlier's, or None (every cell) when a typical cell
     holds at most ``typical_min`` vertices. On a scan many times denser than the
     budget, a cell with fewer than ``_OUTLIER_SHARE`` of a typical cell's vertices
@@ -160,7 +161,9 @@ def _inlier_cells(count, cells, lut, dims, typical_min=_TYPICAL_MIN):
     of the fullest of its 26 neighbours': a spike's or a speck's (a spike is one
     vertex displaced along the ray: kept, it would be a working vertex of its own,
     its fan a tent over the surface). Sparse cells among sparse ones stay: a mesh
-    of uneven density (coarse where the surface is flat) keeps its coarse parts."""
+    of uneven density (coarse where the surface is flat) keeps its coarse parts.
+    ``alone`` False: only the cells dwarfed by a neighbour's (on a subsample, whose
+    few-vertex cells are not a spike's)."""
     typical = _typical_count(count)
     if typical <= typical_min:
         return None
@@ -168,7 +171,8 @@ def _inlier_cells(count, cells, lut, dims, typical_min=_TYPICAL_MIN):
     if not few.any():
         return ~few
     ref = _neighbour_max(count, cells, lut, dims)
-    return ~(few & ((count <= _SPIKE_VERTICES) | (count < _OUTLIER_SHARE * ref)))
+    dwarfed = count < _OUTLIER_SHARE * ref
+    return ~(few & ((count <= _SPIKE_VERTICES) | dwarfed)) if alone else ~(few & dwarfed)
 
 
 def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac):
@@ -463,15 +467,24 @@ def cluster_decimate(vertices, faces, max_vertices):
             if c <= 0.8 * max_vertices:              # a subsample misses ~15% of the cells
                 break
             h *= np.sqrt(c / (0.8 * max_vertices)) * 1.01
+    shrunk = False
     for _ in range(50):
         dims = _dims(lo, hi, h)
         key, frac = _cell_keys(vu, lo, dims, h)
         group, k, cells, lut = _label(key, int(np.prod(dims)), table=True)
         inlier = _inlier_cells(np.bincount(group, minlength=k), cells, lut, dims)
         k_in = k if inlier is None else int(inlier.sum())
+        if k_in < 0.85 * max_vertices and not shrunk and k < len(vu):
+            # well below the budget (the side from the area, or outliers): once smaller
+            shrunk, h_ok = True, h
+            h *= np.sqrt(max(k_in, 1) / (0.95 * max_vertices))
+            continue
         if k_in <= max_vertices:
             break
-        h *= max(np.sqrt(k_in / max_vertices), 1.0) * 1.02
+        if shrunk and h < h_ok:                      # the smaller side overshot: back
+            h = h_ok
+            continue
+        h *= max(np.sqrt(k_in / (0.97 * max_vertices)), 1.02)
     # representative: the vertex nearest its cell's centre (ties: the lowest index)
     c = frac - np.float32(0.5)
     d2 = c[:, 0] * c[:, 0] + c[:, 1] * c[:, 1] + c[:, 2] * c[:, 2]
