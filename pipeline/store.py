@@ -5,7 +5,9 @@ and the build's metadata. Layout (also in README ``## Store layout``)::
     /scans/<scan_id>/      attrs: source, failure (or absent), flags (list, model/QC)
     /scans/<scan_id>/<stage>/<array>   one chunk per array (no two workers share a chunk)
                            stage attrs: fingerprint, version, params, seconds,
-                           output_hash, committed (the commit marker, written last)
+                           output_hash, arrays (every array's name), small_arrays
+                           (arrays of <= SMALL_ARRAY_ELEMENTS elements: dtype, shape,
+                           base64 bytes), committed (the commit marker, written last)
     /model/                the model (written by pipeline.modelbuild)
     /index/                the consolidated index (see :func:`load_index`): attrs format;
                            ``index/rows.json.gz`` one gzip JSON object (every scan's
@@ -44,7 +46,15 @@ from stages.errors import InputError, ScanError
 
 from .fingerprint import canonical_json, hash_bytes
 
-STORE_FORMAT = 1
+STORE_FORMAT = 2
+#: formats this mfm reads and writes (format 1 kept every array as a Zarr array; a
+#: format-1 store opened for writing is marked 2: its new stages keep small arrays in attrs)
+READABLE_FORMATS = (1, 2)
+#: arrays of at most this many elements are kept in their stage's attrs (``small_arrays``:
+#: dtype, shape, base64 of the bytes), not as Zarr arrays of their own: a Zarr array costs
+#: two objects and ~15 ms CPU to write; the landmarks and the warp's coefficients are
+#: 14 of a scan's 26 arrays
+SMALL_ARRAY_ELEMENTS = 4096
 #: the stage groups of a scan, in the order the build runs them (pipeline.build.STAGES)
 STAGE_NAMES = ("cleanup", "landmarks", "warp", "resample")
 SCAN_ID_RE = re.compile(r"^[A-Za-z0-9._-]+$")
@@ -105,8 +115,11 @@ def open_store(url, mode="a", storage_options=None):
             raise InputError(f"{url!r} holds a Zarr group that is not an mfm store; "
                              "refusing to write into it")
         root.attrs["mfm_store"] = STORE_FORMAT
-    elif fmt != STORE_FORMAT:
-        raise InputError(f"store {url!r} has format {fmt}, this mfm writes {STORE_FORMAT}")
+    elif fmt not in READABLE_FORMATS:
+        raise InputError(f"store {url!r} has format {fmt}, this mfm reads formats "
+                         f"{', '.join(map(str, READABLE_FORMATS))}")
+    elif fmt != STORE_FORMAT and mode != "r":
+        root.attrs["mfm_store"] = STORE_FORMAT
     return root
 
 
@@ -147,21 +160,45 @@ def write_stage(root, scan_id, stage, arrays, attrs, fingerprint):
     grp = scan.require_group(stage)
     grp.attrs.put({"committed": False})          # invisible from here on
     old = set(grp.array_keys())
+    small, big = {}, set()
     for name, value in arrays.items():
         a = np.asarray(value)
+        if a.size <= SMALL_ARRAY_ELEMENTS and a.dtype.kind in "biufc":
+            small[name] = _encode_small(a)
+            continue
+        big.add(name)
         a = np.ascontiguousarray(a) if a.ndim else a
         chunks = tuple(max(1, n) for n in a.shape) if a.ndim else ()
-        grp.create_array(name, shape=a.shape, dtype=a.dtype, chunks=chunks or "auto",
-                         overwrite=True)
+        arr = grp.create_array(name, shape=a.shape, dtype=a.dtype, chunks=chunks or "auto",
+                               overwrite=True)
         if a.size:
-            grp[name][...] = a
+            arr[...] = a
         elif a.ndim == 0:
-            grp[name][()] = a
-    for name in old - set(arrays):
+            arr[()] = a
+    for name in old - big:
         del grp[name]
     meta = dict(attrs)
     meta.update(fingerprint=fingerprint, arrays=sorted(arrays), committed=True)
-    grp.attrs.put(_jsonable(meta))               # the commit marker, last
+    meta = _jsonable(meta)
+    if small:
+        meta["small_arrays"] = small
+    grp.attrs.put(meta)                          # the commit marker, last
+
+
+def _encode_small(a):
+    """A small array as JSON: ``{dtype, shape, data}`` (data: base64 of its C-order
+    bytes, so every value, NaN included, and the dtype come back exactly)."""
+    import base64
+
+    return {"dtype": a.dtype.str, "shape": list(a.shape),          # tobytes: C order
+            "data": base64.b64encode(a.tobytes()).decode("ascii")}
+
+
+def _decode_small(d):
+    import base64
+
+    return np.frombuffer(base64.b64decode(d["data"]), dtype=np.dtype(d["dtype"])) \
+        .reshape(tuple(d["shape"])).copy()
 
 
 def stage_attrs(root, scan_id, stage):
@@ -189,14 +226,19 @@ def read_stage(root, scan_id, stage, names=None):
     attrs = stage_attrs(root, scan_id, stage)
     if attrs is None:
         raise KeyError(f"scan {scan_id!r} has no committed stage {stage!r}")
-    grp = root[f"scans/{scan_id}/{stage}"]
-    keys = attrs.get("arrays") or sorted(grp.array_keys())
+    small = attrs.pop("small_arrays", None) or {}
+    keys = attrs.get("arrays")
+    grp = None
+    if not keys or any(k not in small for k in (names if names is not None else keys)):
+        grp = root[f"scans/{scan_id}/{stage}"]
+        keys = keys or sorted(grp.array_keys())
     if names is not None:
         missing = set(names) - set(keys)
         if missing:
             raise KeyError(f"stage {stage!r} of {scan_id!r} has no arrays {sorted(missing)}")
         keys = list(names)
-    return {k: np.asarray(grp[k][...]) for k in keys}, attrs
+    return {k: _decode_small(small[k]) if k in small else np.asarray(grp[k][...])
+            for k in keys}, attrs
 
 
 def list_scans(root):
@@ -400,7 +442,7 @@ def open_metadata(url, storage_options=None):
         return open_store(url, mode="r")          # its errors, word for word
     attrs = meta.get("attributes") if isinstance(meta, dict) else None
     if not isinstance(attrs, dict) or meta.get("zarr_format") != 3 or \
-            meta.get("node_type") != "group" or attrs.get("mfm_store") != STORE_FORMAT:
+            meta.get("node_type") != "group" or attrs.get("mfm_store") not in READABLE_FORMATS:
         return open_store(url, mode="r")
     return MetadataView(folder, attrs)
 

@@ -17,8 +17,10 @@ def root(request, tmp_path):
 
 def arrays(seed=0):
     rng = np.random.default_rng(seed)
-    return {"vertices": rng.normal(size=(50, 3)), "faces": rng.integers(0, 50, (80, 3)),
-            "valid": rng.random(50) > 0.5, "empty": np.zeros((0, 3)), "scalar": np.float64(2.5)}
+    return {"vertices": rng.normal(size=(2000, 3)), "faces": rng.integers(0, 2000, (3000, 3)),
+            "valid": rng.random(50) > 0.5, "empty": np.zeros((0, 3)), "scalar": np.float64(2.5),
+            "small": np.r_[rng.normal(size=40), np.nan, -np.inf].reshape(6, 7),
+            "codes": rng.integers(-3, 3, (5, 4)).astype(np.int8)}
 
 
 def test_write_read_roundtrip_is_bitwise(root):
@@ -38,6 +40,40 @@ def test_write_read_roundtrip_is_bitwise(root):
     got, attrs = st.read_stage(root, "s1", "cleanup")
     assert list(got) == ["vertices"] and attrs["fingerprint"] == "fp-2"
     assert st.list_scans(root) == ["s1"]
+
+
+def test_small_arrays_live_in_the_stage_attrs(root):
+    """Arrays of <= SMALL_ARRAY_ELEMENTS elements are no Zarr arrays of their own (two
+    objects and ~15 ms each): the stage's attrs hold them, bit for bit."""
+    a = arrays()
+    st.write_stage(root, "s1", "landmarks", a, {"version": "1"}, "fp-1")
+    grp = root["scans/s1/landmarks"]
+    assert set(grp.array_keys()) == {"vertices", "faces"}
+    assert set(grp.attrs["small_arrays"]) == {"valid", "empty", "scalar", "small", "codes"}
+    got, attrs = st.read_stage(root, "s1", "landmarks", names=["small", "codes"])
+    assert got["small"].tobytes() == a["small"].tobytes() and got["codes"].dtype == np.int8
+    assert np.isnan(got["small"][5, 5]) and "small_arrays" not in attrs
+    got["small"][0, 0] = 1.0                                   # a writable copy
+    # a rewrite with a small array where a Zarr array was drops the stale array
+    st.write_stage(root, "s1", "landmarks", {"vertices": np.ones((2, 3))}, {}, "fp-2")
+    assert list(grp.array_keys()) == [] and st.read_stage(root, "s1", "landmarks")[0][
+        "vertices"].tobytes() == np.ones((2, 3)).tobytes()
+
+
+def test_a_format_1_store_is_read_and_marked_2_when_written(tmp_path):
+    path = tmp_path / "old.zarr"
+    root = st.open_store(path, mode="w")
+    root.attrs["mfm_store"] = 1
+    grp = root.require_group("scans/s1/cleanup")        # format 1: every array a Zarr array
+    grp.create_array("v", shape=(3, 2), dtype="f8")[...] = np.arange(6.0).reshape(3, 2)
+    grp.attrs.put({"committed": True, "fingerprint": "f", "arrays": ["v"]})
+    ro = st.open_store(path, mode="r")
+    assert ro.attrs["mfm_store"] == 1
+    assert st.read_stage(ro, "s1", "cleanup")[0]["v"].tolist() == [[0, 1], [2, 3], [4, 5]]
+    assert st.open_store(path).attrs["mfm_store"] == st.STORE_FORMAT == 2
+    zarr.open_group(str(path), mode="a").attrs["mfm_store"] = 99
+    with pytest.raises(InputError, match="format 99"):
+        st.open_store(path, mode="r")
 
 
 def test_interrupted_write_is_invisible(root, monkeypatch):
