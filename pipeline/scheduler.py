@@ -139,9 +139,20 @@ class Runner:
         quiet_dask_logs()
 
         if self.kind == "distributed":
+            import dask
+
             n = self.workers or default_workers()
-            self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                         dashboard_address=":0", env=dict(PIN_ENV))
+            # distributed's nanny sets MALLOC_TRIM_THRESHOLD_ (64 KiB) in its workers;
+            # setting it turns off glibc's dynamic mmap threshold, so every array above
+            # 128 KiB is mapped and unmapped afresh: page faults, 0.7 s of system time per
+            # scan in a build. The workers keep glibc's defaults instead (results equal).
+            spawn = {k: v for k, v in
+                     (dask.config.get("distributed.nanny.pre-spawn-environ") or {}).items()
+                     if k != "MALLOC_TRIM_THRESHOLD_"}
+            with dask.config.set({"distributed.nanny.pre-spawn-environ": spawn}):
+                self._cluster = LocalCluster(n_workers=n, threads_per_worker=1,
+                                             processes=True, dashboard_address=":0",
+                                             env=dict(PIN_ENV))
             self.client, self._own_client = Client(self._cluster), True
             self.client.register_plugin(QuietWorkerClose())
             self.echo(f"mfm build: local Dask cluster, {n} worker process(es) x 1 thread; "
