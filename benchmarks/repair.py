@@ -2,7 +2,7 @@
 
 Usage::
 
-    python benchmarks/repair.py [--train 120] [--n 8] [--profiles partial,half,lower,upper,corrupt]
+    python benchmarks/repair.py [--train 120] [--n 8] [--test-seed 1000] [--profiles partial,half,lower,upper,corrupt]
                                 [--fit-profiles realistic] [--cache /tmp/mfm-bench-repair]
                                 [--workers 2] [--samples 5000] [--oracle] [--out benchmarks/out]
                                 [--json PATH]
@@ -131,13 +131,13 @@ def ensure_model(cache, n_train, workers):
     return store, time.perf_counter() - t0
 
 
-def ensure_scans(cache, profile, n):
-    """``n`` held-out scans of ``profile`` (database seed TEST_SEED): folder."""
+def ensure_scans(cache, profile, n, seed=TEST_SEED):
+    """``n`` held-out scans of ``profile`` (database ``seed``, default TEST_SEED): folder."""
     from data_synth import write_database
 
-    folder = os.path.join(cache, f"test-{profile}-{TEST_SEED}-{n}")
+    folder = os.path.join(cache, f"test-{profile}-{seed}-{n}")
     if not os.path.exists(os.path.join(folder, "manifest.csv")):
-        write_database(folder, n, seed=TEST_SEED, profile=profile, progress=False)
+        write_database(folder, n, seed=seed, profile=profile, progress=False)
     return folder
 
 
@@ -299,6 +299,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train", type=int, default=120)
     ap.add_argument("--n", type=int, default=8, help="held-out scans per profile")
+    ap.add_argument("--test-seed", type=int, default=TEST_SEED,
+                    help="database seed of the held-out scans (77: a second, harder set)")
     ap.add_argument("--profiles", default=",".join(REPAIR_PROFILES),
                     help="defect profiles repaired with `mfm repair` (comma-separated; '' none)")
     ap.add_argument("--fit-profiles", default="realistic",
@@ -331,7 +333,7 @@ def main(argv=None):
            [("fit", p) for p in a.fit_profiles.split(",") if p.strip()]
     work = tempfile.mkdtemp(prefix="mfm-bench-repair-")
     for kind, profile in plan:
-        folder = ensure_scans(a.cache, profile, a.n)
+        folder = ensure_scans(a.cache, profile, a.n, a.test_seed)
         import pandas as pd
 
         man = pd.read_csv(os.path.join(folder, "manifest.csv"))
