@@ -101,6 +101,19 @@ def rotation_from_vector(omega):
                      [C * x * z - s * y, C * y * z + s * x, c + C * z * z]])
 
 
+def rotations_from_vectors(omega):
+    """Rotation matrices ``(H, 3, 3)`` of rotation vectors ``omega`` ``(H, 3)`` (rad),
+    :func:`rotation_from_vector` of each row at once (Rodrigues)."""
+    omega = np.asarray(omega, dtype=np.float64).reshape(-1, 3)
+    th = np.linalg.norm(omega, axis=1)
+    k = omega / np.maximum(th, 1e-12)[:, None]
+    K = np.zeros((len(omega), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K = K - K.transpose(0, 2, 1)
+    s, c = np.sin(th)[:, None, None], np.cos(th)[:, None, None]
+    return np.eye(3) + s * K + (1 - c) * (K @ K)
+
+
 def decompose_similarity(T):
     """Split a (near-)similarity ``T`` into ``(scale, R (3, 3), t (3,))``.
 

@@ -477,13 +477,13 @@ def test_robust_scale_finds_the_inliers_among_80_percent_outliers():
 
 
 def test_robust_scale_rows_is_robust_scale_of_each_row():
-    from stages.applications._pose import _robust_scale_rows
+    from stages.applications._surface import robust_scale_rows
 
     rng = np.random.default_rng(1)
     r = np.r_["1", rng.normal(0, 0.5, (5, 300)), rng.uniform(-15, 15, (5, 700))]
     r[2] *= 3.0
     ok = rng.random(r.shape) < 0.9
-    sigma, rho = _robust_scale_rows(r, ok, 15.0, 0.15, 30)
+    sigma, rho, _ = robust_scale_rows(r, ok, 15.0, 0.15, 30)
     for h in range(len(r)):
         s1, rho1, _ = A.robust_scale(r[h, ok[h]], 15.0)
         assert abs(sigma[h] - s1) < 1e-9 and np.abs(rho[h, ok[h]] - rho1).max() < 1e-9

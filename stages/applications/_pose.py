@@ -18,12 +18,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from stages.icp import rotation_from_vector
+from stages.icp import rotation_from_vector, rotations_from_vectors
 from stages.mesh import vertex_normals
 from stages.nearest import KDTree
 from stages.procrustes import invert_similarity
 
-from ._surface import SurfaceFitParams, _pose_face, refine, surface_fit
+from ._surface import SurfaceFitParams, _pose_face, refine, robust_scale_rows, surface_fit
 
 
 @dataclass(frozen=True)
@@ -133,56 +133,10 @@ def hypothesis_score(ms, scan, fit, scan_ids, params=PoseSearchParams(),
                               explained=float(np.mean(e < 1.0)))
 
 
-def _robust_scale_rows(r, ok, capture, min_sigma, n_iter):
-    """:func:`._surface.robust_scale` of every row of r (H, n) over its ``ok`` (H, n)
-    entries at once: sigma (H,), rho (H, n) (0 where not ok)."""
-    H = len(r)
-    sigma = np.empty(H)
-    for h in range(H):                       # the start: shortest interval of 20%
-        rs = np.sort(r[h, ok[h]])
-        k = max(int(0.2 * len(rs)), 2)
-        sigma[h] = max(float(np.min(rs[k:] - rs[:-k])) / (2 * 0.2533), min_sigma) \
-            if len(rs) > k else max(1.4826 * float(np.median(np.abs(rs))) if len(rs) else
-                                    capture, min_sigma)
-    cap = 1.5 * sigma
-    pi = np.full(H, 0.5)
-    out = 1.0 / (2.0 * capture)
-    r2 = r * r
-    cnt = np.maximum(ok.sum(1), 1)
-    rho = np.zeros_like(r)
-    live = np.ones(H, bool)
-    for _ in range(n_iter):
-        pin = np.exp(r2 * (-0.5 / sigma[:, None] ** 2)) * (pi / (np.sqrt(2 * np.pi) * sigma))[:, None]
-        new_rho = np.where(ok, pin / (pin + (1.0 - pi[:, None]) * out), 0.0)
-        rho[live] = new_rho[live]
-        sw = rho.sum(1)
-        live &= sw > 1e-9
-        new = np.minimum(np.maximum(np.sqrt(np.einsum("hn,hn->h", rho, r2) / np.maximum(sw, 1e-12)),
-                                    min_sigma), cap)
-        pi = np.where(live, np.clip(sw / cnt, 1e-3, 1 - 1e-3), pi)
-        done = np.abs(new - sigma) < 1e-4 * sigma
-        sigma = np.where(live, new, sigma)
-        live &= ~done
-        if not live.any():
-            break
-    return sigma, rho
-
-
-def _rotations(omega):
-    """Rotation matrices (H, 3, 3) of rotation vectors (H, 3) (Rodrigues)."""
-    th = np.linalg.norm(omega, axis=1)
-    k = omega / np.maximum(th, 1e-12)[:, None]
-    K = np.zeros((len(omega), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    K = K - K.transpose(0, 2, 1)
-    s, c = np.sin(th)[:, None, None], np.cos(th)[:, None, None]
-    return np.eye(3) + s * K + (1 - c) * (K @ K)
-
-
 def _polish(tree, normals, border, pts, Rs, ts, n_iter, cap, pts_normals=None):
     """Rigid point-to-plane ICP of pts (n, 3) (scan) onto the mean face for H poses at
     once: x -> R_h x + t_h, Rs (H, 3, 3), ts (H, 3); robust weights per hypothesis
-    (:func:`_robust_scale_rows`). ``pts_normals``: an oriented scan's normals, matches
+    (:func:`._surface.robust_scale_rows`). ``pts_normals``: an oriented scan's normals, matches
     facing away are dropped. Returns the polished Rs, ts."""
     Rs, ts = np.array(Rs, float), np.array(ts, float)
     H, n = len(Rs), len(pts)
@@ -201,13 +155,13 @@ def _polish(tree, normals, border, pts, Rs, ts, n_iter, cap, pts_normals=None):
         if not live.any():
             break
         r = np.where(ok, np.einsum("hna,hna->hn", nk, x - tree.data[k].reshape(H, n, 3)), 0.0)
-        _, w = _robust_scale_rows(r, ok, cap, 0.3, 10)
+        _, w, _ = robust_scale_rows(r, ok, cap, 0.3, 10)
         c = np.einsum("hn,hna->ha", ok, x) / np.maximum(ok.sum(1), 1)[:, None]
         J = np.concatenate([nk, np.cross(x - c[:, None], nk)], axis=2)        # (H, n, 6)
         A = np.einsum("hni,hn,hnj->hij", J, w, J) + 1e-6 * np.eye(6)
         dlt = np.linalg.solve(A, -np.einsum("hni,hn->hi", J, w * r)[..., None])[..., 0]
         dlt[~live] = 0.0
-        Rd = _rotations(dlt[:, 3:])
+        Rd = rotations_from_vectors(dlt[:, 3:])
         ts = np.einsum("hab,hb->ha", Rd, ts - c) + c + dlt[:, :3]
         Rs = Rd @ Rs
     return Rs, ts

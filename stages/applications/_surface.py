@@ -130,6 +130,19 @@ class SurfaceFit:
     history: list = field(default_factory=list)
 
 
+def _start_sigma(r, capture, min_sigma):
+    """EM start of :func:`robust_scale`: σ of the shortest interval holding 20% of the
+    residuals r (n,) (the right part may be as little as 20% of the points; a Gaussian's
+    central 20% spans ±0.2533 σ); with few residuals their MAD, with none ``capture``."""
+    rs = np.sort(r)
+    k = max(int(0.2 * len(rs)), 2)
+    if len(rs) > k:
+        return max(float(np.min(rs[k:] - rs[:-k])) / (2 * 0.2533), min_sigma)
+    if len(rs):
+        return max(1.4826 * float(np.median(np.abs(rs))), min_sigma)
+    return max(float(capture), min_sigma)
+
+
 def robust_scale(r, capture, min_sigma=0.15, n_iter=30):
     """Inlier scale and weights of residuals r by EM of a Gaussian + uniform mixture.
 
@@ -143,15 +156,7 @@ def robust_scale(r, capture, min_sigma=0.15, n_iter=30):
     r = np.asarray(r, float)
     if len(r) == 0:
         return float(capture), np.zeros(0), 0.0
-    # start: the shortest interval holding 20% of the residuals (the right part may be as
-    # little as 20% of the points; a Gaussian's central 20% spans ±0.2533 σ)
-    rs = np.sort(r)
-    k = max(int(0.2 * len(rs)), 2)
-    if len(rs) > k:
-        width = float(np.min(rs[k:] - rs[:-k]))
-        sigma = max(width / (2 * 0.2533), min_sigma)
-    else:
-        sigma = max(1.4826 * np.median(np.abs(r)), min_sigma)
+    sigma = _start_sigma(r, capture, min_sigma)
     # outliers concentrated in a band (not uniform) would let EM widen σ over them: σ
     # stays within 1.5× the start
     sigma_cap = 1.5 * sigma
@@ -173,6 +178,49 @@ def robust_scale(r, capture, min_sigma=0.15, n_iter=30):
             break
         sigma = new
     return float(sigma), rho, float(pi)
+
+
+def robust_scale_rows(r, ok, capture, min_sigma=0.15, n_iter=30):
+    """:func:`robust_scale` of every row of r (H, n) over its ``ok`` (H, n) entries at
+    once (a row converges, or runs out of weight, on its own; the same values as
+    :func:`robust_scale` of the row's ok entries). For the pose search's many small
+    batched fits: on one row of a surface fit's residuals its per-iteration array
+    overhead makes it ~2x slower than :func:`robust_scale`, which stays the fit's.
+
+    Returns sigma (H,) mm, rho (H, n) (0 where not ok), pi (H,)."""
+    H = len(r)
+    sigma = np.array([_start_sigma(r[h, ok[h]], capture, min_sigma) for h in range(H)])
+    # outliers concentrated in a band (not uniform) would let EM widen σ over them: σ
+    # stays within 1.5× the start
+    cap = 1.5 * sigma
+    pi = np.full(H, 0.5)
+    out = 1.0 / (2.0 * capture)
+    r2 = r * r
+    mask = None if ok.all() else ok
+    cnt = np.maximum(ok.sum(1), 1)
+    rho = ok.astype(float)
+    live = np.ones(H, bool)
+    for _ in range(n_iter):
+        pin = np.exp(r2 * (-0.5 / sigma[:, None] ** 2))
+        pin *= (pi / (np.sqrt(2 * np.pi) * sigma))[:, None]
+        new_rho = pin / (pin + (1.0 - pi[:, None]) * out)
+        if mask is not None:
+            new_rho *= mask
+        if live.all():
+            rho = new_rho
+        else:
+            rho[live] = new_rho[live]
+        sw = rho.sum(1)
+        live &= sw > 1e-9
+        new = np.minimum(np.maximum(np.sqrt(np.einsum("hn,hn->h", rho, r2)
+                                            / np.maximum(sw, 1e-12)), min_sigma), cap)
+        pi = np.where(live, np.clip(sw / cnt, 1e-3, 1 - 1e-3), pi)
+        done = np.abs(new - sigma) < 1e-4 * sigma
+        sigma = np.where(live, new, sigma)
+        live &= ~done
+        if not live.any():
+            break
+    return sigma, rho, pi
 
 
 def _smoothed_normals(vertices, faces, passes):
