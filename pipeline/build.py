@@ -29,7 +29,7 @@ from . import store as st
 from .catalog import STAGES as STAGE_NAMES, find_scans, registration_params
 from .modelbuild import build_model
 from .reference import data_path, read_reference, using_reference
-from .report import apply_quality_flags, report_path, write_report
+from .report import apply_quality_flags, quality_task, report_path, write_report
 
 
 # ----------------------------------------------------------------------------- context
@@ -43,6 +43,7 @@ class BuildContext:
     stages: dict = field(default_factory=dict)   # stage -> plain parameter dict
     storage_options: dict = None
     reference: str = "builtin"   # the catalog's reference: builtin or a REF.npz path
+    quality: dict = None         # the catalog's quality: section (QC thresholds)
 
     def params(self, stage):
         """The stage's parameter object (from ``stages.register`` when available)."""
@@ -455,11 +456,36 @@ def plan(ctx, root, scans, threads=8, index=None):
 
 # ----------------------------------------------------------------------------- the graph
 
-def build_graph(ctx, scans, token):
+def run_quality(ctx, scan_id, upstream):
+    """A scan's QC signals and flags (:func:`pipeline.report.quality_task`), on the
+    worker that ran its stages, once they ended; never raises. ``upstream``: stage ->
+    result dict of the scan's four tasks. Returns a small dict: scan, stage
+    (``quality``), status (``done``/``skipped``/``blocked``/``failed``), reason. A
+    failed QC task is left to the driver's QC step, which computes it again."""
+    out = dict(scan=scan_id, stage=QUALITY, status="blocked", reason=None)
+    if (upstream.get("cleanup") or {}).get("status") not in ("done", "skipped"):
+        return out
+    try:
+        from .catalog import quality_thresholds
+
+        th = quality_thresholds({"quality": ctx.quality})
+        out["status"] = quality_task(task_store(ctx), scan_id, th, task_reference(ctx.reference))
+    except Exception as exc:   # the driver's pass recomputes it: a bug shows there
+        out.update(status="failed", reason=f"{type(exc).__name__}: {exc}")
+    return out
+
+
+QUALITY = "quality"     # the name of the per-scan QC task after the four stages
+
+
+def build_graph(ctx, scans, token, quality=False):
     """Dask delayed objects of every (scan, stage) task.
 
     ``scans``: list of (scan_id, path). Returns ``{(scan_id, stage): Delayed}``;
-    keys are ``<stage>-<scan_id>-<token>`` so two builds never share a key."""
+    keys are ``<stage>-<scan_id>-<token>`` so two builds never share a key.
+    ``quality``: also a ``(scan_id, "quality")`` task per scan (:func:`run_quality`),
+    after its four stages: the QC signals computed on the cluster, beside the
+    registrations of other scans, instead of in the driver after them."""
     if not scans:
         return {}
     from dask import delayed  # lazy: `mfm status` imports this module, dask is slow to load
@@ -470,6 +496,10 @@ def build_graph(ctx, scans, token):
             up = {u: tasks[(sid, u)] for u in spec.reads}
             tasks[(sid, spec.name)] = delayed(run_task, pure=False)(
                 ctx, sid, path, spec.name, up, dask_key_name=f"{spec.name}-{sid}-{token}")
+        if quality:
+            up = {s.name: tasks[(sid, s.name)] for s in STAGES}
+            tasks[(sid, QUALITY)] = delayed(run_quality, pure=False)(
+                ctx, sid, up, dask_key_name=f"{QUALITY}-{sid}-{token}")
     return tasks
 
 
@@ -563,14 +593,16 @@ def _build(catalog, *, echo=print, progress=None, client=None, no_report=False,
 
     ctx = BuildContext(store=url, units=catalog["database"]["units"],
                        stages=catalog["stages"], storage_options=storage_options,
-                       reference=catalog["reference"])
+                       reference=catalog["reference"], quality=catalog.get("quality"))
     token = fp.hash_bytes(f"{time.time_ns()}-{os.getpid()}".encode())[:10]
     index = st.load_index(root, present=[s for s in present if s in ids])   # a few requests
     results, todo = plan(ctx, root, scans, index=index)   # nothing to do -> no cluster
-    tasks = build_graph(ctx, todo, token)
+    tasks = build_graph(ctx, todo, token, quality=model)
     with sch.Runner(kind if tasks else "synchronous", catalog["scheduler"]["workers"],
                     client=client, echo=echo, progress=progress) as runner:
-        results.update(runner.run(tasks) if tasks else {})
+        ran = runner.run(tasks) if tasks else {}
+        # the QC tasks' results aside: what they did not compute, the QC step does
+        results.update({k: r for k, r in ran.items() if k[1] != QUALITY})
         for (sid, stage), r in results.items():   # a task that raised: its worker died
             if "error" in r:
                 r.update(scan=sid, stage=stage)
@@ -594,7 +626,9 @@ def _build(catalog, *, echo=print, progress=None, client=None, no_report=False,
         st.update_index(root, index)      # what the tasks wrote (their dirty markers)
         if model:
             # QC signals and flags first (the model leaves flagged scans out), then the model;
-            # a scan that failed after cleanup gets the signals of its cleaned scan
+            # a scan that failed after cleanup gets the signals of its cleaned scan. The
+            # scans that ran have theirs from their QC tasks: this computes the rest (a
+            # change of thresholds, a QC task that failed, a store built without QC)
             _step(res, echo, "pipeline.report.apply_quality_flags", apply_quality_flags,
                   root, catalog, sorted(ids), False, None, index)
             st.update_index(root, index)

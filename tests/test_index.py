@@ -257,7 +257,9 @@ def test_killed_build_leaves_a_right_index(fake_build, monkeypatch):
     monkeypatch.setattr(st, "update_index", real)
     res = fb["run"]()
     assert res.executed == {} and fb["calls"] == [] and len(res.ok) == N
-    assert len(fb["qc"]) == N and res.model and not res.model["skipped"]
+    # the QC the killed build's tasks stored is seen and kept; the model was never built
+    assert fb["qc"] == [] and res.model and not res.model["skipped"]
+    assert all(st.scan_attrs(root, f"f{i}")["quality"]["fingerprint"] for i in range(N))
     assert st.dirty_scans(root) == set() and st.load_index(root).entries == _truth(root)
 
 

@@ -13,8 +13,8 @@ import pytest
 from data_synth import make_scan
 from pipeline import store as S
 from pipeline.reference import load_reference
-from pipeline.report import (SCHEMA, SchemaError, apply_quality_flags, fig_model, scan_rows,
-                             validate_table, write_report)
+from pipeline.report import (SCHEMA, SchemaError, apply_quality_flags, fig_model, quality_task,
+                             scan_rows, thresholds, validate_table, write_report)
 from stages.errors import ScanError
 
 CHROMIUM = "/usr/bin/chromium"
@@ -104,6 +104,23 @@ def test_quality_flags_in_store(store):
     assert strict == {"good1": ["low_coverage"]}
     apply_quality_flags(root, {"quality": {}}, ["good1"])
     assert S.scan_attrs(root, "good1")["flags"] == []
+
+
+def test_quality_task_is_the_qc_step(store):
+    """A build's per-scan QC task stores what the driver's QC step would, and the
+    step then leaves the scan alone; a scan without a cleanup is not computed."""
+    _, root = store
+    th, strict = thresholds({"quality": {}}), thresholds({"quality": {"min_coverage": 0.99}})
+    assert quality_task(root, "double", strict) == "done"      # other thresholds: computed
+    assert quality_task(root, "double", th) == "done"
+    assert quality_task(root, "double", th) == "skipped"
+    assert quality_task(root, "truncated", th) == "blocked"
+    mine = S.scan_attrs(root, "double")
+    assert mine["flags"] == ["double_surface"]
+    assert "double" not in apply_quality_flags(root, {"quality": {}}, S.list_scans(root))
+    apply_quality_flags(root, {"quality": {}}, ["double"], force=True)   # the driver's own
+    again = S.scan_attrs(root, "double")
+    assert again["quality"] == mine["quality"] and again["flags"] == mine["flags"]
 
 
 def test_table_and_schema(store):

@@ -10,7 +10,8 @@ as base64, a paginated, sortable and filterable table, no network) and the table
 
 Modules (private; every public name is importable from ``pipeline.report``):
 ``_schema`` (:data:`SCHEMA`, :func:`validate_table`), ``_qc`` (the QC step: thresholds,
-:func:`scan_quality`, :func:`apply_quality_flags`), ``_table`` (:func:`scan_rows`),
+:func:`scan_quality`, :func:`quality_task` (a build's per-scan task on the cluster),
+:func:`apply_quality_flags` (the driver's pass: what the tasks did not compute)), ``_table`` (:func:`scan_rows`),
 ``_figures`` (the PNGs), ``_html`` (:func:`write_report`, where it goes).
 """
 from ._figures import (draw_mesh, fig_failures, fig_histograms, fig_landmarks, fig_missing,
@@ -18,14 +19,14 @@ from ._figures import (draw_mesh, fig_failures, fig_histograms, fig_landmarks, f
 from ._html import (MAX_THUMBNAILS, REPORT_VERSION, default_report_path, report_fingerprint,
                     report_outputs, report_path, write_report)
 from ._qc import (DEFAULT_OUTLIER_P, QC_VERSION, apply_quality_flags, outlier_threshold,
-                  quality_fingerprint, scan_quality, thresholds)
+                  quality_fingerprint, quality_task, scan_quality, thresholds)
 from ._schema import SCHEMA, STAGES, STATUSES, SchemaError, validate_table
 from ._table import scan_rows
 
 __all__ = [
     "STAGES", "STATUSES", "SCHEMA", "SchemaError", "validate_table",
     "QC_VERSION", "DEFAULT_OUTLIER_P", "thresholds", "outlier_threshold", "scan_quality",
-    "quality_fingerprint", "apply_quality_flags", "scan_rows",
+    "quality_fingerprint", "quality_task", "apply_quality_flags", "scan_rows",
     "draw_mesh", "fig_histograms", "fig_missing", "fig_landmarks", "fig_failures",
     "fig_model", "fig_thumbnail",
     "MAX_THUMBNAILS", "REPORT_VERSION", "report_fingerprint", "write_report", "default_report_path", "report_path", "report_outputs",

@@ -114,6 +114,34 @@ def _forms(th, _cache={}):
     return _cache[key]
 
 
+def store_quality(root, scan_id, th, key, reference=None):
+    """Compute one scan's QC signals (:func:`scan_quality`) and write them, with their
+    fingerprint ``key`` (:func:`quality_fingerprint`), to ``scans/<id>.attrs['quality']``;
+    its QC flags replace earlier QC codes in ``attrs['flags']`` (others' flags are kept).
+    Returns the QC reasons (list of str), None for a scan without a committed cleanup."""
+    sig = scan_quality(root, scan_id, th, reference)
+    if sig is None:
+        return None
+    reasons = flag_reasons(sig, th)
+    a = S.scan_attrs(root, scan_id)      # the truth: the flags of others are kept
+    old = [f for f in (a.get("flags") or []) if f not in REASONS]
+    S.update_scan_attrs(root, scan_id, quality=dict(sig, fingerprint=key), flags=reasons + old)
+    return reasons
+
+
+def quality_task(root, scan_id, th, reference=None):
+    """The QC of one scan where its registration ran (a build's per-scan ``quality``
+    task, on the cluster): recomputed and stored when its fingerprint (read from the
+    scan's groups) differs from the stored one. Returns ``done`` (computed),
+    ``skipped`` (up to date) or ``blocked`` (no committed cleanup)."""
+    if S.stage_fingerprint(root, scan_id, "cleanup") is None:
+        return "blocked"
+    key = quality_fingerprint(root, scan_id, th)
+    if (S.scan_attrs(root, scan_id).get("quality") or {}).get("fingerprint") == key:
+        return "skipped"
+    return "blocked" if store_quality(root, scan_id, th, key, reference) is None else "done"
+
+
 def apply_quality_flags(root, catalog, scan_ids, force=False, workers=None, index=None):
     """Compute the QC signals of each scan in ``scan_ids`` and store them.
 
@@ -137,13 +165,7 @@ def apply_quality_flags(root, catalog, scan_ids, force=False, workers=None, inde
     ref = load_reference() if ids else None
 
     def one(sid):
-        a = S.scan_attrs(root, sid)      # the truth: the flags of others are kept
-        sig = scan_quality(root, sid, th, ref)
-        reasons = flag_reasons(sig, th)
-        old = [f for f in (a.get("flags") or []) if f not in REASONS]
-        S.update_scan_attrs(root, sid, quality=dict(sig, fingerprint=keys[sid]),
-                            flags=reasons + old)
-        return reasons
+        return store_quality(root, sid, th, keys[sid], ref)
 
     n = workers or min(4, os.cpu_count() or 1)
     if n > 1 and len(ids) > 1:
