@@ -58,6 +58,7 @@ _OUTLIER_SHARE = 0.1       # a cell with fewer vertices than this share of a typ
 _TYPICAL_MIN = 10          # ... is an outlier's, when a typical cell holds more than this
 _SPIKE_VERTICES = 2        # (with at most this many vertices, or beside a full cell)
 _HOLE_EDGES = 6            # boundary loops of at most this many edges are closed
+_FACE_CHUNK = 1 << 18      # faces renamed per chunk
 
 
 def _bounds(points):
@@ -77,24 +78,30 @@ def _dims(lo, hi, h):
     return ((hi - lo) * (1.0 / h)).astype(np.int64) + 1
 
 
-def _cell_keys(points, lo, dims, h):
+def _cell_keys(points, lo, dims, h, frac=True):
     """Grid cell key (n,) int64 of each point (inside the box from ``lo``) for
-    cells of side ``h``, and each point's position in its cell (n, 3) float32 in
-    [0, 1) (cell units; float32: 1e-4 mm on a 4 mm cell)."""
+    cells of side ``h``, and (with ``frac``, else None) each point's position in
+    its cell (3, n) float32 in [0, 1) (cell units, one row per axis; float32:
+    1e-4 mm on a 4 mm cell)."""
     n = len(points)
-    frac = np.empty((n, 3), np.float32)
-    key = np.zeros(n, np.int64)
+    fr = np.empty((3, n), np.float32) if frac else None
+    key = None
+    x = np.empty(n)
     for axis in range(3):
-        x = points[:, axis] - lo[axis]
+        np.subtract(points[:, axis], lo[axis], out=x)
         x *= 1.0 / h
         i = x.astype(np.int64)                                # >= 0: truncation is floor
-        x -= i
-        frac[:, axis] = x
+        if frac:
+            x -= i
+            fr[axis] = x
         if axis:
             key *= int(dims[axis])
-        key += i
-    np.clip(frac, 0.0, np.nextafter(np.float32(1), np.float32(0)), out=frac)
-    return key, frac
+            key += i
+        else:
+            key = i
+    if frac:
+        np.clip(fr, 0.0, np.nextafter(np.float32(1), np.float32(0)), out=fr)
+    return key, fr
 
 
 def _label(key, n_cells, table=False):
@@ -116,8 +123,8 @@ def _label(key, n_cells, table=False):
 def _n_cells(points, lo, hi, h, inliers=False):
     """Occupied cells of side ``h``; with ``inliers``, those :func:`_inlier_cells` keeps."""
     dims = _dims(lo, hi, h)
-    group, k, cells, lut = _label(_cell_keys(points, lo, dims, h)[0], int(np.prod(dims)),
-                                  table=True)
+    group, k, cells, lut = _label(_cell_keys(points, lo, dims, h, frac=False)[0],
+                                  int(np.prod(dims)), table=True)
     if not inliers:
         return k
     inlier = _inlier_cells(np.bincount(group, minlength=k), cells, lut, dims, typical_min=1,
@@ -133,17 +140,19 @@ def _typical_count(count):
     return float(c[np.searchsorted(cum, 0.5 * cum[-1])])
 
 
-def _neighbour_max(count, cells, lut, dims):
-    """Largest vertex count (k,) among each occupied cell's 26 neighbours (0: none)."""
+def _neighbour_max(count, cells, lut, dims, rows=None):
+    """Largest vertex count among each occupied cell's 26 neighbours (0: none):
+    (k,), or (len(rows),) for the cells ``rows`` (indices into ``cells``) only."""
     k = len(cells)
-    out = np.zeros(k, count.dtype)
+    mine = cells if rows is None else cells[rows]
+    out = np.zeros(len(mine), count.dtype)
     sx, sy = int(dims[1] * dims[2]), int(dims[2])
     for a in (-1, 0, 1):
         for b in (-1, 0, 1):
             for c in (-1, 0, 1):
                 if a == b == c == 0:
                     continue
-                q = cells + (a * sx + b * sy + c)
+                q = mine + (a * sx + b * sy + c)
                 if lut is not None:
                     lab = lut[np.clip(q, 0, len(lut) - 1)]
                 else:
@@ -170,9 +179,12 @@ def _inlier_cells(count, cells, lut, dims, typical_min=_TYPICAL_MIN, alone=True)
     few = count < _OUTLIER_SHARE * typical
     if not few.any():
         return ~few
-    ref = _neighbour_max(count, cells, lut, dims)
-    dwarfed = count < _OUTLIER_SHARE * ref
-    return ~(few & ((count <= _SPIKE_VERTICES) | dwarfed)) if alone else ~(few & dwarfed)
+    rows = np.flatnonzero(few)                       # only the sparse cells' neighbours matter
+    fc = count[rows]
+    dwarfed = fc < _OUTLIER_SHARE * _neighbour_max(count, cells, lut, dims, rows)
+    out = np.ones(len(count), bool)
+    out[rows] = ~(((fc <= _SPIKE_VERTICES) | dwarfed) if alone else dwarfed)
+    return out
 
 
 def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac):
@@ -180,10 +192,10 @@ def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac):
     six face-neighbour cells' representatives: labels (n,) int32, -1 for the
     vertices of outlier cells.
 
-    ``frac`` (n, 3) float32 is each vertex's position in its cell (cell units),
+    ``frac`` (3, n) float32 is each vertex's position in its cell (cell units),
     ``cell`` (n,) its cell (an index into ``cells``, the occupied cells' keys),
     ``label`` (k,) the working vertex of each cell (-1: an outlier's), ``rep_frac``
-    (k', 3) each representative's position in its own cell.
+    (3, k') each representative's position in its own cell.
 
     The clusters become (nearly) the Voronoi regions of the representatives on
     the surface, whose borders are bisectors of neighbouring representatives,
@@ -192,7 +204,10 @@ def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac):
     them into islands, whose renamed faces overlap (holes and fins in the working
     copy of a dense noisy scan). A neighbour's representative is only measured
     for the vertices whose distance to it along the axis (to the shared face plus
-    the representative's depth beyond it) is below their best so far (exact)."""
+    the representative's depth beyond it) is below their best so far (exact), and
+    only for the vertices whose bound over all six (the distance to their cell's
+    nearest face plus the smallest of the six depths) is below the distance to
+    their own representative: the same labels, most vertices tested once."""
     k = len(cells)
     strides = (int(dims[1] * dims[2]), int(dims[2]), 1)
     # the working vertex of each cell's six neighbours (6, k), -1: none, and how far
@@ -210,17 +225,38 @@ def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac):
             w = np.where(lab >= 0, label[np.maximum(lab, 0)], -1)
             nb[2 * axis + j] = w
             has = w >= 0
-            x = rep_frac[w[has], axis]
+            x = rep_frac[axis, w[has]]
             depth[2 * axis + j, has] = (1.0 - x) if sign < 0 else x
-    own = np.take(label.astype(np.intp), cell)
-    rows = np.flatnonzero(own >= 0)
-    all_rows = len(rows) == len(own)
-    p = frac if all_rows else np.take(frac, rows, axis=0)
-    fr = [np.ascontiguousarray(p[:, i]) for i in range(3)]
-    rc = cell.astype(np.intp) if all_rows else np.take(cell, rows).astype(np.intp)
-    lab_best = own if all_rows else np.take(own, rows)
-    d = p - np.take(rep_frac, lab_best, axis=0)
-    best = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
+    own = np.take(label, cell)
+    # squared distance to the own representative (outliers' rows: ignored)
+    ro = np.maximum(own, 0)
+    best = np.take(rep_frac[0], ro)
+    np.subtract(frac[0], best, out=best)
+    best *= best
+    t = np.empty_like(best)
+    for axis in (1, 2):
+        np.take(rep_frac[axis], ro, out=t)
+        np.subtract(frac[axis], t, out=t)
+        t *= t
+        best += t
+    del ro
+    # a lower bound of the distance to any neighbour's representative: the cell's
+    # nearest face plus the smallest depth beyond the faces
+    np.subtract(np.float32(1), frac[0], out=t)
+    m = np.minimum(frac[0], t)
+    for axis in (1, 2):
+        np.minimum(m, frac[axis], out=m)
+        np.subtract(np.float32(1), frac[axis], out=t)
+        np.minimum(m, t, out=m)
+    m += np.take(depth.min(axis=0), cell)
+    m *= m
+    rows = np.flatnonzero((m < best) & (own >= 0))
+    del m, t
+    p = frac[:, rows]
+    fr = [p[i] for i in range(3)]
+    rc = np.take(cell, rows).astype(np.intp)
+    lab_best = np.take(own, rows)
+    best = np.take(best, rows)
     for axis in range(3):
         for j, sign in enumerate((-1, 1)):
             # a lower bound of the distance to the neighbour's representative
@@ -231,31 +267,32 @@ def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac):
             lab = np.take(nb[2 * axis + j], np.take(rc, sel))
             ok = lab >= 0
             sel, lab = sel[ok], lab[ok]
-            d = np.take(p, sel, axis=0) - np.take(rep_frac, lab, axis=0)
-            d[:, axis] -= sign                               # the neighbour cell's offset
-            d = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
+            d = np.take(p, sel, axis=1) - np.take(rep_frac, lab, axis=1)
+            d[axis] -= sign                                  # the neighbour cell's offset
+            d = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
             better = d < np.take(best, sel)
             sel = sel[better]
             best[sel] = d[better]
             lab_best[sel] = lab[better]
-    if not all_rows:
-        own[rows] = lab_best
-        lab_best = own
-    return lab_best.astype(np.int32)
+    own[rows] = lab_best
+    return own.astype(np.int32, copy=False)
 
 
-def _adopt_outliers(fc, f, cluster, rounds=3):
-    """Renamed faces (m, 3) with the vertices of outlier cells (-1 in ``cluster``)
-    given a face neighbour's working vertex (the largest), so that their faces
-    still join the clusters around them (a spike dropped with its fan leaves a
-    hole where its neighbours fall in three clusters); ``cluster`` (n,) is updated
-    in place. Vertices with no clustered neighbour after ``rounds`` stay -1: the
-    faces still holding one are returned too, (q,) row indices."""
-    rows = np.flatnonzero((fc[:, 0] < 0) | (fc[:, 1] < 0) | (fc[:, 2] < 0))
+def _adopt_outliers(rows, f, cluster, rounds=3):
+    """The faces ``rows`` (q,) of ``f`` (m, 3) that hold a vertex of an outlier
+    cell (-1 in ``cluster``), renamed (q, 3) after those vertices are given a face
+    neighbour's working vertex (the largest), so that their faces still join the
+    clusters around them (a spike dropped with its fan leaves a hole where its
+    neighbours fall in three clusters); ``cluster`` (n,) is updated in place.
+    Vertices with no clustered neighbour after ``rounds`` stay -1 (their faces
+    still hold a -1)."""
+    ids_all = np.take(f, rows, axis=0)
+    out = np.take(cluster, ids_all)
+    act = np.arange(len(rows))                                # rows still holding a -1
     for _ in range(rounds):
-        if len(rows) == 0:
+        if len(act) == 0:
             break
-        sub, ids = np.take(fc, rows, axis=0), np.take(f, rows, axis=0)
+        sub, ids = out[act], ids_all[act]
         top = np.maximum(np.maximum(sub[:, 0], sub[:, 1]), sub[:, 2])   # the largest
         adopt = np.full(len(cluster), -1, cluster.dtype)
         for i in range(3):
@@ -266,9 +303,36 @@ def _adopt_outliers(fc, f, cluster, rounds=3):
             break
         cluster[got] = adopt[got]
         sub = np.take(cluster, ids)
-        fc[rows] = sub
-        rows = rows[(sub[:, 0] < 0) | (sub[:, 1] < 0) | (sub[:, 2] < 0)]
-    return fc, rows
+        out[act] = sub
+        act = act[(sub[:, 0] < 0) | (sub[:, 1] < 0) | (sub[:, 2] < 0)]
+    return out
+
+
+def _unique_first(keys):
+    """``np.unique(keys, return_index=True, return_counts=True)`` of int keys (n,):
+    the sorted distinct keys, each one's first position and its count; from
+    numpy's default (unstable, several times faster) sort, ties resolved by the
+    smallest position in each run instead of a stable sort."""
+    keys = np.asarray(keys)
+    if len(keys) == 0:
+        e = np.zeros(0, np.intp)
+        return keys[:0], e, e
+    o = np.argsort(keys)
+    ks = keys[o]
+    start = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+    return ks[start], np.minimum.reduceat(o, start), np.diff(np.r_[start, len(keys)])
+
+
+def _group_best(keys, score):
+    """For each distinct key of ``keys`` (n,) int, the position of its element of
+    the largest ``score`` (n,) int (distinct within a key): positions (g,) in
+    key order."""
+    o = np.argsort(keys)
+    ks = keys[o]
+    start = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+    sc = score[o]
+    top = np.repeat(np.maximum.reduceat(sc, start), np.diff(np.r_[start, len(keys)]))
+    return o[sc == top]
 
 
 def _consistent_faces(faces, area):
@@ -292,26 +356,25 @@ def _consistent_faces(faces, area):
     f = np.asarray(faces, np.int64)
     n = np.int64(max(int(f.max()) + 1, 1))
     # oriented key: the face rotated to start at its smallest vertex
-    a0, a1, a2 = f[:, 0], f[:, 1], f[:, 2]
+    a0, a1, a2 = (np.ascontiguousarray(f[:, i]) for i in range(3))   # columns: fast 1-D ops
     r0 = (a0 <= a1) & (a0 <= a2)
     r1 = ~r0 & (a1 <= a2)
-    fr = np.where(r0[:, None], f, np.where(r1[:, None], f[:, [1, 2, 0]], f[:, [2, 0, 1]]))
-    okey = (fr[:, 0] * n + fr[:, 1]) * n + fr[:, 2]
-    _, first, support = np.unique(okey, return_index=True, return_counts=True)
-    fo = fr[first]
-    lo_, hi_ = np.minimum(fo[:, 1], fo[:, 2]), np.maximum(fo[:, 1], fo[:, 2])
-    skey = (fo[:, 0] * n + lo_) * n + hi_
+    c0 = np.where(r0, a0, np.where(r1, a1, a2))
+    c1 = np.where(r0, a1, np.where(r1, a2, a0))
+    c2 = np.where(r0, a2, np.where(r1, a0, a1))
+    okey = (c0 * n + c1) * n + c2
+    _, first, support = _unique_first(okey)
+    c0, c1, c2 = c0[first], c1[first], c2[first]
+    skey = (c0 * n + np.minimum(c1, c2)) * n + np.maximum(c1, c2)
     # one orientation per vertex set: the larger support (then the earlier face)
-    o = np.lexsort((first, -support, skey))
-    ks = skey[o]
-    o = o[np.r_[True, ks[1:] != ks[:-1]]]
-    fo, support, first = fo[o], support[o], first[o]
+    o = _group_best(skey, support * np.int64(len(f) + 1) - first)
+    c0, c1, c2, support, first = c0[o], c1[o], c2[o], support[o], first[o]
+    fo = np.stack([c0, c1, c2], axis=1)
     a = area[first]
     m = len(fo)
-    de = np.concatenate([fo[:, 0] * n + fo[:, 1], fo[:, 1] * n + fo[:, 2],
-                         fo[:, 2] * n + fo[:, 0]])
+    de = np.concatenate([c0 * n + c1, c1 * n + c2, c2 * n + c0])
     _, eid, ecount = np.unique(de, return_inverse=True, return_counts=True)
-    eid = eid.ravel().reshape(3, m).T                        # (m, 3) directed edge ids
+    eid = np.ascontiguousarray(eid.ravel().reshape(3, m).T)  # (m, 3) directed edge ids
     keep = np.ones(m, bool)
     crowded = ecount[eid] > 1
     und = np.flatnonzero(crowded[:, 0] | crowded[:, 1] | crowded[:, 2])
@@ -332,7 +395,7 @@ def _consistent_faces(faces, area):
             taken[e[win].ravel()] = True
             tk = taken[e]
             und = und[~win & ~(tk[:, 0] | tk[:, 1] | tk[:, 2])]
-    o = np.argsort(first[keep], kind="stable")
+    o = np.argsort(first[keep])                              # distinct: no ties
     return fo[keep][o]
 
 
@@ -454,11 +517,12 @@ def cluster_decimate(vertices, faces, max_vertices):
         # side from a subsample of ~8 vertices per cell, corrected both ways (a noisy
         # dense scan's triangle area overstates its surface's: the side from the area
         # alone is too large)
+        # alone, measured once: one step of the 1 / side^2 law lands in the band
+        # (a second measurement would only confirm it; the full pass below checks
+        # the budget anyway)
         sub = vu[::len(vu) // (8 * max_vertices)]
-        for _ in range(6):
-            r = _n_cells(sub, lo, hi, h, inliers=True) / (_SUB_TARGET * max_vertices)
-            if _SUB_BAND <= r <= 1.0:
-                break
+        r = _n_cells(sub, lo, hi, h, inliers=True) / (_SUB_TARGET * max_vertices)
+        if not _SUB_BAND <= r <= 1.0:
             h *= np.sqrt(r) * (1.01 if r > 1.0 else 1.0)
     elif len(vu) // (4 * max_vertices) >= 2:         # side from a subsample: cheap
         sub = vu[::len(vu) // (4 * max_vertices)]
@@ -486,8 +550,12 @@ def cluster_decimate(vertices, faces, max_vertices):
             continue
         h *= max(np.sqrt(k_in / (0.97 * max_vertices)), 1.02)
     # representative: the vertex nearest its cell's centre (ties: the lowest index)
-    c = frac - np.float32(0.5)
-    d2 = c[:, 0] * c[:, 0] + c[:, 1] * c[:, 1] + c[:, 2] * c[:, 2]
+    c = frac[0] - np.float32(0.5)
+    d2 = c * c
+    for axis in (1, 2):
+        np.subtract(frac[axis], np.float32(0.5), out=c)
+        c *= c
+        d2 += c
     del c
     best = np.full(k, np.inf, np.float32)
     np.minimum.at(best, group, d2)
@@ -499,7 +567,7 @@ def cluster_decimate(vertices, faces, max_vertices):
         label = np.full(k, -1, np.int32)
         label[inlier] = np.arange(k_in, dtype=np.int32)
         first = first[inlier]
-    group = _voronoi_labels(frac, group, dims, cells, lut, label, np.take(frac, first, axis=0))
+    group = _voronoi_labels(frac, group, dims, cells, lut, label, frac[:, first])
     del frac, key, lut
     rep = first if all_used else uid[first]           # scan vertex per working vertex
     if all_used:
@@ -507,13 +575,28 @@ def cluster_decimate(vertices, faces, max_vertices):
     else:
         cluster = np.full(len(v), -1, np.int32)
         cluster[uid] = group
-    fc = np.take(cluster, f)
+    # faces renamed, the collapsed ones dropped, in chunks (no (m, 3) temporaries);
+    # faces holding an outlier's vertex (-1) set aside, renamed once adopted
+    kept, kept_rows, held = [], [], []
+    for start in range(0, len(f), _FACE_CHUNK):
+        fc = np.take(cluster, f[start:start + _FACE_CHUNK])
+        c0, c1, c2 = fc[:, 0], fc[:, 1], fc[:, 2]
+        keep = (c0 != c1) & (c1 != c2) & (c0 != c2)
+        if inlier is not None:
+            neg = (c0 | c1 | c2) < 0                  # labels >= -1: any -1
+            held.append(np.flatnonzero(neg) + start)
+            keep &= ~neg
+            kept_rows.append(np.flatnonzero(keep) + start)
+        kept.append(np.compress(keep, fc, axis=0))
+    fc = np.concatenate(kept)
     if inlier is not None:
-        fc, unadopted = _adopt_outliers(fc, f, cluster)
-    keep = (fc[:, 0] != fc[:, 1]) & (fc[:, 1] != fc[:, 2]) & (fc[:, 0] != fc[:, 2])
-    if inlier is not None:                            # faces of unadopted outliers
-        keep[unadopted] = False
-    fc = np.compress(keep, fc, axis=0).astype(np.int64)
+        held = np.concatenate(held)
+        sub = _adopt_outliers(held, f, cluster)
+        s0, s1, s2 = sub[:, 0], sub[:, 1], sub[:, 2]
+        ok = (s0 != s1) & (s1 != s2) & (s0 != s2) & ((s0 | s1 | s2) >= 0)
+        order = np.argsort(np.concatenate(kept_rows + [held[ok]]))   # scan face order
+        fc = np.concatenate([fc, sub[ok]])[order]
+    fc = fc.astype(np.int64)
     w = v[rep]
     c = _cross(w[fc[:, 1]] - w[fc[:, 0]], w[fc[:, 2]] - w[fc[:, 0]])
     area_w = np.einsum("ij,ij->i", c, c)                     # squared: only compared
@@ -630,8 +713,7 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     pos = np.arange(int(cnt.sum())) - np.repeat(before, cnt)
     cand = face_of[np.repeat(offset[ns], cnt) + pos]          # scan face ids
     # each (point, face) pair once (neighbouring vertices share faces), in order
-    _, once = np.unique(q * np.int64(len(sf)) + cand, return_index=True)
-    once.sort()
+    once = np.sort(_unique_first(q * np.int64(len(sf)) + cand)[1])
     q, cand = q[once], cand[once]
     from trimesh.triangles import closest_point, points_to_barycentric
     tris = np.take(sv, np.take(sf, cand, axis=0), axis=0)
