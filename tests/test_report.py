@@ -15,6 +15,7 @@ from pipeline import store as S
 from pipeline.reference import load_reference
 from pipeline.report import (SCHEMA, SchemaError, apply_quality_flags, fig_model, quality_task,
                              scan_rows, thresholds, validate_table, write_report)
+from pipeline.report._figures import raster_mesh
 from stages.errors import ScanError
 
 CHROMIUM = "/usr/bin/chromium"
@@ -371,3 +372,33 @@ def test_report_of_10000_rows_pages_sorts_and_filters(store, tmp_path):
     pages = -(-len(failed) // 25)
     assert f"rows 51–75 of {len(failed)} (filtered from 10000), page 3 of {pages}" in dom
     assert '<th data-asc="0">landmark_median</th>' in dom          # the sorted column's arrow
+
+
+def test_raster_mesh_keeps_the_nearest_surface_and_leaves_no_holes():
+    """Two squares, the red one 10 mm in front of the blue one and overlapping it by
+    half: the overlap is red, the rest of each its own colour, every pixel inside a
+    square drawn, nothing outside them."""
+    sq = np.array([[0, 0], [40, 0], [40, 40], [0, 40]], float)
+    back = np.c_[sq, np.zeros(4)]
+    front = np.c_[sq + [20, 0], np.full(4, 10.0)]
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    red, blue = [1.0, 0, 0], [0, 0, 1.0]
+    for order in (0, 1):        # drawing order does not matter
+        parts = [(front, red), (back, blue)][:: 1 if order else -1]
+        v = np.vstack([p for p, _ in parts])
+        faces = np.vstack([f, f + 4])
+        colors = np.array([parts[0][1]] * 2 + [parts[1][1]] * 2)
+        img, (x0, x1, y0, y1) = raster_mesh(v, faces, colors, size=121)
+        assert (x0, y0) == (0, 0) and np.isclose(x1, 60) and np.isclose(y1, 40)
+        h, w = img.shape[:2]
+        x = np.linspace(x0, x1, w)[None, :].repeat(h, 0)
+        inner = (np.linspace(y0, y1, h)[:, None] > 1) & (np.linspace(y0, y1, h)[:, None] < 39)
+        assert (img[..., 3] == 1).all()                       # the union fills the frame
+        assert np.allclose(img[inner & (x > 21)], [1, 0, 0, 1])
+        assert np.allclose(img[inner & (x < 19)], [0, 0, 1, 1])
+    # a single triangle: drawn inside, empty outside
+    img, ext = raster_mesh(np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0.0]]), f[:1],
+                           np.array([[0, 1.0, 0]]), size=101)
+    yy, xx = np.meshgrid(np.linspace(ext[2], ext[3], img.shape[0]),
+                         np.linspace(ext[0], ext[1], img.shape[1]), indexing="ij")
+    assert (img[..., 3][xx + yy < 9.7] == 1).all() and (img[..., 3][xx + yy > 10.3] == 0).all()

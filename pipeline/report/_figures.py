@@ -33,12 +33,77 @@ def _shade(vertices, faces, view=(0.0, 0.0, 1.0), light=(0.3, 0.4, 1.0)):
     return 0.25 + 0.75 * np.clip(np.abs(n @ light), 0, 1)
 
 
+RASTER_PX = 240     # pixels along the longer side of a drawn mesh (resampled by matplotlib)
+
+
+def _barycentric_grid(k):
+    """(s, 3) float: the barycentric coordinates (i/k, j/k, 1 - (i+j)/k), i + j <= k."""
+    i, j = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
+    keep = i + j <= k
+    a, b = i[keep] / k, j[keep] / k
+    return np.stack([a, b, 1.0 - a - b], axis=1)
+
+
+def raster_mesh(vertices, faces, colors, size=RASTER_PX):
+    """Z-buffer raster of a mesh seen along -z (x right, y up; the nearest surface has
+    the largest z), each triangle flat-coloured.
+
+    Every triangle is sampled on a barycentric grid no coarser than one pixel; each pixel
+    keeps the nearest sample. Thousands of times cheaper to draw than one polygon per
+    triangle, and right where triangles overlap (a nose in front of a cheek).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+    faces : (m, 3) int (rows with non-finite vertices are left out)
+    colors : (m, 3) float in [0, 1], a colour per face
+    size : int, pixels along the longer of the x / y extents
+
+    Returns
+    -------
+    image : (h, w, 4) float RGBA, row 0 at the bottom (alpha 0 where nothing is drawn)
+    extent : (x0, x1, y0, y1) float, the image's bounds in the vertices' units
+    """
+    v = np.asarray(vertices, float)
+    f = np.asarray(faces, np.int64)
+    ok = np.isfinite(v[f]).all(axis=(1, 2))
+    f, colors = f[ok], np.asarray(colors, float)[ok]
+    fin = np.isfinite(v).all(1)
+    lo, hi = v[fin, :2].min(0), v[fin, :2].max(0)
+    span = max(float((hi - lo).max()), 1e-9)
+    scale = (size - 1) / span
+    w, h = (np.floor((hi - lo) * scale).astype(int) + 1)
+    tri = v[f]                                            # (m, 3, 3)
+    px = (tri[:, :, :2] - lo) * scale
+    edge = np.linalg.norm(px - np.roll(px, 1, axis=1), axis=2).max(1)
+    ks = np.clip(np.ceil(1.5 * edge).astype(int), 1, 256)   # samples < 0.7 px apart
+    pix, depth, col = [], [], []
+    for k in np.unique(ks):
+        sel = np.flatnonzero(ks == k)
+        g = _barycentric_grid(int(k))                      # (s, 3)
+        pts = np.matmul(g, px[sel])                        # (m_k, s, 2)
+        z = tri[sel, :, 2] @ g.T                           # (m_k, s)
+        ij = np.floor(pts + 0.5).astype(np.int64)          # not rint: 2.5 and 3.5 skip 3
+        pix.append((np.clip(ij[..., 1], 0, h - 1) * w + np.clip(ij[..., 0], 0, w - 1)).ravel())
+        depth.append(z.ravel())
+        col.append(np.repeat(sel, g.shape[0]))
+    pix, depth, col = np.concatenate(pix), np.concatenate(depth), np.concatenate(col)
+    zbuf = np.full(h * w, -np.inf)
+    np.maximum.at(zbuf, pix, depth)                        # the nearest depth per pixel
+    win = np.flatnonzero(depth >= zbuf[pix])
+    win = win[np.unique(pix[win], return_index=True)[1]]   # one sample per pixel
+    image = np.zeros((h * w, 4))
+    image[pix[win], :3] = colors[col[win]]
+    image[pix[win], 3] = 1.0
+    return image.reshape(h, w, 4), (lo[0], lo[0] + (w - 1) / scale, lo[1], lo[1] + (h - 1) / scale)
+
+
 def draw_mesh(ax, vertices, faces, values=None, cmap="viridis", vmin=None, vmax=None,
               base=(0.82, 0.82, 0.82)):
-    """Draw a mesh seen along -z (x right, y up): painter-sorted shaded triangles,
-    coloured by per-vertex ``values`` when given. Returns a ScalarMappable or None."""
+    """Draw a mesh seen along -z (x right, y up): shaded triangles through a z-buffer
+    (:func:`raster_mesh`), coloured by per-vertex ``values`` when given. Returns a
+    ScalarMappable or None."""
     import matplotlib as mpl  # lazy: matplotlib (~1 s) only when drawing
-    from matplotlib.collections import PolyCollection
 
     v = np.asarray(vertices, float)
     f = np.asarray(faces, np.int64)
@@ -55,13 +120,10 @@ def draw_mesh(ax, vertices, faces, values=None, cmap="viridis", vmin=None, vmax=
     else:
         rgb = np.tile(base, (len(f), 1))
     rgb = np.clip(rgb * shade[:, None], 0, 1)
-    order = np.argsort(v[f][:, :, 2].mean(1))
-    pc = PolyCollection(v[f][order][:, :, :2], facecolors=rgb[order], edgecolors="none",
-                        antialiased=False)
-    ax.add_collection(pc)
-    ok = np.isfinite(v).all(1)
-    ax.set_xlim(v[ok, 0].min(), v[ok, 0].max())
-    ax.set_ylim(v[ok, 1].min(), v[ok, 1].max())
+    image, extent = raster_mesh(v, f, rgb)
+    ax.imshow(image, extent=extent, origin="lower", interpolation="antialiased")
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
     ax.set_aspect("equal")
     ax.axis("off")
     return sm

@@ -25,7 +25,7 @@ from ._schema import STAGES, STATUSES, validate_table
 from ._table import scan_rows
 
 MAX_THUMBNAILS = 30     # at most this many thumbnails (failed and flagged scans)
-REPORT_VERSION = "2"    # bump when what the report draws or writes changes
+REPORT_VERSION = "3"    # bump when what the report draws or writes changes
 _FP_META = '<meta name="mfm-report-fingerprint" content="{}">'
 
 
