@@ -703,7 +703,7 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     pv = np.take(slot, np.take(sf, fsel, axis=0)).ravel()                               # (3 x faces) near slot or -1
     pf = np.repeat(fsel, 3)[pv >= 0]
     pv = pv[pv >= 0]
-    o = np.argsort(pv, kind="stable")
+    o = np.argsort(pv.astype(np.uint16) if len(nv) <= 1 << 16 else pv, kind="stable")  # radix
     offset = np.r_[0, np.cumsum(np.bincount(pv, minlength=len(nv)))]
     face_of = pf[o]                                           # CSR: near slot -> scan faces
     ns = slot[near].ravel()
