@@ -98,6 +98,64 @@ def test_cluster_decimate_of_a_dense_noisy_scan_is_a_clean_sheet():
     assert C.boundary_stats(wc.vertices, wc.faces)["n_boundary_loops"] <= 5
 
 
+def test_unique_first_and_group_best_match_the_stable_sorts():
+    """The unstable-sort replacements of np.unique(return_index) and of the
+    lexsort picking each group's best give numpy's answers, ties included."""
+    rng = np.random.default_rng(3)
+    keys = rng.integers(0, 500, 5000)                          # ~10 repeats per key
+    u, first, counts = WC._unique_first(keys)
+    u0, first0, counts0 = np.unique(keys, return_index=True, return_counts=True)
+    for a, b in ((u, u0), (first, first0), (counts, counts0)):
+        np.testing.assert_array_equal(a, b)
+    assert all(len(x) == 0 for x in WC._unique_first(np.zeros(0, np.int64)))
+    support = rng.integers(1, 4, len(keys))                     # ties: the earlier wins
+    score = support * np.int64(len(keys) + 1) - np.arange(len(keys))
+    o = np.lexsort((np.arange(len(keys)), -support, keys))
+    ks = keys[o]
+    np.testing.assert_array_equal(WC._group_best(keys, score),
+                                  o[np.r_[True, ks[1:] != ks[:-1]]])
+
+
+def test_voronoi_labels_are_the_nearest_of_seven_representatives():
+    """The lower bound that spares most vertices the six neighbour tests drops no
+    vertex that a neighbour's representative is nearer to: the labels equal the
+    brute-force nearest among the own and six face-neighbour cells'
+    representatives (strictly nearer; ties keep the earlier candidate)."""
+    v, f, _ = _noisy_plane(seed=1, n=121, spikes=0)
+    h = 3.0
+    lo, hi = WC._bounds(v)
+    dims = WC._dims(lo, hi, h)
+    key, frac = WC._cell_keys(v, lo, dims, h)
+    group, k, cells, lut = WC._label(key, int(np.prod(dims)), table=True)
+    rep = np.array([np.flatnonzero(group == c)[0] for c in range(k)])   # any vertex of each cell
+    label = np.arange(k, dtype=np.int32)
+    label[::7] = -1                                             # some outlier cells
+    inl = label >= 0
+    label[inl] = np.arange(inl.sum(), dtype=np.int32)
+    rep_frac = frac[:, rep[inl]]
+    got = WC._voronoi_labels(frac, group, dims, cells, lut, label, rep_frac)
+    # brute force, in cell units: candidate order own, -x, +x, -y, +y, -z, +z
+    ijk = np.stack(np.unravel_index(cells, dims), axis=1)
+    cell_of = {tuple(c): i for i, c in enumerate(ijk)}
+    want = np.full(len(v), -1)
+    for i in range(len(v)):
+        c = group[i]
+        if label[c] < 0:
+            continue
+        best, lab = None, None
+        for off in ((0, 0, 0), (-1, 0, 0), (1, 0, 0), (0, -1, 0), (0, 1, 0), (0, 0, -1), (0, 0, 1)):
+            j = cell_of.get(tuple(ijk[c] + off))
+            if j is None or label[j] < 0:
+                continue
+            d = frac[:, i].astype(np.float32) - rep_frac[:, label[j]] - np.array(off, np.float32)
+            d = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+            if best is None or d < best:
+                best, lab = d, label[j]
+        want[i] = lab
+    np.testing.assert_array_equal(got, want)
+    assert (got != np.where(label[group] >= 0, label[group], -1)).sum() > 0.1 * len(v)
+
+
 def test_cleanup_above_budget_is_bounded_and_maps_back(scan, fine):
     v, f = fine
     r = C.cleanup(v, f)                                       # 140k > 50k: working copy
