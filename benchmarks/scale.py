@@ -3,7 +3,7 @@
     python benchmarks/scale.py [--seeds 0 1 2] [--levels 0 1 2 3] [--real-levels 1 2 3 4]
                                [--points 36500 1560000] [--repeat 3] [--profile]
                                [--baseline /work/baseline] [--baseline-levels 0 1 2]
-                               [--baseline-seeds 0] [--out results.json]
+                               [--baseline-seeds 0] [--read] [--out results.json]
 
 Test scans are data_synth 'realistic' scans (~35,000 vertices) and, with
 ``--real-levels``, the Lee Perry-Smith head scan (GLB, 1 unit = 50 mm; its face
@@ -31,8 +31,18 @@ truth). Then a table per code, kind of scan and level: medians over the scans
 (seconds per stage, wall and CPU totals with their ratios to the smallest
 level, "x L0"), the mean landmark error and distance to the smallest level. On
 a shared machine the CPU seconds are the fairer figure; ``--repeat N`` runs N
-children per scan and keeps the one with the least CPU (``cpu_runs_s`` lists all). The child imports
+children per scan, in N rounds over all the scans (a load that comes and goes
+weighs on every size alike), and keeps the one with the least CPU (``cpu_runs_s``
+lists all, in round order). The child imports
 trimesh before timing, as the pipeline has (it reads the scans with it).
+
+Reading the scan file is not in the stages' figures (the child loads the arrays
+from an .npz). ``--read`` also writes each mesh as a binary PLY (``write_ply``)
+and has the child read it with ``pipeline.io.read_mesh`` before the stages,
+timed apart (``read_s``, ``read_cpu_s``; ``total_with_read_cpu_s`` adds it; the
+stages still run on the .npz arrays, so their figures do not change): the
+cost a user pays per read (``mfm build`` reads a working-copy scan twice, for
+the cleanup and for the move onto the full-resolution scan).
 """
 import argparse
 import json
@@ -125,8 +135,25 @@ def _peak_rss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def register_one(path):
-    """Register the mesh in ``path`` as the pipeline does; a dict of figures."""
+def _ply_of(path):
+    """The mesh of ``path`` (.npz) as a binary PLY beside it (written once), and a
+    tetrahedron's PLY (the reader's warm-up)."""
+    from pipeline.io import write_ply
+
+    ply = path[:-len(".npz")] + ".ply"
+    tiny = os.path.join(os.path.dirname(path), "tetrahedron.ply")
+    if not os.path.exists(tiny):
+        write_ply(tiny, np.eye(4, 3), np.array([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]]))
+    if not os.path.exists(ply):
+        d = np.load(path)
+        write_ply(ply + ".tmp", d["vertices"], d["faces"])
+        os.replace(ply + ".tmp", ply)
+    return ply, tiny
+
+
+def register_one(path, read=False):
+    """Register the mesh in ``path`` as the pipeline does; a dict of figures.
+    With ``read``, the mesh's PLY is also read with ``read_mesh``, timed apart."""
     from pipeline.reference import load_reference
     from stages.cleanup import cleanup
     from stages.landmarks import find_landmarks
@@ -135,8 +162,20 @@ def register_one(path):
 
     import trimesh.triangles  # noqa: F401  (loaded in the pipeline by read_mesh)
 
+    read_s = read_cpu = None
+    if read:                              # timed apart; the stages run on the .npz arrays
+        from pipeline.io import read_mesh
+        ply, tiny = _ply_of(path)
+        read_mesh(tiny)                   # the reader's lazy imports: once per process, not per scan
+        t0, c0 = time.perf_counter(), time.process_time()
+        rv, rf = read_mesh(ply)
+        read_s, read_cpu = time.perf_counter() - t0, time.process_time() - c0
+        n_read = (len(rv), len(rf))
+        del rv, rf
     d = np.load(path)
     v, f, truth = d["vertices"], d["faces"], d["truth"]
+    if read:
+        assert n_read == (len(v), len(f)), (n_read, len(v), len(f))
     ref = load_reference()
     wall, cpu = {}, {}
     clock = [time.perf_counter(), time.process_time()]
@@ -172,12 +211,15 @@ def register_one(path):
                 rss_before_mb=round(rss0, 1),
                 coverage=round(float(np.mean(rs.valid)), 4), on_scan=on_scan,
                 onto_scan_cpu_s=onto_cpu,
+                **({} if read_s is None else dict(
+                    read_s=round(read_s, 3), read_cpu_s=round(read_cpu, 3),
+                    total_with_read_cpu_s=round(sum(cpu.values()) + read_cpu, 3))),
                 lm_error_mm=(round(float(np.linalg.norm(q - truth, axis=1).mean()), 4)
                              if len(truth) else None),
                 landmarks=q.tolist())
 
 
-def run_child(path, code, profile=False, repeat=1):
+def run_child(path, code, profile=False, repeat=1, read=False):
     """The figures of one fresh child registering ``path``; with ``repeat`` > 1,
     of the run with the least CPU among ``repeat`` children (on a shared machine
     the others' load only adds)."""
@@ -187,7 +229,7 @@ def run_child(path, code, profile=False, repeat=1):
     runs = []
     for _ in range(max(1, repeat)):
         p = subprocess.run([sys.executable, os.path.abspath(__file__), "--one", path] +
-                           (["--profile"] if profile else []),
+                           (["--profile"] if profile else []) + (["--read"] if read else []),
                            env=env, capture_output=True, text=True, cwd="/tmp")
         if p.returncode:
             return dict(error=p.stderr.strip().splitlines()[-1] if p.stderr.strip() else "failed")
@@ -251,6 +293,9 @@ def main():
     ap.add_argument("--baseline", help="code folder run with PYTHONPATH (before/after)")
     ap.add_argument("--baseline-levels", type=int, nargs="+", default=None)
     ap.add_argument("--baseline-seeds", type=int, nargs="+", default=None)
+    ap.add_argument("--read", action="store_true",
+                    help="also read each mesh from a binary PLY with read_mesh, timed apart "
+                         "(read_cpu_s, total_with_read_cpu_s)")
     ap.add_argument("--cache", default="/tmp/mfm-scale-meshes")
     ap.add_argument("--out")
     a = ap.parse_args()
@@ -259,12 +304,12 @@ def main():
             import cProfile
             import pstats
             prof = cProfile.Profile()
-            r = prof.runcall(register_one, a.one)
+            r = prof.runcall(register_one, a.one, a.read)
             st = pstats.Stats(prof, stream=sys.stderr)
             st.sort_stats("cumulative").print_stats(40)
             st.sort_stats("tottime").print_stats(25)
         else:
-            r = register_one(a.one)
+            r = register_one(a.one, a.read)
         print(json.dumps(r))
         return
     os.makedirs(a.cache, exist_ok=True)
@@ -272,7 +317,7 @@ def main():
               make_meshes(a.seeds, a.levels, a.real_levels, a.cache)]
     meshes += [(name, None, n, path) for name, n, path in make_native(a.seeds, a.points, a.cache)]
     codes = [("current", ROOT)] + ([("baseline", a.baseline)] if a.baseline else [])
-    rows = []
+    jobs = []
     for name, level, points, path in meshes:
         for code, folder in codes:
             if code == "baseline":
@@ -282,18 +327,39 @@ def main():
                 if a.baseline_seeds is not None and name.startswith(("synth", "native")) and \
                         int(name.lstrip("synthative")) not in a.baseline_seeds:
                     continue
-            r = dict(run_child(path, folder, a.profile, a.repeat), scan=name, level=level,
-                     code=code)
-            if points is not None:
-                r["target_points"] = points
-            if "error" not in r:
-                l0 = next((x for x in rows if x["scan"] == name and x["code"] == code
-                           and "landmarks" in x), None)          # its smallest level
-                if l0 is not None:
-                    r["lm_vs_level0_mm"] = round(float(np.linalg.norm(
-                        np.asarray(r["landmarks"]) - np.asarray(l0["landmarks"]), axis=1).mean()), 4)
-            rows.append(r)
-            print(json.dumps({k: x for k, x in r.items() if k != "landmarks"}), flush=True)
+            if a.read:
+                _ply_of(path)                  # written here, not in the measured child
+            jobs.append((name, level, points, path, code, folder))
+    # ``--repeat`` rounds over all the scans (round-robin, not N runs of one scan
+    # in a row): a load that comes and goes during the run weighs on every scan alike
+    runs = [[] for _ in jobs]
+    for _ in range(max(1, a.repeat)):
+        for i, (name, level, points, path, code, folder) in enumerate(jobs):
+            if runs[i] and "error" in runs[i][0]:
+                continue
+            runs[i].append(run_child(path, folder, a.profile, 1, a.read))
+            print(f"{name} {level if points is None else points} {code}: "
+                  f"{runs[i][-1].get('total_cpu_s', runs[i][-1].get('error'))}",
+                  file=sys.stderr, flush=True)
+    rows = []
+    for (name, level, points, path, code, folder), rr in zip(jobs, runs):
+        if "error" in rr[0]:
+            r = dict(rr[0])
+        else:
+            r = dict(min(rr, key=lambda x: x["total_cpu_s"]))
+            if len(rr) > 1:
+                r["cpu_runs_s"] = [x["total_cpu_s"] for x in rr]
+        r.update(scan=name, level=level, code=code)
+        if points is not None:
+            r["target_points"] = points
+        if "error" not in r:
+            l0 = next((x for x in rows if x["scan"] == name and x["code"] == code
+                       and "landmarks" in x), None)          # its smallest level
+            if l0 is not None:
+                r["lm_vs_level0_mm"] = round(float(np.linalg.norm(
+                    np.asarray(r["landmarks"]) - np.asarray(l0["landmarks"]), axis=1).mean()), 4)
+        rows.append(r)
+        print(json.dumps({k: x for k, x in r.items() if k != "landmarks"}), flush=True)
     print(table(rows))
     if a.out:
         with open(a.out, "w") as fh:
