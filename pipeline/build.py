@@ -519,6 +519,7 @@ class BuildResult:
     model: object = None
     report: object = None
     hook_errors: list = field(default_factory=list)
+    quality: Counter = field(default_factory=Counter)   # QC task status -> count
 
     def summary(self):
         """``48 ok, 2 failed, 0 flagged in 31.2 s``."""
@@ -603,6 +604,7 @@ def _build(catalog, *, echo=print, progress=None, client=None, no_report=False,
         ran = runner.run(tasks) if tasks else {}
         # the QC tasks' results aside: what they did not compute, the QC step does
         results.update({k: r for k, r in ran.items() if k[1] != QUALITY})
+        qc_tasks = Counter(r.get("status") for k, r in ran.items() if k[1] == QUALITY)
         for (sid, stage), r in results.items():   # a task that raised: its worker died
             if "error" in r:
                 r.update(scan=sid, stage=stage)
@@ -622,7 +624,8 @@ def _build(catalog, *, echo=print, progress=None, client=None, no_report=False,
                            and not r.get("cached"))
         skipped = Counter(r["stage"] for r in results.values() if r["status"] == "skipped")
         res = BuildResult(ok=ok, failed=failed, flagged=[], executed=executed, skipped=skipped,
-                          removed=removed, rejected=rejected, seconds=0.0, tasks=results)
+                          removed=removed, rejected=rejected, seconds=0.0, tasks=results,
+                          quality=qc_tasks)
         st.update_index(root, index)      # what the tasks wrote (their dirty markers)
         if model:
             # QC signals and flags first (the model leaves flagged scans out), then the model;
@@ -635,19 +638,23 @@ def _build(catalog, *, echo=print, progress=None, client=None, no_report=False,
             res.model = _step(res, echo, "pipeline.modelbuild.build_model", build_model,
                               root, catalog, sorted(ok), runner.client, None, None, index)
             st.update_index(root, index)
-    if not no_report:
-        # catalog quality.report, else beside the store (as mfm report)
-        res.report = _step(res, echo, "pipeline.report.write_report", _write_report,
-                           root, catalog, report_path(catalog), index, found)
+        if not no_report:
+            # catalog quality.report, else beside the store (as mfm report); the
+            # thumbnails drawn on the cluster while it is up
+            res.report = _step(res, echo, "pipeline.report.write_report", _write_report,
+                               root, catalog, report_path(catalog), index, found,
+                               runner.client, storage_options)
     res.flagged = sorted(s for s in ok if index.attrs(s).get("flags"))
     res.seconds = time.perf_counter() - t0
     return res
 
 
-def _write_report(root, catalog, out, index=None, found=None):
+def _write_report(root, catalog, out, index=None, found=None, client=None,
+                  storage_options=None):
     kw = {} if found is None else {"scans": found}       # the catalog's scans, when known
     try:
-        return write_report(root, catalog, out, index=index, **kw)
+        return write_report(root, catalog, out, index=index, client=client,
+                            storage_options=storage_options, **kw)
     except OSError as exc:      # a path the user gave (or the store's folder) not writable
         raise InputError(f"cannot write the report to {str(out)!r}: {exc.strerror or exc}")
 

@@ -193,6 +193,7 @@ def test_noop_rebuild_and_one_touched_scan(fake_build):
     assert len(res.ok) == N and res.executed == {s: N for s in ("cleanup", "landmarks", "warp",
                                                                 "resample")}
     assert res.model and not res.model["skipped"] and fb["drawn"] and len(fb["qc"]) == N
+    assert res.quality == {"done": N}                # computed by the scans' QC tasks
     root = st.open_store(str(fb["tmp"] / "s.zarr"), mode="r")
     assert st.dirty_scans(root) == set() and st.load_index(root).entries == _truth(root)
     html = (fb["tmp"] / "r.html").read_bytes()
@@ -210,6 +211,7 @@ def test_noop_rebuild_and_one_touched_scan(fake_build):
     time.sleep(0.01)
     res = fb["run"]()                                       # nothing changed: nothing at all
     assert res.executed == {} and fb["calls"] == [] and fb["qc"] == [] and fb["drawn"] == []
+    assert res.quality == {}
     assert fb["tables"] == []                               # the report's table not even built
     assert res.model["skipped"] and (fb["tmp"] / "r.html").read_bytes() == html
 
@@ -235,6 +237,7 @@ def test_noop_rebuild_and_one_touched_scan(fake_build):
     assert res.executed == {"cleanup": 1, "landmarks": 1, "warp": 1, "resample": 1}
     assert res.skipped == {s: N - 1 for s in ("cleanup", "landmarks", "warp", "resample")}
     assert fb["qc"] == ["f3"] and not res.model["skipped"] and "fig_histograms" in fb["drawn"]
+    assert res.quality == {"done": 1}
     assert st.dirty_scans(root) == set() and st.load_index(root).entries == _truth(root)
 
 

@@ -237,8 +237,9 @@ def test_local_cluster_two_workers(db, tmp_path):
     """Default-style scheduler: a real distributed.LocalCluster with 2 worker processes."""
     cat = write_catalog(tmp_path, db["scans"] / "face[01].ply", tmp_path / "s.zarr",
                         kind="distributed", workers=2)
-    res = run(cat)
+    res = build(load_catalog(cat), echo=lambda m: None, progress=False, no_report=True)
     assert sorted(res.ok) == ["face0", "face1"] and res.executed == {s: 2 for s in STAGES}
+    assert res.quality == {"done": 2}         # the QC signals computed by the workers
     got = store_bytes(str(tmp_path / "s.zarr"))
     assert got == {k: v for k, v in db["bytes"].items() if k[0] in ("face0", "face1")}
     root = st.open_store(tmp_path / "s.zarr", mode="r")

@@ -402,3 +402,22 @@ def test_raster_mesh_keeps_the_nearest_surface_and_leaves_no_holes():
     yy, xx = np.meshgrid(np.linspace(ext[2], ext[3], img.shape[0]),
                          np.linspace(ext[0], ext[1], img.shape[1]), indexing="ij")
     assert (img[..., 3][xx + yy < 9.7] == 1).all() and (img[..., 3][xx + yy > 10.3] == 0).all()
+
+
+def test_thumbnails_drawn_on_a_cluster_are_the_ones_drawn_here(store):
+    """With a Dask client the thumbnails are tasks on its workers, which open the store
+    at its URL: the same PNG bytes as drawn in this process."""
+    from distributed import Client, LocalCluster
+
+    from pipeline.report._html import _thumbnails
+
+    tmp, root = store
+    rows = [("double", "double\nflagged: double_surface", None),
+            ("truncated", "truncated\nfailed", "file ends after 10 of 100 vertices")]
+    ref = load_reference()
+    here = _thumbnails(root, rows, ref)
+    with LocalCluster(n_workers=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        there = _thumbnails(root, rows, ref, client, str(tmp / "mfm.zarr"))
+    assert all(p.startswith(b"\x89PNG") for p in here) and len(here) == 2
+    assert there == here

@@ -44,7 +44,7 @@ def _barycentric_grid(k):
     return np.stack([a, b, 1.0 - a - b], axis=1)
 
 
-def raster_mesh(vertices, faces, colors, size=RASTER_PX):
+def raster_mesh(vertices, faces, colors, size=RASTER_PX, bounds=None):
     """Z-buffer raster of a mesh seen along -z (x right, y up; the nearest surface has
     the largest z), each triangle flat-coloured.
 
@@ -58,6 +58,9 @@ def raster_mesh(vertices, faces, colors, size=RASTER_PX):
     faces : (m, 3) int (rows with non-finite vertices are left out)
     colors : (m, 3) float in [0, 1], a colour per face
     size : int, pixels along the longer of the x / y extents
+    bounds : ((2,) float, (2,) float), optional
+        The (x, y) minimum and maximum of the frame (default: the vertices' own), so
+        that several meshes share one scale.
 
     Returns
     -------
@@ -68,8 +71,11 @@ def raster_mesh(vertices, faces, colors, size=RASTER_PX):
     f = np.asarray(faces, np.int64)
     ok = np.isfinite(v[f]).all(axis=(1, 2))
     f, colors = f[ok], np.asarray(colors, float)[ok]
-    fin = np.isfinite(v).all(1)
-    lo, hi = v[fin, :2].min(0), v[fin, :2].max(0)
+    if bounds is None:
+        fin = np.isfinite(v).all(1)
+        lo, hi = v[fin, :2].min(0), v[fin, :2].max(0)
+    else:
+        lo, hi = np.asarray(bounds[0], float), np.asarray(bounds[1], float)
     span = max(float((hi - lo).max()), 1e-9)
     scale = (size - 1) / span
     w, h = (np.floor((hi - lo) * scale).astype(int) + 1)
@@ -98,11 +104,11 @@ def raster_mesh(vertices, faces, colors, size=RASTER_PX):
     return image.reshape(h, w, 4), (lo[0], lo[0] + (w - 1) / scale, lo[1], lo[1] + (h - 1) / scale)
 
 
-def draw_mesh(ax, vertices, faces, values=None, cmap="viridis", vmin=None, vmax=None,
-              base=(0.82, 0.82, 0.82)):
-    """Draw a mesh seen along -z (x right, y up): shaded triangles through a z-buffer
-    (:func:`raster_mesh`), coloured by per-vertex ``values`` when given. Returns a
-    ScalarMappable or None."""
+def mesh_image(vertices, faces, values=None, cmap="viridis", vmin=None, vmax=None,
+               base=(0.82, 0.82, 0.82), size=RASTER_PX, bounds=None):
+    """The shaded raster of a mesh seen along -z (:func:`raster_mesh`), coloured by
+    per-vertex ``values`` when given, else ``base``. Returns (image (h, w, 4) RGBA, row 0
+    at the bottom; extent (x0, x1, y0, y1); a ScalarMappable of the colours or None)."""
     import matplotlib as mpl  # lazy: matplotlib (~1 s) only when drawing
 
     v = np.asarray(vertices, float)
@@ -120,7 +126,15 @@ def draw_mesh(ax, vertices, faces, values=None, cmap="viridis", vmin=None, vmax=
     else:
         rgb = np.tile(base, (len(f), 1))
     rgb = np.clip(rgb * shade[:, None], 0, 1)
-    image, extent = raster_mesh(v, f, rgb)
+    image, extent = raster_mesh(v, f, rgb, size=size, bounds=bounds)
+    return image, extent, sm
+
+
+def draw_mesh(ax, vertices, faces, values=None, cmap="viridis", vmin=None, vmax=None,
+              base=(0.82, 0.82, 0.82)):
+    """Draw a mesh seen along -z (x right, y up) on ``ax``: :func:`mesh_image` shown by
+    one imshow. Returns a ScalarMappable or None."""
+    image, extent, sm = mesh_image(vertices, faces, values, cmap, vmin, vmax, base)
     ax.imshow(image, extent=extent, origin="lower", interpolation="antialiased")
     ax.set_xlim(extent[0], extent[1])
     ax.set_ylim(extent[2], extent[3])
@@ -245,15 +259,37 @@ def fig_model(model, n_show=1):
                 faces.append(reconstruct(model, W))
             rows.append((f"{model.region_names[k]} · PC{j + 1}", faces))
     vmax = max([np.linalg.norm(f - mean, axis=1).max() for _, fs in rows for f in fs] + [1e-9])
-    fig = _figure(2.2 * 3, 2.5 * len(rows))
-    axes = np.atleast_2d(fig.subplots(len(rows), 3))
+    # one mosaic of panels on a shared scale, shown by one imshow: a figure with an axes
+    # per panel costs seconds in matplotlib's layout alone
+    allv = np.vstack([mean] + [f for _, fs in rows for f in fs])
+    allv = allv[np.isfinite(allv).all(1)]
+    bounds = (allv[:, :2].min(0), allv[:, :2].max(0))
+    title_px, gap = 22, 8
+    tiles, titles, sm = [], [], None
     for i, (name, (lo, hi)) in enumerate(rows):
-        for ax, face, lab in zip(axes[i], (lo, mean, hi), ("−3σ", "mean", "+3σ")):
+        for j, (face, lab) in enumerate(zip((lo, mean, hi), ("−3σ", "mean", "+3σ"))):
             vals = None if face is mean else np.linalg.norm(face - mean, axis=1)
-            sm = draw_mesh(ax, face, model.faces, vals, cmap="viridis", vmin=0, vmax=vmax)
-            ax.set_title(f"{name} {lab}" if face is not mean else "mean", fontsize=8)
+            img, _, s_ = mesh_image(face, model.faces, vals, "viridis", 0, vmax, bounds=bounds)
+            sm = s_ or sm
+            tiles.append((i, j, img[::-1]))
+            titles.append((i, j, f"{name} {lab}" if face is not mean else "mean"))
+    th, tw = tiles[0][2].shape[:2]
+    ch, cw = th + title_px + gap, tw + gap
+    canvas = np.ones((ch * len(rows), cw * 3, 4))
+    for i, j, img in tiles:
+        y, x = i * ch + title_px, j * cw
+        a = img[..., 3:]
+        canvas[y:y + th, x:x + tw, :3] = img[..., :3] * a + (1 - a)
+    fig = _figure(2.2 * 3, 2.5 * len(rows))
+    ax = fig.add_axes([0.0, 0.0, 0.84, 1.0])
+    ax.imshow(canvas, interpolation="antialiased")
+    for i, j, text in titles:
+        ax.text(j * cw + tw / 2, i * ch + title_px - 4, text, ha="center", va="bottom",
+                fontsize=8)
+    ax.axis("off")
     if sm is not None:
-        fig.colorbar(sm, ax=axes.ravel().tolist(), shrink=0.4, label="displacement from mean, mm")
+        cax = fig.add_axes([0.88, 0.3, 0.025, 0.4])
+        fig.colorbar(sm, cax=cax, label="displacement from mean, mm")
     return _png(fig, dpi=70)
 
 

@@ -166,6 +166,42 @@ def _scan_mesh(root, sid):
     return v, f, lm
 
 
+def thumbnail(root, scan_id, title, note, reference):
+    """PNG bytes of one failed or flagged scan's thumbnail (:func:`fig_thumbnail` of its
+    cleaned scan, else its file, with its landmarks). ``root``: the store's root group,
+    or its URL (a cluster task opens it: :func:`_thumbnail_task`)."""
+    v, f, lm = _scan_mesh(root, scan_id)
+    return fig_thumbnail(v, f, lm, reference, title, note)
+
+
+def _thumbnail_task(url, storage_options, scan_id, title, note, reference):
+    """:func:`thumbnail` on a Dask worker: the store opened there (once per process)."""
+    return thumbnail(_open_read(url, json.dumps(storage_options or {}, sort_keys=True)),
+                     scan_id, title, note, reference)
+
+
+_OPENED = {}
+
+
+def _open_read(url, options_json):
+    if (url, options_json) not in _OPENED:
+        _OPENED[(url, options_json)] = S.open_store(url, mode="r",
+                                                   storage_options=json.loads(options_json))
+    return _OPENED[(url, options_json)]
+
+
+def _thumbnails(root, rows, ref, client=None, url=None, storage_options=None):
+    """The thumbnails (PNG bytes) of ``rows`` ((scan_id, title, note) tuples): drawn on
+    the Dask cluster of ``client`` (one task per scan, the store opened at ``url`` on
+    the workers) when given, else here."""
+    if client is not None and url is not None and len(rows) > 1:
+        ref_ = client.scatter(ref, broadcast=True)
+        futures = [client.submit(_thumbnail_task, url, storage_options, sid, title, note, ref_,
+                                 pure=False) for sid, title, note in rows]
+        return client.gather(futures)
+    return [thumbnail(root, sid, title, note, ref) for sid, title, note in rows]
+
+
 def report_fingerprint(root, catalog, index=None, scans=None):
     """Hash of everything the report is drawn from, computed without tabulating or
     drawing it: every scan's index entry (:meth:`pipeline.store.ScanIndex.content_key`:
@@ -224,7 +260,8 @@ def _per_scan(root, registered, ref, threads=16):
     return valid_sum, lm_res
 
 
-def write_report(root, catalog, out_path, force=False, index=None, scans=None):
+def write_report(root, catalog, out_path, force=False, index=None, scans=None, client=None,
+                 storage_options=None):
     """Write ``out_path`` (HTML) and the table beside it, as ``out_path`` with the
     suffixes ``.csv`` and ``.parquet`` (:func:`report_outputs`).
 
@@ -234,7 +271,9 @@ def write_report(root, catalog, out_path, force=False, index=None, scans=None):
     :func:`pipeline.catalog.find_scans` when the caller has it. A report whose
     :func:`report_fingerprint` (kept in the HTML's head) matches is not redrawn unless
     ``force``: that check reads only the index and a few attrs (no table, no pandas).
-    Thumbnails: the first :data:`MAX_THUMBNAILS` failed and flagged scans.
+    Thumbnails: the first :data:`MAX_THUMBNAILS` failed and flagged scans, drawn on the
+    Dask cluster of ``client`` when given (the store opened there at the catalog's
+    ``store`` URL, with ``storage_options``), else here.
     Returns the HTML's Path. Raises SchemaError if the per-scan table breaks
     :data:`SCHEMA`."""
     if not hasattr(root, "attrs"):
@@ -268,12 +307,13 @@ def write_report(root, catalog, out_path, force=False, index=None, scans=None):
                       f"{model.n_components} components.</p>" + _img(fig_model(model), "model"))
 
     bad = df[df.status.isin(["failed", "flagged"])]
-    thumbs = []
-    for _, r in bad.head(MAX_THUMBNAILS).iterrows():
-        v, f, lm = _scan_mesh(root, r.scan_id)
-        note = r.message if isinstance(r.message, str) else None
-        thumbs.append(fig_thumbnail(v, f, lm, ref, f"{r.scan_id}\n{r.status}: {r.reasons}",
-                                    note))
+    rows = [(r.scan_id, f"{r.scan_id}\n{r.status}: {r.reasons}",
+             r.message if isinstance(r.message, str) else None)
+            for r in bad.head(MAX_THUMBNAILS).itertuples()]
+    url = catalog.get("store") if client is not None else None
+    if isinstance(url, str) and url.startswith("memory://"):
+        url = None          # a memory store lives in this process only
+    thumbs = _thumbnails(root, rows, ref, client, url, storage_options)
     doc = report_html(df, catalog, th, key, figures=figs, model_html=model_html,
                       thumbnails=list(zip(bad.scan_id.head(MAX_THUMBNAILS), thumbs)),
                       code=_code_version(root))
