@@ -14,8 +14,9 @@ d² N (N − p) / (p (N² − 1)) ~ F(p, N − p), p = K·c. With too few traini
 p-value below a threshold are flagged and the model is rebuilt without them.
 """
 import numpy as np
-from scipy.stats import beta as beta_dist
-from scipy.stats import chi2, f as f_dist
+# the upper tails of χ², Beta and F straight from scipy.special (what scipy.stats' sf
+# calls, the same numbers): importing scipy.stats costs ~1.8 s of every model build
+from scipy.special import betaincc, chdtrc, fdtrc
 
 from .pca import project, project_partial, reconstruct, sample_parameters, truncate, whitened
 from .surface import point_to_surface
@@ -49,15 +50,15 @@ def outlier_scores(Z, in_training):
     N, dof = int(tr.sum()), Z.shape[1]
     if N <= dof + 2:
         d2 = (Z ** 2).sum(axis=1)
-        return d2, chi2.sf(d2, dof), dof
+        return d2, chdtrc(dof, d2), dof
     mu = Z[tr].mean(axis=0)
     C = np.cov(Z[tr], rowvar=False)
     D = Z - mu
     d2 = np.einsum("ij,ij->i", D, np.linalg.lstsq(C, D.T, rcond=None)[0].T)
     p = np.empty(len(Z))
-    p[tr] = beta_dist.sf(np.clip(N * d2[tr] / (N - 1) ** 2, 0, 1), dof / 2, (N - dof - 1) / 2)
+    p[tr] = betaincc(dof / 2, (N - dof - 1) / 2, np.clip(N * d2[tr] / (N - 1) ** 2, 0, 1))
     out = ~tr
-    p[out] = f_dist.sf(d2[out] * N * (N - dof) / (dof * (N ** 2 - 1)), dof, N - dof)
+    p[out] = fdtrc(dof, N - dof, d2[out] * N * (N - dof) / (dof * (N ** 2 - 1)))
     return d2, p, dof
 
 

@@ -28,7 +28,7 @@ Modules (private; every public name is importable from ``pipeline.modelbuild``):
 
 Names are loaded on first use (PEP 562): ``from pipeline.modelbuild import model_params``
 imports ``_params`` only, so the catalog and a build with nothing to do never load the
-reduction and scipy.stats (``_reduce``, ``stages.model_quality``: ~1 s).
+reduction and what it imports (``_reduce``, ``stages.model_quality``).
 """
 import importlib
 

@@ -126,7 +126,7 @@ def build_model(root, catalog, scan_ids, client=None, reference=None, log=None, 
     url = (catalog or {}).get("store") if client is not None else None
     if url is not None and "://" in str(url) and str(url).startswith("memory://"):
         url = None
-    # lazy: the reduction imports scipy.stats (~1.5 s); an up-to-date model never needs it
+    # lazy: the reduction's imports; an up-to-date model never needs them
     from ._reduce import StoreFaces, reduce_model
 
     result = reduce_model(StoreFaces(root, url), ids, regions, reference, params, client, log)
