@@ -265,8 +265,9 @@ def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac):
             gap *= gap
             sel = np.flatnonzero(gap < best)
             lab = np.take(nb[2 * axis + j], np.take(rc, sel))
-            ok = lab >= 0
-            sel, lab = sel[ok], lab[ok]
+            ok = lab >= 0                                    # (a gap of inf is never below)
+            if not ok.all():
+                sel, lab = sel[ok], lab[ok]
             d = np.take(p, sel, axis=1) - np.take(rep_frac, lab, axis=1)
             d[axis] -= sign                                  # the neighbour cell's offset
             d = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
@@ -549,6 +550,7 @@ def cluster_decimate(vertices, faces, max_vertices):
             h = h_ok
             continue
         h *= max(np.sqrt(k_in / (0.97 * max_vertices)), 1.02)
+    del key
     # representative: the vertex nearest its cell's centre (ties: the lowest index)
     c = frac[0] - np.float32(0.5)
     d2 = c * c
@@ -568,7 +570,7 @@ def cluster_decimate(vertices, faces, max_vertices):
         label[inlier] = np.arange(k_in, dtype=np.int32)
         first = first[inlier]
     group = _voronoi_labels(frac, group, dims, cells, lut, label, frac[:, first])
-    del frac, key, lut
+    del frac, lut
     rep = first if all_used else uid[first]           # scan vertex per working vertex
     if all_used:
         cluster = group
@@ -698,7 +700,7 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     is_near[nv] = True
     g = np.take(is_near, sf)
     fsel = np.flatnonzero(g[:, 0] | g[:, 1] | g[:, 2])
-    slot = np.full(len(sv), -1, np.int64)
+    slot = np.full(len(sv), -1, np.int32 if len(sv) < 2**31 else np.int64)
     slot[nv] = np.arange(len(nv))
     pv = np.take(slot, np.take(sf, fsel, axis=0)).ravel()                               # (3 x faces) near slot or -1
     pf = np.repeat(fsel, 3)[pv >= 0]
