@@ -116,6 +116,29 @@ def test_unique_first_and_group_best_match_the_stable_sorts():
                                   o[np.r_[True, ks[1:] != ks[:-1]]])
 
 
+def test_neighbour_max_of_some_cells_equals_the_full_table():
+    """The sparse cells' neighbour test (``rows``) reads the same counts as the
+    whole table, through the dense table and through the sorted keys alike, and
+    a brute-force scan of the 26 neighbours."""
+    rng = np.random.default_rng(5)
+    dims = np.array([7, 9, 11])
+    cells = np.sort(rng.choice(int(np.prod(dims)), 150, replace=False))
+    count = rng.integers(1, 50, len(cells))
+    lut = np.full(int(np.prod(dims)), -1, np.int32)
+    lut[cells] = np.arange(len(cells))
+    rows = np.flatnonzero(count < 10)
+    full = WC._neighbour_max(count, cells, lut, dims)
+    np.testing.assert_array_equal(WC._neighbour_max(count, cells, lut, dims, rows), full[rows])
+    # away from the grid's faces (where neighbour keys leave the grid or wrap)
+    ijk = np.stack(np.unravel_index(cells, dims), axis=1)
+    inner = rows[((ijk[rows] >= 1) & (ijk[rows] <= dims - 2)).all(axis=1)]
+    assert len(inner) > 10
+    np.testing.assert_array_equal(WC._neighbour_max(count, cells, None, dims, inner), full[inner])
+    for r in inner:
+        near = (np.abs(ijk - ijk[r]).max(axis=1) == 1)
+        assert full[r] == (count[near].max() if near.any() else 0)
+
+
 def test_voronoi_labels_are_the_nearest_of_seven_representatives():
     """The lower bound that spares most vertices the six neighbour tests drops no
     vertex that a neighbour's representative is nearer to: the labels equal the
