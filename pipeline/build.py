@@ -141,12 +141,42 @@ def _split(result, prefix=""):
     return arrays, attrs
 
 
-def _run_cleanup(ctx, scan_id, path, inputs):
-    from stages import cleanup as C
+_DENSE = {}          # (path, units) -> (stat key, vertices, faces): this process's dense scans
+_DENSE_KEEP = 2      # at most this many kept (a worker's current scan and the one before)
+
+
+def _read_scan(ctx, path):
+    """``read_mesh(path, units)``; a scan above the working-copy budget (cleanup
+    ``max_vertices``) is kept in this process (read-only arrays, at most
+    :data:`_DENSE_KEEP`) for its resample task, which puts the registration back onto
+    the full-resolution scan (:func:`_onto_scan`): a 1.5M-vertex PLY costs 0.2-0.4 s
+    to read. Kept under the file's stat key: a changed file is read again."""
     from .io import read_mesh
 
-    t0 = time.perf_counter()
+    try:
+        stat = fp.file_stat_key(path)
+    except Exception:          # gone or unreadable: read_mesh says why
+        stat = None
+    key = (str(path), ctx.units)
+    hit = _DENSE.get(key)
+    if stat is not None and hit is not None and hit[0] == stat:
+        return hit[1], hit[2]
     vertices, faces = read_mesh(path, units=ctx.units)
+    budget = ctx.params("cleanup").max_vertices          # 0: no working copy
+    if stat is not None and budget and len(faces) and len(vertices) > budget:
+        vertices.flags.writeable = faces.flags.writeable = False
+        _DENSE.pop(key, None)
+        while len(_DENSE) >= _DENSE_KEEP:
+            _DENSE.pop(next(iter(_DENSE)))
+        _DENSE[key] = (stat, vertices, faces)
+    return vertices, faces
+
+
+def _run_cleanup(ctx, scan_id, path, inputs):
+    from stages import cleanup as C
+
+    t0 = time.perf_counter()
+    vertices, faces = _read_scan(ctx, path)
     t_read = time.perf_counter() - t0
     res = C.cleanup(vertices, faces, ctx.params("cleanup"))
     arrays, attrs = _split(res)
@@ -197,14 +227,14 @@ def _run_resample(ctx, scan_id, path, inputs):
 
 def _onto_scan(ctx, scan_id, path, res, work_faces):
     """A scan cleaned as its working copy (``cleanup/scan_to_work``): the
-    registered points moved onto the full-resolution scan (read again), triangle
+    registered points moved onto the full-resolution scan (as its cleanup task read
+    it, when that ran in this process: :func:`_read_scan`; else read again), triangle
     + barycentric into the scan file's faces; the working copy's hit kept as
     ``work_triangle``/``work_barycentric``."""
     from stages.workcopy import onto_scan
-    from .io import read_mesh
 
     s2w = st.read_stage(task_store(ctx), scan_id, "cleanup", ["scan_to_work"])[0]["scan_to_work"]
-    vertices, faces = read_mesh(path, units=ctx.units)
+    vertices, faces = _read_scan(ctx, path)     # kept by the cleanup task in this process
     on = onto_scan(res.registered, res.valid, work_faces, res.triangle, vertices, faces, s2w,
                    tolerance_mm=ctx.params("cleanup").scan_tolerance_mm)
     return dict(registered=on.points, triangle=on.triangle, barycentric=on.barycentric,
