@@ -421,3 +421,22 @@ def test_thumbnails_drawn_on_a_cluster_are_the_ones_drawn_here(store):
         there = _thumbnails(root, rows, ref, client, str(tmp / "mfm.zarr"))
     assert all(p.startswith(b"\x89PNG") for p in here) and len(here) == 2
     assert there == here
+
+
+def test_pictures_of_a_large_database_read_a_fixed_random_subset(store, tmp_path, monkeypatch):
+    """Above MAX_FIGURE_SCANS registered scans the missing-data and landmark pictures
+    read that many (the same ones each time), and say so in their titles."""
+    from pipeline.report import _html
+
+    _, root = store
+    monkeypatch.setattr(_html, "MAX_FIGURE_SCANS", 2)
+    seen, titles = [], []
+    real = _html._per_scan
+    monkeypatch.setattr(_html, "_per_scan", lambda r, ids, ref: seen.append(ids) or
+                        real(r, ids, ref))
+    monkeypatch.setattr(_html, "fig_missing", lambda ref, rate, of="": titles.append(of) or b"")
+    for k in range(2):
+        write_report(root, None, tmp_path / f"r{k}.html", force=True)
+    assert len(seen[0]) == 2 and seen[0] == seen[1] and set(seen[0]) <= set(S.list_scans(root))
+    m = re.fullmatch(r" \(2 of (\d+) scans, at random\)", titles[0])
+    assert m and int(m.group(1)) > 2 and titles[1] == titles[0], titles

@@ -187,19 +187,21 @@ def fig_histograms(df, th, p_threshold):
     return _png(fig)
 
 
-def fig_missing(reference, valid_rate):
-    """The reference coloured by the fraction of registered scans missing each vertex."""
+def fig_missing(reference, valid_rate, of=""):
+    """The reference coloured by the fraction of registered scans missing each vertex
+    (``of``: which scans, appended to the title)."""
     fig = _figure(4.5, 5)
     ax = fig.subplots()
     sm = draw_mesh(ax, reference.vertices, reference.faces, 1.0 - valid_rate, cmap="magma_r",
                    vmin=0.0, vmax=1.0)
     fig.colorbar(sm, ax=ax, shrink=0.7, label="fraction of scans missing the vertex")
-    ax.set_title("where the scans are missing data", fontsize=9)
+    ax.set_title("where the scans are missing data" + of, fontsize=9)
     return _png(fig)
 
 
-def fig_landmarks(reference, residuals):
-    """Median residual of each landmark over scans, drawn on the reference."""
+def fig_landmarks(reference, residuals, of=""):
+    """Median residual of each landmark over scans, drawn on the reference (``of``:
+    which scans, appended to the title)."""
     fig = _figure(4.5, 5)
     ax = fig.subplots()
     draw_mesh(ax, reference.vertices, reference.faces)
@@ -208,7 +210,7 @@ def fig_landmarks(reference, residuals):
     sc = ax.scatter(p[:, 0], p[:, 1], c=med, cmap="plasma", s=28, edgecolors="k",
                     linewidths=0.4, zorder=3)
     fig.colorbar(sc, ax=ax, shrink=0.7, label="median landmark residual, mm")
-    ax.set_title("per-landmark residual (median over scans)", fontsize=9)
+    ax.set_title("per-landmark residual (median over scans)" + of, fontsize=9)
     return _png(fig)
 
 

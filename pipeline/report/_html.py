@@ -25,7 +25,8 @@ from ._schema import STAGES, STATUSES, validate_table
 from ._table import scan_rows
 
 MAX_THUMBNAILS = 30     # at most this many thumbnails (failed and flagged scans)
-REPORT_VERSION = "3"    # bump when what the report draws or writes changes
+MAX_FIGURE_SCANS = 2000  # the missing-data and landmark pictures read at most this many scans
+REPORT_VERSION = "4"    # bump when what the report draws or writes changes
 _FP_META = '<meta name="mfm-report-fingerprint" content="{}">'
 
 
@@ -271,6 +272,8 @@ def write_report(root, catalog, out_path, force=False, index=None, scans=None, c
     :func:`pipeline.catalog.find_scans` when the caller has it. A report whose
     :func:`report_fingerprint` (kept in the HTML's head) matches is not redrawn unless
     ``force``: that check reads only the index and a few attrs (no table, no pandas).
+    The missing-data and landmark pictures: at most :data:`MAX_FIGURE_SCANS` registered
+    scans (a fixed random subset, said in their titles).
     Thumbnails: the first :data:`MAX_THUMBNAILS` failed and flagged scans, drawn on the
     Dask cluster of ``client`` when given (the store opened there at the catalog's
     ``store`` URL, with ``storage_options``), else here.
@@ -292,12 +295,21 @@ def write_report(root, catalog, out_path, force=False, index=None, scans=None, c
     df.to_parquet(out.with_suffix(".parquet"), index=False)
 
     registered = df.scan_id[df.status.isin(["ok", "flagged"])].tolist()
-    valid_sum, lm_res = _per_scan(root, registered, ref) if registered else (None, [])
+    # the two pictures of per-scan arrays from a fixed random subset of a large database:
+    # a rate over 2,000 scans is within ~1% of the whole one's, and reading 10,000 scans'
+    # arrays would be most of the report's time
+    drawn, of = registered, ""
+    if len(registered) > MAX_FIGURE_SCANS:
+        ids = sorted(registered)
+        pick = np.random.default_rng(0).choice(len(ids), MAX_FIGURE_SCANS, replace=False)
+        drawn = [ids[i] for i in sorted(pick)]
+        of = f" ({len(drawn):,} of {len(registered):,} scans, at random)"
+    valid_sum, lm_res = _per_scan(root, drawn, ref) if drawn else (None, [])
     figs = [("histograms", fig_histograms(df, th, p_thr))]
-    if registered:
-        figs.append(("missing", fig_missing(ref, valid_sum / len(registered))))
+    if drawn:
+        figs.append(("missing", fig_missing(ref, valid_sum / len(drawn), of)))
     if lm_res:
-        figs.append(("landmarks", fig_landmarks(ref, np.stack(lm_res))))
+        figs.append(("landmarks", fig_landmarks(ref, np.stack(lm_res), of)))
     figs.append(("failures", fig_failures(df)))
     model = _load_model(root)
     model_html = ("<p>No model in this store (it is built by <code>mfm build</code> once "
