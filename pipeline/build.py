@@ -89,14 +89,9 @@ def _fingerprint(tail, inputs):
     return fp.hash_bytes((head + tail).encode())
 
 
-@lru_cache(maxsize=8)
-def _open_cached(url, options_json):
-    return st.open_store(url, mode="a", storage_options=json.loads(options_json))
-
-
 def task_store(ctx):
     """The store opened in this process (cached per process)."""
-    return _open_cached(ctx.store, fp.canonical_json(ctx.storage_options))
+    return st.open_store_cached(ctx.store, "a", ctx.storage_options)
 
 
 @lru_cache(maxsize=8)

@@ -34,6 +34,7 @@ index without importing zarr (``mfm status``).
 """
 import gzip
 import json
+import functools
 import os
 import re
 import shutil
@@ -69,6 +70,17 @@ def is_url(path):
 def _local(path):
     s = os.fspath(path)
     return s[len("file://"):] if s.startswith("file://") else s
+
+
+def open_store_cached(url, mode="a", storage_options=None):
+    """:func:`open_store`, opened once per process for each (url, mode, options): what a
+    task on a Dask worker uses (the build's stages and QC, the report's thumbnails)."""
+    return _open_cached(os.fspath(url), mode, canonical_json(storage_options))
+
+
+@functools.lru_cache(maxsize=8)
+def _open_cached(url, mode, options_json):
+    return open_store(url, mode=mode, storage_options=json.loads(options_json))
 
 
 def open_store(url, mode="a", storage_options=None):

@@ -177,18 +177,8 @@ def thumbnail(root, scan_id, title, note, reference):
 
 def _thumbnail_task(url, storage_options, scan_id, title, note, reference):
     """:func:`thumbnail` on a Dask worker: the store opened there (once per process)."""
-    return thumbnail(_open_read(url, json.dumps(storage_options or {}, sort_keys=True)),
-                     scan_id, title, note, reference)
-
-
-_OPENED = {}
-
-
-def _open_read(url, options_json):
-    if (url, options_json) not in _OPENED:
-        _OPENED[(url, options_json)] = S.open_store(url, mode="r",
-                                                   storage_options=json.loads(options_json))
-    return _OPENED[(url, options_json)]
+    return thumbnail(S.open_store_cached(url, "r", storage_options), scan_id, title, note,
+                     reference)
 
 
 def _thumbnails(root, rows, ref, client=None, url=None, storage_options=None):
