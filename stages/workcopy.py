@@ -517,10 +517,9 @@ def cluster_decimate(vertices, faces, max_vertices):
     if len(vu) >= 16 * max_vertices:
         # side from a subsample of ~8 vertices per cell, corrected both ways (a noisy
         # dense scan's triangle area overstates its surface's: the side from the area
-        # alone is too large)
-        # alone, measured once: one step of the 1 / side^2 law lands in the band
-        # (a second measurement would only confirm it; the full pass below checks
-        # the budget anyway)
+        # alone is too large), measured once: one step of the 1 / side^2 law lands in
+        # the band (a second measurement would only confirm it; the full pass below
+        # checks the budget anyway)
         sub = vu[::len(vu) // (8 * max_vertices)]
         r = _n_cells(sub, lo, hi, h, inliers=True) / (_SUB_TARGET * max_vertices)
         if not _SUB_BAND <= r <= 1.0:
