@@ -210,8 +210,10 @@ def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac):
     their own representative: the same labels, most vertices tested once."""
     k = len(cells)
     strides = (int(dims[1] * dims[2]), int(dims[2]), 1)
+    rep = [np.ascontiguousarray(rep_frac[a]) for a in range(3)]
     # the working vertex of each cell's six neighbours (6, k), -1: none, and how far
-    # into that cell its representative lies across the shared face (cell units)
+    # into that cell its representative lies across the shared face (cell units);
+    # intp indices throughout (numpy converts int32 ones on every take)
     nb = np.empty((6, k), np.intp)
     depth = np.full((6, k), np.inf, np.float32)
     for axis, stride in enumerate(strides):
@@ -225,21 +227,25 @@ def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac):
             w = np.where(lab >= 0, label[np.maximum(lab, 0)], -1)
             nb[2 * axis + j] = w
             has = w >= 0
-            x = rep_frac[axis, w[has]]
+            x = rep[axis][w[has]]
             depth[2 * axis + j, has] = (1.0 - x) if sign < 0 else x
-    own = np.take(label, cell)
+    # the smallest depth of each cell (inf for an outlier's cell: never tested)
+    mind = depth.min(axis=0)
+    mind[label < 0] = np.inf
+    lz = np.maximum(label, 0)
+    cell = np.asarray(cell).astype(np.intp, copy=False)
+    n = len(cell)
     # squared distance to the own representative (outliers' rows: ignored)
-    ro = np.maximum(own, 0)
-    best = np.take(rep_frac[0], ro)
-    np.subtract(frac[0], best, out=best)
-    best *= best
-    t = np.empty_like(best)
-    for axis in (1, 2):
-        np.take(rep_frac[axis], ro, out=t)
+    best = np.empty(n, np.float32)
+    t = np.empty(n, np.float32)
+    for axis in range(3):
+        np.take(rep[axis][lz], cell, out=t, mode="clip")     # (valid indices: no check)
         np.subtract(frac[axis], t, out=t)
-        t *= t
-        best += t
-    del ro
+        if axis:
+            t *= t
+            best += t
+        else:
+            np.multiply(t, t, out=best)
     # a lower bound of the distance to any neighbour's representative: the cell's
     # nearest face plus the smallest depth beyond the faces
     np.subtract(np.float32(1), frac[0], out=t)
@@ -248,29 +254,33 @@ def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac):
         np.minimum(m, frac[axis], out=m)
         np.subtract(np.float32(1), frac[axis], out=t)
         np.minimum(m, t, out=m)
-    m += np.take(depth.min(axis=0), cell)
+    np.take(mind, cell, out=t, mode="clip")
+    m += t
     m *= m
-    rows = np.flatnonzero((m < best) & (own >= 0))
+    rows = np.flatnonzero(m < best)
     del m, t
-    p = frac[:, rows]
-    fr = [p[i] for i in range(3)]
-    rc = np.take(cell, rows).astype(np.intp)
+    own = np.take(label, cell)
+    fr = [np.take(frac[a], rows) for a in range(3)]
+    rc = np.take(cell, rows)
     lab_best = np.take(own, rows)
     best = np.take(best, rows)
     for axis in range(3):
         for j, sign in enumerate((-1, 1)):
             # a lower bound of the distance to the neighbour's representative
+            # (a gap of inf, no neighbour, is never below)
             gap = np.take(depth[2 * axis + j], rc)
-            gap += fr[axis] if sign < 0 else 1.0 - fr[axis]
+            gap += fr[axis] if sign < 0 else np.float32(1) - fr[axis]
             gap *= gap
             sel = np.flatnonzero(gap < best)
             lab = np.take(nb[2 * axis + j], np.take(rc, sel))
-            ok = lab >= 0                                    # (a gap of inf is never below)
-            if not ok.all():
-                sel, lab = sel[ok], lab[ok]
-            d = np.take(p, sel, axis=1) - np.take(rep_frac, lab, axis=1)
-            d[axis] -= sign                                  # the neighbour cell's offset
-            d = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+            d = None
+            for a in range(3):
+                x = np.take(fr[a], sel)
+                x -= np.take(rep[a], lab)
+                if a == axis:
+                    x -= np.float32(sign)                    # the neighbour cell's offset
+                x *= x
+                d = x if d is None else d + x
             better = d < np.take(best, sel)
             sel = sel[better]
             best[sel] = d[better]
