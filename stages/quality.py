@@ -12,8 +12,9 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from stages.mesh import vertex_normals
+from stages.mesh import face_normals, vertex_normals
 from stages.params import StageParams
+from stages.rays import RayScene
 
 # reason codes written to a scan's ``flags`` (one per rule)
 REASONS = {
@@ -146,8 +147,6 @@ def double_surface_fraction(points, normals, scan_vertices, scan_faces, reach=80
     -------
     float in [0, 1] (0.0 when no points or no scan faces).
     """
-    import trimesh
-
     p = np.asarray(points, dtype=np.float64)
     n = np.asarray(normals, dtype=np.float64)
     ok = np.isfinite(p).all(1) & np.isfinite(n).all(1) & (np.linalg.norm(n, axis=1) > 0.5)
@@ -155,6 +154,7 @@ def double_surface_fraction(points, normals, scan_vertices, scan_faces, reach=80
     faces = np.asarray(scan_faces, dtype=np.int64)
     if len(p) == 0 or len(faces) == 0:
         return 0.0
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
     forward = n.mean(0)
     forward /= max(np.linalg.norm(forward), 1e-12)
     keep = n @ forward > frontal
@@ -164,13 +164,14 @@ def double_surface_fraction(points, normals, scan_vertices, scan_faces, reach=80
     if len(p) > samples:
         idx = np.random.default_rng(seed).choice(len(p), samples, replace=False)
         p, n = p[idx], n[idx]
-    mesh = trimesh.Trimesh(np.asarray(scan_vertices, dtype=np.float64), faces, process=False)
-    origins = p - reach * n
-    loc, ray_idx, tri_idx = mesh.ray.intersects_location(origins, n, multiple_hits=True)
+    scan_vertices = np.asarray(scan_vertices, dtype=np.float64)
+    # the whole segment [-reach, reach] along n: rays from p - reach n, every crossing
+    ray_idx, tri_idx, s = RayScene(scan_vertices, faces).all_hits(p - reach * n, n, 2.0 * reach)
     if len(ray_idx) == 0:
         return 0.0
-    t = np.einsum("ij,ij->i", loc - p[ray_idx], n[ray_idx])
-    facing = np.einsum("ij,ij->i", mesh.face_normals[tri_idx], n[ray_idx])
+    t = s - reach
+    fn, _ = face_normals(scan_vertices, faces[tri_idx])
+    facing = np.einsum("ij,ij->i", fn, n[ray_idx])
     # the scan's winding may be either way round: orient it by the hits next to the points
     near = np.abs(t) < gap
     if near.any() and np.median(facing[near]) < 0:

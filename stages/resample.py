@@ -8,7 +8,7 @@ kept, as (triangle, barycentric coordinates). The same triangle and
 coordinates applied to the **unwarped** scan give the registered vertex in the
 scan's own frame. Vertices without an acceptable hit are *missing*.
 
-Ray engine: Embree (embreex, :mod:`stages.rays`). Each line is cast from p along +n and
+Ray engine: Embree (point-cloud-utils, :mod:`stages.rays`). Each line is cast from p along +n and
 along −n (first hits; a hit whose normal disagrees is stepped over while
 |t| ≤ t_max). Embree works in float32 and can miss a line through an edge or a
 vertex: every hit is re-intersected in float64 (Möller–Trumbore on the hit

@@ -73,3 +73,22 @@ def test_ray_scene_first_hits_match_exact_intersection():
     assert (hit == truth).mean() > 0.99
     with pytest.raises(ValueError, match="faces"):
         RayScene(v, np.zeros((0, 3), int))
+
+
+def test_ray_scene_all_hits_in_order_within_reach():
+    # three stacked squares at z = 0, 10, 30; rays up from z = -5
+    sq = np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)
+    v = np.concatenate([np.c_[sq, np.full(4, z)] for z in (0.0, 10.0, 30.0)])
+    f = np.concatenate([np.array([[0, 1, 2], [0, 2, 3]]) + 4 * k for k in range(3)])
+    scene = RayScene(v, f)
+    o = np.array([[3.0, 4.0, -5.0], [6.0, 2.0, -5.0], [20.0, 20.0, -5.0]])
+    d = np.tile([0.0, 0.0, 1.0], (3, 1))
+    ray, tri, t = scene.all_hits(o, d, t_max=20.0)
+    # rays 0 and 1 cross z = 0 and z = 10 (t = 5, 15); z = 30 is beyond reach; ray 2 misses
+    assert ray.tolist() == [0, 0, 1, 1]
+    assert np.all(tri // 2 == [0, 1, 0, 1])
+    np.testing.assert_allclose(t, [5.0, 15.0, 5.0, 15.0], atol=1e-4)
+    ray, tri, t = scene.all_hits(o[:1], d[:1], t_max=40.0)     # one ray: all three
+    assert np.all(tri // 2 == [0, 1, 2]) and np.allclose(t, [5, 15, 35], atol=1e-4)
+    f1, t1 = scene.first_hits_t(o[:1], d[:1], t_max=4.0)       # nothing within 4 mm
+    assert f1.tolist() == [-1] and np.isinf(t1).all()
