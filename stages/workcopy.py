@@ -60,6 +60,7 @@ _SPIKE_VERTICES = 2        # (with at most this many vertices, or beside a full 
 _HOLE_EDGES = 6            # boundary loops of at most this many edges are closed
 _FACE_CHUNK = 1 << 18      # faces renamed per chunk
 _CHUNK = 1 << 15           # points per chunk of a chain of element-wise passes (in cache)
+_VORONOI_CHUNK = 1 << 16   # vertices per chunk of the Voronoi relabel
 
 
 def _bounds(points):
@@ -239,60 +240,71 @@ def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac):
     mind = depth.min(axis=0)
     mind[label < 0] = np.inf
     lz = np.maximum(label, 0)
+    repc = [r[lz] for r in rep]                      # each cell's representative
     cell = np.asarray(cell).astype(np.intp, copy=False)
     n = len(cell)
-    # squared distance to the own representative (outliers' rows: ignored)
-    best = np.empty(n, np.float32)
-    t = np.empty(n, np.float32)
-    for axis in range(3):
-        np.take(rep[axis][lz], cell, out=t, mode="clip")     # (valid indices: no check)
-        np.subtract(frac[axis], t, out=t)
-        if axis:
-            t *= t
-            best += t
-        else:
-            np.multiply(t, t, out=best)
-    # a lower bound of the distance to any neighbour's representative: the cell's
-    # nearest face plus the smallest depth beyond the faces
-    np.subtract(np.float32(1), frac[0], out=t)
-    m = np.minimum(frac[0], t)
-    for axis in (1, 2):
-        np.minimum(m, frac[axis], out=m)
-        np.subtract(np.float32(1), frac[axis], out=t)
-        np.minimum(m, t, out=m)
-    np.take(mind, cell, out=t, mode="clip")
-    m += t
-    m *= m
-    rows = np.flatnonzero(m < best)
-    del m, t
-    own = np.take(label, cell)
-    fr = [np.take(frac[a], rows) for a in range(3)]
-    rc = np.take(cell, rows)
-    lab_best = np.take(own, rows)
-    best = np.take(best, rows)
-    for axis in range(3):
-        for j, sign in enumerate((-1, 1)):
-            # a lower bound of the distance to the neighbour's representative
-            # (a gap of inf, no neighbour, is never below)
-            gap = np.take(depth[2 * axis + j], rc)
-            gap += fr[axis] if sign < 0 else np.float32(1) - fr[axis]
-            gap *= gap
-            sel = np.flatnonzero(gap < best)
-            lab = np.take(nb[2 * axis + j], np.take(rc, sel))
-            d = None
-            for a in range(3):
-                x = np.take(fr[a], sel)
-                x -= np.take(rep[a], lab)
-                if a == axis:
-                    x -= np.float32(sign)                    # the neighbour cell's offset
-                x *= x
-                d = x if d is None else d + x
-            better = d < np.take(best, sel)
-            sel = sel[better]
-            best[sel] = d[better]
-            lab_best[sel] = lab[better]
-    own[rows] = lab_best
-    return own.astype(np.int32, copy=False)
+    own = np.empty(n, np.int32)
+    one = np.float32(1)
+    # in chunks of ``_VORONOI_CHUNK`` vertices (each vertex's answer is its own: the
+    # same labels; no (n,) temporaries)
+    t = np.empty(min(n, _VORONOI_CHUNK), np.float32)
+    for s in range(0, n, _VORONOI_CHUNK):
+        e = min(s + _VORONOI_CHUNK, n)
+        c, fa, tt = cell[s:e], frac[:, s:e], t[:e - s]
+        # squared distance to the own representative (outliers' rows: ignored)
+        best = np.take(repc[0], c)
+        np.subtract(fa[0], best, out=best)
+        best *= best
+        for axis in (1, 2):
+            np.take(repc[axis], c, out=tt, mode="clip")      # (valid indices: no check)
+            np.subtract(fa[axis], tt, out=tt)
+            tt *= tt
+            best += tt
+        # a lower bound of the distance to any neighbour's representative: the
+        # cell's nearest face plus the smallest depth beyond the faces
+        np.subtract(one, fa[0], out=tt)
+        m = np.minimum(fa[0], tt)
+        for axis in (1, 2):
+            np.minimum(m, fa[axis], out=m)
+            np.subtract(one, fa[axis], out=tt)
+            np.minimum(m, tt, out=m)
+        np.take(mind, c, out=tt, mode="clip")
+        m += tt
+        m *= m
+        rows = np.flatnonzero(m < best)
+        o = own[s:e]
+        np.take(label, c, out=o, mode="clip")
+        if len(rows) == 0:
+            continue
+        fr = [np.take(fa[a], rows) for a in range(3)]
+        rc = np.take(c, rows)
+        lab_best = np.take(o, rows)
+        best = np.take(best, rows)
+        for axis in range(3):
+            for j, sign in enumerate((-1, 1)):
+                # a lower bound of the distance to the neighbour's representative
+                # (a gap of inf, no neighbour, is never below)
+                gap = np.take(depth[2 * axis + j], rc)
+                gap += fr[axis] if sign < 0 else one - fr[axis]
+                gap *= gap
+                sel = np.flatnonzero(gap < best)
+                if len(sel) == 0:
+                    continue
+                lab = np.take(nb[2 * axis + j], np.take(rc, sel))
+                d = None
+                for a in range(3):
+                    x = np.take(fr[a], sel)
+                    x -= np.take(rep[a], lab)
+                    if a == axis:
+                        x -= np.float32(sign)                # the neighbour cell's offset
+                    x *= x
+                    d = x if d is None else d + x
+                better = d < np.take(best, sel)
+                sel = sel[better]
+                best[sel] = d[better]
+                lab_best[sel] = lab[better]
+        o[rows] = lab_best
+    return own
 
 
 def _adopt_outliers(rows, f, cluster, rounds=3):
@@ -768,16 +780,16 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     near = cv[near.reshape(len(rows), kk)]                    # scan vertex ids
     dn = dn.reshape(len(rows), kk)[:, 0]                      # to the nearest: on the scan
     # the scan faces of those vertices, as (query, face) candidate pairs
-    nv = np.unique(near)
+    nv = np.sort(near, axis=None)
+    nv = nv[_runs(nv)]                                        # (np.unique: a slow hash here)
     is_near = np.zeros(len(sv), bool)
     is_near[nv] = True
-    g = np.take(is_near, sf)
-    fsel = np.flatnonzero(g[:, 0] | g[:, 1] | g[:, 2])
+    # the (face, corner) entries of the faces that hold a near vertex, in face order
+    at = np.flatnonzero(np.take(is_near, sf))                 # positions in sf.ravel()
     slot = np.full(len(sv), -1, np.int32 if len(sv) < 2**31 else np.int64)
     slot[nv] = np.arange(len(nv))
-    pv = np.take(slot, np.take(sf, fsel, axis=0)).ravel()                               # (3 x faces) near slot or -1
-    pf = np.repeat(fsel, 3)[pv >= 0]
-    pv = pv[pv >= 0]
+    pv = np.take(slot, np.take(sf.reshape(-1), at))           # near slot of each entry
+    pf = at // 3                                              # its scan face
     o = np.argsort(pv.astype(np.uint16) if len(nv) <= 1 << 16 else pv, kind="stable")  # radix
     offset = np.r_[0, np.cumsum(np.bincount(pv, minlength=len(nv)))]
     face_of = pf[o]                                           # CSR: near slot -> scan faces
