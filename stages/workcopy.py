@@ -24,6 +24,14 @@ from stages.mesh import _cross
 from stages.nearest import KDTree
 
 
+def _corner_cross(points, faces):
+    """(b - a) x (c - a) (m, 3) of each face (m, 3) on ``points`` (n, 3): the
+    corners gathered by ``np.take`` (numpy's 2-D fancy indexing is several times
+    slower here); the same values as ``_cross(p[f[:, 1]] - p[f[:, 0]], ...)``."""
+    a = np.take(points, faces[:, 0], axis=0)
+    return _cross(np.take(points, faces[:, 1], axis=0) - a, np.take(points, faces[:, 2], axis=0) - a)
+
+
 @dataclass(frozen=True, eq=False)
 class WorkingCopy:
     """A scan decimated by vertex clustering.
@@ -322,7 +330,7 @@ def _adopt_outliers(rows, f, cluster, rounds=3):
     for _ in range(rounds):
         if len(act) == 0:
             break
-        sub, ids = out[act], ids_all[act]
+        sub, ids = np.take(out, act, axis=0), np.take(ids_all, act, axis=0)
         top = np.maximum(np.maximum(sub[:, 0], sub[:, 1]), sub[:, 2])   # the largest
         got = []
         for i in range(3):
@@ -464,7 +472,7 @@ def _consistent_faces(faces, area):
         keep[und] = False
         taken = np.zeros(len(ecount), bool)
         while len(und):
-            e = eid[und]
+            e = np.take(eid, und, axis=0)
             best = np.zeros(len(ecount), np.int64)
             np.maximum.at(best, e.ravel(), np.repeat(rank[und], 3))
             b = best[e] == rank[und][:, None]
@@ -475,7 +483,7 @@ def _consistent_faces(faces, area):
             tk = taken[e]
             und = und[~win & ~(tk[:, 0] | tk[:, 1] | tk[:, 2])]
     o = _stable_order(first[keep])[0]                        # distinct: no ties
-    return fo[keep][o]
+    return np.take(np.compress(keep, fo, axis=0), o, axis=0)   # (2-D fancy indexing: slow)
 
 
 def _fill_small_holes(faces, vertices, max_edges=_HOLE_EDGES):
@@ -539,8 +547,8 @@ def _fill_small_holes(faces, vertices, max_edges=_HOLE_EDGES):
         return f
     new = np.concatenate(new)
     w = vertices
-    c = _cross(w[new[:, 1]] - w[new[:, 0]], w[new[:, 2]] - w[new[:, 0]])
-    return np.concatenate([f, new[np.einsum("ij,ij->i", c, c) > 0]])
+    c = _corner_cross(w, new)
+    return np.concatenate([f, np.compress(np.einsum("ij,ij->i", c, c) > 0, new, axis=0)])
 
 
 def cluster_decimate(vertices, faces, max_vertices):
@@ -588,7 +596,7 @@ def cluster_decimate(vertices, faces, max_vertices):
     lo, hi = _bounds(vu)
     ext = float((hi - lo).max())
     fsub = f[::max(1, len(f) // 20_000)]                      # area from a face subsample
-    c = _cross(v[fsub[:, 1]] - v[fsub[:, 0]], v[fsub[:, 2]] - v[fsub[:, 0]])
+    c = _corner_cross(v, fsub)
     area = 0.5 * float(np.sqrt(np.einsum("ij,ij->i", c, c)).sum()) * len(f) / len(fsub)
     # a surface crosses ~1.3 area / side^2 cells
     h = max(np.sqrt(1.3 * max(area, 1e-12) / max_vertices), ext * 1e-6, 1e-9)
@@ -682,18 +690,20 @@ def cluster_decimate(vertices, faces, max_vertices):
         s0, s1, s2 = sub[:, 0], sub[:, 1], sub[:, 2]
         ok = (s0 != s1) & (s1 != s2) & (s0 != s2) & ((s0 | s1 | s2) >= 0)
         order = _stable_order(np.concatenate(kept_rows + [held[ok]]))[0]   # scan face order
-        fc = np.concatenate([fc, sub[ok]])[order]
+        fc = np.take(np.concatenate([fc, np.compress(ok, sub, axis=0)]), order, axis=0)
     fc = fc.astype(np.int64)
-    w = v[rep]
-    c = _cross(w[fc[:, 1]] - w[fc[:, 0]], w[fc[:, 2]] - w[fc[:, 0]])
+    w = np.take(v, rep, axis=0)
+    c = _corner_cross(w, fc)
     area_w = np.einsum("ij,ij->i", c, c)                     # squared: only compared
-    fc = _consistent_faces(fc[area_w > 0], area_w[area_w > 0])
+    pos = area_w > 0
+    fc = _consistent_faces(np.compress(pos, fc, axis=0), np.compress(pos, area_w))
     fc = _fill_small_holes(fc, w)
     used_w = np.zeros(len(rep) + 1, bool)                   # [-1]: unused scan vertex
     used_w[fc.ravel()] = True
     remap = np.cumsum(used_w[:-1]) - 1
     remap = np.r_[np.where(used_w[:-1], remap, -1), -1]
-    return WorkingCopy(vertices=w[used_w[:-1]], faces=remap[fc], vertex_ids=rep[used_w[:-1]],
+    return WorkingCopy(vertices=np.compress(used_w[:-1], w, axis=0), faces=np.take(remap, fc),
+                       vertex_ids=rep[used_w[:-1]],
                        cluster=np.take(remap, cluster), cell_mm=float(h))
 
 
@@ -804,7 +814,7 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     q, cand = q[once], cand[once]
     from trimesh.triangles import closest_point, points_to_barycentric
     tris = np.take(sv, np.take(sf, cand, axis=0), axis=0)
-    pq = p[rows][q]
+    pq = np.take(np.take(p, rows, axis=0), q, axis=0)
     # a face farther than the nearest vertex (which lies on the scan) cannot hold
     # the closest point: |point - centroid| - the face's radius > that distance
     cen = (tris[:, 0] + tris[:, 1] + tris[:, 2]) / 3.0
@@ -812,7 +822,8 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     rad = np.sqrt(np.maximum(np.maximum(r2[0], r2[1]), r2[2]))
     lb = np.sqrt(np.einsum("ij,ij->i", pq - cen, pq - cen)) - rad
     near_enough = np.flatnonzero(lb <= dn[q] * (1 + 1e-9) + 1e-12)
-    q, cand, tris, pq = q[near_enough], cand[near_enough], tris[near_enough], pq[near_enough]
+    q, cand = q[near_enough], cand[near_enough]
+    tris, pq = np.take(tris, near_enough, axis=0), np.take(pq, near_enough, axis=0)
     cp = closest_point(tris, pq)
     d2 = np.einsum("ij,ij->i", cp - pq, cp - pq)
     best = np.full(len(rows), np.inf)
@@ -829,7 +840,8 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     r, sel = r[good], firsts[good]
     on[r] = True
     tri[r] = cand[sel]
-    bc = np.clip(points_to_barycentric(tris[sel], cp[sel]), 0.0, 1.0)
+    ts = np.take(tris, sel, axis=0)
+    bc = np.clip(points_to_barycentric(ts, np.take(cp, sel, axis=0)), 0.0, 1.0)
     bary[r] = bc / bc.sum(axis=1, keepdims=True)
-    out_p[r] = np.einsum("ij,ijk->ik", bary[r], tris[sel])   # exactly bary x corners
+    out_p[r] = np.einsum("ij,ijk->ik", bary[r], ts)          # exactly bary x corners
     return OntoScan(out_p, tri, bary, on, dist)
