@@ -159,22 +159,21 @@ def _neighbour_max(count, cells, lut, dims, rows=None):
     """Largest vertex count among each occupied cell's 26 neighbours (0: none):
     (k,), or (len(rows),) for the cells ``rows`` (indices into ``cells``) only."""
     k = len(cells)
-    mine = cells if rows is None else cells[rows]
-    out = np.zeros(len(mine), count.dtype)
+    mine = cells if rows is None else np.take(cells, rows)
+    if len(mine) == 0:
+        return np.zeros(0, count.dtype)
     sx, sy = int(dims[1] * dims[2]), int(dims[2])
-    for a in (-1, 0, 1):
-        for b in (-1, 0, 1):
-            for c in (-1, 0, 1):
-                if a == b == c == 0:
-                    continue
-                q = mine + (a * sx + b * sy + c)
-                if lut is not None:
-                    lab = lut[np.clip(q, 0, len(lut) - 1)]
-                else:
-                    i = np.minimum(np.searchsorted(cells, q), k - 1)
-                    lab = np.where(cells[i] == q, i, -1)
-                np.maximum(out, np.where(lab >= 0, count[np.maximum(lab, 0)], 0), out=out)
-    return out
+    off = np.array([a * sx + b * sy + c for a in (-1, 0, 1) for b in (-1, 0, 1)
+                    for c in (-1, 0, 1) if a or b or c], np.int64)
+    q = mine[None, :] + off[:, None]                          # (26, r): all at once
+    if lut is not None:
+        lab = np.take(lut, np.clip(q, 0, len(lut) - 1))
+    else:
+        i = np.minimum(np.searchsorted(cells, q), k - 1)
+        lab = np.where(np.take(cells, i) == q, i, -1)
+    val = np.take(count, np.maximum(lab, 0))
+    val[lab < 0] = 0
+    return val.max(axis=0)
 
 
 def _inlier_cells(count, cells, lut, dims, typical_min=_TYPICAL_MIN, alone=True):
@@ -326,22 +325,24 @@ def _adopt_outliers(rows, f, cluster, rounds=3):
     ids_all = np.take(f, rows, axis=0)
     out = np.take(cluster, ids_all)
     act = np.arange(len(rows))                                # rows still holding a -1
-    adopt = np.full(len(cluster), -1, cluster.dtype)          # -1 again after each round
     for _ in range(rounds):
         if len(act) == 0:
             break
         sub, ids = np.take(out, act, axis=0), np.take(ids_all, act, axis=0)
         top = np.maximum(np.maximum(sub[:, 0], sub[:, 1]), sub[:, 2])   # the largest
-        got = []
+        # each -1 vertex's largest ``top`` over its faces: the last of its run in
+        # a sort of vertex * 2^32 + top (ids < 2^31, tops >= 0)
+        pk = []
         for i in range(3):
             m = (sub[:, i] < 0) & (top >= 0)
-            np.maximum.at(adopt, ids[m, i], top[m])
-            got.append(ids[m, i])
-        got = np.concatenate(got)                             # (repeats: the same value)
-        if len(got) == 0:
+            pk.append((np.compress(m, ids[:, i]).astype(np.int64) << 32) | np.compress(m, top))
+        pk = np.concatenate(pk)
+        if len(pk) == 0:
             break
-        cluster[got] = adopt[got]
-        adopt[got] = -1
+        pk.sort()
+        vid = pk >> 32
+        last = np.flatnonzero(np.r_[vid[1:] != vid[:-1], True])
+        cluster[vid[last]] = (pk[last] & 0xFFFFFFFF).astype(cluster.dtype)
         sub = np.take(cluster, ids)
         out[act] = sub
         act = act[(sub[:, 0] < 0) | (sub[:, 1] < 0) | (sub[:, 2] < 0)]
