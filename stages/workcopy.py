@@ -72,12 +72,14 @@ _VORONOI_CHUNK = 1 << 16   # vertices per chunk of the Voronoi relabel
 
 
 def _bounds(points):
-    """Per-axis min and max (3,) of points (n, 3): reduced as rows of 16 points
-    (numpy reduces an (n, 3) array along axis 0 slowly, 3 wide)."""
-    n = len(points) // 16 * 16
-    b = points[:n].reshape(-1, 48)
-    lo = b.min(axis=0).reshape(16, 3).min(axis=0) if n else np.full(3, np.inf)
-    hi = b.max(axis=0).reshape(16, 3).max(axis=0) if n else np.full(3, -np.inf)
+    """Per-axis min and max (3,) of points (n, 3): reduced as rows of 256 points
+    (numpy reduces an (n, 3) array along axis 0 slowly, 3 wide; 16 wide is still
+    ~2x slower on 1.5M points)."""
+    w = 256
+    n = len(points) // w * w
+    b = points[:n].reshape(-1, 3 * w)
+    lo = b.min(axis=0).reshape(w, 3).min(axis=0) if n else np.full(3, np.inf)
+    hi = b.max(axis=0).reshape(w, 3).max(axis=0) if n else np.full(3, -np.inf)
     if n < len(points):
         lo = np.minimum(lo, points[n:].min(axis=0))
         hi = np.maximum(hi, points[n:].max(axis=0))
@@ -138,12 +140,15 @@ def _label(key, n_cells, table=False):
 def _n_cells(points, lo, hi, h, inliers=False):
     """Occupied cells of side ``h``; with ``inliers``, those :func:`_inlier_cells` keeps."""
     dims = _dims(lo, hi, h)
-    group, k, cells, lut = _label(_cell_keys(points, lo, dims, h, frac=False)[0],
-                                  int(np.prod(dims)), table=True)
+    # a subsample's few keys: sorted (SIMD) rather than labelled through a dense
+    # table of every cell (allocating it costs more); the same cells and counts
+    key = np.sort(_cell_keys(points, lo, dims, h, frac=False)[0])
+    start = _runs(key)
+    k = len(start)
     if not inliers:
         return k
-    inlier = _inlier_cells(np.bincount(group, minlength=k), cells, lut, dims, typical_min=1,
-                           alone=False)
+    inlier = _inlier_cells(np.diff(np.r_[start, len(key)]), key[start], None, dims,
+                           typical_min=1, alone=False)
     return k if inlier is None else int(inlier.sum())
 
 
