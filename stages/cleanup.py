@@ -690,10 +690,29 @@ def _check_input(vertices, faces, copy_at_most=None):
         finite = np.isfinite(v).all(axis=1)
         raise _fail("nan", f"{int((~finite).sum())} of {len(v)} vertices have NaN/Inf coordinates")
     f = np.array(f, dtype=np.int64) if copy else np.asarray(f, dtype=np.int64)
-    if len(f) and (f.min() < 0 or f.max() >= len(v)):
-        raise _fail("bad_faces", f"face indices out of range [0, {len(v)}): "
-                    f"min {int(f.min())}, max {int(f.max())}")
+    # (a mesh above the budget: checked by _referenced, in the same pass that
+    # counts the vertices' faces)
+    if copy and len(f) and (f.min() < 0 or f.max() >= len(v)):
+        _bad_faces(f, len(v))
     return v, f
+
+
+def _bad_faces(f, n):
+    raise _fail("bad_faces", f"face indices out of range [0, {n}): "
+                f"min {int(f.min())}, max {int(f.max())}")
+
+
+def _referenced(f, n):
+    """Vertices (n,) bool used by a face of ``f`` (m, 3); ScanError ``bad_faces``
+    for an index outside [0, n) (one pass: ``np.bincount`` rejects a negative
+    index and grows past n for a larger one)."""
+    try:
+        count = np.bincount(f.reshape(-1), minlength=n)
+    except ValueError:                              # a negative index
+        _bad_faces(f, n)
+    if len(count) > n:
+        _bad_faces(f, n)
+    return count > 0
 
 
 # ---------------------------------------------------------------- the stage
@@ -806,7 +825,7 @@ def _cleanup_working_copy(v, f, params):
     to the input's vertices."""
     from stages.workcopy import cluster_decimate
 
-    wc = cluster_decimate(v, f, params.working_vertices)
+    wc = cluster_decimate(v, f, params.working_vertices, used=_referenced(f, len(v)))
     res = cleanup(wc.vertices, wc.faces, replace(params, max_vertices=0))
     clean_of_work = np.full(len(wc.vertices), -1, np.int64)
     clean_of_work[res.kept_vertex_ids] = np.arange(len(res.kept_vertex_ids))

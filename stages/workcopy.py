@@ -557,7 +557,7 @@ def _fill_small_holes(faces, vertices, max_edges=_HOLE_EDGES):
     return np.concatenate([f, np.compress(np.einsum("ij,ij->i", c, c) > 0, new, axis=0)])
 
 
-def cluster_decimate(vertices, faces, max_vertices):
+def cluster_decimate(vertices, faces, max_vertices, used=None):
     """Decimate a mesh by vertex clustering to at most ``max_vertices`` vertices.
 
     The cell side is estimated from the surface area, then on a subsample of the
@@ -582,6 +582,8 @@ def cluster_decimate(vertices, faces, max_vertices):
         Triangles (m > 0).
     max_vertices : int
         Vertex budget (> 0).
+    used : (n,) bool, optional
+        The vertices a face uses, when the caller has them (else computed).
 
     Returns
     -------
@@ -594,8 +596,13 @@ def cluster_decimate(vertices, faces, max_vertices):
     f = np.asarray(faces, dtype=np.int64)
     if len(f) == 0 or max_vertices < 1:
         raise ValueError("cluster_decimate needs faces and max_vertices >= 1")
-    used = np.zeros(len(v), bool)
-    used[f.ravel()] = True
+    if used is None:
+        used = np.zeros(len(v), bool)
+        used[f.ravel()] = True
+    else:
+        used = np.asarray(used, bool)
+        if used.shape != (len(v),):
+            raise ValueError(f"used must have shape ({len(v)},), got {used.shape}")
     all_used = bool(used.all())
     uid = None if all_used else np.flatnonzero(used)
     vu = v if all_used else np.take(v, uid, axis=0)
@@ -672,7 +679,7 @@ def cluster_decimate(vertices, faces, max_vertices):
     # faces holding an outlier's vertex (-1) set aside, renamed once adopted
     kept, kept_rows, held = [], [], []
     for start in range(0, len(f), _FACE_CHUNK):
-        # (indices checked by ``used`` above: no check again)
+        # (indices checked where ``used`` was counted: no check again)
         fc = np.take(cluster, f[start:start + _FACE_CHUNK], mode="clip")
         c0, c1, c2 = fc[:, 0], fc[:, 1], fc[:, 2]
         keep = c0 != c1
