@@ -619,7 +619,7 @@ def cluster_decimate(vertices, faces, max_vertices, used=None):
         # alone is too large), measured once: one step of the 1 / side^2 law lands in
         # the band (a second measurement would only confirm it; the full pass below
         # checks the budget anyway)
-        sub = vu[::len(vu) // (8 * max_vertices)]
+        sub = np.ascontiguousarray(vu[::len(vu) // (8 * max_vertices)])   # (read 3 times)
         r = _n_cells(sub, lo, hi, h, inliers=True) / (_SUB_TARGET * max_vertices)
         if not _SUB_BAND <= r <= 1.0:
             h *= np.sqrt(r) * (1.01 if r > 1.0 else 1.0)
