@@ -829,11 +829,26 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     tris = np.take(sv, np.take(sf, cand, axis=0), axis=0)
     pq = np.take(np.take(p, rows, axis=0), q, axis=0)
     # a face farther than the nearest vertex (which lies on the scan) cannot hold
-    # the closest point: |point - centroid| - the face's radius > that distance
-    cen = (tris[:, 0] + tris[:, 1] + tris[:, 2]) / 3.0
-    r2 = [np.einsum("ij,ij->i", tris[:, i] - cen, tris[:, i] - cen) for i in range(3)]
-    rad = np.sqrt(np.maximum(np.maximum(r2[0], r2[1]), r2[2]))
-    lb = np.sqrt(np.einsum("ij,ij->i", pq - cen, pq - cen)) - rad
+    # the closest point; lower bounds of the distance to a face: |point -
+    # centroid| - the face's radius, and the distance to the face's plane (on
+    # coordinate rows, contiguous)
+    t = np.ascontiguousarray(tris.reshape(len(tris), 9).T)   # (9, pairs)
+    pt = np.ascontiguousarray(pq.T)
+    cen = [(t[j] + t[3 + j] + t[6 + j]) / 3.0 for j in range(3)]
+    rad = None
+    for i in range(3):
+        r2 = sum((t[3 * i + j] - cen[j]) ** 2 for j in range(3))
+        rad = r2 if rad is None else np.maximum(rad, r2)
+    lb = np.sqrt(sum((pt[j] - cen[j]) ** 2 for j in range(3))) - np.sqrt(rad)
+    ab = [t[3 + j] - t[j] for j in range(3)]
+    ac = [t[6 + j] - t[j] for j in range(3)]
+    nx, ny, nz = (ab[1] * ac[2] - ab[2] * ac[1], ab[2] * ac[0] - ab[0] * ac[2],
+                  ab[0] * ac[1] - ab[1] * ac[0])
+    nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+    h = np.abs((pt[0] - t[0]) * nx + (pt[1] - t[1]) * ny + (pt[2] - t[2]) * nz)
+    np.divide(h, nn, out=h, where=nn > 0)
+    h[nn <= 0] = 0.0                                         # no plane: no bound
+    np.maximum(lb, h, out=lb)
     near_enough = np.flatnonzero(lb <= dn[q] * (1 + 1e-9) + 1e-12)
     q, cand = q[near_enough], cand[near_enough]
     tris, pq = np.take(tris, near_enough, axis=0), np.take(pq, near_enough, axis=0)
