@@ -808,10 +808,12 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     is_near = np.zeros(len(sv), bool)
     is_near[nv] = True
     # the (face, corner) entries of the faces that hold a near vertex, in face order
-    at = np.flatnonzero(np.take(is_near, sf))                 # positions in sf.ravel()
+    sflat = sf.reshape(-1)
+    at = np.concatenate([np.flatnonzero(np.take(is_near, sflat[s:s + 3 * _FACE_CHUNK])) + s
+                         for s in range(0, len(sflat), 3 * _FACE_CHUNK)])   # in sf.ravel()
     slot = np.full(len(sv), -1, np.int32 if len(sv) < 2**31 else np.int64)
     slot[nv] = np.arange(len(nv))
-    pv = np.take(slot, np.take(sf.reshape(-1), at))           # near slot of each entry
+    pv = np.take(slot, np.take(sflat, at))                    # near slot of each entry
     pf = at // 3                                              # its scan face
     o = np.argsort(pv.astype(np.uint16) if len(nv) <= 1 << 16 else pv, kind="stable")  # radix
     offset = np.r_[0, np.cumsum(np.bincount(pv, minlength=len(nv)))]
