@@ -329,18 +329,22 @@ def _adopt_outliers(rows, f, cluster, rounds=3):
     still hold a -1)."""
     ids_all = np.take(f, rows, axis=0)
     out = np.take(cluster, ids_all)
+    # on columns (1-D takes and assignments: numpy's 2-D row indexing is slow)
+    ic = [np.ascontiguousarray(ids_all[:, i]) for i in range(3)]
+    oc = [np.ascontiguousarray(out[:, i]) for i in range(3)]
     act = np.arange(len(rows))                                # rows still holding a -1
     for _ in range(rounds):
         if len(act) == 0:
             break
-        sub, ids = np.take(out, act, axis=0), np.take(ids_all, act, axis=0)
-        top = np.maximum(np.maximum(sub[:, 0], sub[:, 1]), sub[:, 2])   # the largest
+        sub = [np.take(x, act) for x in oc]
+        ids = [np.take(x, act) for x in ic]
+        top = np.maximum(np.maximum(sub[0], sub[1]), sub[2])  # the largest
         # each -1 vertex's largest ``top`` over its faces: the last of its run in
         # a sort of vertex * 2^32 + top (ids < 2^31, tops >= 0)
         pk = []
         for i in range(3):
-            m = (sub[:, i] < 0) & (top >= 0)
-            pk.append((np.compress(m, ids[:, i]).astype(np.int64) << 32) | np.compress(m, top))
+            m = (sub[i] < 0) & (top >= 0)
+            pk.append((np.compress(m, ids[i]).astype(np.int64) << 32) | np.compress(m, top))
         pk = np.concatenate(pk)
         if len(pk) == 0:
             break
@@ -348,9 +352,13 @@ def _adopt_outliers(rows, f, cluster, rounds=3):
         vid = pk >> 32
         last = np.flatnonzero(np.r_[vid[1:] != vid[:-1], True])
         cluster[vid[last]] = (pk[last] & 0xFFFFFFFF).astype(cluster.dtype)
-        sub = np.take(cluster, ids)
-        out[act] = sub
-        act = act[(sub[:, 0] < 0) | (sub[:, 1] < 0) | (sub[:, 2] < 0)]
+        for i in range(3):
+            sub[i] = np.take(cluster, ids[i])
+            oc[i][act] = sub[i]
+        act = act[(sub[0] < 0) | (sub[1] < 0) | (sub[2] < 0)]
+    out = np.empty((len(rows), 3), cluster.dtype)
+    for i in range(3):
+        out[:, i] = oc[i]
     return out
 
 
