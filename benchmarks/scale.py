@@ -29,7 +29,8 @@ scans) and the landmarks' mean distance to those the same code finds on the
 same scan at its smallest level or size run (``lm_vs_level0_mm``; the real scan has no
 truth). Then a table per code, kind of scan and level: medians over the scans
 (seconds per stage, wall and CPU totals with their ratios to the smallest
-level, "x L0"), the mean landmark error and distance to the smallest level. On
+level, "x L0"; "med cpu": the median over the scans of each scan's median CPU over
+its repeats, and its ratio), the mean landmark error and distance to the smallest level. On
 a shared machine the CPU seconds are the fairer figure; ``--repeat N`` runs N
 children per scan, in N rounds over all the scans (a load that comes and goes
 weighs on every size alike), and keeps the one with the least CPU (``cpu_runs_s``
@@ -250,9 +251,10 @@ def _size(r):
 def table(rows):
     lines = [f"{'code':9} {'scans':6} {'size':>7} {'vertices':>9} {'work':>7} " +
              " ".join(f"{s:>9}" for s in STAGES) +
-             f" {'total s':>8} {'x L0':>5} {'cpu s':>7} {'x L0':>5} {'RSS MB':>7} {'lm err':>7} {'vs L0':>6}"]
+             f" {'total s':>8} {'x L0':>5} {'cpu s':>7} {'x L0':>5} {'med cpu':>7} {'x L0':>5}"
+             f" {'RSS MB':>7} {'lm err':>7} {'vs L0':>6}"]
     for code, kind in sorted({(r["code"], r["scan"].rstrip("0123456789")) for r in rows}):
-        base = cbase = None
+        base = cbase = mbase = None
         mine = [r for r in rows if r["code"] == code and r["scan"].rstrip("0123456789") == kind]
         for level in sorted({_size(r) for r in mine}):
             rs = [r for r in mine if _size(r) == level and "error" not in r]
@@ -260,7 +262,9 @@ def table(rows):
                 continue
             med = lambda k: float(np.median([r[k] for r in rs]))      # noqa: E731
             tot, ctot = med("total_s"), med("total_cpu_s")
-            base, cbase = (tot, ctot) if base is None else (base, cbase)
+            # the median over the scans of each scan's median over its repeats
+            mtot = float(np.median([np.median(r.get("cpu_runs_s", [r["total_cpu_s"]])) for r in rs]))
+            base, cbase, mbase = (tot, ctot, mtot) if base is None else (base, cbase, mbase)
             errs = [r["lm_error_mm"] for r in rs if r["lm_error_mm"] is not None]
             vs0 = [r["lm_vs_level0_mm"] for r in rs if r.get("lm_vs_level0_mm") is not None]
             lines.append(
@@ -268,6 +272,7 @@ def table(rows):
                 " ".join(f"{np.median([r['seconds'][s] for r in rs]):>9.2f}" for s in STAGES) +
                 f" {tot:>8.2f} {(tot / base if base else float('nan')):>5.2f}"
                 f" {ctot:>7.2f} {(ctot / cbase if cbase else float('nan')):>5.2f}"
+                f" {mtot:>7.2f} {(mtot / mbase if mbase else float('nan')):>5.2f}"
                 f" {med('peak_rss_mb'):>7.0f} "
                 f"{(np.mean(errs) if errs else float('nan')):>7.3f} "
                 f"{(np.mean(vs0) if vs0 else float('nan')):>6.3f}")
