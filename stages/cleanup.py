@@ -28,6 +28,7 @@ from scipy.sparse.csgraph import connected_components
 from stages.errors import ScanError
 from stages.mesh import _cross
 from stages.params import StageParams
+from stages.workcopy import cluster_decimate
 
 VERSION = "2"   # 2: working copy above max_vertices
 
@@ -823,8 +824,6 @@ def _cleanup_working_copy(v, f, params):
     """Cleanup of a mesh above the vertex budget: its clustered working copy
     (``stages.workcopy.cluster_decimate``) cleaned in full, the ids mapped back
     to the input's vertices."""
-    from stages.workcopy import cluster_decimate
-
     wc = cluster_decimate(v, f, params.working_vertices, used=_referenced(f, len(v)))
     res = cleanup(wc.vertices, wc.faces, replace(params, max_vertices=0))
     clean_of_work = np.full(len(wc.vertices), -1, np.int64)
