@@ -206,7 +206,7 @@ def _inlier_cells(count, cells, lut, dims, typical_min=_TYPICAL_MIN, alone=True)
     return out
 
 
-def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac):
+def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac, out=None):
     """Each clustered vertex's nearest representative among its own cell's and the
     six face-neighbour cells' representatives: labels (n,) int32, -1 for the
     vertices of outlier cells.
@@ -214,7 +214,9 @@ def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac):
     ``frac`` (3, n) float32 is each vertex's position in its cell (cell units),
     ``cell`` (n,) its cell (an index into ``cells``, the occupied cells' keys),
     ``label`` (k,) the working vertex of each cell (-1: an outlier's), ``rep_frac``
-    (3, k') each representative's position in its own cell.
+    (3, k') each representative's position in its own cell; ``out`` (n,) int32, if
+    given, receives the labels (it may be ``cell``'s own int32 buffer: ``cell`` is
+    read as an intp copy first).
 
     The clusters become (nearly) the Voronoi regions of the representatives on
     the surface, whose borders are bisectors of neighbouring representatives,
@@ -255,7 +257,7 @@ def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac):
     repc = [r[lz] for r in rep]                      # each cell's representative
     cell = np.asarray(cell).astype(np.intp, copy=False)
     n = len(cell)
-    own = np.empty(n, np.int32)
+    own = np.empty(n, np.int32) if out is None else out      # (n,) int32, may be overwritten
     one = np.float32(1)
     # in chunks of ``_VORONOI_CHUNK`` vertices (each vertex's answer is its own: the
     # same labels; no (n,) temporaries)
@@ -656,27 +658,43 @@ def cluster_decimate(vertices, faces, max_vertices, used=None):
             h = h_ok
             continue
         h *= max(np.sqrt(k_in / (0.97 * max_vertices)), 1.02)
+    # each vertex's cell as intp (numpy converts other index types on every take),
+    # in the keys' buffer; the int32 labels' buffer then takes the Voronoi labels
+    # (fresh memory is slow to fault in: no new (n,) arrays)
+    if key.dtype == np.intp:
+        np.copyto(key, group)
+        cell = key
+    else:
+        cell = group.astype(np.intp)
     del key
     # representative: the vertex nearest its cell's centre (ties: the lowest index)
-    c = frac[0] - np.float32(0.5)
-    d2 = c * c
-    for axis in (1, 2):
-        np.subtract(frac[axis], np.float32(0.5), out=c)
-        c *= c
-        d2 += c
+    n = len(vu)
+    d2 = np.empty(n, np.float32)
+    c = np.empty(min(n, _CHUNK), np.float32)
+    for s in range(0, n, _CHUNK):
+        e = min(s + _CHUNK, n)
+        dd, cc, fa = d2[s:e], c[:e - s], frac[:, s:e]
+        np.subtract(fa[0], np.float32(0.5), out=dd)
+        dd *= dd
+        for axis in (1, 2):
+            np.subtract(fa[axis], np.float32(0.5), out=cc)
+            cc *= cc
+            dd += cc
     del c
     best = np.full(k, np.inf, np.float32)
-    np.minimum.at(best, group, d2)
-    cand = np.flatnonzero(d2 == np.take(best, group))
+    np.minimum.at(best, cell, d2)
+    cand = np.flatnonzero(d2 == np.take(best, cell))
+    del d2
     first = np.full(k, len(vu), np.int64)
-    np.minimum.at(first, group[cand], cand)
+    np.minimum.at(first, cell[cand], cand)
     label = np.arange(k, dtype=np.int32)
     if inlier is not None:                            # outlier cells: not clustered
         label = np.full(k, -1, np.int32)
         label[inlier] = np.arange(k_in, dtype=np.int32)
         first = first[inlier]
-    group = _voronoi_labels(frac, group, dims, cells, lut, label, frac[:, first])
-    del frac, lut
+    group = _voronoi_labels(frac, cell, dims, cells, lut, label, np.take(frac, first, axis=1),
+                            out=group if group.dtype == np.int32 else None)
+    del frac, lut, cell
     rep = first if all_used else uid[first]           # scan vertex per working vertex
     if all_used:
         cluster = group
