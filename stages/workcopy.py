@@ -837,14 +837,13 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     sflat = sf.reshape(-1)
     at = np.concatenate([np.flatnonzero(np.take(is_near, sflat[s:s + 3 * _FACE_CHUNK])) + s
                          for s in range(0, len(sflat), 3 * _FACE_CHUNK)])   # in sf.ravel()
-    slot = np.full(len(sv), -1, np.int32 if len(sv) < 2**31 else np.int64)
-    slot[nv] = np.arange(len(nv))
-    pv = np.take(slot, np.take(sflat, at))                    # near slot of each entry
+    # each entry's slot among the near vertices (nv sorted; no (n,) table)
+    pv = np.searchsorted(nv, np.take(sflat, at))
     pf = at // 3                                              # its scan face
     o = np.argsort(pv.astype(np.uint16) if len(nv) <= 1 << 16 else pv, kind="stable")  # radix
     offset = np.r_[0, np.cumsum(np.bincount(pv, minlength=len(nv)))]
     face_of = pf[o]                                           # CSR: near slot -> scan faces
-    ns = slot[near].ravel()
+    ns = np.searchsorted(nv, near.ravel())
     cnt = offset[ns + 1] - offset[ns]
     q = np.repeat(np.repeat(np.arange(len(rows)), kk), cnt)
     before = np.cumsum(cnt) - cnt
