@@ -705,8 +705,11 @@ def _bad_faces(f, n):
 
 def _referenced(f, n):
     """Vertices (n,) bool used by a face of ``f`` (m, 3); ScanError ``bad_faces``
-    for an index outside [0, n) (one pass: ``np.bincount`` rejects a negative
-    index and grows past n for a larger one)."""
+    for an index outside [0, n) (``np.bincount`` rejects a negative index; the
+    maximum is checked first, else a corrupt index of 2**40 would ask bincount
+    for terabytes)."""
+    if len(f) and f.max() >= n:
+        _bad_faces(f, n)
     try:
         count = np.bincount(f.reshape(-1), minlength=n)
     except ValueError:                              # a negative index

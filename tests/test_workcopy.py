@@ -12,6 +12,7 @@ from data_synth import make_scan
 from helpers import build_working_copy_store
 from data_synth.defects import FRAGMENT
 from stages import cleanup as C
+from stages.errors import ScanError
 from stages import workcopy as WC
 
 
@@ -329,3 +330,19 @@ def test_dense_scan_kept_for_its_resample_is_read_again_when_changed(tmp_path, m
     write_ply(small, v[:1200], f[(f < 1200).all(1)])
     s1, _ = B._read_scan(ctx, small)
     assert s1.flags.writeable and (small, "mm") not in B._DENSE
+
+
+def test_bad_face_indices_of_a_mesh_above_the_budget_are_named():
+    """The working-copy path checks face indices in its own pass: a negative index and
+    a corrupt huge one (2**40: not a terabyte bincount) are ``bad_faces``."""
+    g = np.arange(60)
+    v = np.c_[np.repeat(g, 60), np.tile(g, 60), np.zeros(3600)].astype(float)
+    i = (np.arange(59)[:, None] * 60 + np.arange(59)[None]).ravel()
+    f = np.r_[np.c_[i, i + 1, i + 61], np.c_[i, i + 61, i + 60]]
+    p = C.CleanupParams(max_vertices=2000, working_vertices=1500)
+    for bad in (-1, 2 ** 40, len(v)):
+        ff = f.copy()
+        ff[7, 2] = bad
+        with pytest.raises(ScanError) as ei:
+            C.cleanup(v, ff, p)
+        assert ei.value.reason == "bad_faces" and str(bad) in ei.value.message
