@@ -400,31 +400,34 @@ def _unique_first(keys):
     """``np.unique(keys, return_index=True, return_counts=True)`` of int keys (n,):
     the sorted distinct keys, each one's first position and its count (a stable
     sort: the first of each run is the smallest position)."""
-    keys = np.asarray(keys)
-    if len(keys) == 0:
-        e = np.zeros(0, np.intp)
-        return keys[:0], e, e
-    o, ks = _stable_order(keys)
-    start = _runs(ks)
-    return ks[start].astype(keys.dtype, copy=False), o[start], np.diff(np.r_[start, len(keys)])
+    return _unique_sorted(keys, inverse=False)
 
 
 def _unique_inverse(keys):
     """``np.unique(keys, return_inverse=True, return_counts=True)`` of int keys
     (n,): sorted distinct keys (g,), each key's index among them (n,) intp, counts
     (g,) (numpy's own sorts with a stable argsort; the packed sort is cheaper)."""
+    return _unique_sorted(keys, inverse=True)
+
+
+def _unique_sorted(keys, inverse):
+    """Distinct int keys (g,), then each one's first position (g,) or, ``inverse``,
+    each key's index among them (n,), then counts (g,), from one stable sort."""
     keys = np.asarray(keys)
     if len(keys) == 0:
         e = np.zeros(0, np.intp)
         return keys[:0], e, e
     o, ks = _stable_order(keys)
     start = _runs(ks)
-    run = np.zeros(len(keys), np.intp)
-    run[start[1:]] = 1
-    np.cumsum(run, out=run)
-    inv = np.empty(len(keys), np.intp)
-    inv[o] = run
-    return ks[start].astype(keys.dtype, copy=False), inv, np.diff(np.r_[start, len(keys)])
+    if inverse:
+        run = np.zeros(len(keys), np.intp)
+        run[start[1:]] = 1
+        np.cumsum(run, out=run)
+        second = np.empty(len(keys), np.intp)
+        second[o] = run
+    else:
+        second = o[start]
+    return ks[start].astype(keys.dtype, copy=False), second, np.diff(np.r_[start, len(keys)])
 
 
 def _group_best(keys, score):
