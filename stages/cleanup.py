@@ -705,18 +705,14 @@ def _bad_faces(f, n):
 
 def _referenced(f, n):
     """Vertices (n,) bool used by a face of ``f`` (m, 3); ScanError ``bad_faces``
-    for an index outside [0, n) (``np.bincount`` rejects a negative index; the
-    maximum is checked first, else a corrupt index of 2**40 would ask bincount
-    for terabytes)."""
+    for an index outside [0, n): the maximum checked first (a corrupt index of
+    2**40 would ask ``np.bincount`` for terabytes), a negative one by bincount."""
     if len(f) and f.max() >= n:
         _bad_faces(f, n)
     try:
-        count = np.bincount(f.reshape(-1), minlength=n)
+        return np.bincount(f.reshape(-1), minlength=n) > 0
     except ValueError:                              # a negative index
         _bad_faces(f, n)
-    if len(count) > n:
-        _bad_faces(f, n)
-    return count > 0
 
 
 # ---------------------------------------------------------------- the stage
