@@ -705,14 +705,20 @@ def _bad_faces(f, n):
 
 def _referenced(f, n):
     """Vertices (n,) bool used by a face of ``f`` (m, 3); ScanError ``bad_faces``
-    for an index outside [0, n): the maximum checked first (a corrupt index of
-    2**40 would ask ``np.bincount`` for terabytes), a negative one by bincount."""
-    if len(f) and f.max() >= n:
+    for an index outside [0, n): a negative one by the minimum (numpy would wrap
+    it), one >= n by the scatter's own bounds check (no table of the largest
+    index: a corrupt 2**40 allocates nothing). The scatter is cheaper than a
+    ``np.bincount`` of the same indices (~30 vs ~45 ms on 3M faces)."""
+    used = np.zeros(n, bool)
+    if len(f) == 0:
+        return used
+    if f.min() < 0:
         _bad_faces(f, n)
     try:
-        return np.bincount(f.reshape(-1), minlength=n) > 0
-    except ValueError:                              # a negative index
+        used[f.reshape(-1)] = True
+    except IndexError:                              # an index >= n
         _bad_faces(f, n)
+    return used
 
 
 # ---------------------------------------------------------------- the stage
