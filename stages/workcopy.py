@@ -879,7 +879,19 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     np.divide(h, nn, out=h, where=nn > 0)
     h[nn <= 0] = 0.0                                         # no plane: no bound
     np.maximum(lb, h, out=lb)
-    near_enough = np.flatnonzero(lb <= dn[q] * (1 + 1e-9) + 1e-12)
+    # a tighter upper bound than the nearest vertex's distance: the distance to
+    # each point's candidate face of the smallest lower bound (computed first, on
+    # one face per point); a face whose lower bound exceeds it cannot hold the
+    # closest point either (nor tie with it): the same result, ~half the pairs
+    start = _runs(q)                                          # q ascending
+    lbmin = np.minimum.reduceat(lb, start)
+    at_min = np.flatnonzero(lb == np.repeat(lbmin, np.diff(np.r_[start, len(q)])))
+    pick = at_min[_runs(q[at_min])]                          # the first such face per point
+    cp1 = closest_point(np.take(tris, pick, axis=0), np.take(pq, pick, axis=0))
+    d1 = cp1 - np.take(pq, pick, axis=0)
+    thr = dn.copy()
+    np.minimum.at(thr, q[pick], np.sqrt(np.einsum("ij,ij->i", d1, d1)))
+    near_enough = np.flatnonzero(lb <= thr[q] * (1 + 1e-9) + 1e-12)
     q, cand = q[near_enough], cand[near_enough]
     tris, pq = np.take(tris, near_enough, axis=0), np.take(pq, near_enough, axis=0)
     cp = closest_point(tris, pq)
