@@ -302,11 +302,14 @@ def save_npz(path, arrays):
 
 
 def _write_one(args):
-    out, profile, seed, index = args
+    out, profile, seed, index, points = args
     sid = scan_id(profile, seed, index)
-    s = make_scan(scan_seed(seed, index), profile)
+    spec = _profile(profile) if points is None else replace(_profile(profile),
+                                                           target_points=int(points))
+    s = make_scan(scan_seed(seed, index), spec)
+    extra = "" if points is None else f" target_points={int(points)}"
     write_ply(os.path.join(out, "scans", f"{sid}.ply"), s.vertices, s.faces,
-              comment=f"mfm data_synth {sid} profile={profile} units=mm")
+              comment=f"mfm data_synth {sid} profile={profile}{extra} units=mm")
     save_npz(os.path.join(out, "truth", f"{sid}.npz"),
              {k: v for k, v in s.truth.items() if k not in SHARED_TRUTH})
     return dict(scan_id=sid, file=f"scans/{sid}.ply", truth=f"truth/{sid}.npz",
@@ -314,7 +317,8 @@ def _write_one(args):
                 n_vertices=s.meta["n_vertices"], n_faces=s.meta["n_faces"])
 
 
-def write_database(out, n, seed=0, profile="realistic", progress=True, workers=1):
+def write_database(out, n, seed=0, profile="realistic", progress=True, workers=1,
+                   points=None):
     """Write ``n`` synthetic scans with their truth and a manifest.
 
     Writes ``OUT/scans/<scan_id>.ply`` (binary PLY, mm), ``OUT/truth/<scan_id>.npz``
@@ -332,6 +336,12 @@ def write_database(out, n, seed=0, profile="realistic", progress=True, workers=1
         Show a progress bar on stderr.
     workers : int
         Processes; 1 = in this process.
+    points : int, optional
+        Ray hits wanted per scan before its defects (the profile's
+        ``target_points`` replaced; ~35,000 by default). 1,560,000 gives
+        natively dense scans of ~1.5 M vertices, like photogrammetry's.
+        The same (seed, index) gives the same face and pose at any density (its
+        defects are drawn anew).
 
     Returns
     -------
@@ -352,7 +362,10 @@ def write_database(out, n, seed=0, profile="realistic", progress=True, workers=1
     out = os.fspath(out)
     for sub in ("scans", "truth"):
         os.makedirs(os.path.join(out, sub), exist_ok=True)
-    jobs = [(out, profile, int(seed), i) for i in range(int(n))]
+    if points is not None and (isinstance(points, bool) or not isinstance(points, (int, np.integer))
+                               or not 100 <= points <= 20_000_000):
+        raise ValueError(f"points must be an integer in [100, 20000000], got {points!r}")
+    jobs = [(out, profile, int(seed), i, points) for i in range(int(n))]
     tty = bool(getattr(sys.stderr, "isatty", lambda: False)())
     bar = tqdm(total=len(jobs), desc=f"synth {profile}", unit="scan", file=sys.stderr,
                disable=not progress, dynamic_ncols=tty, mininterval=0.1 if tty else 5.0)

@@ -1,4 +1,5 @@
 """``mfm synth``: write a synthetic scan database with exact ground truth."""
+import dataclasses
 import os
 import time
 
@@ -35,13 +36,19 @@ def _check_out(out):
                    "up to 30% of the face missing, heavy spikes) | defect profiles, realistic "
                    "plus: partial (20-30% of the face kept), half, lower, upper (one side, mouth "
                    "and chin, or eyes and forehead missing), corrupt (80% of the face wrong).")
+@click.option("--points", type=int, default=None,
+              help="Ray hits per scan before its defects (default: the profile's, ~35,000). "
+                   "1560000 makes natively dense scans of ~1.5 M vertices, like "
+                   "photogrammetry's (about 30 s and 1.4 GB each), to try the build's "
+                   "working copy on (scans above 50,000 vertices register on a decimated "
+                   "copy).")
 @click.option("--preview", "preview", type=click.Path(dir_okay=False), default=None,
               help="Also write a PNG of the first few scans with their true landmarks.")
 @click.option("--workers", type=int, default=1, show_default=True,
               help="Processes to use (1 = this process).")
 @click.option("--progress/--no-progress", default=True, show_default=True,
               help="Show a progress bar on stderr.")
-def command(out, n, seed, profile, preview, workers, progress):
+def command(out, n, seed, profile, points, preview, workers, progress):
     """Write a synthetic scan database to OUT: OUT/scans/<id>.ply (binary PLY, mm),
     OUT/truth/<id>.npz (true reference vertices, landmarks, coverage, identity,
     expression, pose, defects) and OUT/manifest.csv.
@@ -56,6 +63,8 @@ def command(out, n, seed, profile, preview, workers, progress):
         raise InputError(f"--n must be at least 1, got {n}")
     if seed < 0:
         raise InputError(f"--seed must be >= 0, got {seed}")
+    if points is not None and not 100 <= points <= 20_000_000:
+        raise InputError(f"--points must be in [100, 20000000], got {points}")
     if workers < 1:
         raise InputError(f"--workers must be at least 1, got {workers}")
     if preview:
@@ -65,13 +74,15 @@ def command(out, n, seed, profile, preview, workers, progress):
     _check_out(out)
     t0 = time.perf_counter()
     manifest = data_synth.write_database(out, n, seed=seed, profile=profile,
-                                         progress=progress, workers=workers)
+                                         progress=progress, workers=workers, points=points)
     dt = time.perf_counter() - t0
     click.echo(f"wrote {len(manifest)} {profile} scans to {out} "
                f"({manifest.n_vertices.mean():.0f} points/scan, {dt:.1f} s); "
                f"manifest: {os.path.join(out, 'manifest.csv')}")
     if preview:
-        scans = [data_synth.make_scan(int(s), profile) for s in manifest.seed[:6]]
+        spec = data_synth.PROFILES[profile] if points is None else dataclasses.replace(
+            data_synth.PROFILES[profile], target_points=points)
+        scans = [data_synth.make_scan(int(s), spec) for s in manifest.seed[:6]]
         data_synth.render_preview(scans, preview, titles=[
             f"{sid}  {sc.meta['n_vertices']} pts" for sid, sc in zip(manifest.scan_id, scans)])
         click.echo(f"preview: {preview}")

@@ -227,7 +227,7 @@ def run_mfm(*args):
                           timeout=120)
 
 
-@pytest.mark.parametrize("case", ["n0", "profile", "unwritable", "file", "seed"])
+@pytest.mark.parametrize("case", ["n0", "profile", "unwritable", "file", "seed", "points"])
 def test_cli_bad_input_one_line_exit_2(tmp_path, capsys, case):
     from pipeline.cli import main
 
@@ -236,7 +236,8 @@ def test_cli_bad_input_one_line_exit_2(tmp_path, capsys, case):
             "profile": [tmp_path / "db", "--profile", "noisy"],
             "unwritable": [tmp_path / "afile" / "db", "--n", "1"],
             "file": [tmp_path / "afile", "--n", "1"],
-            "seed": [tmp_path / "db", "--seed", "-4"]}[case]
+            "seed": [tmp_path / "db", "--seed", "-4"],
+            "points": [tmp_path / "db", "--points", "10"]}[case]
     with pytest.raises(SystemExit) as exc:
         main(["synth", *map(str, args)])
     assert exc.value.code == 2
@@ -365,3 +366,18 @@ def test_data_synth_does_not_import_pipeline():
             "print(sorted(m for m in sys.modules if m.split('.')[0] == 'pipeline'))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr
+
+
+def test_points_makes_denser_scans_of_the_same_face(tmp_path):
+    """``points`` (``mfm synth --points``): ~that many ray hits, the same face and pose
+    as the default density; out-of-range values are refused."""
+    dense = ds.write_database(tmp_path / "d", 1, seed=4, progress=False, points=90_000)
+    base = ds.make_scan(int(dense.seed[0]), "realistic")
+    n = int(dense.n_vertices[0])
+    assert 60_000 < n < 95_000 and n > 2 * len(base.vertices)
+    tr = np.load(tmp_path / "d" / dense.truth[0])
+    for key in ("identity", "pose", "reference_vertices"):
+        np.testing.assert_array_equal(tr[key], base.truth[key])
+    assert b"target_points=90000" in (tmp_path / "d" / dense.file[0]).read_bytes()[:400]
+    with pytest.raises(ValueError, match="points"):
+        ds.write_database(tmp_path / "e", 1, points=50)
