@@ -834,7 +834,7 @@ def _cleanup_working_copy(v, f, params):
     clean_of_work = np.full(len(wc.vertices), -1, np.int64)
     clean_of_work[res.kept_vertex_ids] = np.arange(len(res.kept_vertex_ids))
     # cluster -1 (no working vertex) takes the appended -1
-    scan_to_work = np.take(np.r_[clean_of_work, -1], wc.cluster)
+    scan_to_work = np.take(np.r_[clean_of_work, -1], wc.cluster, mode="wrap")   # (-1: the last)
     return replace(res, kept_vertex_ids=wc.vertex_ids[res.kept_vertex_ids],
                    scan_to_work=scan_to_work,
                    working_copy=dict(n_vertices=int(len(v)), n_faces=int(len(f)),

@@ -69,6 +69,11 @@ _HOLE_EDGES = 6            # boundary loops of at most this many edges are close
 _FACE_CHUNK = 1 << 18      # faces renamed per chunk
 _CHUNK = 1 << 15           # points per chunk of a chain of element-wise passes (in cache)
 _VORONOI_CHUNK = 1 << 16   # vertices per chunk of the Voronoi relabel
+# Gathers of valid indices use ``np.take(..., mode="wrap")`` (or "clip"): the same
+# values as the default, whose bounds check makes a gather ~1.8x slower (numpy 2.4:
+# ~4.6 vs ~2.5 ns per element); "wrap" also maps -1 to the last entry, as indexing
+# does. Indices computed here are valid by construction; the scan's own face indices
+# are checked by the cleanup before they get here.
 
 
 def _bounds(points):
@@ -132,7 +137,7 @@ def _label(key, n_cells, table=False):
         cells = np.flatnonzero(occupied)
         lut = np.full(n_cells, -1, np.int32) if table else np.empty(n_cells, np.int32)
         lut[cells] = np.arange(len(cells), dtype=np.int32)
-        return (np.take(lut, key), len(cells)) + ((cells, lut) if table else ())
+        return (np.take(lut, key, mode="wrap"), len(cells)) + ((cells, lut) if table else ())
     cells, label = np.unique(key, return_inverse=True)
     return (label.ravel().astype(np.int32), len(cells)) + ((cells, None) if table else ())
 
@@ -172,7 +177,7 @@ def _neighbour_max(count, cells, lut, dims, rows=None):
                     for c in (-1, 0, 1) if a or b or c], np.int64)
     q = mine[None, :] + off[:, None]                          # (26, r): all at once
     if lut is not None:
-        lab = np.take(lut, np.clip(q, 0, len(lut) - 1))
+        lab = np.take(lut, q, mode="clip")
     else:
         i = np.minimum(np.searchsorted(cells, q), k - 1)
         lab = np.where(np.take(cells, i) == q, i, -1)
@@ -241,7 +246,7 @@ def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac, out=None):
         for j, sign in enumerate((-1, 1)):
             q = cells + sign * stride
             if lut is not None:
-                lab = lut[np.clip(q, 0, len(lut) - 1)]
+                lab = np.take(lut, q, mode="clip")
             else:
                 i = np.minimum(np.searchsorted(cells, q), k - 1)
                 lab = np.where(cells[i] == q, i, -1)
@@ -266,7 +271,7 @@ def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac, out=None):
         e = min(s + _VORONOI_CHUNK, n)
         c, fa, tt = cell[s:e], frac[:, s:e], t[:e - s]
         # squared distance to the own representative (outliers' rows: ignored)
-        best = np.take(repc[0], c)
+        best = np.take(repc[0], c, mode="wrap")
         np.subtract(fa[0], best, out=best)
         best *= best
         for axis in (1, 2):
@@ -290,33 +295,33 @@ def _voronoi_labels(frac, cell, dims, cells, lut, label, rep_frac, out=None):
         np.take(label, c, out=o, mode="clip")
         if len(rows) == 0:
             continue
-        fr = [np.take(fa[a], rows) for a in range(3)]
-        rc = np.take(c, rows)
-        lab_best = np.take(o, rows)
-        best = np.take(best, rows)
+        fr = [np.take(fa[a], rows, mode="wrap") for a in range(3)]
+        rc = np.take(c, rows, mode="wrap")
+        lab_best = np.take(o, rows, mode="wrap")
+        best = np.take(best, rows, mode="wrap")
         for axis in range(3):
             for j, sign in enumerate((-1, 1)):
                 # a lower bound of the distance to the neighbour's representative
                 # (a gap of inf, no neighbour, is never below)
-                gap = np.take(depth[2 * axis + j], rc)
+                gap = np.take(depth[2 * axis + j], rc, mode="wrap")
                 gap += fr[axis] if sign < 0 else one - fr[axis]
                 gap *= gap
                 sel = np.flatnonzero(gap < best)
                 if len(sel) == 0:
                     continue
-                lab = np.take(nb[2 * axis + j], np.take(rc, sel))
+                lab = np.take(nb[2 * axis + j], np.take(rc, sel, mode="wrap"), mode="wrap")
                 d = None
                 for a in range(3):
-                    x = np.take(fr[a], sel)
-                    x -= np.take(rep[a], lab)
+                    x = np.take(fr[a], sel, mode="wrap")
+                    x -= np.take(rep[a], lab, mode="wrap")
                     if a == axis:
                         x -= np.float32(sign)                # the neighbour cell's offset
                     x *= x
                     d = x if d is None else d + x
-                better = d < np.take(best, sel)
-                sel = sel[better]
-                best[sel] = d[better]
-                lab_best[sel] = lab[better]
+                better = d < np.take(best, sel, mode="wrap")
+                sel = np.compress(better, sel)
+                best[sel] = np.compress(better, d)
+                lab_best[sel] = np.compress(better, lab)
         o[rows] = lab_best
     return own
 
@@ -686,7 +691,7 @@ def cluster_decimate(vertices, faces, max_vertices, used=None):
     del c
     best = np.full(k, np.inf, np.float32)
     np.minimum.at(best, cell, d2)
-    cand = np.flatnonzero(d2 == np.take(best, cell))
+    cand = np.flatnonzero(d2 == np.take(best, cell, mode="wrap"))
     del d2
     first = np.full(k, len(vu), np.int64)
     np.minimum.at(first, cell[cand], cand)
@@ -746,7 +751,7 @@ def cluster_decimate(vertices, faces, max_vertices, used=None):
     remap = np.r_[np.where(used_w[:-1], remap, -1), -1]
     return WorkingCopy(vertices=np.compress(used_w[:-1], w, axis=0), faces=np.take(remap, fc),
                        vertex_ids=rep[used_w[:-1]],
-                       cluster=np.take(remap, cluster), cell_mm=float(h))
+                       cluster=np.take(remap, cluster, mode="wrap"), cell_mm=float(h))
 
 
 @dataclass(frozen=True, eq=False)
@@ -799,6 +804,7 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     scan_vertices : (n, 3) float
         The full-resolution scan, mm (as read).
     scan_faces : (m, 3) int
+        Indices in [0, n) (as the cleanup checked them; not checked again).
     scan_to_work : (n,) int
         Working (cleaned) vertex standing for each scan vertex, -1 if removed.
     tolerance_mm : float
@@ -824,7 +830,7 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     n_work = int(max(wf.max(), s2w.max())) + 1
     mark = np.zeros(n_work + 1, bool)                         # [-1] stays False
     mark[wf[np.asarray(work_triangle)[rows]].ravel()] = True
-    cv = np.flatnonzero(np.take(mark, s2w))                # scan vertices of the hit triangles' cells
+    cv = np.flatnonzero(np.take(mark, s2w, mode="wrap"))   # scan vertices of the hit triangles' cells
     if len(cv) == 0:
         return OntoScan(out_p, tri, bary, on, dist)
     kk = min(k, len(cv))
@@ -838,10 +844,10 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     is_near[nv] = True
     # the (face, corner) entries of the faces that hold a near vertex, in face order
     sflat = sf.reshape(-1)
-    at = np.concatenate([np.flatnonzero(np.take(is_near, sflat[s:s + 3 * _FACE_CHUNK])) + s
+    at = np.concatenate([np.flatnonzero(np.take(is_near, sflat[s:s + 3 * _FACE_CHUNK], mode="wrap")) + s
                          for s in range(0, len(sflat), 3 * _FACE_CHUNK)])   # in sf.ravel()
     # each entry's slot among the near vertices (nv sorted; no (n,) table)
-    pv = np.searchsorted(nv, np.take(sflat, at))
+    pv = np.searchsorted(nv, np.take(sflat, at, mode="wrap"))
     pf = at // 3                                              # its scan face
     o = np.argsort(pv.astype(np.uint16) if len(nv) <= 1 << 16 else pv, kind="stable")  # radix
     offset = np.r_[0, np.cumsum(np.bincount(pv, minlength=len(nv)))]
