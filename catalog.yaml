@@ -108,6 +108,7 @@ stages:
     doubt_score: 0.3         # first fit doubted below this two-sided score: every start ranked,
                              # wide_restarts more fitted, the best two-sided fit kept
     wide_restarts: 4
+    same_start_mm: 2.0       # of those, a start within this of one already fitted is skipped
     blend_sigma: 10.0
     patch_metric: "geodesic"
     jaw_base: "rigid"

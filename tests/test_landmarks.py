@@ -350,3 +350,31 @@ def test_doubted_first_fit_sends_the_next_hypotheses_through(ref):
     truth = sc.truth["landmarks"]
     r = find_landmarks(cl.vertices, cl.faces, ref)
     assert np.median(np.linalg.norm(r.landmarks - truth, axis=1)[17:]) < 3.0
+
+
+def test_wide_search_skips_starts_that_repeat_a_fitted_one():
+    """``distinct_starts``: a candidate whose pose moves the sample points < tol_mm
+    (mean) from a start already fitted on the same target repeats that fit and is
+    dropped; one farther off, on the other target, or with tol 0 is kept."""
+    from stages.landmarks._global import distinct_starts
+
+    pts = np.random.default_rng(0).uniform(-60, 60, (200, 3))
+    a, b = object(), object()                       # two targets (normal orientations)
+
+    def pose(shift_mm=0.0, deg=0.0):
+        T = np.eye(4)
+        T[:3, :3] = icp.rotation_from_vector(np.array([0.0, 0.0, np.deg2rad(deg)]))
+        T[:3, 3] = [shift_mm, 0.0, 0.0]
+        return T
+
+    fitted = [(0.3, pose(), a)]
+    cands = [(0.29, pose(1.0), a),          # 1 mm off: the same hypothesis
+             (0.28, pose(0.0, 10.0), a),    # turned 10 degrees: a new one
+             (0.27, pose(0.5, 10.2), a),    # repeats the one just kept
+             (0.26, pose(1.0), b),          # the other target: new
+             (0.25, pose(5.0), a)]          # 5 mm off: new
+    kept = distinct_starts(cands, fitted, pts, 2.0)
+    assert [c[0] for c in kept] == [0.28, 0.26, 0.25]
+    assert len(distinct_starts(cands, fitted, pts, 0.0)) == len(cands)
+    with pytest.raises(ValueError, match="same_start_mm"):
+        LandmarkParams(same_start_mm=-1.0)

@@ -10,7 +10,8 @@ The reference (with landmarks p_1..p_68) is moved onto the cleaned scan by
    implausible fit sends the next-ranked starts through (:mod:`._global`,
    ``max_restarts``); when none is plausible, or the first plausible one explains
    the scan poorly (two-sided score below ``doubt_score``), every start is ranked
-   and ``wide_restarts`` more are fitted, keeping the best two-sided fit;
+   and ``wide_restarts`` more are fitted (those that repeat a start already fitted,
+   within ``same_start_mm``, skipped), keeping the best two-sided fit;
 3. a **local affine** ICP ``T_a,i`` per landmark patch, each blended with its
    neighbours' by patch support (:mod:`._local`).
 
@@ -31,7 +32,7 @@ from ._start import best_per_group, rank_starts, scan_frame, scan_side_test, sta
 
 __all__ = ["find_landmarks", "LandmarkParams", "LandmarkResult", "VERSION", "STAGE"]
 
-VERSION = "10"
+VERSION = "11"   # 11: the wide search skips starts that repeat a fitted one (same_start_mm)
 
 
 def find_landmarks(vertices, faces, reference, params=LandmarkParams()):

@@ -110,13 +110,39 @@ def doubtful(fits, errors, p):
 def wide_search(starts, order, ranked, fits, errors, rv, rn, S, p, scan_side):
     """The first answer is doubted: refine and rank every start of the start search
     not ranked yet, and fit the ``wide_restarts`` best of those and of the ranked
-    starts not tried yet. Returns all fits and errors so far."""
+    starts not tried yet, except the starts that repeat a start already fitted
+    (:func:`distinct_starts`). Returns all fits and errors so far."""
     tried = len(fits) + len(errors)
     rest = [i for i in np.flatnonzero(starts.scores >= 0) if i not in set(order)]
     more = ranked[tried:] + (rank_starts(starts, rest, rv, rn, S, p, scan_side) if rest else [])
     more.sort(key=lambda t: -t[0])
-    f2, e2 = fit_starts(more[:p.wide_restarts], rv, rn, S, p, scan_side, first_only=False)
+    picks = distinct_starts(more[:p.wide_restarts], ranked[:tried], rv[S["gsel"]],
+                            p.same_start_mm)
+    f2, e2 = fit_starts(picks, rv, rn, S, p, scan_side, first_only=False)
     return fits + f2, errors + e2
+
+
+def distinct_starts(candidates, fitted, points, tol_mm):
+    """The ``candidates`` [(rank, T (4, 4), target)] that start a new hypothesis, in
+    order: a candidate on the same target (normal orientation) as a start already
+    fitted (``fitted``, or an earlier candidate kept) whose pose moves ``points``
+    (k, 3) (the reference's global sample, mm) by less than ``tol_mm`` on average
+    from it starts the same deterministic ICP from almost the same place, so it
+    would only repeat that fit (its basin) at the full cost of a fit.
+    ``tol_mm`` <= 0 keeps every candidate."""
+    if tol_mm <= 0:
+        return list(candidates)
+    pts = np.asarray(points, float)
+    seen = [(icp.apply_transform(T, pts), tg) for _, T, tg in fitted]
+    keep = []
+    for cand in candidates:
+        x = icp.apply_transform(cand[1], pts)
+        if any(tg is cand[2] and np.linalg.norm(x - y, axis=1).mean() < tol_mm
+               for y, tg in seen):
+            continue
+        keep.append(cand)
+        seen.append((x, cand[2]))
+    return keep
 
 
 def choose_fit(fits, errors, p, wide):

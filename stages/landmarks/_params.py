@@ -226,6 +226,10 @@ class LandmarkParams(StageParams):
         Number of further starts fitted when the first answer is doubted, or when
         every start failed implausibly (none with a ``too_little_data`` verdict);
         0 = off.
+    same_start_mm : float
+        Of those, a start whose refined pose lies within this mean distance (over
+        the reference's global sample, mm) of a start already fitted on the same
+        target is not fitted again: it repeats that fit (0 = fit every one).
     blend_sigma : float
         Width of the Gaussian (in reference distance between landmarks) with which
         each landmark's local affine is averaged with its neighbours', weighted by
@@ -319,6 +323,7 @@ class LandmarkParams(StageParams):
     restart_best: bool = False
     doubt_score: float = 0.3
     wide_restarts: int = 4
+    same_start_mm: float = 2.0
     blend_sigma: float = 10.0
     patch_metric: str = "geodesic"
     jaw_base: str = "rigid"
@@ -382,6 +387,8 @@ class LandmarkParams(StageParams):
                 or self.wide_restarts < 0:
             raise ValueError("LandmarkParams.wide_restarts must be an integer >= 0, "
                              f"got {self.wide_restarts!r}")
+        if not (np.isfinite(self.same_start_mm) and self.same_start_mm >= 0):
+            raise ValueError(f"LandmarkParams.same_start_mm must be >= 0, got {self.same_start_mm!r}")
         for name in ("trim", "min_inlier_fraction", "inner_fraction", "min_side_fraction",
                      "doubt_score"):
             if not 0 <= getattr(self, name) <= 1:
