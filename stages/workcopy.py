@@ -105,6 +105,29 @@ def _cell_keys(points, lo, dims, h, frac=True):
     fr = np.empty((3, n), np.float32) if frac else None
     key = np.empty(n, np.int64)
     top = np.nextafter(np.float32(1), np.float32(0))
+    if float(np.prod(np.asarray(dims, np.float64))) < 2.0 ** 53:
+        # the cell indices as floats (np.floor: SIMD), the key from them in float64
+        # (integers below 2^53: exact) and cast once: the same keys and positions as
+        # the integer path below, without its two int <-> float casts per axis
+        x, fl, kf = (np.empty(min(n, _CHUNK)) for _ in range(3))
+        for s in range(0, n, _CHUNK):
+            e = min(s + _CHUNK, n)
+            xs, fs, ks = x[:e - s], fl[:e - s], kf[:e - s]
+            for axis in range(3):
+                np.subtract(points[s:e, axis], lo[axis], out=xs)
+                xs *= 1.0 / h
+                cell = fs if axis else ks                       # >= 0: floor is truncation
+                np.floor(xs, out=cell)
+                if frac:
+                    xs -= cell
+                    fr[axis, s:e] = xs
+                if axis:
+                    ks *= float(dims[axis])
+                    ks += fs
+            np.copyto(key[s:e], ks, casting="unsafe")
+            if frac:
+                np.clip(fr[:, s:e], 0.0, top, out=fr[:, s:e])
+        return key, fr
     x, i = np.empty(min(n, _CHUNK)), np.empty(min(n, _CHUNK), np.int64)
     for s in range(0, n, _CHUNK):
         e = min(s + _CHUNK, n)

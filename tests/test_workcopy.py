@@ -140,6 +140,29 @@ def test_neighbour_max_of_some_cells_equals_the_full_table():
         assert full[r] == (count[near].max() if near.any() else 0)
 
 
+def test_cell_keys_float_and_integer_paths_equal_the_plain_formula():
+    """Each point's cell key and position in its cell are the plain integer formula's
+    (key = (i * dy + j) * dz + k, position = the fractional part as float32 below 1),
+    on the float path (keys below 2**53) and on the integer path (a grid of more
+    cells), also for points on cell borders and at the box's far corner."""
+    rng = np.random.default_rng(11)
+    p = rng.uniform(-50.0, 80.0, (5000, 3))
+    p[:500] = np.round(p[:500] / 0.5) * 0.5                    # on cell borders (h = 0.5)
+    lo, hi = WC._bounds(p)
+    for h in (0.5, 1.7, float((hi - lo).max()) * 1e-6):        # the last: > 2**53 cells
+        dims = WC._dims(lo, hi, h)
+        x = (p - lo) * (1.0 / h)
+        i = x.astype(np.int64)
+        want_key = (i[:, 0] * dims[1] + i[:, 1]) * dims[2] + i[:, 2]
+        want_fr = np.clip((x - i).T.astype(np.float32), 0.0,
+                          np.nextafter(np.float32(1), np.float32(0)))
+        key, fr = WC._cell_keys(p, lo, dims, h)
+        np.testing.assert_array_equal(key, want_key)
+        np.testing.assert_array_equal(fr, want_fr)
+        np.testing.assert_array_equal(WC._cell_keys(p, lo, dims, h, frac=False)[0], want_key)
+        assert fr.dtype == np.float32 and key.dtype == np.int64 and fr.max() < 1.0
+
+
 def test_voronoi_labels_are_the_nearest_of_seven_representatives():
     """The lower bound that spares most vertices the six neighbour tests drops no
     vertex that a neighbour's representative is nearer to: the labels equal the
