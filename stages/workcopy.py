@@ -857,7 +857,8 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     if len(cv) == 0:
         return OntoScan(out_p, tri, bary, on, dist)
     kk = min(k, len(cv))
-    dn, near = KDTree(np.take(sv, cv, axis=0)).query(p[rows], k=kk)
+    # (large leaves: one tree over ~0.4M points for a few thousand queries)
+    dn, near = KDTree(np.take(sv, cv, axis=0), leafsize=64).query(p[rows], k=kk)
     near = cv[near.reshape(len(rows), kk)]                    # scan vertex ids
     dn = dn.reshape(len(rows), kk)[:, 0]                      # to the nearest: on the scan
     # the scan faces of those vertices, as (query, face) candidate pairs
