@@ -866,17 +866,20 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     nv = nv[_runs(nv)]                                        # (np.unique: a slow hash here)
     is_near = np.zeros(len(sv), bool)
     is_near[nv] = True
+    # each near vertex's slot among them (nv sorted); a zeroed table is only
+    # faulted in where written (~1k pages), cheaper than binary searches
+    slot = np.zeros(len(sv), np.int32)
+    slot[nv] = np.arange(len(nv), dtype=np.int32)
     # the (face, corner) entries of the faces that hold a near vertex, in face order
     sflat = sf.reshape(-1)
     at = np.concatenate([np.flatnonzero(np.take(is_near, sflat[s:s + 3 * _FACE_CHUNK], mode="wrap")) + s
                          for s in range(0, len(sflat), 3 * _FACE_CHUNK)])   # in sf.ravel()
-    # each entry's slot among the near vertices (nv sorted; no (n,) table)
-    pv = np.searchsorted(nv, np.take(sflat, at, mode="wrap"))
+    pv = np.take(slot, np.take(sflat, at, mode="wrap"), mode="wrap").astype(np.intp)
     pf = at // 3                                              # its scan face
     o = np.argsort(pv.astype(np.uint16) if len(nv) <= 1 << 16 else pv, kind="stable")  # radix
     offset = np.r_[0, np.cumsum(np.bincount(pv, minlength=len(nv)))]
     face_of = pf[o]                                           # CSR: near slot -> scan faces
-    ns = np.searchsorted(nv, near.ravel())
+    ns = np.take(slot, near.ravel(), mode="wrap").astype(np.intp)
     cnt = offset[ns + 1] - offset[ns]
     q = np.repeat(np.repeat(np.arange(len(rows)), kk), cnt)
     before = np.cumsum(cnt) - cnt
