@@ -687,7 +687,12 @@ def _check_input(vertices, faces, copy_at_most=None):
         raise ValueError(f"{len(v)} vertices: more than PyMeshLab can index")
     copy = not (copy_at_most and len(f) and len(v) > copy_at_most)
     v = np.array(v, dtype=np.float64) if copy else np.asarray(v, dtype=np.float64)
-    if not np.isfinite(v).all():                  # one pass; rows counted only on failure
+    # above the budget, a finite sum proves every coordinate finite (a NaN or Inf
+    # makes it NaN or Inf; finite values that overflow it get the full test): no
+    # (n, 3) temporary
+    with np.errstate(invalid="ignore", over="ignore"):
+        finite_sum = not copy and bool(np.isfinite(np.add.reduce(v, axis=None)))
+    if not finite_sum and not np.isfinite(v).all():   # one pass; rows counted only on failure
         finite = np.isfinite(v).all(axis=1)
         raise _fail("nan", f"{int((~finite).sum())} of {len(v)} vertices have NaN/Inf coordinates")
     f = np.array(f, dtype=np.int64) if copy else np.asarray(f, dtype=np.int64)

@@ -358,7 +358,7 @@ def _adopt_outliers(rows, f, cluster, rounds=3):
     Vertices with no clustered neighbour after ``rounds`` stay -1 (their faces
     still hold a -1)."""
     ids_all = np.take(f, rows, axis=0)
-    out = np.take(cluster, ids_all)
+    out = np.take(cluster, ids_all, mode="wrap")
     # on columns (1-D takes and assignments: numpy's 2-D row indexing is slow)
     ic = [np.ascontiguousarray(ids_all[:, i]) for i in range(3)]
     oc = [np.ascontiguousarray(out[:, i]) for i in range(3)]
@@ -366,8 +366,8 @@ def _adopt_outliers(rows, f, cluster, rounds=3):
     for _ in range(rounds):
         if len(act) == 0:
             break
-        sub = [np.take(x, act) for x in oc]
-        ids = [np.take(x, act) for x in ic]
+        sub = [np.take(x, act, mode="wrap") for x in oc]
+        ids = [np.take(x, act, mode="wrap") for x in ic]
         top = np.maximum(np.maximum(sub[0], sub[1]), sub[2])  # the largest
         # each -1 vertex's largest ``top`` over its faces: the last of its run in
         # a sort of vertex * 2^32 + top (ids < 2^31, tops >= 0)
@@ -383,9 +383,9 @@ def _adopt_outliers(rows, f, cluster, rounds=3):
         last = np.flatnonzero(np.r_[vid[1:] != vid[:-1], True])
         cluster[vid[last]] = (pk[last] & 0xFFFFFFFF).astype(cluster.dtype)
         for i in range(3):
-            sub[i] = np.take(cluster, ids[i])
+            sub[i] = np.take(cluster, ids[i], mode="wrap")
             oc[i][act] = sub[i]
-        act = act[(sub[0] < 0) | (sub[1] < 0) | (sub[2] < 0)]
+        act = np.compress((sub[0] < 0) | (sub[1] < 0) | (sub[2] < 0), act)
     out = np.empty((len(rows), 3), cluster.dtype)
     for i in range(3):
         out[:, i] = oc[i]
@@ -464,9 +464,9 @@ def _group_best(keys, score):
     key order."""
     o, ks = _stable_order(keys)
     start = _runs(ks)
-    sc = score[o]
+    sc = np.take(score, o, mode="wrap")
     top = np.repeat(np.maximum.reduceat(sc, start), np.diff(np.r_[start, len(keys)]))
-    return o[sc == top]
+    return np.compress(sc == top, o)
 
 
 def _consistent_faces(faces, area):
@@ -676,7 +676,16 @@ def cluster_decimate(vertices, faces, max_vertices, used=None):
         dims = _dims(lo, hi, h)
         key, frac = _cell_keys(vu, lo, dims, h)
         group, k, cells, lut = _label(key, int(np.prod(dims)), table=True)
-        inlier = _inlier_cells(np.bincount(group, minlength=k), cells, lut, dims)
+        # each vertex's cell as intp (numpy converts other index types on every
+        # take, np.bincount too), in the keys' buffer; the int32 labels' buffer
+        # later takes the Voronoi labels (fresh memory is slow to fault in: no
+        # new (n,) arrays)
+        if key.dtype == np.intp:
+            np.copyto(key, group)
+            cell = key
+        else:
+            cell = group.astype(np.intp)
+        inlier = _inlier_cells(np.bincount(cell, minlength=k), cells, lut, dims)
         k_in = k if inlier is None else int(inlier.sum())
         if k_in < 0.85 * max_vertices and not shrunk and k < len(vu):
             # well below the budget (the side from the area, or outliers): once smaller
@@ -689,14 +698,6 @@ def cluster_decimate(vertices, faces, max_vertices, used=None):
             h = h_ok
             continue
         h *= max(np.sqrt(k_in / (0.97 * max_vertices)), 1.02)
-    # each vertex's cell as intp (numpy converts other index types on every take),
-    # in the keys' buffer; the int32 labels' buffer then takes the Voronoi labels
-    # (fresh memory is slow to fault in: no new (n,) arrays)
-    if key.dtype == np.intp:
-        np.copyto(key, group)
-        cell = key
-    else:
-        cell = group.astype(np.intp)
     del key
     # representative: the vertex nearest its cell's centre (ties: the lowest index)
     n = len(vu)

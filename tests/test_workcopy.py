@@ -369,3 +369,25 @@ def test_bad_face_indices_of_a_mesh_above_the_budget_are_named():
         with pytest.raises(ScanError) as ei:
             C.cleanup(v, ff, p)
         assert ei.value.reason == "bad_faces" and str(bad) in ei.value.message
+
+
+def test_nan_and_inf_of_a_mesh_above_the_budget_are_named():
+    """The working-copy path tests the coordinates by their sum first: a NaN, an Inf
+    and an Inf cancelled by a -Inf are ``nan`` with the count of bad vertices; finite
+    coordinates whose sum overflows are not."""
+    g = np.arange(60)
+    v = np.c_[np.repeat(g, 60), np.tile(g, 60), np.zeros(3600)].astype(float) * 3.0
+    i = (np.arange(59)[:, None] * 60 + np.arange(59)[None]).ravel()
+    f = np.r_[np.c_[i, i + 1, i + 61], np.c_[i, i + 61, i + 60]]
+    p = C.CleanupParams(max_vertices=2000, working_vertices=1500)
+    for bad in ([(7, 2, np.nan)], [(7, 0, np.inf)], [(7, 0, np.inf), (9, 1, -np.inf)]):
+        w = v.copy()
+        for r, c, x in bad:
+            w[r, c] = x
+        with pytest.raises(ScanError) as ei:
+            C.cleanup(w, f, p)
+        assert ei.value.reason == "nan" and ei.value.message.startswith(f"{len(bad)} of 3600")
+    w = v.copy()
+    w[:2, 0] = 1e308                                        # finite; the sum overflows
+    got, _ = C._check_input(w, f, copy_at_most=p.max_vertices)
+    assert got is w or np.shares_memory(got, w)              # checked, not copied
