@@ -204,9 +204,8 @@ def _neighbour_max(count, cells, lut, dims, rows=None):
     else:
         i = np.minimum(np.searchsorted(cells, q), k - 1)
         lab = np.where(np.take(cells, i) == q, i, -1)
-    val = np.take(count, np.maximum(lab, 0))
-    val[lab < 0] = 0
-    return val.max(axis=0)
+    # -1 (no cell) wraps to the appended 0
+    return np.take(np.r_[count, 0], lab, mode="wrap").max(axis=0)
 
 
 def _inlier_cells(count, cells, lut, dims, typical_min=_TYPICAL_MIN, alone=True):
