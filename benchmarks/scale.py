@@ -2,7 +2,8 @@
 
     python benchmarks/scale.py [--seeds 0 1 2] [--levels 0 1 2 3] [--real-levels 1 2 3 4]
                                [--points 36500 1560000] [--repeat 3] [--profile]
-                               [--baseline /work/baseline] [--baseline-levels 0 1 2]
+                               [--baseline /work/baseline] [--current DIR]
+                               [--baseline-levels 0 1 2]
                                [--baseline-seeds 0] [--read] [--out results.json]
 
 Test scans are data_synth 'realistic' scans (~35,000 vertices) and, with
@@ -20,7 +21,8 @@ skips the subdivided synthetic scans. Every
 registers it as the pipeline does (cleanup -> landmarks -> warp -> resample, and
 for a working-copy scan the move onto the full-resolution scan), so its peak RSS
 (``VmHWM``, the mesh arrays and the imports included) is the registration's. ``--baseline DIR`` runs the same
-with ``PYTHONPATH=DIR`` (e.g. the checkout of b7a67be, before the working copy).
+with ``PYTHONPATH=DIR`` (e.g. the checkout of b7a67be, before the working copy);
+``--current DIR`` runs the "current" code from another folder the same way.
 
 Per run (one JSON line, ``--out`` collects them): vertices, seconds and CPU
 seconds per stage (``onto_scan`` included in ``resample``), total, peak RSS (MB),
@@ -296,6 +298,8 @@ def main():
     ap.add_argument("--profile", action="store_true",
                     help="cProfile each child; its top functions go to stderr")
     ap.add_argument("--baseline", help="code folder run with PYTHONPATH (before/after)")
+    ap.add_argument("--current", help="code folder of the 'current' runs (default: this "
+                    "checkout; e.g. a worktree of a commit, without others' uncommitted edits)")
     ap.add_argument("--baseline-levels", type=int, nargs="+", default=None)
     ap.add_argument("--baseline-seeds", type=int, nargs="+", default=None)
     ap.add_argument("--read", action="store_true",
@@ -321,7 +325,7 @@ def main():
     meshes = [(name, level, None, path) for name, level, path in
               make_meshes(a.seeds, a.levels, a.real_levels, a.cache)]
     meshes += [(name, None, n, path) for name, n, path in make_native(a.seeds, a.points, a.cache)]
-    codes = [("current", ROOT)] + ([("baseline", a.baseline)] if a.baseline else [])
+    codes = [("current", a.current or ROOT)] + ([("baseline", a.baseline)] if a.baseline else [])
     jobs = []
     for name, level, points, path in meshes:
         for code, folder in codes:

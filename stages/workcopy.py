@@ -853,7 +853,7 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     n_work = int(max(wf.max(), s2w.max())) + 1
     mark = np.zeros(n_work + 1, bool)                         # [-1] stays False
     mark[wf[np.asarray(work_triangle)[rows]].ravel()] = True
-    cv = np.flatnonzero(np.take(mark, s2w, mode="wrap"))   # scan vertices of the hit triangles' cells
+    cv = np.flatnonzero(np.take(mark, s2w, mode="wrap"))   # of the hit triangles' cells
     if len(cv) == 0:
         return OntoScan(out_p, tri, bary, on, dist)
     kk = min(k, len(cv))
@@ -872,7 +872,8 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     slot[nv] = np.arange(len(nv), dtype=np.int32)
     # the (face, corner) entries of the faces that hold a near vertex, in face order
     sflat = sf.reshape(-1)
-    at = np.concatenate([np.flatnonzero(np.take(is_near, sflat[s:s + 3 * _FACE_CHUNK], mode="wrap")) + s
+    at = np.concatenate([np.flatnonzero(np.take(is_near, sflat[s:s + 3 * _FACE_CHUNK],
+                                                mode="wrap")) + s
                          for s in range(0, len(sflat), 3 * _FACE_CHUNK)])   # in sf.ravel()
     pv = np.take(slot, np.take(sflat, at, mode="wrap"), mode="wrap").astype(np.intp)
     pf = at // 3                                              # its scan face
