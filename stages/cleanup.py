@@ -28,7 +28,7 @@ from scipy.sparse.csgraph import connected_components
 from stages.errors import ScanError
 from stages.mesh import _cross
 from stages.params import StageParams
-from stages.workcopy import cluster_decimate
+from stages.workcopy import _bounds, cluster_decimate
 
 VERSION = "2"   # 2: working copy above max_vertices
 
@@ -830,11 +830,38 @@ def cleanup(vertices, faces, params=CleanupParams()):
                          extent_mm=float(extent), **stats)
 
 
+_CLUSTER_EXTENT_MM = 1e9     # no scan in mm spans 1,000 km, fragments included
+
+
+def _check_clusterable(v, used, params):
+    """ScanError ``units`` for a mesh above the budget whose used vertices span more
+    than ``_CLUSTER_EXTENT_MM`` (or overflow float64): its grid would not fit the
+    clustering's arithmetic. Smaller extents are judged later, on the working copy
+    without its fragments, as below the budget."""
+    lo, hi = _bounds(v)
+    with np.errstate(over="ignore", invalid="ignore"):
+        extent = float((hi - lo).max())
+    if extent <= _CLUSTER_EXTENT_MM:
+        return
+    if not used.all():                              # unused far vertices do not count
+        lo, hi = _bounds(np.compress(used, v, axis=0))
+        with np.errstate(over="ignore", invalid="ignore"):
+            extent = float((hi - lo).max())
+        if extent <= _CLUSTER_EXTENT_MM:
+            return
+    if not np.isfinite(extent):
+        raise _fail("units", "the scan spans more than 1e308 mm (beyond float64): its "
+                    "coordinates are not in mm, or are corrupt")
+    _check_units(extent, *params.size_range_mm, "the scan")
+
+
 def _cleanup_working_copy(v, f, params):
     """Cleanup of a mesh above the vertex budget: its clustered working copy
     (``stages.workcopy.cluster_decimate``) cleaned in full, the ids mapped back
     to the input's vertices."""
-    wc = cluster_decimate(v, f, params.working_vertices, used=_referenced(f, len(v)))
+    used = _referenced(f, len(v))
+    _check_clusterable(v, used, params)
+    wc = cluster_decimate(v, f, params.working_vertices, used=used)
     res = cleanup(wc.vertices, wc.faces, replace(params, max_vertices=0))
     clean_of_work = np.full(len(wc.vertices), -1, np.int64)
     clean_of_work[res.kept_vertex_ids] = np.arange(len(res.kept_vertex_ids))

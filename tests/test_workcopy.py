@@ -391,3 +391,25 @@ def test_nan_and_inf_of_a_mesh_above_the_budget_are_named():
     w[:2, 0] = 1e308                                        # finite; the sum overflows
     got, _ = C._check_input(w, f, copy_at_most=p.max_vertices)
     assert got is w or np.shares_memory(got, w)              # checked, not copied
+
+
+def test_huge_coordinates_of_a_mesh_above_the_budget_are_units():
+    """A mesh above the budget with finite coordinates far beyond a face's (1e30 mm
+    scaled, or spanning past float64 so that max - min overflows) is ``units`` with the
+    factor named, before the clustering's grid arithmetic sees it (it raised ValueError);
+    a far vertex that no face uses does not count."""
+    g = np.arange(60)
+    v = np.c_[np.repeat(g, 60), np.tile(g, 60), np.zeros(3600)].astype(float) * 3.0
+    i = (np.arange(59)[:, None] * 60 + np.arange(59)[None]).ravel()
+    f = np.r_[np.c_[i, i + 1, i + 61], np.c_[i, i + 61, i + 60]]
+    p = C.CleanupParams(max_vertices=2000, working_vertices=1500, size_range_mm=(100.0, 800.0))
+    with pytest.raises(ScanError) as ei:
+        C.cleanup(v * 1e30, f, p)
+    assert ei.value.reason == "units" and "1e+30x too large" in ei.value.message
+    w = v.copy()
+    w[0, 0], w[1, 0] = -1.7e308, 1.7e308                    # max - min overflows
+    with pytest.raises(ScanError) as ei:
+        C.cleanup(w, f, p)
+    assert ei.value.reason == "units" and "1e308" in ei.value.message
+    far = np.r_[v, [[1e300, 0.0, 0.0]]]                      # unused: cleaned as before
+    np.testing.assert_array_equal(C.cleanup(far, f, p).vertices, C.cleanup(v, f, p).vertices)
