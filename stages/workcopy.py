@@ -105,45 +105,34 @@ def _cell_keys(points, lo, dims, h, frac=True):
     fr = np.empty((3, n), np.float32) if frac else None
     key = np.empty(n, np.int64)
     top = np.nextafter(np.float32(1), np.float32(0))
-    if float(np.prod(np.asarray(dims, np.float64))) < 2.0 ** 53:
-        # the cell indices as floats (np.floor: SIMD), the key from them in float64
-        # (integers below 2^53: exact) and cast once: the same keys and positions as
-        # the integer path below, without its two int <-> float casts per axis
-        x, fl, kf = (np.empty(min(n, _CHUNK)) for _ in range(3))
-        for s in range(0, n, _CHUNK):
-            e = min(s + _CHUNK, n)
-            xs, fs, ks = x[:e - s], fl[:e - s], kf[:e - s]
-            for axis in range(3):
-                np.subtract(points[s:e, axis], lo[axis], out=xs)
-                xs *= 1.0 / h
-                cell = fs if axis else ks                       # >= 0: floor is truncation
-                np.floor(xs, out=cell)
-                if frac:
-                    xs -= cell
-                    fr[axis, s:e] = xs
-                if axis:
-                    ks *= float(dims[axis])
-                    ks += fs
-            np.copyto(key[s:e], ks, casting="unsafe")
-            if frac:
-                np.clip(fr[:, s:e], 0.0, top, out=fr[:, s:e])
-        return key, fr
-    x, i = np.empty(min(n, _CHUNK)), np.empty(min(n, _CHUNK), np.int64)
+    # below 2^53 cells the key is accumulated in float64 (integers: exact) and cast
+    # once, without an int <-> float cast per axis; above, in int64. The cell indices
+    # are floats either way (np.floor: SIMD; >= 0, so floor is truncation).
+    exact = float(np.prod(np.asarray(dims, np.float64))) < 2.0 ** 53
+    mult = [float(d) if exact else int(d) for d in dims]
+    x, fl = np.empty(min(n, _CHUNK)), np.empty(min(n, _CHUNK))
+    # the float key buffer, or the int64 cell indices added to the int64 key
+    kf = np.empty(min(n, _CHUNK)) if exact else np.empty(min(n, _CHUNK), np.int64)
     for s in range(0, n, _CHUNK):
         e = min(s + _CHUNK, n)
-        xs, ii, ks = x[:e - s], i[:e - s], key[s:e]
+        xs, fs = x[:e - s], fl[:e - s]
+        ks, ii = (kf[:e - s], fs) if exact else (key[s:e], kf[:e - s])
         for axis in range(3):
             np.subtract(points[s:e, axis], lo[axis], out=xs)
             xs *= 1.0 / h
-            np.copyto(ii, xs, casting="unsafe")                 # >= 0: truncation is floor
+            np.floor(xs, out=fs)
             if frac:
-                xs -= ii
+                xs -= fs
                 fr[axis, s:e] = xs
+            if not exact:
+                np.copyto(ii, fs, casting="unsafe")
             if axis:
-                ks *= int(dims[axis])
+                ks *= mult[axis]
                 ks += ii
             else:
-                ks[:] = ii
+                np.copyto(ks, ii, casting="unsafe")
+        if exact:
+            np.copyto(key[s:e], ks, casting="unsafe")
         if frac:
             np.clip(fr[:, s:e], 0.0, top, out=fr[:, s:e])
     return key, fr
