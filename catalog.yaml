@@ -36,7 +36,7 @@ stages:
     size_range_mm: [100.0, 800.0]  # plausible face-scan extent; outside → `units` failure
     min_vertices: 1000
   landmarks:                 # three-stage ICP (DESIGN.md §2.2); every tunable is documented
-                             # in stages/landmarks/_params.py (LandmarkParams) and `mfm register --help`
+                             # in stages/registration/landmarks/_params.py (LandmarkParams) and `mfm register --help`
     init_rolls: 12
     pca_min_elongation: 1.12
     pca_roll_spread: 25.0
@@ -145,7 +145,7 @@ model:
 
 quality:
   # a registered scan is `flagged` (kept out of the model) when a rule below is broken
-  # (stages/quality.py, DESIGN.md §2.6); lengths in mm
+  # (stages/qc/quality.py, DESIGN.md §2.6); lengths in mm
   min_coverage: 0.35           # fraction of reference vertices found on the scan ...
   coverage_distance: 2.0       # ... within this distance along their normal
   min_fit_coverage: 0.6        # fraction of reference vertices placed by the global landmark

@@ -18,7 +18,7 @@ tested on the others, two ways:
 The bar (issue 14): after calibration, the inner-51 median against the shifted
 truth within 0.15 mm of the landmark stage's figure against the unshifted truth.
 Registrations come from a built store (``--store`` with the synthetic database
-``--db`` it was built from) or are computed here (``stages.register``), cached in
+``--db`` it was built from) or are computed here (``stages.registration.register``), cached in
 ``/tmp/mfm-bench-calibrate`` by stage versions.
 """
 import argparse
@@ -35,8 +35,8 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 import numpy as np  # noqa: E402
 
 from pipeline.reference import load_reference  # noqa: E402
-from stages import calibrate as C  # noqa: E402
-from stages.reference import surface_points, with_surface_landmarks  # noqa: E402
+from stages.template import calibrate as C  # noqa: E402
+from stages.template.reference import surface_points, with_surface_landmarks  # noqa: E402
 
 
 def convention(reference, seed, lo=1.0, hi=4.0):
@@ -66,9 +66,9 @@ def _registrations(args, ids, reference):
                         g["landmarks/landmarks"][...])
         return out
     from pipeline.io import read_mesh
-    from stages import cleanup as CL, landmarks as LM, resample as RS, warp as WP
+    from stages.registration import cleanup as CL, landmarks as LM, resample as RS, warp as WP
     from stages.errors import ScanError
-    from stages.register import register
+    from stages.registration.register import register
 
     key = "-".join(str(m.VERSION) for m in (CL, LM, WP, RS))
     cache = os.path.join("/tmp/mfm-bench-calibrate", key)
@@ -90,8 +90,8 @@ def _registrations(args, ids, reference):
 def _stage_landmarks(args, sid, reference):
     """The landmark stage on one scan (cleanup first) with ``reference``."""
     from pipeline.io import read_mesh
-    from stages.cleanup import cleanup
-    from stages.landmarks import find_landmarks
+    from stages.registration.cleanup import cleanup
+    from stages.registration.landmarks import find_landmarks
 
     v, f = read_mesh(os.path.join(args.db, "scans", f"{sid}.ply"))
     cl = cleanup(v, f)

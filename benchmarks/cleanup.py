@@ -29,7 +29,7 @@ import numpy as np  # noqa: E402
 
 from data_synth.database import make_scan  # noqa: E402
 from data_synth.defects import FRAGMENT, SPIKE, SURFACE, surface_distance  # noqa: E402
-from stages.cleanup import boundary_stats, cleanup  # noqa: E402
+from stages.registration.cleanup import boundary_stats, cleanup  # noqa: E402
 
 
 def evaluate(s, r):

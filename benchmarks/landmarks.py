@@ -1,10 +1,10 @@
 """Benchmark of the landmark stage alone (three-stage ICP, DESIGN.md §2.2) against synthetic truth.
 
-Makes ``mfm synth`` scans (``data_synth.make_scan``), cleans them (``stages.cleanup``),
-runs ``stages.landmarks.find_landmarks`` and prints a table and a JSON summary:
+Makes ``mfm synth`` scans (``data_synth.make_scan``), cleans them (``stages.registration.cleanup``),
+runs ``stages.registration.landmarks.find_landmarks`` and prints a table and a JSON summary:
 landmark error ‖q_i − q_i^true‖ (mm; median, mean, p95 over scans × landmarks) for
 the inner 51 (indices 17–67) and the jawline 17 (0–16) apart, the medians per group
-(jaw, brows, nose, eyes, mouth: ``stages.calibrate.GROUPS``), the same after the
+(jaw, brows, nose, eyes, mouth: ``stages.template.calibrate.GROUPS``), the same after the
 global stages only (T_a·T_r·p_i), the share of scans whose inner-51 median is
 ≤ 1.5 / 3 mm, failures with their reasons, and seconds per scan (wall and CPU).
 
@@ -57,11 +57,11 @@ def _scans(profile, seeds, db):
 
 def run(profile, seeds, params, db=None):
     from pipeline.reference import load_reference
-    from stages import icp
-    from stages.calibrate import GROUPS
-    from stages.cleanup import cleanup
+    from stages.geometry import icp
+    from stages.template.calibrate import GROUPS
+    from stages.registration.cleanup import cleanup
     from stages.errors import ScanError
-    from stages.landmarks import find_landmarks
+    from stages.registration.landmarks import find_landmarks
 
     ref = load_reference()
     errs, glob, wall, cpu, fails, per_scan = [], [], [], [], [], []
@@ -127,7 +127,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     import dataclasses
 
-    from stages.landmarks import VERSION, LandmarkParams
+    from stages.registration.landmarks import VERSION, LandmarkParams
 
     configs = [(f"v{VERSION}", LandmarkParams())]
     if args.baseline:

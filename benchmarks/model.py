@@ -23,7 +23,7 @@
 
 G and S are given as the surface error (DESIGN.md §4: each reconstructed / sampled
 vertex's distance to the held-out / nearest training face's surface, point to triangle;
-``stages.model_quality`` with ``triangles``; at c = 5 per region, S over 20 samples) beside
+``stages.model.model_quality`` with ``triangles``; at c = 5 per region, S over 20 samples) beside
 the vertex-wise figures (mean per-vertex distance, which also counts the slide along the
 surface).
 
@@ -90,8 +90,8 @@ def angle(A, B):
 
 def part_exact(n=400, c=5, chunk=32):
     from pipeline.reference import load_reference
-    from stages import pca
-    from stages.regions import regions_from_reference
+    from stages.model import pca
+    from stages.template.regions import regions_from_reference
 
     reg = regions_from_reference(load_reference())
     faces = ict_faces(n, seed=11)
@@ -133,7 +133,7 @@ def memory_child(n, chunk):
 
     from pipeline.modelbuild import reduce_model
     from pipeline.reference import load_reference
-    from stages.regions import regions_from_reference
+    from stages.template.regions import regions_from_reference
 
     ref = load_reference()
     reg = regions_from_reference(ref)
@@ -167,7 +167,7 @@ def part_memory(sizes=(200, 2000), chunk=32):
 def part_figures(store=None, n=200, c_max=10, samples=100, mixed=False):
     from pipeline.modelbuild import evaluate_faces, evaluate_store
     from pipeline.reference import load_reference
-    from stages.regions import regions_from_reference
+    from stages.template.regions import regions_from_reference
 
     if store:
         from pipeline.store import open_store
@@ -195,9 +195,9 @@ def part_ntrain(sizes=(10, 15, 20, 30, 60, 160), n_test=40):
     """G of the regional 5×5 vs the global 25-component model against the number of
     training faces (ICT identity-mode faces; the same 40 held-out faces)."""
     from pipeline.reference import load_reference
-    from stages import pca
-    from stages.model_quality import generalisation
-    from stages.regions import regions_from_reference
+    from stages.model import pca
+    from stages.model.model_quality import generalisation
+    from stages.template.regions import regions_from_reference
 
     ref = load_reference()
     reg = regions_from_reference(ref)

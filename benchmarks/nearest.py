@@ -1,4 +1,4 @@
-"""Nearest-vertex queries: scipy's cKDTree against pykdtree (stages.nearest.KDTree).
+"""Nearest-vertex queries: scipy's cKDTree against pykdtree (stages.geometry.nearest.KDTree).
 
     OMP_NUM_THREADS=1 python benchmarks/nearest.py [--json FILE]
 
@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from data_synth import make_scan  # noqa: E402
-from stages.nearest import KDTree  # noqa: E402
+from stages.geometry.nearest import KDTree  # noqa: E402
 
 
 def _ms(fn, repeats):

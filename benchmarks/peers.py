@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from stages.procrustes import apply_similarity, similarity_procrustes
+from stages.geometry.procrustes import apply_similarity, similarity_procrustes
 
 #: MeshMonk's 5 start landmarks in the Multi-PIE 68 numbering
 FIVE = (39, 42, 30, 48, 54)
@@ -30,7 +30,7 @@ def run_meshmonk(reference, vertices, faces, true_landmarks):
 
     Parameters
     ----------
-    reference : stages.reference.Reference
+    reference : stages.template.reference.Reference
     vertices : (n, 3) float
         Cleaned scan (mm).
     faces : (m, 3) int

@@ -3,7 +3,7 @@
     OMP_NUM_THREADS=1 python benchmarks/prior_diagnostic.py [--scans 20] [--train 200]
         [--components 40] [--workers 2] [--json FILE]
 
-Every valid vertex of our registration (``stages.register.register``, defaults) is
+Every valid vertex of our registration (``stages.registration.register.register``, defaults) is
 a ray hit, so it lies on the scan's surface; but a face is smooth: sliding the
 correspondence along the surface costs almost no distance, and the correspondence
 error (DESIGN.md §4) is such a tangential slide, carried from the landmarks by the
@@ -53,11 +53,11 @@ from data_synth import make_scan  # noqa: E402
 from data_synth.database import scan_seed  # noqa: E402
 from data_synth.face import load_ict  # noqa: E402
 from pipeline.reference import load_reference  # noqa: E402
-from stages.icp import rotation_from_vector  # noqa: E402
-from stages.mesh import boundary_vertices, vertex_normals  # noqa: E402
-from stages.nearest import KDTree  # noqa: E402
-from stages.procrustes import apply_similarity, generalized_procrustes, similarity_procrustes  # noqa: E402
-from stages.register import RegistrationParams, register  # noqa: E402
+from stages.geometry.icp import rotation_from_vector  # noqa: E402
+from stages.geometry.mesh import boundary_vertices, vertex_normals  # noqa: E402
+from stages.geometry.nearest import KDTree  # noqa: E402
+from stages.geometry.procrustes import apply_similarity, generalized_procrustes, similarity_procrustes  # noqa: E402
+from stages.registration.register import RegistrationParams, register  # noqa: E402
 
 SCAN_SEED = 1000          # the registration benchmark's realistic database
 SIGMA = 0.3               # mm, noise of the point-to-plane residuals

@@ -7,7 +7,7 @@ warp -> resample against the exact truth of synthetic scans, beside the peer
 
 Writes the scans once with ``data_synth.write_database`` (realistic seed 1000,
 hard seed 1001: no test uses them) to ``DB/<profile>/{scans,truth}``, reads each
-scan back through ``pipeline.io.read_mesh`` and runs ``stages.register.register``
+scan back through ``pipeline.io.read_mesh`` and runs ``stages.registration.register.register``
 (single process, one BLAS thread). Figures (DESIGN.md §4):
 
 - landmark error ||q_i − q_i^true|| (mm): inner 51 (17–67) and jawline (0–16);
@@ -56,9 +56,9 @@ sys.path.insert(0, os.path.dirname(HERE))
 from pipeline.io import read_mesh  # noqa: E402
 from pipeline.reference import load_reference  # noqa: E402
 from stages.errors import ScanError  # noqa: E402
-from stages.register import STAGES, RegistrationParams, register  # noqa: E402
-from stages.resample import resample  # noqa: E402
-from stages.warp import warp  # noqa: E402
+from stages.registration.register import STAGES, RegistrationParams, register  # noqa: E402
+from stages.registration.resample import resample  # noqa: E402
+from stages.registration.warp import warp  # noqa: E402
 
 PROFILE_SEEDS = {"realistic": 1000, "hard": 1001}
 
@@ -144,8 +144,8 @@ def _peers():
 
 
 def group_stats(errors):
-    """{group: median/mean/p95} of (k, 68) landmark errors, groups of stages.calibrate."""
-    from stages.calibrate import GROUPS
+    """{group: median/mean/p95} of (k, 68) landmark errors, groups of stages.template.calibrate."""
+    from stages.template.calibrate import GROUPS
 
     e = np.asarray(errors, float)
     return {g: stats(e[:, list(r)].ravel()) for g, r in GROUPS.items()} | {

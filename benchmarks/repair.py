@@ -17,7 +17,7 @@ scans through ``mfm fit SCAN --model STORE --out DIR`` (DIR/reconstruction.ply),
 in-process the way the CLI runs them (:func:`run_repair`, :func:`run_fit`: the thin
 adapters to update when the commands change).
 
-Per profile (DESIGN.md §4; ``stages.surface.surface_error`` against the true surface the
+Per profile (DESIGN.md §4; ``stages.geometry.surface.surface_error`` against the true surface the
 scanner saw, posed ICT vertices [0, 11248), the reverse figure on its face part [0, 6706)):
 
 - ``placed``: share of the scans whose output's vertex-wise median error is ≤ 10 mm
@@ -28,7 +28,7 @@ scanner saw, posed ICT vertices [0, 11248), the reverse figure on its face part 
 - the two naive fills, both given the truth's correspondence on the measured part: the
   model's mean face similarity-aligned (Umeyama) onto the true positions of the measured
   reference vertices (the mean "with the true pose"), and the reference warped by a TPS
-  (``stages.warp``) fitted on ≤ 300 measured vertices' true positions;
+  (``stages.registration.warp``) fitted on ≤ 300 measured vertices' true positions;
 - ``ratio`` = median over the completed scans of (surface RMS of the output / surface RMS
   of the aligned mean), and the same against the TPS fill;
 - CPU seconds per scan of the command (reading the store and the scan included);
@@ -95,8 +95,8 @@ def model_key(n_train):
     """Short hash of what the model depends on: stage versions, registration and model
     parameters, the number of training scans."""
     from pipeline.modelbuild import ModelParams
-    from stages import cleanup, landmarks, resample, warp
-    from stages.register import RegistrationParams
+    from stages.registration import cleanup, landmarks, resample, warp
+    from stages.registration.register import RegistrationParams
 
     text = json.dumps([[m.VERSION for m in (cleanup, landmarks, warp, resample)],
                        RegistrationParams().to_dict(), str(ModelParams()), n_train, TRAIN_SEED],
@@ -146,8 +146,8 @@ def ensure_scans(cache, profile, n, seed=TEST_SEED):
 def naive_fills(mean_face, ref_vertices, truth_ref, measured, seed):
     """(aligned mean, TPS fill), (V, 3) mm in the scan frame, from the true positions
     of the measured reference vertices."""
-    from stages.procrustes import apply_similarity, similarity_procrustes
-    from stages.warp import apply_tps, fit_tps
+    from stages.geometry.procrustes import apply_similarity, similarity_procrustes
+    from stages.registration.warp import apply_tps, fit_tps
 
     ids = np.flatnonzero(measured)
     mean = apply_similarity(mean_face, *similarity_procrustes(mean_face[ids], truth_ref[ids]))
@@ -186,7 +186,7 @@ def one_scan(job):
     from pipeline.modelbuild import load_model
     from pipeline.reference import load_reference
     from stages.errors import MfmError
-    from stages.surface import surface_error
+    from stages.geometry.surface import surface_error
 
     ref = load_reference()
     t = load_truth(truth_path)

@@ -7,7 +7,7 @@ scans fail, and why.
 
 Synthesizes scans ``0 .. n-1`` of ``mfm synth --profile realistic --seed S`` for
 every seed S (``data_synth.make_scan(scan_seed(S, i), "realistic")``: the same
-scans as ``mfm synth``), registers each with ``stages.register.register``
+scans as ``mfm synth``), registers each with ``stages.registration.register.register``
 (default parameters) on one core per process in a pool of ``--workers``, and
 prints a JSON summary and a table of
 
@@ -48,8 +48,8 @@ SILENT_MM = 5.0          # inner-51 median landmark error of a "silent" bad regi
 
 def registration_key():
     """Short hash of the stage versions and the default registration parameters."""
-    from stages import cleanup, landmarks, resample, warp
-    from stages.register import RegistrationParams
+    from stages.registration import cleanup, landmarks, resample, warp
+    from stages.registration.register import RegistrationParams
 
     text = json.dumps([[m.VERSION for m in (cleanup, landmarks, warp, resample)],
                        RegistrationParams().to_dict()], sort_keys=True, default=str)
@@ -76,7 +76,7 @@ def _one(args):
             return json.load(fh)
     from pipeline.reference import load_reference
     from stages.errors import ScanError
-    from stages.register import register
+    from stages.registration.register import register
 
     _, scan = _scan(seed, index)
     out = dict(scan=sid, seed=seed, index=index, ok=True)
@@ -121,11 +121,11 @@ def picture(row, png):
 
     from pipeline.reference import load_reference
     from pipeline.report import draw_mesh
-    from stages import icp
-    from stages.cleanup import cleanup
+    from stages.geometry import icp
+    from stages.registration.cleanup import cleanup
     from stages.errors import ScanError
-    from stages.landmarks import find_landmarks
-    from stages.register import RegistrationParams
+    from stages.registration.landmarks import find_landmarks
+    from stages.registration.register import RegistrationParams
 
     ref = load_reference()
     params = RegistrationParams()

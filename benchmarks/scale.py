@@ -158,10 +158,10 @@ def register_one(path, read=False):
     """Register the mesh in ``path`` as the pipeline does; a dict of figures.
     With ``read``, the mesh's PLY is also read with ``read_mesh``, timed apart."""
     from pipeline.reference import load_reference
-    from stages.cleanup import cleanup
-    from stages.landmarks import find_landmarks
-    from stages.resample import resample
-    from stages.warp import warp
+    from stages.registration.cleanup import cleanup
+    from stages.registration.landmarks import find_landmarks
+    from stages.registration.resample import resample
+    from stages.registration.warp import warp
 
     import trimesh.triangles  # noqa: F401  (loaded in the pipeline by read_mesh)
 
@@ -199,7 +199,7 @@ def register_one(path, read=False):
     rs = resample(wr.vertices, cl.faces, cl.vertices, ref, fill=wr.to_scan)
     on_scan = onto_cpu = None
     if getattr(cl, "scan_to_work", None) is not None:
-        from stages.workcopy import onto_scan
+        from stages.registration.workcopy import onto_scan
         c0 = time.process_time()
         on = onto_scan(rs.registered, rs.valid, cl.faces, rs.triangle, v, f, cl.scan_to_work)
         onto_cpu = round(time.process_time() - c0, 3)

@@ -153,8 +153,8 @@ def fabricate(src, work, n):
     from pipeline.modelbuild import model_fingerprint, model_params, usable_scans
     from pipeline.reference import store_reference
     from pipeline.report import quality_fingerprint, thresholds
-    from stages.quality import REASONS
-    from stages.regions import regions_from_reference
+    from stages.qc.quality import REASONS
+    from stages.template.regions import regions_from_reference
 
     base = os.path.join(work, f"n{n}")
     cat = os.path.join(base, "catalog.yaml")

@@ -9,7 +9,7 @@ The own template: the built-in reference remeshed to ~``--vertices`` vertices
 what the vertex order alone changes — the landmark stage's random samples), its vertices put in a random order, its
 landmarks given as positions (the built-in landmark positions, ``.csv``), prepared by
 ``mfm reference`` (:func:`pipeline.cmd_reference.prepare`). The same ``--n``
-realistic synthetic scans are registered (``stages.register.register``, default
+realistic synthetic scans are registered (``stages.registration.register.register``, default
 parameters) to the built-in and to the own template; the landmark figures (error of
 the 68 found landmarks against the synthetic truth, mm: inner-51 median and p95, per
 group) are printed side by side with their ratio. The bar: the own template's
@@ -92,9 +92,9 @@ def main(argv=None):
     from pipeline.cmd_reference import prepare
     from pipeline.io import read_mesh
     from pipeline.reference import builtin_reference
-    from stages import calibrate as C
+    from stages.template import calibrate as C
     from stages.errors import ScanError
-    from stages.register import register
+    from stages.registration.register import register
 
     if len(glob.glob(os.path.join(args.db, "scans", "*.ply"))) < args.n:
         from data_synth import write_database

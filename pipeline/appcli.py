@@ -8,7 +8,7 @@ from stages.errors import InputError, ScanError
 
 
 def load_model(store):
-    """The :class:`stages.pca.RegionalModel` of a build's store (path or URL).
+    """The :class:`stages.model.pca.RegionalModel` of a build's store (path or URL).
 
     Raises InputError (one line) when the store does not exist, is not an mfm
     store, or holds no complete model."""
@@ -41,7 +41,7 @@ def partial_registration_params(min_inlier_fraction=0.05, max_residual=2.0, min_
     median ray distance of the hits (the hit part only) against ``max_residual`` mm."""
     from dataclasses import replace
 
-    from stages.register import RegistrationParams
+    from stages.registration.register import RegistrationParams
 
     d = RegistrationParams()
     lo_r, hi_r = d.landmarks.size_ratio_range
@@ -64,7 +64,7 @@ def register_file(path, units="mm", params=None, reference=None):
     or registered raises ScanError naming the scan."""
     from pipeline.io import read_mesh, units_scale
     from pipeline.reference import load_reference
-    from stages.register import RegistrationParams, register
+    from stages.registration.register import RegistrationParams, register
 
     stem = scan_stem(path)
     try:
@@ -84,7 +84,7 @@ def register_file(path, units="mm", params=None, reference=None):
 def to_reference_frame(face, reference_vertices):
     """A face (V, 3) moved by the similarity that best takes it onto the reference,
     for drawing in the reference's view (+z towards the viewer)."""
-    from stages.procrustes import apply_similarity, similarity_procrustes
+    from stages.geometry.procrustes import apply_similarity, similarity_procrustes
 
     ok = np.isfinite(face).all(1)
     return apply_similarity(face, *similarity_procrustes(face[ok], reference_vertices[ok]))
@@ -138,7 +138,7 @@ def joint_prior(store, model, max_scans=300):
     with only a model): callers then use the per-region variances."""
     from pipeline.modelbuild import load_training_faces, model_info
     from pipeline.store import open_store
-    from stages import pca
+    from stages.model import pca
     from stages.applications import parameter_covariance
 
     root = open_store(store, mode="r")
@@ -208,8 +208,8 @@ def prepare_scan(path, units="mm", params=None, reference=None):
     A scan that cannot be read or cleaned raises ScanError naming the scan."""
     from pipeline.io import read_mesh, units_scale
     from pipeline.reference import load_reference
-    from stages.cleanup import cleanup
-    from stages.register import RegistrationParams, register
+    from stages.registration.cleanup import cleanup
+    from stages.registration.register import RegistrationParams, register
 
     stem = scan_stem(path)
     params = RegistrationParams() if params is None else params
@@ -235,7 +235,7 @@ def prepare_scan(path, units="mm", params=None, reference=None):
 def start_pose(reg, basis):
     """The landmark stage's start for the surface fit: the similarity model frame -> scan
     that takes the model mean onto the registration's valid vertices, or None."""
-    from stages.procrustes import similarity_procrustes
+    from stages.geometry.procrustes import similarity_procrustes
 
     if reg is None or int(np.sum(reg.valid)) < 3:
         return None
@@ -292,7 +292,7 @@ def fit_document(stem, res, model, prior, why, scale):
 
 def scan_distance(face, vertices):
     """Distance (V,) mm of each face vertex to the nearest scan vertex."""
-    from stages.nearest import KDTree
+    from stages.geometry.nearest import KDTree
 
     return KDTree(vertices).query(face)[0]
 
@@ -306,7 +306,7 @@ def draw_fit(path, scan_vertices, scan_faces, face, triangles, measured, pose, t
     import matplotlib.pyplot as plt
 
     from pipeline.report import draw_mesh
-    from stages.procrustes import apply_similarity, invert_similarity
+    from stages.geometry.procrustes import apply_similarity, invert_similarity
 
     inv = invert_similarity(*pose)
     sv = apply_similarity(scan_vertices, *inv)

@@ -46,7 +46,7 @@ class BuildContext:
     quality: dict = None         # the catalog's quality: section (QC thresholds)
 
     def params(self, stage):
-        """The stage's parameter object (from ``stages.register`` when available)."""
+        """The stage's parameter object (from ``stages.registration.register`` when available)."""
         return _params_cached(self._key())[stage]
 
     def _key(self):
@@ -168,7 +168,7 @@ def _read_scan(ctx, path):
 
 
 def _run_cleanup(ctx, scan_id, path, inputs):
-    from stages import cleanup as C
+    from stages.registration import cleanup as C
 
     t0 = time.perf_counter()
     vertices, faces = _read_scan(ctx, path)
@@ -180,7 +180,7 @@ def _run_cleanup(ctx, scan_id, path, inputs):
 
 
 def _run_landmarks(ctx, scan_id, path, inputs):
-    from stages import landmarks as L
+    from stages.registration import landmarks as L
 
     c = inputs["cleanup"]
     res = L.find_landmarks(c["vertices"], c["faces"], task_reference(ctx.reference),
@@ -189,7 +189,7 @@ def _run_landmarks(ctx, scan_id, path, inputs):
 
 
 def _run_warp(ctx, scan_id, path, inputs):
-    from stages import warp as W
+    from stages.registration import warp as W
 
     ref = task_reference(ctx.reference)
     lm = inputs["landmarks"]
@@ -201,10 +201,10 @@ def _run_warp(ctx, scan_id, path, inputs):
 
 
 def _run_resample(ctx, scan_id, path, inputs):
-    from stages import resample as R
-    from stages.warp import TPS, apply_tps
+    from stages.registration import resample as R
+    from stages.registration.warp import TPS, apply_tps
     c, w = inputs["cleanup"], inputs["warp"]
-    # as stages.register.register: missing vertices are their ray origins carried
+    # as stages.registration.register.register: missing vertices are their ray origins carried
     # back into the scan frame by the inverse warp (rebuilt from the warp's arrays)
     inverse = TPS(w["inverse_centers"], w["inverse_weights"], w["inverse_affine"])
     res = R.resample(w["vertices"], c["faces"], c["vertices"], task_reference(ctx.reference),
@@ -226,7 +226,7 @@ def _onto_scan(ctx, scan_id, path, res, work_faces):
     it, when that ran in this process: :func:`_read_scan`; else read again), triangle
     + barycentric into the scan file's faces; the working copy's hit kept as
     ``work_triangle``/``work_barycentric``."""
-    from stages.workcopy import onto_scan
+    from stages.registration.workcopy import onto_scan
 
     s2w = st.read_stage(task_store(ctx), scan_id, "cleanup", ["scan_to_work"])[0]["scan_to_work"]
     vertices, faces = _read_scan(ctx, path)     # kept by the cleanup task in this process
@@ -261,15 +261,15 @@ class Stage:
 
 
 STAGES = (
-    Stage("cleanup", {}, _run_cleanup, _version("stages.cleanup"), uses_reference=False),
+    Stage("cleanup", {}, _run_cleanup, _version("stages.registration.cleanup"), uses_reference=False),
     Stage("landmarks", {"cleanup": ("vertices", "faces")}, _run_landmarks,
-          _version("stages.landmarks")),
+          _version("stages.registration.landmarks")),
     Stage("warp", {"cleanup": ("vertices",), "landmarks": ("landmarks", "confidence")},
-          _run_warp, _version("stages.warp")),
+          _run_warp, _version("stages.registration.warp")),
     Stage("resample", {"cleanup": ("vertices", "faces"),
                        "warp": ("vertices", "inverse_centers", "inverse_weights",
                                 "inverse_affine")},
-          _run_resample, _version("stages.resample")),
+          _run_resample, _version("stages.registration.resample")),
 )
 STAGE_INDEX = {s.name: s for s in STAGES}
 assert tuple(s.name for s in STAGES) == STAGE_NAMES == st.STAGE_NAMES

@@ -10,8 +10,8 @@ from dataclasses import fields
 import yaml
 
 from stages.errors import InputError
-from stages.quality import QualityThresholds
-from stages.register import RegistrationParams
+from stages.qc.quality import QualityThresholds
+from stages.registration.register import RegistrationParams
 
 from .io import MESH_SUFFIXES, UNITS_TO_MM
 from .modelbuild import model_params
@@ -208,7 +208,7 @@ def validate(data, folder=".", path=None, overrides=None):
         out["quality"]["report"] = _resolve(folder, rep)
     cat = Catalog(out, path=path, folder=folder)
     # the model: and quality: sections against their parameter classes
-    # (pipeline.modelbuild.ModelParams, stages.quality.QualityThresholds)
+    # (pipeline.modelbuild.ModelParams, stages.qc.quality.QualityThresholds)
     for check in (model_params, quality_thresholds):
         try:
             check(cat)
@@ -218,7 +218,7 @@ def validate(data, folder=".", path=None, overrides=None):
 
 
 def quality_thresholds(catalog):
-    """:class:`stages.quality.QualityThresholds` of the catalog's ``quality:`` section
+    """:class:`stages.qc.quality.QualityThresholds` of the catalog's ``quality:`` section
     (its ``report`` path aside); InputError if a key is unknown or a value bad."""
     q = {k: v for k, v in ((catalog or {}).get("quality") or {}).items() if k != "report"}
     known = [f.name for f in fields(QualityThresholds)]
@@ -236,7 +236,7 @@ def registration_params(stages):
     """The four stage parameter objects from ``catalog['stages']`` (InputError if bad).
 
     Returns a dict stage -> params object (the fields of
-    ``stages.register.RegistrationParams``)."""
+    ``stages.registration.register.RegistrationParams``)."""
     try:
         rp = RegistrationParams.from_dict(stages)
     except (ValueError, TypeError) as exc:

@@ -21,9 +21,9 @@ from pipeline.annotations import find_annotation, read_annotation
 from pipeline.io import read_mesh
 from pipeline.options import reference_option, units_option
 from pipeline.reference import read_reference, save_reference, store_reference
-from stages import calibrate as C
+from stages.template import calibrate as C
 from stages.errors import InputError, ScanError
-from stages.reference import surface_points, with_surface_landmarks
+from stages.template.reference import surface_points, with_surface_landmarks
 
 #: scale factors tried when the points do not lie on the scan (another unit?)
 _UNIT_GUESSES = {"cm → mm": 10.0, "m → mm": 1000.0, "mm → cm": 0.1, "inch → mm": 25.4}
@@ -49,7 +49,7 @@ def _from_store(store, sid):
 
 
 def _register(path, units, reference):
-    from stages.register import register
+    from stages.registration.register import register
 
     v, f = read_mesh(path, units=units)
     reg = register(v, f, reference)

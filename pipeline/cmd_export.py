@@ -7,7 +7,7 @@ the scan was cleaned:
 
 - a scan of at most ``cleanup.max_vertices`` vertices: the cleaned scan (the store's
   ``cleanup/vertices``/``faces``), ``triangle`` -1 exactly where ``valid`` is False;
-- a scan above it (cleaned as its working copy, ``stages.workcopy``): the scan *file*
+- a scan above it (cleaned as its working copy, ``stages.registration.workcopy``): the scan *file*
   as read (its faces in file order). A valid vertex whose point was not found on the
   full-resolution scan within ``cleanup.scan_tolerance_mm`` keeps the working copy's
   position in ``registered`` and has ``triangle`` -1, ``barycentric`` 0; such an npz
@@ -20,7 +20,7 @@ import os
 import click
 import numpy as np
 
-from stages.register import STAGES, Registration
+from stages.registration.register import STAGES, Registration
 
 from .cmd_status import open_from
 from .modelbuild import export_model
@@ -29,14 +29,14 @@ from .status import scan_table
 from .store import read_stage, stage_attrs
 
 def registration_from_store(root, scan_id):
-    """The scan's :class:`stages.register.Registration` rebuilt from its store arrays.
+    """The scan's :class:`stages.registration.register.Registration` rebuilt from its store arrays.
 
     Its ``triangle``/``barycentric`` index ``cleaned_faces`` (the store's
     ``cleanup/faces``; -1 where not valid) for every scan: for a working-copy scan
     they are the working copy's hit (``resample/work_triangle``), while
     ``registered`` is that point moved onto the full-resolution scan (within
     ``cleanup.scan_tolerance_mm``) and ``scan_triangle``/``scan_barycentric``/
-    ``on_scan`` locate it in the scan file's faces (as :func:`stages.register.register`)."""
+    ``on_scan`` locate it in the scan file's faces (as :func:`stages.registration.register.register`)."""
     c, ca = read_stage(root, scan_id, "cleanup", ["vertices", "faces"])
     lm, la = read_stage(root, scan_id, "landmarks")
     r, ra = read_stage(root, scan_id, "resample")
@@ -60,7 +60,7 @@ def registration_from_store(root, scan_id):
 
 def registered_arrays(root, scan_id):
     """The arrays of ``<scan_id>.npz`` (module docstring): the Registration's
-    :meth:`~stages.register.Registration.arrays` (for a working-copy scan
+    :meth:`~stages.registration.register.Registration.arrays` (for a working-copy scan
     ``triangle``/``barycentric`` into the scan file's faces, -1 / 0 where ``on_scan``
     is False, and ``on_scan``, ``work_triangle``, ``work_barycentric``)."""
     return registration_from_store(root, scan_id).arrays()

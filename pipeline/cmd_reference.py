@@ -52,7 +52,7 @@ def prepare(mesh, landmarks, out, units="mm", force=False):
     from pipeline.io import read_mesh
     from pipeline.reference import builtin_reference, read_reference, save_reference
     from stages.errors import InputError
-    from stages.reference import prepare_reference
+    from stages.template.reference import prepare_reference
 
     for what, p in (("--mesh", mesh), ("--landmarks", landmarks)):
         if not os.path.isfile(p):
@@ -105,7 +105,7 @@ def command(mesh, landmarks, out, units, png, force):
     `mfm build --reference REF.npz` (or `reference: REF.npz` in the catalog) and
     `mfm register --reference REF.npz`; the store records it and fit, repair, sample,
     evaluate and report then work on its topology (`mfm animate` needs the ICT one)."""
-    from stages.regions import regions_from_reference
+    from stages.template.regions import regions_from_reference
 
     ref, prov, up_to_date = prepare(mesh, landmarks, out, units=units, force=force)
     regions = regions_from_reference(ref)

@@ -71,7 +71,7 @@ def command(png, as_json, reference, store):
     import json
 
     from pipeline.reference import read_reference, store_reference
-    from stages.regions import regions_from_reference
+    from stages.template.regions import regions_from_reference
 
     ref = store_reference(store) if store else read_reference(reference)
     regions = regions_from_reference(ref)

@@ -1,6 +1,6 @@
 """``mfm register SCAN --out DIR``: register one scan file to the reference topology.
 
-Runs cleanup -> landmarks -> warp -> resample (:func:`stages.register.register`)
+Runs cleanup -> landmarks -> warp -> resample (:func:`stages.registration.register.register`)
 and writes
 
 - ``DIR/registered.ply``: the registered vertices in reference order (6706 for the
@@ -54,7 +54,7 @@ def _attribute_docs(cls):
 
 def _option_specs():
     """(option name, stage, field, click kwargs) for every stage parameter."""
-    from stages.register import PARAM_CLASSES, STAGES
+    from stages.registration.register import PARAM_CLASSES, STAGES
 
     specs = []
     for stage in STAGES:
@@ -125,7 +125,7 @@ def command(scan, out, units, reference, **stage_options):
     from pipeline.io import read_mesh, units_scale
     from pipeline.reference import read_reference
     from stages.errors import InputError, ScanError
-    from stages.register import RegistrationParams, register
+    from stages.registration.register import RegistrationParams, register
 
     stem = os.path.splitext(os.path.basename(scan))[0]
     d = {}

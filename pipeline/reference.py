@@ -14,7 +14,7 @@ from importlib import resources
 import numpy as np
 
 from stages.errors import InputError
-from stages.reference import Reference
+from stages.template.reference import Reference
 
 
 def data_path(name):
@@ -47,7 +47,7 @@ def using_reference(reference):
 
 @lru_cache(maxsize=None)
 def builtin_reference():
-    """The shipped reference template as a :class:`stages.reference.Reference`.
+    """The shipped reference template as a :class:`stages.template.reference.Reference`.
 
     Region weights (``regions.npz``, when present) go to ``extras``."""
     with data_path("reference.npz").open("rb") as fh:
@@ -91,7 +91,7 @@ def save_reference(path, reference, **provenance):
     ----------
     path : str
         Output ``.npz``; written atomically.
-    reference : stages.reference.Reference
+    reference : stages.template.reference.Reference
     provenance : JSON-able values
         Stored as the ``provenance`` entry (e.g. how the landmarks were calibrated).
     """

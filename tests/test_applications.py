@@ -10,10 +10,10 @@ import pytest
 from pipeline.cli import main
 from pipeline.reference import load_blendshapes
 from stages import applications as A
-from stages import pca
+from stages.model import pca
 from stages.errors import InputError, ScanError
-from stages.procrustes import apply_similarity, invert_similarity, similarity_procrustes
-from stages.regions import regions_from_reference
+from stages.geometry.procrustes import apply_similarity, invert_similarity, similarity_procrustes
+from stages.template.regions import regions_from_reference
 
 from helpers import ict_faces, random_pose
 
@@ -437,7 +437,7 @@ def test_cli_model_of_another_topology_exit_2(store, ref, tmp_path, capsys, monk
 
 def _posed_model_face(model, seed):
     """(surface, truth (V, 3), pose, z): a face of the model in a known similarity."""
-    from stages.icp import rotation_from_vector
+    from stages.geometry.icp import rotation_from_vector
 
     mb = A.model_basis(model)
     ms = A.ModelSurface(mb, A.prior_root(mb, None), model.faces)
@@ -456,7 +456,7 @@ def _piece(vertices, faces, keep):
 
 
 def test_surface_fit_recovers_a_known_similarity_and_parameters(model):
-    from stages.icp import rotation_from_vector
+    from stages.geometry.icp import rotation_from_vector
 
     ms, truth, (s, R, t), z = _posed_model_face(model, 3)
     scan = A.ScanSurface(truth, model.faces)
@@ -493,9 +493,9 @@ def test_robust_scale_rows_is_robust_scale_of_each_row():
 def test_batched_polish_recovers_each_hypothesis_rigid_offset(model):
     """Rigid ICP of many poses at once: each offset scan piece goes back onto the mean."""
     from stages.applications._pose import _polish
-    from stages.icp import rotation_from_vector
-    from stages.mesh import boundary_vertices, vertex_normals
-    from stages.nearest import KDTree
+    from stages.geometry.icp import rotation_from_vector
+    from stages.geometry.mesh import boundary_vertices, vertex_normals
+    from stages.geometry.nearest import KDTree
 
     mb = A.model_basis(model)
     mean = mb.mean
@@ -521,7 +521,7 @@ def test_batched_polish_recovers_each_hypothesis_rigid_offset(model):
 
 
 def test_surface_fit_ignores_80_percent_gross_outliers(model):
-    from stages.mesh import vertex_normals
+    from stages.geometry.mesh import vertex_normals
 
     ms, truth, pose, z = _posed_model_face(model, 4)
     rng = np.random.default_rng(5)

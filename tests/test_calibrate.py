@@ -9,9 +9,9 @@ from click.testing import CliRunner
 from pipeline.annotations import read_annotation, write_annotation_csv
 from pipeline.cli import cli
 from pipeline.reference import load_reference, read_reference, save_reference
-from stages import calibrate as C
+from stages.template import calibrate as C
 from stages.errors import InputError
-from stages.reference import Reference, surface_points, with_surface_landmarks
+from stages.template.reference import Reference, surface_points, with_surface_landmarks
 
 REF = load_reference()
 NAMES = [str(n) for n in REF.landmark_names]

@@ -9,7 +9,7 @@ import pytest
 from data_synth.database import make_scan
 from data_synth.defects import FRAGMENT, SPIKE, SURFACE, surface_distance
 from pipeline.io import read_mesh
-from stages import cleanup as C
+from stages.registration import cleanup as C
 from stages.errors import ScanError
 
 GLB = os.path.join(os.path.dirname(__file__), "data", "lee-perry-smith", "LeePerrySmith.glb")

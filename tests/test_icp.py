@@ -1,9 +1,9 @@
-"""stages.icp: transforms, mesh helpers, correspondences, ICP recovering known transforms."""
+"""stages.geometry.icp: transforms, mesh helpers, correspondences, ICP recovering known transforms."""
 import numpy as np
 import pytest
 
 from pipeline.reference import load_reference
-from stages import icp
+from stages.geometry import icp
 
 
 @pytest.fixture(scope="module")

@@ -283,7 +283,7 @@ def test_quality_fingerprint_is_the_hash_of_its_fields():
     (the signals stored by earlier builds stay valid)."""
     from dataclasses import asdict
 
-    from stages.quality import QualityThresholds
+    from stages.qc.quality import QualityThresholds
 
     index = st.ScanIndex({"a": {"attrs": {}, "stages": {"cleanup": {"fingerprint": "c1"},
                                                         "warp": {"fingerprint": "w\"é"}}}})

@@ -1,13 +1,13 @@
-"""stages.landmarks: three-stage ICP landmarks against synthetic truth; non-faces and bad input."""
+"""stages.registration.landmarks: three-stage ICP landmarks against synthetic truth; non-faces and bad input."""
 import dataclasses
 
 import numpy as np
 import pytest
 
 from data_synth.face import data_path as synth_data_path
-from stages import icp
+from stages.geometry import icp
 from stages.errors import ScanError
-from stages.landmarks import VERSION, LandmarkParams, LandmarkResult, find_landmarks
+from stages.registration.landmarks import VERSION, LandmarkParams, LandmarkResult, find_landmarks
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +53,7 @@ def _check_result(r, ref):
 
 def test_synthetic_realistic_scan(ref):
     from data_synth import make_scan
-    from stages.cleanup import cleanup
+    from stages.registration.cleanup import cleanup
 
     sc = make_scan(7, "realistic")
     cl = cleanup(sc.vertices, sc.faces)
@@ -131,7 +131,7 @@ def test_head_with_its_face_cut_away_is_too_little_data(ref):
     from scipy.spatial import cKDTree
 
     from data_synth import make_scan
-    from stages.cleanup import cleanup
+    from stages.registration.cleanup import cleanup
 
     sc = make_scan(1001, "realistic")
     truth = sc.truth["reference_vertices"]
@@ -238,10 +238,10 @@ def test_neighbour_blending_and_affine_sample_options(ict, ref):
 def test_oriented_correspondences_pair_points_of_the_same_orientation():
     """The local stage's oriented matching (local_normal_weight kappa): on a cylinder of
     radius 10 mm, a point on the surface at 0 degrees carrying the normal of the 20-degree
-    line pairs with the nearest vertex in space when kappa is 0 (stages.icp.match) and
+    line pairs with the nearest vertex in space when kappa is 0 (stages.geometry.icp.match) and
     with a vertex of its own orientation (within 5 degrees) when kappa is large; a point
     beyond local_max_distance, or whose normal is more than max_angle off, is rejected."""
-    from stages.landmarks._local import _oriented_match, _oriented_tree
+    from stages.registration.landmarks._local import _oriented_match, _oriented_tree
 
     ang = np.deg2rad(np.arange(-60.0, 61.0, 2.5))
     ys = np.arange(-10.0, 10.1, 2.5)
@@ -274,7 +274,7 @@ def test_geodesic_patches_do_not_cross_the_mouth_or_eyes(ref):
     the upper inner lip's patch holds no lower-inner-lip vertex, while a ball of the
     same radius in space reaches across; from an upper lid to its lower lid the path
     goes round the eye corner."""
-    from stages.landmarks._local import _geodesic_from_landmarks, _patches
+    from stages.registration.landmarks._local import _geodesic_from_landmarks, _patches
 
     rng = np.random.default_rng(0)
     geo = _geodesic_from_landmarks(ref, 20.0)
@@ -305,8 +305,8 @@ def test_two_sided_rank_rejects_a_shrunk_face(ref):
     much less (its own nose and eyes are not where the scan's are)."""
     from scipy.spatial import cKDTree
 
-    from stages.landmarks._start import _scan_side_fraction
-    from stages.mesh import boundary_vertices
+    from stages.registration.landmarks._start import _scan_side_fraction
+    from stages.geometry.mesh import boundary_vertices
 
     p = LandmarkParams()
     v, n = ref.vertices, ref.normals
@@ -343,7 +343,7 @@ def test_doubted_first_fit_sends_the_next_hypotheses_through(ref):
     (with ``wide_restarts=0``, as in landmarks v8: ~100 mm)."""
     from data_synth import make_scan
     from data_synth.database import scan_seed
-    from stages.cleanup import cleanup
+    from stages.registration.cleanup import cleanup
 
     sc = make_scan(scan_seed(21, 0), "realistic")
     cl = cleanup(sc.vertices, sc.faces)
@@ -356,7 +356,7 @@ def test_wide_search_skips_starts_that_repeat_a_fitted_one():
     """``distinct_starts``: a candidate whose pose moves the sample points < tol_mm
     (mean) from a start already fitted on the same target repeats that fit and is
     dropped; one farther off, on the other target, or with tol 0 is kept."""
-    from stages.landmarks._global import distinct_starts
+    from stages.registration.landmarks._global import distinct_starts
 
     pts = np.random.default_rng(0).uniform(-60, 60, (200, 3))
     a, b = object(), object()                       # two targets (normal orientations)

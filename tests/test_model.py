@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from pipeline import modelbuild as mb
-from stages import pca
+from stages.model import pca
 from stages.errors import InputError
-from stages.procrustes import apply_similarity, generalized_procrustes
-from stages.regions import edge_graph, regions_from_reference
-from stages.mesh import boundary_vertices
+from stages.geometry.procrustes import apply_similarity, generalized_procrustes
+from stages.template.regions import edge_graph, regions_from_reference
+from stages.geometry.mesh import boundary_vertices
 
 from helpers import ict_faces, random_pose
 

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from stages import pca
-from stages.procrustes import apply_similarity, generalized_procrustes, similarity_procrustes
+from stages.model import pca
+from stages.geometry.procrustes import apply_similarity, generalized_procrustes, similarity_procrustes
 
 
 def low_rank(n, d, rank, seed=0):

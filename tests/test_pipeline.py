@@ -88,8 +88,8 @@ def copy_db(db, tmp_path, store=True, scans=False):
 
 
 def test_pipeline_equals_register(db):
-    """The stage adapters give exactly what stages.register.register gives."""
-    from stages.register import RegistrationParams, register
+    """The stage adapters give exactly what stages.registration.register.register gives."""
+    from stages.registration.register import RegistrationParams, register
     from pipeline.io import read_mesh
     from pipeline.reference import load_reference
 

@@ -1,9 +1,9 @@
-"""QC signals and flag rules (stages/quality.py) on constructed inputs."""
+"""QC signals and flag rules (stages/qc/quality.py) on constructed inputs."""
 import numpy as np
 import pytest
 
 from pipeline.reference import load_reference
-from stages.quality import (REASONS, QualityThresholds, double_surface_fraction, flag_reasons,
+from stages.qc.quality import (REASONS, QualityThresholds, double_surface_fraction, flag_reasons,
                             quality_signals, similarity_scale, vertex_normals)
 
 

@@ -13,9 +13,9 @@ from click.testing import CliRunner
 
 from pipeline.cli import cli, main
 from pipeline.reference import builtin_reference, read_reference, store_reference
-from stages.calibrate import closest_surface_points
-from stages.reference import prepare_reference, surface_points
-from stages.regions import regions_from_reference
+from stages.template.calibrate import closest_surface_points
+from stages.template.reference import prepare_reference, surface_points
+from stages.template.regions import regions_from_reference
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REF = builtin_reference()

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from pipeline.reference import load_reference
-from stages.regions import (REGION_NAMES, define_regions, edge_graph, regions_from_arrays,
+from stages.template.regions import (REGION_NAMES, define_regions, edge_graph, regions_from_arrays,
                             regions_from_reference)
 
 

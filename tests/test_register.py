@@ -7,7 +7,7 @@ import pytest
 
 from pipeline.io import write_ply
 from pipeline.reference import load_reference
-from stages.register import STAGES, Registration, RegistrationParams, register
+from stages.registration.register import STAGES, Registration, RegistrationParams, register
 
 SEED = 41  # no other test or benchmark uses it
 
@@ -187,7 +187,7 @@ def test_every_stage_option_has_help():
     import dataclasses
 
     from pipeline.cmd_register import _option_specs
-    from stages.register import PARAM_CLASSES
+    from stages.registration.register import PARAM_CLASSES
 
     specs = _option_specs()
     assert len(specs) == sum(len(dataclasses.fields(c)) for c in PARAM_CLASSES.values())

@@ -171,8 +171,8 @@ def test_table_explains_failed_scan_without_stored_signals(store):
 
 
 def test_model_render():
-    from stages.pca import fit_model
-    from stages.regions import regions_from_reference
+    from stages.model.pca import fit_model
+    from stages.template.regions import regions_from_reference
 
     ref = load_reference()
     reg = regions_from_reference(ref)

@@ -4,8 +4,8 @@ import pytest
 
 from pipeline.reference import load_reference
 from stages.errors import ScanError
-from stages.mesh import boundary_vertices
-from stages.resample import ResampleParams, cast_normals, resample
+from stages.geometry.mesh import boundary_vertices
+from stages.registration.resample import ResampleParams, cast_normals, resample
 
 
 @pytest.fixture(scope="module")

@@ -1,10 +1,10 @@
-"""stages.nearest (k-d tree) and stages.rays (Embree first hits) against brute force."""
+"""stages.geometry.nearest (k-d tree) and stages.geometry.rays (Embree first hits) against brute force."""
 import numpy as np
 import pytest
 
-from stages.nearest import KDTree
-from stages.rays import RayScene
-from stages.resample import _line_triangle
+from stages.geometry.nearest import KDTree
+from stages.geometry.rays import RayScene
+from stages.registration.resample import _line_triangle
 
 
 def test_kdtree_matches_brute_force_with_bound_and_k():

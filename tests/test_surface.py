@@ -1,9 +1,9 @@
-"""stages.surface: exact point-to-triangle distances, surface sampling and the
+"""stages.geometry.surface: exact point-to-triangle distances, surface sampling and the
 surface-error figures (DESIGN.md §4) on hand-made and synthetic faces."""
 import numpy as np
 import pytest
 
-from stages.surface import closest_on_triangles, point_to_surface, sample_surface, surface_error
+from stages.geometry.surface import closest_on_triangles, point_to_surface, sample_surface, surface_error
 
 TRI_V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
 TRI_F = np.array([[0, 1, 2]])
@@ -137,9 +137,9 @@ def test_surface_G_and_S_never_exceed_the_vertex_wise_figures(ict, ref):
     """Vertex i of the truth lies on the true surface, so the surface distance of a
     reconstructed vertex is at most its vertex-wise error: G_surface <= G, S_surface <= S;
     and a slide along the surface is not counted (G_surface clearly below G)."""
-    from stages import pca
-    from stages.model_quality import generalisation, specificity
-    from stages.regions import regions_from_reference
+    from stages.model import pca
+    from stages.model.model_quality import generalisation, specificity
+    from stages.template.regions import regions_from_reference
 
     neutral, modes = ict
     reg = regions_from_reference(ref)

@@ -1,4 +1,4 @@
-"""stages.surface with flat (degenerate) triangles: collinear or coincident corners,
+"""stages.geometry.surface with flat (degenerate) triangles: collinear or coincident corners,
 as where registered vertices meet at a hole rim. The closest point is the nearest
 point of the edge segments, exactly, and no RuntimeWarning is raised (Ericson's face
 term divided by a zero area gave inf - inf; his region tests compared rounding noise)."""
@@ -7,7 +7,7 @@ import warnings
 import numpy as np
 import trimesh
 
-from stages.surface import closest_on_triangles, point_to_surface
+from stages.geometry.surface import closest_on_triangles, point_to_surface
 
 
 def _segment_distance(p, a, b, c):

@@ -4,7 +4,7 @@ import pytest
 
 from pipeline.reference import load_reference
 from stages.errors import ScanError
-from stages.warp import TPS, WarpParams, apply_tps, fit_tps, warp
+from stages.registration.warp import TPS, WarpParams, apply_tps, fit_tps, warp
 
 
 @pytest.fixture(scope="module")

@@ -11,9 +11,9 @@ import trimesh
 from data_synth import make_scan
 from helpers import build_working_copy_store
 from data_synth.defects import FRAGMENT
-from stages import cleanup as C
+from stages.registration import cleanup as C
 from stages.errors import ScanError
-from stages import workcopy as WC
+from stages.registration import workcopy as WC
 
 
 @pytest.fixture(scope="module")
@@ -250,12 +250,12 @@ def test_onto_scan_plane():
 
 
 def test_registration_of_a_fine_scan_lands_on_it(scan, fine, ref):
-    """Subdivided 4x and registered (stages.register.register) through the working
+    """Subdivided 4x and registered (stages.registration.register.register) through the working
     copy: the landmarks keep their error against the truth, the registered points lie
     on the fine scan, located in its own faces (as the pipeline's store and mfm
     export), the working copy's hit beside them."""
-    from stages.register import RegistrationParams, register
-    from stages.resample import ResampleParams
+    from stages.registration.register import RegistrationParams, register
+    from stages.registration.resample import ResampleParams
 
     params = RegistrationParams(resample=ResampleParams(method="paper"))
     truth = scan.truth["landmarks"]

@@ -1,6 +1,6 @@
 """Derive ``pipeline/data/regions.npz`` (the five blend regions) from the shipped reference.
 
-Run once from the repository root after changing ``stages/regions.py``::
+Run once from the repository root after changing ``stages/template/regions.py``::
 
     python tools/derive_regions.py [--band MM] [--metric geodesic|euclidean]
 
@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.reference import data_path, load_reference
-from stages.regions import define_regions
+from stages.template.regions import define_regions
 
 
 def main(argv=None):

@@ -17,7 +17,7 @@ scans. Passes:
    from the previous model (``project_partial`` on the valid vertices); per region
    ``summarize`` at rank r; ``merge`` pairwise.
 3. QC: project every face; score its whitened parameters (Mahalanobis over the K·c
-   values, χ²_{Kc}-type p-value, see ``stages.model_quality``); flag p < ``outlier_p``
+   values, χ²_{Kc}-type p-value, see ``stages.model.model_quality``); flag p < ``outlier_p``
    (at most ``outlier_max_fraction`` of the scans, the worst first), rebuild
    without them, score again with the clean model.
 
@@ -28,7 +28,7 @@ Modules (private; every public name is importable from ``pipeline.modelbuild``):
 
 Names are loaded on first use (PEP 562): ``from pipeline.modelbuild import model_params``
 imports ``_params`` only, so the catalog and a build with nothing to do never load the
-reduction and what it imports (``_reduce``, ``stages.model_quality``).
+reduction and what it imports (``_reduce``, ``stages.model.model_quality``).
 """
 import importlib
 

@@ -3,10 +3,10 @@ import dataclasses
 
 import numpy as np
 
-from stages import pca
+from stages.model import pca
 from stages.errors import InputError
-from stages.model_quality import compactness, generalisation, specificity
-from stages.regions import regions_from_arrays
+from stages.model.model_quality import compactness, generalisation, specificity
+from stages.template.regions import regions_from_arrays
 
 from ..reference import store_reference
 from ._params import ModelParams, as_model_params
@@ -23,7 +23,7 @@ def evaluate_faces(train, test, regions, triangles, c_max=10, test_valid=None,
     ----------
     train : (N, V, 3) float, mm — aligned, complete training faces
     test : (M, V, 3) float, mm — aligned held-out faces (not in ``train``)
-    regions : stages.regions.Regions
+    regions : stages.template.regions.Regions
     triangles : (F, 3) int
     test_valid : (M, V) bool, optional — vertices where the error is measured
 
@@ -31,7 +31,7 @@ def evaluate_faces(train, test, regions, triangles, c_max=10, test_valid=None,
     -------
     dict (JSON-able): c, params, regional {C, G, S, C_region, G_region, S_region,
     surface}, global {components, C, G, S, surface}; ``surface`` = {c, G, S}: the
-    surface-error G and S (mm, ``stages.model_quality`` with triangles) at c = 5 per
+    surface-error G and S (mm, ``stages.model.model_quality`` with triangles) at c = 5 per
     region (global: 5K components).
     """
     train = np.asarray(train, dtype=np.float64)

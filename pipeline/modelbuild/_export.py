@@ -3,7 +3,7 @@ import os
 
 import numpy as np
 
-from stages import pca
+from stages.model import pca
 
 from ..io import write_ply
 from ._store import load_model

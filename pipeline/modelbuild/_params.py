@@ -36,9 +36,9 @@ class ModelParams(StageParams):
         PCA passes (>= 1): the first fills the missing vertices from the warp, each
         later one from the previous pass's model.
     beta : float
-        Prior weight β (mm²) of the model fill (``stages.pca.project_partial``), >= 0.
+        Prior weight β (mm²) of the model fill (``stages.model.pca.project_partial``), >= 0.
     outlier_p : float
-        QC: a face whose χ²-type outlier p-value (``stages.model_quality``) is below
+        QC: a face whose χ²-type outlier p-value (``stages.model.model_quality``) is below
         this is flagged ``model_outlier`` and left out of the rebuilt model.
     outlier_max_fraction : float
         At most this fraction of the scans is flagged by the QC (the worst first).

@@ -4,10 +4,10 @@ import functools
 
 import numpy as np
 
-from stages import pca
+from stages.model import pca
 from stages.errors import InputError
-from stages.model_quality import outlier_scores, select_outliers, whitened_parameters
-from stages.procrustes import apply_similarity, similarity_procrustes
+from stages.model.model_quality import outlier_scores, select_outliers, whitened_parameters
+from stages.geometry.procrustes import apply_similarity, similarity_procrustes
 
 from ..store import open_store, read_stage
 from ._params import as_model_params
@@ -212,8 +212,8 @@ def reduce_model(load, ids, regions, reference, params=None, client=None, log=No
     ----------
     load : callable(list of ids) -> (faces (n, V, 3) mm, valid (n, V) bool)
     ids : list of scan ids (or row indices)
-    regions : stages.regions.Regions
-    reference : stages.reference.Reference
+    regions : stages.template.regions.Regions
+    reference : stages.template.reference.Reference
     params : ModelParams, or a dict of its fields (the others: defaults)
     client : dask.distributed.Client, optional (default: the synchronous scheduler; BLAS
         threads give the parallelism)

@@ -4,9 +4,9 @@ import os
 
 import numpy as np
 
-from stages import pca
+from stages.model import pca
 from stages.errors import InputError
-from stages.regions import regions_from_reference
+from stages.template.regions import regions_from_reference
 
 from ..fingerprint import hash_arrays, hash_params
 from ..reference import store_reference
@@ -105,7 +105,7 @@ def build_model(root, catalog, scan_ids, client=None, reference=None, log=None, 
     scan_ids : iterable of str (the scans of the build)
     client : dask.distributed.Client, optional
     index : pipeline.store.ScanIndex, optional (where the usable scans are read)
-    reference : stages.reference.Reference, optional
+    reference : stages.template.reference.Reference, optional
         The template the scans were registered to (default: the store's, root attrs
         ``reference`` / ``reference_hash``).
 
@@ -152,7 +152,7 @@ def _open(store_url_or_root):
 
 
 def load_model(store_url_or_root):
-    """The :class:`stages.pca.RegionalModel` stored in a build's ``model/`` group.
+    """The :class:`stages.model.pca.RegionalModel` stored in a build's ``model/`` group.
 
     Raises InputError when the store, or a complete model in it, is missing."""
     root = _open(store_url_or_root)

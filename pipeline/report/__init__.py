@@ -1,6 +1,6 @@
 """The data-quality report of a build (DESIGN.md §2.6) and the QC hook of `mfm build`.
 
-:func:`apply_quality_flags` computes :func:`stages.quality.quality_signals` for each
+:func:`apply_quality_flags` computes :func:`stages.qc.quality.quality_signals` for each
 registered scan and writes ``attrs['quality']`` and ``attrs['flags']`` of
 ``scans/<id>``. :func:`write_report` gathers one row per scan (status, reasons,
 QC signals, the model's χ² outlier p-value, seconds per stage), validates the table

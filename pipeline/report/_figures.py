@@ -7,7 +7,7 @@ from collections import Counter
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from stages.pca import reconstruct
+from stages.model.pca import reconstruct
 
 
 def _png(fig, dpi=90):

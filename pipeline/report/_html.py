@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from stages.errors import MfmError
-from stages.quality import REASONS
+from stages.qc.quality import REASONS
 
 from .. import store as S
 from ..fingerprint import hash_params

@@ -1,4 +1,4 @@
-"""The QC step of the build: per-scan quality signals (``stages.quality``) and flags
+"""The QC step of the build: per-scan quality signals (``stages.qc.quality``) and flags
 written to the store's scan attrs."""
 import os
 from concurrent.futures import ThreadPoolExecutor
@@ -6,7 +6,7 @@ from dataclasses import asdict
 
 import numpy as np
 
-from stages.quality import REASONS, REMOVED_VERTEX_KINDS, flag_reasons, quality_signals
+from stages.qc.quality import REASONS, REMOVED_VERTEX_KINDS, flag_reasons, quality_signals
 
 from .. import store as S
 from ..catalog import quality_thresholds
@@ -21,7 +21,7 @@ DEFAULT_OUTLIER_P = ModelParams().outlier_p
 
 
 def thresholds(catalog):
-    """:class:`stages.quality.QualityThresholds` from the catalog's ``quality:`` section
+    """:class:`stages.qc.quality.QualityThresholds` from the catalog's ``quality:`` section
     (InputError if bad); :func:`pipeline.catalog.quality_thresholds`."""
     return quality_thresholds(catalog)
 
@@ -146,7 +146,7 @@ def apply_quality_flags(root, catalog, scan_ids, force=False, workers=None, inde
     """Compute the QC signals of each scan in ``scan_ids`` and store them.
 
     Writes ``scans/<id>.attrs['quality']`` (dict of signals, with its fingerprint) and
-    ``attrs['flags']``: the QC reason codes of :func:`stages.quality.flag_reasons` replace
+    ``attrs['flags']``: the QC reason codes of :func:`stages.qc.quality.flag_reasons` replace
     earlier QC codes; flags of others (e.g. the model's outlier flag) are kept. Registered
     scans get every signal; a scan that failed after cleanup gets those of its cleaned scan
     (its status stays ``failed``, the flags explain it); a scan without a committed cleanup

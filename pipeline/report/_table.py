@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 
-from stages.quality import flag_reasons
+from stages.qc.quality import flag_reasons
 
 from .. import store as S
 from ._qc import quality_fingerprint, scan_quality, thresholds

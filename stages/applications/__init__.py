@@ -1,9 +1,9 @@
 """Applications of the model: fit, repair, animate, sample (DESIGN.md §2.7, paper §1).
 
-All functions take arrays (mm) and a :class:`stages.pca.RegionalModel`; none does
+All functions take arrays (mm) and a :class:`stages.model.pca.RegionalModel`; none does
 I/O. The model lives in the *model frame* (the reference frame its training faces
 were Procrustes-aligned to); a face in a scan's frame is brought there by a
-similarity (s, R, t) — applied, inverted and estimated by :mod:`stages.procrustes`
+similarity (s, R, t) — applied, inverted and estimated by :mod:`stages.geometry.procrustes`
 (``apply_similarity(points, s, R, t)``) — and results go back by its inverse.
 
 Private modules: ``_basis`` (the model as φ + B w and its prior), ``_fit``

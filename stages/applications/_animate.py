@@ -5,7 +5,7 @@ import difflib
 import numpy as np
 
 from stages.errors import InputError
-from stages.procrustes import similarity_procrustes
+from stages.geometry.procrustes import similarity_procrustes
 
 
 def expression_weights(names, spec):

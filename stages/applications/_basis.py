@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages import pca
+from stages.model import pca
 from stages.errors import InputError, ScanError
 
 MIN_VALID = 30          # fewest valid vertices a fit/repair accepts
@@ -40,7 +40,7 @@ class ModelBasis:
 def model_basis(model):
     """The affine map W -> reconstruct(model, W) as a :class:`ModelBasis`.
 
-    Built from ``stages.pca.reconstruct`` itself (cK + 1 calls), so it follows the
+    Built from ``stages.model.pca.reconstruct`` itself (cK + 1 calls), so it follows the
     model's blending exactly."""
     c, K = model.n_components, model.n_regions
     W = np.zeros((c, K))

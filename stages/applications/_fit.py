@@ -6,11 +6,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages import pca
+from stages.model import pca
 from stages.errors import InputError, ScanError
-from stages.icp import rotation_from_vector
-from stages.mesh import face_normals
-from stages.procrustes import apply_similarity, invert_similarity, similarity_procrustes
+from stages.geometry.icp import rotation_from_vector
+from stages.geometry.mesh import face_normals
+from stages.geometry.procrustes import apply_similarity, invert_similarity, similarity_procrustes
 
 from ._basis import _check_face, model_basis, prior_root
 from ._pose import PoseSearchParams, hypothesis_score, search_pose
@@ -50,7 +50,7 @@ def fit(model, registered, valid=None, *, basis=None, prior_cov=None):
     The face is similarity-aligned to the model mean on its valid vertices
     (as the training faces were), missing vertices (if any) are filled by
     :func:`repair` (the model itself, DESIGN.md §2.5.2), and the aligned face is
-    projected: W[:, k] = P_kᵀ (m_k − φ_k) (:func:`stages.pca.project`).
+    projected: W[:, k] = P_kᵀ (m_k − φ_k) (:func:`stages.model.pca.project`).
     Reconstruction g_k = φ_k + P_k w_k, blended, is returned in the scan frame.
 
     Parameters

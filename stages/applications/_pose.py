@@ -18,10 +18,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from stages.icp import rotation_from_vector, rotations_from_vectors
-from stages.mesh import vertex_normals
-from stages.nearest import KDTree
-from stages.procrustes import invert_similarity
+from stages.geometry.icp import rotation_from_vector, rotations_from_vectors
+from stages.geometry.mesh import vertex_normals
+from stages.geometry.nearest import KDTree
+from stages.geometry.procrustes import invert_similarity
 
 from ._surface import SurfaceFitParams, _pose_face, refine, robust_scale_rows, surface_fit
 

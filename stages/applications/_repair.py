@@ -4,19 +4,19 @@ basis (:mod:`._basis`), β by spatial cross-validation, and the smooth transitio
 from the measured part to the model face.
 
 For non-overlapping regions and Σ = diag(σ²) the fit is exactly the per-region
-formula of :func:`stages.pca.project_partial`.
+formula of :func:`stages.model.pca.project_partial`.
 """
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
 
-from stages.icp import rotation_from_vector
+from stages.geometry.icp import rotation_from_vector
 from stages.errors import InputError
-from stages.mesh import vertex_normals
-from stages.nearest import KDTree
-from stages.warp import apply_tps, fit_tps
-from stages.procrustes import apply_similarity, invert_similarity, similarity_procrustes
+from stages.geometry.mesh import vertex_normals
+from stages.geometry.nearest import KDTree
+from stages.registration.warp import apply_tps, fit_tps
+from stages.geometry.procrustes import apply_similarity, invert_similarity, similarity_procrustes
 
 from ._basis import MIN_VALID, _check_face, _rows, model_basis, prior_root
 

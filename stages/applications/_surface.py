@@ -34,9 +34,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.special import chdtrc
 
-from stages.icp import rotation_from_vector
-from stages.mesh import boundary_vertices, vertex_normals
-from stages.nearest import KDTree
+from stages.geometry.icp import rotation_from_vector
+from stages.geometry.mesh import boundary_vertices, vertex_normals
+from stages.geometry.nearest import KDTree
 
 ORIENTATION_CONFIDENCE = 0.2   # |o| of :func:`outward_orientation` that fixes a scan's winding
 ORIENTATION_RADIUS_MM = 30.0   # its neighbourhood (the scale of a face's parts)

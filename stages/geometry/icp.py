@@ -1,6 +1,6 @@
 """Generic ICP machinery (DESIGN.md §2.2; Rusinkiewicz & Levoy 2001).
 
-Building blocks of the three-stage landmark ICP (:mod:`stages.landmarks`):
+Building blocks of the three-stage landmark ICP (:mod:`stages.registration.landmarks`):
 mesh checks, vertex normals and boundary vertices, 4x4 homogeneous transforms,
 a k-d-tree-indexed target surface with robust correspondences (distance,
 normal-angle and boundary rejection), point-to-plane similarity and affine
@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.mesh import _cross, boundary_vertices, vertex_normals
-from stages.nearest import KDTree
+from stages.geometry.mesh import _cross, boundary_vertices, vertex_normals
+from stages.geometry.nearest import KDTree
 
 __all__ = [
     "check_mesh", "vertex_normals", "boundary_vertices", "apply_transform",
@@ -136,7 +136,7 @@ class Target:
     vertices : (n, 3) float, mm
     normals : (n, 3) float, unit (zero where undefined)
     boundary : (n,) bool, vertices on a border or hole rim
-    tree : stages.nearest.KDTree over ``vertices``
+    tree : stages.geometry.nearest.KDTree over ``vertices``
     """
 
     vertices: np.ndarray

@@ -3,7 +3,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stages.mesh import vertex_normals
+from stages.geometry.mesh import vertex_normals
 
 
 @dataclass(frozen=True, eq=False)
@@ -154,7 +154,7 @@ def geodesic_from_points(vertices, faces, sources, limit=np.inf):
     """
     from scipy.sparse.csgraph import dijkstra
 
-    from stages.regions import edge_graph
+    from stages.template.regions import edge_graph
 
     G = edge_graph(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
     return dijkstra(G, directed=False, indices=np.asarray(sources, np.int64), limit=limit)
@@ -172,7 +172,7 @@ def prepare_reference(vertices, faces, landmark_points, landmark_names, *, max_o
     the template surface (triangle + barycentric, ``Reference.landmark_triangles``);
     the normals are area-weighted vertex normals, the winding turned when needed so
     that they point out of the face (towards the side of the nose tip); the five
-    regions (:func:`stages.regions.define_regions`, geodesic, band ``band`` mm) go to
+    regions (:func:`stages.template.regions.define_regions`, geodesic, band ``band`` mm) go to
     ``extras`` as for the built-in reference.
 
     Parameters
@@ -207,8 +207,8 @@ def prepare_reference(vertices, faces, landmark_points, landmark_names, *, max_o
         unused vertices, wrong landmark count, a landmark off the surface, a patch
         with too few vertices).
     """
-    from stages.calibrate import closest_surface_points
-    from stages.regions import define_regions
+    from stages.template.calibrate import closest_surface_points
+    from stages.template.regions import define_regions
 
     X = np.asarray(vertices, np.float64)
     F = np.asarray(faces, np.int64)

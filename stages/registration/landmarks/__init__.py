@@ -17,7 +17,7 @@ The reference (with landmarks p_1..p_68) is moved onto the cleaned scan by
 
 Then ``q_i = T_a,i · T_a · T_r · p_i``. Correspondences (reference -> scan
 nearest vertex) are point-to-plane with distance (multiple of the median),
-normal-angle and scan-boundary rejection (:mod:`stages.icp`); in the local stage
+normal-angle and scan-boundary rejection (:mod:`stages.geometry.icp`); in the local stage
 the nearest in (position, ``local_normal_weight`` x normal). The parameters are
 documented field by field in :class:`LandmarkParams`.
 """
@@ -44,7 +44,7 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         Cleaned scan vertices, mm, any pose.
     faces : (m, 3) int
         Its triangles.
-    reference : stages.reference.Reference
+    reference : stages.template.reference.Reference
         The annotated reference (vertices, normals, landmarks, mm).
     params : LandmarkParams
 

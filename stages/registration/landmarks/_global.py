@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from stages import icp
+from stages.geometry import icp
 from stages.errors import ScanError
 
 from ._common import _fail
@@ -52,8 +52,8 @@ class GlobalFit:
         Scale of T_r.
     side_fraction : float
         Fraction of the scan under the fitted reference that it explains
-        (:func:`stages.landmarks._start._scan_side_fraction`).
-    target : stages.icp.Target
+        (:func:`stages.registration.landmarks._start._scan_side_fraction`).
+    target : stages.geometry.icp.Target
         The scan target (normal orientation) of the start.
     """
 

@@ -10,7 +10,7 @@ the closest point of the reference surface) is the calibrated landmark.
 import numpy as np
 import trimesh
 
-from stages.reference import surface_points
+from stages.template.reference import surface_points
 
 #: landmark groups of the Multi-PIE 68 numbering (for reports)
 GROUPS = {"jaw": range(0, 17), "brows": range(17, 27), "nose": range(27, 36),

@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages import icp
-from stages.mesh import boundary_vertices
-from stages.nearest import KDTree
+from stages.geometry import icp
+from stages.geometry.mesh import boundary_vertices
+from stages.geometry.nearest import KDTree
 
 from ._common import _fail, _rotation_between, _vector_area
 
@@ -39,7 +39,7 @@ class ScanFrame:
         The vertices that are in a triangle, mm.
     size : float
         RMS radius of ``used`` about its centroid, mm.
-    target : stages.icp.Target
+    target : stages.geometry.icp.Target
         The scan as an ICP target (normals, boundary, tree).
     view : (3,) float
         Unit vector area of the scan (towards the scanner, up to the normals' sign).
@@ -64,7 +64,7 @@ class Starts:
     scores : (C,) float
         Fraction of reference points matched within ``face_inlier_distance``
         (-1: implausible scale).
-    targets : list of C stages.icp.Target
+    targets : list of C stages.geometry.icp.Target
         The scan target of each pose (the scan or its normals flipped).
     groups : (C,) int
         Direction group (orientation x 3 neighbouring rolls).
@@ -112,7 +112,7 @@ def start_poses(scan, rv, rn, frame, S, p):
     the best few per roll refined (successive halving), for each normal orientation.
 
     ``frame``: the reference's (forward, up) unit directions; ``S``: the reference
-    samples (:func:`stages.landmarks._samples._samples`). Returns :class:`Starts`."""
+    samples (:func:`stages.registration.landmarks._samples._samples`). Returns :class:`Starts`."""
     v, target, view = scan.vertices, scan.target, scan.view
     # outward normals: the scan lies in front of its centroid along them
     convex = float(np.mean(np.einsum("ij,ij->i", v - v.mean(0), target.normals)))

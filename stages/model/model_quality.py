@@ -19,7 +19,7 @@ import numpy as np
 from scipy.special import betaincc, chdtrc, fdtrc
 
 from .pca import project, project_partial, reconstruct, sample_parameters, truncate, whitened
-from .surface import point_to_surface
+from stages.geometry.surface import point_to_surface
 
 
 def whitened_parameters(model, faces):

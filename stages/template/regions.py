@@ -126,7 +126,7 @@ def define_regions(reference, band=12.0, radii=None, metric="geodesic"):
 
     Parameters
     ----------
-    reference : stages.reference.Reference
+    reference : stages.template.reference.Reference
         vertices (V, 3) mm, faces (F, 3), the 68 Multi-PIE landmarks
         (``landmark_points``: vertices, or surface points of a calibrated or own template).
     band : float

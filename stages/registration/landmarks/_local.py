@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from stages import icp
-from stages.nearest import KDTree
+from stages.geometry import icp
+from stages.geometry.nearest import KDTree
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,7 +65,7 @@ class LocalFit:
 
 
 def _local_options(p):
-    """Match options of the local stage (:func:`stages.icp.match`)."""
+    """Match options of the local stage (:func:`stages.geometry.icp.match`)."""
     return dict(max_distance=p.local_max_distance,
                 k_median=p.local_k_median if p.local_k_median > 0 else np.inf,
                 min_cutoff=p.min_cutoff, max_angle_deg=p.max_angle)
@@ -137,7 +137,7 @@ def local_stage(T_r, G, target, rv, rn, reference, S, p):
 
 
 def _oriented_affine_icp(x, xn, target, groups, L, centres, radius, lam, p):
-    """The local stage's batched affine ICP (:func:`stages.icp.grouped_affine_icp`)
+    """The local stage's batched affine ICP (:func:`stages.geometry.icp.grouped_affine_icp`)
     with *oriented* correspondences (:func:`_oriented_match`): each patch point (k, 3),
     with its unit normal, is paired with the scan vertex nearest in (position,
     kappa * normal) space, kappa = ``local_normal_weight`` mm, instead of the nearest
@@ -153,14 +153,14 @@ def _oriented_affine_icp(x, xn, target, groups, L, centres, radius, lam, p):
 
 
 def _oriented_tree(target, kappa):
-    """k-d tree (:mod:`stages.nearest`, pykdtree: the same nearest points as scipy's
+    """k-d tree (:mod:`stages.geometry.nearest`, pykdtree: the same nearest points as scipy's
     cKDTree at ~0.6 of its time here) of the scan's vertices and scaled unit normals,
     (n, 6)."""
     return KDTree(np.concatenate([target.vertices, kappa * target.normals], axis=1), dim=6)
 
 
 def _oriented_match(target, tree, points, normals, p):
-    """:class:`stages.icp.Matches` of points (k, 3) with unit normals (k, 3) to the scan
+    """:class:`stages.geometry.icp.Matches` of points (k, 3) with unit normals (k, 3) to the scan
     vertex nearest in (position, ``local_normal_weight`` * normal); rejected: farther
     than ``local_max_distance`` in space, normals more than ``max_angle`` apart, a scan
     boundary vertex, and (``local_k_median`` > 0) beyond that multiple of the median

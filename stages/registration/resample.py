@@ -8,7 +8,7 @@ kept, as (triangle, barycentric coordinates). The same triangle and
 coordinates applied to the **unwarped** scan give the registered vertex in the
 scan's own frame. Vertices without an acceptable hit are *missing*.
 
-Ray engine: Embree (point-cloud-utils, :mod:`stages.rays`). Each line is cast from p along +n and
+Ray engine: Embree (point-cloud-utils, :mod:`stages.geometry.rays`). Each line is cast from p along +n and
 along −n (first hits; a hit whose normal disagrees is stepped over while
 |t| ≤ t_max). Embree works in float32 and can miss a line through an edge or a
 vertex: every hit is re-intersected in float64 (Möller–Trumbore on the hit
@@ -36,9 +36,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from stages.errors import ScanError
-from stages.mesh import _cross, boundary_vertices, face_normals, vertex_normals
-from stages.nearest import KDTree
-from stages.rays import RayScene
+from stages.geometry.mesh import _cross, boundary_vertices, face_normals, vertex_normals
+from stages.geometry.nearest import KDTree
+from stages.geometry.rays import RayScene
 from stages.params import StageParams
 
 VERSION = "5"
@@ -408,7 +408,7 @@ def cast_normals(mesh_vertices, faces, origins, normals, t_max, max_angle, borde
         reference vertex is on the back of a thin sheet the scanner saw from
         the front (inner eyelid, inner lip). 0 disables.
     intersector, tree, fnormals : optional
-        A prebuilt stages.rays.RayScene and stages.nearest.KDTree of mesh_vertices,
+        A prebuilt stages.geometry.rays.RayScene and stages.geometry.nearest.KDTree of mesh_vertices,
         and oriented unit face normals (m, 3), to reuse between calls.
 
     Returns
@@ -545,7 +545,7 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
         The scan's triangles.
     vertices : (n, 3) float
         The unwarped scan (scan frame), mm.
-    reference : stages.reference.Reference
+    reference : stages.template.reference.Reference
     params : ResampleParams
     fill : (V, 3) float or callable, optional
         Positions (scan frame, mm) for missing vertices, e.g. the reference

@@ -6,7 +6,7 @@ per mesh and answers first-hit queries. point-cloud-utils hands the arrays to Em
 in C++ (a 70,000-triangle scene in ~0.05 s, where embreex's per-element copy took
 ~0.4 s). Embree works in float32, so the mesh is shifted to its own bounding-box
 corner before the conversion (coordinates stay small, precision ~1e-5 mm for face
-scans); callers re-intersect the hit triangles in float64 (see :mod:`stages.resample`).
+scans); callers re-intersect the hit triangles in float64 (see :mod:`stages.registration.resample`).
 """
 import numpy as np
 

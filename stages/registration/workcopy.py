@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.mesh import _cross
-from stages.nearest import KDTree
+from stages.geometry.mesh import _cross
+from stages.geometry.nearest import KDTree
 
 
 def _corner_cross(points, faces):

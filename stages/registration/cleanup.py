@@ -26,9 +26,9 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
 from stages.errors import ScanError
-from stages.mesh import _cross
+from stages.geometry.mesh import _cross
 from stages.params import StageParams
-from stages.workcopy import _bounds, cluster_decimate
+from stages.registration.workcopy import _bounds, cluster_decimate
 
 VERSION = "2"   # 2: working copy above max_vertices
 
@@ -73,7 +73,7 @@ class CleanupParams(StageParams):
     max_vertices : int
         Vertex budget of the registration (issue 15): a mesh with more vertices is
         cleaned as its working copy, decimated by vertex clustering to at most
-        ``working_vertices`` vertices (``stages.workcopy``); the resampling puts
+        ``working_vertices`` vertices (``stages.registration.workcopy``); the resampling puts
         the result back onto the full-resolution scan. 0 disables. The default,
         50,000, is above every scan of the default databases (34,000-39,000
         vertices): they are cleaned in full, exactly as before.
@@ -857,7 +857,7 @@ def _check_clusterable(v, used, params):
 
 def _cleanup_working_copy(v, f, params):
     """Cleanup of a mesh above the vertex budget: its clustered working copy
-    (``stages.workcopy.cluster_decimate``) cleaned in full, the ids mapped back
+    (``stages.registration.workcopy.cluster_decimate``) cleaned in full, the ids mapped back
     to the input's vertices."""
     used = _referenced(f, len(v))
     _check_clusterable(v, used, params)

@@ -1,4 +1,4 @@
-"""The parameters and the result of :func:`stages.landmarks.find_landmarks`."""
+"""The parameters and the result of :func:`stages.registration.landmarks.find_landmarks`."""
 from dataclasses import dataclass
 
 import numpy as np
@@ -8,7 +8,7 @@ from stages.params import StageParams
 
 @dataclass(frozen=True)
 class LandmarkParams(StageParams):
-    """Tunables of :func:`stages.landmarks.find_landmarks` (DESIGN.md §2.2).
+    """Tunables of :func:`stages.registration.landmarks.find_landmarks` (DESIGN.md §2.2).
 
     Lengths are in mm, angles in degrees. The start-pose search (stage 0) tries
     rolls x pitches x yaws of the reference about the scan's view direction,
@@ -121,14 +121,14 @@ class LandmarkParams(StageParams):
         nose, mouth) belongs to the inner face (mm).
     rigid_model : str
         Transform model of stage 1, ``similarity`` (rotation, translation, one
-        scale) or ``rigid`` (see :func:`stages.icp.icp`).
+        scale) or ``rigid`` (see :func:`stages.geometry.icp.icp`).
     rigid_iterations : int
         Largest number of ICP steps of stage 1 (rigid/similarity).
     affine_iterations : int
         Largest number of ICP steps of stage 2 (global affine).
     affine_regularization : float
         Tikhonov weight that holds the global affine towards T_r (see
-        :func:`stages.icp.solve_affine`; dimensionless).
+        :func:`stages.geometry.icp.solve_affine`; dimensionless).
     affine_point_weight : float
         Weight of the point-to-point term of the affine stage, which keeps it from
         collapsing along the surface (dimensionless).
@@ -146,7 +146,7 @@ class LandmarkParams(StageParams):
         Matches whose normals differ by more than this are rejected (degrees).
     trim : float
         Fraction of the smallest match distances averaged into the rigid stage's
-        trimmed residual (0-1; reported by :func:`stages.icp.icp`, not a fit weight).
+        trimmed residual (0-1; reported by :func:`stages.geometry.icp.icp`, not a fit weight).
     patch_radius : float
         Radius of a landmark's patch: the reference vertices within it, along the
         surface when ``patch_metric`` is ``geodesic`` (mm).
@@ -163,7 +163,7 @@ class LandmarkParams(StageParams):
         ICP steps of the local stage.
     local_regularization : float
         Tikhonov weight that holds each local affine towards the global transform
-        (see :func:`stages.icp.solve_affine`; dimensionless).
+        (see :func:`stages.geometry.icp.solve_affine`; dimensionless).
     local_point_weight : float
         Weight of a point-to-point term in the local stage (0 = point-to-plane only).
     local_normal_weight : float

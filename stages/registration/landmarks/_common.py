@@ -2,9 +2,9 @@
 input check and the geometry of directions."""
 import numpy as np
 
-from stages import icp
+from stages.geometry import icp
 from stages.errors import ScanError
-from stages.mesh import _cross
+from stages.geometry.mesh import _cross
 
 from ._params import LandmarkParams
 
@@ -41,7 +41,7 @@ def _check_inputs(vertices, faces, reference, params):
         raise TypeError(f"params must be LandmarkParams, got {type(params).__name__}")
     for name in ("vertices", "normals", "landmarks", "faces"):
         if not hasattr(reference, name):
-            raise TypeError("reference must be a stages.reference.Reference")
+            raise TypeError("reference must be a stages.template.reference.Reference")
     try:
         v, f = icp.check_mesh(vertices, faces, min_vertices=0)
     except ValueError as e:

@@ -10,12 +10,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stages.cleanup import CleanupParams, cleanup
+from stages.registration.cleanup import CleanupParams, cleanup
 from stages.errors import ScanError
-from stages.landmarks import LandmarkParams, find_landmarks
-from stages.resample import ResampleParams, resample
-from stages.warp import WarpParams, warp
-from stages.workcopy import onto_scan
+from stages.registration.landmarks import LandmarkParams, find_landmarks
+from stages.registration.resample import ResampleParams, resample
+from stages.registration.warp import WarpParams, warp
+from stages.registration.workcopy import onto_scan
 
 STAGES = ("cleanup", "landmarks", "warp", "resample")
 PARAM_CLASSES = {"cleanup": CleanupParams, "landmarks": LandmarkParams, "warp": WarpParams,
@@ -69,7 +69,7 @@ class Registration:
         Vertices found on the scan by the ray cast.
     triangle : (V,) int
         Hit triangle in ``faces`` of the *cleaned* scan (-1 when missing); for a
-        scan cleaned as its working copy (``stages.workcopy``), in the working
+        scan cleaned as its working copy (``stages.registration.workcopy``), in the working
         copy's faces (``cleaned_faces``).
     barycentric : (V, 3) float
     distance : (V,) float
@@ -92,11 +92,11 @@ class Registration:
         CPU seconds of this process per stage (``time.process_time``; the
         one-core cost when BLAS runs single-threaded, robust to a busy machine).
     kind : (V,) int8 or None
-        How each vertex was found (:attr:`stages.resample.ResampleResult.kind`:
+        How each vertex was found (:attr:`stages.registration.resample.ResampleResult.kind`:
         0 missing, 1 ray hit, 2 rim, 3 back of a thin sheet).
     scan_triangle, scan_barycentric, on_scan : (V,) int, (V, 3) float, (V,) bool or None
         Only for a scan cleaned as its working copy: ``registered`` is then each
-        point moved onto the full-resolution scan (:func:`stages.workcopy.onto_scan`,
+        point moved onto the full-resolution scan (:func:`stages.registration.workcopy.onto_scan`,
         within ``cleanup.scan_tolerance_mm``) and these locate it in the scan's *own*
         faces (-1 / 0 where ``on_scan`` is False: the working copy's point is kept).
     """
@@ -163,7 +163,7 @@ def register(vertices, faces, reference, params=RegistrationParams()):
         Raw scan vertices, mm, scan frame. Not modified.
     faces : (m, 3) int
         Raw scan triangles ((0, 3) for a point cloud).
-    reference : stages.reference.Reference
+    reference : stages.template.reference.Reference
     params : RegistrationParams
 
     Returns

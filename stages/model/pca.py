@@ -351,7 +351,7 @@ def sample_parameters(model, n, rng):
 def align_to_model(model, face, valid=None):
     """Similarity-align a face (V, 3) mm to the model frame (its blended mean face) on
     its valid vertices (V,) bool. Returns (aligned (V, 3), (s, R, t))."""
-    from .procrustes import apply_similarity, similarity_procrustes
+    from stages.geometry.procrustes import apply_similarity, similarity_procrustes
 
     T = similarity_procrustes(face, model.mean_face(), valid)
     return apply_similarity(face, *T), T

@@ -12,9 +12,9 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from stages.mesh import face_normals, vertex_normals
+from stages.geometry.mesh import face_normals, vertex_normals
 from stages.params import StageParams
-from stages.rays import RayScene
+from stages.geometry.rays import RayScene
 
 # reason codes written to a scan's ``flags`` (one per rule)
 REASONS = {
@@ -29,7 +29,7 @@ REASONS = {
     "cleanup_removed": "cleanup removed too large a share of the scan",
 }
 
-# cleanup removal kinds that count vertices (stages.cleanup.CleanupResult.removed)
+# cleanup removal kinds that count vertices (stages.registration.cleanup.CleanupResult.removed)
 REMOVED_VERTEX_KINDS = ("duplicate_vertices", "unreferenced_vertices", "small_components",
                         "spikes")
 
