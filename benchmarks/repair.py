@@ -50,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-# this folder holds benchmarks/pipeline.py etc.: keep it from shadowing the packages
+# this folder comes first on sys.path: keep its scripts from shadowing the packages
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 

@@ -55,8 +55,8 @@ import subprocess
 import sys
 import time
 
-# run as a script, this folder comes first on sys.path and benchmarks/pipeline.py
-# would shadow the ``pipeline`` package
+# run as a script, this folder comes first on sys.path: keep its scripts from shadowing
+# installed modules (benchmarks/build_bench.py was named pipeline.py and shadowed ``pipeline``)
 _here = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _here]
 

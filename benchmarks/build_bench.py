@@ -2,7 +2,7 @@
 and with 2 worker processes (speed-up), a no-op rebuild, a change of one
 parameter of the last stage (only that stage may rerun), peak memory per worker.
 
-    python benchmarks/pipeline.py [--n 200] [--profile realistic] [--out DIR] [--json FILE]
+    python benchmarks/build_bench.py [--n 200] [--profile realistic] [--out DIR] [--json FILE]
 
 Prints a table (and writes JSON with --json). The database is written once into
 DIR/db (data_synth) and reused; the stores are rebuilt from scratch every run.
