@@ -1,0 +1,575 @@
+"""Write docs/benchmarks.md (and the README's summary table) from benchmarks/results/*.json.
+
+    python tools/benchmarks_doc.py           # rewrite docs/benchmarks.md and the README's table
+    python tools/benchmarks_doc.py --check   # exit 1 if either differs from what the JSON gives
+
+Every number in docs/benchmarks.md and in the README between the markers
+``<!-- benchmarks:summary -->`` / ``<!-- /benchmarks:summary -->`` is rendered here from one
+JSON file in ``benchmarks/results/``, named beside its table together with the command that
+writes it. To change a figure, re-run its benchmark (the JSON changes), then this script.
+Standard library only (it runs in the test suite in well under a second).
+"""
+import argparse
+import json
+import os
+import statistics
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(ROOT, "benchmarks", "results")
+DOC = os.path.join(ROOT, "docs", "benchmarks.md")
+README = os.path.join(ROOT, "README.md")
+BEGIN, END = "<!-- benchmarks:summary -->", "<!-- /benchmarks:summary -->"
+STAGES = ("cleanup", "landmarks", "warp", "resample")
+
+
+def load(name):
+    with open(os.path.join(RESULTS, name)) as fh:
+        return json.load(fh)
+
+
+def num(x, digits=2):
+    """A number with ``digits`` decimals; '—' for None."""
+    if x is None:
+        return "—"
+    if isinstance(x, int) and not isinstance(x, bool):
+        return f"{x:,}"
+    return f"{x:,.{digits}f}"
+
+
+def sci(x):
+    return "—" if x is None else f"{x:.1e}"
+
+
+def trio(d, digits=2, keys=("median", "mean", "p95")):
+    return " / ".join(num(d.get(k), digits) for k in keys)
+
+
+def table(header, rows):
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return out
+
+
+def source(files, command):
+    """The line under a table: which JSON it renders and the command that writes it."""
+    names = ", ".join(f"[`benchmarks/results/{f}`](../benchmarks/results/{f})" for f in files)
+    return ["", f"JSON: {names}. Command: `{command}`", ""]
+
+
+# --- sections -----------------------------------------------------------------------------
+
+
+def registration():
+    lines = ["## Registration", "",
+             "Accuracy against the synthetic truth (mm; DESIGN.md §4), per resampling method. "
+             "`default` is the shipped method (`resample.method: paper` with the rim rules, see "
+             "[method.md](method.md)); `diag: true landmarks` feeds the true landmarks to warp + "
+             "resample (no landmark stage): what the landmark stage costs.", ""]
+    runs = (("registration_v10_realistic.json", "landmarks v10",
+             "OMP_NUM_THREADS=1 python benchmarks/registration.py --realistic 50 --hard 0 --peer 0 "
+             "--json benchmarks/results/registration_v10_realistic.json"),
+            ("registration.json", "landmarks v9",
+             "OMP_NUM_THREADS=1 python benchmarks/registration.py --peer 0 "
+             "--json benchmarks/results/registration.json"))
+    for name, label, command in runs:
+        d = load(name)["results"]
+        rows, cpu = [], []
+        for prof, r in d.items():
+            for meth, m in r["methods"].items():
+                vu = m["valid_uncovered"]
+                rows.append([prof, meth, f"{r['registered']} / {r['n']}",
+                             trio(m["landmarks_inner51"]),
+                             trio(m["landmarks_jaw"], keys=("median", "p95")),
+                             trio(m["correspondence"]),
+                             f"{num(m['coverage']['median'], 3)} ({num(m['coverage']['min'], 3)})",
+                             f"{num(100 * vu['share'], 0)}%, {num(vu['error']['median'])}"])
+            s = r["seconds"]
+            cpu.append([prof, *(num(s[k]["cpu_median"], 3) for k in STAGES),
+                        num(s["four_stages"]["cpu_median"], 3), num(s["four_stages"]["cpu_p90"], 3),
+                        f"{len(r['silent_bad_lm51_over_3mm'])}", num(r["good_fraction"])])
+        lines += [f"### {label}", ""]
+        lines += table(["profile", "method", "registered / scans", "inner-51 landmarks median / mean / p95",
+                        "jawline-17 median / p95", "correspondence median / mean / p95",
+                        "coverage median (min)", "uncovered marked valid: share, median error"], rows)
+        lines += ["", "CPU seconds per scan (median over scans, one process, one BLAS thread):", ""]
+        lines += table(["profile", *STAGES, "four stages", "four stages p90",
+                        "registered with inner-51 median > 3 mm", "share ≤ 3 mm"], cpu)
+        lines += source([name], command)
+    return lines
+
+
+def landmarks():
+    lines = ["## Landmark stage alone", "",
+             "Landmark error against the truth (mm): inner 51 median / mean / p95 and the medians per "
+             "group; CPU seconds per scan (median). Each file holds the code and its predecessor measured "
+             "one after the other on the same scans.", ""]
+    rows = []
+    d = load("landmarks.json")
+    for r in d["results"]:
+        rows.append(["landmarks.json", r["config"], *_lm_row(r)])
+    d11 = load("landmarks_v11.json")
+    for cfg in ("v11", "v10"):
+        for r in d11[cfg]["results"]:
+            rows.append(["landmarks_v11.json", cfg, *_lm_row(r)])
+    lines += table(["file", "code", "profile", "ok / scans", "inner-51 median / mean / p95", "jaw", "brows",
+                    "nose", "eyes", "mouth", "global fit only (inner-51 median)", "scans ≤ 1.5 / ≤ 3",
+                    "CPU s / scan"], rows)
+    lines += source(["landmarks.json"],
+                    "OMP_NUM_THREADS=1 python benchmarks/landmarks.py --db /tmp/mfm-bench-registration/realistic "
+                    "--realistic 50 --baseline --json benchmarks/results/landmarks.json")[:-1]
+    lines += source(["landmarks_v11.json"], d11["command"])
+    return lines
+
+
+def _lm_row(r):
+    g = r["groups"]
+    return [r["profile"], f"{r['n_ok']} / {r['n_scans']}", trio(r["inner51"]),
+            *(num(g[k]["median"]) for k in ("jaw", "brows", "nose", "eyes", "mouth")),
+            num(r["inner51_global_only"]["median"]),
+            f"{r['scans_inner_median_le_1.5']} / {r['scans_inner_median_le_3']}",
+            num(r["seconds_cpu"]["median"])]
+
+
+def robustness():
+    lines = ["## Robustness on good scans", "",
+             "Realistic scans of `mfm synth` at seeds 3, 21, 41 (the first N of each): registration "
+             "failures, registrations whose inner-51 median is above 5 mm (silent bad), and the "
+             "distribution over scans of each scan's inner-51 median (mm).", ""]
+    rows, files = [], ("robustness.json", "robustness_v11_150.json")
+    for f in files:
+        d = load(f)
+        m, c = d["lm51_median_of_scans"], d["cpu_s"]
+        rows.append([f, d["scans"], " ".join(map(str, d["seeds"])), d["failed"], d["silent_bad"],
+                     trio(m, keys=("median", "p95", "max")), trio(c, keys=("median", "p95", "max")),
+                     ", ".join(s["scan"] for s in d["silent"]) or "—"])
+    lines += table(["file", "scans", "seeds", "failed", "silent bad (> 5 mm)",
+                    "inner-51 median per scan: median / p95 / worst", "CPU s per scan median / p95 / max",
+                    "scans above 5 mm"], rows)
+    lines += source(["robustness.json"], "OMP_NUM_THREADS=1 python benchmarks/robustness.py --n 340 "
+                    "--json benchmarks/results/robustness.json")[:-1]
+    lines += source(["robustness_v11_150.json"], "OMP_NUM_THREADS=1 python benchmarks/robustness.py --n 50 "
+                    "--json benchmarks/results/robustness_v11_150.json")
+    return lines
+
+
+def _size(r):
+    return r["target_points"] if r.get("target_points") is not None else r["level"]
+
+
+def scale_rows(rows):
+    """benchmarks/scale.py's summary: per code, kind of scan and size, medians over the scans.
+
+    'CPU s' is the median over the scans of each scan's least CPU over its repeats; 'median CPU'
+    the median over the scans of each scan's median over its repeats; '×' is the ratio to the
+    smallest size of the same code and kind (the 35k scan for natively dense scans)."""
+    out = []
+    for code, kind in sorted({(r["code"], r["scan"].rstrip("0123456789")) for r in rows}):
+        mine = [r for r in rows if r["code"] == code and r["scan"].rstrip("0123456789") == kind
+                and "error" not in r]
+        base = None
+        for size in sorted({_size(r) for r in mine}):
+            rs = [r for r in mine if _size(r) == size]
+            med = lambda k: statistics.median(r[k] for r in rs)            # noqa: E731
+            cpu = med("total_cpu_s")
+            mcpu = statistics.median(statistics.median(r.get("cpu_runs_s") or [r["total_cpu_s"]]) for r in rs)
+            base = (cpu, mcpu) if base is None else base
+            errs = [r["lm_error_mm"] for r in rs if r["lm_error_mm"] is not None]
+            out.append(dict(code=code, kind=kind, size=size, scans=len(rs), vertices=int(med("vertices")),
+                            working=int(med("working_vertices")),
+                            stages={s: statistics.median(r["cpu_seconds"][s] for r in rs) for s in STAGES},
+                            cpu=cpu, x=cpu / base[0], mcpu=mcpu, mx=mcpu / base[1], rss=med("peak_rss_mb"),
+                            lm=statistics.mean(errs) if errs else None))
+    return out
+
+
+def _kind(s):
+    return {"native": "realistic, natively dense" if s["size"] > 100000 else "realistic",
+            "synth": "synthetic, subdivided level", "lps": "real head (face half), subdivided level"
+            }.get(s["kind"], s["kind"]) + (f" {s['size']}" if s["kind"] in ("synth", "lps") else "")
+
+
+def scale():
+    lines = ["## Scans of any size", "",
+             "CPU seconds of cleanup → resample for one scan in a fresh process (reading the file not "
+             "included), peak resident memory, mean landmark error against the truth. 'CPU s' is the "
+             "median over the scans of each scan's least CPU over its repeats, '× 35k' its ratio to the "
+             "smallest size of the same code (for natively dense scans: the same seeds' ~35k-point "
+             "scans); 'median CPU' takes each scan's median over its repeats instead. `code` "
+             "`baseline` is the older tree given by `--baseline DIR`. CPU seconds move with the "
+             "machine's load: compare the codes within one file.", ""]
+    hdr = ["code", "scans", "vertices (working)", *(f"{s} CPU s" for s in STAGES), "CPU s", "× smallest",
+           "median CPU s", "× smallest", "peak RSS MB", "landmark error mm"]
+
+    def rows_of(rows):
+        return [[s["code"], f"{_kind(s)} ×{s['scans']}", f"{num(s['vertices'])} ({num(s['working'])})",
+                 *(num(s["stages"][k]) for k in STAGES), num(s["cpu"]), num(s["x"]), num(s["mcpu"]),
+                 num(s["mx"]), num(s["rss"], 0), num(s["lm"], 3)] for s in scale_rows(rows)]
+
+    native = ("OMP_NUM_THREADS=1 python benchmarks/scale.py --seeds 0 1 2 --levels --points 36500 1560000 "
+              "--repeat {r}{b} --out benchmarks/results/{f}")
+    lines += ["### The final tree, natively dense scans (1.5 M vertices) against 35k ones", ""]
+    lines += table(hdr, rows_of(load("scale_native_final.json")))
+    lines += source(["scale_native_final.json"], native.format(r=5, b="", f="scale_native_final.json"))
+    lines += ["### Subdivided scans (synthetic and the real head)", ""]
+    lines += table(hdr, rows_of(load("scale.json")))
+    lines += source(["scale.json"], "OMP_NUM_THREADS=1 python benchmarks/scale.py --seeds 0 --levels 0 2 3 "
+                    "--real-levels 1 4 --repeat 3 --baseline OLD_CHECKOUT --out benchmarks/results/scale.json")
+    lines += ["The same levels in a later run, `baseline` = the tree with `stages/workcopy.py` of f0a7b66:", ""]
+    lines += table(hdr, rows_of(load("scale_native_levels.json")))
+    lines += source(["scale_native_levels.json"], "OMP_NUM_THREADS=1 python benchmarks/scale.py --seeds 0 "
+                    "--levels 0 2 3 --real-levels 1 4 --baseline DIR "
+                    "--out benchmarks/results/scale_native_levels.json")
+    lines += ["### Earlier runs of the dense scans (A/B against the tree before each change)", "",
+              "The natively dense scans only (the 35k rows are in each file); one row per file and code.", ""]
+    rows = []
+    for f, r, b in (("scale_native_quiet.json", 3, ""), ("scale_native.json", 5, " --baseline OLD_CHECKOUT"),
+                    ("scale_native_run1.json", 3, " --baseline OLD_CHECKOUT"),
+                    ("scale_native_run3.json", 3, " --baseline OLD_CHECKOUT"),
+                    ("scale_native_run4.json", 5, " --baseline OLD_CHECKOUT"),
+                    ("scale_native_run5.json", 7, " --baseline OLD_CHECKOUT"),
+                    ("scale_native_run5b.json", 7, " --baseline OLD_CHECKOUT")):
+        for s in scale_rows(load(f)):
+            if s["size"] > 100000:
+                rows.append([f"`{f}`", s["code"], num(s["cpu"]), num(s["x"]), num(s["mcpu"]), num(s["mx"]),
+                             num(s["rss"], 0), num(s["lm"], 3)])
+    runs = load("scale_native_runs.json")
+    for label, run in runs["runs"].items():
+        for s in scale_rows(run["rows"]):
+            if s["size"] > 100000:
+                rows.append([f"`scale_native_runs.json` {label}", s["code"], num(s["cpu"]), num(s["x"]),
+                             num(s["mcpu"]), num(s["mx"]), num(s["rss"], 0), num(s["lm"], 3)])
+    lines += table(["file (run)", "code", "dense CPU s", "× 35k", "median CPU s", "× 35k", "peak RSS MB",
+                    "landmark error mm"], rows)
+    lines += ["", "JSON: every `benchmarks/results/scale_native*.json`. Command: `" +
+              native.format(r="N", b=" [--baseline OLD_CHECKOUT]", f="FILE") + "` (`scale_native_runs.json`: `" +
+              runs["command"] + "`)", ""]
+    return lines
+
+
+def store_scale():
+    lines = ["## Databases of many scans", "",
+             "A store of N scans fabricated from a real build of 4 realistic scans (chunks hard-linked, 1% "
+             "cached failures, 2.5% flagged); CLI wall seconds. `s3+10ms`: moto on 127.0.0.1 with 10 ms "
+             "added per request (requests counted in brackets).", ""]
+    rows, blob = [], []
+    files = (("store_scale_local.json", "python benchmarks/store_scale.py --n 1000 10000 "
+              "--out benchmarks/results/store_scale_local.json"),
+             ("store_scale_s3.json", "OMP_NUM_THREADS=1 python benchmarks/store_scale.py --n 10000 --s3 --no-local "
+              "--s3-full-max 0 --light --out benchmarks/results/store_scale_s3.json"),
+             ("store_scale.json", "OMP_NUM_THREADS=1 python benchmarks/store_scale.py --n 1000 10000 --light "
+              "(local rows), --s3 --no-local --s3-full-max 0 (S3 rows) --out benchmarks/results/store_scale.json"))
+
+    def req(r, k):
+        n = r.get(k + "_requests")
+        return num(r.get(k)) + (f" ({n})" if n is not None else "")
+
+    for f, _ in files:
+        for r in load(f):
+            rep = r.get("report")
+            rows.append([f"`{f}`", r["backend"], num(r["n"]), req(r, "noop"), req(r, "status"),
+                         num(r["status_catalog"]), num(r["index_load"]), num(r["first"], 1), req(r, "touched"),
+                         num(r.get("changed"), 1),
+                         num(rep, 1) if not isinstance(rep, bool) else ("drawn" if rep else "—"),
+                         num(r.get("report_mb")), num(r.get("index_rebuild"), 1)])
+            b = r["blob_read"]
+            blob.append([f"`{f}`", r["backend"], num(r["n"]), num(b["gzip_object"], 3), num(b["group_attrs"], 3),
+                         num(b["uint8_array"], 3), num(b["json_mb"]), num(b["gzip_mb"], 3)])
+    lines += table(["file", "backend", "N", "no-op `mfm build` s", "`mfm status --store` s",
+                    "`mfm status CATALOG` s", "index load s", "first build s", "one file touched s",
+                    "one scan changed s", "report s (from scratch)", "report MB", "index rebuilt s"], rows)
+    lines += ["", "Reading the index blob (seconds) as one gzip JSON object, as a group's attrs, as a uint8 "
+              "Zarr array; its size as JSON and gzipped (MB):", ""]
+    lines += table(["file", "backend", "N", "gzip object", "group attrs", "uint8 array", "JSON MB", "gzip MB"],
+                   blob)
+    lines += [""]
+    for f, c in files:
+        lines += [f"JSON: [`benchmarks/results/{f}`](../benchmarks/results/{f}). Command: `{c}`", ""]
+    return lines
+
+
+def prior():
+    lines = ["## Why the correspondence bars are out of reach (diagnostic)", "",
+             "A linear face model fitted to each cleaned scan's surface (robust point-to-plane, the model's "
+             "Gaussian prior, from mfm's pose), compared with the truth vertex by vertex (mm). The "
+             "generator's own modes are an oracle the method may not use.", ""]
+    rows = []
+    for f in ("prior_diagnostic.json", "prior_diagnostic_100.json"):
+        d = load(f)
+        c, t = d["components"], d["train"]
+        label = {"ours": "none: mfm's registration", "generator": "the generator's own modes (oracle)",
+                 "exact": f"PCA-{c} of {t} faces in exact correspondence",
+                 "registered": f"PCA-{c} of the same {t} faces as mfm registers them"}
+        for k, v in d["rows"].items():
+            if f.endswith("_100.json") and k in ("ours", "generator"):
+                continue
+            rows.append([label[k], d["scans"], trio(v), trio(d["inner51_landmarks"][k], keys=("median", "p95"))])
+    lines += table(["prior of the surface fit", "scans", "correspondence median / mean / p95",
+                    "inner-51 landmarks median / p95"], rows)
+    lines += source(["prior_diagnostic.json"], "OMP_NUM_THREADS=1 python benchmarks/prior_diagnostic.py "
+                    "--scans 50 --json benchmarks/results/prior_diagnostic.json")[:-1]
+    lines += source(["prior_diagnostic_100.json"], "OMP_NUM_THREADS=1 python benchmarks/prior_diagnostic.py "
+                    "--scans 50 --components 100 --json benchmarks/results/prior_diagnostic_100.json")
+    return lines
+
+
+def build_bench():
+    d = load("pipeline.json")
+    lines = ["## The build (`mfm build`, registration part)", "",
+             f"{d['n']} {d['profile']} scans on {d['cores']} cores (load average at the end: "
+             f"{', '.join(num(x) for x in d['loadavg'])}); worker CPU seconds summed over the workers.", ""]
+    rows = []
+    for key, label in (("build_w1", "1 worker"), ("build_w2", "2 workers"),
+                       ("param_change", "`resample.t_max` changed (2 workers)")):
+        r = d[key]
+        rows.append([label, num(r["seconds"], 1), num(r["worker_cpu_seconds"], 1), num(r["cores_used"]),
+                     f"{r['ok']} / {r['failed']}", ", ".join(f"{k} {v}" for k, v in r["executed"].items()),
+                     num(r["peak_worker_mb"], 0)])
+    n = d["noop"]
+    rows.append(["no-op rebuild", num(n["seconds"], 2), f"{num(n['cpu_seconds'])} (driver)", "—", "—",
+                 "none (" + ", ".join(f"{k} {v}" for k, v in n["skipped"].items()) + " skipped)", "—"])
+    lines += table(["run", "wall s", "CPU s", "cores used", "ok / failed", "tasks run", "peak MB per worker"], rows)
+    lines += ["", f"Speed-up 1 → 2 workers: {num(d['speedup'])}×.", ""]
+    extra = [[f"`{k}`", num(v["seconds"], 1), v["summary"]] for k, v in d.items() if k.startswith("mfm build")]
+    if extra:
+        lines += ["Then QC and the model over the same store:", ""]
+        lines += table(["command", "wall s", "its summary line"], extra)
+    lines += source(["pipeline.json"], "python benchmarks/build_bench.py --n 200 --json benchmarks/results/pipeline.json")
+    return lines
+
+
+def model():
+    d = load("model.json")
+    lines = ["## The model", "", "### Incremental PCA against batch PCA", "",
+             f"{d['exact']['n_faces']} faces (data rank {d['exact']['data_rank']}), chunks of "
+             f"{d['exact']['chunk']}, c = {d['exact']['c']}: relative error of the kept variances and the "
+             "largest principal angle between the incremental and the batch subspaces.", ""]
+    lines += table(["rank r", "block", "d", "variance rel. error", "max principal angle (rad)",
+                    "incremental s", "batch s"],
+                   [[r["rank"], r["block"], num(r["d"]), sci(r["variance_rel_error"]),
+                     sci(r["max_principal_angle_rad"]), num(r["seconds_incremental"]), num(r["seconds_batch"])]
+                    for r in d["exact"]["rows"]])
+    lines += ["", "### Reduction memory against the number of faces", ""]
+    lines += table(["faces", "chunk", "s", "tracemalloc peak MB", "peak RSS MB", "all faces in memory would be MB"],
+                   [[num(r["n_faces"]), r["chunk"], num(r["seconds"], 1), num(r["tracemalloc_peak_mb"], 1),
+                     num(r["peak_rss_mb"], 1), num(r["all_faces_in_memory_mb"], 1)] for r in d["memory"]["rows"]])
+    lines += ["", "### Regional 5×5 against global 25", "",
+              "Generalisation G and specificity S as surface error (mm), compactness C, at 5 components per "
+              "region (25 parameters) against a global model of 25 components.", ""]
+    rows = []
+    for key in ("summary", "figures_mixed_regions_ict", "figures_ict"):
+        s = d[key]
+        rows.append([s["source"].replace("/tmp/regmodel/store200.zarr", "of 200 realistic scans"),
+                     num(s["G_regional_5x5_mm"]), num(s["G_global_25_mm"]), num(s["S_regional_5x5_mm"]),
+                     num(s["S_global_25_mm"]), num(s["C_regional_5x5"]), num(s["C_global_25"])])
+    lines += table(["faces", "G regional", "G global", "S regional", "S global", "C regional", "C global"], rows)
+    lines += ["", f"Few training faces ({d['ntrain']['source']}, {d['ntrain']['n_test']} held out), G in mm:", ""]
+    lines += table(["training faces", "G regional 5×5", "G global 25", "global components with variance"],
+                   [[r["n_train"], num(r["G_regional_5x5_mm"]), num(r["G_global_25_mm"]),
+                     r["global_components_with_variance"]] for r in d["ntrain"]["rows"]])
+    q = d["qc"]
+    lines += ["", "Model outliers (χ² flag) of the 200-scan store against their registration error:", ""]
+    lines += table(["scans", "n", "median of the scans' median correspondence error (mm)", "scans above 3 mm"],
+                   [[k, q[k]["n"], num(q[k]["median_of_median_error_mm"]), q[k]["n_median_error_over_3mm"]]
+                    for k in ("used", "flagged")])
+    lines += source(["model.json"], "; ".join(c for c in d["commands"] if c.startswith("python")))
+    e = load("evaluate_realistic200.json")
+    lines += [f"### C, G, S against the number of components (`mfm evaluate`, {e['n_train']} training / "
+              f"{e['n_test']} held-out faces, models refitted on the training split)", ""]
+    lines += table(["components per region (parameters)", "C regional", "G regional", "S regional",
+                    "global components", "C global", "G global", "S global"],
+                   [[f"{c} ({p})", num(e["regional"]["C"][i]), num(e["regional"]["G"][i]), num(e["regional"]["S"][i]),
+                     e["global"]["components"][i], num(e["global"]["C"][i]), num(e["global"]["G"][i]),
+                     num(e["global"]["S"][i])] for i, (c, p) in enumerate(zip(e["c"], e["params"]))])
+    lines += source(["evaluate_realistic200.json"], "mfm evaluate CATALOG --json > "
+                    "benchmarks/results/evaluate_realistic200.json (CATALOG: a build of 200 realistic scans, "
+                    "mfm synth --seed 0)")
+    return lines
+
+
+def repair():
+    lines = ["## Fit and repair on defective scans", "",
+             "Held-out scans of each `data_synth` defect profile, the model of a build of 120 realistic scans "
+             "(default 5×5). Surface RMS (mm, DESIGN.md §4) of the output, of its part the scan does not "
+             "measure correctly, and the reverse figure; beside it the mean face similarity-aligned with the "
+             "true pose and the TPS-warped reference. Ratio = output / aligned mean (median over scans); "
+             "oracle = the model fitted to the true positions of the measured vertices (the floor of this "
+             "model on that data); full = fitted to the whole true face.", ""]
+    hdr = ["command", "profile", "placed right", "surface RMS", "missing part RMS", "reverse RMS",
+           "aligned mean RMS", "TPS RMS", "ratio", "oracle ratio", "full-face ratio", "CPU s / scan"]
+    runs = (("repair.json", "OMP_NUM_THREADS=1 python benchmarks/repair.py --store STORE --n 8 --workers 2 "
+             "--oracle --json benchmarks/results/repair.json (STORE: mfm build of 120 realistic scans, "
+             "mfm synth --seed 5)"),
+            ("repair_seed77.json", "OMP_NUM_THREADS=1 python benchmarks/repair.py --store STORE --test-seed 77 "
+             "--n 6 --fit-profiles '' --json benchmarks/results/repair_seed77.json"),
+            ("repair_baseline.json", None))
+    for f, command in runs:
+        d = load(f)
+        title = {"repair.json": "Held-out set (test seed 1000)", "repair_seed77.json": "A harder held-out set "
+                 "(test seed 77: half scans with up to 80% of the face missing)",
+                 "repair_baseline.json": "The previous release on the same scans as `repair.json`"}[f]
+        lines += [f"### {title}", ""]
+        rows = [[p["command"], p["profile"], f"{p['placed']}/{p['n']}", num(p["out"]["rms_mm"]),
+                 num(p["out"]["missing_rms_mm"]), num(p["out"]["reverse_rms_mm"]), num(p["mean"]["rms_mm"]),
+                 num(p["tps"]["rms_mm"]), num(p["ratio_mean"]), num(p.get("ratio_floor_measured")),
+                 num(p.get("ratio_floor_full")), num(p["cpu_s_per_scan"], 1)] for p in d["profiles"]]
+        lines += table(hdr, rows)
+        mis = [m for p in d["profiles"] for m in p["misplaced"]]
+        if mis:
+            lines += ["", "Not placed right: " + "; ".join(mis) + "."]
+        if f == "repair_baseline.json":
+            lines += ["", f"Code: {d['baseline']['code']}; store: {d['baseline']['store']}."]
+            command = d["baseline"]["command"]
+        lines += source([f], command)
+    return lines
+
+
+def template():
+    lines = ["## Your own template", "",
+             "The built-in reference remeshed (`decimate`: quadric edge collapse to ~4,000 vertices, vertices "
+             "permuted, landmarks given as positions; `isotropic`: isotropic remeshing; `permute`: the same "
+             "mesh in another vertex order, a control for the landmark stage's random samples) against the "
+             "built-in template on the same realistic scans: landmark error against the truth (mm), coverage.", ""]
+    rows = []
+    groups = ("inner51_median", "inner51_p95", "jaw", "brows", "nose", "eyes", "mouth")
+    for i, f in enumerate(("template.json", "template_isotropic.json", "template_permute.json")):
+        d = load(f)
+        meth = d.get("method", "decimate")
+        if i == 0:
+            b = d["figures"]["builtin"]
+            rows.append([f"built-in ({num(6706)} vertices)", d["n"], *(num(b[k]) for k in groups),
+                         num(b["coverage"], 3)])
+        o, r = d["figures"]["own"], d["ratio"]
+        rows.append([f"`{meth}` ({num(d['template']['n_vertices'])} vertices)", d["n"],
+                     *(num(o[k]) for k in groups), num(o["coverage"], 3)])
+        rows.append([f"`{meth}` / built-in", "", *(num(r[k]) for k in groups), ""])
+    lines += table(["template", "scans", "inner-51 median", "inner-51 p95", "jaw", "brows", "nose", "eyes",
+                    "mouth", "coverage"], rows)
+    lines += ["", "JSON: [`benchmarks/results/template.json`](../benchmarks/results/template.json), "
+              "[`template_isotropic.json`](../benchmarks/results/template_isotropic.json), "
+              "[`template_permute.json`](../benchmarks/results/template_permute.json). Command: "
+              "`OMP_NUM_THREADS=1 python benchmarks/template.py --n 20 [--method isotropic|permute] "
+              "--json benchmarks/results/template[_METHOD].json`", ""]
+    return lines
+
+
+SECTIONS = (registration, landmarks, robustness, scale, store_scale, build_bench, model, repair, template, prior)
+
+
+def benchmarks_md():
+    bodies = [s() for s in SECTIONS]
+    lines = ["# Measured figures", "",
+             "<!-- generated by `python tools/benchmarks_doc.py` from benchmarks/results/*.json: "
+             "do not edit by hand -->", "",
+             "Every number on this page is rendered from one JSON file in `benchmarks/results/`, named under "
+             "its table with the command that writes it (run from the repository root). Figures are defined "
+             "in [DESIGN.md §4](DESIGN.md#4-figures-the-same-definitions-everywhere); the synthetic databases "
+             "have exact ground truth (`data_synth`). Reference machine: 2 cores, 24 GiB, shared with other "
+             "jobs: CPU seconds are fairer than wall seconds, and two codes are compared only within one "
+             "file (measured one after the other). To update a figure: re-run its benchmark, then "
+             "`python tools/benchmarks_doc.py`.", "", "Contents: " + ", ".join(
+                 f"[{b[0][3:]}](#{_anchor(b[0][3:])})" for b in bodies) + ".", ""]
+    for b in bodies:
+        lines += b
+    lines += ["## Benchmarks without a results file", "",
+              "`benchmarks/synth.py` (time of `mfm synth`), `benchmarks/calibrate.py` (landmark calibration on a "
+              "simulated convention), `benchmarks/qc_flags.py` (precision / recall of failed and flagged on "
+              "injected bad scans), `benchmarks/nearest.py` (k-d tree libraries), `benchmarks/cleanup.py`, "
+              "`benchmarks/peers.py`: run them to get their figures (each prints a table and JSON); none is "
+              "kept in `benchmarks/results/` yet, so none is quoted here.", ""]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _anchor(title):
+    keep = "".join(c for c in title.lower() if c.isalnum() or c in " -_")
+    return keep.replace(" ", "-")
+
+
+def summary_table():
+    """The README's table of the main figures, each linked to its section of docs/benchmarks.md."""
+    reg_all = load("registration_v10_realistic.json")["results"]["realistic"]
+    reg = reg_all["methods"]["default"]
+    lm11 = load("landmarks_v11.json")["v11"]["results"]
+    rob = load("robustness_v11_150.json")
+    sc = {s["size"]: s for s in scale_rows(load("scale_native_final.json"))}
+    dense, small = sc[max(sc)], sc[min(sc)]
+    st = {(r["backend"], r["n"]): r for r in load("store_scale_local.json")}[("local", 10000)]
+    s3 = load("store_scale_s3.json")[0]
+    pb = load("pipeline.json")
+    ev = load("evaluate_realistic200.json")
+    i5 = ev["c"].index(5)
+    ig = ev["global"]["components"].index(25)
+    rp = {p["profile"]: p for p in load("repair.json")["profiles"]}
+    tpl = load("template.json")
+    tp = tpl["ratio"]
+    link = lambda t: f"[{t}](docs/benchmarks.md#{_anchor(t)})"              # noqa: E731
+    rows = [
+        [f"registration, {reg_all['n']} realistic scans", "inner-51 landmark error median / p95",
+         f"{num(reg['landmarks_inner51']['median'])} / {num(reg['landmarks_inner51']['p95'])} mm",
+         link("Registration")],
+        ["", "correspondence error median / p95; coverage",
+         f"{num(reg['correspondence']['median'])} / {num(reg['correspondence']['p95'])} mm; "
+         f"{num(reg['coverage']['median'], 3)}", link("Registration")],
+        ["landmarks v11, " + " + ".join(f"{r['n_scans']} {r['profile']}" for r in lm11), "inner-51 median",
+         " / ".join(f"{num(r['inner51']['median'])} mm" for r in lm11), link("Landmark stage alone")],
+        [f"{rob['scans']} good realistic scans", "failed; inner-51 median per scan: median / worst",
+         f"{rob['failed']}; {num(rob['lm51_median_of_scans']['median'])} / "
+         f"{num(rob['lm51_median_of_scans']['max'])} mm", link("Robustness on good scans")],
+        ["one scan, cleanup → resample", "CPU s of a 35k scan; a 1.5M one (× 35k); peak memory",
+         f"{num(small['cpu'])} s; {num(dense['cpu'])} s ({num(dense['x'])}×); {num(dense['rss'], 0)} MB",
+         link("Scans of any size")],
+        [f"build of {pb['n']} scans", "1 → 2 workers; no-op rebuild",
+         f"{num(pb['build_w1']['seconds'], 0)} → {num(pb['build_w2']['seconds'], 0)} s; "
+         f"{num(pb['noop']['seconds'], 1)} s", link("The build (`mfm build`, registration part)")],
+        ["store of 10,000 scans", "no-op `mfm build`; `mfm status`; on S3 (10 ms per request)",
+         f"{num(st['noop'], 1)} s; {num(st['status'], 1)} s; {num(s3['noop'], 1)} s, {s3['noop_requests']} requests",
+         link("Databases of many scans")],
+        ["model of 200 realistic scans", "G / S regional 5×5 vs global 25; C",
+         f"{num(ev['regional']['G'][i5])} / {num(ev['regional']['S'][i5])} vs {num(ev['global']['G'][ig])} / "
+         f"{num(ev['global']['S'][ig])} mm; {num(ev['regional']['C'][i5])} vs {num(ev['global']['C'][ig])}",
+         link("The model")],
+        ["`mfm repair`, `mfm fit`", "surface RMS / aligned mean face: half, upper; fit of full scans",
+         f"{num(rp['half']['ratio_mean'])}, {num(rp['upper']['ratio_mean'])}; {num(rp['realistic']['ratio_mean'])}",
+         link("Fit and repair on defective scans")],
+        [f"own template ({num(tpl['template']['n_vertices'])} vertices)", "inner-51 median / p95, × the built-in",
+         f"{num(tp['inner51_median'])} / {num(tp['inner51_p95'])}", link("Your own template")],
+    ]
+    return "\n".join(table(["what", "figure", "measured", "details"], rows))
+
+
+def readme_with_summary(text):
+    if BEGIN not in text or END not in text:
+        raise SystemExit(f"README.md has no {BEGIN} ... {END} block")
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    return head + BEGIN + "\n" + summary_table() + "\n" + END + tail
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--check", action="store_true",
+                    help="exit 1 if docs/benchmarks.md or the README's table differ from the JSON")
+    a = ap.parse_args(argv)
+    with open(README) as fh:
+        readme = fh.read()
+    want = {DOC: benchmarks_md(), README: readme_with_summary(readme)}
+    stale = []
+    for path, text in want.items():
+        have = open(path).read() if os.path.exists(path) else None
+        if have != text:
+            stale.append(os.path.relpath(path, ROOT))
+            if not a.check:
+                with open(path, "w") as fh:
+                    fh.write(text)
+    if a.check:
+        if stale:
+            print("out of date (run python tools/benchmarks_doc.py): " + ", ".join(stale))
+            return 1
+        print("docs/benchmarks.md and the README's table match benchmarks/results/*.json")
+        return 0
+    print("wrote " + (", ".join(stale) if stale else "nothing (up to date)"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
