@@ -23,14 +23,21 @@ discs) error-free. The truth says which reference vertices are measured correctl
 (``measured``) and carries the true surface (``surface_vertices`` and
 ``surface_faces``).
 
+Colour (``make_scan(..., colour=...)``, ``write_database(..., colour=...)``): a
+per-identity albedo (:mod:`data_synth.albedo`) recorded as per-vertex PLY colours
+or as an OBJ + MTL + PNG texture atlas (:mod:`data_synth.texture`), with optional
+per-scan exposure, white balance and baked shading; the true sRGB albedo of the
+reference vertices is in the truth (``reference_colour``).
+
 Note: the ICT surface has no eyeballs and the mouth is closed, so every scan has
 holes at the eye openings, and the inner-lip and eye-corner landmarks sit at
 scan borders.
 """
-from .database import (PROFILES, Profile, Scan, load_truth, make_scan, save_npz, scan_id,
+from .database import (PROFILES, ColourSpec, Profile, Scan, load_truth, make_scan, save_npz,
+                       scan_id,
                        scan_seed, write_database)
 from .face import neutral_face, pose_matrix
 from .preview import render_preview
 
-__all__ = ["PROFILES", "Profile", "Scan", "make_scan", "write_database", "render_preview",
+__all__ = ["PROFILES", "ColourSpec", "Profile", "Scan", "make_scan", "write_database", "render_preview",
            "load_truth", "neutral_face", "pose_matrix", "scan_seed", "scan_id", "save_npz"]

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from . import albedo as A
 from . import defects as D
 from .ply import write_ply
 from .face import N_REF, apply_pose, load_ict, neutral_face, pose_matrix
@@ -74,6 +75,62 @@ for _name in D.CUT_REGIONS:
 PROFILES["corrupt"] = replace(PROFILES["realistic"], name="corrupt", corrupt=0.8)
 del _name
 
+COLOUR_KINDS = ("vertex", "texture")
+
+
+@dataclass(frozen=True)
+class ColourSpec:
+    """How a synthetic scan records colour (:mod:`data_synth.albedo`).
+
+    Attributes
+    ----------
+    kind : str
+        ``vertex`` (PLY with per-vertex sRGB colours) or ``texture`` (OBJ + MTL +
+        PNG with a UV atlas, :mod:`data_synth.texture`).
+    exposure : float
+        Per-scan exposure spread: gain 2**U(-exposure, exposure) (0 = none).
+    white_balance : float
+        Per-channel gain spread U(-w, w) (0 = none).
+    shading : bool
+        Bake a Lambert shading (a light near the viewpoint) into the colours.
+    bits : int
+        8 or 16 bits per channel (PLY uchar / ushort; PNG 8 or 16-bit).
+    texels_per_step : float
+        Texture texels per range-grid step (``texture``).
+    charts : int
+        Atlas charts (``texture``): vertical strips of the range grid.
+    """
+
+    kind: str = "vertex"
+    exposure: float = 0.0
+    white_balance: float = 0.0
+    shading: bool = False
+    bits: int = 8
+    texels_per_step: float = 2.0
+    charts: int = 3
+
+    def __post_init__(self):
+        if self.kind not in COLOUR_KINDS:
+            raise ValueError(f"colour kind must be one of {', '.join(COLOUR_KINDS)}, "
+                             f"got {self.kind!r}")
+        if self.bits not in (8, 16):
+            raise ValueError(f"colour bits must be 8 or 16, got {self.bits!r}")
+        if self.kind == "texture" and self.bits != 8:
+            raise ValueError("textures are written with 8 bits per channel (16-bit: per-vertex "
+                             "colours only)")
+        if not (self.exposure >= 0 and self.white_balance >= 0 and self.texels_per_step > 0
+                and self.charts >= 1):
+            raise ValueError("colour exposure/white_balance must be >= 0, texels_per_step > 0, "
+                             "charts >= 1")
+
+
+def _colour_spec(colour):
+    if colour is None or isinstance(colour, ColourSpec):
+        return colour
+    if isinstance(colour, str):
+        return ColourSpec(kind=colour)
+    return ColourSpec(**dict(colour))
+
 
 @dataclass
 class Scan:
@@ -98,7 +155,15 @@ class Scan:
         ``identity`` (100,); ``expression`` (53,); ``pose`` (4, 4) neutral
         frame -> scan frame (x' = s R x + t); ``units`` ``'mm'``;
         ``vertex_kind`` (n,) int8 (0 surface, 1 spike, 2 fragment, 3 corrupted);
-        ``viewpoint`` (3,) the scanner position; ``defects`` JSON string.
+        ``viewpoint`` (3,) the scanner position; ``defects`` JSON string. With
+        colour (``make_scan(..., colour=...)``) also: ``reference_colour`` (6706, 3)
+        the true sRGB albedo in [0, 1] on the reference vertices; ``colour_gain``
+        (3,) the scan's exposure x white balance; ``colour_light`` (3,) the baked
+        light direction (zeros: no shading).
+    colour : dict or None
+        Only with colour: ``linear`` (n, 3) the recorded linear RGB per vertex
+        (before encoding), ``grid`` (n, 2) range-grid place (-1: fragment),
+        ``spec`` the :class:`ColourSpec`.
     meta : dict
         ``profile``, ``seed``, ``n_vertices``, ``n_faces``, ``defects`` (one-line summary).
     """
@@ -107,6 +172,7 @@ class Scan:
     faces: np.ndarray
     truth: dict
     meta: dict
+    colour: dict = None
 
 
 def _profile(profile):
@@ -118,7 +184,7 @@ def _profile(profile):
         raise ValueError(f"unknown profile {profile!r} (use one of {', '.join(PROFILES)})")
 
 
-def make_scan(seed: int, profile: str = "realistic") -> Scan:
+def make_scan(seed: int, profile: str = "realistic", colour=None) -> Scan:
     """Make one synthetic scan with its ground truth.
 
     Parameters
@@ -126,12 +192,16 @@ def make_scan(seed: int, profile: str = "realistic") -> Scan:
     seed : int
         Non-negative; the same (seed, profile) gives the same scan.
     profile : str (a key of :data:`PROFILES`) or Profile
+    colour : ColourSpec, str ('vertex' / 'texture'), dict, or None
+        Also make the scan's colours and the true albedo (their own random
+        stream: the geometry is the same with or without colour).
 
     Returns
     -------
     Scan
     """
     spec = _profile(profile)
+    cspec = _colour_spec(colour)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     rng = np.random.default_rng(int(seed))
@@ -232,6 +302,10 @@ def make_scan(seed: int, profile: str = "realistic") -> Scan:
 
     vertices = pts.astype(np.float32).astype(np.float64)
     faces = faces.astype(np.int64)
+    colour_out = colour_truth = None
+    if cspec is not None:
+        colour_out, colour_truth = _make_colour(seed, cspec, posed, src_faces, raw, used,
+                                                len(vertices) - int(used.sum()))
 
     ref = posed[:N_REF]
     real = faces[(kind[faces] == D.SURFACE).all(1)]
@@ -246,11 +320,41 @@ def make_scan(seed: int, profile: str = "realistic") -> Scan:
         vertex_kind=kind, viewpoint=np.asarray(viewpoint, np.float64),
         defects=json.dumps(record, sort_keys=True),
     )
+    if colour_truth is not None:
+        truth.update(colour_truth)
     meta = dict(profile=spec.name, seed=int(seed), n_vertices=int(len(vertices)),
                 n_faces=int(len(faces)), defects=summary,
                 pose=dict(yaw=round(yaw, 3), pitch=round(pitch, 3), roll=round(roll, 3),
                           scale=round(scale, 4)))
-    return Scan(vertices=vertices, faces=faces, truth=truth, meta=meta)
+    return Scan(vertices=vertices, faces=faces, truth=truth, meta=meta, colour=colour_out)
+
+
+def _make_colour(seed, cspec, posed, src_faces, raw, used, n_fragment):
+    """The scan's recorded colours and the colour truth (:mod:`data_synth.albedo`)."""
+    from stages.model.colour import linear_to_srgb
+
+    rng = A.colour_rng(seed)
+    traits = A.draw_traits(rng)
+    alb = A.albedo_linear(traits)
+    gain, light = A.draw_capture(rng, cspec.exposure, cspec.white_balance, cspec.shading)
+    normals = None
+    if light is not None:
+        fn = np.cross(posed[src_faces[:, 1]] - posed[src_faces[:, 0]],
+                      posed[src_faces[:, 2]] - posed[src_faces[:, 0]])
+        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+        normals = fn[raw.triangle]
+    hits = A.hit_colours(alb, src_faces, raw.triangle, raw.barycentric, gain, light, normals)
+    lin = hits[used]
+    grid = raw.grid[used]
+    if n_fragment:
+        frag = A.lab_to_linear(np.array([rng.uniform(30, 70), rng.uniform(-5, 5),
+                                         rng.uniform(-5, 15)]))
+        lin = np.concatenate([lin, np.tile(np.clip(frag, 0, 1), (n_fragment, 1))])
+        grid = np.concatenate([grid, np.full((n_fragment, 2), -1, np.int64)])
+    truth = dict(reference_colour=np.clip(linear_to_srgb(alb[:N_REF]), 0, 1),
+                 colour_gain=np.broadcast_to(np.asarray(gain, np.float64), (3,)).copy(),
+                 colour_light=np.zeros(3) if light is None else light)
+    return dict(linear=lin, grid=grid, spec=cspec), truth
 
 
 def _summary(record, expression, missing):
@@ -302,23 +406,39 @@ def save_npz(path, arrays):
 
 
 def _write_one(args):
-    out, profile, seed, index, points = args
+    out, profile, seed, index, points = args[:5]
+    cspec = args[5] if len(args) > 5 else None
     sid = scan_id(profile, seed, index)
     spec = _profile(profile) if points is None else replace(_profile(profile),
                                                            target_points=int(points))
-    s = make_scan(scan_seed(seed, index), spec)
+    s = make_scan(scan_seed(seed, index), spec, colour=cspec)
     extra = "" if points is None else f" target_points={int(points)}"
-    write_ply(os.path.join(out, "scans", f"{sid}.ply"), s.vertices, s.faces,
-              comment=f"mfm data_synth {sid} profile={profile}{extra} units=mm")
+    comment = f"mfm data_synth {sid} profile={profile}{extra} units=mm"
+    file = f"scans/{sid}.ply"
+    if cspec is None:
+        write_ply(os.path.join(out, "scans", f"{sid}.ply"), s.vertices, s.faces, comment=comment)
+    elif cspec.kind == "vertex":
+        write_ply(os.path.join(out, "scans", f"{sid}.ply"), s.vertices, s.faces, comment=comment,
+                  colours=A.encode(s.colour["linear"], cspec.bits))
+    else:
+        from .texture import atlas, write_obj
+        from stages.model.colour import linear_to_srgb
+
+        uv, corner, img = atlas(s.colour["grid"], s.faces, np.clip(s.colour["linear"], 0, 1),
+                                charts=cspec.charts, texels_per_step=cspec.texels_per_step)
+        codes = np.round(np.clip(linear_to_srgb(img), 0, 1) * 255).astype(np.uint8)
+        write_obj(os.path.join(out, "scans", f"{sid}.obj"), s.vertices, s.faces, uv, corner,
+                  codes, comment=comment)
+        file = f"scans/{sid}.obj"
     save_npz(os.path.join(out, "truth", f"{sid}.npz"),
              {k: v for k, v in s.truth.items() if k not in SHARED_TRUTH})
-    return dict(scan_id=sid, file=f"scans/{sid}.ply", truth=f"truth/{sid}.npz",
+    return dict(scan_id=sid, file=file, truth=f"truth/{sid}.npz",
                 profile=profile, seed=s.meta["seed"], defects=s.meta["defects"],
                 n_vertices=s.meta["n_vertices"], n_faces=s.meta["n_faces"])
 
 
 def write_database(out, n, seed=0, profile="realistic", progress=True, workers=1,
-                   points=None):
+                   points=None, colour=None):
     """Write ``n`` synthetic scans with their truth and a manifest.
 
     Writes ``OUT/scans/<scan_id>.ply`` (binary PLY, mm), ``OUT/truth/<scan_id>.npz``
@@ -342,6 +462,11 @@ def write_database(out, n, seed=0, profile="realistic", progress=True, workers=1
         natively dense scans of ~1.5 M vertices, like photogrammetry's.
         The same (seed, index) gives the same face and pose at any density (its
         defects are drawn anew).
+    colour : ColourSpec, str ('vertex' / 'texture'), dict, or None
+        Also write colour: ``vertex`` PLY scans with per-vertex sRGB colours,
+        ``texture`` OBJ scans with ``<id>.mtl`` and a ``<id>.png`` UV atlas; the
+        truth then holds ``reference_colour`` (the true sRGB albedo of the
+        reference vertices). The geometry is the same as without colour.
 
     Returns
     -------
@@ -365,7 +490,9 @@ def write_database(out, n, seed=0, profile="realistic", progress=True, workers=1
     if points is not None and (isinstance(points, bool) or not isinstance(points, (int, np.integer))
                                or not 100 <= points <= 20_000_000):
         raise ValueError(f"points must be an integer in [100, 20000000], got {points!r}")
-    jobs = [(out, profile, int(seed), i, points) for i in range(int(n))]
+    cspec = _colour_spec(colour)
+    jobs = [(out, profile, int(seed), i, points) + (() if cspec is None else (cspec,))
+            for i in range(int(n))]
     tty = bool(getattr(sys.stderr, "isatty", lambda: False)())
     bar = tqdm(total=len(jobs), desc=f"synth {profile}", unit="scan", file=sys.stderr,
                disable=not progress, dynamic_ncols=tty, mininterval=0.1 if tty else 5.0)

@@ -10,7 +10,7 @@ import os
 import numpy as np
 
 
-def write_ply(path, vertices, faces, comment=None):
+def write_ply(path, vertices, faces, comment=None, colours=None):
     """Write a triangle mesh as binary little-endian PLY (atomic replace).
 
     Parameters
@@ -22,6 +22,8 @@ def write_ply(path, vertices, faces, comment=None):
         Written as int32.
     comment : str, optional
         One header comment line.
+    colours : (n, 3) uint8 or uint16, optional
+        Per-vertex sRGB colour codes (``uchar`` or ``ushort`` red, green, blue).
     """
     v = np.ascontiguousarray(np.asarray(vertices), dtype="<f4")
     if v.ndim != 2 or v.shape[1] != 3:
@@ -31,14 +33,24 @@ def write_ply(path, vertices, faces, comment=None):
     if comment:
         head.append("comment " + comment.replace("\n", " "))
     head += [f"element vertex {len(v)}", "property float x", "property float y",
-             "property float z", f"element face {len(f)}",
-             "property list uchar int vertex_indices", "end_header"]
+             "property float z"]
+    vdata = v.tobytes()
+    if colours is not None:
+        c = np.asarray(colours)
+        if c.shape != (len(v), 3) or c.dtype not in (np.uint8, np.uint16):
+            raise ValueError(f"colours must be (n, 3) uint8 or uint16, got {c.shape} {c.dtype}")
+        t = "uchar" if c.dtype == np.uint8 else "ushort"
+        head += [f"property {t} red", f"property {t} green", f"property {t} blue"]
+        rec = np.empty(len(v), dtype=[("xyz", "<f4", 3), ("rgb", c.dtype.newbyteorder("<"), 3)])
+        rec["xyz"], rec["rgb"] = v, c
+        vdata = rec.tobytes()
+    head += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]
     frec = np.empty(len(f), dtype=[("n", "u1"), ("idx", "<i4", 3)])
     frec["n"] = 3
     frec["idx"] = f
     tmp = f"{os.fspath(path)}.tmp{os.getpid()}"
     with open(tmp, "wb") as fh:
         fh.write(("\n".join(head) + "\n").encode("ascii"))
-        fh.write(v.tobytes())
+        fh.write(vdata)
         fh.write(frec.tobytes())
     os.replace(tmp, path)

@@ -42,13 +42,28 @@ def _check_out(out):
                    "photogrammetry's (about 30 s and 1.4 GB each), to try the build's "
                    "working copy on (scans above 50,000 vertices register on a decimated "
                    "copy).")
+@click.option("--colour", "colour", type=click.Choice(["none", "vertex", "texture"]),
+              default="none", show_default=True,
+              help="Also write colour: vertex = PLY scans with per-vertex sRGB colours, texture = "
+                   "OBJ scans with an MTL and a PNG texture atlas; the truth then holds the "
+                   "true colour of the reference vertices (reference_colour). The geometry is "
+                   "the same as without colour.")
+@click.option("--exposure", type=float, default=0.0, show_default=True,
+              help="With --colour: per-scan exposure spread, gain 2**U(-e, e).")
+@click.option("--white-balance", "white_balance", type=float, default=0.0, show_default=True,
+              help="With --colour: per-channel gain spread U(-w, w).")
+@click.option("--shading/--no-shading", default=False, show_default=True,
+              help="With --colour: bake a Lambert shading into the colours.")
+@click.option("--colour-bits", "colour_bits", type=click.Choice(["8", "16"]), default="8",
+              show_default=True, help="With --colour vertex: 8 or 16 bits per channel.")
 @click.option("--preview", "preview", type=click.Path(dir_okay=False), default=None,
               help="Also write a PNG of the first few scans with their true landmarks.")
 @click.option("--workers", type=int, default=1, show_default=True,
               help="Processes to use (1 = this process).")
 @click.option("--progress/--no-progress", default=True, show_default=True,
               help="Show a progress bar on stderr.")
-def command(out, n, seed, profile, points, preview, workers, progress):
+def command(out, n, seed, profile, points, colour, exposure, white_balance, shading, colour_bits,
+            preview, workers, progress):
     """Write a synthetic scan database to OUT: OUT/scans/<id>.ply (binary PLY, mm),
     OUT/truth/<id>.npz (true reference vertices, landmarks, coverage, identity,
     expression, pose, defects) and OUT/manifest.csv.
@@ -71,10 +86,21 @@ def command(out, n, seed, profile, points, preview, workers, progress):
         pdir = os.path.dirname(os.path.abspath(preview))
         if not os.path.isdir(pdir) or not os.access(pdir, os.W_OK):
             raise InputError(f"cannot write the preview {preview!r}: folder missing or not writable")
+    cspec = None
+    if colour != "none":
+        try:
+            cspec = data_synth.ColourSpec(kind=colour, exposure=exposure,
+                                          white_balance=white_balance, shading=shading,
+                                          bits=int(colour_bits))
+        except ValueError as exc:
+            raise InputError(str(exc))
+    elif exposure or white_balance or shading or colour_bits != "8":
+        raise InputError("--exposure, --white-balance, --shading and --colour-bits need --colour")
     _check_out(out)
     t0 = time.perf_counter()
     manifest = data_synth.write_database(out, n, seed=seed, profile=profile,
-                                         progress=progress, workers=workers, points=points)
+                                         progress=progress, workers=workers, points=points,
+                                         colour=cspec)
     dt = time.perf_counter() - t0
     click.echo(f"wrote {len(manifest)} {profile} scans to {out} "
                f"({manifest.n_vertices.mean():.0f} points/scan, {dt:.1f} s); "

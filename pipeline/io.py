@@ -295,3 +295,339 @@ def write_ply(path, vertices, faces=None, *, vertex_colors=None, comment=None):
         fh.write(vrec.tobytes())
         fh.write(frec.tobytes())
     os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------- colour
+
+COLOUR_REASONS = ("no_colour", "texture_missing", "texture_unreadable", "bad_uv", "bad_colours",
+                  "unreadable")
+
+
+def _cfail(reason, message):
+    return ScanError("colour", reason, message)
+
+
+class ColourSource:
+    """The colour a scan file carries, in :func:`read_mesh`'s vertex order.
+
+    Attributes
+    ----------
+    kind : str
+        ``vertex`` (per-vertex colours) or ``texture`` (per-vertex UVs + an image).
+    colours : (n, 3) float32 or None
+        Per-vertex sRGB in [0, 1] (``vertex``); grey replicated, alpha dropped.
+    uv : (n, 2) float64 or None
+        Per-vertex texture coordinates (``texture``; u right, v up; where a file has
+        per-corner UVs, ``read_mesh`` already split the seam vertices, as trimesh
+        does, so one UV per vertex suffices).
+    image : (H, W, 3) float32 or None
+        The texture, sRGB in [0, 1], row 0 at the top (v = 1).
+    files : dict
+        Extra input files: ``{"texture": path}`` (for the fingerprint).
+    bits : int
+        Bits per channel of the source (8 or 16; 32 for float colours).
+    channels : int
+        1 grey, 2 grey + alpha, 3 RGB, 4 RGBA.
+    """
+
+    def __init__(self, kind, colours=None, uv=None, image=None, files=None, bits=8, channels=3):
+        self.kind, self.colours, self.uv, self.image = kind, colours, uv, image
+        self.files, self.bits, self.channels = dict(files or {}), int(bits), int(channels)
+
+    def __repr__(self):
+        what = (f"{len(self.colours)} vertex colours" if self.kind == "vertex" else
+                f"{len(self.uv)} UVs, texture {self.image.shape[1]}x{self.image.shape[0]}")
+        return f"ColourSource({self.kind}: {what}, {self.bits}-bit, {self.channels} channels)"
+
+
+def _to_rgb(a, top, name):
+    """(n, c) colour codes (c = 1..4) -> (n, 3) float32 sRGB in [0, 1]."""
+    a = np.asarray(a)
+    if a.ndim == 1:
+        a = a[:, None]
+    c = a.shape[1]
+    if c not in (1, 2, 3, 4):
+        raise _cfail("bad_colours", f"{name}: {c} colour channels (1-4 expected)")
+    a = a.astype(np.float64)
+    if not np.isfinite(a).all():
+        raise _cfail("bad_colours", f"{name}: NaN/Inf colours")
+    if top is None:                                    # floats: [0, 1], or [0, 255] if above 1
+        top = 255.0 if a.max(initial=0) > 1.0 + 1e-6 else 1.0
+    rgb = a[:, :1].repeat(3, 1) if c <= 2 else a[:, :3]
+    rgb = rgb / top
+    if rgb.min(initial=0) < -1e-6 or rgb.max(initial=0) > 1 + 1e-6:
+        raise _cfail("bad_colours", f"{name}: colours outside [0, {top:g}]")
+    return np.clip(rgb, 0, 1).astype(np.float32), c
+
+
+_PLY_COLOUR_NAMES = (("red", "green", "blue", "alpha"), ("r", "g", "b", "a"),
+                     ("diffuse_red", "diffuse_green", "diffuse_blue", "diffuse_alpha"))
+_PLY_GREY_NAMES = ("gray", "grey", "intensity", "luminance")
+
+
+def _ply_vertex_colours(data, name):
+    """(colours (n, 3) float32, bits, channels) from a PLY vertex record, or None."""
+    fields = data.dtype.names or ()
+    cols = None
+    for names in _PLY_COLOUR_NAMES:
+        if all(n in fields for n in names[:3]):
+            cols = [n for n in names if n in fields]
+            break
+    if cols is None:
+        grey = [n for n in _PLY_GREY_NAMES if n in fields]
+        if not grey:
+            return None
+        cols = grey[:1]
+    dt = data.dtype[cols[0]]
+    if dt.kind == "u" or dt.kind == "i":
+        bits = 8 * dt.itemsize
+        top = float(2 ** bits - 1) if dt.kind == "u" else float(2 ** (bits - 1) - 1)
+    else:
+        bits, top = 32, None
+    arr = np.stack([np.asarray(data[n]) for n in cols], 1)
+    rgb, c = _to_rgb(arr, top, name)
+    return rgb, bits, c
+
+
+def read_image(path, name=None):
+    """A texture image: (H, W, 3) float32 sRGB in [0, 1], bits, channels.
+
+    8/16-bit, grey/RGB(A)/palette (Pillow). Raises ScanError stage ``colour``:
+    ``texture_missing`` or ``texture_unreadable``."""
+    from PIL import Image
+
+    name = name or os.path.basename(path)
+    if not os.path.isfile(path):
+        raise _cfail("texture_missing", f"texture {name!r} not found")
+    try:
+        with Image.open(path) as im:
+            im.load()
+            mode = im.mode
+            if mode in ("I;16", "I;16B", "I;16L", "I"):
+                a = np.asarray(im, dtype=np.float64)
+                bits = 16 if a.max(initial=0) > 255 or mode.startswith("I;16") else 8
+                rgb = np.repeat((a / (65535.0 if bits == 16 else 255.0))[..., None], 3, 2)
+                channels = 1
+            elif mode == "F":
+                a = np.asarray(im, dtype=np.float64)
+                rgb, bits, channels = np.repeat(a[..., None], 3, 2), 32, 1
+            else:
+                channels = {"L": 1, "LA": 2, "RGB": 3, "RGBA": 4}.get(mode, 3)
+                conv = im.convert("RGB")
+                rgb, bits = np.asarray(conv, dtype=np.float64) / 255.0, 8
+    except Exception as exc:
+        text = str(exc).splitlines()[0] if str(exc) else ""
+        raise _cfail("texture_unreadable", f"texture {name!r} unreadable: "
+                     f"{type(exc).__name__}: {text}"[:300])
+    if rgb.ndim != 3 or rgb.shape[0] < 1 or rgb.shape[1] < 1 or not np.isfinite(rgb).all():
+        raise _cfail("texture_unreadable", f"texture {name!r} unreadable: no finite pixels")
+    return np.clip(rgb, 0, 1).astype(np.float32), bits, channels
+
+
+def _mtl_textures(obj_path):
+    """The diffuse texture named by an OBJ's material library: (texture path, mtl name) or
+    (None, reason text). Reads the ``mtllib``/``usemtl`` lines and the MTL's ``map_Kd``."""
+    folder = os.path.dirname(os.path.abspath(obj_path))
+    libs, used = [], []
+    with open(obj_path, "rb") as fh:
+        for line in fh:
+            if line[:6] == b"mtllib":
+                libs += [line[6:].decode("utf-8", "replace").strip()]
+            elif line[:6] == b"usemtl":
+                used.append(line[6:].decode("utf-8", "replace").strip())
+    if not libs:
+        return None, "no mtllib"
+    maps = {}
+    for lib in libs:
+        p = os.path.join(folder, lib)
+        if not os.path.isfile(p):
+            raise _cfail("texture_missing", f"material library {lib!r} not found")
+        current = None
+        with open(p, "r", encoding="utf-8", errors="replace") as fh:
+            for line in fh:
+                s = line.strip().split(None, 1)
+                if not s:
+                    continue
+                if s[0] == "newmtl" and len(s) > 1:
+                    current = s[1].strip()
+                elif s[0] == "map_Kd" and len(s) > 1 and current is not None:
+                    # the file name is the last token (options like -s/-o come first)
+                    maps[current] = (s[1].split()[-1], lib)
+    names = [maps[u] for u in dict.fromkeys(used) if u in maps] or list(maps.values())
+    if not names:
+        return None, f"no map_Kd in {', '.join(libs)}"
+    files = {os.path.join(folder, n) for n, _ in names}
+    if len(files) > 1:
+        raise _cfail("texture_unreadable", f"{len(files)} texture images "
+                     f"({', '.join(sorted(n for n, _ in names))}): one texture per scan is read")
+    return os.path.join(folder, names[0][0]), names[0][1]
+
+
+def _off_colours(path, n):
+    """Per-vertex colours of an OFF/COFF file (columns after x y z), or None."""
+    with open(path, "r", encoding="utf-8", errors="replace") as fh:
+        lines = (l.split("#", 1)[0].strip() for l in fh)
+        lines = (l for l in lines if l)
+        head = next(lines, "").split()
+        if not head or not head[0].upper().endswith("OFF"):
+            return None
+        rest = head[1:]
+        counts = rest if rest else next(lines, "").split()
+        nv = int(counts[0])
+        rows = [next(lines).split() for _ in range(nv)]
+    if nv != n:
+        raise _cfail("bad_colours", f"OFF colours: {nv} vertex lines for {n} vertices")
+    widths = {len(r) for r in rows}
+    if widths == {3}:
+        return None
+    if len(widths) != 1 or min(widths) < 4:
+        raise _cfail("bad_colours", "OFF colours: vertex lines of different lengths")
+    a = np.asarray(rows, dtype=np.float64)[:, 3:]
+    top = 255.0 if (np.abs(a - np.round(a)).max() == 0 and a.max() > 1) else 1.0
+    return _to_rgb(a, top, os.path.basename(path)) + (8 if top == 255 else 32,)
+
+
+def read_colour(path, n_vertices=None):
+    """Read the colour a scan file carries (beside :func:`read_mesh`, same vertex order).
+
+    Formats: PLY (vertex ``red green blue [alpha]`` uchar/ushort/float, grey
+    ``intensity``; a texture by a ``comment TextureFile x.png`` line with per-vertex
+    ``s t``/``u v`` or per-face ``texcoord``), OBJ (``v x y z r g b``; ``vt`` + MTL
+    ``map_Kd``), OFF/COFF (colours after x y z), GLB/glTF (``COLOR_0`` or the base
+    colour texture, times the base colour factor). Images by Pillow: 8/16-bit,
+    grey/RGB(A)/palette.
+
+    Parameters
+    ----------
+    path : str or PathLike
+    n_vertices : int, optional
+        The vertex count ``read_mesh`` gave; colours of another length are refused.
+
+    Returns
+    -------
+    ColourSource
+
+    Raises
+    ------
+    ScanError
+        Stage ``colour``: ``no_colour`` (the file carries none), ``texture_missing``
+        (``texture 'x.jpg' not found``), ``texture_unreadable``, ``bad_uv`` (NaN or
+        outside [0, 1]), ``bad_colours`` (wrong length, NaN, out of range),
+        ``unreadable`` (the mesh itself cannot be read).
+    """
+    import trimesh
+
+    path = os.fspath(path)
+    name = os.path.basename(path)
+    if not os.path.isfile(path):
+        raise _cfail("unreadable", f"no such file: {path}")
+    ext = os.path.splitext(path)[1].lower()
+    folder = os.path.dirname(os.path.abspath(path))
+    try:
+        if ext == ".ply":
+            loaded = trimesh.load(path, process=False, file_type="ply")
+        else:
+            loaded = trimesh.load(path, process=False, force=None)
+            if isinstance(loaded, trimesh.Scene):
+                if not loaded.geometry:
+                    raise _cfail("unreadable", f"{name} holds no geometry")
+                loaded = loaded.to_geometry()
+    except ScanError:
+        raise
+    except Exception as exc:
+        text = str(exc).splitlines()[0] if str(exc) else ""
+        raise _cfail("unreadable", f"cannot parse {name}: {type(exc).__name__}: {text}"[:300])
+    n = len(loaded.vertices)
+    if n_vertices is not None and n != n_vertices:
+        raise _cfail("bad_colours", f"{name}: {n} vertices read for colour, {n_vertices} for shape")
+    visual = getattr(loaded, "visual", None)
+    uv = getattr(visual, "uv", None) if visual is not None and visual.kind == "texture" else None
+    texture = image_pil = None
+    factor = None
+    if ext == ".ply":
+        fmt, elements, _ = _ply_header(path)
+        with open(path, "rb") as fh:
+            head = fh.read(1 << 20)
+        head = head[:head.find(b"end_header")].decode("utf-8", "replace")
+        for line in head.splitlines():
+            low = line.lower()
+            if low.startswith("comment") and "texturefile" in low:
+                texture = os.path.join(folder, line[low.index("texturefile") + 11:].strip())
+        raw = (getattr(loaded, "metadata", {}) or {}).get("_ply_raw") or {}
+        vdata = (raw.get("vertex") or {}).get("data")
+        if texture is None or uv is None:
+            if isinstance(vdata, np.ndarray) and vdata.dtype.names:
+                got = _ply_vertex_colours(vdata, name)
+                if got is not None:
+                    if len(got[0]) != n:
+                        raise _cfail("bad_colours", f"{name}: {len(got[0])} vertex colours for "
+                                     f"{n} vertices")
+                    return ColourSource("vertex", colours=got[0], bits=got[1], channels=got[2])
+            if texture is not None:
+                raise _cfail("bad_uv", f"{name} names texture {os.path.basename(texture)!r} "
+                             f"but has no texture coordinates")
+            raise _cfail("no_colour", f"{name} carries no colour (no vertex colours, no texture)")
+    elif ext == ".obj":
+        if uv is not None:
+            texture, why = _mtl_textures(path)
+            if texture is None:
+                raise _cfail("no_colour", f"{name} has texture coordinates but {why}")
+        elif visual is not None and visual.kind == "vertex":
+            vc = np.asarray(visual.vertex_colors)
+            if len(vc) != n:
+                raise _cfail("bad_colours", f"{name}: {len(vc)} vertex colours for {n} vertices")
+            rgb, c = _to_rgb(vc[:, :3], 255.0, name)
+            return ColourSource("vertex", colours=rgb, bits=8, channels=3)
+        else:
+            raise _cfail("no_colour", f"{name} carries no colour (no v r g b, no vt + map_Kd)")
+    elif ext == ".off":
+        got = _off_colours(path, n)
+        if got is None:
+            raise _cfail("no_colour", f"{name} carries no colour (plain OFF)")
+        return ColourSource("vertex", colours=got[0], bits=got[2], channels=got[1])
+    else:                                                  # GLB / glTF and others
+        mat = getattr(visual, "material", None)
+        if uv is not None and mat is not None:
+            image_pil = getattr(mat, "baseColorTexture", None) or getattr(mat, "image", None)
+            f = getattr(mat, "baseColorFactor", None)
+            factor = None if f is None else np.asarray(f, np.float64).ravel()[:3] / (
+                255.0 if np.asarray(f).dtype == np.uint8 else 1.0)
+        if image_pil is None:
+            if visual is not None and visual.kind == "vertex":
+                vc = np.asarray(visual.vertex_colors)
+                rgb, c = _to_rgb(vc[:, :3], 255.0, name)
+                return ColourSource("vertex", colours=rgb, bits=8, channels=3)
+            raise _cfail("no_colour", f"{name} carries no colour (no COLOR_0, no base colour "
+                         f"texture)")
+    uv = np.asarray(uv, np.float64)
+    if uv.shape != (n, 2):
+        raise _cfail("bad_uv", f"{name}: {uv.shape[0]} texture coordinates for {n} vertices")
+    used = np.unique(np.asarray(loaded.faces).ravel()) if len(loaded.faces) else np.arange(n)
+    u = uv[used]
+    if not np.isfinite(u).all():
+        raise _cfail("bad_uv", f"{name}: NaN/Inf texture coordinates")
+    lo, hi = u.min(), u.max()
+    if lo < -1e-3 or hi > 1 + 1e-3:
+        raise _cfail("bad_uv", f"{name}: texture coordinates outside [0, 1] "
+                     f"(min {lo:.3g}, max {hi:.3g})")
+    if image_pil is not None:                              # embedded (GLB)
+        import io as _io
+
+        buf = _io.BytesIO()
+        try:
+            image_pil.save(buf, format="PNG")
+        except Exception as exc:
+            raise _cfail("texture_unreadable", f"{name}: embedded texture unreadable: {exc}"[:300])
+        tmp = buf.getvalue()
+        from PIL import Image
+
+        with Image.open(_io.BytesIO(tmp)) as im:
+            im.load()
+            channels = {"L": 1, "LA": 2, "RGB": 3, "RGBA": 4}.get(im.mode, 3)
+            img = np.asarray(im.convert("RGB"), np.float32) / 255.0
+        if factor is not None:
+            img = np.clip(img * factor.astype(np.float32), 0, 1)
+        return ColourSource("texture", uv=uv, image=img, files={}, bits=8, channels=channels)
+    img, bits, channels = read_image(texture, os.path.basename(texture))
+    return ColourSource("texture", uv=uv, image=img, files={"texture": texture}, bits=bits,
+                        channels=channels)

@@ -1,0 +1,304 @@
+"""The colour stage: the scan's own colour at every registered vertex (DESIGN.md §2.8).
+
+Runs after resample, on its map-back: reference vertex i lies in scan triangle t_i
+at barycentric (b_1, b_2, b_3). Per-vertex colours: c_i = Σ_j b_j c(t_i, j);
+textures: uv_i = Σ_j b_j uv(t_i, j), then a bilinear texel (edge-clamped). Only
+valid registered vertices are coloured; holes stay invalid, colour is never
+invented.
+
+The resample triangle indexes the *cleaned* scan; cleanup's ``kept_vertex_ids``
+maps each cleaned vertex to the scan file's vertex. Cleanup merges duplicate
+vertices, and a textured mesh has duplicates on purpose: the two sides of a UV
+seam. :func:`map_back` therefore looks each cleaned triangle up among the scan
+file's own triangles (by the positions of its corners) and takes that
+triangle's corners, so every corner's UV belongs to the chart of that triangle.
+A triangle not found (cleanup made it) keeps the merged corners; when those
+corners' UVs span more than ``max_uv_spread`` (it straddles a seam) the vertex is
+invalid.
+
+Optional per-scan normalisation (``normalise``), in linear RGB over the coloured
+vertices: ``gain`` scales all channels so the median luminance is
+``target_luminance`` (exposure); ``white_balance`` scales each channel so its
+median is the ``target`` colour (exposure and white balance). Both also remove
+the face's own lightness (or tone): see benchmarks/results/colour.json for the
+figures behind the default (``none``).
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+from stages.errors import ScanError
+from stages.model.colour import linear_to_srgb, srgb_to_linear
+from stages.params import StageParams
+
+VERSION = "1"
+
+NORMALISE = ("none", "gain", "white_balance")
+_LUMA = np.array([0.2126729, 0.7151522, 0.0721750])     # linear RGB -> Y
+
+
+@dataclass(frozen=True)
+class ColourParams(StageParams):
+    """Parameters of the colour stage.
+
+    Attributes
+    ----------
+    rims : bool
+        Colour the rim vertices resample took from the closest scan point (kind 2)
+        and the backs of thin sheets (kind 3); False: ray hits only.
+    max_uv_spread : float
+        A triangle whose corner UVs span more than this (fraction of the atlas)
+        straddles a UV seam: its vertices stay invalid.
+    normalise : str
+        ``none``, ``gain`` (exposure) or ``white_balance`` (per channel).
+    target_luminance : float
+        Median linear luminance Y after ``gain``.
+    target : tuple of 3 float
+        Median linear RGB after ``white_balance``.
+    """
+
+    rims: bool = True
+    max_uv_spread: float = 0.05
+    normalise: str = "none"
+    target_luminance: float = 0.25
+    target: tuple = (0.38, 0.22, 0.16)
+
+    def __post_init__(self):
+        if self.normalise not in NORMALISE:
+            raise ValueError(f"ColourParams.normalise must be one of {NORMALISE}, got "
+                             f"{self.normalise!r}")
+        if not (0 < self.max_uv_spread <= 1):
+            raise ValueError(f"ColourParams.max_uv_spread must be in (0, 1], got "
+                             f"{self.max_uv_spread!r}")
+        if not (0 < self.target_luminance < 1) or len(tuple(self.target)) != 3 or not all(
+                0 < t < 1 for t in self.target):
+            raise ValueError("ColourParams.target_luminance and target must lie in (0, 1)")
+
+
+@dataclass(frozen=True, eq=False)
+class ColourResult:
+    """Colour of the registered vertices (V = reference vertices).
+
+    Attributes
+    ----------
+    colour : (V, 3) float32
+        sRGB in [0, 1] (0 where not ``valid``).
+    valid : (V,) bool
+        Vertices given a colour.
+    gain : (3,) float64
+        The normalisation's linear per-channel gain (ones for ``none``).
+    n_unmatched : int
+        Valid vertices whose cleaned triangle was not found among the scan's own.
+    n_seam : int
+        Vertices left invalid because their triangle straddles a UV seam.
+    """
+
+    colour: np.ndarray
+    valid: np.ndarray
+    gain: np.ndarray
+    n_unmatched: int = 0
+    n_seam: int = 0
+
+    @property
+    def coverage(self):
+        """Fraction of coloured vertices."""
+        return float(self.valid.mean())
+
+
+def _canonical(vertices):
+    """Ids of the distinct positions of ``vertices`` (n, 3): (n,) int64."""
+    v = np.ascontiguousarray(np.asarray(vertices, np.float64))
+    _, inv = np.unique(v.view([("", v.dtype)] * 3).ravel(), return_inverse=True)
+    return inv.reshape(-1).astype(np.int64)
+
+
+def map_back(valid, triangle, barycentric, cleaned_faces, kept_vertex_ids, raw_vertices,
+             raw_faces, match=True):
+    """The scan-file corners of every registered vertex.
+
+    Parameters
+    ----------
+    valid : (V,) bool
+    triangle : (V,) int
+        Hit triangle in ``cleaned_faces`` (-1: missing).
+    barycentric : (V, 3) float
+    cleaned_faces : (m', 3) int
+    kept_vertex_ids : (n',) int
+        Scan-file vertex of each cleaned vertex.
+    raw_vertices : (n, 3) float
+        The scan file's vertices (as ``read_mesh`` gives them).
+    raw_faces : (m, 3) int
+    match : bool
+        Look each triangle up among the scan file's triangles (needed for
+        textures with UV seams; per-vertex colours do not need it).
+
+    Returns
+    -------
+    corners : (V, 3) int64
+        Scan-file vertex ids (-1 where not valid).
+    bary : (V, 3) float64
+        Barycentric coordinates in that corner order.
+    matched : (V,) bool
+        The triangle was found among the scan file's own (or ``match`` is False).
+    """
+    valid = np.asarray(valid, bool) & (np.asarray(triangle) >= 0)
+    V = len(valid)
+    corners = np.full((V, 3), -1, np.int64)
+    bary = np.zeros((V, 3))
+    rows = np.flatnonzero(valid)
+    kept = np.asarray(kept_vertex_ids, np.int64)
+    cf = np.asarray(cleaned_faces, np.int64)
+    c = kept[cf[np.asarray(triangle)[rows]]]                   # (k, 3) raw ids, merged corners
+    b = np.asarray(barycentric, np.float64)[rows]
+    matched = np.zeros(V, bool)
+    matched[rows] = True
+    if not match or not len(rows):
+        corners[rows], bary[rows] = c, b
+        return corners, bary, matched
+    raw_faces = np.asarray(raw_faces, np.int64)
+    canon = _canonical(raw_vertices)
+    N = int(canon.max()) + 1
+    rf = np.sort(canon[raw_faces], axis=1)
+    cc = canon[c]
+    qf = np.sort(cc, axis=1)
+    if N < 2_000_000:
+        key_raw = (rf[:, 0] * N + rf[:, 1]) * N + rf[:, 2]
+        key_q = (qf[:, 0] * N + qf[:, 1]) * N + qf[:, 2]
+        order = np.argsort(key_raw, kind="stable")
+        pos = np.searchsorted(key_raw[order], key_q)
+        pos = np.minimum(pos, len(order) - 1)
+        found = key_raw[order][pos] == key_q
+        face = order[pos]
+    else:                                       # keys beyond int64: a dict of the needed faces
+        want = {tuple(r) for r in qf.tolist()}
+        table = {}
+        for i, r in enumerate(rf.tolist()):
+            t = tuple(r)
+            if t in want and t not in table:
+                table[t] = i
+        face = np.array([table.get(tuple(r), -1) for r in qf.tolist()], np.int64)
+        found = face >= 0
+        face = np.maximum(face, 0)
+    out_c, out_b = c.copy(), b.copy()
+    f = face[found]
+    rc = raw_faces[f]                                          # (k', 3) raw corners
+    rcc = canon[rc]
+    nb = np.zeros((len(f), 3))
+    for q in range(3):
+        slot = np.argmax(rcc == cc[found, q][:, None], axis=1)
+        nb[np.arange(len(f)), slot] += b[found, q]
+    out_c[found], out_b[found] = rc, nb
+    corners[rows], bary[rows] = out_c, out_b
+    matched[rows] = found
+    return corners, bary, matched
+
+
+def bilinear(image, uv):
+    """Bilinear texel lookup: image (H, W, 3), uv (k, 2) (u right, v up, [0, 1]) -> (k, 3).
+
+    Texel (i, j) is centred at u = (j + 0.5) / W, v = 1 - (i + 0.5) / H; reads
+    beyond the outer texel centres clamp to the edge."""
+    H, W = image.shape[:2]
+    x = np.clip(uv[:, 0] * W - 0.5, 0, W - 1)
+    y = np.clip((1.0 - uv[:, 1]) * H - 0.5, 0, H - 1)
+    x0 = np.minimum(np.floor(x).astype(np.int64), W - 2 if W > 1 else 0)
+    y0 = np.minimum(np.floor(y).astype(np.int64), H - 2 if H > 1 else 0)
+    x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    img = np.asarray(image, np.float64)
+    top = img[y0, x0] * (1 - fx) + img[y0, x1] * fx
+    bot = img[y1, x0] * (1 - fx) + img[y1, x1] * fx
+    return top * (1 - fy) + bot * fy
+
+
+def normalise_colours(srgb, valid, params):
+    """The per-scan normalisation (``params.normalise``): (sRGB (V, 3), gain (3,))."""
+    gain = np.ones(3)
+    if params.normalise == "none" or not valid.any():
+        return srgb, gain
+    lin = srgb_to_linear(srgb[valid])
+    if params.normalise == "gain":
+        y = float(np.median(lin @ _LUMA))
+        gain = np.full(3, params.target_luminance / max(y, 1e-6))
+    else:
+        med = np.median(lin, axis=0)
+        gain = np.asarray(params.target, np.float64) / np.maximum(med, 1e-6)
+    out = srgb.copy()
+    out[valid] = np.clip(linear_to_srgb(np.clip(lin * gain, 0, 1)), 0, 1)
+    return out, gain
+
+
+def colour(valid, corners, bary, matched=None, kind=None, *, vertex_colours=None, uv=None,
+           image=None, params=ColourParams()):
+    """Colour of the registered vertices from the scan's per-vertex colours or texture.
+
+    Parameters
+    ----------
+    valid : (V,) bool
+        Registered vertices found on the scan (resample ``valid``).
+    corners : (V, 3) int
+        Scan-file vertex ids of each vertex's triangle (:func:`map_back`; -1 missing).
+    bary : (V, 3) float
+        Barycentric coordinates in ``corners``' order.
+    matched : (V,) bool, optional
+        From :func:`map_back`; unmatched textured vertices are checked for seams.
+    kind : (V,) int, optional
+        Resample's ``kind`` (1 ray hit, 2 rim, 3 back of a thin sheet); with
+        ``params.rims`` False only kind 1 is coloured.
+    vertex_colours : (n, 3) float, optional
+        sRGB in [0, 1] per scan-file vertex.
+    uv : (n, 2) float, optional
+        Per scan-file vertex texture coordinates (with ``image``).
+    image : (H, W, 3) float, optional
+        sRGB in [0, 1], row 0 at the top.
+    params : ColourParams
+
+    Returns
+    -------
+    ColourResult
+
+    Raises
+    ------
+    ScanError
+        Stage ``colour``: ``no_colour`` (neither colours nor a texture given),
+        ``bad_colours`` / ``bad_uv`` (a corner beyond the colour arrays).
+    """
+    valid = np.asarray(valid, bool)
+    corners = np.asarray(corners, np.int64)
+    bary = np.asarray(bary, np.float64)
+    V = len(valid)
+    ok = valid & (corners >= 0).all(1)
+    if kind is not None and not params.rims:
+        ok &= np.asarray(kind) == 1
+    src = vertex_colours if vertex_colours is not None else uv
+    if src is None or (vertex_colours is None and image is None):
+        raise ScanError("colour", "no_colour", "the scan carries no colour")
+    n = len(src)
+    if ok.any() and corners[ok].max() >= n:
+        what = "bad_colours" if vertex_colours is not None else "bad_uv"
+        raise ScanError("colour", what, f"{n} colour entries for a scan whose registration "
+                        f"uses vertex {int(corners[ok].max())}")
+    out = np.zeros((V, 3))
+    rows = np.flatnonzero(ok)
+    c, b = corners[rows], bary[rows]
+    n_seam = 0
+    if vertex_colours is not None:
+        vc = np.asarray(vertex_colours, np.float64)
+        out[rows] = np.einsum("kj,kjc->kc", b, vc[c])
+    else:
+        t = np.asarray(uv, np.float64)[c]                      # (k, 3, 2)
+        if matched is not None:
+            spread = np.ptp(t, axis=1).max(1)
+            seam = ~np.asarray(matched, bool)[rows] & (spread > params.max_uv_spread)
+            n_seam = int(seam.sum())
+            if n_seam:
+                ok[rows[seam]] = False
+                rows, b, t = rows[~seam], b[~seam], t[~seam]
+        uvi = np.einsum("kj,kjc->kc", b, t)
+        out[rows] = bilinear(image, uvi)
+    out = np.clip(out, 0, 1)
+    out[~ok] = 0
+    out, gain = normalise_colours(out, ok, params)
+    n_unmatched = 0 if matched is None else int((~np.asarray(matched, bool) & valid).sum())
+    return ColourResult(colour=out.astype(np.float32), valid=ok, gain=gain,
+                        n_unmatched=n_unmatched, n_seam=n_seam)
