@@ -1,0 +1,236 @@
+"""Colour benchmark (issue 27, DESIGN.md §4 "Colour error"): the colour stage against the
+synthetic albedo, per-vertex (PLY) and textured (OBJ + MTL + PNG) scans, and the
+colour space of the colour model.
+
+Part 1, the colour stage: N synthetic scans (``data_synth``, ``--profile``), written
+with per-vertex colours and as textured meshes (same geometry), each registered
+(``stages.registration.register``) from its own file, then coloured
+(:mod:`stages.registration.colour`) through the map-back. ΔE = CIEDE2000 between the
+sRGB colour of each coloured vertex and the true albedo of that reference vertex
+(``reference_colour``); median / p95 over all coloured vertices, and the share of
+valid vertices coloured. Beside it: the same by resample kind (ray hit / rim /
+thin sheet), and the *floor*: the colour read at the true place of each reference
+vertex on the scan (closest point of the scan surface to the true vertex), which
+isolates reading error from correspondence error.
+
+Exposure / white balance: the same scans re-synthesised with per-scan exposure
+(gain 2**U(-0.5, 0.5)) and white balance (±8%) and with baked shading, coloured
+with each normalisation (none / gain / white_balance) on the same registration.
+
+Cost: CPU seconds of reading the colour (read_colour) + the stage vs the four
+registration stages.
+
+Part 2, the colour space: regional PCA (the shape model's regions, 5 components)
+of the true albedo of ``--train`` identities in linear RGB, CIELAB and sRGB;
+generalisation = median ΔE of reconstructing ``--test`` held-out identities,
+beside the mean colour's.
+
+    python benchmarks/colour.py --n 10 --out benchmarks/results/colour.json
+"""
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))
+
+import data_synth  # noqa: E402
+from data_synth import albedo as A  # noqa: E402
+from pipeline.io import read_colour, read_mesh  # noqa: E402
+from pipeline.reference import load_reference  # noqa: E402
+from stages.errors import ScanError  # noqa: E402
+from stages.model import colour as MC  # noqa: E402
+from stages.model import pca  # noqa: E402
+from stages.registration import colour as RC  # noqa: E402
+from stages.registration.register import register  # noqa: E402
+from stages.template.regions import regions_from_reference  # noqa: E402
+
+
+def true_place(vertices, faces, points):
+    """Closest scan-surface point of each true reference vertex: (face (V,), bary (V, 3))."""
+    import igl
+    import trimesh
+
+    _, fi, cp = igl.point_mesh_squared_distance(np.ascontiguousarray(points, np.float64),
+                                                np.ascontiguousarray(vertices, np.float64),
+                                                np.ascontiguousarray(faces, np.int64))
+    fi = np.asarray(fi).ravel().astype(np.int64)
+    bary = trimesh.triangles.points_to_barycentric(vertices[faces[fi]], np.asarray(cp))
+    return fi, np.clip(bary, 0, 1) / np.clip(bary, 0, 1).sum(1, keepdims=True)
+
+
+def source_kwargs(src):
+    return (dict(vertex_colours=src.colours) if src.kind == "vertex"
+            else dict(uv=src.uv, image=src.image))
+
+
+def score(res, truth, extra=None):
+    de = MC.delta_e(res.colour[res.valid], truth[res.valid])
+    out = dict(de=de)
+    if extra is not None:
+        out.update(extra)
+    return out
+
+
+def pool(items, valid_counts):
+    de = np.concatenate([i["de"] for i in items]) if items else np.zeros(0)
+    coloured = sum(len(i["de"]) for i in items)
+    s = MC.error_summary(de)
+    s["coloured_share_of_valid"] = coloured / max(sum(valid_counts), 1)
+    return s
+
+
+def stage_part(n, profile, seed, workdir):
+    ref = load_reference()
+    kinds = {"vertex": data_synth.ColourSpec("vertex"),
+             "texture": data_synth.ColourSpec("texture")}
+    variants = {"exposure": data_synth.ColourSpec("vertex", exposure=0.5, white_balance=0.08),
+                "shading": data_synth.ColourSpec("vertex", shading=True)}
+    for name, spec in {**kinds, **variants}.items():
+        data_synth.write_database(os.path.join(workdir, name), n, seed=seed, profile=profile,
+                                  progress=False, colour=spec)
+    man = __import__("pandas").read_csv(os.path.join(workdir, "vertex", "manifest.csv"))
+    acc = {k: [] for k in ("vertex", "texture", "vertex_floor", "texture_floor")}
+    by_kind = {k: {1: [], 2: [], 3: []} for k in kinds}
+    norm = {f"{v}/{m}": [] for v in ("plain", "exposure", "shading")
+            for m in RC.NORMALISE}
+    valid_counts = {k: [] for k in kinds}
+    cost = dict(register_cpu=[], read_colour_cpu=[], stage_cpu=[])
+    failures = []
+    for k in kinds:
+        for _, row in man.iterrows():
+            sid = row.scan_id
+            path = os.path.join(workdir, k, "scans", sid + (".ply" if k == "vertex" else ".obj"))
+            truth = np.load(os.path.join(workdir, k, "truth", sid + ".npz"))
+            tc = truth["reference_colour"]
+            v, f = read_mesh(path)
+            t0 = time.process_time()
+            try:
+                reg = register(v, f, ref)
+            except ScanError as exc:
+                failures.append(dict(scan=sid, kind=k, error=str(exc)))
+                continue
+            t1 = time.process_time()
+            src = read_colour(path, n_vertices=len(v))
+            kept = _kept(reg, v, f)
+            t2 = time.process_time()
+            corners, bary, matched = RC.map_back(reg.valid, reg.triangle, reg.barycentric,
+                                                 reg.cleaned_faces, kept, v, f,
+                                                 match=src.kind == "texture")
+            res = RC.colour(reg.valid, corners, bary, matched, reg.kind, **source_kwargs(src))
+            t3 = time.process_time()
+            cost["register_cpu"].append(t1 - t0)
+            cost["read_colour_cpu"].append(t2 - t1)
+            cost["stage_cpu"].append(t3 - t2)
+            valid_counts[k].append(int(reg.valid.sum()))
+            acc[k].append(score(res, tc))
+            for kk in (1, 2, 3):
+                m = res.valid & (reg.kind == kk)
+                by_kind[k][kk].append(dict(de=MC.delta_e(res.colour[m], tc[m])))
+            # floor: the colour at the true place on the scan
+            fi, fb = true_place(v, f, truth["reference_vertices"])
+            fc = f[fi]
+            tv = reg.valid.copy()
+            floor = RC.colour(tv, fc, fb, None, None, **source_kwargs(src))
+            acc[k + "_floor"].append(score(floor, tc))
+            if k == "vertex":
+                for var in ("plain", "exposure", "shading"):
+                    vp = path if var == "plain" else os.path.join(workdir, var, "scans",
+                                                                  sid + ".ply")
+                    vs = read_colour(vp, n_vertices=len(v))
+                    for m in RC.NORMALISE:
+                        r = RC.colour(reg.valid, corners, bary, matched, reg.kind,
+                                      params=RC.ColourParams(normalise=m), **source_kwargs(vs))
+                        norm[f"{var}/{m}"].append(score(r, tc))
+            print(f"{k} {sid}: coloured {res.valid.sum()}/{reg.valid.sum()}, median dE "
+                  f"{np.median(acc[k][-1]['de']):.2f}, p95 {np.percentile(acc[k][-1]['de'], 95):.2f}"
+                  f" (floor {np.median(acc[k + '_floor'][-1]['de']):.2f}); cpu reg {t1 - t0:.2f} "
+                  f"read {t2 - t1:.3f} stage {t3 - t2:.3f}", flush=True)
+    out = dict(n=n, profile=profile, seed=seed, failures=failures)
+    for k in kinds:
+        out[k] = pool(acc[k], valid_counts[k])
+        out[k + "_floor"] = MC.error_summary(np.concatenate([i["de"] for i in acc[k + "_floor"]]))
+        out[k + "_by_resample_kind"] = {
+            name: MC.error_summary(np.concatenate([i["de"] for i in by_kind[k][kk]]))
+            for kk, name in ((1, "ray_hit"), (2, "rim"), (3, "thin_sheet"))}
+    out["normalisation_on_vertex_scans"] = {
+        key: MC.error_summary(np.concatenate([i["de"] for i in items]))
+        for key, items in norm.items() if items}
+    out["cost_cpu_seconds_median"] = {k: float(np.median(v)) for k, v in cost.items() if v}
+    if cost["register_cpu"]:
+        out["cost_cpu_seconds_median"]["colour_share_of_registration"] = float(np.median(
+            (np.array(cost["read_colour_cpu"]) + np.array(cost["stage_cpu"]))
+            / np.array(cost["register_cpu"])))
+    return out
+
+
+def _kept(reg, v, f):
+    """Cleanup's kept_vertex_ids (register() does not return them; cleanup is
+    deterministic, so run it again: the same cleaned mesh)."""
+    from stages.registration.cleanup import CleanupParams, cleanup
+
+    cl = cleanup(v, f, CleanupParams())
+    assert np.array_equal(cl.faces, reg.cleaned_faces)
+    return cl.kept_vertex_ids
+
+
+def space_part(train, test, seed, n_components=5):
+    ref = load_reference()
+    reg = regions_from_reference(ref)
+    V = ref.n_vertices
+    rng = np.random.default_rng(seed)
+    seeds = rng.integers(0, 2**31, train + test)
+    cols = np.stack([np.clip(MC.linear_to_srgb(A.albedo_linear(A.draw_traits(
+        A.colour_rng(int(s)))))[:V], 0, 1) for s in seeds])
+    out = {}
+    for space in MC.SPACES:
+        X = MC.to_space(cols, space)
+        model = pca.fit_model(X[:train], np.asarray(reg.names), reg.vertex_ids, reg.weights,
+                              ref.faces, n_components=n_components)
+        de, de_mean = [], []
+        mean = MC.from_space(model.mean_face(), space)
+        for x, c in zip(X[train:], cols[train:]):
+            rec = MC.from_space(pca.reconstruct(model, pca.project(model, x)), space)
+            de.append(MC.delta_e(rec, c))
+            de_mean.append(MC.delta_e(mean, c))
+        out[space] = dict(generalisation=MC.error_summary(np.concatenate(de)),
+                          mean_colour=MC.error_summary(np.concatenate(de_mean)))
+        print(f"space {space}: held-out median dE {out[space]['generalisation']['median']:.2f} "
+              f"p95 {out[space]['generalisation']['p95']:.2f} (mean colour "
+              f"{out[space]['mean_colour']['median']:.2f})", flush=True)
+    return dict(train=train, test=test, n_components=n_components, spaces=out)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n", type=int, default=10)
+    ap.add_argument("--profile", default="realistic")
+    ap.add_argument("--seed", type=int, default=2700)
+    ap.add_argument("--train", type=int, default=200)
+    ap.add_argument("--test", type=int, default=50)
+    ap.add_argument("--skip-stage", action="store_true")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    res = {}
+    if not a.skip_stage:
+        with tempfile.TemporaryDirectory() as tmp:
+            res["stage"] = stage_part(a.n, a.profile, a.seed, tmp)
+    res["colour_space"] = space_part(a.train, a.test, a.seed)
+    text = json.dumps(res, indent=1)
+    print(text)
+    if a.out:
+        with open(a.out, "w") as fh:
+            fh.write(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
