@@ -1,15 +1,13 @@
 """The build: a Dask graph of per-(scan, stage) tasks over the database, every
 output in the Zarr store, resumable by fingerprints, fault-isolated per scan.
 
-The stage table :data:`STAGES` says, per stage, what it reads from the store, the
-pure function it calls (in ``stages/``) and what it writes. A task gets only the
-scan id, the file path, the build context (store URL, parameters) and its
+The stage table (:mod:`pipeline.stagetable`) says, per stage, what it reads from the
+store, the pure function it calls (in ``stages/``) and whether a scan needs it. A task
+gets only the scan id, the file path, the build context (store URL, validated
+parameters, the reference's path: one dependency shipped once per worker) and its
 upstream tasks' small result dicts (status and content hashes): arrays travel
 through the store, never through the scheduler.
 """
-import dataclasses
-import importlib
-import json
 import os
 import socket
 import time
@@ -25,10 +23,11 @@ from stages.errors import InputError, MfmError, ScanError
 from . import __version__ as code_version
 from . import fingerprint as fp
 from . import scheduler as sch
+from . import stagetable as ST
 from . import store as st
-from .catalog import STAGES as STAGE_NAMES, find_scans, registration_params
+from .catalog import find_scans
 from .modelbuild import build_model
-from .reference import data_path, read_reference, using_reference
+from .reference import reference_hash, task_reference
 from .report import apply_quality_flags, quality_task, report_path, write_report
 
 
@@ -36,42 +35,67 @@ from .report import apply_quality_flags, quality_task, report_path, write_report
 
 @dataclass(frozen=True)
 class BuildContext:
-    """What every task needs, small and picklable (no arrays)."""
+    """What every task needs, small and picklable (no arrays): it is one dependency of
+    every task of a build (shipped once to each worker, not once per task).
+
+    Attributes
+    ----------
+    store : str
+        The store's URL.
+    units : str
+        The scan files' units.
+    params : dict
+        Stage name -> its validated parameter object (:func:`pipeline.stagetable.stage_params`).
+    storage_options : dict or None
+    reference : str
+        ``builtin`` or a REF.npz path: each process reads it once (:meth:`ref`).
+    quality : stages.qc.quality.QualityThresholds or None
+        The QC thresholds of the per-scan QC tasks.
+    table : tuple of pipeline.stagetable.Stage
+        The stage table of this build (default: :data:`pipeline.stagetable.STAGES`).
+    """
 
     store: str
     units: str = "mm"
-    stages: dict = field(default_factory=dict)   # stage -> plain parameter dict
+    params: dict = None
     storage_options: dict = None
-    reference: str = "builtin"   # the catalog's reference: builtin or a REF.npz path
-    quality: dict = None         # the catalog's quality: section (QC thresholds)
+    reference: str = "builtin"
+    quality: object = None
+    table: tuple = None
 
-    def params(self, stage):
-        """The stage's parameter object (from ``stages.registration.register`` when available)."""
-        return _params_cached(self._key())[stage]
+    def __post_init__(self):
+        table = ST.STAGES if self.table is None else ST.check_table(self.table)
+        object.__setattr__(self, "table", table)
+        given = dict(self.params or {})
+        missing = [s for s in table if s.name not in given]
+        if missing:   # the defaults of the stages not given
+            given.update(ST.stage_params({}, [s for s in missing]))
+        object.__setattr__(self, "params", given)
 
-    def _key(self):
-        k = self.__dict__.get("_key_json")
-        if k is None:      # computed once per context (frozen: set behind its back)
-            k = fp.canonical_json(self.stages)
-            object.__setattr__(self, "_key_json", k)
-        return k
+    def ref(self):
+        """The reference (read once per process)."""
+        return task_reference(self.reference)
+
+    def stage(self, name):
+        """The table row named ``name``."""
+        return ST.get(name, self.table)
 
 
-@lru_cache(maxsize=8)
-def _params_cached(key):
-    return registration_params(json.loads(key))
-
-
-@lru_cache(maxsize=64)
-def _stage_static(key, stage):
-    """(params dict, its canonical JSON, code version) of a stage: what its fingerprint
-    hashes besides the inputs, computed once per parameter set (planning 10,000 scans
-    fingerprints 40,000 (scan, stage) pairs)."""
-    params = _params_dict(_params_cached(key)[stage])
-    version = STAGE_INDEX[stage].code_version()
-    tail = (f',"params":{fp.canonical_json(params)},"stage":{fp.canonical_json(stage)},'
+@lru_cache(maxsize=256)
+def _stage_static(name, module, adapter, params):
+    """(params dict, the fingerprint's tail, code version) of a stage with its parameter
+    object: what its fingerprint hashes besides the inputs, computed once per process
+    and parameter set (planning 10,000 scans fingerprints 40,000 (scan, stage) pairs)."""
+    pd = params.to_dict()
+    version = ST.Stage(name, "", module, None, adapter=adapter).code_version()
+    tail = (f',"params":{fp.canonical_json(pd)},"stage":{fp.canonical_json(name)},'
             f'"version":{fp.canonical_json(str(version))}}}')
-    return params, tail, version
+    return pd, tail, version
+
+
+def _static(ctx, stage):
+    """:func:`_stage_static` of a table row in the build context ``ctx``."""
+    return _stage_static(stage.name, stage.module, stage.adapter, ctx.params[stage.name])
 
 
 _PLAIN = fp.PLAIN
@@ -94,187 +118,6 @@ def task_store(ctx):
     return st.open_store_cached(ctx.store, "a", ctx.storage_options)
 
 
-@lru_cache(maxsize=8)
-def reference_hash(reference="builtin"):
-    """Content hash of the reference file (the shipped one for ``builtin``): what
-    the stages see of it; a change of reference reruns what depends on it."""
-    f = data_path("reference.npz") if reference == "builtin" else None
-    with (f.open("rb") if f is not None else open(reference, "rb")) as fh:
-        return fp.hash_bytes(fh.read())
-
-
-@lru_cache(maxsize=8)
-def task_reference(reference="builtin"):
-    """The reference a task uses (read once per process)."""
-    return read_reference(reference)
-
-
-# ----------------------------------------------------------------------------- adapters
-
-def _params_dict(p):
-    if hasattr(p, "to_dict"):
-        return p.to_dict()
-    if dataclasses.is_dataclass(p):
-        return dataclasses.asdict(p)
-    return dict(p)
-
-
-def _split(result, prefix=""):
-    """Arrays and JSON attrs of a stage's result dataclass (nested TPS etc. flattened)."""
-    arrays, attrs = {}, {}
-    for f in dataclasses.fields(result):
-        v = getattr(result, f.name)
-        name = prefix + f.name
-        if isinstance(v, np.ndarray):
-            arrays[name] = v
-        elif dataclasses.is_dataclass(v) and not isinstance(v, type):
-            a, b = _split(v, prefix=name + "_")
-            arrays.update(a)
-            attrs.update(b)
-        elif isinstance(v, (np.generic, int, float, str, bool, dict, list, tuple)) or v is None:
-            attrs[name] = v
-    return arrays, attrs
-
-
-_DENSE = {}          # (path, units) -> (stat key, vertices, faces): this process's dense scans
-_DENSE_KEEP = 2      # at most this many kept (a worker's current scan and the one before)
-
-
-def _read_scan(ctx, path):
-    """``read_mesh(path, units)``; a scan above the working-copy budget (cleanup
-    ``max_vertices``) is kept in this process (read-only arrays, at most
-    :data:`_DENSE_KEEP`) for its resample task, which puts the registration back onto
-    the full-resolution scan (:func:`_onto_scan`): a 1.5M-vertex PLY costs 0.2-0.4 s
-    to read. Kept under the file's stat key: a changed file is read again."""
-    from .io import read_mesh
-
-    try:
-        stat = fp.file_stat_key(path)
-    except Exception:          # gone or unreadable: read_mesh says why
-        stat = None
-    key = (str(path), ctx.units)
-    hit = _DENSE.get(key)
-    if stat is not None and hit is not None and hit[0] == stat:
-        return hit[1], hit[2]
-    vertices, faces = read_mesh(path, units=ctx.units)
-    budget = ctx.params("cleanup").max_vertices          # 0: no working copy
-    if stat is not None and budget and len(faces) and len(vertices) > budget:
-        vertices.flags.writeable = faces.flags.writeable = False
-        _DENSE.pop(key, None)
-        while len(_DENSE) >= _DENSE_KEEP:
-            _DENSE.pop(next(iter(_DENSE)))
-        _DENSE[key] = (stat, vertices, faces)
-    return vertices, faces
-
-
-def _run_cleanup(ctx, scan_id, path, inputs):
-    from stages.registration import cleanup as C
-
-    t0 = time.perf_counter()
-    vertices, faces = _read_scan(ctx, path)
-    t_read = time.perf_counter() - t0
-    res = C.cleanup(vertices, faces, ctx.params("cleanup"))
-    arrays, attrs = _split(res)
-    attrs.update(read_seconds=t_read, n_vertices_read=len(vertices), n_faces_read=len(faces))
-    return arrays, attrs
-
-
-def _run_landmarks(ctx, scan_id, path, inputs):
-    from stages.registration import landmarks as L
-
-    c = inputs["cleanup"]
-    res = L.find_landmarks(c["vertices"], c["faces"], task_reference(ctx.reference),
-                           ctx.params("landmarks"))
-    return _split(res)
-
-
-def _run_warp(ctx, scan_id, path, inputs):
-    from stages.registration import warp as W
-
-    ref = task_reference(ctx.reference)
-    lm = inputs["landmarks"]
-    res = W.warp(inputs["cleanup"]["vertices"], lm["landmarks"], ref.landmark_points,
-                 ctx.params("warp"), confidence=lm.get("confidence"))
-    arrays, attrs = _split(res)
-    arrays["fill"] = res.to_scan(np.asarray(ref.vertices, np.float64))
-    return arrays, attrs
-
-
-def _run_resample(ctx, scan_id, path, inputs):
-    from stages.registration import resample as R
-    from stages.registration.warp import TPS, apply_tps
-    c, w = inputs["cleanup"], inputs["warp"]
-    # as stages.registration.register.register: missing vertices are their ray origins carried
-    # back into the scan frame by the inverse warp (rebuilt from the warp's arrays)
-    inverse = TPS(w["inverse_centers"], w["inverse_weights"], w["inverse_affine"])
-    res = R.resample(w["vertices"], c["faces"], c["vertices"], task_reference(ctx.reference),
-                     ctx.params("resample"), fill=lambda pts: apply_tps(inverse, pts))
-    arrays, attrs = _split(res)
-    cattrs = st.stage_attrs(task_store(ctx), scan_id, "cleanup") or {}
-    if "scan_to_work" in (cattrs.get("arrays") or ()):
-        arrays.update(_onto_scan(ctx, scan_id, path, res, c["faces"]))
-        attrs["n_on_scan"] = int(arrays["on_scan"].sum())
-    if not np.isfinite(arrays["registered"]).all():
-        raise ScanError("resample", "degenerate", "the registration has non-finite vertices")
-    attrs["coverage"] = float(np.mean(res.valid))
-    return arrays, attrs
-
-
-def _onto_scan(ctx, scan_id, path, res, work_faces):
-    """A scan cleaned as its working copy (``cleanup/scan_to_work``): the
-    registered points moved onto the full-resolution scan (as its cleanup task read
-    it, when that ran in this process: :func:`_read_scan`; else read again), triangle
-    + barycentric into the scan file's faces; the working copy's hit kept as
-    ``work_triangle``/``work_barycentric``."""
-    from stages.registration.workcopy import onto_scan
-
-    s2w = st.read_stage(task_store(ctx), scan_id, "cleanup", ["scan_to_work"])[0]["scan_to_work"]
-    vertices, faces = _read_scan(ctx, path)     # kept by the cleanup task in this process
-    on = onto_scan(res.registered, res.valid, work_faces, res.triangle, vertices, faces, s2w,
-                   tolerance_mm=ctx.params("cleanup").scan_tolerance_mm)
-    return dict(registered=on.points, triangle=on.triangle, barycentric=on.barycentric,
-                on_scan=on.on_scan, work_triangle=res.triangle, work_barycentric=res.barycentric)
-
-
-def _version(module):
-    def get():
-        return str(importlib.import_module(module).VERSION)
-    return get
-
-
-@dataclass(frozen=True)
-class Stage:
-    """One row of the stage table: name, inputs (upstream stage -> array names),
-    the adapter ``run(ctx, scan_id, path, inputs) -> (arrays, attrs)``, the stage
-    module's version, whether the reference is an input, the adapter's version."""
-
-    name: str
-    reads: dict
-    run: object
-    version: object
-    uses_reference: bool = True
-    adapter: str = "1"       # bump when the adapter's output changes
-
-    def code_version(self):
-        """Version in the fingerprint: the stage module's VERSION + the adapter's."""
-        return f"{self.version()}+a{self.adapter}"
-
-
-STAGES = (
-    Stage("cleanup", {}, _run_cleanup, _version("stages.registration.cleanup"), uses_reference=False),
-    Stage("landmarks", {"cleanup": ("vertices", "faces")}, _run_landmarks,
-          _version("stages.registration.landmarks")),
-    Stage("warp", {"cleanup": ("vertices",), "landmarks": ("landmarks", "confidence")},
-          _run_warp, _version("stages.registration.warp")),
-    Stage("resample", {"cleanup": ("vertices", "faces"),
-                       "warp": ("vertices", "inverse_centers", "inverse_weights",
-                                "inverse_affine")},
-          _run_resample, _version("stages.registration.resample")),
-)
-STAGE_INDEX = {s.name: s for s in STAGES}
-assert tuple(s.name for s in STAGES) == STAGE_NAMES == st.STAGE_NAMES
-
-
 # ----------------------------------------------------------------------------- the task
 
 class _Truth:
@@ -291,21 +134,48 @@ class _Truth:
         return st.stage_attrs(self.root, scan_id, stage)
 
 
-def _file_hash(root, scan_id, path, view=None):
-    """Content hash of the scan file, cached in the scan group's attrs
-    (``file_cache``: stat key + hash, see ``fingerprint.cached_file_hash``): read
-    and hashed only when its size, mtime or inode (an object's ETag) changed.
-    The entry is a fact about the file, right whatever happens to the build.
-    ``view``: where the cached entry is read (default: the scan group)."""
+def _file_hash(root, scan_id, path, view=None, slot="file"):
+    """Content hash of an input file of the scan (``slot`` ``file``: the scan file;
+    others: a stage's further ``files``), cached in the scan group's attrs
+    (``file_cache`` for the scan file, ``file_cache_<slot>`` for the others: stat key
+    + hash, see ``fingerprint.cached_file_hash``): read and hashed only when its size,
+    mtime or inode (an object's ETag) changed. The entry is a fact about the file,
+    right whatever happens to the build. ``view``: where the cached entry is read
+    (default: the scan group)."""
     view = view if view is not None else _Truth(root)
-    entry = view.attrs(scan_id).get("file_cache")
+    attr = "file_cache" if slot == "file" else f"file_cache_{slot}"
+    entry = view.attrs(scan_id).get(attr)
     digest, new = fp.cached_file_hash(path, entry)
     if new is not None:
         try:
-            st.update_scan_attrs(root, scan_id, file_cache=new)
+            st.update_scan_attrs(root, scan_id, **{attr: new})
         except Exception:     # a read-only store: the hash is right, only not cached
             pass
     return digest
+
+
+def _inputs(ctx, root, scan_id, path, spec, upstream, view):
+    """The fingerprint's inputs of one (scan, stage): name -> content hash."""
+    inputs = {u: upstream[u]["output_hash"] for u in spec.reads}
+    if spec.scan_file:
+        inputs.update(file=_file_hash(root, scan_id, path, view), units=ctx.units)
+    if spec.files is not None:
+        for name, f in sorted(spec.files(ctx, path).items()):
+            inputs[f"file_{name}"] = _file_hash(root, scan_id, f, view, slot=name)
+    if spec.uses_reference:
+        inputs["reference"] = reference_hash(ctx.reference)
+    if not all(isinstance(v, str) for v in inputs.values()):
+        raise TypeError("inputs must map names to content-hash strings")
+    return inputs
+
+
+def _failure_of(attrs, spec):
+    """The recorded failure of ``spec`` among a scan's ``attrs`` (or None): a required
+    stage's in ``failure``, an optional stage's in ``stage_failures``."""
+    if spec.required:
+        f = attrs.get("failure")
+        return f if f is not None and f.get("task") == spec.name else None
+    return (attrs.get("stage_failures") or {}).get(spec.name)
 
 
 def _check(ctx, root, scan_id, path, stage, upstream, view=None):
@@ -316,25 +186,18 @@ def _check(ctx, root, scan_id, path, stage, upstream, view=None):
     Returns ``(out, params, inputs, key)``; ``out["status"]`` is ``skipped`` (up to
     date), ``failed`` (a cached deterministic failure, or the inputs cannot be
     hashed), ``blocked`` (an upstream stage did not finish) or None (must run)."""
-    spec = STAGE_INDEX[stage]
+    spec = ctx.stage(stage)
     view = view if view is not None else _Truth(root)
     out = dict(scan=scan_id, stage=stage, status="blocked", output_hash=None,
                seconds=0.0, fingerprint=None, reason=None)
     if any(u is None or u.get("status") not in ("done", "skipped") for u in upstream.values()):
         return out, None, None, None
     try:
-        params, tail, version = _stage_static(ctx._key(), stage)
-        if spec.name == "cleanup":
-            inputs = {"file": _file_hash(root, scan_id, path, view), "units": ctx.units}
-        else:
-            inputs = {u: upstream[u]["output_hash"] for u in spec.reads}
-        if spec.uses_reference:
-            inputs["reference"] = reference_hash(ctx.reference)
-        if not all(isinstance(v, str) for v in inputs.values()):
-            raise TypeError("inputs must map names to content-hash strings")
+        params, tail, version = _static(ctx, spec)
+        inputs = _inputs(ctx, root, scan_id, path, spec, upstream, view)
         key = _fingerprint(tail, inputs)
     except Exception as exc:     # unreadable file, bad parameter, missing stage code
-        fail = st.record_failure(root, scan_id, stage, exc)
+        fail = st.record_failure(root, scan_id, stage, exc, optional=not spec.required)
         out.update(status="failed", reason=fail["reason"])
         return out, None, None, None
     out.update(fingerprint=key, status=None)
@@ -343,11 +206,25 @@ def _check(ctx, root, scan_id, path, stage, upstream, view=None):
         out.update(status="skipped", output_hash=attrs["output_hash"],
                    seconds=attrs.get("seconds", 0.0))
         return out, params, inputs, key
-    failure = view.attrs(scan_id).get("failure")
-    if failure is not None and failure.get("task") == stage and \
-            failure.get("fingerprint") == key and failure.get("reason") != "exception":
+    failure = _failure_of(view.attrs(scan_id), spec)
+    if failure is not None and failure.get("fingerprint") == key and \
+            failure.get("reason") != "exception":
         out.update(status="failed", reason=failure["reason"], cached=True)
     return out, params, inputs, key
+
+
+def _dependents(table, name):
+    """``name`` and the stages after it that must go when its output goes: for a
+    required stage every later stage (as the registration is a chain); for an
+    optional one the stages that read it, directly or not."""
+    at = ST.names(table).index(name)
+    if ST.get(name, table).required:
+        return [s.name for s in table[at:]]
+    gone = {name}
+    for s in table[at + 1:]:
+        if gone & set(s.reads):
+            gone.add(s.name)
+    return [s.name for s in table if s.name in gone]
 
 
 def run_task(ctx, scan_id, path, stage, upstream):
@@ -356,29 +233,28 @@ def run_task(ctx, scan_id, path, stage, upstream):
     ``upstream``: stage -> result dict of the tasks this one reads from. Returns
     a small dict: scan, stage, status (``done``/``skipped``/``failed``/
     ``blocked``), output_hash, seconds, fingerprint, reason."""
-    spec = STAGE_INDEX[stage]
+    spec = ctx.stage(stage)
     root = task_store(ctx)
     out, params, inputs, key = _check(ctx, root, scan_id, path, stage, upstream)
     if out["status"] is not None:
         return out
-    failure = st.scan_failure(root, scan_id)
-    if failure is not None and failure.get("task") == stage:
-        st.clear_failure(root, scan_id)          # retried: inputs, params or code changed
+    if _failure_of(st.scan_attrs(root, scan_id), spec) is not None:
+        st.clear_failure(root, scan_id, None if spec.required else stage)   # retried
     t0 = time.perf_counter()
     try:
-        data = {u: st.read_stage(root, scan_id, u, names)[0] for u, names in spec.reads.items()}
-        arrays, extra = spec.run(ctx, scan_id, path, data)
+        arrays, extra = spec.run(ctx, scan_id, path, ST.read_inputs(root, scan_id, spec))
         seconds = time.perf_counter() - t0
         meta = dict(extra, version=spec.code_version(), params=params, inputs=inputs,
                     seconds=seconds, output_hash=fp.hash_arrays(arrays),
                     host=socket.gethostname(), pid=os.getpid())
-        if stage == "cleanup":
+        if spec.scan_file:
             st.update_scan_attrs(root, scan_id, source=path, file_hash=inputs["file"])
         st.write_stage(root, scan_id, stage, arrays, meta, key)
     except Exception as exc:
-        for later in STAGES[[s.name for s in STAGES].index(stage):]:
-            st.remove_stage(root, scan_id, later.name)
-        fail = st.record_failure(root, scan_id, stage, exc, fingerprint=key)
+        for later in _dependents(ctx.table, stage):
+            st.remove_stage(root, scan_id, later)
+        fail = st.record_failure(root, scan_id, stage, exc, fingerprint=key,
+                                 optional=not spec.required)
         out.update(status="failed", reason=fail["reason"], seconds=time.perf_counter() - t0)
         return out
     out.update(status="done", output_hash=meta["output_hash"], seconds=seconds)
@@ -387,11 +263,11 @@ def run_task(ctx, scan_id, path, stage, upstream):
 
 def plan_scan(ctx, root, scan_id, path, index=None):
     """The results of a scan's stages if nothing needs to run (every stage up to
-    date, or a cached failure), else None. Cheap: a stat of the file (hashed only
-    when it changed) and the entry of ``index`` (a :class:`pipeline.store.ScanIndex`;
-    default: the scan's groups, ~6 look-ups)."""
+    date, or a cached failure, or blocked by one), else None. Cheap: a stat of the
+    file (hashed only when it changed) and the entry of ``index`` (a
+    :class:`pipeline.store.ScanIndex`; default: the scan's groups, ~6 look-ups)."""
     results = {}
-    for spec in STAGES:
+    for spec in ctx.table:
         up = {u: results[u] for u in spec.reads}
         out, *_ = _check(ctx, root, scan_id, path, spec.name, up, index)
         if out["status"] is None:
@@ -402,26 +278,36 @@ def plan_scan(ctx, root, scan_id, path, index=None):
 
 class _UpToDate:
     """The common case of planning, fast: a scan whose file's stat key is the one cached
-    in its index entry and whose four stages are committed with the fingerprints
+    in its index entry and whose stages are committed with the fingerprints
     :func:`_check` would compute (the same strings as :func:`_fingerprint`, from a
     format made once per stage). Anything else (a changed or new file, a failure, a
     stage to run) is left to :func:`plan_scan`; nothing is hashed or written here."""
 
     def __init__(self, ctx, index):
-        self.index, self.units = index, ctx.units
+        self.ctx, self.index, self.units = ctx, index, ctx.units
         self.ref = reference_hash(ctx.reference)
         # _check's way with a non-string unit is a failure: plan_scan's business
         self.off = not (isinstance(ctx.units, str) and _PLAIN.match(ctx.units) and
                         _PLAIN.match(self.ref))
         self.specs = []
-        for spec in STAGES:
-            tail = _stage_static(ctx._key(), spec.name)[1]
-            names = sorted(set(spec.reads) | ({"file", "units"} if spec.name == "cleanup"
-                                              else set()) |
+        for spec in ctx.table:
+            tail = _static(ctx, spec)[1]
+            names = sorted(set(spec.reads) | ({"file", "units"} if spec.scan_file else set()) |
                            ({"reference"} if spec.uses_reference else set()))
-            head = ",".join(f'"{k}":"%s"' for k in names)
-            self.specs.append((spec.name, names, '{"inputs":{' + head + "}" +
-                               tail.replace("%", "%%")))
+            self.specs.append((spec, names, tail))
+
+    def _files(self, spec, path, attrs, known):
+        """The further files' cached hashes into ``known`` (False: one is not cached
+        or changed)."""
+        if spec.files is None:
+            return True
+        for name, f in spec.files(self.ctx, path).items():
+            cache = attrs.get(f"file_cache_{name}")
+            if not isinstance(cache, dict) or not isinstance(cache.get("hash"), str) or \
+                    fp.file_stat_key(f) != cache.get("stat"):
+                return False
+            known[f"file_{name}"] = cache["hash"]
+        return True
 
     def __call__(self, scan_id, path):
         e = None if self.off else self.index.entries.get(scan_id)
@@ -436,18 +322,37 @@ class _UpToDate:
             return None
         known = {"file": cache["hash"], "units": self.units, "reference": self.ref}
         results, stages = {}, e["stages"]
-        for name, names, form in self.specs:
-            key = fp.hash_bytes((form % tuple(known[k] for k in names)).encode())
-            done = stages.get(name)
-            if done is None or done.get("fingerprint") != key:
+        for spec, names, tail in self.specs:
+            if any(results[u]["status"] != "skipped" for u in spec.reads):
+                results[spec.name] = dict(scan=scan_id, stage=spec.name, status="blocked",
+                                          output_hash=None, seconds=0.0, fingerprint=None,
+                                          reason=None)
+                continue
+            inputs = {k: known[k] for k in names}
+            try:
+                if not self._files(spec, path, e["attrs"], inputs):
+                    return None
+            except Exception:     # a further file gone: plan_scan records why
                 return None
+            if not all(_PLAIN.match(v) for v in inputs.values()):
+                return None
+            key = _fingerprint(tail, inputs)
+            done = stages.get(spec.name)
+            if done is None or done.get("fingerprint") != key:
+                f = None if spec.required else _failure_of(e["attrs"], spec)
+                if f is None or f.get("fingerprint") != key or f.get("reason") == "exception":
+                    return None
+                results[spec.name] = dict(scan=scan_id, stage=spec.name, status="failed",
+                                          output_hash=None, seconds=0.0, fingerprint=key,
+                                          reason=f["reason"], cached=True)
+                continue       # an optional stage's cached failure: its readers are blocked
             out = done.get("output_hash")
             if not isinstance(out, str) or not _PLAIN.match(out):
                 return None
-            known[name] = out
-            results[name] = dict(scan=scan_id, stage=name, status="skipped", output_hash=out,
-                                 seconds=done.get("seconds", 0.0), fingerprint=key,
-                                 reason=None)
+            known[spec.name] = out
+            results[spec.name] = dict(scan=scan_id, stage=spec.name, status="skipped",
+                                      output_hash=out, seconds=done.get("seconds", 0.0),
+                                      fingerprint=key, reason=None)
         return results
 
 
@@ -491,16 +396,13 @@ def run_quality(ctx, scan_id, upstream):
     if (upstream.get("cleanup") or {}).get("status") not in ("done", "skipped"):
         return out
     try:
-        from .catalog import quality_thresholds
-
-        th = quality_thresholds({"quality": ctx.quality})
-        out["status"] = quality_task(task_store(ctx), scan_id, th, task_reference(ctx.reference))
+        out["status"] = quality_task(task_store(ctx), scan_id, ctx.quality, ctx.ref())
     except Exception as exc:   # the driver's pass recomputes it: a bug shows there
         out.update(status="failed", reason=f"{type(exc).__name__}: {exc}")
     return out
 
 
-QUALITY = "quality"     # the name of the per-scan QC task after the four stages
+QUALITY = "quality"     # the name of the per-scan QC task after the stages
 
 
 def build_graph(ctx, scans, token, quality=False):
@@ -509,22 +411,24 @@ def build_graph(ctx, scans, token, quality=False):
     ``scans``: list of (scan_id, path). Returns ``{(scan_id, stage): Delayed}``;
     keys are ``<stage>-<scan_id>-<token>`` so two builds never share a key.
     ``quality``: also a ``(scan_id, "quality")`` task per scan (:func:`run_quality`),
-    after its four stages: the QC signals computed on the cluster, beside the
-    registrations of other scans, instead of in the driver after them."""
+    after its required stages: the QC signals computed on the cluster, beside the
+    registrations of other scans, instead of in the driver after them. The context
+    is one dependency of every task (shipped once to each worker)."""
     if not scans:
         return {}
     from dask import delayed  # lazy: `mfm status` imports this module, dask is slow to load
 
+    context = delayed(ctx, traverse=False, name=f"context-{token}")
     tasks = {}
     for sid, path in scans:
-        for spec in STAGES:
+        for spec in ctx.table:
             up = {u: tasks[(sid, u)] for u in spec.reads}
             tasks[(sid, spec.name)] = delayed(run_task, pure=False)(
-                ctx, sid, path, spec.name, up, dask_key_name=f"{spec.name}-{sid}-{token}")
+                context, sid, path, spec.name, up, dask_key_name=f"{spec.name}-{sid}-{token}")
         if quality:
-            up = {s.name: tasks[(sid, s.name)] for s in STAGES}
+            up = {s.name: tasks[(sid, s.name)] for s in ctx.table if s.required}
             tasks[(sid, QUALITY)] = delayed(run_quality, pure=False)(
-                ctx, sid, up, dask_key_name=f"{QUALITY}-{sid}-{token}")
+                context, sid, up, dask_key_name=f"{QUALITY}-{sid}-{token}")
     return tasks
 
 
@@ -533,7 +437,7 @@ class BuildResult:
     """Summary of one build (returned by :func:`build`)."""
 
     ok: list
-    failed: dict               # scan_id -> reason
+    failed: dict               # scan_id -> reason (a required stage failed)
     flagged: list
     executed: Counter          # stage -> number of (scan, stage) tasks that ran
     skipped: Counter
@@ -545,12 +449,18 @@ class BuildResult:
     report: object = None
     hook_errors: list = field(default_factory=list)
     quality: Counter = field(default_factory=Counter)   # QC task status -> count
+    partial: dict = field(default_factory=dict)   # scan_id -> {optional stage: reason}
 
     def summary(self):
-        """``48 ok, 2 failed, 0 flagged in 31.2 s``."""
+        """``48 ok, 2 failed, 0 flagged in 31.2 s`` (and ``; colour failed on 3`` when
+        optional stages failed on registered scans)."""
         n_ok = len([s for s in self.ok if s not in set(self.flagged)])
-        return (f"{n_ok} ok, {len(self.failed) + len(self.rejected)} failed, "
+        line = (f"{n_ok} ok, {len(self.failed) + len(self.rejected)} failed, "
                 f"{len(self.flagged)} flagged in {self.seconds:.1f} s")
+        per = Counter(stage for d in self.partial.values() for stage in d)
+        if per:
+            line += "; " + ", ".join(f"{s} failed on {n}" for s, n in sorted(per.items()))
+        return line
 
 
 def prepare_database(catalog, echo=print):
@@ -577,15 +487,6 @@ def prepare_database(catalog, echo=print):
 
 def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
           model=True, storage_options=None):
-    """Build the catalog's database into its store; returns a :class:`BuildResult`
-    (:func:`_build`, with the catalog's reference as the one QC, model and report use)."""
-    with using_reference(task_reference(catalog["reference"])):
-        return _build(catalog, echo=echo, progress=progress, client=client,
-                      no_report=no_report, model=model, storage_options=storage_options)
-
-
-def _build(catalog, *, echo=print, progress=None, client=None, no_report=False,
-           model=True, storage_options=None):
     """Build the catalog's database into its store; returns a :class:`BuildResult`.
 
     ``client``: an existing ``distributed.Client`` to use instead of the
@@ -618,8 +519,9 @@ def _build(catalog, *, echo=print, progress=None, client=None, no_report=False,
         root.attrs.update(meta)
 
     ctx = BuildContext(store=url, units=catalog["database"]["units"],
-                       stages=catalog["stages"], storage_options=storage_options,
-                       reference=catalog["reference"], quality=catalog.get("quality"))
+                       params=catalog.stage_params, storage_options=storage_options,
+                       reference=catalog["reference"], quality=catalog.thresholds)
+    ref = ctx.ref()              # the one reference of QC, model and report, passed on
     token = fp.hash_bytes(f"{time.time_ns()}-{os.getpid()}".encode())[:10]
     index = st.load_index(root, present=[s for s in present if s in ids])   # a few requests
     results, todo = plan(ctx, root, scans, index=index)   # nothing to do -> no cluster
@@ -636,21 +538,26 @@ def _build(catalog, *, echo=print, progress=None, client=None, no_report=False,
                 exc = r.pop("error")
                 if not st.scan_failure(root, sid):
                     st.record_failure(root, sid, stage, exc, reason=r["reason"])
-        ok, failed = [], {}
+        ok, failed, partial = [], {}, {}
+        required = [s.name for s in ctx.table if s.required]
+        optional = [s.name for s in ctx.table if not s.required]
         for sid, _ in scans:
-            last = results[(sid, STAGES[-1].name)]
-            if last["status"] in ("done", "skipped"):
+            if all(results[(sid, s)]["status"] in ("done", "skipped") for s in required):
                 ok.append(sid)
+                bad = {s: results[(sid, s)]["reason"] or results[(sid, s)]["status"]
+                       for s in optional if results[(sid, s)]["status"] in ("failed", "blocked")}
+                if bad:
+                    partial[sid] = bad
             else:
-                bad = next((results[(sid, s.name)] for s in STAGES
-                            if results[(sid, s.name)]["status"] == "failed"), None)
+                bad = next((results[(sid, s)] for s in required
+                            if results[(sid, s)]["status"] == "failed"), None)
                 failed[sid] = bad["reason"] if bad else "unknown"
         executed = Counter(r["stage"] for r in results.values() if r["status"] in ("done", "failed")
                            and not r.get("cached"))
         skipped = Counter(r["stage"] for r in results.values() if r["status"] == "skipped")
         res = BuildResult(ok=ok, failed=failed, flagged=[], executed=executed, skipped=skipped,
                           removed=removed, rejected=rejected, seconds=0.0, tasks=results,
-                          quality=qc_tasks)
+                          quality=qc_tasks, partial=partial)
         st.update_index(root, index)      # what the tasks wrote (their dirty markers)
         if model:
             # QC signals and flags first (the model leaves flagged scans out), then the model;
@@ -658,28 +565,28 @@ def _build(catalog, *, echo=print, progress=None, client=None, no_report=False,
             # scans that ran have theirs from their QC tasks: this computes the rest (a
             # change of thresholds, a QC task that failed, a store built without QC)
             _step(res, echo, "pipeline.report.apply_quality_flags", apply_quality_flags,
-                  root, catalog, sorted(ids), False, None, index)
+                  root, catalog, sorted(ids), False, None, index, ref)
             st.update_index(root, index)
             res.model = _step(res, echo, "pipeline.modelbuild.build_model", build_model,
-                              root, catalog, sorted(ok), runner.client, None, None, index)
+                              root, catalog, sorted(ok), runner.client, ref, None, index)
             st.update_index(root, index)
         if not no_report:
             # catalog quality.report, else beside the store (as mfm report); the
             # thumbnails drawn on the cluster while it is up
             res.report = _step(res, echo, "pipeline.report.write_report", _write_report,
                                root, catalog, report_path(catalog), index, found,
-                               runner.client, storage_options)
+                               runner.client, storage_options, ref)
     res.flagged = sorted(s for s in ok if index.attrs(s).get("flags"))
     res.seconds = time.perf_counter() - t0
     return res
 
 
 def _write_report(root, catalog, out, index=None, found=None, client=None,
-                  storage_options=None):
+                  storage_options=None, reference=None):
     kw = {} if found is None else {"scans": found}       # the catalog's scans, when known
     try:
         return write_report(root, catalog, out, index=index, client=client,
-                            storage_options=storage_options, **kw)
+                            storage_options=storage_options, reference=reference, **kw)
     except OSError as exc:      # a path the user gave (or the store's folder) not writable
         raise InputError(f"cannot write the report to {str(out)!r}: {exc.strerror or exc}")
 

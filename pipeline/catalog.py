@@ -1,8 +1,10 @@
 """The build catalog (``catalog.yaml``): datasets, store, scheduler and the
-parameters of every stage, the model and the quality checks.
+parameters of the stages, the model and the quality checks that differ from their
+defaults (the catalog holds overrides; ``docs/parameters.md`` lists every default).
 
 :func:`load_catalog` reads and validates it; relative paths are resolved against
-the catalog's folder. Any problem is one clear :class:`InputError`."""
+the catalog's folder. Without a catalog file, ``mfm build --scans GLOB`` runs on the
+defaults (:func:`default_catalog`). Any problem is one clear :class:`InputError`."""
 import glob
 import os
 from dataclasses import fields
@@ -11,27 +13,32 @@ import yaml
 
 from stages.errors import InputError
 from stages.qc.quality import QualityThresholds
-from stages.registration.register import RegistrationParams
 
+from . import stagetable
 from .io import MESH_SUFFIXES, UNITS_TO_MM
 from .modelbuild import model_params
 from .reference import read_reference
 from .store import SCAN_ID_RE, is_url
 
 SECTIONS = ("database", "reference", "store", "scheduler", "stages", "model", "quality")
-STAGES = ("cleanup", "landmarks", "warp", "resample")
 SCHEDULERS = ("synchronous", "threads", "processes", "distributed")
 DEFAULT_CATALOG = "catalog.yaml"
 
 
 class Catalog(dict):
     """A validated catalog: a dict of its sections, plus ``path`` (the file, or
-    None) and ``folder`` (what relative paths were resolved against)."""
+    None) and ``folder`` (what relative paths were resolved against).
+
+    ``stage_params`` (stage -> validated parameter object, every stage of the stage
+    table) and ``thresholds`` (:class:`stages.qc.quality.QualityThresholds`) are the
+    validated objects, made once by :func:`validate` and passed on as they are."""
 
     def __init__(self, data, path=None, folder=None):
         super().__init__(data)
         self.path = path
         self.folder = folder
+        self.stage_params = stagetable.stage_params(self.get("stages"))
+        self.thresholds = quality_thresholds(self)
 
     def __reduce__(self):
         return (Catalog, (dict(self), self.path, self.folder))
@@ -48,15 +55,35 @@ def _resolve(folder, p):
     return os.path.normpath(p if os.path.isabs(p) else os.path.join(folder, p))
 
 
+def default_catalog(scans, overrides=None):
+    """The catalog of a folder without one: the defaults, the database ``scans`` (a
+    folder or glob) and the store beside the scans (``<their folder>/mfm.zarr``)
+    unless ``overrides`` name one."""
+    ov = dict(overrides or {}, scans=scans)
+    scans = os.path.abspath(os.path.expanduser(scans))
+    folder = scans if os.path.isdir(scans) else os.path.dirname(scans)
+    while glob.has_magic(folder):
+        folder = os.path.dirname(folder)
+    if ov.get("store") is None:
+        ov["store"] = os.path.join(folder, "mfm.zarr")
+    return validate({"database": {"scans": scans}}, folder=os.getcwd(), path=None,
+                    overrides=ov)
+
+
 def load_catalog(path=None, overrides=None):
-    """Read and validate a catalog file; ``path=None`` -> ``./catalog.yaml``.
+    """Read and validate a catalog file; ``path=None`` -> ``./catalog.yaml``, or, when
+    there is none and ``overrides`` name the scans, :func:`default_catalog`.
 
     ``overrides`` (dict of section -> value, e.g. ``{"store": url}``) replace the
     file's values before validation; relative override paths are resolved
     against the current directory, not the catalog's."""
+    if path is None and not os.path.isfile(DEFAULT_CATALOG) and (overrides or {}).get("scans"):
+        return default_catalog(overrides["scans"], overrides)
     path = os.fspath(path) if path is not None else DEFAULT_CATALOG
     if not os.path.isfile(path):
-        raise InputError(f"no catalog file {path!r}")
+        hint = (" (give the scans with --scans GLOB, or write one with `mfm init`)"
+                if path == DEFAULT_CATALOG else "")
+        raise InputError(f"no catalog file {path!r}{hint}")
     try:
         with open(path, encoding="utf-8") as fh:
             data = yaml.safe_load(fh)
@@ -180,19 +207,10 @@ def validate(data, folder=".", path=None, overrides=None):
     stages = out["stages"] if out["stages"] is not None else {}
     if not isinstance(stages, dict):
         raise _err(where, "stages must be a mapping of stage name -> parameters")
-    bad = set(stages) - set(STAGES)
-    if bad:
-        raise _err(where, f"unknown stage(s) {', '.join(sorted(bad))} (stages: "
-                          f"{', '.join(STAGES)})")
-    stages = {s: dict(stages.get(s) or {}) for s in STAGES}
     for s, p in stages.items():
-        if not isinstance(p, dict):
+        if p is not None and not isinstance(p, dict):
             raise _err(where, f"stages.{s} must be a mapping of parameters")
-    out["stages"] = stages
-    try:
-        registration_params(stages)
-    except InputError as exc:
-        raise _err(where, str(exc))
+    out["stages"] = {str(s): dict(p or {}) for s, p in stages.items()}   # the overrides
 
     for sec in ("model", "quality"):
         v = out[sec] if out[sec] is not None else {}
@@ -206,14 +224,13 @@ def validate(data, folder=".", path=None, overrides=None):
         if not isinstance(rep, str) or not rep:
             raise _err(where, "quality.report must be the report's HTML path")
         out["quality"]["report"] = _resolve(folder, rep)
-    cat = Catalog(out, path=path, folder=folder)
-    # the model: and quality: sections against their parameter classes
-    # (pipeline.modelbuild.ModelParams, stages.qc.quality.QualityThresholds)
-    for check in (model_params, quality_thresholds):
-        try:
-            check(cat)
-        except InputError as exc:
-            raise _err(where, str(exc).removeprefix("catalog "))
+    # the stages:, model: and quality: sections against their parameter classes (the
+    # stage table's, pipeline.modelbuild.ModelParams, stages.qc.quality.QualityThresholds)
+    try:
+        cat = Catalog(out, path=path, folder=folder)
+        model_params(cat)
+    except InputError as exc:
+        raise _err(where, str(exc).removeprefix("catalog "))
     return cat
 
 
@@ -230,18 +247,6 @@ def quality_thresholds(catalog):
         return QualityThresholds(**q)
     except ValueError as exc:
         raise InputError(f"catalog quality: {exc}")
-
-
-def registration_params(stages):
-    """The four stage parameter objects from ``catalog['stages']`` (InputError if bad).
-
-    Returns a dict stage -> params object (the fields of
-    ``stages.registration.register.RegistrationParams``)."""
-    try:
-        rp = RegistrationParams.from_dict(stages)
-    except (ValueError, TypeError) as exc:
-        raise InputError(f"bad stage parameters: {exc}")
-    return {s: getattr(rp, s) for s in STAGES}
 
 
 def find_scans(catalog):

@@ -6,7 +6,7 @@ import click
 from stages.errors import InputError
 
 from .cmd_status import open_from
-from .reference import store_reference, using_reference
+from .reference import store_reference
 from .report import apply_quality_flags, report_path, write_report
 from .store import list_scans, open_store
 
@@ -34,13 +34,13 @@ def command(catalog, store, out, flags):
         out = str(report_path(cat, None if cat is not None else store))
     if os.path.isdir(out):
         raise InputError(f"--out {out!r} is a folder; give the HTML file's path")
-    with using_reference(store_reference(root)):    # the template the store was built with
-        if flags:
-            apply_quality_flags(root, cat, list_scans(root))
-        try:
-            path = write_report(root, cat, out)
-        except OSError as exc:
-            raise InputError(f"cannot write the report to {out!r}: {exc.strerror or exc}")
+    ref = store_reference(root)                     # the template the store was built with
+    if flags:
+        apply_quality_flags(root, cat, list_scans(root), reference=ref)
+    try:
+        path = write_report(root, cat, out, reference=ref)
+    except OSError as exc:
+        raise InputError(f"cannot write the report to {out!r}: {exc.strerror or exc}")
     click.echo(f"mfm report: wrote {path} (+ {path.with_suffix('.csv').name}, "
                f"{path.with_suffix('.parquet').name})")
     return 0

@@ -1,11 +1,10 @@
 """The reference template: the shipped one (ICT face, with its blendshapes), a REF.npz
 (``mfm calibrate``, ``mfm reference``), the one a store was built with.
 
-:func:`load_reference` is the reference of the command being run: the shipped one,
-unless the command selected another with :func:`using_reference` (``mfm build`` and
-``mfm report`` select the store's, so QC and the report draw on its topology)."""
-import contextlib
-import contextvars
+The reference travels explicitly: a command reads the one it was given
+(:func:`read_reference`: ``builtin`` or a REF.npz) or the one its store was built with
+(:func:`store_reference`) and passes it on; a build's tasks read theirs once per
+process (:func:`task_reference`)."""
 import json
 import os
 from functools import lru_cache
@@ -22,27 +21,10 @@ def data_path(name):
     return resources.files("pipeline").joinpath("data", name)
 
 
-_ACTIVE = contextvars.ContextVar("mfm_reference", default=None)
-
-
 def load_reference():
-    """The reference of the running command (:func:`using_reference`), by default
-    the shipped template (:func:`builtin_reference`)."""
-    ref = _ACTIVE.get()
-    return builtin_reference() if ref is None else ref
-
-
-@contextlib.contextmanager
-def using_reference(reference):
-    """Within the block, :func:`load_reference` returns ``reference`` (a Reference,
-    or a REF.npz path / ``builtin`` read by :func:`read_reference`)."""
-    if not isinstance(reference, Reference):
-        reference = read_reference(reference)
-    token = _ACTIVE.set(reference)
-    try:
-        yield reference
-    finally:
-        _ACTIVE.reset(token)
+    """The shipped template (:func:`builtin_reference`): the default of the commands
+    that take ``--reference``."""
+    return builtin_reference()
 
 
 @lru_cache(maxsize=None)
@@ -146,10 +128,27 @@ def _read_file(path, mtime):
     return Reference(**ref, extras=extras)
 
 
+def task_reference(reference="builtin"):
+    """The reference a build's task uses (``builtin`` or a REF.npz path; read once per
+    process and file version: :func:`read_reference`)."""
+    return read_reference(reference)
+
+
 def reference_hash(reference="builtin"):
     """Content hash of a reference file (the shipped one for ``builtin``): what the
     stages see of it; the store records it (a change of reference reruns what depends
-    on it)."""
+    on it). Cached per path and modification time."""
+    if str(reference) == "builtin":
+        return _hash_file("builtin", None)
+    try:
+        mtime = os.path.getmtime(reference)
+    except OSError as exc:
+        raise InputError(f"cannot read the reference {reference!r}: {exc.strerror or exc}")
+    return _hash_file(os.path.abspath(os.fspath(reference)), mtime)
+
+
+@lru_cache(maxsize=8)
+def _hash_file(reference, mtime):
     from .fingerprint import hash_bytes
 
     f = data_path("reference.npz") if str(reference) == "builtin" else None

@@ -2,7 +2,9 @@
 
 Status of a scan: ``failed`` (a failure is recorded), ``flagged`` (registered,
 but ``scans/<id>.attrs['flags']`` is non-empty: written by the model/QC code),
-``ok`` (every stage committed) or ``pending`` (not finished yet).
+``ok`` (every required stage of the stage table committed) or ``pending`` (not
+finished yet). An optional stage that failed on a registered scan has its reason in
+the column ``<stage>_reason``.
 
 A store knows what it was built from: :func:`store_catalog` reads back the
 catalog the last build recorded in its root attrs (``catalog``, ``catalog_path``,
@@ -12,11 +14,19 @@ import os
 
 import numpy as np
 
+from . import stagetable
 from . import store as st
 
-STAGE_NAMES = list(st.STAGE_NAMES)    # light: `mfm status` does not import the build
-COLUMNS = (["scan_id", "status", "last_stage", "reason", "failed_stage", "message", "flags",
-            "path"] + [f"seconds_{s}" for s in STAGE_NAMES] + ["seconds_total"])
+
+def columns():
+    """The status table's columns for the stage table as it is now."""
+    optional = [s.name for s in stagetable.STAGES if not s.required]
+    return (["scan_id", "status", "last_stage", "reason", "failed_stage", "message", "flags",
+             "path"] + [f"{s}_reason" for s in optional] +
+            [f"seconds_{s}" for s in stagetable.names()] + ["seconds_total"])
+
+
+COLUMNS = columns()      # at import; a stage registered at run time adds its columns
 
 
 def scan_row(root, scan_id, index=None):
@@ -34,16 +44,22 @@ def _row(scan_id, entry):
     row = dict(scan_id=scan_id, last_stage=None, reason=None, failed_stage=None, message=None,
                flags="; ".join(flags), path=sattrs.get("source"))
     chain = True            # last_stage: the end of the unbroken run of committed stages
-    secs = []
-    for s in STAGE_NAMES:
+    secs, done = [], True
+    optional = sattrs.get("stage_failures") or {}
+    for spec in stagetable.STAGES:
+        s = spec.name
         a = stages.get(s)
         v = a.get("seconds") if a else None
         row[f"seconds_{s}"] = float(v) if isinstance(v, (int, float)) else np.nan
         secs.append(row[f"seconds_{s}"])
-        chain = chain and a is not None
-        if chain:
-            row["last_stage"] = s
-    done = row["last_stage"] == STAGE_NAMES[-1]
+        if spec.required:
+            done = done and a is not None
+            chain = chain and a is not None
+            if chain:
+                row["last_stage"] = s
+        else:
+            f = optional.get(s) if a is None else None
+            row[f"{s}_reason"] = f.get("reason") if isinstance(f, dict) else None
     if failure:
         row.update(status="failed", reason=failure.get("reason"),
                    failed_stage=failure.get("stage"), message=failure.get("message"))
@@ -118,10 +134,10 @@ def scan_records(root, catalog=None, index=None, found=None):
             if sid not in have and problem is None:
                 rows.append(dict(scan_id=sid, status="pending", path=path, flags=""))
     nan = float("nan")
-    out = []
+    out, cols = [], columns()
     for r in rows:
-        full = {c: r.get(c) for c in COLUMNS}
-        for s in STAGE_NAMES + ["total"]:
+        full = {c: r.get(c) for c in cols}
+        for s in list(stagetable.names()) + ["total"]:
             v = full[f"seconds_{s}"]
             full[f"seconds_{s}"] = nan if v is None else float(v)
         out.append(full)
@@ -133,8 +149,8 @@ def scan_table(root, catalog=None, index=None, found=None):
     """:func:`scan_records` as a pandas DataFrame (columns :data:`COLUMNS`)."""
     import pandas as pd
 
-    df = pd.DataFrame(scan_records(root, catalog, index, found), columns=COLUMNS)
-    for s in STAGE_NAMES + ["total"]:
+    df = pd.DataFrame(scan_records(root, catalog, index, found), columns=columns())
+    for s in list(stagetable.names()) + ["total"]:
         df[f"seconds_{s}"] = df[f"seconds_{s}"].astype(float)
     return df
 

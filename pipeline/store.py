@@ -56,8 +56,6 @@ READABLE_FORMATS = (1, 2)
 #: two objects and ~15 ms CPU to write; the landmarks and the warp's coefficients are
 #: 14 of a scan's 26 arrays
 SMALL_ARRAY_ELEMENTS = 4096
-#: the stage groups of a scan, in the order the build runs them (pipeline.build.STAGES)
-STAGE_NAMES = ("cleanup", "landmarks", "warp", "resample")
 SCAN_ID_RE = re.compile(r"^[A-Za-z0-9._-]+$")
 
 
@@ -231,8 +229,9 @@ def stage_fingerprint(root, scan_id, stage):
     return a.get("fingerprint") if a else None
 
 
-def read_stage(root, scan_id, stage, names=None):
-    """``(arrays, attrs)`` of a committed (scan, stage); ``names`` limits the arrays.
+def read_stage(root, scan_id, stage, names=None, optional=()):
+    """``(arrays, attrs)`` of a committed (scan, stage); ``names`` limits the arrays,
+    ``optional`` adds those of its names that the stage wrote.
 
     Raises KeyError when the stage is not committed."""
     attrs = stage_attrs(root, scan_id, stage)
@@ -240,6 +239,9 @@ def read_stage(root, scan_id, stage, names=None):
         raise KeyError(f"scan {scan_id!r} has no committed stage {stage!r}")
     small = attrs.pop("small_arrays", None) or {}
     keys = attrs.get("arrays")
+    if optional and names is not None:
+        have = set(keys) if keys else set(small) | set(root[f"scans/{scan_id}/{stage}"].array_keys())
+        names = list(names) + [n for n in optional if n in have and n not in names]
     grp = None
     if not keys or any(k not in small for k in (names if names is not None else keys)):
         grp = root[f"scans/{scan_id}/{stage}"]
@@ -273,8 +275,10 @@ def update_scan_attrs(root, scan_id, **values):
     grp.attrs.update(_jsonable(values))
 
 
-def record_failure(root, scan_id, stage, exc, fingerprint=None, reason=None):
-    """Record that ``scan_id`` failed ``stage`` with ``exc`` (kept in the scan attrs).
+def record_failure(root, scan_id, stage, exc, fingerprint=None, reason=None, optional=False):
+    """Record that ``scan_id`` failed ``stage`` with ``exc`` (kept in the scan attrs:
+    ``failure``, or for an ``optional`` stage ``stage_failures[stage]``: the scan stays
+    registered).
 
     A ScanError keeps its own stage (e.g. ``read`` inside the cleanup task) and
     reason; any other exception gets reason ``exception`` (or ``reason``)."""
@@ -287,16 +291,33 @@ def record_failure(root, scan_id, stage, exc, fingerprint=None, reason=None):
     failure = {"stage": stage_, "task": stage, "reason": reason,
                "exception": type(exc).__name__, "message": message,
                "traceback": tb[-8000:], "fingerprint": fingerprint}
-    update_scan_attrs(root, scan_id, failure=failure)
+    if optional:
+        others = dict(scan_attrs(root, scan_id).get("stage_failures") or {})
+        update_scan_attrs(root, scan_id, stage_failures=dict(others, **{stage: failure}))
+    else:
+        update_scan_attrs(root, scan_id, failure=failure)
     return failure
 
 
-def clear_failure(root, scan_id):
-    """Forget a recorded failure of ``scan_id`` (it is being rebuilt)."""
+def clear_failure(root, scan_id, stage=None):
+    """Forget a recorded failure of ``scan_id`` (it is being rebuilt): the scan's
+    ``failure``, or with ``stage`` that optional stage's entry of ``stage_failures``."""
     grp = _scan_group(root, scan_id)
-    if grp is not None and "failure" in grp.attrs:
+    if grp is None:
+        return
+    if stage is None:
+        if "failure" in grp.attrs:
+            mark_dirty(root, scan_id)
+            del grp.attrs["failure"]
+        return
+    others = dict(grp.attrs.get("stage_failures") or {})
+    if stage in others:
         mark_dirty(root, scan_id)
-        del grp.attrs["failure"]
+        others.pop(stage)
+        if others:
+            grp.attrs["stage_failures"] = others
+        else:
+            del grp.attrs["stage_failures"]
 
 
 def scan_failure(root, scan_id):

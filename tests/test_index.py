@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from pipeline import build as B
+from pipeline import stagetable as ST
 from pipeline import store as st
 from pipeline.catalog import load_catalog
 from pipeline.io import write_ply
@@ -152,9 +153,8 @@ def _adapters(calls):
 def fake_build(tmp_path, monkeypatch):
     calls = []
     fakes = _adapters(calls)
-    stages = tuple(dataclasses.replace(s, run=fakes[s.name]) for s in B.STAGES)
-    monkeypatch.setattr(B, "STAGES", stages)
-    monkeypatch.setattr(B, "STAGE_INDEX", {s.name: s for s in stages})
+    stages = tuple(dataclasses.replace(s, run=fakes[s.name]) for s in ST.STAGES)
+    monkeypatch.setattr(ST, "STAGES", stages)
     drawn = []
     for name in ("fig_histograms", "fig_missing", "fig_landmarks", "fig_failures", "fig_model",
                  "fig_thumbnail"):
@@ -201,7 +201,7 @@ def test_noop_rebuild_and_one_touched_scan(fake_build):
     # planning's fast path gives what the full check gives, for every up-to-date scan
     cat = load_catalog(str(fb["catalog"]))
     ctx = B.BuildContext(store=cat["store"], units=cat["database"]["units"],
-                         stages=cat["stages"], reference=cat["reference"])
+                         params=cat.stage_params, reference=cat["reference"])
     index = st.load_index(root)
     fast = B._UpToDate(ctx, index)
     files = {f"f{i}": str(fb["scans"] / f"f{i}.ply") for i in range(N)}
@@ -268,14 +268,14 @@ def test_killed_build_leaves_a_right_index(fake_build, monkeypatch):
 
 def test_planning_fingerprint_is_the_stage_fingerprint():
     """The planner's fast fingerprint is fingerprint.stage_fingerprint, byte for byte."""
-    ctx = B.BuildContext(store="memory://x", stages={"resample": {"method": "paper"}})
+    ctx = B.BuildContext(store="memory://x",
+                         params=ST.stage_params({"resample": {"method": "paper"}}))
     for stage in ("cleanup", "resample"):
-        params, tail, version = B._stage_static(ctx._key(), stage)
+        params, tail, version = B._static(ctx, ctx.stage(stage))
         for inputs in ({"file": "ab12", "units": "mm", "reference": "cd"},
                        {"file": "ab12", "units": "50.0"}, {"x\"y": "é\\n"}):
             assert B._fingerprint(tail, inputs) == B.fp.stage_fingerprint(stage, version,
                                                                            params, inputs)
-    assert st.STAGE_NAMES == tuple(s.name for s in B.STAGES)
 
 
 def test_quality_fingerprint_is_the_hash_of_its_fields():

@@ -299,14 +299,14 @@ def test_pipeline_working_copy_points_into_the_scan_file(tmp_path, scan, monkeyp
     file's faces; the working copy's own hit is kept beside it. The file is read
     once: the resample task gets the full-resolution scan its cleanup task read."""
     import pipeline.io
-    from pipeline import build as B
+    from pipeline import stagetable as ST
     from pipeline import store as st
     from pipeline.io import read_mesh
 
     reads = []
     monkeypatch.setattr(pipeline.io, "read_mesh", lambda p, **k: reads.append(p) or
                         read_mesh(p, **k))
-    monkeypatch.setattr(B, "_DENSE", {})
+    monkeypatch.setattr(ST, "_DENSE", {})
     build_working_copy_store(tmp_path, scan)
     assert reads == [str(tmp_path / "scans" / "s1.ply")]
     root = st.open_store(f"{tmp_path}/s.zarr", mode="r")
@@ -324,14 +324,15 @@ def test_pipeline_working_copy_points_into_the_scan_file(tmp_path, scan, monkeyp
 
 
 def test_dense_scan_kept_for_its_resample_is_read_again_when_changed(tmp_path, monkeypatch):
-    """pipeline.build._read_scan keeps a scan above the budget (read-only), a smaller one
+    """pipeline.stagetable.read_scan keeps a scan above the budget (read-only), a smaller one
     not; a file rewritten since is read again; at most _DENSE_KEEP are kept."""
     from pipeline import build as B
+    from pipeline import stagetable as ST
     from pipeline.io import write_ply
 
-    monkeypatch.setattr(B, "_DENSE", {})
-    ctx = B.BuildContext(store="memory://x", stages={"cleanup": {"max_vertices": 1200,
-                                                                 "working_vertices": 1000}})
+    monkeypatch.setattr(ST, "_DENSE", {})
+    ctx = B.BuildContext(store="memory://x", params=ST.stage_params(
+        {"cleanup": {"max_vertices": 1200, "working_vertices": 1000}}))
     n = 40
     i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
     v = np.c_[i.ravel(), j.ravel(), np.zeros(n * n)].astype(float)
@@ -340,19 +341,19 @@ def test_dense_scan_kept_for_its_resample_is_read_again_when_changed(tmp_path, m
     paths = [str(tmp_path / f"m{k}.ply") for k in range(4)]
     for k, p in enumerate(paths):
         write_ply(p, v + k, f)
-    a, fa = B._read_scan(ctx, paths[0])
-    b, _ = B._read_scan(ctx, paths[0])
+    a, fa = ST.read_scan(ctx, paths[0])
+    b, _ = ST.read_scan(ctx, paths[0])
     assert b is a and not a.flags.writeable and not fa.flags.writeable
     write_ply(paths[0], v * 2, f)                        # rewritten: another stat key
-    c, _ = B._read_scan(ctx, paths[0])
+    c, _ = ST.read_scan(ctx, paths[0])
     assert c is not a and np.allclose(c, v * 2)
     for p in paths[1:]:
-        B._read_scan(ctx, p)
-    assert len(B._DENSE) == B._DENSE_KEEP and (paths[-1], "mm") in B._DENSE
+        ST.read_scan(ctx, p)
+    assert len(ST._DENSE) == ST._DENSE_KEEP and (paths[-1], "mm") in ST._DENSE
     small = str(tmp_path / "small.ply")                  # at or below the budget: not kept
     write_ply(small, v[:1200], f[(f < 1200).all(1)])
-    s1, _ = B._read_scan(ctx, small)
-    assert s1.flags.writeable and (small, "mm") not in B._DENSE
+    s1, _ = ST.read_scan(ctx, small)
+    assert s1.flags.writeable and (small, "mm") not in ST._DENSE
 
 
 def test_bad_face_indices_of_a_mesh_above_the_budget_are_named():

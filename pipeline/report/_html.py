@@ -17,11 +17,11 @@ from .. import store as S
 from ..fingerprint import hash_params
 from ..io import read_mesh
 from ..modelbuild import load_model, model_info
-from ..reference import load_reference
+from ..reference import store_reference
 from ._figures import (fig_failures, fig_histograms, fig_landmarks, fig_missing, fig_model,
                        fig_thumbnail)
 from ._qc import _committed, outlier_threshold, thresholds
-from ._schema import STAGES, STATUSES, validate_table
+from ._schema import STATUSES, validate_table
 from ._table import scan_rows
 
 MAX_THUMBNAILS = 30     # at most this many thumbnails (failed and flagged scans)
@@ -252,7 +252,7 @@ def _per_scan(root, registered, ref, threads=16):
 
 
 def write_report(root, catalog, out_path, force=False, index=None, scans=None, client=None,
-                 storage_options=None):
+                 storage_options=None, reference=None):
     """Write ``out_path`` (HTML) and the table beside it, as ``out_path`` with the
     suffixes ``.csv`` and ``.parquet`` (:func:`report_outputs`).
 
@@ -267,6 +267,8 @@ def write_report(root, catalog, out_path, force=False, index=None, scans=None, c
     Thumbnails: the first :data:`MAX_THUMBNAILS` failed and flagged scans, drawn on the
     Dask cluster of ``client`` when given (the store opened there at the catalog's
     ``store`` URL, with ``storage_options``), else here.
+    ``reference``: the template the store was built with (default:
+    :func:`pipeline.reference.store_reference`).
     Returns the HTML's Path. Raises SchemaError if the per-scan table breaks
     :data:`SCHEMA`."""
     if not hasattr(root, "attrs"):
@@ -279,7 +281,7 @@ def write_report(root, catalog, out_path, force=False, index=None, scans=None, c
         return out
     th, p_thr = thresholds(catalog), outlier_threshold(catalog)
     df = validate_table(scan_rows(root, catalog, index, scans))
-    ref = load_reference()
+    ref = reference if reference is not None else store_reference(root)
     out.parent.mkdir(parents=True, exist_ok=True)
     df.to_csv(out.with_suffix(".csv"), index=False)
     df.to_parquet(out.with_suffix(".parquet"), index=False)
@@ -335,10 +337,12 @@ def report_html(df, catalog, th, fingerprint, figures=(), model_html="", thumbna
     more = (f"<p>… and {n_bad - len(thumbs)} more (see the table, status filter).</p>"
             if n_bad > len(thumbs) else "")
     counts = {s: int((df.status == s).sum()) for s in STATUSES}
-    times = {s: float(np.nansum(df[f"seconds_{s}"])) for s in STAGES}
+    stages = [c[len("seconds_"):] for c in df.columns
+              if c.startswith("seconds_") and c != "seconds_total"]
+    times = {s: float(np.nansum(df[f"seconds_{s}"])) for s in stages}
     stage_rows = "".join(f"<tr><td>{s}</td><td>{times[s]:.1f}</td><td>"
                          f"{np.nanmedian(df[f'seconds_{s}']) if df[f'seconds_{s}'].notna().any() else float('nan'):.2f}"
-                         f"</td></tr>" for s in STAGES)
+                         f"</td></tr>" for s in stages)
     params = {k: v for k, v in dict(catalog).items()}
     params["quality (effective)"] = {k: getattr(th, k) for k in th.__dataclass_fields__}
     reasons_doc = "".join(f"<li><b>{k}</b>: {html.escape(v)}</li>" for k, v in REASONS.items())

@@ -12,8 +12,8 @@ from .. import store as S
 from ..catalog import quality_thresholds
 from ..fingerprint import PLAIN, canonical_json, hash_bytes
 from ..modelbuild import ModelParams, model_params
-from ..reference import load_reference
-from ._schema import STAGES
+from ..reference import store_reference
+from .. import stagetable
 
 QC_VERSION = "2"
 #: the model's default χ² p-value threshold (:class:`pipeline.modelbuild.ModelParams`)
@@ -42,7 +42,7 @@ def scan_quality(root, scan_id, th, reference=None):
     (double surface, cleanup removals), which may explain the failure."""
     if not _committed(root, scan_id, "cleanup"):
         return None
-    ref = reference if reference is not None else load_reference()
+    ref = reference if reference is not None else store_reference(root)
     kw = {}
     cl, ca = S.read_stage(root, scan_id, "cleanup")
     kw.update(scan_vertices=cl.get("vertices"), scan_faces=cl.get("faces"))
@@ -98,7 +98,7 @@ def quality_fingerprint(root, scan_id, th, index=None):
     return hash_bytes(text.encode())
 
 
-_SORTED = tuple(sorted(STAGES))
+_SORTED = tuple(sorted(stagetable.required_names()))   # the QC reads the registration
 
 
 def _forms(th, _cache={}):
@@ -142,7 +142,8 @@ def quality_task(root, scan_id, th, reference=None):
     return "blocked" if store_quality(root, scan_id, th, key, reference) is None else "done"
 
 
-def apply_quality_flags(root, catalog, scan_ids, force=False, workers=None, index=None):
+def apply_quality_flags(root, catalog, scan_ids, force=False, workers=None, index=None,
+                        reference=None):
     """Compute the QC signals of each scan in ``scan_ids`` and store them.
 
     Writes ``scans/<id>.attrs['quality']`` (dict of signals, with its fingerprint) and
@@ -154,7 +155,8 @@ def apply_quality_flags(root, catalog, scan_ids, force=False, workers=None, inde
     recomputed unless ``force``. ``workers``: threads (default: the cores, at most 4).
     ``index``: the :class:`pipeline.store.ScanIndex` the stored signals and stage
     fingerprints are read from (default: :func:`pipeline.store.load_index`); only the
-    scans to recompute are read from their groups.
+    scans to recompute are read from their groups. ``reference``: the template the
+    store was built with (default: :func:`pipeline.reference.store_reference`).
     Returns {scan_id: list of QC reasons} of the scans computed."""
     th = thresholds(catalog)
     index = index if index is not None else S.load_index(root)
@@ -162,7 +164,7 @@ def apply_quality_flags(root, catalog, scan_ids, force=False, workers=None, inde
             if index.fingerprint(s, "cleanup") is not None}
     ids = [s for s, k in keys.items()
            if force or (index.attrs(s).get("quality") or {}).get("fingerprint") != k]
-    ref = load_reference() if ids else None
+    ref = (reference if reference is not None else store_reference(root)) if ids else None
 
     def one(sid):
         return store_quality(root, sid, th, keys[sid], ref)

@@ -3,7 +3,18 @@ import numpy as np
 
 from stages.errors import InputError
 
-STAGES = ("cleanup", "landmarks", "warp", "resample")
+from .. import stagetable
+
+
+def _stages():
+    return stagetable.names()
+
+
+def _optional():
+    return [s.name for s in stagetable.STAGES if not s.required]
+
+
+STAGES = _stages()           # the stage table's names when this module was imported
 STATUSES = ("ok", "flagged", "failed", "pending")
 
 
@@ -11,11 +22,18 @@ class SchemaError(InputError):
     """The per-scan table breaks :data:`SCHEMA` (a column's type or range)."""
 
 
-# The per-scan table: column -> kind (str/int/float), nullable, range or allowed values.
-SCHEMA = {
+def current_schema():
+    """The per-scan table's schema for the stage table as it is now (a stage registered
+    at run time adds its columns): column -> kind (str/int/float), nullable, range or
+    allowed values. :data:`SCHEMA` is its value at import."""
+    return _schema(_stages(), _optional())
+
+
+def _schema(stages, optional):
+    return {
     "scan_id": dict(kind="str", nullable=False),  # a rejected duplicate id repeats an id
     "status": dict(kind="str", nullable=False, allowed=STATUSES),
-    "last_stage": dict(kind="str", nullable=True, allowed=STAGES),
+    "last_stage": dict(kind="str", nullable=True, allowed=stages),
     "failed_stage": dict(kind="str", nullable=True),
     "reasons": dict(kind="str", nullable=False),
     "message": dict(kind="str", nullable=True),
@@ -32,15 +50,21 @@ SCHEMA = {
     "scale": dict(kind="float", nullable=True, min=0),
     "outlier_chi2": dict(kind="float", nullable=True, min=0),
     "outlier_p": dict(kind="float", nullable=True, min=0, max=1),
-    **{f"seconds_{s}": dict(kind="float", nullable=True, min=0) for s in STAGES},
+    **{f"{s}_reason": dict(kind="str", nullable=True) for s in optional},
+    **{f"seconds_{s}": dict(kind="float", nullable=True, min=0) for s in stages},
     "seconds_total": dict(kind="float", nullable=False, min=0),
-}
+    }
 
 
-def validate_table(df, schema=SCHEMA):
+SCHEMA = current_schema()
+
+
+def validate_table(df, schema=None):
     """Check ``df`` against ``schema`` (columns, kinds, nulls, ranges, allowed values,
     uniqueness, pattern); raises :class:`SchemaError` naming the column and a bad row."""
     import pandas as pd   # lazy: a build whose report is up to date never loads pandas
+
+    schema = current_schema() if schema is None else schema
 
     missing = [c for c in schema if c not in df.columns]
     if missing:

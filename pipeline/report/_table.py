@@ -5,9 +5,10 @@ import numpy as np
 
 from stages.qc.quality import flag_reasons
 
+from .. import stagetable
 from .. import store as S
 from ._qc import quality_fingerprint, scan_quality, thresholds
-from ._schema import SCHEMA, STAGES
+from ._schema import current_schema
 
 
 def _num(v, lo=None):
@@ -32,6 +33,8 @@ def scan_rows(root, catalog=None, index=None, scans=None):
     from ..status import scan_records
 
     th = thresholds(catalog)
+    stages, schema = stagetable.names(), current_schema()
+    optional = [s.name for s in stagetable.STAGES if not s.required]
     index = index if index is not None else S.load_index(root)
     base = scan_records(root, catalog if catalog and "database" in catalog else None, index,
                         scans)
@@ -70,13 +73,16 @@ def scan_rows(root, catalog=None, index=None, scans=None):
                    scale=_num(q.get("scale")),
                    outlier_chi2=_num(a.get("outlier_chi2")),
                    outlier_p=_num(a.get("outlier_p")))
-        for st in STAGES:
-            row[f"seconds_{st}"] = _num(b.get(f"seconds_{st}"), 0)
-        row["seconds_total"] = float(sum(x for x in (row[f"seconds_{st}"] for st in STAGES)
+        for s in optional:
+            row[f"{s}_reason"] = b.get(f"{s}_reason") if isinstance(b.get(f"{s}_reason"),
+                                                                    str) else None
+        for s in stages:
+            row[f"seconds_{s}"] = _num(b.get(f"seconds_{s}"), 0)
+        row["seconds_total"] = float(sum(x for x in (row[f"seconds_{s}"] for s in stages)
                                          if x == x))
         rows.append(row)
-    df = pd.DataFrame(rows, columns=list(SCHEMA))
-    for col, rule in SCHEMA.items():
+    df = pd.DataFrame(rows, columns=list(schema))
+    for col, rule in schema.items():
         df[col] = df[col].astype(object if rule["kind"] == "str" else float)
     df["reasons"] = df["reasons"].fillna("")
     return df
