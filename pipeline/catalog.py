@@ -211,6 +211,8 @@ def validate(data, folder=".", path=None, overrides=None):
         if p is not None and not isinstance(p, dict):
             raise _err(where, f"stages.{s} must be a mapping of parameters")
     out["stages"] = {str(s): dict(p or {}) for s, p in stages.items()}   # the overrides
+    for s, p in (ov.pop("stages", None) or {}).items():      # --<stage>-<parameter> options
+        out["stages"][s] = dict(out["stages"].get(s) or {}, **p)
 
     for sec in ("model", "quality"):
         v = out[sec] if out[sec] is not None else {}
@@ -275,3 +277,48 @@ def find_scans(catalog):
             seen[sid] = p
         out.append((sid, os.path.abspath(p), problem))
     return out
+
+
+#: the catalog ``mfm init`` writes (``{scans}``, ``{store}``, ``{units}`` filled in): the
+#: settings users change; every other parameter keeps its default (docs/parameters.md)
+INIT_TEMPLATE = """\
+# mfm catalog: the database, the store, the scheduler and the parameters that differ
+# from their defaults. Relative paths are relative to this file's folder. Every
+# parameter and its default: docs/parameters.md, or `mfm register --help`.
+
+database:
+  scans: {scans}       # folder or glob of raw scans (PLY, OBJ, STL, OFF, GLB); id = file stem
+  units: {units}            # units of the scan files: mm | cm | m
+  # truth: truth/       # optional ground truth (synthetic databases): <truth>/<id>.npz
+
+reference: builtin     # the shipped ICT face template, or a REF.npz of `mfm calibrate` /
+                       # `mfm reference` (your landmark convention, your own template)
+
+store: {store}         # Zarr store: local path or fsspec URL (s3://bucket/path, ...)
+
+scheduler:
+  kind: distributed    # synchronous | threads | processes | distributed | tcp://HOST:PORT
+  workers: null        # null = one worker process per core
+
+stages: {{}}
+  # the parameters users most often change (uncomment to override the default):
+  # cleanup:
+  #   size_range_mm: [100.0, 800.0]  # plausible face-scan extent; outside -> `units` failure
+  #   max_vertices: 50000            # denser scans register on a decimated working copy
+  # resample:
+  #   method: paper                  # paper | refined (smooth non-rigid ICP before casting)
+  #   max_residual: 1.3              # mm, median |t| above this fails the scan (poor_fit)
+
+model:
+  components: 5        # c, principal components per region (the 5x5 parameter matrix)
+  # rank: 64           # r, rank kept by the incremental SVD summaries (r >> c)
+
+quality: {{}}
+  # min_coverage: 0.35   # a scan with less of the face found is flagged (kept out of the model)
+  # report: report.html  # default: beside the store, <store>.report.html
+"""
+
+
+def init_text(scans="scans", store="mfm.zarr", units="mm"):
+    """The text of a new catalog (:data:`INIT_TEMPLATE`); it validates as it is."""
+    return INIT_TEMPLATE.format(scans=scans, store=store, units=units)

@@ -11,6 +11,7 @@ from stages.errors import MfmError
 
 # name -> one-line description (shown by `mfm --help`)
 COMMANDS = {
+    "init": "Write a catalog.yaml with the settings users change, for a folder of scans.",
     "synth": "Write a synthetic scan database with exact ground truth.",
     "register": "Register one scan to the reference topology (cleanup, landmarks, warp, resample).",
     "build": "Build the database: register every scan, then the model and the report (Dask + Zarr).",

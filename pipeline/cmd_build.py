@@ -4,6 +4,7 @@ import click
 
 from .build import build
 from .catalog import load_catalog
+from .options import stage_options, stage_overrides
 from .report import report_outputs
 
 
@@ -27,8 +28,14 @@ from .report import report_outputs
               help="A REF.npz from `mfm calibrate` or `mfm reference` (your own template; "
                    "overrides the catalog's reference:; "
                    "`builtin` = the shipped template). Changing it reruns landmarks onwards.")
-def command(catalog, scans, store, scheduler, workers, strict, no_report, quiet, reference):
+@stage_options(with_defaults=False)
+def command(catalog, scans, store, scheduler, workers, strict, no_report, quiet, reference,
+            **options):
     """Build the database of CATALOG (default ./catalog.yaml) into its store.
+
+    Without a catalog file, `mfm build --scans GLOB` builds with the defaults into
+    <the scans' folder>/mfm.zarr (or --store). Every stage parameter of the catalog
+    can be overridden here as --<stage>-<parameter> (docs/parameters.md lists them).
 
     Every scan goes through cleanup -> landmarks -> warp -> resample as Dask tasks;
     each (scan, stage) output is kept in the Zarr store with a fingerprint of its
@@ -39,7 +46,8 @@ def command(catalog, scans, store, scheduler, workers, strict, no_report, quiet,
     store; the report, by default beside the store, and its CSV / Parquet table) are
     printed at the end."""
     cat = load_catalog(catalog, overrides=dict(scans=scans, store=store, scheduler=scheduler,
-                                               workers=workers, reference=reference))
+                                               workers=workers, reference=reference,
+                                               stages=stage_overrides(options)))
     res = build(cat, echo=lambda m: click.echo(m, err=True),
                 progress=False if quiet else None, no_report=no_report)
     for sid, reason in sorted(res.failed.items()):

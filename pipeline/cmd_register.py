@@ -21,72 +21,17 @@ and writes
 - ``DIR/landmarks.csv``: index, name, x, y, z (scan units), residual.
 
 Every stage parameter is an option ``--<stage>-<parameter>`` generated from the
-stage's parameter dataclass, with the same default as the catalog.
+stage table's parameter classes (:func:`pipeline.options.stage_options`), with the same
+default as the catalog.
 """
 import csv
-import dataclasses
 import os
 import time
 
 import click
 import numpy as np
-from pipeline.options import reference_option, units_option
 
-
-def _attribute_docs(cls):
-    """{field: first sentence} from the numpydoc ``Attributes`` section of a dataclass."""
-    import inspect
-    import re
-
-    doc = inspect.getdoc(cls) or ""
-    out, name = {}, None
-    for line in doc.splitlines():
-        m = re.match(r"^(\w+) : ", line)
-        if m:
-            name = m.group(1)
-            out[name] = ""
-        elif name and line.startswith("    ") and line.strip():
-            out[name] = (out[name] + " " + line.strip()).strip()
-        elif not line.strip():
-            name = None
-    return {k: v.split(". ")[0].rstrip(".") for k, v in out.items() if v}
-
-
-def _option_specs():
-    """(option name, stage, field, click kwargs) for every stage parameter."""
-    from stages.registration.register import PARAM_CLASSES, STAGES
-
-    specs = []
-    for stage in STAGES:
-        cls = PARAM_CLASSES[stage]
-        docs = _attribute_docs(cls)
-        for f in dataclasses.fields(cls):
-            default = f.default if f.default is not dataclasses.MISSING else (
-                f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
-            name = f"--{stage}-{f.name.replace('_', '-')}"
-            what = docs.get(f.name, f.name)
-            help_ = f"{stage}: {what} [default: {default!r}]"
-            if isinstance(default, bool):
-                kw = dict(default=default, show_default=False, help=help_)
-                decl = f"{name}/--{stage}-no-{f.name.replace('_', '-')}"
-            elif isinstance(default, (tuple, list)):
-                kw = dict(default=tuple(default), nargs=len(default),
-                          type=type(default[0]) if default else float, help=help_)
-                decl = name
-            elif isinstance(default, (int, float, str)):
-                kw = dict(default=default, type=type(default), help=help_)
-                decl = name
-            else:  # None or other types: a YAML value
-                kw = dict(default=None, type=str, help=help_ + " YAML value.")
-                decl = name
-            specs.append((decl, stage, f.name, kw))
-    return specs
-
-
-def _add_stage_options(fn):
-    for decl, stage, fname, kw in reversed(_option_specs()):
-        fn = click.option(decl, f"{stage}__{fname}", **kw)(fn)
-    return fn
+from pipeline.options import reference_option, stage_options, stage_overrides, units_option
 
 
 def write_outputs(out, reg, reference, scale, stem):
@@ -115,30 +60,21 @@ def write_outputs(out, reg, reference, scale, stem):
               help="Output folder (created).")
 @units_option
 @reference_option
-@_add_stage_options
-def command(scan, out, units, reference, **stage_options):
+@stage_options(with_defaults=True)
+def command(scan, out, units, reference, **options):
     """Register one scan (PLY, OBJ, STL, OFF, GLB) to the reference topology.
 
     Writes OUT/registered.ply, OUT/registration.npz and OUT/landmarks.csv."""
-    import yaml
-
     from pipeline.io import read_mesh, units_scale
     from pipeline.reference import read_reference
     from stages.errors import InputError, ScanError
     from stages.registration.register import RegistrationParams, register
 
     stem = os.path.splitext(os.path.basename(scan))[0]
-    d = {}
-    yaml_fields = {(s, f) for decl, s, f, kw in _option_specs() if kw["default"] is None}
-    for key, value in stage_options.items():
-        stage, name = key.split("__", 1)
-        if value is None:
-            continue  # keep the dataclass default
-        if (stage, name) in yaml_fields:
-            value = yaml.safe_load(value)
-        d.setdefault(stage, {})[name] = list(value) if isinstance(value, tuple) else value
+    d = stage_overrides(options)
     try:
-        params = RegistrationParams.from_dict(d)
+        params = RegistrationParams.from_dict({k: v for k, v in d.items()
+                                               if k in RegistrationParams.__dataclass_fields__})
     except (ValueError, TypeError) as exc:
         raise InputError(f"bad stage parameter: {exc}")
     ref = read_reference(reference)

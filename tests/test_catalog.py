@@ -2,6 +2,7 @@
 import os
 import pytest
 
+from pipeline import stagetable
 from pipeline.catalog import find_scans, load_catalog
 from stages.errors import InputError
 
@@ -20,8 +21,79 @@ def test_repo_catalog_resolves_paths_against_its_folder(tmp_path, monkeypatch):
     assert cat["store"] == os.path.join(REPO, "store/mfm.zarr")
     assert cat["database"]["synthesize_if_missing"]["out"] == os.path.join(REPO, "data/default")
     assert cat["scheduler"] == {"kind": "distributed", "workers": None}
-    assert set(cat["stages"]) == {"cleanup", "landmarks", "warp", "resample"}
+    assert cat["stages"] == {}                        # overrides only: every default
+    assert set(cat.stage_params) == set(stagetable.names())
+    assert cat.stage_params["resample"] == stagetable.get("resample").param_class()()
     assert cat.folder == REPO
+
+
+def test_stage_overrides_of_file_and_command_line(tmp_path):
+    """The catalog holds overrides; --<stage>-<parameter> options override the file;
+    what is not named keeps its default."""
+    p = write(tmp_path / "c.yaml", "database: {scans: s/*.ply}\n"
+                                   "stages: {resample: {t_max: 8.0}, warp: {lam: 0.5}}\n")
+    cat = load_catalog(str(p), overrides={"stages": {"warp": {"lam": 1.5}}})
+    assert cat["stages"] == {"resample": {"t_max": 8.0}, "warp": {"lam": 1.5}}
+    assert cat.stage_params["resample"].t_max == 8.0
+    assert cat.stage_params["warp"].lam == 1.5
+    assert cat.stage_params["resample"].max_angle == 60.0
+    with pytest.raises(InputError, match="no_such"):
+        load_catalog(str(p), overrides={"stages": {"warp": {"no_such": 1}}})
+
+
+def test_build_without_a_catalog_file_uses_the_defaults(tmp_path, monkeypatch):
+    """`mfm build --scans GLOB` in a folder without catalog.yaml: the defaults, the
+    store beside the scans; `mfm init` writes a catalog that validates."""
+    from click.testing import CliRunner
+
+    from pipeline.cli import cli
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "faces").mkdir()
+    cat = load_catalog(None, overrides={"scans": "faces/*.obj"})
+    assert cat.path is None and cat["stages"] == {}
+    assert cat["store"] == str(tmp_path / "faces" / "mfm.zarr")
+    assert cat["database"]["scans"] == str(tmp_path / "faces" / "*.obj")
+    with pytest.raises(InputError, match="mfm init"):
+        load_catalog(None)
+    r = CliRunner().invoke(cli, ["init", str(tmp_path / "lab")])
+    assert r.exit_code == 0, r.output
+    cat = load_catalog(str(tmp_path / "lab" / "catalog.yaml"))
+    assert cat["database"]["scans"] == str(tmp_path / "lab" / "scans")
+    assert cat["stages"] == {} and cat["model"] == {"components": 5}
+    r = CliRunner().invoke(cli, ["init", str(tmp_path / "lab")])
+    assert r.exit_code != 0 and "exists" in str(r.exception or r.output)
+
+
+def test_build_options_are_the_stage_table_parameters():
+    """Every parameter of every stage of the table is an option of `mfm build` (unset
+    unless given) and of `mfm register` (with its default)."""
+    import dataclasses
+
+    from pipeline import cmd_build, cmd_register
+    from pipeline.options import stage_overrides
+
+    for cmd, given in ((cmd_build.command, False), (cmd_register.command, True)):
+        opts = {o.name for o in cmd.params}
+        for s in stagetable.STAGES:
+            for f in dataclasses.fields(s.param_class()):
+                assert f"stage__{s.name}__{f.name}" in opts, (cmd.name, s.name, f.name)
+    ctx = cmd_build.command.make_context("build", ["--resample-method", "refined",
+                                                   "--cleanup-mesh-point-clouds",
+                                                   "--cleanup-size-range-mm", "50", "900"])
+    assert stage_overrides(ctx.params) == {"resample": {"method": "refined"},
+                                           "cleanup": {"mesh_point_clouds": True,
+                                                       "size_range_mm": [50.0, 900.0]}}
+
+
+def test_parameters_doc_is_up_to_date():
+    """docs/parameters.md is what tools/parameters_doc.py writes from the classes."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, os.path.join(REPO, "tools", "parameters_doc.py"),
+                        "--check"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
 
 
 def test_overrides_and_urls(tmp_path, monkeypatch):

@@ -64,18 +64,16 @@ def test_params_round_trip_and_errors():
         RegistrationParams.from_dict({"resample": {"t_max": -1}})
 
 
-def test_catalog_lists_the_stage_defaults():
-    import yaml
-    here = os.path.join(os.path.dirname(__file__), "..", "catalog.yaml")
-    with open(here) as fh:
-        stages = yaml.safe_load(fh)["stages"]
-    defaults = RegistrationParams().to_dict()
-    for stage in ("warp", "resample"):
-        assert stages[stage] == defaults[stage], stage
-    for stage in STAGES:  # whatever is listed matches the code
-        for k, v in (stages.get(stage) or {}).items():
-            dv = defaults[stage][k]
-            assert (list(dv) if isinstance(dv, tuple) else dv) == v, (stage, k)
+def test_registration_params_are_the_stage_tables_required_stages():
+    """The pure composition's parameters (RegistrationParams) are the stage table's
+    required stages, with the same classes and defaults."""
+    from pipeline import stagetable
+
+    assert STAGES == stagetable.required_names()
+    defaults = RegistrationParams()
+    for s in stagetable.STAGES:
+        if s.required:
+            assert getattr(defaults, s.name) == s.param_class()(), s.name
 
 
 def _run(argv, capsys):
@@ -181,16 +179,15 @@ def test_cli_bad_option_values(tmp_path, capsys):
 
 
 def test_every_stage_option_has_help():
-    """`mfm register --help`: every --<stage>-<parameter> option says what it does (a
-    sentence from its params class's Attributes section), not just its field name or
-    a unit."""
+    """`mfm register --help`: every --<stage>-<parameter> option of the stage table says
+    what it does (a sentence from its params class's Attributes section), not just its
+    field name or a unit."""
     import dataclasses
 
-    from pipeline.cmd_register import _option_specs
-    from stages.registration.register import PARAM_CLASSES
+    from pipeline import stagetable
+    from pipeline.options import stage_option_specs
 
-    specs = _option_specs()
-    assert len(specs) == sum(len(dataclasses.fields(c)) for c in PARAM_CLASSES.values())
-    for decl, stage, name, kw in specs:
-        what = kw["help"].split(": ", 1)[1].rsplit(" [default:", 1)[0]
+    specs = stage_option_specs()
+    assert len(specs) == sum(len(dataclasses.fields(s.param_class())) for s in stagetable.STAGES)
+    for decl, stage, name, default, what, kw in specs:
         assert what != name and len(what.split()) >= 4, (decl, what)
