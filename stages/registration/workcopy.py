@@ -586,45 +586,10 @@ def _fill_small_holes(faces, vertices, max_edges=_HOLE_EDGES):
     return np.concatenate([f, np.compress(np.einsum("ij,ij->i", c, c) > 0, new, axis=0)])
 
 
-def cluster_decimate(vertices, faces, max_vertices, used=None):
-    """Decimate a mesh by vertex clustering to at most ``max_vertices`` vertices.
-
-    The cell side is estimated from the surface area, then on a subsample of the
-    vertices (occupied cells scale as 1 / side^2 on a surface), and grown until
-    at most ``max_vertices`` cells are occupied (cells labelled through a dense
-    table, no sort, for grids up to 2^24 cells). On a scan many times denser than
-    the budget (a typical cell holding more than ``_TYPICAL_MIN`` vertices) the
-    cells of spikes and specks (:func:`_inlier_cells`) are not clustered: their
-    vertices take a face neighbour's cluster (:func:`_adopt_outliers`). Each cell's representative is its vertex nearest
-    the cell's centre (ties: the lowest index); only vertices used by a face are
-    clustered, each to its nearest representative among its own and the six
-    face-neighbour cells' (:func:`_voronoi_labels`). Faces are renamed to the
-    representatives; collapsed and zero-area faces are dropped, the rest reduced
-    to an oriented manifold (:func:`_consistent_faces`) and boundary loops of at
-    most ``_HOLE_EDGES`` edges closed (:func:`_fill_small_holes`).
-
-    Parameters
-    ----------
-    vertices : (n, 3) float
-        Scan vertices, mm.
-    faces : (m, 3) int
-        Triangles (m > 0).
-    max_vertices : int
-        Vertex budget (> 0).
-    used : (n,) bool, optional
-        The vertices a face uses, when the caller has them (else computed).
-
-    Returns
-    -------
-    WorkingCopy
-        ``cluster`` is -1 for scan vertices used by no face (or an outlier's with
-        no clustered neighbour); a scan vertex's working vertex is of its own or a
-        face-neighbour cell (an outlier's: of a mesh neighbour's).
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    if len(f) == 0 or max_vertices < 1:
-        raise ValueError("cluster_decimate needs faces and max_vertices >= 1")
+def _used_vertices(v, f, used):
+    """The vertices to cluster: (all_used, uid (u,) int64 or None when every vertex
+    is used, vu (u, 3) float64: ``v`` (n, 3) itself when every vertex is used);
+    ``used`` (n,) bool, or None (computed from the faces ``f`` (m, 3))."""
     if used is None:
         used = np.zeros(len(v), bool)
         used[f.ravel()] = True
@@ -635,7 +600,14 @@ def cluster_decimate(vertices, faces, max_vertices, used=None):
     all_used = bool(used.all())
     uid = None if all_used else np.flatnonzero(used)
     vu = v if all_used else np.take(v, uid, axis=0)
-    lo, hi = _bounds(vu)
+    return all_used, uid, vu
+
+
+def _initial_side(v, f, vu, lo, hi, max_vertices):
+    """First guess of the cell side (mm) for ``max_vertices`` occupied cells: from
+    the surface area of the faces ``f`` (m, 3) on ``v`` (n, 3) (a face subsample),
+    corrected on a subsample of the clustered vertices ``vu`` (u, 3) (box ``lo``,
+    ``hi`` (3,)) when they are several per cell."""
     ext = float((hi - lo).max())
     fsub = f[::max(1, len(f) // 20_000)]                      # area from a face subsample
     c = _corner_cross(v, fsub)
@@ -646,8 +618,8 @@ def cluster_decimate(vertices, faces, max_vertices, used=None):
         # side from a subsample of ~8 vertices per cell, corrected both ways (a noisy
         # dense scan's triangle area overstates its surface's: the side from the area
         # alone is too large), measured once: one step of the 1 / side^2 law lands in
-        # the band (a second measurement would only confirm it; the full pass below
-        # checks the budget anyway)
+        # the band (a second measurement would only confirm it; the full pass in
+        # :func:`_fit_grid` checks the budget anyway)
         sub = np.ascontiguousarray(vu[::len(vu) // (8 * max_vertices)])   # (read 3 times)
         r = _n_cells(sub, lo, hi, h, inliers=True) / (_SUB_TARGET * max_vertices)
         if not _SUB_BAND <= r <= 1.0:
@@ -659,6 +631,18 @@ def cluster_decimate(vertices, faces, max_vertices, used=None):
             if c <= 0.8 * max_vertices:              # a subsample misses ~15% of the cells
                 break
             h *= np.sqrt(c / (0.8 * max_vertices)) * 1.01
+    return h
+
+
+def _fit_grid(vu, lo, hi, h, max_vertices):
+    """The grid of the clustering: the cell side grown from ``h`` (or once shrunk,
+    when well below the budget) until at most ``max_vertices`` inlier cells are
+    occupied by the vertices ``vu`` (u, 3) (box ``lo``, ``hi`` (3,)).
+
+    Returns (h, dims (3,) int64, frac (3, u) float32 each vertex's position in its
+    cell, group (u,) int32 labels (a buffer the caller reuses), cell (u,) intp each
+    vertex's cell, k occupied cells, cells (k,) their keys, lut (dense label table
+    or None), inlier (k,) bool or None, k_in inlier cells)."""
     shrunk = False
     for _ in range(50):
         dims = _dims(lo, hi, h)
@@ -686,9 +670,15 @@ def cluster_decimate(vertices, faces, max_vertices, used=None):
             h = h_ok
             continue
         h *= max(np.sqrt(k_in / (0.97 * max_vertices)), 1.02)
-    del key
-    # representative: the vertex nearest its cell's centre (ties: the lowest index)
-    n = len(vu)
+    return h, dims, frac, group, cell, k, cells, lut, inlier, k_in
+
+
+def _representatives(frac, cell, k):
+    """Each cell's representative, its vertex nearest the cell's centre (ties: the
+    lowest index): first (k,) int64, indices into the clustered vertices, from
+    their positions in their cells ``frac`` (3, u) float32 and cells ``cell`` (u,)
+    intp."""
+    n = frac.shape[1]
     d2 = np.empty(n, np.float32)
     c = np.empty(min(n, _CHUNK), np.float32)
     for s in range(0, n, _CHUNK):
@@ -705,24 +695,18 @@ def cluster_decimate(vertices, faces, max_vertices, used=None):
     np.minimum.at(best, cell, d2)
     cand = np.flatnonzero(d2 == np.take(best, cell, mode="wrap"))
     del d2
-    first = np.full(k, len(vu), np.int64)
+    first = np.full(k, n, np.int64)
     np.minimum.at(first, cell[cand], cand)
-    label = np.arange(k, dtype=np.int32)
-    if inlier is not None:                            # outlier cells: not clustered
-        label = np.full(k, -1, np.int32)
-        label[inlier] = np.arange(k_in, dtype=np.int32)
-        first = first[inlier]
-    group = _voronoi_labels(frac, cell, dims, cells, lut, label, np.take(frac, first, axis=1),
-                            out=group if group.dtype == np.int32 else None)
-    del frac, lut, cell
-    rep = first if all_used else uid[first]           # scan vertex per working vertex
-    if all_used:
-        cluster = group
-    else:
-        cluster = np.full(len(v), -1, np.int32)
-        cluster[uid] = group
-    # faces renamed, the collapsed ones dropped, in chunks (no (m, 3) temporaries);
-    # faces holding an outlier's vertex (-1) set aside, renamed once adopted
+    return first
+
+
+def _renamed_faces(f, cluster, outliers):
+    """The faces ``f`` (m, 3) renamed to working vertices through ``cluster`` (n,)
+    int32, the collapsed ones dropped, in scan face order: (m', 3) int64. With
+    ``outliers`` (outlier cells, -1 in ``cluster``) the faces holding an outlier's
+    vertex are set aside and renamed once :func:`_adopt_outliers` has given those
+    vertices a neighbour's cluster (``cluster`` is updated in place)."""
+    # in chunks (no (m, 3) temporaries)
     kept, kept_rows, held = [], [], []
     for start in range(0, len(f), _FACE_CHUNK):
         # (indices checked where ``used`` was counted: no check again)
@@ -731,7 +715,7 @@ def cluster_decimate(vertices, faces, max_vertices, used=None):
         keep = c0 != c1
         keep &= c1 != c2
         keep &= c0 != c2
-        if inlier is not None:
+        if outliers:
             neg = c0 | c1
             neg |= c2
             neg = np.flatnonzero(neg < 0)             # labels >= -1: any -1
@@ -743,14 +727,22 @@ def cluster_decimate(vertices, faces, max_vertices, used=None):
         else:
             kept.append(np.compress(keep, fc, axis=0))
     fc = np.concatenate(kept)
-    if inlier is not None:
+    if outliers:
         held = np.concatenate(held)
         sub = _adopt_outliers(held, f, cluster)
         s0, s1, s2 = sub[:, 0], sub[:, 1], sub[:, 2]
         ok = (s0 != s1) & (s1 != s2) & (s0 != s2) & ((s0 | s1 | s2) >= 0)
         order = _stable_order(np.concatenate(kept_rows + [held[ok]]))[0]   # scan face order
         fc = np.take(np.concatenate([fc, np.compress(ok, sub, axis=0)]), order, axis=0)
-    fc = fc.astype(np.int64)
+    return fc.astype(np.int64)
+
+
+def _working_copy(v, rep, fc, cluster, h):
+    """The :class:`WorkingCopy` of the scan ``v`` (n, 3) from the representatives
+    ``rep`` (k,) (scan vertex ids), the renamed faces ``fc`` (m', 3) int64 and
+    ``cluster`` (n,) (-1: none): zero-area faces dropped, the rest reduced to an
+    oriented manifold, small holes closed, working vertices no face uses dropped
+    and the indices renumbered; ``h`` the cell side, mm."""
     w = np.take(v, rep, axis=0)
     c = _corner_cross(w, fc)
     area_w = np.einsum("ij,ij->i", c, c)                     # squared: only compared
@@ -765,6 +757,185 @@ def cluster_decimate(vertices, faces, max_vertices, used=None):
                        vertex_ids=rep[used_w[:-1]],
                        cluster=np.take(remap, cluster, mode="wrap"), cell_mm=float(h))
 
+
+def cluster_decimate(vertices, faces, max_vertices, used=None):
+    """Decimate a mesh by vertex clustering to at most ``max_vertices`` vertices.
+
+    The cell side is estimated from the surface area, then on a subsample of the
+    vertices (occupied cells scale as 1 / side^2 on a surface: :func:`_initial_side`),
+    and grown until at most ``max_vertices`` cells are occupied (:func:`_fit_grid`;
+    cells labelled through a dense table, no sort, for grids up to 2^24 cells). On
+    a scan many times denser than the budget (a typical cell holding more than
+    ``_TYPICAL_MIN`` vertices) the cells of spikes and specks (:func:`_inlier_cells`)
+    are not clustered: their vertices take a face neighbour's cluster
+    (:func:`_adopt_outliers`). Each cell's representative is its vertex nearest the
+    cell's centre (ties: the lowest index: :func:`_representatives`); only vertices
+    used by a face are clustered, each to its nearest representative among its own
+    and the six face-neighbour cells' (:func:`_voronoi_labels`). Faces are renamed
+    to the representatives (:func:`_renamed_faces`); collapsed and zero-area faces
+    are dropped, the rest reduced to an oriented manifold (:func:`_consistent_faces`)
+    and boundary loops of at most ``_HOLE_EDGES`` edges closed
+    (:func:`_fill_small_holes`, in :func:`_working_copy`).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+        Scan vertices, mm.
+    faces : (m, 3) int
+        Triangles (m > 0).
+    max_vertices : int
+        Vertex budget (> 0).
+    used : (n,) bool, optional
+        The vertices a face uses, when the caller has them (else computed).
+
+    Returns
+    -------
+    WorkingCopy
+        ``cluster`` is -1 for scan vertices used by no face (or an outlier's with
+        no clustered neighbour); a scan vertex's working vertex is of its own or a
+        face-neighbour cell (an outlier's: of a mesh neighbour's).
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if len(f) == 0 or max_vertices < 1:
+        raise ValueError("cluster_decimate needs faces and max_vertices >= 1")
+    all_used, uid, vu = _used_vertices(v, f, used)
+    lo, hi = _bounds(vu)
+    h = _initial_side(v, f, vu, lo, hi, max_vertices)
+    h, dims, frac, group, cell, k, cells, lut, inlier, k_in = _fit_grid(vu, lo, hi, h,
+                                                                        max_vertices)
+    first = _representatives(frac, cell, k)
+    label = np.arange(k, dtype=np.int32)
+    if inlier is not None:                            # outlier cells: not clustered
+        label = np.full(k, -1, np.int32)
+        label[inlier] = np.arange(k_in, dtype=np.int32)
+        first = first[inlier]
+    group = _voronoi_labels(frac, cell, dims, cells, lut, label, np.take(frac, first, axis=1),
+                            out=group if group.dtype == np.int32 else None)
+    del frac, lut, cell
+    rep = first if all_used else uid[first]           # scan vertex per working vertex
+    if all_used:
+        cluster = group
+    else:
+        cluster = np.full(len(v), -1, np.int32)
+        cluster[uid] = group
+    fc = _renamed_faces(f, cluster, outliers=inlier is not None)
+    return _working_copy(v, rep, fc, cluster, h)
+
+
+def _near_scan_vertices(p, rows, wf, wt, s2w, sv, k):
+    """The ``k`` nearest scan vertices of each point ``p[rows]`` (r, 3) among those
+    (of ``sv`` (n, 3)) whose working vertex (``s2w`` (n,)) is a corner of a hit
+    working triangle (``wf[wt[rows]]``): (distance to the nearest (r,) mm, scan
+    vertex ids (r, kk)), kk = min(k, candidates); None when there are none."""
+    n_work = int(max(wf.max(), s2w.max())) + 1
+    mark = np.zeros(n_work + 1, bool)                         # [-1] stays False
+    mark[wf[wt[rows]].ravel()] = True
+    cv = np.flatnonzero(np.take(mark, s2w, mode="wrap"))   # of the hit triangles' cells
+    if len(cv) == 0:
+        return None
+    kk = min(k, len(cv))
+    # (large leaves: one tree over ~0.4M points for a few thousand queries)
+    dn, near = KDTree(np.take(sv, cv, axis=0), leafsize=64).query(p[rows], k=kk)
+    near = cv[near.reshape(len(rows), kk)]                    # scan vertex ids
+    dn = dn.reshape(len(rows), kk)[:, 0]                      # to the nearest: on the scan
+    return dn, near
+
+
+def _candidate_pairs(near, sf, n_scan):
+    """The scan faces of each point's near vertices ``near`` (r, kk) (ids into the
+    ``n_scan`` scan vertices; faces ``sf`` (m, 3) int64), as (query, face) pairs,
+    each once, in order: (q (pairs,) ascending point index, cand (pairs,) face)."""
+    kk = near.shape[1]
+    nv = np.sort(near, axis=None)
+    nv = nv[_runs(nv)]                                        # (np.unique: a slow hash here)
+    is_near = np.zeros(n_scan, bool)
+    is_near[nv] = True
+    # each near vertex's slot among them (nv sorted); a zeroed table is only
+    # faulted in where written (~1k pages), cheaper than binary searches
+    slot = np.zeros(n_scan, np.int32)
+    slot[nv] = np.arange(len(nv), dtype=np.int32)
+    # the (face, corner) entries of the faces that hold a near vertex, in face order
+    sflat = sf.reshape(-1)
+    at = np.concatenate([np.flatnonzero(np.take(is_near, sflat[s:s + 3 * _FACE_CHUNK],
+                                                mode="wrap")) + s
+                         for s in range(0, len(sflat), 3 * _FACE_CHUNK)])   # in sf.ravel()
+    pv = np.take(slot, np.take(sflat, at, mode="wrap"), mode="wrap").astype(np.intp)
+    pf = at // 3                                              # its scan face
+    o = np.argsort(pv.astype(np.uint16) if len(nv) <= 1 << 16 else pv, kind="stable")  # radix
+    offset = np.r_[0, np.cumsum(np.bincount(pv, minlength=len(nv)))]
+    face_of = pf[o]                                           # CSR: near slot -> scan faces
+    ns = np.take(slot, near.ravel(), mode="wrap").astype(np.intp)
+    cnt = offset[ns + 1] - offset[ns]
+    q = np.repeat(np.repeat(np.arange(len(near)), kk), cnt)
+    before = np.cumsum(cnt) - cnt
+    pos = np.arange(int(cnt.sum())) - np.repeat(before, cnt)
+    cand = face_of[np.repeat(offset[ns], cnt) + pos]          # scan face ids
+    # each (point, face) pair once (neighbouring vertices share faces), in order
+    once = np.sort(_unique_first(q * np.int64(len(sf)) + cand)[1])
+    return q[once], cand[once]
+
+
+def _face_lower_bounds(tris, pq):
+    """Lower bounds (pairs,) of the distance (mm) from each point ``pq`` (pairs, 3)
+    to its face ``tris`` (pairs, 3, 3): the larger of |point - centroid| - the
+    face's radius and the distance to the face's plane (none for a face of zero
+    area); on coordinate rows, contiguous."""
+    t = np.ascontiguousarray(tris.reshape(len(tris), 9).T)   # (9, pairs)
+    pt = np.ascontiguousarray(pq.T)
+    cen = [(t[j] + t[3 + j] + t[6 + j]) / 3.0 for j in range(3)]
+    rad = None
+    for i in range(3):
+        r2 = sum((t[3 * i + j] - cen[j]) ** 2 for j in range(3))
+        rad = r2 if rad is None else np.maximum(rad, r2)
+    lb = np.sqrt(sum((pt[j] - cen[j]) ** 2 for j in range(3))) - np.sqrt(rad)
+    ab = [t[3 + j] - t[j] for j in range(3)]
+    ac = [t[6 + j] - t[j] for j in range(3)]
+    nx, ny, nz = (ab[1] * ac[2] - ab[2] * ac[1], ab[2] * ac[0] - ab[0] * ac[2],
+                  ab[0] * ac[1] - ab[1] * ac[0])
+    nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+    h = np.abs((pt[0] - t[0]) * nx + (pt[1] - t[1]) * ny + (pt[2] - t[2]) * nz)
+    np.divide(h, nn, out=h, where=nn > 0)
+    h[nn <= 0] = 0.0                                         # no plane: no bound
+    np.maximum(lb, h, out=lb)
+    return lb
+
+
+def _pairs_to_test(q, lb, tris, pq, dn):
+    """The pairs (indices (pairs',)) that may hold their point's closest point: a
+    face whose lower bound ``lb`` (pairs,) exceeds an upper bound of its point's
+    distance to the scan cannot hold it (nor tie with it). The upper bound: the
+    smaller of the nearest vertex's distance ``dn`` (r,) (it lies on the scan)
+    and the distance to the point's candidate face of the smallest lower bound
+    (computed first, one face per point): the same result, ~half the pairs.
+    ``q`` (pairs,) ascending point index, ``tris`` (pairs, 3, 3), ``pq`` (pairs, 3)."""
+    from trimesh.triangles import closest_point
+    start = _runs(q)                                          # q ascending
+    lbmin = np.minimum.reduceat(lb, start)
+    at_min = np.flatnonzero(lb == np.repeat(lbmin, np.diff(np.r_[start, len(q)])))
+    pick = at_min[_runs(q[at_min])]                          # the first such face per point
+    cp1 = closest_point(np.take(tris, pick, axis=0), np.take(pq, pick, axis=0))
+    d1 = cp1 - np.take(pq, pick, axis=0)
+    thr = dn.copy()
+    np.minimum.at(thr, q[pick], np.sqrt(np.einsum("ij,ij->i", d1, d1)))
+    return np.flatnonzero(lb <= thr[q] * (1 + 1e-9) + 1e-12)
+
+
+def _closest_pairs(q, tris, pq, n_rows):
+    """Each point's closest pair (ties: the first): the closest points ``cp``
+    (pairs, 3) on the faces ``tris`` (pairs, 3, 3) of the points ``pq`` (pairs, 3)
+    and their squared distances ``d2`` (pairs,); returns (qi (r',) the points with
+    a pair, among ``n_rows``, firsts (r',) their pair, cp, d2)."""
+    from trimesh.triangles import closest_point
+    cp = closest_point(tris, pq)
+    d2 = np.einsum("ij,ij->i", cp - pq, cp - pq)
+    best = np.full(n_rows, np.inf)
+    np.minimum.at(best, q, d2)
+    hit = np.flatnonzero(d2 == best[q])
+    firsts = np.full(n_rows, len(q), np.int64)
+    np.minimum.at(firsts, q[hit], hit)                        # ties: the first candidate
+    qi = np.flatnonzero(firsts < len(q))
+    return qi, firsts[qi], cp, d2
 
 @dataclass(frozen=True, eq=False)
 class OntoScan:
@@ -798,8 +969,10 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
 
     Only the scan near the hit working triangles is searched: for each point
     the ``k`` nearest scan vertices among those whose cluster is a corner of a
-    hit triangle (``scan_to_work``), their faces, and the closest point on those
-    triangles. A point farther than
+    hit triangle (``scan_to_work``; :func:`_near_scan_vertices`), their faces
+    (:func:`_candidate_pairs`), and the closest point on those triangles, skipping
+    the faces whose distance bound rules them out (:func:`_face_lower_bounds`,
+    :func:`_pairs_to_test`, :func:`_closest_pairs`). A point farther than
     ``tolerance_mm`` from the scan (a spike the cleanup flattened, a removed
     fragment, a hole bridged by the decimation) keeps its working-copy
     position.
@@ -839,93 +1012,17 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     rows = np.flatnonzero(valid)
     if len(rows) == 0 or len(sf) == 0:
         return OntoScan(out_p, tri, bary, on, dist)
-    n_work = int(max(wf.max(), s2w.max())) + 1
-    mark = np.zeros(n_work + 1, bool)                         # [-1] stays False
-    mark[wf[np.asarray(work_triangle)[rows]].ravel()] = True
-    cv = np.flatnonzero(np.take(mark, s2w, mode="wrap"))   # of the hit triangles' cells
-    if len(cv) == 0:
+    near = _near_scan_vertices(p, rows, wf, np.asarray(work_triangle), s2w, sv, k)
+    if near is None:
         return OntoScan(out_p, tri, bary, on, dist)
-    kk = min(k, len(cv))
-    # (large leaves: one tree over ~0.4M points for a few thousand queries)
-    dn, near = KDTree(np.take(sv, cv, axis=0), leafsize=64).query(p[rows], k=kk)
-    near = cv[near.reshape(len(rows), kk)]                    # scan vertex ids
-    dn = dn.reshape(len(rows), kk)[:, 0]                      # to the nearest: on the scan
-    # the scan faces of those vertices, as (query, face) candidate pairs
-    nv = np.sort(near, axis=None)
-    nv = nv[_runs(nv)]                                        # (np.unique: a slow hash here)
-    is_near = np.zeros(len(sv), bool)
-    is_near[nv] = True
-    # each near vertex's slot among them (nv sorted); a zeroed table is only
-    # faulted in where written (~1k pages), cheaper than binary searches
-    slot = np.zeros(len(sv), np.int32)
-    slot[nv] = np.arange(len(nv), dtype=np.int32)
-    # the (face, corner) entries of the faces that hold a near vertex, in face order
-    sflat = sf.reshape(-1)
-    at = np.concatenate([np.flatnonzero(np.take(is_near, sflat[s:s + 3 * _FACE_CHUNK],
-                                                mode="wrap")) + s
-                         for s in range(0, len(sflat), 3 * _FACE_CHUNK)])   # in sf.ravel()
-    pv = np.take(slot, np.take(sflat, at, mode="wrap"), mode="wrap").astype(np.intp)
-    pf = at // 3                                              # its scan face
-    o = np.argsort(pv.astype(np.uint16) if len(nv) <= 1 << 16 else pv, kind="stable")  # radix
-    offset = np.r_[0, np.cumsum(np.bincount(pv, minlength=len(nv)))]
-    face_of = pf[o]                                           # CSR: near slot -> scan faces
-    ns = np.take(slot, near.ravel(), mode="wrap").astype(np.intp)
-    cnt = offset[ns + 1] - offset[ns]
-    q = np.repeat(np.repeat(np.arange(len(rows)), kk), cnt)
-    before = np.cumsum(cnt) - cnt
-    pos = np.arange(int(cnt.sum())) - np.repeat(before, cnt)
-    cand = face_of[np.repeat(offset[ns], cnt) + pos]          # scan face ids
-    # each (point, face) pair once (neighbouring vertices share faces), in order
-    once = np.sort(_unique_first(q * np.int64(len(sf)) + cand)[1])
-    q, cand = q[once], cand[once]
-    from trimesh.triangles import closest_point, points_to_barycentric
+    dn, near = near
+    q, cand = _candidate_pairs(near, sf, len(sv))
     tris = np.take(sv, np.take(sf, cand, axis=0), axis=0)
     pq = np.take(np.take(p, rows, axis=0), q, axis=0)
-    # a face farther than the nearest vertex (which lies on the scan) cannot hold
-    # the closest point; lower bounds of the distance to a face: |point -
-    # centroid| - the face's radius, and the distance to the face's plane (on
-    # coordinate rows, contiguous)
-    t = np.ascontiguousarray(tris.reshape(len(tris), 9).T)   # (9, pairs)
-    pt = np.ascontiguousarray(pq.T)
-    cen = [(t[j] + t[3 + j] + t[6 + j]) / 3.0 for j in range(3)]
-    rad = None
-    for i in range(3):
-        r2 = sum((t[3 * i + j] - cen[j]) ** 2 for j in range(3))
-        rad = r2 if rad is None else np.maximum(rad, r2)
-    lb = np.sqrt(sum((pt[j] - cen[j]) ** 2 for j in range(3))) - np.sqrt(rad)
-    ab = [t[3 + j] - t[j] for j in range(3)]
-    ac = [t[6 + j] - t[j] for j in range(3)]
-    nx, ny, nz = (ab[1] * ac[2] - ab[2] * ac[1], ab[2] * ac[0] - ab[0] * ac[2],
-                  ab[0] * ac[1] - ab[1] * ac[0])
-    nn = np.sqrt(nx * nx + ny * ny + nz * nz)
-    h = np.abs((pt[0] - t[0]) * nx + (pt[1] - t[1]) * ny + (pt[2] - t[2]) * nz)
-    np.divide(h, nn, out=h, where=nn > 0)
-    h[nn <= 0] = 0.0                                         # no plane: no bound
-    np.maximum(lb, h, out=lb)
-    # a tighter upper bound than the nearest vertex's distance: the distance to
-    # each point's candidate face of the smallest lower bound (computed first, on
-    # one face per point); a face whose lower bound exceeds it cannot hold the
-    # closest point either (nor tie with it): the same result, ~half the pairs
-    start = _runs(q)                                          # q ascending
-    lbmin = np.minimum.reduceat(lb, start)
-    at_min = np.flatnonzero(lb == np.repeat(lbmin, np.diff(np.r_[start, len(q)])))
-    pick = at_min[_runs(q[at_min])]                          # the first such face per point
-    cp1 = closest_point(np.take(tris, pick, axis=0), np.take(pq, pick, axis=0))
-    d1 = cp1 - np.take(pq, pick, axis=0)
-    thr = dn.copy()
-    np.minimum.at(thr, q[pick], np.sqrt(np.einsum("ij,ij->i", d1, d1)))
-    near_enough = np.flatnonzero(lb <= thr[q] * (1 + 1e-9) + 1e-12)
-    q, cand = q[near_enough], cand[near_enough]
-    tris, pq = np.take(tris, near_enough, axis=0), np.take(pq, near_enough, axis=0)
-    cp = closest_point(tris, pq)
-    d2 = np.einsum("ij,ij->i", cp - pq, cp - pq)
-    best = np.full(len(rows), np.inf)
-    np.minimum.at(best, q, d2)
-    hit = np.flatnonzero(d2 == best[q])
-    firsts = np.full(len(rows), len(q), np.int64)
-    np.minimum.at(firsts, q[hit], hit)                        # ties: the first candidate
-    qi = np.flatnonzero(firsts < len(q))
-    firsts = firsts[qi]
+    keep = _pairs_to_test(q, _face_lower_bounds(tris, pq), tris, pq, dn)
+    q, cand = q[keep], cand[keep]
+    tris, pq = np.take(tris, keep, axis=0), np.take(pq, keep, axis=0)
+    qi, firsts, cp, d2 = _closest_pairs(q, tris, pq, len(rows))
     d = np.sqrt(d2[firsts])
     r = rows[qi]
     dist[r] = d
@@ -934,6 +1031,7 @@ def onto_scan(points, valid, work_faces, work_triangle, scan_vertices, scan_face
     on[r] = True
     tri[r] = cand[sel]
     ts = np.take(tris, sel, axis=0)
+    from trimesh.triangles import points_to_barycentric
     bc = np.clip(points_to_barycentric(ts, np.take(cp, sel, axis=0)), 0.0, 1.0)
     bary[r] = bc / bc.sum(axis=1, keepdims=True)
     out_p[r] = np.einsum("ij,ijk->ik", bary[r], ts)          # exactly bary x corners
