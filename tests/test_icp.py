@@ -2,13 +2,7 @@
 import numpy as np
 import pytest
 
-from pipeline.reference import load_reference
 from stages.geometry import icp
-
-
-@pytest.fixture(scope="module")
-def ref():
-    return load_reference()
 
 
 def _similarity(deg, scale, t):
