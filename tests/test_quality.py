@@ -2,14 +2,8 @@
 import numpy as np
 import pytest
 
-from pipeline.reference import load_reference
 from stages.qc.quality import (REASONS, QualityThresholds, double_surface_fraction, flag_reasons,
                             quality_signals, similarity_scale, vertex_normals)
-
-
-@pytest.fixture(scope="module")
-def ref():
-    return load_reference()
 
 
 def _rotation(yaw_deg):
