@@ -3,14 +3,8 @@ in the right region, the shipped regions.npz up to date, ``mfm regions``."""
 import numpy as np
 import pytest
 
-from pipeline.reference import load_reference
 from stages.template.regions import (REGION_NAMES, define_regions, edge_graph, regions_from_arrays,
                             regions_from_reference)
-
-
-@pytest.fixture(scope="module")
-def ref():
-    return load_reference()
 
 
 @pytest.fixture(scope="module")
