@@ -6,15 +6,9 @@ import numpy as np
 import pytest
 
 from pipeline.io import write_ply
-from pipeline.reference import load_reference
 from stages.registration.register import STAGES, Registration, RegistrationParams, register
 
 SEED = 41  # no other test or benchmark uses it
-
-
-@pytest.fixture(scope="module")
-def ref():
-    return load_reference()
 
 
 @pytest.fixture(scope="module")
