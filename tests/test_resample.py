@@ -2,15 +2,9 @@
 import numpy as np
 import pytest
 
-from pipeline.reference import load_reference
 from stages.errors import ScanError
 from stages.geometry.mesh import boundary_vertices
 from stages.registration.resample import ResampleParams, cast_normals, resample
-
-
-@pytest.fixture(scope="module")
-def ref():
-    return load_reference()
 
 
 def _subdivided(ref):
