@@ -2,14 +2,8 @@
 import numpy as np
 import pytest
 
-from pipeline.reference import load_reference
 from stages.errors import ScanError
 from stages.registration.warp import TPS, WarpParams, apply_tps, fit_tps, warp
-
-
-@pytest.fixture(scope="module")
-def ref():
-    return load_reference()
 
 
 def _smooth_field(points, rng, amp=4.0):
