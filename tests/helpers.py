@@ -40,3 +40,39 @@ def build_working_copy_store(folder, scan, tolerance_mm=None):
                 no_report=True)
     assert res.ok == ["s1"], res.failed
     return f"{folder}/s.zarr", path
+
+
+def fake_adapters(calls):
+    """Stand-in stage adapters: cheap arrays of the right kinds, from the file's bytes."""
+    from pipeline import fingerprint as fp
+    from pipeline.reference import load_reference
+
+    ref = load_reference()
+
+    def cleanup(ctx, sid, path, inputs):
+        calls.append(("cleanup", sid))
+        with open(path, "rb") as fh:
+            seed = int.from_bytes(fp.hash_bytes(fh.read()).encode()[:8], "little")
+        rng = np.random.default_rng(seed)
+        v = ref.vertices + rng.normal(0, 0.3, ref.vertices.shape)
+        return ({"vertices": v, "faces": ref.faces},
+                {"removed": {"spikes": 1}, "n_vertices_read": len(v) + 1})
+
+    def landmarks(ctx, sid, path, inputs):
+        calls.append(("landmarks", sid))
+        v = inputs["cleanup"]["vertices"]
+        return ({"landmarks": v[ref.landmarks], "residual": np.full(68, 0.5),
+                 "confidence": np.ones(68), "rigid": np.eye(4), "affine": np.eye(4)}, {})
+
+    def warp(ctx, sid, path, inputs):
+        calls.append(("warp", sid))
+        return {"vertices": inputs["cleanup"]["vertices"], "inverse_centers": np.zeros((1, 3)),
+                "inverse_weights": np.zeros((1, 3)), "inverse_affine": np.eye(4)}, {}
+
+    def resample(ctx, sid, path, inputs):
+        calls.append(("resample", sid))
+        v = inputs["cleanup"]["vertices"]
+        return ({"registered": v, "valid": np.ones(len(v), bool),
+                 "distance": np.full(len(v), 0.1)}, {})
+
+    return {"cleanup": cleanup, "landmarks": landmarks, "warp": warp, "resample": resample}

@@ -15,6 +15,7 @@ import time
 import numpy as np
 import pytest
 
+from helpers import fake_adapters
 from pipeline import build as B
 from pipeline import stagetable as ST
 from pipeline import store as st
@@ -116,44 +117,12 @@ def test_index_follows_the_scan_groups(tmp_path, monkeypatch):
 
 # ----------------------------------------------------------------------------- builds
 
-def _adapters(calls):
-    """Stand-in stage adapters: cheap arrays of the right kinds, from the file's bytes."""
-    ref = load_reference()
-
-    def cleanup(ctx, sid, path, inputs):
-        calls.append(("cleanup", sid))
-        with open(path, "rb") as fh:
-            seed = int.from_bytes(B.fp.hash_bytes(fh.read()).encode()[:8], "little")
-        rng = np.random.default_rng(seed)
-        v = ref.vertices + rng.normal(0, 0.3, ref.vertices.shape)
-        return ({"vertices": v, "faces": ref.faces},
-                {"removed": {"spikes": 1}, "n_vertices_read": len(v) + 1})
-
-    def landmarks(ctx, sid, path, inputs):
-        calls.append(("landmarks", sid))
-        v = inputs["cleanup"]["vertices"]
-        return ({"landmarks": v[ref.landmarks], "residual": np.full(68, 0.5),
-                 "confidence": np.ones(68), "rigid": np.eye(4), "affine": np.eye(4)}, {})
-
-    def warp(ctx, sid, path, inputs):
-        calls.append(("warp", sid))
-        return {"vertices": inputs["cleanup"]["vertices"], "inverse_centers": np.zeros((1, 3)),
-                "inverse_weights": np.zeros((1, 3)), "inverse_affine": np.eye(4)}, {}
-
-    def resample(ctx, sid, path, inputs):
-        calls.append(("resample", sid))
-        v = inputs["cleanup"]["vertices"]
-        return ({"registered": v, "valid": np.ones(len(v), bool),
-                 "distance": np.full(len(v), 0.1)}, {})
-
-    return {"cleanup": cleanup, "landmarks": landmarks, "warp": warp, "resample": resample}
-
-
 @pytest.fixture
 def fake_build(tmp_path, monkeypatch):
     calls = []
-    fakes = _adapters(calls)
-    stages = tuple(dataclasses.replace(s, run=fakes[s.name]) for s in ST.STAGES)
+    fakes = fake_adapters(calls)
+    stages = tuple(dataclasses.replace(s, run=fakes[s.name]) for s in ST.STAGES
+                   if s.name in fakes)
     monkeypatch.setattr(ST, "STAGES", stages)
     drawn = []
     for name in ("fig_histograms", "fig_missing", "fig_landmarks", "fig_failures", "fig_model",
@@ -309,7 +278,8 @@ def test_status_text_is_the_pandas_layout():
             dict(scan_id="c", status="pending", last_stage=None, reason=None,
                  seconds_cleanup=0.004, seconds_landmarks=nan, seconds_warp=nan,
                  seconds_resample=nan, seconds_total=0.004)]
-    rows = [{c: r.get(c) for c in COLUMNS} for r in rows]
+    rows = [{c: r.get(c, nan if c.startswith("seconds_") else None) for c in COLUMNS}
+            for r in rows]
     df = pd.DataFrame(rows, columns=COLUMNS)
     show = df[["scan_id", "status", "last_stage", "reason"]
               + [c for c in df.columns if c.startswith("seconds_")]].copy()
