@@ -23,7 +23,11 @@ BEGIN, END = "<!-- benchmarks:summary -->", "<!-- /benchmarks:summary -->"
 STAGES = ("cleanup", "landmarks", "warp", "resample")
 
 
+LOADED = set()        # the results files the page renders (filled while rendering)
+
+
 def load(name):
+    LOADED.add(name)
     with open(os.path.join(RESULTS, name)) as fh:
         return json.load(fh)
 
@@ -561,6 +565,9 @@ def main(argv=None):
             if not a.check:
                 with open(path, "w") as fh:
                     fh.write(text)
+    others = sorted(set(f for f in os.listdir(RESULTS) if f.endswith(".json")) - LOADED)
+    if others:
+        print("not rendered (no section in tools/benchmarks_doc.py yet): " + ", ".join(others))
     if a.check:
         if stale:
             print("out of date (run python tools/benchmarks_doc.py): " + ", ".join(stale))
