@@ -267,3 +267,59 @@ def surface_error(output_vertices, output_faces, true_vertices, true_faces, mask
                    vertex_mean_mm=float(e.mean()) if len(e) else None,
                    vertex_median_mm=float(np.median(e)) if len(e) else None)
     return res
+
+
+def surface_points(vertices, faces, triangles, barycentric):
+    """Points on a mesh surface from triangle ids and barycentric coordinates.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    faces : (F, 3) int
+    triangles : (n, ) int
+        Triangle of each point.
+    barycentric : (n, 3) float
+        Its barycentric coordinates (rows sum to 1).
+
+    Returns
+    -------
+    points : (n, 3) float
+        ``Σ_k barycentric[:, k] · vertices[faces[triangles, k]]``.
+    """
+    corners = np.asarray(vertices, np.float64)[np.asarray(faces)[np.asarray(triangles)]]
+    return np.einsum("nk,nkd->nd", np.asarray(barycentric, np.float64), corners)
+
+
+def closest_surface_points(vertices, faces, points):
+    """Closest points of a triangle mesh, as triangle + barycentric coordinates.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    faces : (F, 3) int
+    points : (n, 3) float
+        Query points (finite).
+
+    Returns
+    -------
+    triangles : (n, ) int
+        Index into ``faces`` of the closest triangle.
+    barycentric : (n, 3) float
+        Coordinates of the closest point in it (>= 0, rows sum to 1).
+    distance : (n, ) float
+        Distance from each query point to the surface.
+    """
+    import trimesh   # lazy: heavy, and only the template's preparation and calibration use it
+
+    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces), process=False)
+    closest, distance, tri = trimesh.proximity.closest_point(mesh, np.asarray(points, np.float64))
+    corners = mesh.triangles[tri]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bary = trimesh.triangles.points_to_barycentric(corners, closest)
+    bary = np.clip(bary, 0.0, None)
+    bary /= bary.sum(axis=1, keepdims=True)
+    bad = ~np.isfinite(bary).all(axis=1)     # a degenerate (collapsed) triangle:
+    if bad.any():                            # its corner nearest to the point
+        near = np.linalg.norm(corners[bad] - closest[bad, None], axis=2).argmin(axis=1)
+        bary[bad] = np.eye(3)[near]
+    return tri.astype(np.int64), bary, distance

@@ -8,46 +8,12 @@ place on the reference); a robust average over the scans (geometric median, then
 the closest point of the reference surface) is the calibrated landmark.
 """
 import numpy as np
-import trimesh
 
-from stages.template.reference import surface_points
+from stages.geometry.surface import closest_surface_points, surface_points  # noqa: F401
 
 #: landmark groups of the Multi-PIE 68 numbering (for reports)
 GROUPS = {"jaw": range(0, 17), "brows": range(17, 27), "nose": range(27, 36),
           "eyes": range(36, 48), "mouth": range(48, 68)}
-
-
-def closest_surface_points(vertices, faces, points):
-    """Closest points of a triangle mesh, as triangle + barycentric coordinates.
-
-    Parameters
-    ----------
-    vertices : (V, 3) float
-    faces : (F, 3) int
-    points : (n, 3) float
-        Query points (finite).
-
-    Returns
-    -------
-    triangles : (n, ) int
-        Index into ``faces`` of the closest triangle.
-    barycentric : (n, 3) float
-        Coordinates of the closest point in it (>= 0, rows sum to 1).
-    distance : (n, ) float
-        Distance from each query point to the surface.
-    """
-    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces), process=False)
-    closest, distance, tri = trimesh.proximity.closest_point(mesh, np.asarray(points, np.float64))
-    corners = mesh.triangles[tri]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        bary = trimesh.triangles.points_to_barycentric(corners, closest)
-    bary = np.clip(bary, 0.0, None)
-    bary /= bary.sum(axis=1, keepdims=True)
-    bad = ~np.isfinite(bary).all(axis=1)     # a degenerate (collapsed) triangle:
-    if bad.any():                            # its corner nearest to the point
-        near = np.linalg.norm(corners[bad] - closest[bad, None], axis=2).argmin(axis=1)
-        bary[bad] = np.eye(3)[near]
-    return tri.astype(np.int64), bary, distance
 
 
 def carry_to_reference(registered, valid, faces, points, max_distance=5.0):

@@ -4,6 +4,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stages.geometry.mesh import vertex_normals
+from stages.geometry.surface import closest_surface_points, surface_points  # noqa: F401
+from stages.template.regions import define_regions, edge_graph
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,27 +83,6 @@ class Reference:
         return len(self.vertices)
 
 
-def surface_points(vertices, faces, triangles, barycentric):
-    """Points on a mesh surface from triangle ids and barycentric coordinates.
-
-    Parameters
-    ----------
-    vertices : (V, 3) float
-    faces : (F, 3) int
-    triangles : (n, ) int
-        Triangle of each point.
-    barycentric : (n, 3) float
-        Its barycentric coordinates (rows sum to 1).
-
-    Returns
-    -------
-    points : (n, 3) float
-        ``Σ_k barycentric[:, k] · vertices[faces[triangles, k]]``.
-    """
-    corners = np.asarray(vertices, np.float64)[np.asarray(faces)[np.asarray(triangles)]]
-    return np.einsum("nk,nkd->nd", np.asarray(barycentric, np.float64), corners)
-
-
 def with_surface_landmarks(reference, triangles, barycentric):
     """A copy of ``reference`` whose landmarks are the given surface points.
 
@@ -154,8 +135,6 @@ def geodesic_from_points(vertices, faces, sources, limit=np.inf):
     """
     from scipy.sparse.csgraph import dijkstra
 
-    from stages.template.regions import edge_graph
-
     G = edge_graph(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
     return dijkstra(G, directed=False, indices=np.asarray(sources, np.int64), limit=limit)
 
@@ -207,9 +186,6 @@ def prepare_reference(vertices, faces, landmark_points, landmark_names, *, max_o
         unused vertices, wrong landmark count, a landmark off the surface, a patch
         with too few vertices).
     """
-    from stages.template.calibrate import closest_surface_points
-    from stages.template.regions import define_regions
-
     X = np.asarray(vertices, np.float64)
     F = np.asarray(faces, np.int64)
     P = np.asarray(landmark_points, np.float64)
