@@ -6,7 +6,7 @@ registration benchmark; the pipeline runs the four stages one by one itself
 with the same parameter objects (:class:`RegistrationParams`).
 """
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -16,11 +16,6 @@ from stages.registration.landmarks import LandmarkParams, find_landmarks
 from stages.registration.resample import ResampleParams, resample
 from stages.registration.warp import WarpParams, warp
 from stages.registration.workcopy import onto_scan
-
-STAGES = ("cleanup", "landmarks", "warp", "resample")
-PARAM_CLASSES = {"cleanup": CleanupParams, "landmarks": LandmarkParams, "warp": WarpParams,
-                 "resample": ResampleParams}
-
 
 @dataclass(frozen=True)
 class RegistrationParams:
@@ -54,6 +49,12 @@ class RegistrationParams:
     def to_dict(self):
         """Mapping stage -> {parameter: value} (plain YAML/JSON types)."""
         return {s: getattr(self, s).to_dict() for s in STAGES}
+
+
+#: the four stages, in run order: the fields of :class:`RegistrationParams`
+STAGES = tuple(f.name for f in fields(RegistrationParams))
+#: stage -> its parameter class
+PARAM_CLASSES = {f.name: f.default_factory for f in fields(RegistrationParams)}
 
 
 @dataclass(frozen=True, eq=False)
