@@ -26,6 +26,7 @@ from . import scheduler as sch
 from . import stagetable as ST
 from . import store as st
 from .catalog import find_scans
+from .metadata import read_metadata
 from .modelbuild import build_model
 from .reference import reference_hash, task_reference
 from .report import apply_quality_flags, quality_task, report_path, write_report
@@ -450,6 +451,7 @@ class BuildResult:
     hook_errors: list = field(default_factory=list)
     quality: Counter = field(default_factory=Counter)   # QC task status -> count
     partial: dict = field(default_factory=dict)   # scan_id -> {optional stage: reason}
+    metadata: object = None    # pipeline.metadata.Metadata of the scans
 
     def summary(self):
         """``48 ok, 2 failed, 0 flagged in 31.2 s`` (and ``; colour failed on 3`` when
@@ -559,6 +561,8 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
                           removed=removed, rejected=rejected, seconds=0.0, tasks=results,
                           quality=qc_tasks, partial=partial)
         st.update_index(root, index)      # what the tasks wrote (their dirty markers)
+        res.metadata = _store_metadata(root, catalog, sorted(ids), index, echo)
+        st.update_index(root, index)
         if model:
             # QC signals and flags first (the model leaves flagged scans out), then the model;
             # a scan that failed after cleanup gets the signals of its cleaned scan. The
@@ -567,8 +571,10 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
             _step(res, echo, "pipeline.report.apply_quality_flags", apply_quality_flags,
                   root, catalog, sorted(ids), False, None, index, ref)
             st.update_index(root, index)
+            # the identity model from the neutral scans (all, without declared expressions)
             res.model = _step(res, echo, "pipeline.modelbuild.build_model", build_model,
-                              root, catalog, sorted(ok), runner.client, ref, None, index)
+                              root, catalog, res.metadata.identity_scans(sorted(ok)),
+                              runner.client, ref, None, index)
             st.update_index(root, index)
         if not no_report:
             # catalog quality.report, else beside the store (as mfm report); the
@@ -579,6 +585,20 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
     res.flagged = sorted(s for s in ok if index.attrs(s).get("flags"))
     res.seconds = time.perf_counter() - t0
     return res
+
+
+def _store_metadata(root, catalog, ids, index, echo):
+    """The scans' metadata (catalog ``database.metadata``) into their attrs
+    (``metadata``: {column: value}; written only where it changed), its problems
+    echoed one line each (the build goes on); returns the :class:`Metadata`."""
+    md = read_metadata(catalog["database"].get("metadata"), ids)
+    for line in md.problems:
+        echo(f"mfm build: {line}")
+    for sid in ids:
+        row = md.rows.get(sid)
+        if index.attrs(sid).get("metadata") != row:
+            st.update_scan_attrs(root, sid, metadata=row)
+    return md
 
 
 def _write_report(root, catalog, out, index=None, found=None, client=None,

@@ -16,6 +16,7 @@ from stages.qc.quality import QualityThresholds
 
 from . import stagetable
 from .io import MESH_SUFFIXES, UNITS_TO_MM
+from .metadata import check_spec as check_metadata
 from .modelbuild import model_params
 from .reference import read_reference
 from .store import SCAN_ID_RE, is_url
@@ -130,7 +131,8 @@ def validate(data, folder=".", path=None, overrides=None):
         db["_scans_overridden"] = True
     else:
         ov.pop("scans", None)
-    bad = set(db) - {"scans", "truth", "units", "synthesize_if_missing", "_scans_overridden"}
+    bad = set(db) - {"scans", "truth", "units", "synthesize_if_missing", "metadata",
+                     "_scans_overridden"}
     if bad:
         raise _err(where, f"unknown database key(s) {', '.join(sorted(bad))}")
     if not isinstance(db.get("scans"), str) or not db["scans"]:
@@ -139,6 +141,7 @@ def validate(data, folder=".", path=None, overrides=None):
         db["scans"] = _resolve(folder, db["scans"])
     db.pop("_scans_overridden", None)
     db["truth"] = _resolve(folder, db.get("truth")) if db.get("truth") else None
+    db["metadata"] = check_metadata(db.get("metadata"), folder, where)
     db["units"] = db.get("units", "mm")
     if db["units"] not in UNITS_TO_MM:
         raise _err(where, f"database.units must be one of {', '.join(UNITS_TO_MM)}, "

@@ -60,12 +60,14 @@ def command(catalog, store, as_json):
 
 
 def format_rows(rows):
-    """The text table of ``mfm status``: scan_id, status, last_stage, reason and the
-    seconds per stage (``s_<stage>``, two decimals), right-justified columns one space
-    apart, ``-`` for a blank: the text pandas' ``to_string(index=False)`` gave, without
-    importing pandas (10,000 rows in a few hundredths of a second)."""
-    keys = ["scan_id", "status", "last_stage", "reason"] + [k for k in rows[0]
-                                                            if k.startswith("seconds_")]
+    """The text table of ``mfm status``: scan_id, status, last_stage, reason (subject
+    and expression when any scan has them) and the seconds per stage (``s_<stage>``, two
+    decimals), right-justified columns one space apart, ``-`` for a blank: the text
+    pandas' ``to_string(index=False)`` gave, without importing pandas (10,000 rows in a
+    few hundredths of a second)."""
+    meta = [k for k in ("subject", "expression") if any(r.get(k) for r in rows)]
+    keys = ["scan_id", "status", "last_stage", "reason"] + meta + [
+        k for k in rows[0] if k.startswith("seconds_")]
     cols = []
     for k in keys:
         head, number = k.replace("seconds_", "s_"), k.startswith("seconds_")

@@ -22,7 +22,7 @@ def columns():
     """The status table's columns for the stage table as it is now."""
     optional = [s.name for s in stagetable.STAGES if not s.required]
     return (["scan_id", "status", "last_stage", "reason", "failed_stage", "message", "flags",
-             "path"] + [f"{s}_reason" for s in optional] +
+             "path", "subject", "expression", "metadata"] + [f"{s}_reason" for s in optional] +
             [f"seconds_{s}" for s in stagetable.names()] + ["seconds_total"])
 
 
@@ -37,12 +37,20 @@ def scan_row(root, scan_id, index=None):
     return _row(scan_id, index.entries.get(scan_id) or {"attrs": {}, "stages": {}})
 
 
+def _metadata(sattrs):
+    """subject, expression and the further metadata columns (``k=v; ...``) of a scan."""
+    md = sattrs.get("metadata") if isinstance(sattrs.get("metadata"), dict) else {}
+    more = "; ".join(f"{k}={v}" for k, v in md.items() if k not in ("subject", "expression"))
+    return dict(subject=md.get("subject") or None, expression=md.get("expression") or None,
+                metadata=more or None)
+
+
 def _row(scan_id, entry):
     sattrs, stages = entry["attrs"], entry["stages"]
     failure = sattrs.get("failure")
     flags = [str(f) for f in (sattrs.get("flags") or [])]
     row = dict(scan_id=scan_id, last_stage=None, reason=None, failed_stage=None, message=None,
-               flags="; ".join(flags), path=sattrs.get("source"))
+               flags="; ".join(flags), path=sattrs.get("source"), **_metadata(sattrs))
     chain = True            # last_stage: the end of the unbroken run of committed stages
     secs, done = [], True
     optional = sattrs.get("stage_failures") or {}

@@ -337,6 +337,12 @@ def report_html(df, catalog, th, fingerprint, figures=(), model_html="", thumbna
     more = (f"<p>… and {n_bad - len(thumbs)} more (see the table, status filter).</p>"
             if n_bad > len(thumbs) else "")
     counts = {s: int((df.status == s).sum()) for s in STATUSES}
+    per_expr = df.expression.dropna().value_counts().sort_index()
+    subjects = df.subject.dropna().nunique()
+    expr_html = ("" if per_expr.empty else
+                 f"<p id=\"expressions\">{subjects} subject(s); scans per expression: " +
+                 ", ".join(f"<b>{html.escape(str(k))}</b> {int(v)}" for k, v in per_expr.items()) +
+                 " (the identity model is built from the neutral scans).</p>")
     stages = [c[len("seconds_"):] for c in df.columns
               if c.startswith("seconds_") and c != "seconds_total"]
     times = {s: float(np.nansum(df[f"seconds_{s}"])) for s in stages}
@@ -354,6 +360,7 @@ def report_html(df, catalog, th, fingerprint, figures=(), model_html="", thumbna
 <p id="counts"><b>{len(df)}</b> scans: <b>{counts['ok']}</b> ok, <b>{counts['flagged']}</b> flagged,
 <b>{counts['failed']}</b> failed, <b>{counts['pending']}</b> pending.
 Total stage time {sum(times.values()):.1f} s. Code: {html.escape(code)}.</p>
+{expr_html}
 <table><thead><tr><th>stage</th><th>total s</th><th>median s per scan</th></tr></thead>
 <tbody>{stage_rows}</tbody></table>
 <h3>Flag rules</h3><ul>{reasons_doc}</ul>

@@ -73,6 +73,8 @@ def scan_rows(root, catalog=None, index=None, scans=None):
                    scale=_num(q.get("scale")),
                    outlier_chi2=_num(a.get("outlier_chi2")),
                    outlier_p=_num(a.get("outlier_p")))
+        for c in ("subject", "expression", "metadata"):
+            row[c] = b.get(c) if isinstance(b.get(c), str) else None
         for s in optional:
             row[f"{s}_reason"] = b.get(f"{s}_reason") if isinstance(b.get(f"{s}_reason"),
                                                                     str) else None
