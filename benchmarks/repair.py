@@ -89,6 +89,38 @@ def run_fit(scan, store, work):
 COMMANDS = {"repair": run_repair, "fit": run_fit}
 
 
+def true_pose_output(kind, scan, store, truth_ref, fixed=True):
+    """The command's surface fit at the *true* pose (an oracle, not a method): the scan
+    read and cleaned as the command does (``mfm repair``: the partial-scan cleanup),
+    :func:`stages.applications.fit_scan` at the similarity that takes the model mean onto
+    the true positions of all reference vertices (model -> scan; the model frame is the
+    one the training faces were Procrustes-aligned to), held there (``fixed``: only the
+    parameters are fitted, ``SurfaceFitParams.fix_pose``) or only started there, no pose
+    search, and for ``repair`` the measured part kept as the command keeps it. The pose
+    penalty of a profile is its ratio with the command's own pose / the held one's.
+    Returns (V, 3) mm in the scan frame."""
+    from pipeline.appcli import joint_prior, partial_registration_params
+    from pipeline.io import read_mesh
+    from pipeline.modelbuild import load_model
+    from stages.applications import SurfaceFitParams, fit_scan, keep_measured, model_basis
+    from stages.geometry.procrustes import similarity_procrustes
+    from stages.registration.cleanup import cleanup
+    from stages.registration.register import RegistrationParams
+
+    model = load_model(store)
+    mb = model_basis(model)
+    params = partial_registration_params() if kind == "repair" else RegistrationParams()
+    v, f = read_mesh(scan)
+    cl = cleanup(v, f, params.cleanup)
+    pose = similarity_procrustes(mb.mean, truth_ref)
+    res = fit_scan(model, cl.vertices, cl.faces, (pose, None), basis=mb,
+                   prior_cov=joint_prior(store, model), search="never",
+                   params=SurfaceFitParams(fix_pose=fixed))
+    if kind == "fit":
+        return res.face
+    return keep_measured(res.face, res.measured, res.surface.foot, 8.0, max_points=1000)
+
+
 # ---------------------------------------------------------------- data and model (cached)
 
 def model_key(n_train):
@@ -179,7 +211,7 @@ def oracle_fills(store, truth_ref, measured):
 
 def one_scan(job):
     """Run the command on one scan and measure its output and the naive fills."""
-    kind, scan, truth_path, store, work, samples, index, a_reverse_fills, oracle = job
+    kind, scan, truth_path, store, work, samples, index, a_reverse_fills, oracle, true_pose = job
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     from data_synth import load_truth
@@ -206,6 +238,14 @@ def one_scan(job):
             for name, face in oracle_fills(store, t["reference_vertices"], measured).items():
                 row[f"floor_{name}"] = surface_error(face, ref.faces, sv, sf, reverse=False,
                                                      **figure)
+    for key, fixed in (("true", True), ("true_start", False))[:true_pose]:
+        t0 = time.process_time()
+        try:
+            face = true_pose_output(kind, scan, store, t["reference_vertices"], fixed)
+            row[f"{key}_cpu_s"] = time.process_time() - t0
+            row[key] = surface_error(face, ref.faces, sv, sf, reverse=False, **figure)
+        except MfmError as exc:
+            row[f"{key}_error"] = f"{type(exc).__name__}: {exc}"
     t0 = time.process_time()
     try:
         out = COMMANDS[kind](scan, store, work)
@@ -216,6 +256,12 @@ def one_scan(job):
         row["error"] = f"crash {type(exc).__name__}: {exc}"
         return row
     row["cpu_s"] = time.process_time() - t0
+    doc = os.path.join(work, Path(scan).stem + (".json" if kind == "repair" else "_fit/params.json"))
+    if os.path.exists(doc):
+        with open(doc) as fh:
+            d = json.load(fh)
+        row["chosen"] = d["chosen"]["name"]
+        row["hypotheses"] = d["hypotheses_tried"]
     if out.shape != ref.vertices.shape:
         row["error"] = f"output has {len(out)} vertices, the reference {len(ref.vertices)}"
         return row
@@ -258,6 +304,24 @@ def summarise(kind, profile, rows):
         qp = [r["out"]["rms_mm"] / r[base]["rms_mm"] for r in placed
               if base in r and r[base]["rms_mm"]]
         s[f"ratio_{base}_placed"] = float(np.median(qp)) if qp else None
+    # the same fit started from the true pose (--true-pose): its ratio, placed-right count
+    # and the pose penalty (ratio with the command's pose / ratio with the true pose)
+    tru = [r for r in rows if "true" in r]
+    if tru:
+        s["true_completed"] = len(tru)
+        s["true_placed"] = sum(r["true"]["vertex_median_mm"] <= PLACED_MM for r in tru)
+        q = [r["true"]["rms_mm"] / r["mean"]["rms_mm"] for r in tru if r["mean"]["rms_mm"]]
+        s["ratio_true"] = float(np.median(q)) if q else None
+        s["pose_penalty"] = (s["ratio_mean"] / s["ratio_true"]
+                             if s["ratio_mean"] and s["ratio_true"] else None)
+        pp = [r["out"]["rms_mm"] / r["true"]["rms_mm"] for r in done if "true" in r]
+        s["pose_penalty_scan_median"] = float(np.median(pp)) if pp else None
+        s["pose_penalty_scan_max"] = float(np.max(pp)) if pp else None
+        s["true_failures"] = [f"{r['scan']}: {r['true_error']}" for r in rows
+                              if "true_error" in r]
+    q = [r["true_start"]["rms_mm"] / r["mean"]["rms_mm"] for r in rows
+         if "true_start" in r and r["mean"]["rms_mm"]]
+    s["ratio_true_start"] = float(np.median(q)) if q else None
     cpu = [r["cpu_s"] for r in done]
     s["cpu_s_per_scan"] = float(np.median(cpu)) if cpu else None
     return s
@@ -271,7 +335,7 @@ def print_table(summaries):
     print(f"{'command':<8}{'profile':<10}{'n':>3}{'fail':>5}{'placed':>7}{'meas':>6}"
           f"{'RMS':>7}{'miss':>7}{'p95':>7}{'rev':>7}{'vtx':>7} |{'mean':>7}{'miss':>7}"
           f"{'rev':>7} |{'TPS':>7}{'miss':>7} |{'ratio':>7}{'r_miss':>7}{'r_TPS':>7}{'s/scan':>7}"
-          f"{'floor':>7}{'f_full':>7}")
+          f"{'floor':>7}{'f_full':>7} |{'r_true':>7}{'t_plc':>6}{'pen':>6}{'pen_mx':>7}{'r_tst':>7}")
     for s in summaries:
         o, m, t = s["out"], s["mean"], s["tps"]
         print(f"{s['command']:<8}{s['profile']:<10}{s['n']:>3}{len(s['failures']):>5}"
@@ -281,7 +345,11 @@ def print_table(summaries):
               f"{_f(m['missing_rms_mm'])}{_f(m['reverse_rms_mm'])} |{_f(t['rms_mm'])}"
               f"{_f(t['missing_rms_mm'])} |{_f(s['ratio_mean'])}{_f(s['ratio_mean_missing'])}"
               f"{_f(s['ratio_tps'])}{_f(s['cpu_s_per_scan'], p=1)}"
-              f"{_f(s.get('ratio_floor_measured'))}{_f(s.get('ratio_floor_full'))}")
+              f"{_f(s.get('ratio_floor_measured'))}{_f(s.get('ratio_floor_full'))} |"
+              f"{_f(s.get('ratio_true'))}"
+              f"{(str(s['true_placed']) + '/' + str(s['n'])) if 'true_placed' in s else '-':>6}"
+              f"{_f(s.get('pose_penalty'), 6)}{_f(s.get('pose_penalty_scan_max'))}"
+              f"{_f(s.get('ratio_true_start'))}")
     print("RMS/miss/p95: output vertex -> true surface, whole face / part not measured "
           "correctly / p95 (mm, median over scans); rev: true face -> output surface; vtx: "
           "vertex-wise median; mean: model mean aligned on the true measured part; TPS: "
@@ -289,9 +357,11 @@ def print_table(summaries):
           f"unmeasured part; placed: vertex-wise median <= {PLACED_MM:g} mm; s/scan: CPU s "
           "of the command; floor / f_full (--oracle): ratio of the model fitted to the true "
           "positions of the measured / of all reference vertices (what no fit of this model "
-          "can beat)")
+          "can beat); r_true / t_plc: ratio and placed-right count of the same fit held at "
+          "the true pose (parameters only, no search); pen = ratio / r_true (the pose penalty), pen_mx "
+          "its worst scan; r_tst: started from the true pose, pose refined (--true-pose 2)")
     for s in summaries:
-        for f in s["failures"] + s["misplaced"]:
+        for f in s["failures"] + s["misplaced"] + s.get("true_failures", []):
             print(f"  {s['command']} {s['profile']}: {f}")
 
 
@@ -314,6 +384,9 @@ def main(argv=None):
     ap.add_argument("--oracle", action="store_true",
                     help="also the model's floors from the truth (fit to the true positions "
                          "of the measured / all reference vertices)")
+    ap.add_argument("--true-pose", type=int, default=1, choices=(0, 1, 2),
+                    help="the same fit at the true pose: 0 not, 1 held there (the pose "
+                         "penalty), 2 also only started there (r_tst)")
     ap.add_argument("--store", default=None,
                     help="use this built store as the model instead of building one")
     ap.add_argument("--model-only", action="store_true", help="build the model and stop")
@@ -339,7 +412,8 @@ def main(argv=None):
         man = pd.read_csv(os.path.join(folder, "manifest.csv"))
         for i, r in man.iterrows():
             jobs.append((kind, os.path.join(folder, r.file), os.path.join(folder, r.truth),
-                         store, work, a.samples, int(i), a.reverse_fills, a.oracle))
+                         store, work, a.samples, int(i), a.reverse_fills, a.oracle,
+                         a.true_pose))
             keys.append((kind, profile))
     t0 = time.perf_counter()
     if a.workers > 1:

@@ -586,3 +586,38 @@ def test_a_start_is_plausible_only_at_a_face_size_that_fits_its_scan_closely(mod
     assert fit.inlier_share > 0.95
     assert not A.plausible(replace(fit, inlier_share=0.7))
     assert A.plausible(replace(fit, inlier_share=0.85))
+
+
+def test_surface_fit_with_the_pose_held_fits_the_parameters_only(model):
+    ms, truth, pose, z = _posed_model_face(model, 4)
+    from dataclasses import replace
+
+    fit = A.surface_fit(ms, A.ScanSurface(truth, model.faces), pose, None,
+                        replace(A.SurfaceFitParams(), fix_pose=True))
+    assert fit.pose[0] == pose[0] and np.array_equal(fit.pose[1], pose[1])
+    assert np.array_equal(fit.pose[2], pose[2])
+    assert np.max(np.abs(fit.z - z)) < 0.05 and rms(fit.face, truth) < 0.02        # mm
+
+
+def test_a_larger_pose_model_keeps_a_small_model_on_its_piece(model):
+    """A 2-component model slides on a piece of a 5-component face; with the 5-component
+    model as its pose model its own parameters are fitted at (near) the true pose."""
+    small = pca.truncate(model, 2)
+    ms, truth, pose, z = _posed_model_face(model, 6)
+    local = ms.face(z)
+    c = local[np.argmin(np.abs(local[:, 0] - 40) + np.abs(local[:, 1] + 10))]
+    v, f = _piece(truth, model.faces, np.linalg.norm(local - c, axis=1) < 45.0)
+    mean = A.model_basis(model).mean
+
+    def pose_error(p):          # RMS distance of the mean face posed by p and by the truth
+        return rms(apply_similarity(mean, *p), apply_similarity(mean, *pose))
+
+    alone = A.fit_scan(small, v, f, (pose, None), search="never")
+    posed = A.fit_scan(small, v, f, (pose, None), search="never", pose_model=(model, None))
+    assert posed.params.shape == (2, model.n_regions) and posed.chosen.endswith("pose model)")
+    assert pose_error(alone.pose) > 1.0                          # mm: slid (2.8)
+    assert pose_error(posed.pose) < 0.2, pose_error(posed.pose)    # (0.02)
+    mb = A.model_basis(model)
+    other = A.ModelBasis(mb.mean[:3000], mb.basis[:9000], mb.prior_sd, mb.shape)
+    with pytest.raises(InputError):                  # a pose model of another topology
+        A.fit_scan(small, v, f, (pose, None), pose_model=(other, None))

@@ -2,7 +2,7 @@
 W = [P_k⁺ (m_k − φ_k)] of the face aligned to the model frame (:func:`fit`), and to a
 scan's surface, pose + parameters from the landmark start or a pose search
 (:func:`fit_scan`)."""
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -12,7 +12,7 @@ from stages.geometry.icp import rotation_from_vector
 from stages.geometry.mesh import face_normals
 from stages.geometry.procrustes import apply_similarity, invert_similarity, similarity_procrustes
 
-from ._basis import _check_face, model_basis, prior_root
+from ._basis import ModelBasis, _check_face, model_basis, prior_root
 from ._pose import PoseSearchParams, hypothesis_score, search_pose
 from ._repair import repair
 from ._surface import ModelSurface, ScanSurface, SurfaceFitParams, surface_fit
@@ -174,8 +174,39 @@ def _check_scan(vertices, faces):
     return v, f
 
 
+POSE_MODEL_MIN_KEEP = 0.8     # least share of the placed fit's measured vertices the pose model keeps
+
+
+def _fit_with_pose_model(model, v, f, start, mb, prior_cov, search, params, search_params,
+                         pose_model):
+    """:func:`fit_scan` with ``pose_model``: placed by ``model`` (start, search, ranking),
+    the pose refined by the larger model from there (its levels with shape), and
+    ``model``'s parameters fitted at that pose, held. The refined pose is kept only when
+    the larger model still measures at least POSE_MODEL_MIN_KEEP of the vertices the
+    placed fit measured (a model free enough to fit a part of the scan closely can slide
+    off the rest of it)."""
+    big, big_cov = pose_model
+    bb = big if isinstance(big, ModelBasis) else model_basis(big)
+    if bb.mean.shape != mb.mean.shape:
+        raise InputError(f"the pose model has {len(bb.mean)} vertices, the model "
+                         f"{len(mb.mean)}: it must be a model of the same topology")
+    placed = fit_scan(model, v, f, start, basis=mb, prior_cov=prior_cov, search=search,
+                      params=params, search_params=search_params)
+    scan = ScanSurface(v, f)
+    ms_big = ModelSurface(bb, prior_root(bb, big_cov), model.faces)
+    levels = tuple(lv for lv in params.levels if lv.shape) or params.levels
+    refined = surface_fit(ms_big, scan, placed.pose, None, replace(params, levels=levels))
+    if refined.measured.sum() < POSE_MODEL_MIN_KEEP * placed.measured.sum():
+        return placed
+    ms = ModelSurface(mb, prior_root(mb, prior_cov), model.faces)
+    best = surface_fit(ms, scan, refined.pose, None, replace(params, fix_pose=True))
+    return ScanFit(face=best.face, params=best.params, pose=best.pose, measured=best.measured,
+                   surface=best, chosen=placed.chosen + " (pose by the pose model)",
+                   hypotheses=placed.hypotheses, plausible_start=placed.plausible_start)
+
+
 def fit_scan(model, scan_vertices, scan_faces, start=None, *, basis=None, prior_cov=None,
-             search="auto", params=None, search_params=None):
+             search="auto", params=None, search_params=None, pose_model=None):
     """Fit the model to a scan's surface: pose + 5×5 parameters (DESIGN.md §2.7 fit).
 
     The start is the landmark stage's pose (``start`` = (s, R, t) model -> scan, with
@@ -192,6 +223,15 @@ def fit_scan(model, scan_vertices, scan_faces, start=None, *, basis=None, prior_
     start : ((s, R, t), z or None) or None
     basis : ModelBasis, optional;  prior_cov : (cK, cK) float, optional, mm²
     search : {'auto', 'always', 'never'}
+    pose_model : (RegionalModel or ModelBasis, prior_cov or None), optional
+        A larger model of the same faces (more components per region, or a global one)
+        that refines the pose: ``model`` places the face (start, search, ranking), the
+        larger model refines the pose from there, and ``model``'s parameters are fitted
+        at that pose, held (``SurfaceFitParams.fix_pose``; :func:`_fit_with_pose_model`).
+        On a piece of a face the pose and the shape trade off: a model that cannot
+        follow the piece's shape fits it better slid a few mm and turned (at the true
+        pose the 5×5 model leaves a 0.6–1.2 mm residual on a 20–30% piece, slid
+        0.45 mm); a model that can follow it leaves the pose where it is.
     Returns
     -------
     ScanFit
@@ -206,6 +246,9 @@ def fit_scan(model, scan_vertices, scan_faces, start=None, *, basis=None, prior_
     params = SurfaceFitParams() if params is None else params
     search_params = PoseSearchParams() if search_params is None else search_params
     mb = model_basis(model) if basis is None else basis
+    if pose_model is not None:
+        return _fit_with_pose_model(model, v, f, start, mb, prior_cov, search, params,
+                                    search_params, pose_model)
     ms = ModelSurface(mb, prior_root(mb, prior_cov), model.faces)
     scan = ScanSurface(v, f)
     hyps, ok_start = [], None

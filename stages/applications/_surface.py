@@ -79,6 +79,8 @@ class SurfaceFitParams:
                                 level's capture distance)
     normal_cos : float          matches whose normals make a larger angle are dropped
     seed : int                  the random subset of scan points
+    fix_pose : bool             keep the start pose, fit the parameters only (an oracle
+                                pose in benchmarks: the pose penalty, DESIGN.md §4)
     """
 
     levels: tuple = DEFAULT_LEVELS
@@ -88,6 +90,7 @@ class SurfaceFitParams:
     outlier_range_mm: float = 0.0
     normal_cos: float = 0.5
     seed: int = 0
+    fix_pose: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -416,6 +419,8 @@ def _fixed_face(ms, z):
 def _iterate(ms, scan, A3, pose, z, model_ids, scan_ids, lev, params, history):
     """``lev.iterations`` Gauss-Newton / IRLS steps at one level; returns pose, z, cost."""
     cost = np.inf
+    if params.fix_pose and not lev.shape:
+        return pose, z, cost
     fixed = None if lev.shape else _fixed_face(ms, z)
     for _ in range(lev.iterations):
         lin = _linearize(ms, scan, A3, pose, z, model_ids, scan_ids, lev.capture_mm, params,
@@ -426,7 +431,11 @@ def _iterate(ms, scan, A3, pose, z, model_ids, scan_ids, lev, params, history):
         w = _weights(lin, params)
         cost = float(np.sum(w * lin["r"] ** 2) + z @ z
                      + (np.log(pose[0]) / params.scale_sd) ** 2)
-        d = np.linalg.solve(H, g)
+        if params.fix_pose:
+            d = np.zeros(len(g))
+            d[7:] = np.linalg.solve(H[7:, 7:], g[7:])
+        else:
+            d = np.linalg.solve(H, g)
         pose, z = _update(pose, z, d, lin["c"])
         step = np.sqrt(np.sum(d[0:3] ** 2) + np.sum((d[3:6] * 80.0) ** 2)
                        + (d[6] * 80.0) ** 2)
