@@ -32,6 +32,7 @@ also keeps every entry's :func:`entry_digest` (what the report's no-op check has
 :meth:`ScanIndex.content_key`); :func:`open_metadata` reads a local store's attrs and
 index without importing zarr (``mfm status``).
 """
+import base64
 import gzip
 import json
 import functools
@@ -87,8 +88,8 @@ def open_store(url, mode="a", storage_options=None):
     ``url`` is a local path or an fsspec URL (``s3://bucket/path``, ``memory://x``,
     ...) opened through zarr's FsspecStore. Returns the root ``zarr.Group``.
     Raises InputError when the store cannot be opened or is not an mfm store."""
-    import zarr
-    from zarr.storage import FsspecStore, LocalStore
+    import zarr  # lazy: zarr, `mfm status` runs without it
+    from zarr.storage import FsspecStore, LocalStore  # lazy: zarr, `mfm status` runs without it
 
     if mode not in ("r", "a", "w"):
         raise InputError(f"store mode must be r, a or w, not {mode!r}")
@@ -198,15 +199,11 @@ def write_stage(root, scan_id, stage, arrays, attrs, fingerprint):
 def _encode_small(a):
     """A small array as JSON: ``{dtype, shape, data}`` (data: base64 of its C-order
     bytes, so every value, NaN included, and the dtype come back exactly)."""
-    import base64
-
     return {"dtype": a.dtype.str, "shape": list(a.shape),          # tobytes: C order
             "data": base64.b64encode(a.tobytes()).decode("ascii")}
 
 
 def _decode_small(d):
-    import base64
-
     return np.frombuffer(base64.b64decode(d["data"]), dtype=np.dtype(d["dtype"])) \
         .reshape(tuple(d["shape"])).copy()
 
@@ -352,7 +349,7 @@ def remove_scan(root, scan_id):
 
 def _rmtree_local(root, path):
     """zarr leaves empty folders behind on a LocalStore; tidy them."""
-    from zarr.storage import LocalStore
+    from zarr.storage import LocalStore  # lazy: zarr, `mfm status` runs without it
 
     store = root.store
     if isinstance(store, LocalStore):
@@ -389,7 +386,7 @@ def _key(root, path):
 
 
 def _sync(coro):
-    from zarr.core.sync import sync
+    from zarr.core.sync import sync  # lazy: zarr, `mfm status` runs without it
     return sync(coro)
 
 
@@ -397,7 +394,7 @@ def _local_dir(root):
     """The folder of a local store's root group, or None (an object store)."""
     if isinstance(root, MetadataView):
         return root.folder
-    from zarr.storage import LocalStore
+    from zarr.storage import LocalStore  # lazy: zarr, `mfm status` runs without it
 
     if isinstance(root.store, LocalStore):
         return os.path.join(str(root.store.root), root.path)
@@ -429,7 +426,7 @@ def _get_bytes(root, path):
                 return fh.read()
         except (FileNotFoundError, NotADirectoryError):
             return None
-    from zarr.core.buffer import default_buffer_prototype
+    from zarr.core.buffer import default_buffer_prototype  # lazy: zarr, `mfm status` runs without it
     buf = _sync(root.store.get(_key(root, path), prototype=default_buffer_prototype()))
     return None if buf is None else buf.to_bytes()
 
@@ -481,13 +478,13 @@ def open_metadata(url, storage_options=None):
 
 
 def _set_bytes(root, path, data):
-    from zarr.core.buffer import default_buffer_prototype
+    from zarr.core.buffer import default_buffer_prototype  # lazy: zarr, `mfm status` runs without it
     _sync(root.store.set(_key(root, path), default_buffer_prototype().buffer.from_bytes(data)))
 
 
 def _delete_keys(root, paths):
     """Delete raw keys, concurrently (a handful of requests for thousands of keys)."""
-    import asyncio
+    import asyncio  # lazy: asyncio (0.1 s), only beside zarr
 
     store, paths = root.store, [_key(root, p) for p in paths]
 
