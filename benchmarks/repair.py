@@ -121,6 +121,95 @@ def true_pose_output(kind, scan, store, truth_ref, fixed=True):
     return keep_measured(res.face, res.measured, res.surface.foot, 8.0, max_points=1000)
 
 
+# ---------------------------------------------------------------- model sizes (--sizes)
+
+def size_models(store, sizes, cache):
+    """Larger models of the store's own training faces for ``--sizes`` (the store keeps
+    only the catalog's c components per region; the incremental PCA's rank is 64): the
+    training faces aligned and filled as the builder does
+    (``pipeline.modelbuild.load_training_faces``), then ``stages.model.pca.fit_model``
+    (``RxC``: C components per region) or ``pca.global_model`` (``gN``: one region, N
+    components), rank 64, each with its joint prior (the covariance of the training
+    faces' projections). Pickled once per store and sizes in ``cache``; returns its path."""
+    import pickle
+
+    from pipeline.modelbuild import load_model, load_training_faces, model_info
+    from pipeline.store import open_store
+    from stages.applications import parameter_covariance
+    from stages.model import pca
+
+    key = hashlib.blake2b(f"{os.path.abspath(store)}|{sizes}".encode(), digest_size=6).hexdigest()
+    path = os.path.join(cache, f"sizes-{key}.pkl")
+    if os.path.exists(path):
+        return path
+    model = load_model(store)
+    root = open_store(store, mode="r")
+    info = model_info(root)
+    faces, _ = load_training_faces(root, list(info["scans_used"]), model=model,
+                                   beta=float((info.get("params") or {}).get("beta", 1.0)))
+    out = {}
+    for name in sizes:
+        if name.startswith("g"):
+            m = pca.global_model(faces, model.faces, int(name[1:]), 64)
+        else:
+            c = int(name.split("x")[1])
+            m = pca.fit_model(faces, model.region_names, model.vertex_ids, model.weights,
+                              model.faces, c, 64)
+        W = np.stack([pca.project(m, f) for f in faces])
+        out[name] = (m, parameter_covariance(W))
+    os.makedirs(cache, exist_ok=True)
+    with open(path, "wb") as fh:
+        pickle.dump(out, fh)
+    return path
+
+
+def size_outputs(kind, scan, store, sizes_path, truth_ref):
+    """Per model size: the command's fit in this process (registration as the command
+    does it, once) with ``SIZE`` as the application model, with the 5×5 model placed and
+    its pose refined by ``SIZE`` (``5x5@SIZE``: ``fit_scan(pose_model=...)``), and
+    ``SIZE`` held at the true pose (``true SIZE``). Returns {name: ((V, 3) mm, CPU s)}."""
+    import pickle
+
+    from pipeline.appcli import (joint_prior, partial_registration_params, prepare_scan,
+                                 start_pose)
+    from pipeline.modelbuild import load_model
+    from pipeline.reference import store_reference
+    from stages.applications import SurfaceFitParams, fit_scan, keep_measured, model_basis
+    from stages.geometry.procrustes import similarity_procrustes
+
+    with open(sizes_path, "rb") as fh:
+        sizes = pickle.load(fh)
+    model = load_model(store)
+    mb, cov = model_basis(model), joint_prior(store, model)
+    t0 = time.process_time()
+    sc = prepare_scan(scan, "mm", partial_registration_params() if kind == "repair" else None,
+                      reference=store_reference(store))
+    reg_s = time.process_time() - t0
+
+    def output(res):
+        if kind == "fit":
+            return res.face
+        return keep_measured(res.face, res.measured, res.surface.foot, 8.0, max_points=1000)
+
+    out = {}
+    for name, (big, big_cov) in sizes.items():
+        bb = model_basis(big)
+        for label, args in ((name, dict(basis=bb, prior_cov=big_cov)),
+                            (f"5x5@{name}", dict(basis=mb, prior_cov=cov,
+                                                 pose_model=(bb, big_cov)))):
+            t0 = time.process_time()
+            m = big if label == name else model
+            res = fit_scan(m, sc["vertices"], sc["faces"],
+                           start_pose(sc["registration"], args["basis"]), **args)
+            out[label] = (output(res), time.process_time() - t0 + reg_s)
+        t0 = time.process_time()
+        res = fit_scan(big, sc["vertices"], sc["faces"],
+                       (similarity_procrustes(bb.mean, truth_ref), None), basis=bb,
+                       prior_cov=big_cov, search="never", params=SurfaceFitParams(fix_pose=True))
+        out[f"true {name}"] = (output(res), time.process_time() - t0)
+    return out
+
+
 # ---------------------------------------------------------------- data and model (cached)
 
 def model_key(n_train):
@@ -211,7 +300,8 @@ def oracle_fills(store, truth_ref, measured):
 
 def one_scan(job):
     """Run the command on one scan and measure its output and the naive fills."""
-    kind, scan, truth_path, store, work, samples, index, a_reverse_fills, oracle, true_pose = job
+    (kind, scan, truth_path, store, work, samples, index, a_reverse_fills, oracle, true_pose,
+     sizes_path) = job
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     from data_synth import load_truth
@@ -246,6 +336,14 @@ def one_scan(job):
             row[key] = surface_error(face, ref.faces, sv, sf, reverse=False, **figure)
         except MfmError as exc:
             row[f"{key}_error"] = f"{type(exc).__name__}: {exc}"
+    if sizes_path:
+        try:
+            for name, (face, cpu) in size_outputs(kind, scan, store, sizes_path,
+                                                  t["reference_vertices"]).items():
+                row[f"size {name}"] = dict(surface_error(face, ref.faces, sv, sf, reverse=False,
+                                                         **figure), cpu_s=cpu)
+        except MfmError as exc:
+            row["size_error"] = f"{type(exc).__name__}: {exc}"
     t0 = time.process_time()
     try:
         out = COMMANDS[kind](scan, store, work)
@@ -322,6 +420,24 @@ def summarise(kind, profile, rows):
     q = [r["true_start"]["rms_mm"] / r["mean"]["rms_mm"] for r in rows
          if "true_start" in r and r["mean"]["rms_mm"]]
     s["ratio_true_start"] = float(np.median(q)) if q else None
+    # model sizes (--sizes): ratio, placed, CPU per variant; the pose penalty against the
+    # same size held at the true pose ('true SIZE'; 5x5@SIZE against the 5x5 one, r_true)
+    names = sorted({k[5:] for r in rows for k in r if k.startswith("size ")})
+    s["sizes"] = {}
+    for name in names:
+        have = [r for r in rows if f"size {name}" in r and r["mean"]["rms_mm"]]
+        q = [r[f"size {name}"]["rms_mm"] / r["mean"]["rms_mm"] for r in have]
+        s["sizes"][name] = dict(
+            n=len(have), ratio=float(np.median(q)) if q else None,
+            placed=sum(r[f"size {name}"]["vertex_median_mm"] <= PLACED_MM for r in have),
+            cpu_s=float(np.median([r[f"size {name}"]["cpu_s"] for r in have])) if have else None)
+    for name, d in s["sizes"].items():
+        if name.startswith("true "):
+            continue
+        base = s["sizes"].get(f"true {name}") if "@" not in name else \
+            {"ratio": s.get("ratio_true")}
+        d["pose_penalty"] = (d["ratio"] / base["ratio"] if base and base.get("ratio")
+                             and d["ratio"] else None)
     cpu = [r["cpu_s"] for r in done]
     s["cpu_s_per_scan"] = float(np.median(cpu)) if cpu else None
     return s
@@ -365,6 +481,32 @@ def print_table(summaries):
             print(f"  {s['command']} {s['profile']}: {f}")
 
 
+def print_sizes(summaries):
+    names = []
+    for s in summaries:
+        names += [n for n in s.get("sizes", {}) if n not in names]
+    if not names:
+        return
+    print(f"\n{'profile':<10}{'model':<10}{'ratio':>7}{'r_true':>7}{'pen':>6}{'placed':>8}"
+          f"{'s/scan':>7}")
+    for s in summaries:
+        print(f"{s['profile']:<10}{'5x5 cmd':<10}{_f(s['ratio_mean'])}{_f(s.get('ratio_true'))}"
+              f"{_f(s.get('pose_penalty'), 6)}{s['placed']:>5}/{s['n']:<2}"
+              f"{_f(s['cpu_s_per_scan'], p=1)}")
+        for n in names:
+            if n.startswith("true ") or n not in s["sizes"]:
+                continue
+            d, t = s["sizes"][n], s["sizes"].get(f"true {n}", {})
+            rt = s.get("ratio_true") if "@" in n else t.get("ratio")
+            print(f"{'':<10}{n:<10}{_f(d['ratio'])}{_f(rt)}{_f(d.get('pose_penalty'), 6)}"
+                  f"{d['placed']:>5}/{d['n']:<2}{_f(d['cpu_s'], p=1)}")
+    print("model: 5x5 cmd = the command (catalog model); SIZE = that model (from the store's "
+          "training faces) as the application model, in process; 5x5@SIZE = the 5x5 model "
+          "placed, its pose refined by SIZE (fit_scan pose_model); r_true: the same model "
+          "held at the true pose (5x5@SIZE: the 5x5 one); pen = ratio / r_true; s/scan: CPU "
+          "s per scan (registration included)")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train", type=int, default=120)
@@ -387,6 +529,9 @@ def main(argv=None):
     ap.add_argument("--true-pose", type=int, default=1, choices=(0, 1, 2),
                     help="the same fit at the true pose: 0 not, 1 held there (the pose "
                          "penalty), 2 also only started there (r_tst)")
+    ap.add_argument("--sizes", default="",
+                    help="larger models built from the store's training faces, compared "
+                         "in process (comma-separated RxC or gN, e.g. 5x10,g50)")
     ap.add_argument("--store", default=None,
                     help="use this built store as the model instead of building one")
     ap.add_argument("--model-only", action="store_true", help="build the model and stop")
@@ -405,6 +550,8 @@ def main(argv=None):
     plan = [("repair", p) for p in a.profiles.split(",") if p.strip()] + \
            [("fit", p) for p in a.fit_profiles.split(",") if p.strip()]
     work = tempfile.mkdtemp(prefix="mfm-bench-repair-")
+    sizes = [x.strip() for x in a.sizes.split(",") if x.strip()]
+    sizes_path = size_models(store, sizes, a.cache) if sizes else None
     for kind, profile in plan:
         folder = ensure_scans(a.cache, profile, a.n, a.test_seed)
         import pandas as pd
@@ -413,7 +560,7 @@ def main(argv=None):
         for i, r in man.iterrows():
             jobs.append((kind, os.path.join(folder, r.file), os.path.join(folder, r.truth),
                          store, work, a.samples, int(i), a.reverse_fills, a.oracle,
-                         a.true_pose))
+                         a.true_pose, sizes_path))
             keys.append((kind, profile))
     t0 = time.perf_counter()
     if a.workers > 1:
@@ -432,6 +579,7 @@ def main(argv=None):
     print(f"model: mfm build of {a.train} realistic scans ({store}); {a.n} held-out scans per "
           f"profile; {report['seconds']:.0f} s")
     print_table(summaries)
+    print_sizes(summaries)
     doc = json.dumps(report, default=float)
     for path in [os.path.join(a.out, "repair.json")] + ([a.json] if a.json else []):
         with open(path, "w") as fh:
