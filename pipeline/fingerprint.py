@@ -37,7 +37,7 @@ def hash_file(path, block=1 << 20, storage_options=None):
     """Hex content hash of a file's bytes (streamed); ``path`` may be an fsspec URL."""
     h = _hasher()
     if _is_url(path):
-        import fsspec
+        import fsspec  # lazy: fsspec (0.2 s), only for remote URLs
         opener = fsspec.open(path, "rb", **(storage_options or {}))
     else:
         opener = open(str(path).removeprefix("file://"), "rb")
@@ -63,7 +63,7 @@ def file_stat_key(path, storage_options=None):
     if not _is_url(path):
         s = os.stat(str(path).removeprefix("file://"))
         return f"local:{s.st_size}:{s.st_mtime_ns}:{s.st_ino}:{s.st_dev}"
-    import fsspec
+    import fsspec  # lazy: fsspec (0.2 s), only for remote URLs
     fs, p = fsspec.core.url_to_fs(path, **(storage_options or {}))
     info = fs.info(p)
     size = info.get("size")

@@ -4,6 +4,7 @@ Kinds: ``synchronous`` | ``threads`` | ``processes`` (Dask's local schedulers),
 ``distributed`` (a ``distributed.LocalCluster``: one single-threaded worker
 process per core, BLAS/OpenMP pinned to one thread) or ``tcp://HOST:PORT`` (an
 existing Dask cluster)."""
+import asyncio
 import os
 import sys
 import time
@@ -45,7 +46,7 @@ class Progress:
     LINE_FORMAT = "{desc}: {n_fmt}/{total_fmt} {unit}s ({percentage:.0f}%) [{elapsed}<{remaining}, {rate_fmt}]"
 
     def __init__(self, total, label="mfm build", enabled=None, stream=None, unit="task"):
-        from tqdm import tqdm
+        from tqdm import tqdm  # lazy: tqdm (0.1 s), only progress bars
 
         self.total, self.label, self.unit = total, label, unit
         self.stream = stream or sys.stderr
@@ -91,8 +92,6 @@ def close_local_cluster(client, cluster, timeout=CLOSE_TIMEOUT):
     scheduler); then the cluster (what is left of it, and the scheduler).
     ``timeout`` (seconds) bounds the whole. A heartbeat in flight while a worker
     closes is silenced in the worker itself (:mod:`pipeline.workerlog`)."""
-    import asyncio
-
     deadline = time.monotonic() + timeout
     left = lambda: max(1.0, deadline - time.monotonic())          # noqa: E731
     if client is not None:
@@ -129,9 +128,9 @@ class Runner:
     def __enter__(self):
         if self.client is not None or self.kind in LOCAL:
             return self
-        from distributed import Client, LocalCluster
+        from distributed import Client, LocalCluster  # lazy: distributed, only a build's cluster
 
-        from .workerlog import QuietWorkerClose, quiet_dask_logs
+        from .workerlog import QuietWorkerClose, quiet_dask_logs  # lazy: imports distributed
 
         # two performance notes of distributed, in this process (it runs the local
         # cluster's scheduler); here, not at `mfm build`'s start: a build with nothing to
@@ -139,7 +138,7 @@ class Runner:
         quiet_dask_logs()
 
         if self.kind == "distributed":
-            import dask
+            import dask  # lazy: dask, only a build's task graph
 
             n = self.workers or default_workers()
             # distributed's nanny sets MALLOC_TRIM_THRESHOLD_ (64 KiB) in its workers;
@@ -190,7 +189,7 @@ class Runner:
             bar.close()
 
     def _run_distributed(self, tasks, keys, bar):
-        from distributed import as_completed
+        from distributed import as_completed  # lazy: distributed, only a build's cluster
 
         futures = self.client.compute([tasks[k] for k in keys])
         index = {f.key: k for f, k in zip(futures, keys)}
@@ -208,8 +207,8 @@ class Runner:
         return out
 
     def _run_local(self, tasks, keys, bar):
-        import dask
-        from dask.callbacks import Callback
+        import dask  # lazy: dask, only a build's task graph
+        from dask.callbacks import Callback  # lazy: dask, as above
 
         names = {tasks[k].key for k in keys}
 
@@ -218,7 +217,7 @@ class Runner:
                 if key in names:
                     bar.update()
 
-        from threadpoolctl import threadpool_limits
+        from threadpoolctl import threadpool_limits  # lazy: threadpoolctl, only running tasks
 
         saved = {k: os.environ.get(k) for k in PIN_ENV}
         if self.kind == "processes":
