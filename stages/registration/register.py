@@ -2,8 +2,10 @@
 (DESIGN.md §2.1-2.4, paper §2).
 
 :func:`register` is the composition used by ``mfm register`` and the
-registration benchmark; the pipeline runs the four stages one by one itself
-with the same parameter objects (:class:`RegistrationParams`).
+registration benchmark; the pipeline runs the four stages one by one (its stage
+table, ``pipeline/stagetable.py``) with the same parameter objects
+(:class:`RegistrationParams`) and the same step after the warp
+(:func:`resample_onto_scan`), so the two cannot differ.
 """
 import time
 from dataclasses import dataclass, field, fields
@@ -155,6 +157,56 @@ class Registration:
         return out
 
 
+def resample_onto_scan(warped, cleaned_vertices, cleaned_faces, reference, params, fill,
+                       scan=None, scan_to_work=None, tolerance_mm=0.5):
+    """The resampling of a warped, cleaned scan (DESIGN.md §2.4), put back onto the full
+    scan when it was cleaned as its working copy (:func:`stages.registration.workcopy.onto_scan`).
+
+    Parameters
+    ----------
+    warped : (n, 3) float
+        The cleaned scan's vertices after the warp (mm, reference frame).
+    cleaned_vertices : (n, 3) float
+        The same vertices before it (mm, scan frame).
+    cleaned_faces : (m, 3) int
+    reference : stages.template.reference.Reference
+    params : ResampleParams
+    fill : callable
+        ``fill(points (k, 3)) -> (k, 3)``: reference points carried into the scan frame
+        (the inverse warp): the places of the missing vertices.
+    scan : ((N, 3) float, (M, 3) int) or None
+        The full-resolution scan, for a working copy (``scan_to_work`` given).
+    scan_to_work : (N,) int or None
+        Cleanup's map of a working copy (None: the cleaned scan is the scan).
+    tolerance_mm : float
+        Cleanup's ``scan_tolerance_mm``.
+
+    Returns
+    -------
+    resampled : stages.registration.resample.ResampleResult
+    on : stages.registration.workcopy.OnScan or None
+        The points moved onto the full scan (working copies only).
+    registered : (V, 3) float
+        The registered vertices (scan frame, mm): ``on.points`` or ``resampled.registered``.
+
+    Raises
+    ------
+    ScanError
+        ``resample``/``degenerate`` when a registered vertex is not finite.
+    """
+    rs = resample(warped, cleaned_faces, cleaned_vertices, reference, params, fill=fill)
+    registered, on = rs.registered, None
+    if scan_to_work is not None:
+        vertices, faces = scan
+        on = onto_scan(rs.registered, rs.valid, cleaned_faces, rs.triangle, vertices,
+                       np.zeros((0, 3), np.int64) if faces is None else faces, scan_to_work,
+                       tolerance_mm=tolerance_mm)
+        registered = on.points
+    if not np.isfinite(registered).all():
+        raise ScanError("resample", "degenerate", "the registration has non-finite vertices")
+    return rs, on, registered
+
+
 def register(vertices, faces, reference, params=RegistrationParams()):
     """Register one scan to the reference topology (DESIGN.md §2.1-2.4).
 
@@ -195,17 +247,11 @@ def register(vertices, faces, reference, params=RegistrationParams()):
     lap("warp")
     # missing vertices: their ray origin (the reference, or the refined reference)
     # carried back into the scan frame by the inverse warp
-    rs = resample(wr.vertices, cl.faces, cl.vertices, reference, params.resample,
-                  fill=wr.to_scan)
-    registered, on = rs.registered, None
-    if getattr(cl, "scan_to_work", None) is not None:      # a working copy: onto the scan
-        on = onto_scan(rs.registered, rs.valid, cl.faces, rs.triangle, vertices,
-                       np.zeros((0, 3), np.int64) if faces is None else faces,
-                       cl.scan_to_work, tolerance_mm=params.cleanup.scan_tolerance_mm)
-        registered = on.points
+    rs, on, registered = resample_onto_scan(
+        wr.vertices, cl.vertices, cl.faces, reference, params.resample, wr.to_scan,
+        scan=(vertices, faces), scan_to_work=getattr(cl, "scan_to_work", None),
+        tolerance_mm=params.cleanup.scan_tolerance_mm)
     lap("resample")
-    if not np.isfinite(registered).all():
-        raise ScanError("resample", "degenerate", "the registration has non-finite vertices")
     L = len(q)
     local = np.asarray(getattr(lm, "local", np.tile(np.eye(4), (L, 1, 1))), dtype=np.float64)
     return Registration(
