@@ -11,6 +11,7 @@ catalog the last build recorded in its root attrs (``catalog``, ``catalog_path``
 ``scans``), so ``mfm status/report/export/evaluate --store S`` describe S
 whatever folder they run from."""
 import os
+from collections import Counter
 
 import numpy as np
 
@@ -89,7 +90,7 @@ def store_catalog(root, store=None):
     ``store``: where the store is now (its ``store`` entry, which may have moved
     since the build); ``path`` is the recorded catalog file, ``folder`` its
     folder when that path is absolute (else None)."""
-    from .catalog import SECTIONS, Catalog
+    from .catalog import SECTIONS, Catalog  # lazy: catalog -> scipy (1 s); `mfm status` runs without
 
     data = root.attrs.get("catalog")
     if not isinstance(data, dict):
@@ -135,7 +136,7 @@ def scan_records(root, catalog=None, index=None, found=None):
             have.add(sid)
     if catalog is not None and not getattr(catalog, "from_store", False):
         if found is None:
-            from .catalog import find_scans
+            from .catalog import find_scans  # lazy: scipy (1 s), as above
 
             found = find_scans(catalog)
         for sid, path, problem in found:
@@ -155,7 +156,7 @@ def scan_records(root, catalog=None, index=None, found=None):
 
 def scan_table(root, catalog=None, index=None, found=None):
     """:func:`scan_records` as a pandas DataFrame (columns :data:`COLUMNS`)."""
-    import pandas as pd
+    import pandas as pd  # lazy: pandas, only the report's tables
 
     df = pd.DataFrame(scan_records(root, catalog, index, found), columns=columns())
     for s in list(stagetable.names()) + ["total"]:
@@ -167,8 +168,6 @@ def counts(table):
     """``{status: count}`` for ok, flagged, failed, pending (``table``: a DataFrame or
     :func:`scan_records`' rows)."""
     if isinstance(table, list):
-        from collections import Counter
-
         vc = Counter(r["status"] for r in table)
     else:
         vc = table["status"].value_counts()
