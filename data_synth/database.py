@@ -184,7 +184,8 @@ def _profile(profile):
         raise ValueError(f"unknown profile {profile!r} (use one of {', '.join(PROFILES)})")
 
 
-def make_scan(seed: int, profile: str = "realistic", colour=None) -> Scan:
+def make_scan(seed: int, profile: str = "realistic", colour=None, identity=None,
+              expression=None) -> Scan:
     """Make one synthetic scan with its ground truth.
 
     Parameters
@@ -195,6 +196,11 @@ def make_scan(seed: int, profile: str = "realistic", colour=None) -> Scan:
     colour : ColourSpec, str ('vertex' / 'texture'), dict, or None
         Also make the scan's colours and the true albedo (their own random
         stream: the geometry is the same with or without colour).
+    identity : (100,) float, optional
+        The identity weights instead of the drawn ones (a subject scanned several
+        times, :mod:`data_synth.expressions`); the random stream is drawn as without it.
+    expression : (53,) float, optional
+        The expression weights instead of the profile's random mild expression.
 
     Returns
     -------
@@ -208,12 +214,17 @@ def make_scan(seed: int, profile: str = "realistic", colour=None) -> Scan:
     ict = load_ict()
     src_faces = ict["faces"]
 
+    given_identity, given_expression = identity, expression
     identity = rng.standard_normal(100)
     expression = np.zeros(53)
     if rng.random() < spec.expression_prob:
         k = int(rng.integers(spec.expression_count[0], spec.expression_count[1] + 1))
         ids = rng.choice(53, size=k, replace=False)
         expression[ids] = rng.uniform(*spec.expression_weight, size=k)
+    if given_identity is not None:
+        identity = np.array(given_identity, np.float64).reshape(100)
+    if given_expression is not None:
+        expression = np.array(given_expression, np.float64).reshape(53)
 
     yaw, pitch, roll = (rng.uniform(-a, a) if a else 0.0
                         for a in (spec.yaw, spec.pitch, spec.roll))

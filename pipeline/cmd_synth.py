@@ -58,12 +58,20 @@ def _check_out(out):
               show_default=True, help="With --colour vertex: 8 or 16 bits per channel.")
 @click.option("--preview", "preview", type=click.Path(dir_okay=False), default=None,
               help="Also write a PNG of the first few scans with their true landmarks.")
+@click.option("--subjects", type=int, default=None,
+              help="Write a database of SUBJECTS people x --expressions instead of --n "
+                   "independent scans: each subject's identity shared by its scans, its true "
+                   "neutral face in every scan's truth, OUT/metadata.csv (scan_id,subject,"
+                   "expression) for the catalog's database.metadata.")
+@click.option("--expressions", default="neutral,smile,open,brows", show_default=True,
+              help="With --subjects: the labels (neutral, smile, open (mouth open up to 20 mm), "
+                   "brows (raised), closed (eyes)), ICT blendshapes at random intensities.")
 @click.option("--workers", type=int, default=1, show_default=True,
               help="Processes to use (1 = this process).")
 @click.option("--progress/--no-progress", default=True, show_default=True,
               help="Show a progress bar on stderr.")
 def command(out, n, seed, profile, points, colour, exposure, white_balance, shading, colour_bits,
-            preview, workers, progress):
+            preview, subjects, expressions, workers, progress):
     """Write a synthetic scan database to OUT: OUT/scans/<id>.ply (binary PLY, mm),
     OUT/truth/<id>.npz (true reference vertices, landmarks, coverage, identity,
     expression, pose, defects) and OUT/manifest.csv.
@@ -97,6 +105,9 @@ def command(out, n, seed, profile, points, colour, exposure, white_balance, shad
     elif exposure or white_balance or shading or colour_bits != "8":
         raise InputError("--exposure, --white-balance, --shading and --colour-bits need --colour")
     _check_out(out)
+    if subjects is not None:
+        return _expression_database(out, subjects, expressions, seed, profile, points, cspec,
+                                    preview, workers, progress)
     t0 = time.perf_counter()
     manifest = data_synth.write_database(out, n, seed=seed, profile=profile,
                                          progress=progress, workers=workers, points=points,
@@ -112,3 +123,25 @@ def command(out, n, seed, profile, points, colour, exposure, white_balance, shad
         data_synth.render_preview(scans, preview, titles=[
             f"{sid}  {sc.meta['n_vertices']} pts" for sid, sc in zip(manifest.scan_id, scans)])
         click.echo(f"preview: {preview}")
+
+
+def _expression_database(out, subjects, expressions, seed, profile, points, cspec, preview,
+                         workers, progress):
+    """``mfm synth --subjects N``: :func:`data_synth.expressions.write_expression_database`."""
+    from data_synth.expressions import check_labels, write_expression_database
+
+    if subjects < 1:
+        raise InputError(f"--subjects must be at least 1, got {subjects}")
+    if cspec is not None or preview:
+        raise InputError("--subjects does not take --colour or --preview")
+    try:
+        labels = check_labels(expressions)
+    except ValueError as exc:
+        raise InputError(f"--expressions: {exc}")
+    t0 = time.perf_counter()
+    manifest = write_expression_database(out, subjects, labels, seed=seed, profile=profile,
+                                         progress=progress, workers=workers, points=points)
+    click.echo(f"wrote {len(manifest)} {profile} scans of {subjects} subjects x "
+               f"{len(labels)} expressions ({', '.join(labels)}) to {out} "
+               f"({time.perf_counter() - t0:.1f} s); metadata: "
+               f"{os.path.join(out, 'metadata.csv')}")
