@@ -1,4 +1,6 @@
 """``mfm status``: one row per scan of a build."""
+import json
+
 import click
 
 
@@ -13,9 +15,9 @@ def open_from(catalog, store, mode="r", metadata=False):
 
     ``metadata``: the store read-only for its attrs and index only
     (:func:`pipeline.store.open_metadata`: a local one without importing zarr)."""
-    from .catalog import load_catalog
-    from .status import store_catalog
-    from .store import open_metadata, open_store
+    from .catalog import load_catalog  # lazy: catalog -> scipy (1 s), not for --store
+    from .status import store_catalog  # lazy: numpy (0.2 s), not for `--help`
+    from .store import open_metadata, open_store  # lazy: numpy, as above
 
     def opened(url):
         return open_metadata(url) if metadata else open_store(url, mode=mode)
@@ -37,14 +39,12 @@ def command(catalog, store, as_json):
     store --store alone (the scans it was built from, whatever the current folder):
     scan_id, status (ok / failed / flagged / pending), the last stage done, the
     reason, seconds per stage."""
-    import json
-
-    from .status import counts, scan_records
+    from .status import counts, scan_records  # lazy: numpy (0.2 s), not for `--help`
 
     if catalog is None and store is not None:
         # the store alone: the catalog its build recorded adds no rows (its scans are the
         # store's ``scans`` attrs), so it is not read (nor the catalog code imported)
-        from .store import open_metadata
+        from .store import open_metadata  # lazy: numpy, as above
         cat, root = None, open_metadata(store)
     else:
         cat, root = open_from(catalog, store, metadata=True)
