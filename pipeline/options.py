@@ -6,7 +6,9 @@ import inspect
 import re
 
 import click
+import yaml
 
+from pipeline import stagetable
 from pipeline.io import UNITS_TO_MM
 
 #: ``--units mm|cm|m``: units of the scan file's coordinates.
@@ -55,8 +57,6 @@ def field_default(f):
 def stage_option_specs(table=None):
     """``(declaration, stage, field, default, help, click kwargs)`` for every parameter of
     every stage of the stage table (its parameter class's fields and docstring)."""
-    from . import stagetable
-
     specs = []
     for stage in (stagetable.STAGES if table is None else table):
         cls = stage.param_class()
@@ -98,8 +98,6 @@ def stage_options(with_defaults):
 def stage_overrides(options):
     """``{stage: {parameter: value}}`` of the options :func:`stage_options` added that
     are set (click's keyword arguments ``stage__<stage>__<field>``)."""
-    import yaml
-
     yaml_fields = {(s, f) for decl, s, f, default, what, kw in stage_option_specs()
                    if default is None}
     out = {}

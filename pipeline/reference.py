@@ -15,6 +15,9 @@ import numpy as np
 from stages.errors import InputError
 from stages.template.reference import Reference
 
+from .fingerprint import hash_bytes
+from .store import open_store
+
 
 def data_path(name):
     """Path of a file shipped in ``pipeline/data``."""
@@ -149,8 +152,6 @@ def reference_hash(reference="builtin"):
 
 @lru_cache(maxsize=8)
 def _hash_file(reference, mtime):
-    from .fingerprint import hash_bytes
-
     f = data_path("reference.npz") if str(reference) == "builtin" else None
     try:
         with (f.open("rb") if f is not None else open(reference, "rb")) as fh:
@@ -168,7 +169,6 @@ def store_reference(store):
     when that REF.npz is gone or its content changed since the build."""
     root = store
     if not hasattr(root, "attrs"):
-        from .store import open_store
         root = open_store(store, mode="r")
     a = root.attrs.asdict() if hasattr(root.attrs, "asdict") else dict(root.attrs)
     name = a.get("reference") or "builtin"
