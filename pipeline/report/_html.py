@@ -5,6 +5,7 @@ import html
 import json
 import math
 import os
+from concurrent.futures import ThreadPoolExecutor
 from importlib.metadata import version
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from stages.errors import MfmError
 from stages.qc.quality import REASONS
 
 from .. import store as S
+from ..catalog import find_scans
 from ..fingerprint import hash_params
 from ..io import read_mesh
 from ..modelbuild import load_model, model_info
@@ -207,8 +209,6 @@ def report_fingerprint(root, catalog, index=None, scans=None):
     pending = None
     if catalog and "database" in catalog and not getattr(catalog, "from_store", False):
         if scans is None:
-            from ..catalog import find_scans
-
             scans = find_scans(catalog)
         pending = [[sid, path] for sid, path, problem in scans
                    if problem is None and sid not in index]
@@ -233,8 +233,6 @@ def _up_to_date(out, fingerprint):
 def _per_scan(root, registered, ref, threads=16):
     """(sum of the registered scans' ``valid`` masks, their landmark residuals): read
     concurrently (an object store answers many requests at once)."""
-    from concurrent.futures import ThreadPoolExecutor
-
     def one(sid):
         v = S.read_stage(root, sid, "resample", names=["valid"])[0]["valid"]
         r = None

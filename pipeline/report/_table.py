@@ -7,6 +7,7 @@ from stages.qc.quality import flag_reasons
 
 from .. import stagetable
 from .. import store as S
+from ..status import scan_records
 from ._qc import quality_fingerprint, scan_quality, thresholds
 from ._schema import current_schema
 
@@ -28,9 +29,6 @@ def scan_rows(root, catalog=None, index=None, scans=None):
     Everything is read from ``index`` (default: :func:`pipeline.store.load_index`);
     ``scans``: the catalog's :func:`pipeline.catalog.find_scans` when the caller has it."""
     import pandas as pd   # lazy: a build whose report is up to date never loads pandas
-
-    # lazy: pipeline.status imports pipeline.build, which imports this package
-    from ..status import scan_records
 
     th = thresholds(catalog)
     stages, schema = stagetable.names(), current_schema()
