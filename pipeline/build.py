@@ -575,6 +575,12 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
             res.model = _step(res, echo, "pipeline.modelbuild.build_model", build_model,
                               root, catalog, res.metadata.identity_scans(sorted(ok)),
                               runner.client, ref, None, index)
+            # the expression model beside it (issue 28): offsets of expression scans from
+            # their subject's neutral, in model/expression
+            res.expression_model = _step(
+                res, echo, "pipeline.modelbuild.build_expression_model",
+                _expression_model(), root, catalog, res.metadata, sorted(ok), runner.client,
+                ref, lambda m: echo(f"mfm build: {m}"), index)
             st.update_index(root, index)
         if not no_report:
             # catalog quality.report, else beside the store (as mfm report); the
@@ -585,6 +591,14 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
     res.flagged = sorted(s for s in ok if index.attrs(s).get("flags"))
     res.seconds = time.perf_counter() - t0
     return res
+
+
+def _expression_model():
+    """:func:`pipeline.modelbuild._expression.build_expression_model` (imported when a
+    model is built: a build with nothing to do never loads it)."""
+    from .modelbuild._expression import build_expression_model
+
+    return build_expression_model
 
 
 def _store_metadata(root, catalog, ids, index, echo):

@@ -94,3 +94,232 @@ def test_cli_synth_subjects(tmp_path):
     r = subprocess.run([MFM, "synth", str(tmp_path / "x"), "--subjects", "2", "--expressions",
                         "smile"], capture_output=True, text=True)
     assert r.returncode == 2 and "neutral" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+# ---------------------------------------------------------------------------
+# the expression model (pure, and in the store)
+
+from stages.geometry.procrustes import apply_similarity, similarity_procrustes  # noqa: E402
+
+
+def _random_pose(rng):
+    from stages.geometry.icp import rotation_from_vector
+
+    return (float(rng.uniform(0.9, 1.1)), rotation_from_vector(rng.normal(0, 0.3, 3)),
+            rng.uniform(-200, 200, 3))
+
+
+def _subjects(n, labels, seed=0):
+    """Per subject and label: (posed face (6706, 3), true offset in the ICT frame, label)."""
+    ict = load_ict()
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        w = rng.standard_normal(100)
+        base = neutral_face(w)[:N_REF]
+        row = {}
+        for lab in labels:
+            e, _ = dx.expression_weights(lab, rng)
+            d = (e @ ict["expression_modes"]).reshape(-1, 3)[:N_REF]
+            row[lab] = (apply_similarity(base + d, *_random_pose(rng)), d, base)
+        out.append(row)
+    return out
+
+
+@pytest.fixture(scope="module")
+def builtin_ref():
+    from pipeline.reference import builtin_reference
+
+    return builtin_reference()
+
+
+def _offsets(subjects, ref, labels):
+    from stages.model import expression as EX
+    from stages.template.regions import regions_from_reference
+
+    stable = EX.stable_candidates(regions_from_reference(ref))
+    V = len(ref.vertices)
+    D, T, L = [], [], []
+    for row in subjects:
+        n = row["neutral"][0]
+        for lab in labels:
+            x, d, base = row[lab]
+            off, valid = EX.expression_offset(n, np.ones(V, bool), x, np.ones(V, bool),
+                                              ref.vertices, stable)
+            assert valid.all()
+            # the true offset in the model frame: the linear part of ICT frame -> aligned neutral
+            n_al = apply_similarity(n, *similarity_procrustes(n, ref.vertices))
+            s, R, _ = similarity_procrustes(base, n_al)
+            D.append(off)
+            T.append(s * d @ R.T)
+            L.append(lab)
+    return np.stack(D), np.stack(T), L, stable
+
+
+def test_offsets_aligned_on_what_does_not_move(builtin_ref):
+    labels = ("smile", "open", "brows", "closed")
+    D, T, L, stable = _offsets(_subjects(3, ("neutral",) + labels, seed=1), builtin_ref, labels)
+    from stages.template.regions import regions_from_reference
+
+    regs = regions_from_reference(builtin_ref)
+    assert stable.sum() > 0.5 * len(stable) and not stable[regs.labels == 2].any()
+    for lab in labels:
+        k = [i for i, x in enumerate(L) if x == lab]
+        err = np.sqrt(np.mean(np.sum((D[k] - T[k]) ** 2, axis=2)))
+        size = np.sqrt(np.mean(np.sum(T[k] ** 2, axis=2)))
+        # the offset is recovered to a fraction of its size (aligning on every vertex: 0.4-1.2 x)
+        assert err < 0.7 and err < 0.35 * size, (lab, err, size)
+
+
+def test_expression_model_pca_about_zero_and_named_means(builtin_ref):
+    from stages.model import expression as EX
+
+    labels = ("smile", "open", "brows")
+    D, T, L, stable = _offsets(_subjects(8, ("neutral",) + labels, seed=2), builtin_ref, labels)
+    n = len(D)
+    valid = np.ones(D.shape[:2], bool)
+    m = EX.build_from_offsets(D, valid, L, labels, stable, n_components=n, rank=64, chunk=5)
+    # uncentred PCA: the variances add up to the mean squared norm of the offsets
+    assert np.isclose(m.variances.sum(), np.sum(D ** 2) / n, rtol=1e-6)
+    assert np.allclose(m.components.T @ m.components, np.eye(m.n_components), atol=1e-8)
+    for lab in labels:
+        k = [i for i, x in enumerate(L) if x == lab]
+        assert np.allclose(m.label_offset(lab), D[k].mean(0))
+    # 8 components of 16 training offsets reconstruct 8 held-out subjects' offsets well
+    m8 = EX.build_from_offsets(D, valid, L, labels, stable, n_components=8)
+    H, TH, _, _ = _offsets(_subjects(4, ("neutral",) + labels, seed=3), builtin_ref, labels)
+    E = m8.components
+    for h in H:
+        r = h.reshape(-1) - E @ (E.T @ h.reshape(-1))
+        assert np.linalg.norm(r) < 0.25 * np.linalg.norm(h)
+    # a missing part of an offset is filled from the model
+    miss = np.zeros(len(stable), bool)
+    miss[np.linalg.norm(H[0], axis=1) > np.percentile(np.linalg.norm(H[0], axis=1), 90)] = True
+    F = EX.fill_offsets(m8, H[:1] * np.where(miss[:, None], 0.0, 1.0), ~miss[None])
+    assert np.sqrt(np.mean(np.sum((F[0] - H[0])[miss] ** 2, 1))) < \
+        0.35 * np.sqrt(np.mean(np.sum(H[0][miss] ** 2, 1)))
+
+
+def _expression_store(tmp_path, subjects, labels, name="e.zarr"):
+    from pipeline.metadata import Metadata
+    from pipeline.store import open_store, write_stage
+
+    rng = np.random.default_rng(4)
+    root = open_store(str(tmp_path / name), mode="w")
+    md = Metadata()
+    ids = []
+    for i, row in enumerate(subjects):
+        for lab in ("neutral",) + labels:
+            sid = f"p{i:02d}_{lab}"
+            valid = rng.random(N_REF) > 0.03
+            write_stage(root, sid, "resample", {"registered": row[lab][0], "valid": valid},
+                        {"version": "test"}, fingerprint=f"fp-{sid}")
+            md.rows[sid] = {"subject": f"p{i:02d}", "expression": lab}
+            ids.append(sid)
+    return root, ids, md
+
+
+def test_store_expression_model_built_skipped_and_loaded(tmp_path, builtin_ref):
+    from pipeline.metadata import Metadata
+    from pipeline.modelbuild._expression import (build_expression_model, expression_pairs,
+                                                 load_expression_model)
+
+    labels = ("smile", "open")
+    subs = _subjects(5, ("neutral",) + labels, seed=5)
+    root, ids, md = _expression_store(tmp_path, subs, labels)
+    md.rows["p04_neutral"]["expression"] = "sad"          # subject p04 has no neutral now
+    pairs = expression_pairs(md, ids)
+    assert len(pairs) == 4 * 2 + 0 and all(p[0].endswith("_neutral") for p in pairs)
+    assert not any(p[3] == "p04" for p in pairs)
+    out = build_expression_model(root, {}, md, ids, reference=builtin_ref)
+    assert not out["skipped"] and out["n_pairs"] == 8 and out["labels"] == ["open", "smile"]
+    again = build_expression_model(root, {}, md, ids, reference=builtin_ref)
+    assert again["skipped"] and again["fingerprint"] == out["fingerprint"]
+    m = load_expression_model(root)
+    assert m.labels == ("open", "smile") and m.n_components == 8 and m.n_vertices == N_REF
+    # the named mean offset is the mean true smile of the four subjects (model frame)
+    _, T, L, _ = _offsets(subs[:4], builtin_ref, ("smile",))
+    err = np.sqrt(np.mean(np.sum((m.label_offset("smile") - T.mean(0)) ** 2, 1)))
+    assert err < 0.4 * np.sqrt(np.mean(np.sum(T.mean(0) ** 2, 1)))
+    # the identity model is untouched by it: model/ holds no committed identity model
+    from pipeline.modelbuild import model_info
+
+    assert model_info(root) is None
+    # no metadata -> no expression model (the old one is not used any more)
+    gone = build_expression_model(root, {}, Metadata(), ids, reference=builtin_ref)
+    assert gone["fingerprint"] is None and "0 expression scan" in gone["reason"]
+    assert load_expression_model(root) is None
+
+
+# ---------------------------------------------------------------------------
+# fitting identity + expression, transfer (pure), and the CLI on a store with both models
+
+
+@pytest.fixture(scope="module")
+def models(builtin_ref):
+    """(identity model of 30 neutral faces, expression model of 20 subjects' offsets,
+    held-out subjects, their offsets in the model frame)."""
+    from pipeline import modelbuild as mb
+    from stages.model import expression as EX
+    from stages.template.regions import regions_from_reference
+
+    labels = ("smile", "open", "brows")
+    train = _subjects(30, ("neutral",) + labels, seed=6)
+    res = mb.build_from_arrays(np.stack([r["neutral"][0] for r in train]), None,
+                               regions_from_reference(builtin_ref), builtin_ref,
+                               {"chunk": 30, "fill_rounds": 1, "qc": False})
+    D, _, L, stable = _offsets(train[:20], builtin_ref, labels)
+    expr = EX.build_from_offsets(D, np.ones(D.shape[:2], bool), L, labels, stable, 10)
+    return res, expr, _subjects(3, ("neutral",) + labels, seed=7)
+
+
+def _rms(a, b):
+    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))))
+
+
+def test_joint_fit_gives_the_neutral_face(models):
+    from stages import applications as A
+
+    res, expr, held = models
+    model = res["model"]
+    for row in held:
+        for lab in ("smile", "open", "brows"):
+            x = row[lab][0]
+            # the true neutral in x's frame: the expression removed, same pose
+            s, R, t = similarity_procrustes(row[lab][2] + row[lab][1], x)
+            truth_neutral = apply_similarity(row[lab][2], s, R, t)
+            j = A.fit_expression(model, expr, x)
+            ident = A.fit(model, x)
+            e_joint = _rms(j.neutral, truth_neutral)
+            e_ident = _rms(ident.reconstruction, truth_neutral)
+            # the floor: the identity model's own error on the true neutral (1.2-1.9 mm)
+            floor = _rms(A.fit(model, truth_neutral).reconstruction, truth_neutral)
+            # the joint fit removes most of what the expression adds to the identity-only fit
+            # (measured 0.0-0.36 of it; 1.1-5.8 mm added by the expression)
+            assert e_joint - floor < 0.5 * (e_ident - floor), (lab, e_joint, e_ident, floor)
+            assert e_joint < e_ident and _rms(j.face, x) < _rms(ident.reconstruction, x)
+            if lab == "smile":
+                assert e_joint < 0.6 * e_ident
+
+
+def test_transfer_of_a_named_and_a_fitted_expression(models):
+    from stages import applications as A
+
+    res, expr, held = models
+    model = res["model"]
+    for i, row in enumerate(held):
+        neutral = row["neutral"][0]
+        s, R, t = similarity_procrustes(row["neutral"][2], neutral)
+        for lab in ("smile", "open"):
+            true_x = apply_similarity(row[lab][2] + row[lab][1], s, R, t)   # in neutral's pose
+            got = A.apply_offset(neutral, expr.label_offset(lab), model.mean_face())
+            # a label's mean at the mean intensity: near a subject's own expression drawn at
+            # any intensity of the label's range (smile 0.5-1, mouth open 8-20 mm)
+            assert _rms(got, true_x) < (0.5 if lab == "smile" else 0.8) * _rms(neutral, true_x), lab
+        # the smile of another subject's scan, transferred by the joint fit
+        other = held[(i + 1) % len(held)]["smile"][0]
+        moved, f = A.transfer(model, expr, other, neutral)
+        true_x = apply_similarity(row["smile"][2] + row["smile"][1], s, R, t)
+        assert _rms(moved, true_x) < 0.6 * _rms(neutral, true_x)
+    with pytest.raises(Exception, match="template"):
+        A.apply_offset(neutral[:100], expr.label_offset("smile"), model.mean_face())

@@ -9,9 +9,12 @@ similarity (s, R, t) — applied, inverted and estimated by :mod:`stages.geometr
 Private modules: ``_basis`` (the model as φ + B w and its prior), ``_fit``
 (projection fit and the fit of a scan's surface), ``_surface`` (the robust
 surface fit), ``_pose`` (pose search from a piece of a face), ``_repair`` (regularised fit of a defective face, β by
-cross-validation, transition measured → model), ``_animate``, ``_sample``.
+cross-validation, transition measured → model), ``_animate``, ``_sample``, ``_expression`` (identity + expression:
+joint fit, neutral face, transfer).
 """
 from ._animate import animate, expression_weights
+from ._expression import (ExpressionFit, apply_offset, fit_expression, fit_scan_expression,
+                          joint_basis, transfer)
 from ._basis import MIN_VALID, ModelBasis, model_basis, parameter_covariance, prior_root
 from ._fit import FitResult, ScanFit, fit, fit_scan, plausible
 from ._pose import PoseSearchParams, search_pose
@@ -27,4 +30,6 @@ __all__ = ["MIN_VALID", "ModelBasis", "model_basis", "parameter_covariance", "pr
            "search_pose", "Level", "ModelSurface", "ScanSurface", "SurfaceFit", "SurfaceFitParams",
            "robust_scale", "surface_fit", "BETA_GRID", "BETA_POSE_GRID", "TRANSITIONS", "RepairResult",
            "choose_beta", "choose_beta_posed", "fit_partial", "keep_measured", "repair", "repair_scan",
-           "residual_field", "scan_correspondences", "animate", "expression_weights", "sample"]
+           "residual_field", "scan_correspondences", "animate", "expression_weights", "sample",
+           "ExpressionFit", "apply_offset", "fit_expression", "fit_scan_expression", "joint_basis",
+           "transfer"]
