@@ -19,6 +19,8 @@ Also checks what only the geometry can tell: a point cloud without faces
 millimetres (``units``), almost nothing left (``too_little_data``) and
 degenerate input (``degenerate``).
 """
+import sys
+import threading
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -513,12 +515,56 @@ def _flatten_spikes(vertices, faces, A, threshold, passes):
 
 # ---------------------------------------------------------------- PyMeshLab part
 
+_PYMESHLAB_LOCK = threading.Lock()
+_PYMESHLAB = []         # the module once imported (a cache, like sys.modules)
+
+
+def _pymeshlab():
+    """The ``pymeshlab`` module, first imported on a thread that lives as long as the process.
+
+    Importing PyMeshLab loads its plugins into a process-wide plugin manager whose Qt
+    objects belong to the importing thread. When that thread ends before the process (a
+    Dask worker's task thread, a thread pool's, joined at shutdown), Qt frees its
+    per-thread data, and the manager's destructor at exit writes to the freed block
+    (``QThreadData::deref``, valgrind: "Invalid read ... inside a block of size 120
+    free'd"): a corrupted heap, which glibc reports as ``malloc_consolidate(): unaligned
+    fastbin chunk detected`` or ``corrupted double-linked list`` and aborts the worker.
+    So the first import runs on the main thread, or else on a daemon thread parked until
+    the process exits (its Qt data then stays valid through the exit handlers)."""
+    if _PYMESHLAB:
+        return _PYMESHLAB[0]
+    with _PYMESHLAB_LOCK:
+        if _PYMESHLAB:
+            return _PYMESHLAB[0]
+        if "pymeshlab" in sys.modules or threading.current_thread() is threading.main_thread():
+            import pymeshlab  # lazy: Qt and ~100 plugins (~0.5 s), for the scans that need them
+            _PYMESHLAB.append(pymeshlab)
+            return pymeshlab
+        loaded, box = threading.Event(), []
+
+        def keeper():
+            try:
+                import pymeshlab  # lazy: as above, on a thread that never ends
+                box.append(pymeshlab)
+            except BaseException as exc:        # handed to the caller
+                box.append(exc)
+            loaded.set()
+            threading.Event().wait()            # parked until the process exits
+
+        threading.Thread(target=keeper, name="mfm-pymeshlab", daemon=True).start()
+        loaded.wait()
+        if isinstance(box[0], BaseException):
+            raise box[0]
+        _PYMESHLAB.append(box[0])
+        return box[0]
+
+
 def _pymeshlab_clean(vertices, faces, ids):
     """Duplicate vertices, null faces, duplicate faces, unreferenced vertices, with PyMeshLab.
     ``ids`` ride along as vertex quality.
 
     Returns (vertices, faces, ids, removed counts, _Topology of the result)."""
-    import pymeshlab
+    pymeshlab = _pymeshlab()
 
     removed = {}
     ms = pymeshlab.MeshSet()
@@ -614,7 +660,7 @@ def _ball_pivoting(points, radius_mm):
     """Mesh a point cloud by PyMeshLab ball pivoting.
 
     Returns (vertices (n',3), faces (m,3) int64, ids (n',) input index)."""
-    import pymeshlab
+    pymeshlab = _pymeshlab()
 
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=points,
