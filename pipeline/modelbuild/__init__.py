@@ -25,24 +25,14 @@ Modules (private; every public name is importable from ``pipeline.modelbuild``):
 ``_params`` (:class:`ModelParams`), ``_reduce`` (face sources, the Dask reduction),
 ``_store`` (the ``model/`` group, build and load), ``_export`` (``model.npz``, PLY),
 ``_evaluate`` (C, G, S, DESIGN.md §4).
-
-Names are loaded on first use (PEP 562): ``from pipeline.modelbuild import model_params``
-imports ``_params`` only, so the catalog and a build with nothing to do never load the
-reduction and what it imports (``_reduce``, ``stages.model.model_quality``).
 """
-import importlib
-
-_WHERE = {
-    "_evaluate": ("evaluate_faces", "evaluate_store", "plot_evaluation", "split_model",
-                  "split_train_test"),
-    "_export": ("export_model",),
-    "_params": ("DEFAULTS", "MODEL_FLAG", "VERSION", "ModelParams", "as_model_params",
-                "model_params"),
-    "_reduce": ("ArrayFaces", "StoreFaces", "_prepared", "build_from_arrays", "reduce_model"),
-    "_store": ("build_model", "load_model", "load_training_faces", "model_fingerprint",
-               "model_info", "usable_scans", "write_model"),
-}
-_MODULE = {name: mod for mod, names in _WHERE.items() for name in names}
+from ._evaluate import (evaluate_faces, evaluate_store, plot_evaluation, split_model,
+                        split_train_test)
+from ._export import export_model
+from ._params import DEFAULTS, MODEL_FLAG, VERSION, ModelParams, as_model_params, model_params
+from ._reduce import ArrayFaces, StoreFaces, _prepared, build_from_arrays, reduce_model
+from ._store import (build_model, load_model, load_training_faces, model_fingerprint, model_info,
+                     usable_scans, write_model)
 
 __all__ = [
     "VERSION", "MODEL_FLAG", "DEFAULTS", "ModelParams", "as_model_params", "model_params",
@@ -51,16 +41,3 @@ __all__ = [
     "model_info", "load_training_faces", "export_model",
     "evaluate_faces", "split_train_test", "split_model", "evaluate_store", "plot_evaluation",
 ]
-
-
-def __getattr__(name):
-    mod = _MODULE.get(name)
-    if mod is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{mod}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_MODULE))

@@ -151,7 +151,7 @@ def plot_evaluation(result, path):
     """PNG of C, G, S against the number of parameters: regional (K·c) vs global."""
     import matplotlib  # lazy: matplotlib (~1 s) only for the figure
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: matplotlib, as above
 
     x = result["params"]
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))

@@ -4,6 +4,7 @@ import functools
 
 import numpy as np
 
+from stages.applications import parameter_covariance
 from stages.model import pca
 from stages.errors import InputError
 from stages.model.model_quality import outlier_scores, select_outliers, whitened_parameters
@@ -294,8 +295,6 @@ def _prior_covariance(model, Z):
     from their whitened parameters Z (n, K·c) region-major (z[k·c + j] = W[j, k] / σ_kj);
     None with fewer than cK + 1 faces (fit / repair / sample then use the per-region
     variances)."""
-    from stages.applications import parameter_covariance
-
     c, K = model.n_components, model.n_regions
     if len(Z) < c * K + 1:          # too few faces for a covariance of full rank: none
         return None
