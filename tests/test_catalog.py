@@ -65,6 +65,38 @@ def test_build_without_a_catalog_file_uses_the_defaults(tmp_path, monkeypatch):
     assert r.exit_code != 0 and "exists" in str(r.exception or r.output)
 
 
+def test_mfm_build_scans_in_an_empty_folder(tmp_path, monkeypatch):
+    """`mfm build --scans GLOB` in a folder without a catalog builds into the store
+    beside the scans (stage adapters stubbed: this tests the command, not the method)."""
+    import dataclasses
+
+    import numpy as np
+    from click.testing import CliRunner
+
+    from helpers import fake_adapters
+    from pipeline import store as st
+    from pipeline.cli import cli
+    from pipeline.io import write_ply
+
+    fakes = fake_adapters([])
+    monkeypatch.setattr(stagetable, "STAGES", tuple(
+        dataclasses.replace(s, run=fakes[s.name]) for s in stagetable.STAGES if s.name in fakes))
+    work = tmp_path / "empty"
+    (work / "faces").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        write_ply(work / "faces" / f"p{i}.ply", rng.normal(size=(4, 3)),
+                  np.array([[0, 1, 2], [1, 2, 3]]))
+    monkeypatch.chdir(work)
+    r = CliRunner().invoke(cli, ["build", "--scans", "faces/*.ply", "--scheduler",
+                                 "synchronous", "--no-report", "-q"])
+    assert r.exit_code == 0, r.output
+    assert "3 ok, 0 failed" in r.output
+    root = st.open_store(str(work / "faces" / "mfm.zarr"), mode="r")
+    assert st.list_scans(root) == ["p0", "p1", "p2"]
+    assert not (work / "catalog.yaml").exists()
+
+
 def test_build_options_are_the_stage_table_parameters():
     """Every parameter of every stage of the table is an option of `mfm build` (unset
     unless given) and of `mfm register` (with its default)."""
