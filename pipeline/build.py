@@ -596,7 +596,7 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
 def _expression_model():
     """:func:`pipeline.modelbuild._expression.build_expression_model` (imported when a
     model is built: a build with nothing to do never loads it)."""
-    from .modelbuild._expression import build_expression_model
+    from .modelbuild._expression import build_expression_model  # lazy: loads the reduction
 
     return build_expression_model
 

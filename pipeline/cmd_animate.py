@@ -4,6 +4,12 @@ Applies the 53 ICT expression blendshapes (shipped with the reference) to any fa
 on the reference topology (a registered face, a fit reconstruction, a model
 sample), scaled and turned by the similarity reference -> face. ``--list`` prints
 the names.
+
+With ``--model STORE`` the expressions are the store's expression model (learned from
+its scans with metadata, on its own template): ``--expression smile=1`` adds the mean
+smile offset of its subjects; ``--from SCAN`` adds the expression of another scan (a scan
+id of the store, a face on its template, or a scan file), found by the joint fit of
+identity + expression (:mod:`stages.applications._expression`).
 """
 import click
 
@@ -35,8 +41,16 @@ def _parse(specs):
 @click.option("--units", type=click.Choice(["mm", "cm", "m"]), default="mm", show_default=True,
               help="Units of FACE's coordinates (OUT is written in the same units).")
 @click.option("--list", "list_", is_flag=True, help="List the expression names and exit.")
-def command(face, expressions, out, strip, frames, units, list_):
-    """Apply ICT expression blendshapes to FACE (a face on the reference topology)."""
+@click.option("--model", "store", default=None,
+              help="The store of `mfm build` with an expression model (from scans with "
+                   "metadata): --expression takes its named expressions (smile=1 is the mean "
+                   "smile of its subjects) on the store's own template, not the ICT blendshapes.")
+@click.option("--from", "source", default=None, metavar="SCAN",
+              help="With --model: transfer the expression of SCAN (a scan id of the store, a face "
+                   "on its template, or a scan file, fitted with identity + expression) onto FACE.")
+def command(face, expressions, out, strip, frames, units, list_, store, source):
+    """Apply ICT expression blendshapes to FACE (a face on the reference topology), or with
+    --model the expressions learned from the store's scans (any template)."""
     import numpy as np
 
     from pipeline.io import read_mesh, units_scale, write_ply
@@ -44,6 +58,8 @@ def command(face, expressions, out, strip, frames, units, list_):
     from stages.applications import animate, expression_weights
     from stages.errors import InputError
 
+    if store is not None or source is not None:
+        return _learned(face, expressions, out, strip, frames, units, list_, store, source)
     names, modes = load_blendshapes()
     if list_:
         click.echo("\n".join(str(n) for n in names))
@@ -76,5 +92,123 @@ def command(face, expressions, out, strip, frames, units, list_):
         seq = np.stack([to_reference_frame(x, ref.vertices) for x in seq])
         draw_faces(strip, seq, tri, titles=[f"t = {t:.2f}" for t in ts],
                    suptitle=", ".join(expressions))
+        msg += f", strip of {frames} frames -> {strip}"
+    click.echo(msg)
+
+
+MAX_WEIGHT = 3.0   # a learned expression's weight: 1 = its mean, within +-3 of it
+
+
+def _learned_weights(expr, specs):
+    """{label: weight} of the learned model's labels (InputError: unknown, not finite,
+    |w| > MAX_WEIGHT)."""
+    import difflib
+
+    import numpy as np
+
+    from stages.errors import InputError
+
+    out = {}
+    for name, w in _parse(specs):
+        if name not in expr.labels:
+            close = difflib.get_close_matches(name, expr.labels, n=3, cutoff=0.5)
+            raise InputError(f"unknown expression {name!r}: the store's expression model has "
+                             f"{', '.join(expr.labels)}"
+                             + (f" (did you mean {', '.join(close)}?)" if close else ""))
+        if not (np.isfinite(w) and abs(w) <= MAX_WEIGHT):
+            raise InputError(f"expression {name}: weight {w:g} is outside "
+                             f"[-{MAX_WEIGHT:g}, {MAX_WEIGHT:g}]")
+        out[name] = out.get(name, 0.0) + w
+    return out
+
+
+def _source_offset(source, store, model, expr, reference, units):
+    """The expression offset (V, 3) of SCAN (model frame) and a one-line description."""
+    import os
+
+    import numpy as np
+
+    from pipeline.appcli import prepare_scan
+    from pipeline.cmd_fit import fit_prepared_expression
+    from pipeline.io import read_mesh
+    from pipeline.store import open_store, read_stage
+    from stages.applications import fit_expression
+    from stages.errors import InputError
+
+    if not os.path.exists(source):
+        try:
+            a, _ = read_stage(open_store(store, mode="r"), source, "resample",
+                              names=["registered", "valid"])
+        except Exception:
+            raise InputError(f"--from {source!r}: neither a file nor a registered scan of "
+                             f"{store!r}")
+        f = fit_expression(model, expr, np.asarray(a["registered"], float),
+                           np.asarray(a["valid"], bool))
+        return f.offset, f"registered scan {source}"
+    v, tri = read_mesh(source, units=units)
+    if len(v) == model.n_vertices and (not len(tri) or np.array_equal(tri, model.faces)):
+        return fit_expression(model, expr, v).offset, f"face {source}"
+    sc = prepare_scan(source, units, reference=reference)
+    return fit_prepared_expression(model, expr, sc).offset, f"scan {source} (surface fit)"
+
+
+def _learned(face, expressions, out, strip, frames, units, list_, store, source):
+    """``mfm animate --model STORE``: the store's learned expressions on its template."""
+    import numpy as np
+
+    from pipeline.appcli import check_topology, load_model
+    from pipeline.io import read_mesh, units_scale, write_ply
+    from pipeline.modelbuild._expression import load_expression_model
+    from stages.applications import apply_offset
+    from stages.errors import InputError
+
+    if store is None:
+        raise InputError("--from SCAN needs --model STORE (its expression model)")
+    model = load_model(store)
+    reference = check_topology(model, store)
+    expr = load_expression_model(store)
+    if expr is None:
+        raise InputError(f"the store {store!r} has no expression model (build it from scans "
+                         "with metadata: database.metadata with subject and expression, a "
+                         "neutral and an expression scan of a subject)")
+    if list_:
+        click.echo("\n".join(f"{lab} ({n} scans)" for lab, n in
+                              zip(expr.labels, expr.label_counts)))
+        return
+    if face is None:
+        raise InputError("FACE.ply is required (or use --list)")
+    if out is None:
+        raise InputError("--out OUT.ply is required")
+    if not expressions and source is None:
+        raise InputError("give --expression NAME=WEIGHT (`mfm animate --model STORE --list`) "
+                         "or --from SCAN")
+    weights = _learned_weights(expr, expressions)
+    scale = units_scale(units)
+    v, f = read_mesh(face, units=units)
+    if len(v) != model.n_vertices or (len(f) and (f.shape != model.faces.shape
+                                                  or not np.array_equal(f, model.faces))):
+        raise InputError(f"{face}: a face on the store's template is needed "
+                         f"({model.n_vertices} vertices, {len(model.faces)} triangles), not one "
+                         f"with {len(v)} vertices and {len(f)} triangles (e.g. from mfm fit)")
+    offset = np.zeros((model.n_vertices, 3))
+    for lab, w in weights.items():
+        offset += w * expr.label_offset(lab)
+    what = [f"{lab}={w:g}" for lab, w in weights.items()]
+    if source is not None:
+        d, desc = _source_offset(source, store, model, expr, reference, units)
+        offset += d
+        what.append(f"the expression of {desc}")
+    frame = model.mean_face()
+    moved = apply_offset(v, offset, frame)
+    tri = f if len(f) else model.faces
+    write_ply(out, moved / scale, tri, comment="mfm animate (learned): " + "; ".join(what))
+    msg = f"{face}: {', '.join(what)} applied -> {out}"
+    if strip:
+        from pipeline.appcli import draw_faces, to_reference_frame
+
+        ts = np.linspace(0.0, 1.0, frames)
+        seq = np.stack([to_reference_frame(apply_offset(v, offset, frame, strength=t),
+                                           reference.vertices) for t in ts])
+        draw_faces(strip, seq, tri, titles=[f"t = {t:.2f}" for t in ts], suptitle="; ".join(what))
         msg += f", strip of {frames} frames -> {strip}"
     click.echo(msg)

@@ -12,6 +12,12 @@ colours: grey measured by the scan, orange filled by the model), DIR/params.json
 tried with the chosen one and the runner-up, the filled vertices), DIR/fit.npz
 (face, measured mask, parameters) and, when the registration succeeded,
 DIR/registration.npz, registered.ply, landmarks.csv (as ``mfm register`` writes them).
+
+With the store's expression model (``model/expression``, built from scans with metadata),
+identity and expression are fitted together (:func:`stages.applications.fit_scan_expression`):
+reconstruction.ply is the face with its expression, DIR/neutral.ply the same face without
+it (identity only, the same pose), params.json's ``expression`` the coefficients and the
+weight of each named expression; ``--no-expression`` fits the identity model alone.
 """
 import json
 import os
@@ -19,7 +25,10 @@ import os
 import click
 import numpy as np
 
-from pipeline.appcli import prior_option
+from pipeline.appcli import (check_topology, draw_fit, fit_document, fit_prepared, load_model,
+                             load_prior, prepare_scan, prior_option)
+from pipeline.cmd_register import write_outputs
+from pipeline.io import write_ply
 from pipeline.options import model_option, units_option
 
 
@@ -36,20 +45,25 @@ from pipeline.options import model_option, units_option
                    "(auto), always, or never.")
 @click.option("--png", is_flag=True, help="Also write DIR/fit.png: the scan, the result and its "
                                           "distance to the scan.")
-def command(scan, store, out, units, prior, search, png):
+@click.option("--expression/--no-expression", "use_expression", default=True, show_default=True,
+              help="With the store's expression model (built from scans with metadata): fit "
+                   "identity and expression together and also write DIR/neutral.ply, the face "
+                   "without its expression (identity only).")
+def command(scan, store, out, units, prior, search, png, use_expression):
     """Fit the model's pose and parameters to the surface of SCAN and write the face."""
-    from pipeline.appcli import (check_topology, draw_fit, fit_document, fit_prepared,
-                                 load_model, load_prior, prepare_scan)
-    from pipeline.cmd_register import write_outputs
-    from pipeline.io import write_ply
-
     model = load_model(store)
     reference = check_topology(model, store)
     sc = prepare_scan(scan, units, reference=reference)
     stem = sc["stem"]
     out = out or f"{stem}_fit"
     prior_cov, prior = load_prior(prior, store, model)
-    res = fit_prepared(model, sc, prior_cov=prior_cov, search=search)
+    expr = _expression_model(store) if use_expression else None
+    joint = None
+    if expr is not None:
+        joint = fit_prepared_expression(model, expr, sc, prior_cov=prior_cov, search=search)
+        res = joint.fit
+    else:
+        res = fit_prepared(model, sc, prior_cov=prior_cov, search=search)
     os.makedirs(out, exist_ok=True)
     if sc["registration"] is not None:
         write_outputs(out, sc["registration"], reference, sc["scale"], stem)
@@ -61,11 +75,62 @@ def command(scan, store, out, units, prior, search, png):
                         params=res.params)
     doc = fit_document(stem, res, model, prior, sc["why"], sc["scale"])
     doc["units"] = units
+    if joint is not None:
+        write_ply(os.path.join(out, "neutral.ply"), joint.neutral / sc["scale"], model.faces,
+                  comment=f"mfm fit of {stem}: the neutral face (identity only, the expression "
+                          "removed), scan frame and units")
+        np.savez_compressed(os.path.join(out, "fit.npz"), face=res.face, measured=res.measured,
+                            params=res.params, neutral=joint.neutral,
+                            expression=joint.expression)
+        doc["expression"] = expression_document(expr, joint)
     with open(os.path.join(out, "params.json"), "w") as fh:
         json.dump(doc, fh, indent=1)
     if png:
         draw_fit(os.path.join(out, "fit.png"), sc["vertices"], sc["faces"], res.face, model.faces,
                  res.measured, res.pose, f"mfm fit of {stem}")
+    if joint is not None:
+        click.echo(f"{stem}: identity + expression ({doc['expression']['nearest']}); neutral "
+                   f"face -> {os.path.join(out, 'neutral.ply')}")
     click.echo(f"{stem}: {res.chosen} pose, scale {res.pose[0]:.3f}, robust residual "
                f"{doc['robust_residual_mm']:.3f} mm, {100 * doc['measured_share']:.1f}% of the "
                f"face measured, chi2 p {doc['chi2_p']:.3g} -> {out}")
+
+
+def _expression_model(store):
+    """The store's expression model or None (:mod:`pipeline.modelbuild._expression`)."""
+    from pipeline.modelbuild._expression import load_expression_model  # lazy: as load_model
+
+    return load_expression_model(store)
+
+
+def fit_prepared_expression(model, expr, sc, prior_cov=None, search="auto"):
+    """:func:`stages.applications.fit_scan_expression` of a scan read by
+    :func:`pipeline.appcli.prepare_scan`, started from its registration (the pose of the
+    model mean on it); a ScanError names the scan."""
+    from pipeline.appcli import start_pose
+    from stages.applications import fit_scan_expression, joint_basis, model_basis
+    from stages.errors import ScanError
+
+    mb = model_basis(model)
+    jb, _ = joint_basis(model, expr, mb)
+    try:
+        return fit_scan_expression(model, expr, sc["vertices"], sc["faces"],
+                                   start_pose(sc["registration"], jb), prior_cov=prior_cov,
+                                   search=search, basis=mb)
+    except ScanError as exc:
+        raise exc.with_scan(sc["stem"])
+
+
+def expression_document(expr, joint):
+    """params.json's ``expression``: the coefficients (mm), the weight of each named
+    expression (the least-squares weight of its mean offset in the fitted offset) and the
+    nearest one, the RMS of the offset (mm)."""
+    D = joint.offset.reshape(-1)
+    weights = {}
+    for lab in expr.labels:
+        M = expr.label_offset(lab).reshape(-1)
+        weights[lab] = float(D @ M / max(M @ M, 1e-12))
+    rms = float(np.sqrt(np.mean(np.sum(joint.offset ** 2, axis=1))))
+    near = max(weights, key=weights.get) if weights and rms > 0.5 else "neutral"
+    return {"coefficients_mm": joint.expression.tolist(), "label_weights": weights,
+            "nearest": near, "offset_rms_mm": rms, "labels": list(expr.labels)}

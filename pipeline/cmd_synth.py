@@ -128,7 +128,7 @@ def command(out, n, seed, profile, points, colour, exposure, white_balance, shad
 def _expression_database(out, subjects, expressions, seed, profile, points, cspec, preview,
                          workers, progress):
     """``mfm synth --subjects N``: :func:`data_synth.expressions.write_expression_database`."""
-    from data_synth.expressions import check_labels, write_expression_database
+    from data_synth.expressions import check_labels, write_expression_database  # lazy: as data_synth
 
     if subjects < 1:
         raise InputError(f"--subjects must be at least 1, got {subjects}")

@@ -323,3 +323,85 @@ def test_transfer_of_a_named_and_a_fitted_expression(models):
         assert _rms(moved, true_x) < 0.6 * _rms(neutral, true_x)
     with pytest.raises(Exception, match="template"):
         A.apply_offset(neutral[:100], expr.label_offset("smile"), model.mean_face())
+
+
+def _run(capsys, *args):
+    from pipeline.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main([str(a) for a in args])
+    cap = capsys.readouterr()
+    return exc.value.code, cap.out, cap.err
+
+
+@pytest.fixture(scope="module")
+def both_store(models, tmp_path_factory):
+    """A store with the identity model, the expression model and a registered smile scan
+    of a held-out subject (``h1_smile``)."""
+    from pipeline import modelbuild as mb
+    from pipeline.modelbuild._expression import ExpressionModelParams, write_expression_model
+    from pipeline.store import open_store, write_stage
+
+    res, expr, held = models
+    path = str(tmp_path_factory.mktemp("expr") / "mfm.zarr")
+    root = open_store(path, mode="w")
+    mb.write_model(root, res, "test")
+    write_expression_model(root, expr, [("n", "x", "smile", "p")], ExpressionModelParams(), "t")
+    write_stage(root, "h1_smile", "resample", {"registered": held[1]["smile"][0],
+                                               "valid": np.ones(N_REF, bool)},
+                {"version": "test"}, fingerprint="fp-h1")
+    return path
+
+
+def test_cli_animate_learned_and_from(both_store, models, tmp_path, capsys):
+    from pipeline.io import read_mesh, write_ply
+
+    res, expr, held = models
+    row = held[0]
+    neutral = row["neutral"][0]
+    face = tmp_path / "face.ply"
+    write_ply(str(face), neutral, res["model"].faces)
+    s, R, t = similarity_procrustes(row["neutral"][2], neutral)
+    true_smile = apply_similarity(row["smile"][2] + row["smile"][1], s, R, t)
+    code, out, err = _run(capsys, "animate", face, "--model", both_store, "--expression",
+                          "smile=1", "--out", tmp_path / "a.ply")
+    assert code in (0, None), err
+    got, _ = read_mesh(str(tmp_path / "a.ply"))
+    assert _rms(got, true_smile) < 0.5 * _rms(neutral, true_smile)
+    # the smile of another subject's registered scan in the store
+    code, out, err = _run(capsys, "animate", face, "--model", both_store, "--from", "h1_smile",
+                          "--out", tmp_path / "b.ply", "--strip", tmp_path / "b.png")
+    assert code in (0, None), err
+    got, _ = read_mesh(str(tmp_path / "b.ply"))
+    assert _rms(got, true_smile) < 0.6 * _rms(neutral, true_smile)
+    assert (tmp_path / "b.png").stat().st_size > 1000
+    code, out, _ = _run(capsys, "animate", "--model", both_store, "--list")
+    assert code in (0, None) and "brows (" in out and "smile (" in out
+    for bad, msg in ((["--expression", "grin=1"], "unknown expression"),
+                     (["--expression", "smile=9"], "outside"),
+                     (["--from", "nosuchscan"], "neither a file")):
+        code, out, err = _run(capsys, "animate", face, "--model", both_store, *bad, "--out",
+                              tmp_path / "c.ply")
+        assert code == 2 and msg in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_cli_fit_writes_the_neutral_face(both_store, tmp_path, capsys):
+    import json
+
+    from pipeline.io import read_mesh, write_ply
+
+    sc = dx.make_expression_scan(4, 1, "open", "clean")
+    path = tmp_path / "open.ply"
+    write_ply(str(path), sc.vertices, sc.faces)
+    code, out, err = _run(capsys, "fit", path, "--model", both_store, "--out", tmp_path / "f")
+    assert code in (0, None), err
+    neutral, _ = read_mesh(str(tmp_path / "f" / "neutral.ply"))
+    recon, _ = read_mesh(str(tmp_path / "f" / "reconstruction.ply"))
+    tn, tx = sc.truth["neutral_vertices"], sc.truth["reference_vertices"]
+    # the reconstruction has the open mouth, the neutral face does not
+    assert _rms(recon, tx) < _rms(recon, tn) and _rms(neutral, tn) < _rms(neutral, tx)
+    doc = json.load(open(tmp_path / "f" / "params.json"))
+    assert doc["expression"]["offset_rms_mm"] > 1.0 and len(doc["parameter_matrix"]) == 5
+    code, out, err = _run(capsys, "fit", path, "--model", both_store, "--out", tmp_path / "g",
+                          "--no-expression")
+    assert code in (0, None) and not (tmp_path / "g" / "neutral.ply").exists()

@@ -23,6 +23,7 @@ from stages.errors import InputError
 from stages.geometry.procrustes import apply_similarity, invert_similarity, similarity_procrustes
 
 from ._basis import ModelBasis, _check_face, model_basis, prior_root
+from ._fit import fit_scan
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,8 +120,6 @@ def fit_scan_expression(model, expr, scan_vertices, scan_faces, start=None, *, p
     joint basis (pose, robust point-to-plane both ways, pose search) — ``start`` as there
     ((s, R, t) model -> scan, z or None). Returns an :class:`ExpressionFit` whose ``fit`` is
     the ScanFit with the identity parameters (c, K) in ``params``."""
-    from ._fit import fit_scan
-
     mb = basis if basis is not None else model_basis(model)
     jb, cov = joint_basis(model, expr, mb, prior_cov)
     sf = fit_scan(model, scan_vertices, scan_faces, start, basis=jb, prior_cov=cov,
