@@ -150,3 +150,22 @@ def test_surface_G_and_S_never_exceed_the_vertex_wise_figures(ict, ref):
     assert 0 < g["G_surface"][0] < 0.9 * g["G"][0]
     s = specificity(m, faces[:20], [3], n_samples=3, triangles=ref.faces)
     assert 0 < s["S_surface"][0] <= s["S"][0]
+
+
+def test_closest_on_triangles_barycentric_names_the_closest_point():
+    """The barycentric output rebuilds the closest point (flat triangles included), is
+    >= 0 and sums to 1; the point is the one without it."""
+    rng = np.random.default_rng(7)
+    a, b, c, p = (rng.normal(size=(5000, 3)) for _ in range(4))
+    c[:100] = a[:100] + 1e-9 * (b[:100] - a[:100])          # flat: collinear corners
+    b[100:150] = a[100:150]                                 # two corners coincide
+    q, bary = closest_on_triangles(p, a, b, c, barycentric=True)
+    rebuilt = bary[:, :1] * a + bary[:, 1:2] * b + bary[:, 2:] * c
+    assert np.abs(rebuilt - q).max() < 1e-12
+    assert bary.min() >= 0 and np.abs(bary.sum(1) - 1).max() < 1e-12
+    assert np.array_equal(q, closest_on_triangles(p, a, b, c))
+    # the closest point: no sampled point of a triangle is nearer
+    w = rng.dirichlet(np.ones(3), size=200)
+    samples = np.einsum("sk,nkd->nsd", w, np.stack([a, b, c], 1)[:200])
+    nearest = np.linalg.norm(samples - p[:200, None], axis=2).min(1)
+    assert (np.linalg.norm(q[:200] - p[:200], axis=1) <= nearest + 1e-12).all()

@@ -35,9 +35,10 @@ def _dot(x, y):
     return np.einsum("...i,...i->...", x, y)
 
 
-def closest_on_triangles(points, a, b, c):
+def closest_on_triangles(points, a, b, c, barycentric=False):
     """Closest point of each triangle (a, b, c) to its point (Ericson, *Real-Time
-    Collision Detection* §5.1.5: Voronoi regions of the corners, edges and face).
+    Collision Detection* §5.1.5: Voronoi regions of the corners, edges and face): the
+    one closest-point-on-triangle routine of mfm.
 
     A *flat* triangle — twice its area at most 1e-6 times its longest edge squared
     (``_FLAT``: height <= 1e-6 of the longest edge; coincident or collinear corners,
@@ -49,12 +50,16 @@ def closest_on_triangles(points, a, b, c):
     ----------
     points, a, b, c : (..., 3) float
         Points and triangle corners (broadcast against each other), mm.
+    barycentric : bool
+        Also return the closest point's barycentric coordinates.
 
     Returns
     -------
     (..., 3) float64
         The closest point on each triangle (a flat triangle: the nearest point of
         its edge segments, at most 1e-6 of its longest edge from the exact one).
+    (..., 3) float64, only with ``barycentric``
+        Its coordinates (u, v, w) on (a, b, c): >= 0, rows sum to 1.
     """
     p = np.asarray(points, np.float64)
     a, b, c = (np.asarray(x, np.float64) for x in (a, b, c))
@@ -79,6 +84,8 @@ def closest_on_triangles(points, a, b, c):
         den = np.where(flat, 0.0, 1.0 / np.where(flat, 1.0, va + vb + vc))
         v_in, w_in = vb * den, vc * den
         out = a + ab * v_in[..., None] + ac * w_in[..., None]
+        bary = (np.stack(np.broadcast_arrays(1.0 - v_in - w_in, v_in, w_in), -1)
+                if barycentric else None)
         # regions in Ericson's order: the first that holds wins (assigned last to first)
         regions = (
             (d1 <= 0) & (d2 <= 0), (d3 >= 0) & (d4 <= d3), (vc <= 0) & (d1 >= 0) & (d3 <= 0),
@@ -86,23 +93,39 @@ def closest_on_triangles(points, a, b, c):
             (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0))
         points_of = (lambda: a, lambda: b, lambda: a + ab * v_ab[..., None], lambda: c,
                      lambda: a + ac * w_ac[..., None], lambda: b + (c - b) * w_bc[..., None])
+        one, zero = np.ones(shape), np.zeros(shape)
+        bary_of = (lambda: (one, zero, zero), lambda: (zero, one, zero),
+                   lambda: (1.0 - v_ab, v_ab, zero), lambda: (zero, zero, one),
+                   lambda: (1.0 - w_ac, zero, w_ac), lambda: (zero, 1.0 - w_bc, w_bc))
         out = np.broadcast_to(out, shape + (3,)).copy()
-        for hold, at in zip(regions[::-1], points_of[::-1]):
+        if barycentric:
+            bary = np.broadcast_to(bary, shape + (3,)).copy()
+        for hold, at, coords in zip(regions[::-1], points_of[::-1], bary_of[::-1]):
             hold = np.broadcast_to(hold, shape) & ~flat
             if hold.any():
                 out[hold] = np.broadcast_to(at(), shape + (3,))[hold]
+                if barycentric:
+                    bary[hold] = np.stack(np.broadcast_arrays(*coords()), -1)[hold]
     bad = flat | ~np.isfinite(out).all(-1)
     if bad.any():       # flat triangle: the nearest of its corners and edge segments
         pb, ab_, bb, cb = (np.broadcast_to(x, shape + (3,))[bad] for x in (p, a, b, c))
-        cands = []
+        cands, ts = [], []
         for u, w in ((ab_, bb), (bb, cb), (cb, ab_)):
             e = w - u
             t = np.clip(_dot(pb - u, e) / np.maximum(_dot(e, e), 1e-300), 0.0, 1.0)
             cands.append(u + e * t[..., None])
+            ts.append(t)
         cands = np.stack(cands, 1)
         i = np.linalg.norm(cands - pb[:, None], axis=2).argmin(1)
         out[bad] = cands[np.arange(len(i)), i]
-    return out
+        if barycentric:
+            t = np.stack(ts, 1)[np.arange(len(i)), i]
+            fb = np.zeros((len(i), 3))
+            rows = np.arange(len(i))
+            fb[rows, i] = 1.0 - t                  # edge i runs from corner i to i + 1
+            fb[rows, (i + 1) % 3] += t
+            bary[bad] = fb
+    return (out, bary) if barycentric else out
 
 
 def point_to_surface(points, vertices, faces):

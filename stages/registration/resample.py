@@ -39,9 +39,10 @@ from stages.errors import ScanError
 from stages.geometry.mesh import _cross, boundary_vertices, face_normals, vertex_normals
 from stages.geometry.nearest import KDTree
 from stages.geometry.rays import RayScene
+from stages.geometry.surface import closest_on_triangles
 from stages.params import StageParams
 
-VERSION = "5"
+VERSION = "6"   # 6: the rims' closest points by geometry.surface.closest_on_triangles
 
 METHODS = ("paper", "refined")
 
@@ -182,40 +183,6 @@ def _line_triangle(origins, dirs, tri, eps=1e-9):
     s = bary.sum(1, keepdims=True)
     bary = np.where(s > 0, bary / np.where(s > 0, s, 1.0), bary)
     return t, bary, ok
-
-
-def _closest_on_triangles(points, tri):
-    """Closest points of (k, 3) ``points`` on (k, 3, 3) triangles (exact, vectorised).
-
-    Returns the distance (k,) and barycentric coordinates (k, 3) of the closest point."""
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    # interior: projection on the plane, if inside
-    n = _cross(b - a, c - a)
-    nn = np.einsum("ij,ij->i", n, n)
-    nn = np.where(nn > 0, nn, 1.0)
-    ap = points - a
-    w_b = np.einsum("ij,ij->i", _cross(ap, c - a), n) / nn      # weight of b
-    w_c = np.einsum("ij,ij->i", _cross(b - a, ap), n) / nn      # weight of c
-    bary_in = np.stack([1 - w_b - w_c, w_b, w_c], 1)
-    inside = (bary_in >= 0).all(1)
-    best_b = bary_in.copy()
-    proj = np.einsum("ij,ijk->ik", bary_in, tri)
-    best_d = np.where(inside, np.linalg.norm(points - proj, axis=1), np.inf)
-    # the three edges
-    for i, j in ((0, 1), (1, 2), (2, 0)):
-        p0, p1 = tri[:, i], tri[:, j]
-        e = p1 - p0
-        ee = np.einsum("ij,ij->i", e, e)
-        u = np.clip(np.einsum("ij,ij->i", points - p0, e) / np.where(ee > 0, ee, 1.0), 0, 1)
-        d = np.linalg.norm(points - (p0 + u[:, None] * e), axis=1)
-        better = d < best_d
-        if better.any():
-            bb = np.zeros((better.sum(), 3))
-            bb[:, i] = 1 - u[better]
-            bb[:, j] = u[better]
-            best_b[better] = bb
-            best_d[better] = d[better]
-    return best_d, best_b
 
 
 def _incident_triangles(faces, n_vertices):
@@ -370,7 +337,10 @@ def _exact_fallbacks(best, miss, embree_pairs, mesh_vertices, faces, tree, t_max
     if open_.any() and lim > 0:
         near = np.where(dist[open_, :4] <= lim + 2.0, nv[open_, :4], n)
         rows, fcs = _candidates(miss[open_], near, starts, tri_ids)
-        d, b = _closest_on_triangles(origins[rows], tri_all[fcs])
+        tri = tri_all[fcs]
+        q, b = closest_on_triangles(origins[rows], tri[:, 0], tri[:, 1], tri[:, 2],
+                                    barycentric=True)
+        d = np.linalg.norm(origins[rows] - q, axis=1)
         best.closest(rows, fcs, d, b, 1.0, border_distance, 2)
         best.closest(rows, fcs, d, b, -1.0, backface_distance, 3)
 
