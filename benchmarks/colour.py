@@ -20,12 +20,14 @@ with each normalisation (none / gain / white_balance) on the same registration.
 Cost: CPU seconds of reading the colour (read_colour) + the stage vs the four
 registration stages.
 
+Part 3 (``--model-n N``): the colour model from N registered coloured scans, 10 held out.
+
 Part 2, the colour space: regional PCA (the shape model's regions, 5 components)
 of the true albedo of ``--train`` identities in linear RGB, CIELAB and sRGB;
 generalisation = median ΔE of reconstructing ``--test`` held-out identities,
 beside the mean colour's.
 
-    python benchmarks/colour.py --n 10 --out benchmarks/results/colour.json
+    python benchmarks/colour.py --n 10 --model-n 40 --out benchmarks/results/colour.json
 """
 import os
 
@@ -210,6 +212,56 @@ def space_part(train, test, seed, n_components=5):
     return dict(train=train, test=test, n_components=n_components, spaces=out)
 
 
+def model_part(n, profile, seed, workdir, n_test=10, n_components=5):
+    """The colour model from registered, coloured scans (vertex PLYs): the build's own
+    reduction (``pipeline.modelbuild._colour.reduce_colour``, CIELAB, missing colour
+    filled) on n - n_test scans; held-out generalisation = median ΔE between the model's
+    fit to a held-out scan's coloured vertices (``project_partial``) and the true albedo
+    on all its vertices, beside the mean colour's (DESIGN.md §4)."""
+    from pipeline.modelbuild._colour import ArrayColours, ColourModelParams, reduce_colour
+
+    ref = load_reference()
+    reg_ = regions_from_reference(ref)
+    data_synth.write_database(os.path.join(workdir, "model"), n, seed=seed + 1, profile=profile,
+                              progress=False, colour="vertex")
+    man = __import__("pandas").read_csv(os.path.join(workdir, "model", "manifest.csv"))
+    cols, valid, truth = [], [], []
+    for _, row in man.iterrows():
+        path = os.path.join(workdir, "model", row.file)
+        v, f = read_mesh(path)
+        try:
+            reg = register(v, f, ref)
+        except ScanError:
+            continue
+        src = read_colour(path)
+        c, b, m = RC.map_back(reg.valid, reg.triangle, reg.barycentric, reg.cleaned_faces,
+                              _kept(reg, v, f), v, f, match=False)
+        res = RC.colour(reg.valid, c, b, m, reg.kind, vertex_colours=src.colours)
+        cols.append(res.colour)
+        valid.append(res.valid)
+        truth.append(np.load(os.path.join(workdir, "model", row.truth))["reference_colour"])
+    cols, valid, truth = np.stack(cols), np.stack(valid), np.stack(truth)
+    k = len(cols) - n_test
+    out = dict(n_scans=len(cols), train=k, test=n_test, components=n_components)
+    for space in ("lab", "linear"):
+        params = ColourModelParams(space=space, components=n_components)
+        res = reduce_colour(ArrayColours(cols[:k], valid[:k], space), list(range(k)), reg_,
+                            ref.faces, params)
+        model = res["model"]
+        mean = MC.from_space(model.mean_face(), space)
+        de, dm = [], []
+        for x, ok, t in zip(MC.to_space(cols[k:], space), valid[k:], truth[k:]):
+            rec = MC.from_space(pca.reconstruct(model, pca.project_partial(model, x, ok, 1.0)),
+                                space)
+            de.append(MC.delta_e(rec, t))
+            dm.append(MC.delta_e(mean, t))
+        out[space] = dict(generalisation=MC.error_summary(np.concatenate(de)),
+                          mean_colour=MC.error_summary(np.concatenate(dm)))
+        print(f"model {space}: held-out median dE {out[space]['generalisation']['median']:.2f}"
+              f" (mean colour {out[space]['mean_colour']['median']:.2f})", flush=True)
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=10)
@@ -217,13 +269,18 @@ def main():
     ap.add_argument("--seed", type=int, default=2700)
     ap.add_argument("--train", type=int, default=200)
     ap.add_argument("--test", type=int, default=50)
+    ap.add_argument("--model-n", type=int, default=0,
+                    help="also register this many coloured scans for the colour model's "
+                         "held-out figure (10 held out)")
     ap.add_argument("--skip-stage", action="store_true")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     res = {}
-    if not a.skip_stage:
-        with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp:
+        if not a.skip_stage:
             res["stage"] = stage_part(a.n, a.profile, a.seed, tmp)
+        if a.model_n:
+            res["model_from_registered_scans"] = model_part(a.model_n, a.profile, a.seed, tmp)
     res["colour_space"] = space_part(a.train, a.test, a.seed)
     text = json.dumps(res, indent=1)
     print(text)

@@ -93,6 +93,7 @@ def read_mesh(path, units="mm"):
                     raise _fail("no_vertices", f"{name} holds no geometry (no vertices read: "
                                 f"not a {ext[1:].upper()} mesh?)")
                 loaded = loaded.to_geometry()       # node transforms applied
+            _remember(path, loaded)
             vertices = np.asarray(loaded.vertices, dtype=np.float64)
             faces = getattr(loaded, "faces", None)          # None for a PointCloud
             faces = np.asarray(np.zeros((0, 3)) if faces is None else faces, dtype=np.int64)
@@ -113,6 +114,43 @@ def read_mesh(path, units="mm"):
         raise _fail("bad_faces", f"face indices of {name} out of range [0, {len(vertices)}): "
                     f"min {int(faces.min())}, max {int(faces.max())}")
     return vertices * scale, faces
+
+
+_LOADED = {}          # path -> (stat key, trimesh object): the last few OBJ/GLB/OFF reads
+_LOADED_KEEP = 4
+_LOADED_MAX_VERTICES = 200_000
+
+
+def _stat_key(path):
+    st = os.stat(path)
+    return (st.st_size, st.st_mtime_ns, st.st_ino)
+
+
+def _remember(path, loaded):
+    """Keep the trimesh object of a text/scene-format read (its UVs and colours) for
+    :func:`read_colour` of the same unchanged file in this process: an OBJ costs ~0.4 s
+    to parse, several times the colour stage. Not for meshes above
+    :data:`_LOADED_MAX_VERTICES`."""
+    try:
+        if len(loaded.vertices) > _LOADED_MAX_VERTICES:
+            return
+        key = _stat_key(path)
+    except (OSError, AttributeError):
+        return
+    _LOADED.pop(path, None)
+    while len(_LOADED) >= _LOADED_KEEP:
+        _LOADED.pop(next(iter(_LOADED)))
+    _LOADED[path] = (key, loaded)
+
+
+def _recall(path):
+    hit = _LOADED.get(path)
+    try:
+        if hit is not None and hit[0] == _stat_key(path):
+            return hit[1]
+    except OSError:
+        pass
+    return None
 
 
 def _check_text(path):
@@ -328,11 +366,17 @@ class ColourSource:
         Bits per channel of the source (8 or 16; 32 for float colours).
     channels : int
         1 grey, 2 grey + alpha, 3 RGB, 4 RGBA.
+    vertices, faces : (n, 3) float64, (m, 3) int64
+        The mesh as read for the colour (file units; ``read_mesh``'s vertices before
+        its unit scaling, the same faces): the colour stage's map-back needs the
+        file's own triangles and positions, without a second read.
     """
 
-    def __init__(self, kind, colours=None, uv=None, image=None, files=None, bits=8, channels=3):
+    def __init__(self, kind, colours=None, uv=None, image=None, files=None, bits=8, channels=3,
+                 vertices=None, faces=None):
         self.kind, self.colours, self.uv, self.image = kind, colours, uv, image
         self.files, self.bits, self.channels = dict(files or {}), int(bits), int(channels)
+        self.vertices, self.faces = vertices, faces
 
     def __repr__(self):
         what = (f"{len(self.colours)} vertex colours" if self.kind == "vertex" else
@@ -424,23 +468,32 @@ def read_image(path, name=None):
     return np.clip(rgb, 0, 1).astype(np.float32), bits, channels
 
 
-def _mtl_textures(obj_path):
-    """The diffuse texture named by an OBJ's material library: (texture path, mtl name) or
-    (None, reason text). Reads the ``mtllib``/``usemtl`` lines and the MTL's ``map_Kd``."""
-    folder = os.path.dirname(os.path.abspath(obj_path))
-    libs, used = [], []
+def _obj_material_lines(obj_path, head_only=False):
+    """(mtllib names, usemtl names) of an OBJ file (``head_only``: its first 64 KB,
+    where exporters put ``mtllib``)."""
     with open(obj_path, "rb") as fh:
-        for line in fh:
-            if line[:6] == b"mtllib":
-                libs += [line[6:].decode("utf-8", "replace").strip()]
-            elif line[:6] == b"usemtl":
-                used.append(line[6:].decode("utf-8", "replace").strip())
-    if not libs:
-        return None, "no mtllib"
+        data = fh.read(65536) if head_only else fh.read()
+    out = {b"mtllib": [], b"usemtl": []}
+    for key in out:                          # bytes.find: ~100x a multi-line regex
+        at = data.find(key)
+        while at >= 0:
+            if at == 0 or data[at - 1:at] in (b"\n", b"\r", b" ", b"\t"):
+                end = data.find(b"\n", at)
+                val = data[at + 6:end if end >= 0 else len(data)].strip()
+                if val and data[at + 6:at + 7] in (b" ", b"\t"):
+                    out[key].append(val.decode("utf-8", "replace"))
+            at = data.find(key, at + 6)
+    return out[b"mtllib"], out[b"usemtl"]
+
+
+def _mtl_maps(folder, libs, missing_ok=False):
+    """material name -> (map_Kd file name, library) of the MTL libraries ``libs``."""
     maps = {}
     for lib in libs:
         p = os.path.join(folder, lib)
         if not os.path.isfile(p):
+            if missing_ok:
+                continue
             raise _cfail("texture_missing", f"material library {lib!r} not found")
         current = None
         with open(p, "r", encoding="utf-8", errors="replace") as fh:
@@ -453,6 +506,17 @@ def _mtl_textures(obj_path):
                 elif s[0] == "map_Kd" and len(s) > 1 and current is not None:
                     # the file name is the last token (options like -s/-o come first)
                     maps[current] = (s[1].split()[-1], lib)
+    return maps
+
+
+def _mtl_textures(obj_path):
+    """The diffuse texture named by an OBJ's material library: (texture path, mtl name) or
+    (None, reason text). Reads the ``mtllib``/``usemtl`` lines and the MTL's ``map_Kd``."""
+    folder = os.path.dirname(os.path.abspath(obj_path))
+    libs, used = _obj_material_lines(obj_path)
+    if not libs:
+        return None, "no mtllib"
+    maps = _mtl_maps(folder, libs)
     names = [maps[u] for u in dict.fromkeys(used) if u in maps] or list(maps.values())
     if not names:
         return None, f"no map_Kd in {', '.join(libs)}"
@@ -461,6 +525,39 @@ def _mtl_textures(obj_path):
         raise _cfail("texture_unreadable", f"{len(files)} texture images "
                      f"({', '.join(sorted(n for n, _ in names))}): one texture per scan is read")
     return os.path.join(folder, names[0][0]), names[0][1]
+
+
+def texture_files(path):
+    """The existing files besides ``path`` that its colour is read from, cheaply (for
+    fingerprints): ``{"texture": image path}`` (OBJ: the MTL named in the first 64 KB
+    and its ``map_Kd``, plus ``{"mtl": path}``; PLY: the ``TextureFile`` comment), else
+    ``{}``. Never raises: a missing texture is :func:`read_colour`'s to report."""
+    out = {}
+    try:
+        path = os.fspath(path)
+        folder = os.path.dirname(os.path.abspath(path))
+        ext = os.path.splitext(path)[1].lower()
+        tex = None
+        if ext == ".obj":
+            libs, used = _obj_material_lines(path, head_only=True)
+            if libs and os.path.isfile(os.path.join(folder, libs[0])):
+                out["mtl"] = os.path.join(folder, libs[0])
+            maps = _mtl_maps(folder, libs, missing_ok=True)
+            names = [maps[u] for u in dict.fromkeys(used) if u in maps] or list(maps.values())
+            tex = os.path.join(folder, names[0][0]) if names else None
+        elif ext == ".ply":
+            with open(path, "rb") as fh:
+                head = fh.read(65536)
+            head = head[:head.find(b"end_header")].decode("utf-8", "replace")
+            for line in head.splitlines():
+                low = line.lower()
+                if low.startswith("comment") and "texturefile" in low:
+                    tex = os.path.join(folder, line[low.index("texturefile") + 11:].strip())
+        if tex is not None and os.path.isfile(tex):
+            out["texture"] = tex
+    except (OSError, ValueError, ScanError):
+        pass
+    return out
 
 
 def _off_colours(path, n):
@@ -485,6 +582,13 @@ def _off_colours(path, n):
     a = np.asarray(rows, dtype=np.float64)[:, 3:]
     top = 255.0 if (np.abs(a - np.round(a)).max() == 0 and a.max() > 1) else 1.0
     return _to_rgb(a, top, os.path.basename(path)) + (8 if top == 255 else 32,)
+
+
+def _attach(loaded, src):
+    src.vertices = np.asarray(loaded.vertices, np.float64)
+    f = getattr(loaded, "faces", None)
+    src.faces = np.zeros((0, 3), np.int64) if f is None else np.asarray(f, np.int64).reshape(-1, 3)
+    return src
 
 
 def read_colour(path, n_vertices=None):
@@ -523,15 +627,28 @@ def read_colour(path, n_vertices=None):
         raise _cfail("unreadable", f"no such file: {path}")
     ext = os.path.splitext(path)[1].lower()
     folder = os.path.dirname(os.path.abspath(path))
+    if ext == ".ply":                # no colour property, no texture: say so before parsing
+        try:
+            _, elements, _ = _ply_header(path)
+        except ScanError as exc:
+            raise _cfail("unreadable", exc.message)
+        with open(path, "rb") as fh:
+            head = fh.read(1 << 20)
+        props = {n for name, _, ps in elements if name in ("vertex", "face") for n, _ in ps}
+        known = {n for names in _PLY_COLOUR_NAMES for n in names} | set(_PLY_GREY_NAMES)
+        if not (props & known) and b"texturefile" not in head[:head.find(b"end_header")].lower():
+            raise _cfail("no_colour", f"{name} carries no colour (no vertex colours, no texture)")
     try:
         if ext == ".ply":
             loaded = trimesh.load(path, process=False, file_type="ply")
         else:
-            loaded = trimesh.load(path, process=False, force=None)
-            if isinstance(loaded, trimesh.Scene):
-                if not loaded.geometry:
-                    raise _cfail("unreadable", f"{name} holds no geometry")
-                loaded = loaded.to_geometry()
+            loaded = _recall(path)               # read_mesh's parse of the same file
+            if loaded is None:
+                loaded = trimesh.load(path, process=False, force=None)
+                if isinstance(loaded, trimesh.Scene):
+                    if not loaded.geometry:
+                        raise _cfail("unreadable", f"{name} holds no geometry")
+                    loaded = loaded.to_geometry()
     except ScanError:
         raise
     except Exception as exc:
@@ -562,7 +679,7 @@ def read_colour(path, n_vertices=None):
                     if len(got[0]) != n:
                         raise _cfail("bad_colours", f"{name}: {len(got[0])} vertex colours for "
                                      f"{n} vertices")
-                    return ColourSource("vertex", colours=got[0], bits=got[1], channels=got[2])
+                    return _attach(loaded, ColourSource("vertex", colours=got[0], bits=got[1], channels=got[2]))
             if texture is not None:
                 raise _cfail("bad_uv", f"{name} names texture {os.path.basename(texture)!r} "
                              f"but has no texture coordinates")
@@ -577,14 +694,14 @@ def read_colour(path, n_vertices=None):
             if len(vc) != n:
                 raise _cfail("bad_colours", f"{name}: {len(vc)} vertex colours for {n} vertices")
             rgb, c = _to_rgb(vc[:, :3], 255.0, name)
-            return ColourSource("vertex", colours=rgb, bits=8, channels=3)
+            return _attach(loaded, ColourSource("vertex", colours=rgb, bits=8, channels=3))
         else:
             raise _cfail("no_colour", f"{name} carries no colour (no v r g b, no vt + map_Kd)")
     elif ext == ".off":
         got = _off_colours(path, n)
         if got is None:
             raise _cfail("no_colour", f"{name} carries no colour (plain OFF)")
-        return ColourSource("vertex", colours=got[0], bits=got[2], channels=got[1])
+        return _attach(loaded, ColourSource("vertex", colours=got[0], bits=got[2], channels=got[1]))
     else:                                                  # GLB / glTF and others
         mat = getattr(visual, "material", None)
         if uv is not None and mat is not None:
@@ -596,13 +713,16 @@ def read_colour(path, n_vertices=None):
             if visual is not None and visual.kind == "vertex":
                 vc = np.asarray(visual.vertex_colors)
                 rgb, c = _to_rgb(vc[:, :3], 255.0, name)
-                return ColourSource("vertex", colours=rgb, bits=8, channels=3)
+                return _attach(loaded, ColourSource("vertex", colours=rgb, bits=8, channels=3))
             raise _cfail("no_colour", f"{name} carries no colour (no COLOR_0, no base colour "
                          f"texture)")
     uv = np.asarray(uv, np.float64)
     if uv.shape != (n, 2):
         raise _cfail("bad_uv", f"{name}: {uv.shape[0]} texture coordinates for {n} vertices")
-    used = np.unique(np.asarray(loaded.faces).ravel()) if len(loaded.faces) else np.arange(n)
+    used = np.ones(n, bool)
+    if len(loaded.faces):
+        used[:] = False
+        used[np.asarray(loaded.faces).ravel()] = True
     u = uv[used]
     if not np.isfinite(u).all():
         raise _cfail("bad_uv", f"{name}: NaN/Inf texture coordinates")
@@ -627,7 +747,7 @@ def read_colour(path, n_vertices=None):
             img = np.asarray(im.convert("RGB"), np.float32) / 255.0
         if factor is not None:
             img = np.clip(img * factor.astype(np.float32), 0, 1)
-        return ColourSource("texture", uv=uv, image=img, files={}, bits=8, channels=channels)
+        return _attach(loaded, ColourSource("texture", uv=uv, image=img, files={}, bits=8, channels=channels))
     img, bits, channels = read_image(texture, os.path.basename(texture))
-    return ColourSource("texture", uv=uv, image=img, files={"texture": texture}, bits=bits,
-                        channels=channels)
+    return _attach(loaded, ColourSource("texture", uv=uv, image=img, files={"texture": texture},
+                                        bits=bits, channels=channels))

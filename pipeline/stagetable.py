@@ -183,32 +183,91 @@ def _run_warp(ctx, scan_id, path, inputs):
 
 
 def _run_resample(ctx, scan_id, path, inputs):
-    """The step of ``stages.registration.register.register`` after the warp
-    (:func:`~stages.registration.register.resample_onto_scan`), from the store's arrays:
-    missing vertices are their ray origins carried back into the scan frame by the
-    inverse warp (rebuilt from the warp's arrays). A scan cleaned as its working copy is
-    put back onto the full-resolution scan (as its cleanup task read it, when that ran in
-    this process: :func:`read_scan`; else read again): triangle + barycentric into the
-    scan file's faces, the working copy's hit kept as ``work_triangle``/``work_barycentric``."""
-    from stages.registration.register import resample_onto_scan
+    from stages.registration.resample import resample
     from stages.registration.warp import TPS, apply_tps
 
     c, w = inputs["cleanup"], inputs["warp"]
+    # as stages.registration.register.register: missing vertices are their ray origins
+    # carried back into the scan frame by the inverse warp (rebuilt from the warp's arrays)
     inverse = TPS(w["inverse_centers"], w["inverse_weights"], w["inverse_affine"])
-    dense = "scan_to_work" in c                # cleaned as its working copy
-    res, on, _ = resample_onto_scan(
-        w["vertices"], c["vertices"], c["faces"], ctx.ref(), ctx.params["resample"],
-        lambda pts: apply_tps(inverse, pts), scan=read_scan(ctx, path) if dense else None,
-        scan_to_work=c["scan_to_work"] if dense else None,
-        tolerance_mm=ctx.params["cleanup"].scan_tolerance_mm)
+    res = resample(w["vertices"], c["faces"], c["vertices"], ctx.ref(), ctx.params["resample"],
+                   fill=lambda pts: apply_tps(inverse, pts))
     arrays, attrs = _split(res)
-    if on is not None:
-        arrays.update(registered=on.points, triangle=on.triangle, barycentric=on.barycentric,
-                      on_scan=on.on_scan, work_triangle=res.triangle,
-                      work_barycentric=res.barycentric)
+    if "scan_to_work" in c:                    # cleaned as its working copy
+        arrays.update(_onto_scan(ctx, path, res, c["faces"], c["scan_to_work"]))
         attrs["n_on_scan"] = int(arrays["on_scan"].sum())
+    if not np.isfinite(arrays["registered"]).all():
+        raise ScanError("resample", "degenerate", "the registration has non-finite vertices")
     attrs["coverage"] = float(np.mean(res.valid))
     return arrays, attrs
+
+
+def _onto_scan(ctx, path, res, work_faces, scan_to_work):
+    """A scan cleaned as its working copy: the registered points moved onto the
+    full-resolution scan (as its cleanup task read it, when that ran in this process:
+    :func:`read_scan`; else read again), triangle + barycentric into the scan file's
+    faces; the working copy's hit kept as ``work_triangle``/``work_barycentric``."""
+    from stages.registration.workcopy import onto_scan
+
+    vertices, faces = read_scan(ctx, path)     # kept by the cleanup task in this process
+    on = onto_scan(res.registered, res.valid, work_faces, res.triangle, vertices, faces,
+                   scan_to_work, tolerance_mm=ctx.params["cleanup"].scan_tolerance_mm)
+    return dict(registered=on.points, triangle=on.triangle, barycentric=on.barycentric,
+                on_scan=on.on_scan, work_triangle=res.triangle, work_barycentric=res.barycentric)
+
+
+def _colour_files(ctx, path):
+    from .io import texture_files
+
+    return texture_files(path)
+
+
+def _run_colour(ctx, scan_id, path, inputs):
+    """The scan's own colour at the registered vertices (stages.registration.colour) through
+    resample's map-back; a working copy's vertices on the scan (``on_scan``) are in the
+    scan file's faces already, the others in the cleaned working copy's."""
+    from stages.registration import colour as C
+
+    from .io import read_colour
+
+    c, r = inputs["cleanup"], inputs["resample"]
+    valid = np.asarray(r["valid"], bool)
+    try:
+        src = read_colour(path)                 # the file's colour + its own mesh, one read
+    except ScanError as exc:
+        if exc.reason != "no_colour":           # a colour that cannot be read: its reason
+            raise
+        # a file without colour (a shape-only scanner) is not a failure: no colour
+        return (dict(colour=np.zeros((len(valid), 3), np.uint16),
+                     valid=np.zeros(len(valid), bool), gain=np.ones(3)),
+                dict(source="none", bits=0, channels=0, n_coloured=0, coverage=0.0,
+                     mean_srgb=None, n_unmatched=0, n_seam=0, note=exc.message))
+    if "on_scan" in r:
+        on = valid & np.asarray(r["on_scan"], bool)
+        corners, bary, matched = C.map_back(valid & ~on, r["work_triangle"],
+                                            r["work_barycentric"], c["faces"],
+                                            c["kept_vertex_ids"], src.vertices, src.faces,
+                                            match=src.kind == "texture")
+        corners[on] = src.faces[np.asarray(r["triangle"])[on]]
+        bary[on] = np.asarray(r["barycentric"], np.float64)[on]
+        matched[on] = True
+    else:
+        corners, bary, matched = C.map_back(valid, r["triangle"], r["barycentric"], c["faces"],
+                                            c["kept_vertex_ids"], src.vertices, src.faces,
+                                            match=src.kind == "texture")
+    kw = (dict(vertex_colours=src.colours) if src.kind == "vertex"
+          else dict(uv=src.uv, image=src.image))
+    res = C.colour(valid, corners, bary, matched, r.get("kind"), params=ctx.params["colour"],
+                   **kw)
+    codes = np.round(np.clip(res.colour, 0, 1) * 65535).astype(np.uint16)
+    n_valid = int(valid.sum())
+    mean = res.colour[res.valid].mean(0) if res.valid.any() else np.full(3, np.nan)
+    return (dict(colour=codes, valid=res.valid, gain=res.gain),
+            dict(source=src.kind, bits=src.bits, channels=src.channels,
+                 n_coloured=int(res.valid.sum()),
+                 coverage=float(res.valid.sum() / max(n_valid, 1)),
+                 mean_srgb=[float(x) for x in mean], n_unmatched=res.n_unmatched,
+                 n_seam=res.n_seam))
 
 
 # ----------------------------------------------------------------------------- the table
@@ -232,6 +291,14 @@ STAGES = (
                  "warp": ("vertices", "inverse_centers", "inverse_weights", "inverse_affine")},
           summary="each reference vertex's normal cast into the warped scan; triangle + "
                   "barycentric kept, mapped back into the scan"),
+    Stage("colour", "stages.registration.colour:ColourParams", "stages.registration.colour",
+          _run_colour, scan_file=True, files=_colour_files, required=False,
+          uses_reference=False,
+          reads={"cleanup": ("faces", "kept_vertex_ids"),
+                 "resample": ("valid", "triangle", "barycentric", "kind", "on_scan?",
+                              "work_triangle?", "work_barycentric?")},
+          summary="the scan's own per-vertex colours or texture at each registered vertex "
+                  "(optional: a scan without colour registers; its colour gets a reason)"),
 )
 
 

@@ -219,7 +219,8 @@ def test_build_with_a_calibrated_reference_reruns_landmarks_onwards(calibrated, 
     first = run("builtin")
     assert first.ok == [scan.stem]
     again = run(str(ref))
-    assert dict(again.executed) == {"landmarks": 1, "warp": 1, "resample": 1}, again.executed
+    assert dict(again.executed) == {"landmarks": 1, "warp": 1, "resample": 1, "colour": 1}, \
+        again.executed
     attrs = st.open_store(str(store), mode="r").attrs
     assert attrs["reference"] == str(ref) and len(attrs["reference_hash"]) > 16
     assert sum(run(str(ref)).executed.values()) == 0          # nothing changed: nothing reruns

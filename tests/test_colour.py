@@ -153,3 +153,43 @@ def test_stage_refuses_missing_or_short_colour():
     assert e.value.reason == "bad_colours"
     with pytest.raises(ValueError):
         RC.ColourParams(normalise="auto")
+
+
+def test_colour_model_reduction_equals_batch_pca_and_fills_missing(ref):
+    from data_synth import albedo as A
+    from pipeline.modelbuild._colour import ArrayColours, ColourModelParams, reduce_colour
+    from stages.model import pca
+    from stages.template.regions import regions_from_reference
+
+    regions = regions_from_reference(ref)
+    V = ref.n_vertices
+    cols = np.stack([np.clip(MC.linear_to_srgb(A.albedo_linear(A.draw_traits(
+        A.colour_rng(s))))[:V], 0, 1) for s in range(12)])
+    valid = np.ones(cols.shape[:2], bool)
+    p = ColourModelParams(chunk=4, components=4)
+    res = reduce_colour(ArrayColours(cols[:10], valid[:10], "lab"), list(range(10)), regions,
+                        ref.faces, p, parts=2)
+    batch = pca.fit_model(MC.to_space(cols[:10], "lab"), np.asarray(regions.names),
+                          regions.vertex_ids, regions.weights, ref.faces, n_components=4)
+    for a, b in zip(res["model"].means, batch.means):
+        assert np.allclose(a, b, atol=1e-9)
+    for a, b in zip(res["model"].variances, batch.variances):
+        assert np.allclose(a, b, rtol=1e-8)
+    # a third of each face's colour missing: filled (mean, then the model), the model
+    # reconstructs held-out faces better than the mean, within 1.5x the model of the
+    # complete colours (10 faces: the per-vertex grain of the filled third is lost)
+    full = res["model"]
+    rng = np.random.default_rng(0)
+    holes = valid.copy()
+    for h in holes[:10]:
+        h[rng.choice(V, V // 3, replace=False)] = False
+    m = reduce_colour(ArrayColours(cols[:10], holes[:10], "lab"), list(range(10)), regions,
+                      ref.faces, p)["model"]
+
+    def err(model, x, t):
+        return np.median(MC.delta_e(MC.from_space(pca.reconstruct(model, pca.project(model, x)),
+                                                  "lab"), t))
+
+    for x, t in zip(MC.to_space(cols[10:], "lab"), cols[10:]):
+        mean = np.median(MC.delta_e(MC.from_space(m.mean_face(), "lab"), t))
+        assert err(m, x, t) < min(1.5 * err(full, x, t), mean)

@@ -14,12 +14,13 @@ import numpy as np
 import pytest
 
 from data_synth import make_scan
+from pipeline import stagetable
 from pipeline import store as st
 from pipeline.build import build
 from pipeline.catalog import load_catalog
 from pipeline.io import write_ply
 
-STAGES = ("cleanup", "landmarks", "warp", "resample")
+STAGES = stagetable.names()          # cleanup, landmarks, warp, resample, colour
 SEEDS = (0, 1, 2)                    # 'clean' scans that register with the default stages
 # the real stages; the paper's ray cast (no non-rigid refinement) keeps the tests fast
 STAGE_YAML = "stages: {resample: {method: paper}}\n"
@@ -113,13 +114,14 @@ def test_noop_rebuild_and_parameter_changes(db, tmp_path):
     res = run(cat)
     assert n_done(res) == 0 and res.skipped == {s: 3 for s in STAGES}
     assert store_bytes(url) == db["bytes"]
-    # a parameter of the last stage: only that stage reruns, for every scan
+    # a parameter of the last registration stage: it reruns, for every scan, and the
+    # colour stage that reads it
     with open(cat, "w") as fh:
         fh.write(f"database: {{scans: '{sdir}/*.ply'}}\nstore: '{url}'\n"
                  "scheduler: {kind: threads, workers: 2}\n"
                  "stages: {resample: {method: paper, t_max: 8.0}}\n")
     res = run(cat)
-    assert res.executed == {"resample": 3}
+    assert res.executed == {"resample": 3, "colour": 3}
     root = st.open_store(url, mode="r")
     assert st.stage_attrs(root, "face0", "resample")["params"]["t_max"] == 8.0
     # a parameter of the warp: warp and resample rerun, nothing before them
@@ -128,7 +130,7 @@ def test_noop_rebuild_and_parameter_changes(db, tmp_path):
                  "scheduler: {kind: threads, workers: 2}\n"
                  "stages: {resample: {method: paper, t_max: 8.0}, warp: {lam: 0.5}}\n")
     res = run(cat)
-    assert res.executed == {"warp": 3, "resample": 3}
+    assert res.executed == {"warp": 3, "resample": 3, "colour": 3}
     assert sorted(res.ok) == ["face0", "face1", "face2"]
 
 
@@ -156,14 +158,14 @@ def test_added_removed_and_changed_scans(db, tmp_path):
     assert {r["scan"] for r in res.tasks.values() if r["status"] == "done"} == {"face1"}
     # same bytes, new mtime: nothing; new bytes, same geometry (a header comment):
     # the file is read again, but the cleaned mesh has the same content hash, so
-    # nothing after cleanup reruns
+    # nothing after cleanup reruns but colour (which reads the file's colours)
     data = (sdir / "face0.ply").read_bytes()
     time.sleep(0.01)
     (sdir / "face0.ply").write_bytes(data)
     assert n_done(run(cat)) == 0
     write_ply(sdir / "face0.ply", v0, f0, comment="re-exported")
     res = run(cat)
-    assert res.executed == {"cleanup": 1}
+    assert res.executed == {"cleanup": 1, "colour": 1}
     assert store_bytes(url, ["face0"]) == {k: v for k, v in db["bytes"].items()
                                            if k[0] == "face0"}
 

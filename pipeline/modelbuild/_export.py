@@ -14,8 +14,14 @@ def export_model(root, out_dir):
 
     model.npz: faces (F, 3), region_names (K,), weights (V, K), and per region k
     ``vertex_ids_<name>``, ``mean_<name>`` (V_k, 3), ``components_<name>`` (3V_k, c),
-    ``variances_<name>`` (c,), plus ``mean_face`` (V, 3). Returns the written paths."""
+    ``variances_<name>`` (c,), plus ``mean_face`` (V, 3). With a colour model
+    (``colour_model/``) every PLY carries the mean colour, and its own files are written
+    too (``_colour.export_colour_model``). Returns the written paths."""
+    from ._colour import export_colour_model, load_colour_model, mean_colour_u8
+
     m = load_model(root)
+    cm = load_colour_model(root)
+    rgb = None if cm is None else mean_colour_u8(*cm)
     os.makedirs(out_dir, exist_ok=True)
     arrays = {"faces": m.faces, "region_names": np.asarray(m.region_names),
               "weights": m.weights, "mean_face": m.mean_face()}
@@ -27,7 +33,7 @@ def export_model(root, out_dir):
     paths = [os.path.join(out_dir, "model.npz")]
     np.savez_compressed(paths[0], **arrays)
     paths.append(os.path.join(out_dir, "mean.ply"))
-    write_ply(paths[-1], m.mean_face(), m.faces)
+    write_ply(paths[-1], m.mean_face(), m.faces, vertex_colors=rgb)
     c = m.n_components
     for k, name in enumerate(m.region_names):
         for j in range(c):
@@ -35,5 +41,5 @@ def export_model(root, out_dir):
                 W = np.zeros((c, m.n_regions))
                 W[j, k] = sign * np.sqrt(m.variances[k][j])
                 paths.append(os.path.join(out_dir, f"{name}_pc{j + 1}_{tag}.ply"))
-                write_ply(paths[-1], pca.reconstruct(m, W), m.faces)
-    return paths
+                write_ply(paths[-1], pca.reconstruct(m, W), m.faces, vertex_colors=rgb)
+    return paths + export_colour_model(root, out_dir, m.mean_face(), m.faces)

@@ -119,21 +119,37 @@ def build_model(root, catalog, scan_ids, client=None, reference=None, log=None, 
     usable = usable_scans(root, list(scan_ids), index)
     fp = model_fingerprint(usable, params.to_dict(), regions)
     old = _model_attrs(root)
-    if old and old.get("fingerprint") == fp:
-        return {"skipped": True, "fingerprint": fp, "n_used": old.get("n_used"),
-                "flagged": old.get("flagged", []), "c": old.get("c"), "r": old.get("r")}
-    ids = [sid for sid, _ in usable]
     url = (catalog or {}).get("store") if client is not None else None
     if url is not None and "://" in str(url) and str(url).startswith("memory://"):
         url = None
+    if old and old.get("fingerprint") == fp:
+        return _with_colour({"skipped": True, "fingerprint": fp, "n_used": old.get("n_used"),
+                             "flagged": old.get("flagged", []), "c": old.get("c"),
+                             "r": old.get("r")},
+                            root, old.get("scans_used") or [], regions, reference, client, url,
+                            log)
+    ids = [sid for sid, _ in usable]
     # lazy: the reduction's imports; an up-to-date model never needs them
     from ._reduce import StoreFaces, reduce_model
 
     result = reduce_model(StoreFaces(root, url), ids, regions, reference, params, client, log)
     write_model(root, result, fp)
     _update_flags(root, result, ids)
-    return {"skipped": False, "fingerprint": fp, "n_used": len(result["used"]),
-            "flagged": result["flagged"], "c": params.components, "r": params.rank}
+    return _with_colour({"skipped": False, "fingerprint": fp, "n_used": len(result["used"]),
+                         "flagged": result["flagged"], "c": params.components,
+                         "r": params.rank},
+                        root, result["used"], regions, reference, client, url, log)
+
+
+def _with_colour(out, root, used, regions, reference, client, url, log):
+    """The colour model beside the (finished) shape model, over its scans that have
+    colour (``_colour``): ``out["colour"]``. Built after the shape model and from its
+    own group, it cannot change the shape model."""
+    from ._colour import build_colour_model
+
+    out["colour"] = build_colour_model(root, list(used), regions, reference.faces,
+                                       client=client, url=url, log=log)
+    return out
 
 
 def _model_attrs(root):

@@ -1,0 +1,129 @@
+"""Colour in the build (issue 27 items 2-3): the optional colour stage of the stage table
+on a database mixing per-vertex-coloured, textured, texture-less and uncoloured scans;
+its reasons; a changed texture reruns only colour; the colour model from the coloured
+scans beside a shape model bit-identical to the build without the colour stage."""
+import os
+import shutil
+
+import numpy as np
+import pytest
+import zarr
+
+import data_synth as ds
+from pipeline import stagetable as ST
+from pipeline.build import build
+from pipeline.catalog import load_catalog
+from pipeline.modelbuild._colour import load_colour_model, stored_srgb
+from stages.model import colour as MC
+from stages.model import pca
+
+
+def _catalog(folder, store):
+    cat = folder / f"{os.path.basename(store)}.yaml"
+    cat.write_text(f"database: {{scans: '{folder}/scans'}}\nstore: '{store}'\n"
+                   "scheduler: {kind: synchronous}\n")
+    return load_catalog(str(cat))
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("colourbuild")
+    scans = folder / "scans"
+    scans.mkdir()
+    truth = {}
+    for name, seed, n, colour in (("v", 40, 3, "vertex"), ("t", 41, 2, "texture"),
+                                  ("n", 42, 1, None)):
+        m = ds.write_database(folder / name, n, seed=seed, progress=False, colour=colour)
+        for f in os.listdir(folder / name / "scans"):
+            shutil.copy(folder / name / "scans" / f, scans / f)
+        for sid, t in zip(m.scan_id, m.truth):
+            truth[sid] = ds.load_truth(folder / name / t)
+    os.remove(scans / "realistic-41-0001.png")            # a texture gone missing
+    res = build(_catalog(folder, folder / "c.zarr"), echo=lambda m: None, progress=False,
+                no_report=True)
+    return folder, res, truth
+
+
+def test_colour_stage_in_the_build(built):
+    folder, res, truth = built
+    assert not res.failed and len(res.ok) == 6                    # every shape registers
+    assert res.partial == {"realistic-41-0001": {"colour": "texture_missing"}}
+    root = zarr.open_group(str(folder / "c.zarr"), mode="r")
+    # a file without colour: an empty colour stage, no failure
+    plain = root["scans/realistic-42-0000/colour"]
+    assert plain.attrs["source"] == "none" and not np.asarray(plain["valid"][...]).any()
+    a = root["scans/realistic-41-0001"].attrs.asdict()
+    assert "texture 'realistic-41-0001.png' not found" in a["stage_failures"]["colour"]["message"]
+    for sid in ("realistic-40-0000", "realistic-40-0002", "realistic-41-0000"):
+        g = root[f"scans/{sid}/colour"]
+        col, valid = stored_srgb(g["colour"][...]), np.asarray(g["valid"][...])
+        rvalid = np.asarray(root[f"scans/{sid}/resample/valid"][...])
+        assert valid.sum() >= 0.98 * rvalid.sum() and not (valid & ~rvalid).any()
+        de = MC.delta_e(col[valid], truth[sid]["reference_colour"][valid])
+        assert np.median(de) < 1.5 and np.percentile(de, 95) < 5, sid
+
+
+def test_colour_model_beside_a_bit_identical_shape_model(built):
+    folder, res, truth = built
+    root = zarr.open_group(str(folder / "c.zarr"), mode="r")
+    info = root["colour_model"].attrs.asdict()
+    assert info["committed"] and info["n_used"] == 4 and info["space"] == "lab"
+    assert sorted(info["scans_used"]) == ["realistic-40-0000", "realistic-40-0001",
+                                          "realistic-40-0002", "realistic-41-0000"]
+    model, space = load_colour_model(root)
+    # the coloured scans' colours are reconstructed from the model better than by its mean
+    sid = "realistic-40-0001"
+    g = root[f"scans/{sid}/colour"]
+    col, valid = stored_srgb(g["colour"][...]), np.asarray(g["valid"][...])
+    x = MC.to_space(col, space)
+    rec = MC.from_space(pca.reconstruct(model, pca.project_partial(model, x, valid, 1.0)), space)
+    mean = MC.from_space(model.mean_face(), space)
+    t = truth[sid]["reference_colour"]
+    assert np.median(MC.delta_e(rec, t)) < 0.6 * np.median(MC.delta_e(mean, t))
+    # mfm export --what model: coloured mean / modes, the colour model arrays
+    from pipeline.modelbuild import export_model
+    from pipeline.io import read_colour
+
+    paths = export_model(root, folder / "exp")
+    names = {os.path.basename(p) for p in paths}
+    assert {"colour_model.npz", "colour_mean.ply", "colour_rest_pc1_plus3sd.ply",
+            "mean.ply"} <= names
+    mean_c = read_colour(folder / "exp" / "colour_mean.ply").colours
+    plus = read_colour(folder / "exp" / "colour_rest_pc1_plus3sd.ply").colours
+    assert np.percentile(MC.delta_e(mean_c, plus), 90) > 2    # a mode changes its region
+    assert np.allclose(read_colour(folder / "exp" / "mean.ply").colours, mean_c)
+    # the same build without the colour stage: the shape model is bit-identical
+    row = ST.get("colour")
+    ST.unregister_stage("colour")
+    try:
+        res2 = build(_catalog(folder, folder / "s.zarr"), echo=lambda m: None, progress=False,
+                     no_report=True)
+    finally:
+        ST.register_stage(row)
+    assert res2.ok == res.ok
+    other = zarr.open_group(str(folder / "s.zarr"), mode="r")
+    assert "colour_model" not in other
+    arrays = [n for n, a in other["model"].arrays()] + [
+        f"regions/{r}/{n}" for r in other["model/regions"].group_keys()
+        for n, _ in other[f"model/regions/{r}"].arrays()]
+    assert len(arrays) >= 20
+    for n in arrays:
+        a, b = root["model"][n][...], other["model"][n][...]
+        assert a.dtype == b.dtype and np.array_equal(a, b), n
+
+
+def test_a_changed_texture_reruns_only_colour(built):
+    folder, res, truth = built
+    root = zarr.open_group(str(folder / "c.zarr"), mode="r")
+    before = root["scans/realistic-41-0000/colour"].attrs["mean_srgb"]
+    png = folder / "scans" / "realistic-41-0000.png"
+    from PIL import Image
+
+    img = np.asarray(Image.open(png)).copy()
+    Image.fromarray((img * 0.8).astype(np.uint8)).save(png)
+    res3 = build(_catalog(folder, folder / "c.zarr"), echo=lambda m: None, progress=False,
+                 no_report=True)
+    assert dict(res3.executed) == {"colour": 1}
+    root = zarr.open_group(str(folder / "c.zarr"), mode="r")
+    after = root["scans/realistic-41-0000/colour"].attrs["mean_srgb"]
+    assert after[0] < before[0] - 0.05
