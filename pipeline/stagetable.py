@@ -183,37 +183,32 @@ def _run_warp(ctx, scan_id, path, inputs):
 
 
 def _run_resample(ctx, scan_id, path, inputs):
-    from stages.registration.resample import resample
+    """The step of ``stages.registration.register.register`` after the warp
+    (:func:`~stages.registration.register.resample_onto_scan`), from the store's arrays:
+    missing vertices are their ray origins carried back into the scan frame by the
+    inverse warp (rebuilt from the warp's arrays). A scan cleaned as its working copy is
+    put back onto the full-resolution scan (as its cleanup task read it, when that ran in
+    this process: :func:`read_scan`; else read again): triangle + barycentric into the
+    scan file's faces, the working copy's hit kept as ``work_triangle``/``work_barycentric``."""
+    from stages.registration.register import resample_onto_scan
     from stages.registration.warp import TPS, apply_tps
 
     c, w = inputs["cleanup"], inputs["warp"]
-    # as stages.registration.register.register: missing vertices are their ray origins
-    # carried back into the scan frame by the inverse warp (rebuilt from the warp's arrays)
     inverse = TPS(w["inverse_centers"], w["inverse_weights"], w["inverse_affine"])
-    res = resample(w["vertices"], c["faces"], c["vertices"], ctx.ref(), ctx.params["resample"],
-                   fill=lambda pts: apply_tps(inverse, pts))
+    dense = "scan_to_work" in c                # cleaned as its working copy
+    res, on, _ = resample_onto_scan(
+        w["vertices"], c["vertices"], c["faces"], ctx.ref(), ctx.params["resample"],
+        lambda pts: apply_tps(inverse, pts), scan=read_scan(ctx, path) if dense else None,
+        scan_to_work=c["scan_to_work"] if dense else None,
+        tolerance_mm=ctx.params["cleanup"].scan_tolerance_mm)
     arrays, attrs = _split(res)
-    if "scan_to_work" in c:                    # cleaned as its working copy
-        arrays.update(_onto_scan(ctx, path, res, c["faces"], c["scan_to_work"]))
+    if on is not None:
+        arrays.update(registered=on.points, triangle=on.triangle, barycentric=on.barycentric,
+                      on_scan=on.on_scan, work_triangle=res.triangle,
+                      work_barycentric=res.barycentric)
         attrs["n_on_scan"] = int(arrays["on_scan"].sum())
-    if not np.isfinite(arrays["registered"]).all():
-        raise ScanError("resample", "degenerate", "the registration has non-finite vertices")
     attrs["coverage"] = float(np.mean(res.valid))
     return arrays, attrs
-
-
-def _onto_scan(ctx, path, res, work_faces, scan_to_work):
-    """A scan cleaned as its working copy: the registered points moved onto the
-    full-resolution scan (as its cleanup task read it, when that ran in this process:
-    :func:`read_scan`; else read again), triangle + barycentric into the scan file's
-    faces; the working copy's hit kept as ``work_triangle``/``work_barycentric``."""
-    from stages.registration.workcopy import onto_scan
-
-    vertices, faces = read_scan(ctx, path)     # kept by the cleanup task in this process
-    on = onto_scan(res.registered, res.valid, work_faces, res.triangle, vertices, faces,
-                   scan_to_work, tolerance_mm=ctx.params["cleanup"].scan_tolerance_mm)
-    return dict(registered=on.points, triangle=on.triangle, barycentric=on.barycentric,
-                on_scan=on.on_scan, work_triangle=res.triangle, work_barycentric=res.barycentric)
 
 
 def _colour_files(ctx, path):
