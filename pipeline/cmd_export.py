@@ -1,7 +1,8 @@
 """``mfm export``: registered faces or the model out of a build's store.
 
 ``--what registered`` writes ``<scan_id>.npz`` per finished scan with the keys of
-``mfm register``'s ``registration.npz`` (mm, scan frame). ``triangle`` +
+``mfm register``'s ``registration.npz`` (mm, scan frame), and ``<scan_id>.landmarks.csv``
+(the 68, then the user's own points of a calibrated reference, with their names). ``triangle`` +
 ``barycentric`` locate each valid registered vertex on a mesh, which depends on how
 the scan was cleaned:
 
@@ -21,9 +22,12 @@ import click
 import numpy as np
 
 from stages.registration.register import STAGES, Registration
+from stages.template.reference import user_landmark_points
 
+from .cmd_register import write_landmarks_csv
 from .cmd_status import open_from
 from .modelbuild import export_model
+from .reference import store_reference
 from .scheduler import Progress
 from .status import scan_table
 from .store import read_stage, stage_attrs
@@ -67,14 +71,25 @@ def registered_arrays(root, scan_id):
 
 
 def export_registered(root, out, progress=None):
-    """Write ``<out>/<scan_id>.npz`` (:func:`registered_arrays`) for every finished
-    (ok or flagged) scan; returns the ids written."""
+    """Write ``<out>/<scan_id>.npz`` (:func:`registered_arrays`) and
+    ``<out>/<scan_id>.landmarks.csv`` (as ``mfm register``'s landmarks.csv, mm) for
+    every finished (ok or flagged) scan; returns the ids written. With a reference of
+    ``mfm calibrate`` that carries the user's own points, each npz also has them as
+    ``user_landmarks`` (U,3) mm and ``user_landmark_names`` (U,), taken on the
+    registered face (each point's reference triangle + barycentric), and the CSV lists
+    them after the 68."""
     table = scan_table(root)
     ids = table.loc[table["status"].isin(["ok", "flagged"]), "scan_id"].tolist()
     os.makedirs(out, exist_ok=True)
+    ref = store_reference(root)
     bar = Progress(len(ids), label="mfm export", enabled=progress, unit="scan")
     for sid in ids:
         arrays = registered_arrays(root, sid)
+        names, own = user_landmark_points(ref, arrays["registered"])
+        if len(names):
+            arrays.update(user_landmarks=own, user_landmark_names=names)
+        write_landmarks_csv(os.path.join(out, f"{sid}.landmarks.csv"), ref.landmark_names,
+                            arrays["landmarks"], arrays["landmark_residual"], names, own)
         tmp = os.path.join(out, f".{sid}.{os.getpid()}.npz")
         np.savez_compressed(tmp, **arrays)
         os.replace(tmp, os.path.join(out, f"{sid}.npz"))

@@ -18,7 +18,10 @@ and writes
   a valid vertex not within ``cleanup.scan_tolerance_mm`` of it, which keeps the
   working copy's point), with ``on_scan`` (V,), ``work_triangle`` (V,) and
   ``work_barycentric`` (V,3) (the hit on the cleaned working copy), as ``mfm export``;
-- ``DIR/landmarks.csv``: index, name, x, y, z (scan units), residual.
+- ``DIR/landmarks.csv``: index, name, x, y, z (scan units), residual; with a reference
+  of ``mfm calibrate`` that carries the user's own points, those follow the 68 with
+  their names (no index, no residual), and ``registration.npz`` has them as
+  ``user_landmarks`` (U,3) mm and ``user_landmark_names`` (U,).
 
 Every stage parameter is an option ``--<stage>-<parameter>`` generated from the
 stage table's parameter classes (:func:`pipeline.options.stage_options`), with the same
@@ -32,6 +35,7 @@ import click
 import numpy as np
 
 from pipeline.options import reference_option, stage_options, stage_overrides, units_option
+from stages.template.reference import user_landmark_points
 
 
 def write_outputs(out, reg, reference, scale, stem):
@@ -43,15 +47,28 @@ def write_outputs(out, reg, reference, scale, stem):
     os.makedirs(out, exist_ok=True)
     write_ply(os.path.join(out, "registered.ply"), reg.registered / scale, reference.faces,
               comment=f"mfm registration of {stem}: reference topology, scan frame and units")
+    own_names, own = user_landmark_points(reference, reg.registered)
+    arrays = reg.arrays()
+    if len(own_names):          # the user's own points (mfm calibrate), mm, scan frame
+        arrays.update(user_landmarks=own, user_landmark_names=own_names)
     tmp = os.path.join(out, f".registration.{os.getpid()}.npz")
-    np.savez_compressed(tmp, **reg.arrays())
+    np.savez_compressed(tmp, **arrays)
     os.replace(tmp, os.path.join(out, "registration.npz"))
-    with open(os.path.join(out, "landmarks.csv"), "w", newline="") as fh:
+    write_landmarks_csv(os.path.join(out, "landmarks.csv"), reference.landmark_names,
+                        reg.landmarks / scale, reg.landmark_residual, own_names, own / scale)
+
+
+def write_landmarks_csv(path, names, points, residual, own_names=(), own_points=None):
+    """``index,name,x,y,z,residual``: the 68 (index 0-67), then the user's own points of a
+    calibrated reference (:func:`stages.template.reference.user_landmark_points`: no
+    index, no residual; taken on the registered face), in the points' units."""
+    with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["index", "name", "x", "y", "z", "residual"])
-        for i, (name, p, r) in enumerate(zip(reference.landmark_names, reg.landmarks / scale,
-                                             reg.landmark_residual)):
+        for i, (name, p, r) in enumerate(zip(names, points, residual)):
             w.writerow([i, str(name), f"{p[0]:.6f}", f"{p[1]:.6f}", f"{p[2]:.6f}", f"{r:.6f}"])
+        for name, p in zip(own_names, np.zeros((0, 3)) if own_points is None else own_points):
+            w.writerow(["", str(name), f"{p[0]:.6f}", f"{p[1]:.6f}", f"{p[2]:.6f}", ""])
 
 
 @click.command(name="register")

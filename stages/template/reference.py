@@ -120,6 +120,87 @@ def with_surface_landmarks(reference, triangles, barycentric):
                      landmark_triangles=tri, landmark_barycentric=bary)
 
 
+#: keys of ``Reference.extras`` that hold the user's own named points (``mfm calibrate``)
+USER_KEYS = ("user_landmark_names", "user_landmark_triangles", "user_landmark_barycentric")
+
+
+def with_user_landmarks(reference, names, triangles, barycentric):
+    """A copy of ``reference`` that carries the user's own named points (any names,
+    not the Multi-PIE 68) as points on its surface, in ``extras`` (so a REF.npz keeps
+    them: ``extra_user_landmark_*``).
+
+    Parameters
+    ----------
+    reference : Reference
+    names : (U, ) str
+        Unique point names.
+    triangles : (U, ) int
+        Reference triangle of each point.
+    barycentric : (U, 3) float
+        Barycentric coordinates in it (clipped to >= 0 and renormalised).
+
+    Returns
+    -------
+    Reference
+        Same mesh and landmarks; ``extras`` with the three :data:`USER_KEYS` (replacing
+        any earlier user points).
+    """
+    names = np.asarray([str(n) for n in names], dtype=str)
+    U = len(names)
+    tri = np.asarray(triangles, np.int64).reshape(U)
+    bary = np.clip(np.asarray(barycentric, np.float64).reshape(U, 3), 0.0, None)
+    if len(set(names.tolist())) != U:
+        raise ValueError("user point names must be unique")
+    if U and (tri.min() < 0 or tri.max() >= len(reference.faces)):
+        raise ValueError("user point triangle index out of range")
+    if U and not (bary.sum(axis=1) > 0).all():
+        raise ValueError("user point barycentric coordinates must not all be 0")
+    if U:
+        bary = bary / bary.sum(axis=1, keepdims=True)
+    extras = {k: v for k, v in (reference.extras or {}).items() if k not in USER_KEYS}
+    if U:
+        extras.update(user_landmark_names=names, user_landmark_triangles=tri,
+                      user_landmark_barycentric=bary)
+    return Reference(vertices=reference.vertices, faces=reference.faces,
+                     normals=reference.normals, landmarks=reference.landmarks,
+                     landmark_names=reference.landmark_names, extras=extras,
+                     landmark_triangles=reference.landmark_triangles,
+                     landmark_barycentric=reference.landmark_barycentric)
+
+
+def user_landmarks(reference):
+    """The user's own points of ``reference``: (names (U,) str, triangles (U,) int,
+    barycentric (U, 3) float); U = 0 when it carries none."""
+    ex = reference.extras or {}
+    if "user_landmark_names" not in ex:
+        return np.zeros(0, str), np.zeros(0, np.int64), np.zeros((0, 3))
+    return (np.asarray(ex["user_landmark_names"]).astype(str),
+            np.asarray(ex["user_landmark_triangles"], np.int64),
+            np.asarray(ex["user_landmark_barycentric"], np.float64))
+
+
+def user_landmark_points(reference, vertices):
+    """The user's own points on a face with the reference topology (a registration's
+    map-back: each point's reference triangle + barycentric on the registered vertices).
+
+    Parameters
+    ----------
+    reference : Reference
+    vertices : (V, 3) float
+        Registered vertices (reference order), mm; or the reference's own.
+
+    Returns
+    -------
+    names : (U, ) str
+    points : (U, 3) float
+        ``Σ_k b_uk x_{f_uk}`` (NaN where a corner is not finite), mm.
+    """
+    names, tri, bary = user_landmarks(reference)
+    if not len(names):
+        return names, np.zeros((0, 3))
+    return names, surface_points(vertices, reference.faces, tri, bary)
+
+
 def geodesic_from_points(vertices, faces, sources, limit=np.inf):
     """(n, V) float: shortest-path distance (mm) along the mesh edges from each source
     vertex, ``inf`` beyond ``limit`` (holes of the mesh are not crossed).
