@@ -2,6 +2,7 @@
 
     OMP_NUM_THREADS=1 python benchmarks/calibrate.py [--n 50] [--calibrate 10] [--seed 0]
                                                      [--store STORE --db DB] [--json OUT]
+                                                     [--own-scheme]
 
 A simulated annotation convention: every truth landmark moved along the true face
 surface by a fixed offset of 1–4 mm (the same place on every face: the offset is
@@ -20,6 +21,17 @@ truth within 0.15 mm of the landmark stage's figure against the unshifted truth.
 Registrations come from a built store (``--store`` with the synthetic database
 ``--db`` it was built from) or are computed here (``stages.registration.register``), cached in
 ``/tmp/mfm-bench-calibrate`` by stage versions.
+
+``--own-scheme``: the user's own point set (issue 29 item 2). 22 named points of a lab's
+scheme unlike the 68 (brow points, eye corners and lids, alar points, subnasale, lip
+and chin points, placed between and beside the Multi-PIE points and then on the
+surface: :func:`own_scheme`), true on every face through its exact correspondence
+(the truth npz's reference vertices). ``mfm calibrate``'s functions calibrate them
+and the 68-point convention on the same first ``--calibrate`` scans; the figure is
+the leave-one-out error over those scans (what ``mfm calibrate`` prints) and the
+error on the held-out scans, 22 points against the 68's. The bar: the 22 points'
+leave-one-out median within 0.2 mm of the 68-point calibration's (not worse by more
+than 0.2 mm than either its 68 or its inner 51; ``gap_loo_median*_mm`` in the JSON).
 """
 import argparse
 import glob
@@ -50,6 +62,106 @@ def convention(reference, seed, lo=1.0, hi=4.0):
     q = p + rng.uniform(lo, hi, size=(len(p), 1)) * u
     tri, bary, _ = C.closest_surface_points(reference.vertices, reference.faces, q)
     return tri, bary
+
+
+#: the lab scheme of --own-scheme: name -> (Multi-PIE points averaged, offset (x, y) mm)
+OWN_SCHEME = {
+    "brow_r_inner": ((21,), (-2.0, 5.0)), "brow_r_mid": ((19,), (0.0, 6.0)),
+    "brow_r_outer": ((17,), (3.0, 4.0)), "brow_l_inner": ((22,), (2.0, 5.0)),
+    "brow_l_mid": ((24,), (0.0, 6.0)), "brow_l_outer": ((26,), (-3.0, 4.0)),
+    "exocanthion_r": ((36,), (-3.0, 0.0)), "endocanthion_r": ((39,), (2.0, 0.0)),
+    "exocanthion_l": ((45,), (3.0, 0.0)), "endocanthion_l": ((42,), (-2.0, 0.0)),
+    "lid_upper_r": ((37, 38), (0.0, 2.0)), "lid_lower_r": ((40, 41), (0.0, -2.5)),
+    "lid_upper_l": ((43, 44), (0.0, 2.0)), "lid_lower_l": ((46, 47), (0.0, -2.5)),
+    "alare_r": ((31,), (-4.0, 1.0)), "alare_l": ((35,), (4.0, 1.0)),
+    "subnasale": ((33,), (0.0, -3.0)), "labrale_sup": ((51, 62), (0.0, 0.0)),
+    "labrale_inf": ((57, 66), (0.0, 0.0)), "cheilion_r": ((48,), (-2.0, 0.0)),
+    "cheilion_l": ((54,), (2.0, 0.0)), "pogonion": ((8, 57), (0.0, -3.0)),
+}
+
+
+def own_scheme(reference):
+    """(names, tri, bary) of the 22 points of :data:`OWN_SCHEME` on the reference
+    surface (each: the mean of its Multi-PIE points moved by its (x, y) offset in the
+    frontal plane, then the closest surface point)."""
+    p = reference.landmark_points
+    names = list(OWN_SCHEME)
+    q = np.stack([p[list(ix)].mean(0) + np.array([dx, dy, 0.0])
+                  for ix, (dx, dy) in OWN_SCHEME.values()])
+    q[:, 2] += 10.0           # from in front of the face, so the closest point is its front
+    tri, bary, _ = C.closest_surface_points(reference.vertices, reference.faces, q)
+    return names, tri, bary
+
+
+def _calibrated_errors(ref, regs, train, test, truth_of, min_scans=1):
+    """Leave-one-out errors on ``train`` (S, L) and held-out errors on ``test`` of the
+    points ``truth_of[sid]`` (L, 3), calibrated on ``train``; and the calibrated places
+    (tri, bary)."""
+    carried = [C.carry_to_reference(regs[s][0], regs[s][1], ref.faces, truth_of[s])
+               for s in train]
+    T = np.stack([c[0] for c in carried])
+    B = np.stack([c[1] for c in carried])
+    tri, bary, _, _ = C.calibrate_landmarks(ref.vertices, ref.faces, T, B, min_scans=min_scans)
+    loo = C.leave_one_out(ref.vertices, ref.faces, T, B, np.stack([regs[s][0] for s in train]))
+    e_loo = _err(loo, np.stack([truth_of[s] for s in train]))
+    e_test = np.stack([_err(surface_points(regs[s][0], ref.faces, tri, bary), truth_of[s])
+                       for s in test]) if test else np.zeros((0, len(tri)))
+    return e_loo, e_test, tri, bary
+
+
+def _stats(e):
+    e = np.asarray(e, float)
+    e = e[np.isfinite(e)]
+    return dict(median=float(np.median(e)), p95=float(np.percentile(e, 95)),
+                max=float(e.max()), n=int(e.size))
+
+
+def own_scheme_main(args, ref, ids, regs):
+    """The --own-scheme figures (module docstring); returns the JSON document."""
+    names, tri_o, bary_o = own_scheme(ref)
+    tri_c, bary_c = convention(ref, args.convention_seed)
+    own, conv = {}, {}
+    for sid in ids:
+        d = np.load(os.path.join(args.db, "truth", f"{sid}.npz"))
+        own[sid] = surface_points(d["reference_vertices"], ref.faces, tri_o, bary_o)
+        conv[sid] = surface_points(d["reference_vertices"], ref.faces, tri_c, bary_c)
+    train, test = ids[:args.calibrate], ids[args.calibrate:]
+    lo68, te68, _, _ = _calibrated_errors(ref, regs, train, test, conv)
+    loo, teo, tri, bary = _calibrated_errors(ref, regs, train, test, own)
+    found = _err(surface_points(ref.vertices, ref.faces, tri, bary),
+                 surface_points(ref.vertices, ref.faces, tri_o, bary_o))
+    near68 = np.min(np.linalg.norm(surface_points(ref.vertices, ref.faces, tri_o, bary_o)[:, None]
+                                   - ref.landmark_points[None], axis=2), axis=1)
+    doc = dict(n_calibrate=len(train), n_test=len(test), seed=args.seed,
+               convention_seed=args.convention_seed, n_points=len(names),
+               own_points_nearest_multipie_mm=_stats(near68),
+               own_calibrated_from_true_places_mm=_stats(found),
+               loo={"68 (convention)": _stats(lo68), "68 inner51": _stats(lo68[:, 17:]),
+                    "own 22": _stats(loo)},
+               held_out={"68 (convention)": _stats(te68), "68 inner51": _stats(te68[:, 17:]),
+                         "own 22": _stats(teo)} if test else None,
+               per_point_loo_median_mm={n: float(np.nanmedian(loo[:, j]))
+                                        for j, n in enumerate(names)})
+    gap = doc["loo"]["own 22"]["median"] - doc["loo"]["68 (convention)"]["median"]
+    gap51 = doc["loo"]["own 22"]["median"] - doc["loo"]["68 inner51"]["median"]
+    doc["gap_loo_median_mm"] = float(gap)
+    doc["gap_loo_median_vs_inner51_mm"] = float(gap51)
+    doc["bar"] = ("own-point leave-one-out median within 0.2 mm of the 68-point calibration's "
+                  "(not worse by more than 0.2 mm: against all 68 and against the inner 51)")
+    doc["bar_met"] = bool(gap <= 0.2 and gap51 <= 0.2)
+    print(f"own scheme: {len(names)} points ({doc['own_points_nearest_multipie_mm']['median']:.1f}"
+          f" mm median from the nearest Multi-PIE point); calibrated on {len(train)} scans, "
+          f"{len(test)} held out")
+    print(f"{'':22s}{'LOO median':>12s}{'LOO p95':>10s}{'held-out median':>17s}{'held-out p95':>14s}")
+    for k in ("68 (convention)", "68 inner51", "own 22"):
+        a, b = doc["loo"][k], (doc["held_out"] or {}).get(k, dict(median=np.nan, p95=np.nan))
+        print(f"{k:22s}{a['median']:12.2f}{a['p95']:10.2f}{b['median']:17.2f}{b['p95']:14.2f}")
+    print(f"own minus 68, leave-one-out median: {gap:+.3f} mm (all 68), {gap51:+.3f} mm "
+          f"(inner 51); bar: not worse by more than 0.2 mm -> "
+          f"{'met' if doc['bar_met'] else 'NOT met'}")
+    for n, v in doc["per_point_loo_median_mm"].items():
+        print(f"  {n:16s}{v:6.2f}")
+    return doc
 
 
 def _registrations(args, ids, reference):
@@ -111,6 +223,8 @@ def main(argv=None):
     ap.add_argument("--db", default="/tmp/mfm-bench-calibrate/db", help="synthetic database")
     ap.add_argument("--store", default=None, help="reuse the registrations of a built store")
     ap.add_argument("--json", default=None, help="also write the JSON here")
+    ap.add_argument("--own-scheme", action="store_true",
+                    help="the user's own 22-point scheme against the 68 (issue 29 item 2)")
     args = ap.parse_args(argv)
 
     ref = load_reference()
@@ -123,6 +237,15 @@ def main(argv=None):
     t0 = time.perf_counter()
     regs = _registrations(args, ids, ref)
     ids = [s for s in ids if s in regs]
+    if args.own_scheme:
+        doc = own_scheme_main(args, ref, ids, regs)
+        doc["seconds"] = time.perf_counter() - t0
+        print(json.dumps({k: v for k, v in doc.items() if k != "per_point_loo_median_mm"},
+                         indent=1))
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump(doc, fh, indent=1)
+        return
     tri_c, bary_c = convention(ref, args.convention_seed)
     truth, shifted = {}, {}
     for sid in ids:
