@@ -8,9 +8,13 @@ contact sheet (DIR/contact_sheet.png).
 import os
 
 import click
+import numpy as np
 
-from pipeline.appcli import prior_option
+from pipeline.appcli import draw_faces, load_model, load_prior, prior_option
+from pipeline.io import write_ply
 from pipeline.options import model_option
+from stages.applications import sample
+from stages.errors import InputError
 
 
 @click.command(name="sample")
@@ -25,13 +29,6 @@ from pipeline.options import model_option
 @prior_option
 def command(store, n, out, seed, sigma, sheet_max, prior):
     """Draw random plausible faces from the model."""
-    import numpy as np
-
-    from pipeline.appcli import draw_faces, load_model, load_prior
-    from pipeline.io import write_ply
-    from stages.applications import sample
-    from stages.errors import InputError
-
     if n < 1:
         raise InputError(f"--n must be at least 1, got {n}")
     if not (np.isfinite(sigma) and sigma >= 0):
@@ -39,13 +36,19 @@ def command(store, n, out, seed, sigma, sheet_max, prior):
     model = load_model(store)
     prior_cov, prior = load_prior(prior, store, model)
     faces, W = sample(model, n, seed=seed, sigma=sigma, prior_cov=prior_cov)
+    from pipeline.modelbuild._colour import sample_store_colours  # lazy: only sample needs it
+
+    colour = sample_store_colours(store, n, seed=seed, sigma=sigma)   # None: no colour model
     os.makedirs(out, exist_ok=True)
     width = max(3, len(str(n - 1)))
     for i, f in enumerate(faces):
         write_ply(os.path.join(out, f"sample_{i:0{width}d}.ply"), f, model.faces,
+                  vertex_colors=None if colour is None else colour[0][i],
                   comment=f"mfm sample {i} (seed {seed}, sigma {sigma:g}), model frame, mm")
+    extra = {} if colour is None else {"colour_params": colour[1]}
     np.savez_compressed(os.path.join(out, "params.npz"), params=W, seed=seed, sigma=sigma,
-                        prior=prior, regions=np.asarray([str(r) for r in model.region_names]))
+                        prior=prior, regions=np.asarray([str(r) for r in model.region_names]),
+                        **extra)
     k = min(n, max(1, sheet_max))
     draw_faces(os.path.join(out, "contact_sheet.png"), faces[:k], model.faces,
                titles=[f"sample {i}" for i in range(k)], ncols=min(k, 6),

@@ -127,3 +127,29 @@ def test_a_changed_texture_reruns_only_colour(built):
     root = zarr.open_group(str(folder / "c.zarr"), mode="r")
     after = root["scans/realistic-41-0000/colour"].attrs["mean_srgb"]
     assert after[0] < before[0] - 0.05
+
+
+def test_sample_draws_coloured_faces(built):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from pipeline.io import read_colour, read_mesh
+
+    folder, res, truth = built
+    out = folder / "samples"
+    mfm = str(Path(sys.executable).with_name("mfm"))
+    r = subprocess.run([mfm, "sample", "--model", str(folder / "c.zarr"), "--n", "3",
+                        "--out", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    cols = [read_colour(out / f"sample_00{i}.ply").colours for i in range(3)]
+    assert all(c.shape == (6706, 3) for c in cols)
+    assert np.median(MC.delta_e(cols[0], cols[1])) > 0.5          # different faces' colours
+    with np.load(out / "params.npz") as p:
+        assert p["colour_params"].shape == (3, 5, 5)
+    # the shapes are the colourless command's: the same seed, the same faces
+    from stages.applications import sample
+    from pipeline.modelbuild import load_model
+
+    faces, _ = sample(load_model(str(folder / "c.zarr")), 3, seed=0, sigma=1.0)
+    assert np.allclose(read_mesh(out / "sample_001.ply")[0], faces[1], atol=1e-4)

@@ -302,3 +302,19 @@ def export_colour_model(root, out_dir, shape_mean, faces):
                 write_ply(paths[-1], shape_mean, faces,
                           vertex_colors=np.round(col * 255).astype(np.uint8))
     return paths
+
+
+def sample_store_colours(store, n, seed=0, sigma=1.0):
+    """``n`` random colours from a store's colour model, (sRGB (n, V, 3) uint8, parameters
+    (n, c, K)), or None without a colour model: W ~ N(0, σ²_k) per region column times
+    ``sigma`` (``stages.model.pca.sample_parameters``), from their own random stream
+    (``seed`` + 1), so the shape samples of the same seed are unchanged."""
+    root = open_store(store, mode="r") if isinstance(store, (str, bytes)) or hasattr(
+        store, "__fspath__") else store
+    got = load_colour_model(root)
+    if got is None:
+        return None
+    m, space = got
+    W = pca.sample_parameters(m, n, np.random.default_rng([int(seed), 1])) * sigma
+    cols = np.stack([MC.from_space(pca.reconstruct(m, w), space) for w in W])
+    return np.round(cols * 255).astype(np.uint8), W
