@@ -16,16 +16,23 @@ import json
 import os
 
 import click
+import numpy as np
 
+from pipeline.annotations import read_annotation
+from pipeline.cmd_regions import draw_regions
+from pipeline.fingerprint import hash_bytes, hash_params
+from pipeline.io import read_mesh
 from pipeline.options import units_option
+from pipeline.reference import builtin_reference, read_reference, save_reference
+from stages.errors import InputError
+from stages.template.reference import prepare_reference
+from stages.template.regions import regions_from_reference
 
 #: version of the preparation (part of the inputs' hash)
 VERSION = "1"
 
 
 def _input_hash(mesh, landmarks, units):
-    from pipeline.fingerprint import hash_bytes, hash_params
-
     with open(mesh, "rb") as fa, open(landmarks, "rb") as fb:
         return hash_params({"mesh": hash_bytes(fa.read()), "landmarks": hash_bytes(fb.read()),
                             "units": units, "version": VERSION})
@@ -33,8 +40,6 @@ def _input_hash(mesh, landmarks, units):
 
 def _stored_hash(path):
     """The input hash recorded in an existing REF.npz, or None."""
-    import numpy as np
-
     try:
         with np.load(path, allow_pickle=False) as d:
             return json.loads(str(d["provenance"])).get("input_hash")
@@ -46,14 +51,6 @@ def prepare(mesh, landmarks, out, units="mm", force=False):
     """Prepare the template; returns (reference, info dict, up_to_date bool).
 
     Raises InputError / ScanError (one line naming the file) for bad input."""
-    import numpy as np
-
-    from pipeline.annotations import read_annotation
-    from pipeline.io import read_mesh
-    from pipeline.reference import builtin_reference, read_reference, save_reference
-    from stages.errors import InputError
-    from stages.template.reference import prepare_reference
-
     for what, p in (("--mesh", mesh), ("--landmarks", landmarks)):
         if not os.path.isfile(p):
             raise InputError(f"{what} {p}: no such file")
@@ -105,12 +102,9 @@ def command(mesh, landmarks, out, units, png, force):
     `mfm build --reference REF.npz` (or `reference: REF.npz` in the catalog) and
     `mfm register --reference REF.npz`; the store records it and fit, repair, sample,
     evaluate and report then work on its topology (`mfm animate` needs the ICT one)."""
-    from stages.template.regions import regions_from_reference
-
     ref, prov, up_to_date = prepare(mesh, landmarks, out, units=units, force=force)
     regions = regions_from_reference(ref)
     if png:
-        from pipeline.cmd_regions import draw_regions
         draw_regions(ref, regions, png)
     if up_to_date:
         click.echo(f"mfm reference: {out} is up to date (same mesh and landmarks)"

@@ -1,7 +1,12 @@
 """``mfm regions``: show the five model regions (and their overlaps) on the reference."""
-import click
+import json
 
+import click
+import numpy as np
+
+from pipeline.reference import read_reference, store_reference
 from stages.errors import InputError
+from stages.template.regions import regions_from_reference
 
 PALETTE = {"eyes": (0.12, 0.47, 0.71), "nose": (1.0, 0.5, 0.05), "mouth": (0.84, 0.15, 0.16),
            "chin": (0.17, 0.63, 0.17), "rest": (0.78, 0.78, 0.78)}
@@ -11,12 +16,11 @@ def draw_regions(reference, regions, path):
     """Write a PNG: frontal and side views coloured by the blended region colours, and
     the overlap bands (number of regions with weight > 0 per vertex). A path that cannot
     be written raises InputError."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib, only pictures
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-    from matplotlib.collections import PolyCollection
-    from matplotlib.patches import Patch
+    import matplotlib.pyplot as plt  # lazy: matplotlib, as above
+    from matplotlib.collections import PolyCollection  # lazy: matplotlib, as above
+    from matplotlib.patches import Patch  # lazy: matplotlib, as above
 
     X, F = reference.vertices, reference.faces
     col = regions.weights @ np.array([PALETTE.get(n, (0.5, 0.5, 0.5)) for n in regions.names])
@@ -68,11 +72,6 @@ def draw_regions(reference, regions, path):
 def command(png, as_json, reference, store):
     """Show the five model regions (eyes, nose, mouth, chin, rest) on the reference face:
     vertex counts per region and in overlaps; optionally a PNG."""
-    import json
-
-    from pipeline.reference import read_reference, store_reference
-    from stages.template.regions import regions_from_reference
-
     ref = store_reference(store) if store else read_reference(reference)
     regions = regions_from_reference(ref)
     rows = {}
