@@ -457,7 +457,43 @@ def template():
     return lines
 
 
-SECTIONS = (registration, landmarks, robustness, scale, store_scale, build_bench, model, repair, template, prior)
+def calibrate_own():
+    d = load("calibrate_own_scheme.json")
+    lines = ["## Your own landmark scheme (calibration)", "",
+             f"A simulated lab scheme of {d['n_points']} points unlike the 68 (its points lie "
+             f"{num(d['own_points_nearest_multipie_mm']['median'])} mm, median, from the nearest Multi-PIE "
+             f"point), calibrated on {d['n_calibrate']} realistic scans beside the 68-point convention and "
+             f"tested leave-one-out and on {d['n_test']} held-out scans: landmark error against the "
+             "annotation (mm; DESIGN.md §4, landmark error after calibration).", ""]
+    rows = [[k, trio(d["loo"][k], keys=("median", "p95", "max")),
+             trio(d["held_out"][k], keys=("median", "p95", "max")), d["held_out"][k]["n"]] for k in d["loo"]]
+    lines += table(["points", "leave-one-out median / p95 / max", "held out median / p95 / max", "points × scans"],
+                   rows)
+    lines += ["", f"Own points calibrated from their true places: {trio(d['own_calibrated_from_true_places_mm'], keys=('median', 'p95', 'max'))} mm. "
+              f"Leave-one-out median, own − 68: {num(d['gap_loo_median_mm'])} mm; own − inner 51: "
+              f"{num(d['gap_loo_median_vs_inner51_mm'])} mm (bar: {d['bar']}; met: {d['bar_met']})."]
+    lines += source(["calibrate_own_scheme.json"], "OMP_NUM_THREADS=1 python benchmarks/calibrate.py --own-scheme "
+                    "--n 20 --json benchmarks/results/calibrate_own_scheme.json")
+    return lines
+
+
+def colour_real():
+    d = load("colour_fran.json")
+    lines = ["## Colour on a real textured scan", "",
+             "The Cyberware scan in `tests/data/fran-cyberware/` (OBJ + MTL + PNG) registered and coloured "
+             "from its own texture through the map-back; the picture is checked by eye "
+             "([colour_fran.png](../benchmarks/results/colour_fran.png)).", ""]
+    lines += table(["scan points", "valid registered vertices", "coloured", "unmatched", "on a texture seam",
+                    "landmark residual median (mm)"],
+                   [[num(d["n_points"]), num(d["valid"]), num(d["coloured"]), d["n_unmatched"], d["n_seam"],
+                     num(d["landmark_residual_median"])]])
+    lines += source(["colour_fran.json"], "python benchmarks/colour_real.py --out benchmarks/results/colour_fran.png "
+                    "(writes colour_fran.json beside the picture)")
+    return lines
+
+
+SECTIONS = (registration, landmarks, robustness, scale, store_scale, build_bench, model, repair, template,
+            calibrate_own, colour_real, prior)
 
 
 def benchmarks_md():
@@ -476,8 +512,8 @@ def benchmarks_md():
     for b in bodies:
         lines += b
     lines += ["## Benchmarks without a results file", "",
-              "`benchmarks/synth.py` (time of `mfm synth`), `benchmarks/calibrate.py` (landmark calibration on a "
-              "simulated convention), `benchmarks/qc_flags.py` (precision / recall of failed and flagged on "
+              "`benchmarks/synth.py` (time of `mfm synth`), `benchmarks/calibrate.py` without `--own-scheme` "
+              "(landmark calibration on a simulated convention), `benchmarks/qc_flags.py` (precision / recall of failed and flagged on "
               "injected bad scans), `benchmarks/nearest.py` (k-d tree libraries), `benchmarks/cleanup.py`, "
               "`benchmarks/peers.py`: run them to get their figures (each prints a table and JSON); none is "
               "kept in `benchmarks/results/` yet, so none is quoted here.", ""]
