@@ -122,8 +122,14 @@ _LOADED_MAX_VERTICES = 200_000
 
 
 def _stat_key(path):
+    """(size, mtime, inode) of ``path`` and of the texture files it names (texture_files):
+    a cached parse is stale when the mesh or its texture changed."""
     st = os.stat(path)
-    return (st.st_size, st.st_mtime_ns, st.st_ino)
+    key = [(st.st_size, st.st_mtime_ns, st.st_ino)]
+    for name, f in sorted(texture_files(path).items()):
+        t = os.stat(f)
+        key.append((name, f, t.st_size, t.st_mtime_ns, t.st_ino))
+    return tuple(key)
 
 
 def _remember(path, loaded):
@@ -433,6 +439,32 @@ def _ply_vertex_colours(data, name):
     return rgb, bits, c
 
 
+def _pil_rgb(im, name):
+    """A Pillow image -> ((H, W, 3) float32 sRGB in [0, 1], bits, channels)."""
+    try:
+        im.load()
+        mode = im.mode
+        if mode in ("I;16", "I;16B", "I;16L", "I"):
+            a = np.asarray(im, dtype=np.float64)
+            bits = 16 if a.max(initial=0) > 255 or mode.startswith("I;16") else 8
+            rgb = np.repeat((a / (65535.0 if bits == 16 else 255.0))[..., None], 3, 2)
+            channels = 1
+        elif mode == "F":
+            a = np.asarray(im, dtype=np.float64)
+            rgb, bits, channels = np.repeat(a[..., None], 3, 2), 32, 1
+        else:
+            channels = {"L": 1, "LA": 2, "RGB": 3, "RGBA": 4}.get(mode, 3)
+            rgb = np.asarray(im if mode == "RGB" else im.convert("RGB"), dtype=np.float32) / 255.0
+            bits = 8
+    except Exception as exc:
+        text = str(exc).splitlines()[0] if str(exc) else ""
+        raise _cfail("texture_unreadable", f"texture {name!r} unreadable: "
+                     f"{type(exc).__name__}: {text}"[:300])
+    if rgb.ndim != 3 or rgb.shape[0] < 1 or rgb.shape[1] < 1 or not np.isfinite(rgb).all():
+        raise _cfail("texture_unreadable", f"texture {name!r} unreadable: no finite pixels")
+    return np.clip(rgb, 0, 1).astype(np.float32), bits, channels
+
+
 def read_image(path, name=None):
     """A texture image: (H, W, 3) float32 sRGB in [0, 1], bits, channels.
 
@@ -444,28 +476,13 @@ def read_image(path, name=None):
     if not os.path.isfile(path):
         raise _cfail("texture_missing", f"texture {name!r} not found")
     try:
-        with Image.open(path) as im:
-            im.load()
-            mode = im.mode
-            if mode in ("I;16", "I;16B", "I;16L", "I"):
-                a = np.asarray(im, dtype=np.float64)
-                bits = 16 if a.max(initial=0) > 255 or mode.startswith("I;16") else 8
-                rgb = np.repeat((a / (65535.0 if bits == 16 else 255.0))[..., None], 3, 2)
-                channels = 1
-            elif mode == "F":
-                a = np.asarray(im, dtype=np.float64)
-                rgb, bits, channels = np.repeat(a[..., None], 3, 2), 32, 1
-            else:
-                channels = {"L": 1, "LA": 2, "RGB": 3, "RGBA": 4}.get(mode, 3)
-                conv = im.convert("RGB")
-                rgb, bits = np.asarray(conv, dtype=np.float64) / 255.0, 8
+        im = Image.open(path)
     except Exception as exc:
         text = str(exc).splitlines()[0] if str(exc) else ""
         raise _cfail("texture_unreadable", f"texture {name!r} unreadable: "
                      f"{type(exc).__name__}: {text}"[:300])
-    if rgb.ndim != 3 or rgb.shape[0] < 1 or rgb.shape[1] < 1 or not np.isfinite(rgb).all():
-        raise _cfail("texture_unreadable", f"texture {name!r} unreadable: no finite pixels")
-    return np.clip(rgb, 0, 1).astype(np.float32), bits, channels
+    with im:
+        return _pil_rgb(im, name)
 
 
 def _obj_material_lines(obj_path, head_only=False):
@@ -686,9 +703,13 @@ def read_colour(path, n_vertices=None):
             raise _cfail("no_colour", f"{name} carries no colour (no vertex colours, no texture)")
     elif ext == ".obj":
         if uv is not None:
-            texture, why = _mtl_textures(path)
-            if texture is None:
-                raise _cfail("no_colour", f"{name} has texture coordinates but {why}")
+            # the image trimesh read through the MTL (fast: no second pass over the OBJ);
+            # without it, the MTL says why (missing texture, no map_Kd, ...)
+            image_pil = getattr(getattr(visual, "material", None), "image", None)
+            if image_pil is None:
+                texture, why = _mtl_textures(path)
+                if texture is None:
+                    raise _cfail("no_colour", f"{name} has texture coordinates but {why}")
         elif visual is not None and visual.kind == "vertex":
             vc = np.asarray(visual.vertex_colors)
             if len(vc) != n:
@@ -730,24 +751,14 @@ def read_colour(path, n_vertices=None):
     if lo < -1e-3 or hi > 1 + 1e-3:
         raise _cfail("bad_uv", f"{name}: texture coordinates outside [0, 1] "
                      f"(min {lo:.3g}, max {hi:.3g})")
-    if image_pil is not None:                              # embedded (GLB)
-        import io as _io
-
-        buf = _io.BytesIO()
-        try:
-            image_pil.save(buf, format="PNG")
-        except Exception as exc:
-            raise _cfail("texture_unreadable", f"{name}: embedded texture unreadable: {exc}"[:300])
-        tmp = buf.getvalue()
-        from PIL import Image
-
-        with Image.open(_io.BytesIO(tmp)) as im:
-            im.load()
-            channels = {"L": 1, "LA": 2, "RGB": 3, "RGBA": 4}.get(im.mode, 3)
-            img = np.asarray(im.convert("RGB"), np.float32) / 255.0
+    if image_pil is not None:                 # read with the mesh (OBJ's MTL, GLB embedded)
+        tname = os.path.basename(getattr(image_pil, "filename", "") or "") or f"{name} texture"
+        img, bits, channels = _pil_rgb(image_pil, tname)
         if factor is not None:
             img = np.clip(img * factor.astype(np.float32), 0, 1)
-        return _attach(loaded, ColourSource("texture", uv=uv, image=img, files={}, bits=8, channels=channels))
+        files = {"texture": image_pil.filename} if getattr(image_pil, "filename", "") else {}
+        return _attach(loaded, ColourSource("texture", uv=uv, image=img, files=files, bits=bits,
+                                            channels=channels))
     img, bits, channels = read_image(texture, os.path.basename(texture))
     return _attach(loaded, ColourSource("texture", uv=uv, image=img, files={"texture": texture},
                                         bits=bits, channels=channels))
