@@ -123,8 +123,9 @@ def plot_points(reference, names, points, errors, path):
     for n, q in zip(names, points):
         ax.annotate(str(n), q[:2], xytext=(3, 3), textcoords="offset points", fontsize=6)
     fig.colorbar(sc, ax=ax, shrink=0.6, label="leave-one-out error, median (mm)")
-    ax.set_title(f"own points: {len(names)}, leave-one-out median "
-                 f"{np.nanmedian(e):.2f} mm" if np.isfinite(e).any() else "own points")
+    ax.set_title(f"own points: {len(names)}; leave-one-out error per point (median over the "
+                 f"scans): {np.nanmin(e):.2f}-{np.nanmax(e):.2f} mm" if np.isfinite(e).any()
+                 else "own points", fontsize=9)
     ax.set_aspect("equal")
     ax.axis("off")
     fig.savefig(path, bbox_inches="tight")
@@ -166,7 +167,8 @@ def _own_array(own, ids, names):
 @click.option("--png", default=None, type=click.Path(dir_okay=False),
               help="Picture of the offsets on the reference (default: REF.png beside --out).")
 @click.option("--min-scans", default=2, show_default=True, type=click.IntRange(1),
-              help="A landmark annotated on fewer scans keeps its builtin place.")
+              help="A landmark annotated on fewer scans keeps its builtin place; an own "
+                   "point annotated on fewer is left out.")
 def command(pattern, ann_dir, names_file, own_points, out, store, units, reference,
             annotation_units, png, min_scans):
     """Calibrate the reference's landmarks on annotated scans; write REF.npz.
@@ -224,6 +226,9 @@ def command(pattern, ann_dir, names_file, own_points, out, store, units, referen
     own_cal = _calibrate_own(ref, ids, regs, own_names, own_pts, regd, min_scans)
     base = calibrated[0] if calibrated else ref
     names_kept, tri_o, bary_o, count_o, spread_o, loo_o = own_cal
+    if not calibrated and not len(names_kept):
+        raise InputError(f"{ann_dir}: no point is annotated on at least {min_scans} of the "
+                         f"{len(ids)} registered scans (--min-scans)")
     # own points of this calibration replace the reference's earlier ones; none: kept
     final = with_user_landmarks(base, names_kept, tri_o, bary_o) if len(names_kept) else base
     prov = dict(calibrated_from=ids, annotations=os.path.abspath(ann_dir))
