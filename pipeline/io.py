@@ -756,7 +756,8 @@ def read_colour(path, n_vertices=None):
         img, bits, channels = _pil_rgb(image_pil, tname)
         if factor is not None:
             img = np.clip(img * factor.astype(np.float32), 0, 1)
-        files = {"texture": image_pil.filename} if getattr(image_pil, "filename", "") else {}
+        files = ({k: f for k, f in texture_files(path).items() if k == "texture"}
+                 if ext == ".obj" else {})
         return _attach(loaded, ColourSource("texture", uv=uv, image=img, files=files, bits=bits,
                                             channels=channels))
     img, bits, channels = read_image(texture, os.path.basename(texture))
