@@ -13,6 +13,7 @@ first pass from the mean colour, later passes from the previous colour model
 (``project_partial``).
 """
 import functools
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,7 +22,9 @@ from stages.model import colour as MC
 from stages.model import pca
 
 from ..fingerprint import hash_arrays, hash_params
+from ..io import write_ply
 from ..store import _jsonable, open_store, read_stage, stage_attrs
+from ._reduce import _Merge, _one_blas_thread, _reduce
 
 VERSION = "1"
 GROUP = "colour_model"
@@ -89,8 +92,6 @@ class _OneBlasThread:
         self.fn = fn
 
     def __call__(self, *args, **kw):
-        from ._reduce import _one_blas_thread
-
         return _one_blas_thread(self.fn)(*args, **kw)
 
 
@@ -137,9 +138,6 @@ def reduce_colour(load, ids, regions, faces, params=ColourModelParams(), client=
 
     Returns dict: model (RegionalModel in the colour space's units), mean (V, 3) the
     per-vertex mean of the valid colours (model space), used (ids), params."""
-    # lazy: the reduction's imports (an up-to-date colour model never needs them)
-    from ._reduce import _Merge, _reduce
-
     ids = list(ids)
     chunks = [ids[i:i + params.chunk] for i in range(0, len(ids), params.chunk)]
     s, n = _reduce(chunks, _OneBlasThread(functools.partial(_mean_task, load=load)),
@@ -271,10 +269,6 @@ def export_colour_model(root, out_dir, shape_mean, faces):
     colour_model.npz: space, region_names, and per region ``mean_<name>`` (V_k, 3),
     ``components_<name>`` (3V_k, c), ``variances_<name>`` (c,) in the space's units,
     plus ``mean_colour`` (V, 3) sRGB in [0, 1]."""
-    import os
-
-    from ..io import write_ply
-
     got = load_colour_model(root)
     if got is None:
         return []

@@ -6,6 +6,7 @@ import numpy as np
 from stages.model import pca
 
 from ..io import write_ply
+from ._colour import export_colour_model, load_colour_model, mean_colour_u8
 from ._store import load_model
 
 
@@ -17,8 +18,6 @@ def export_model(root, out_dir):
     ``variances_<name>`` (c,), plus ``mean_face`` (V, 3). With a colour model
     (``colour_model/``) every PLY carries the mean colour, and its own files are written
     too (``_colour.export_colour_model``). Returns the written paths."""
-    from ._colour import export_colour_model, load_colour_model, mean_colour_u8
-
     m = load_model(root)
     cm = load_colour_model(root)
     rgb = None if cm is None else mean_colour_u8(*cm)

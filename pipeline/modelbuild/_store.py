@@ -12,7 +12,9 @@ from ..fingerprint import hash_arrays, hash_params
 from ..reference import store_reference
 from ..store import (_jsonable, open_store, scan_attrs, stage_fingerprint,
                      update_scan_attrs)
+from ._colour import build_colour_model
 from ._params import MODEL_FLAG, VERSION, model_params
+from ._reduce import StoreFaces, _prepared, reduce_model
 
 
 def _regions_hash(regions):
@@ -129,9 +131,6 @@ def build_model(root, catalog, scan_ids, client=None, reference=None, log=None, 
                             root, old.get("scans_used") or [], regions, reference, client, url,
                             log)
     ids = [sid for sid, _ in usable]
-    # lazy: the reduction's imports; an up-to-date model never needs them
-    from ._reduce import StoreFaces, reduce_model
-
     result = reduce_model(StoreFaces(root, url), ids, regions, reference, params, client, log)
     write_model(root, result, fp)
     _update_flags(root, result, ids)
@@ -145,8 +144,6 @@ def _with_colour(out, root, used, regions, reference, client, url, log):
     """The colour model beside the (finished) shape model, over its scans that have
     colour (``_colour``): ``out["colour"]``. Built after the shape model and from its
     own group, it cannot change the shape model."""
-    from ._colour import build_colour_model
-
     out["colour"] = build_colour_model(root, list(used), regions, reference.faces,
                                        client=client, url=url, log=log)
     return out
@@ -204,6 +201,4 @@ def load_training_faces(root, ids, model=None, beta=1.0, target=None):
     vertices from the warp, then from ``model`` when given."""
     if target is None:
         target = np.asarray(root["model/procrustes_mean"][...], dtype=np.float64)
-    from ._reduce import StoreFaces, _prepared
-
     return _prepared(StoreFaces(root), list(ids), target, model, beta)
