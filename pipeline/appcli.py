@@ -1,10 +1,24 @@
 """Shared I/O helpers of the application commands (``mfm fit|repair|animate|sample``):
 loading the model, registering one scan file, drawing faces into a PNG."""
 import os
+from dataclasses import replace
 
+import click
 import numpy as np
 
+from pipeline.io import read_mesh, units_scale
+from pipeline.modelbuild import load_model as _load_model
+from pipeline.modelbuild import load_training_faces, model_info
+from pipeline.reference import load_reference, store_reference
+from pipeline.report import draw_mesh
+from pipeline.store import open_store
+from stages.applications import fit_scan, model_basis, parameter_covariance
 from stages.errors import InputError, ScanError
+from stages.geometry.nearest import KDTree
+from stages.geometry.procrustes import apply_similarity, invert_similarity, similarity_procrustes
+from stages.model import pca
+from stages.registration.cleanup import cleanup
+from stages.registration.register import RegistrationParams, register
 
 
 def load_model(store):
@@ -12,11 +26,9 @@ def load_model(store):
 
     Raises InputError (one line) when the store does not exist, is not an mfm
     store, or holds no complete model."""
-    from pipeline.modelbuild import load_model as _load
-
     if store is None:
         raise InputError("--model STORE is required (the Zarr store written by `mfm build`)")
-    model = _load(store)
+    model = _load_model(store)
     if model.n_vertices <= 0 or not len(model.components):
         raise InputError(f"the model in {store!r} is empty; rebuild it")
     return model
@@ -39,10 +51,6 @@ def partial_registration_params(min_inlier_fraction=0.05, max_residual=2.0, min_
     ``min_inlier_fraction`` of the reference matched, a size ratio from
     ``size_ratio_min`` and stretch up to ``max_stretch``; resample judges the
     median ray distance of the hits (the hit part only) against ``max_residual`` mm."""
-    from dataclasses import replace
-
-    from stages.registration.register import RegistrationParams
-
     d = RegistrationParams()
     lo_r, hi_r = d.landmarks.size_ratio_range
     return RegistrationParams(
@@ -62,10 +70,6 @@ def register_file(path, units="mm", params=None, reference=None):
 
     Returns (registration, reference, scale mm-per-unit). A scan that cannot be read
     or registered raises ScanError naming the scan."""
-    from pipeline.io import read_mesh, units_scale
-    from pipeline.reference import load_reference
-    from stages.registration.register import RegistrationParams, register
-
     stem = scan_stem(path)
     try:
         vertices, faces = read_mesh(path, units=units)
@@ -84,8 +88,6 @@ def register_file(path, units="mm", params=None, reference=None):
 def to_reference_frame(face, reference_vertices):
     """A face (V, 3) moved by the similarity that best takes it onto the reference,
     for drawing in the reference's view (+z towards the viewer)."""
-    from stages.geometry.procrustes import apply_similarity, similarity_procrustes
-
     ok = np.isfinite(face).all(1)
     return apply_similarity(face, *similarity_procrustes(face[ok], reference_vertices[ok]))
 
@@ -95,12 +97,10 @@ def draw_faces(path, faces, triangles, titles=None, values=None, ncols=None, siz
     """Draw faces (n, V, 3) (reference frame, mm) side by side into a PNG.
 
     values : (n, V) float, optional — per-vertex colour (e.g. error in mm)."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib, only pictures
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from pipeline.report import draw_mesh
+    import matplotlib.pyplot as plt  # lazy: matplotlib, as above
 
     n = len(faces)
     ncols = ncols or n
@@ -136,11 +136,6 @@ def joint_prior(store, model, max_scans=300):
     their sample covariance returned (:func:`stages.applications.parameter_covariance`).
     None when the store holds fewer training faces than parameters + 1 (e.g. a store
     with only a model): callers then use the per-region variances."""
-    from pipeline.modelbuild import load_training_faces, model_info
-    from pipeline.store import open_store
-    from stages.model import pca
-    from stages.applications import parameter_covariance
-
     root = open_store(store, mode="r")
     try:                          # written by the model build (pipeline.modelbuild v2)
         C = np.asarray(root["model/prior_cov"][...], dtype=np.float64)
@@ -166,8 +161,6 @@ def joint_prior(store, model, max_scans=300):
 
 def prior_option(fn):
     """The ``--prior joint|diagonal`` option of fit/repair/sample."""
-    import click
-
     return click.option(
         "--prior", type=click.Choice(["joint", "diagonal"]), default="joint", show_default=True,
         help="Parameter prior: 'joint' = covariance of the store's training parameters "
@@ -187,8 +180,6 @@ def load_prior(kind, store, model):
 def check_topology(model, store):
     """The reference the store was built with (:func:`pipeline.reference.store_reference`);
     InputError unless the model is on its topology (vertices and triangles)."""
-    from pipeline.reference import store_reference
-
     ref = store_reference(store)
     if model.n_vertices != len(ref.vertices) or np.asarray(model.faces).shape != ref.faces.shape \
             or not np.array_equal(np.asarray(model.faces), ref.faces):
@@ -206,11 +197,6 @@ def prepare_scan(path, units="mm", params=None, reference=None):
     Returns dict: stem, scale (mm per unit), vertices/faces (cleaned, mm), registration
     (or None when a stage after cleanup failed) and why (the failure, '' if none).
     A scan that cannot be read or cleaned raises ScanError naming the scan."""
-    from pipeline.io import read_mesh, units_scale
-    from pipeline.reference import load_reference
-    from stages.registration.cleanup import cleanup
-    from stages.registration.register import RegistrationParams, register
-
     stem = scan_stem(path)
     params = RegistrationParams() if params is None else params
     try:
@@ -235,8 +221,6 @@ def prepare_scan(path, units="mm", params=None, reference=None):
 def start_pose(reg, basis):
     """The landmark stage's start for the surface fit: the similarity model frame -> scan
     that takes the model mean onto the registration's valid vertices, or None."""
-    from stages.geometry.procrustes import similarity_procrustes
-
     if reg is None or int(np.sum(reg.valid)) < 3:
         return None
     ok = np.asarray(reg.valid, bool)
@@ -246,8 +230,6 @@ def start_pose(reg, basis):
 def fit_prepared(model, sc, prior_cov=None, search="auto"):
     """:func:`stages.applications.fit_scan` of a scan read by :func:`prepare_scan`,
     started from its registration; a ScanError names the scan."""
-    from stages.applications import fit_scan, model_basis
-
     mb = model_basis(model)
     try:
         return fit_scan(model, sc["vertices"], sc["faces"], start_pose(sc["registration"], mb),
@@ -292,21 +274,16 @@ def fit_document(stem, res, model, prior, why, scale):
 
 def scan_distance(face, vertices):
     """Distance (V,) mm of each face vertex to the nearest scan vertex."""
-    from stages.geometry.nearest import KDTree
-
     return KDTree(vertices).query(face)[0]
 
 
 def draw_fit(path, scan_vertices, scan_faces, face, triangles, measured, pose, title):
     """PNG: the scan, the result (grey measured, orange filled by the model) and the
     result coloured by its distance to the scan, all in the model frame."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib, only pictures
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from pipeline.report import draw_mesh
-    from stages.geometry.procrustes import apply_similarity, invert_similarity
+    import matplotlib.pyplot as plt  # lazy: matplotlib, as above
 
     inv = invert_similarity(*pose)
     sv = apply_similarity(scan_vertices, *inv)
