@@ -24,8 +24,13 @@ import os
 import click
 import numpy as np
 
-from pipeline.appcli import prior_option
+from pipeline.appcli import (check_topology, draw_fit, fit_document, fit_prepared, load_model,
+                             load_prior, partial_registration_params, prepare_scan,
+                             prior_option)
+from pipeline.io import write_ply
 from pipeline.options import model_option, units_option
+from stages.applications import keep_measured
+from stages.errors import InputError, ScanError
 
 
 @click.command(name="repair")
@@ -55,13 +60,6 @@ from pipeline.options import model_option, units_option
 def command(scan, store, out, units, prior, search, min_inlier_fraction, max_residual,
             transition_mm, full_scan_checks, model_only, png):
     """Repair SCAN from what it measures of the face with the model and write the whole face."""
-    from pipeline.appcli import (check_topology, draw_fit, fit_document, fit_prepared,
-                                 load_model, load_prior, partial_registration_params,
-                                 prepare_scan)
-    from pipeline.io import write_ply
-    from stages.applications import keep_measured
-    from stages.errors import InputError, ScanError
-
     if not (0 <= min_inlier_fraction <= 1):
         raise InputError(f"--min-inlier-fraction must be in [0, 1], got {min_inlier_fraction}")
     if not (max_residual >= 0):
