@@ -22,12 +22,16 @@ registration stages.
 
 Part 3 (``--model-n N``): the colour model from N registered coloured scans, 10 held out.
 
+Part 4 (``--build-n N``): a real build of N per-vertex + N textured scans: the colour
+task's seconds against the registration's, and the store's growth.
+
 Part 2, the colour space: regional PCA (the shape model's regions, 5 components)
 of the true albedo of ``--train`` identities in linear RGB, CIELAB and sRGB;
 generalisation = median ΔE of reconstructing ``--test`` held-out identities,
 beside the mean colour's.
 
-    python benchmarks/colour.py --n 10 --model-n 40 --out benchmarks/results/colour.json
+    python benchmarks/colour.py --n 10 --model-n 40 --build-n 6 \
+        --out benchmarks/results/colour.json
 """
 import os
 
@@ -262,6 +266,62 @@ def model_part(n, profile, seed, workdir, n_test=10, n_components=5):
     return out
 
 
+def _du(path):
+    total = 0
+    for dirpath, _, files in os.walk(path):
+        total += sum(os.path.getsize(os.path.join(dirpath, f)) for f in files)
+    return total
+
+
+def build_part(n, profile, seed, workdir):
+    """Cost in a real build (``pipeline.build.build``, synchronous, model on): n per-vertex
+    + n textured scans; per scan the colour task's seconds against the four registration
+    stages' (the stage attrs' ``seconds``, wall), and the store's bytes of the colour
+    groups (scans/*/colour + colour_model/) against the rest."""
+    import shutil
+
+    import zarr
+
+    from pipeline.build import build
+    from pipeline.catalog import load_catalog
+
+    folder = os.path.join(workdir, "build")
+    scans = os.path.join(folder, "scans")
+    os.makedirs(scans)
+    for kind, s in (("vertex", seed + 2), ("texture", seed + 3)):
+        d = os.path.join(workdir, "b_" + kind)
+        data_synth.write_database(d, n, seed=s, profile=profile, progress=False, colour=kind)
+        for f in os.listdir(os.path.join(d, "scans")):
+            shutil.copy(os.path.join(d, "scans", f), scans)
+    store = os.path.join(folder, "s.zarr")
+    cat = os.path.join(folder, "catalog.yaml")
+    with open(cat, "w") as fh:
+        fh.write(f"database: {{scans: '{scans}'}}\nstore: '{store}'\n"
+                 "scheduler: {kind: synchronous}\n")
+    res = build(load_catalog(cat), echo=lambda m: None, progress=False, no_report=True)
+    root = zarr.open_group(store, mode="r")
+    share = {"vertex": [], "texture": []}
+    for sid in res.ok:
+        a = root[f"scans/{sid}"]
+        secs = {st: a[st].attrs.asdict().get("seconds", np.nan) for st in a.group_keys()}
+        if "colour" not in secs:
+            continue
+        kind = a["colour"].attrs.asdict().get("source")
+        reg = sum(secs[s] for s in ("cleanup", "landmarks", "warp", "resample"))
+        share.setdefault(kind, []).append(secs["colour"] / reg)
+    colour_bytes = sum(_du(os.path.join(store, "scans", sid, "colour")) for sid in res.ok)
+    colour_bytes += _du(os.path.join(store, "colour_model"))
+    total = _du(store)
+    return dict(
+        n_scans=len(res.ok), failed=res.failed, partial=res.partial,
+        colour_model_scans=(res.model or {}).get("colour", {}).get("n_used"),
+        colour_seconds_share_of_registration={
+            k: dict(median=float(np.median(v)), max=float(np.max(v)), n=len(v))
+            for k, v in share.items() if v},
+        store_bytes=total, colour_bytes=colour_bytes,
+        store_growth=colour_bytes / max(total - colour_bytes, 1))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=10)
@@ -272,7 +332,11 @@ def main():
     ap.add_argument("--model-n", type=int, default=0,
                     help="also register this many coloured scans for the colour model's "
                          "held-out figure (10 held out)")
+    ap.add_argument("--build-n", type=int, default=0,
+                    help="also a real build of this many per-vertex + textured scans: the "
+                         "colour task's share of the registration time, the store's growth")
     ap.add_argument("--skip-stage", action="store_true")
+    ap.add_argument("--skip-space", action="store_true")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     res = {}
@@ -281,7 +345,11 @@ def main():
             res["stage"] = stage_part(a.n, a.profile, a.seed, tmp)
         if a.model_n:
             res["model_from_registered_scans"] = model_part(a.model_n, a.profile, a.seed, tmp)
-    res["colour_space"] = space_part(a.train, a.test, a.seed)
+        if a.build_n:
+            res["build"] = build_part(a.build_n, a.profile, a.seed, tmp)
+            print(json.dumps(res["build"], indent=1), flush=True)
+    if not a.skip_space:
+        res["colour_space"] = space_part(a.train, a.test, a.seed)
     text = json.dumps(res, indent=1)
     print(text)
     if a.out:

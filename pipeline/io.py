@@ -465,6 +465,37 @@ def _pil_rgb(im, name):
     return np.clip(rgb, 0, 1).astype(np.float32), bits, channels
 
 
+_PLY_NP = {"char": "i1", "uchar": "u1", "int8": "i1", "uint8": "u1", "short": "i2",
+           "ushort": "u2", "int16": "i2", "uint16": "u2", "int": "i4", "uint": "u4",
+           "int32": "i4", "uint32": "u4", "float": "f4", "float32": "f4", "double": "f8",
+           "float64": "f8"}
+
+
+def _ply_vertex_colours_fast(path, head):
+    """Per-vertex colours of a binary PLY whose first element is ``vertex`` with scalar
+    properties only and no texture, read straight from the file (numpy; no mesh parse):
+    a ColourSource without ``vertices``/``faces``, or None for any other layout."""
+    try:
+        fmt, elements, offset = _ply_header(path)
+    except ScanError:
+        return None
+    if not fmt.startswith("binary") or not elements or elements[0][0] != "vertex" or \
+            b"texturefile" in head[:head.find(b"end_header")].lower():
+        return None
+    _, n, props = elements[0]
+    if any(isinstance(t, tuple) or t not in _PLY_NP for _, t in props):
+        return None
+    end = "<" if fmt == "binary_little_endian" else ">"
+    dt = np.dtype([(nm, end + _PLY_NP[t]) for nm, t in props])
+    if os.path.getsize(path) < offset + n * dt.itemsize:
+        return None                                   # truncated: the full reader says so
+    data = np.fromfile(path, dtype=dt, count=n, offset=offset)
+    got = _ply_vertex_colours(data, os.path.basename(path))
+    if got is None:
+        return None
+    return ColourSource("vertex", colours=got[0], bits=got[1], channels=got[2])
+
+
 def read_image(path, name=None):
     """A texture image: (H, W, 3) float32 sRGB in [0, 1], bits, channels.
 
@@ -655,6 +686,9 @@ def read_colour(path, n_vertices=None):
         known = {n for names in _PLY_COLOUR_NAMES for n in names} | set(_PLY_GREY_NAMES)
         if not (props & known) and b"texturefile" not in head[:head.find(b"end_header")].lower():
             raise _cfail("no_colour", f"{name} carries no colour (no vertex colours, no texture)")
+        fast = _ply_vertex_colours_fast(path, head)
+        if fast is not None:
+            return fast
     try:
         if ext == ".ply":
             loaded = trimesh.load(path, process=False, file_type="ply")

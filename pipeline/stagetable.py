@@ -237,6 +237,8 @@ def _run_colour(ctx, scan_id, path, inputs):
                      valid=np.zeros(len(valid), bool), gain=np.ones(3)),
                 dict(source="none", bits=0, channels=0, n_coloured=0, coverage=0.0,
                      mean_srgb=None, n_unmatched=0, n_seam=0, note=exc.message))
+    if src.faces is None:                       # colours read without the mesh (PLY)
+        src.vertices, src.faces = read_scan(ctx, path) if "on_scan" in r else (None, None)
     if "on_scan" in r:
         on = valid & np.asarray(r["on_scan"], bool)
         corners, bary, matched = C.map_back(valid & ~on, r["work_triangle"],

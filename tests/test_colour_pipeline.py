@@ -153,3 +153,29 @@ def test_sample_draws_coloured_faces(built):
 
     faces, _ = sample(load_model(str(folder / "c.zarr")), 3, seed=0, sigma=1.0)
     assert np.allclose(read_mesh(out / "sample_001.ply")[0], faces[1], atol=1e-4)
+
+
+def test_colour_of_a_scan_registered_on_its_working_copy(tmp_path):
+    """A scan above the cleanup budget: its registration is put back onto the full scan
+    (on_scan), the colour read there; the rest through the working copy."""
+    from data_synth import albedo as A
+    from data_synth.ply import write_ply
+
+    s = ds.make_scan(5, "realistic", colour="vertex")
+    (tmp_path / "scans").mkdir()
+    write_ply(tmp_path / "scans" / "s1.ply", s.vertices, s.faces,
+              colours=A.encode(s.colour["linear"]))
+    cat = tmp_path / "catalog.yaml"
+    cat.write_text(f"database: {{scans: '{tmp_path}/scans/*.ply'}}\nstore: '{tmp_path}/s.zarr'\n"
+                   "scheduler: {kind: synchronous}\nstages: {cleanup: {max_vertices: 20000, "
+                   "working_vertices: 15000}, resample: {method: paper}}\n")
+    res = build(load_catalog(str(cat)), echo=lambda m: None, progress=False, model=False,
+                no_report=True)
+    assert res.ok == ["s1"] and not res.partial
+    root = zarr.open_group(str(tmp_path / "s.zarr"), mode="r")
+    assert np.asarray(root["scans/s1/resample/on_scan"][...]).sum() > 4000
+    g = root["scans/s1/colour"]
+    col, valid = stored_srgb(g["colour"][...]), np.asarray(g["valid"][...])
+    assert valid.sum() >= 0.98 * np.asarray(root["scans/s1/resample/valid"][...]).sum()
+    de = MC.delta_e(col[valid], s.truth["reference_colour"][valid])
+    assert np.median(de) < 1.0 and np.percentile(de, 95) < 4.0
