@@ -26,10 +26,13 @@ import click
 import numpy as np
 
 from pipeline.appcli import (check_topology, draw_fit, fit_document, fit_prepared, load_model,
-                             load_prior, prepare_scan, prior_option)
+                             load_prior, prepare_scan, prior_option, start_pose)
 from pipeline.cmd_register import write_outputs
 from pipeline.io import write_ply
+from pipeline.modelbuild._expression import load_expression_model
 from pipeline.options import model_option, units_option
+from stages.applications import fit_scan_expression, joint_basis, model_basis
+from stages.errors import ScanError
 
 
 @click.command(name="fit")
@@ -75,6 +78,19 @@ def command(scan, store, out, units, prior, search, png, use_expression):
                         params=res.params)
     doc = fit_document(stem, res, model, prior, sc["why"], sc["scale"])
     doc["units"] = units
+    from pipeline.modelbuild._colour import fit_scan_colour   # lazy: only with a colour model
+
+    colour = fit_scan_colour(store, scan, units, res.face)      # None: no colour model
+    if colour is not None and "params" in colour:
+        write_ply(os.path.join(out, "reconstruction_colour.ply"), res.face / sc["scale"],
+                  model.faces, vertex_colors=np.round(colour["combined"] * 255).astype(np.uint8),
+                  comment=f"mfm fit of {stem}: the scan's colour where it is within 2 mm, the "
+                          "colour model's fit elsewhere")
+        np.savez_compressed(os.path.join(out, "colour.npz"), **colour)
+        doc["colour"] = {"space": colour["space"],
+                         "measured_share": float(colour["measured_valid"].mean())}
+    elif colour is not None:
+        doc["colour"] = {"reason": colour["reason"]}
     if joint is not None:
         write_ply(os.path.join(out, "neutral.ply"), joint.neutral / sc["scale"], model.faces,
                   comment=f"mfm fit of {stem}: the neutral face (identity only, the expression "
@@ -98,8 +114,6 @@ def command(scan, store, out, units, prior, search, png, use_expression):
 
 def _expression_model(store):
     """The store's expression model or None (:mod:`pipeline.modelbuild._expression`)."""
-    from pipeline.modelbuild._expression import load_expression_model  # lazy: as load_model
-
     return load_expression_model(store)
 
 
@@ -107,10 +121,6 @@ def fit_prepared_expression(model, expr, sc, prior_cov=None, search="auto"):
     """:func:`stages.applications.fit_scan_expression` of a scan read by
     :func:`pipeline.appcli.prepare_scan`, started from its registration (the pose of the
     model mean on it); a ScanError names the scan."""
-    from pipeline.appcli import start_pose
-    from stages.applications import fit_scan_expression, joint_basis, model_basis
-    from stages.errors import ScanError
-
     mb = model_basis(model)
     jb, _ = joint_basis(model, expr, mb)
     try:

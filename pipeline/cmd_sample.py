@@ -12,6 +12,7 @@ import numpy as np
 
 from pipeline.appcli import draw_faces, load_model, load_prior, prior_option
 from pipeline.io import write_ply
+from pipeline.modelbuild._colour import sample_store_colours
 from pipeline.options import model_option
 from stages.applications import sample
 from stages.errors import InputError
@@ -36,8 +37,6 @@ def command(store, n, out, seed, sigma, sheet_max, prior):
     model = load_model(store)
     prior_cov, prior = load_prior(prior, store, model)
     faces, W = sample(model, n, seed=seed, sigma=sigma, prior_cov=prior_cov)
-    from pipeline.modelbuild._colour import sample_store_colours  # lazy: only sample needs it
-
     colour = sample_store_colours(store, n, seed=seed, sigma=sigma)   # None: no colour model
     os.makedirs(out, exist_ok=True)
     width = max(3, len(str(n - 1)))
