@@ -501,7 +501,7 @@ def read_image(path, name=None):
 
     8/16-bit, grey/RGB(A)/palette (Pillow). Raises ScanError stage ``colour``:
     ``texture_missing`` or ``texture_unreadable``."""
-    from PIL import Image
+    from PIL import Image  # lazy: PIL, only texture images
 
     name = name or os.path.basename(path)
     if not os.path.isfile(path):
@@ -667,7 +667,7 @@ def read_colour(path, n_vertices=None):
         outside [0, 1]), ``bad_colours`` (wrong length, NaN, out of range),
         ``unreadable`` (the mesh itself cannot be read).
     """
-    import trimesh
+    import trimesh  # lazy: ~5 s to import, only reading mesh files
 
     path = os.fspath(path)
     name = os.path.basename(path)
