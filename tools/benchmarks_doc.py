@@ -491,9 +491,22 @@ def colour_real():
                     "(writes colour_fran.json beside the picture)")
     return lines
 
+def store_identity():
+    d = load("store_identity.json")
+    lines = ["## Two checkouts, the same store", "",
+             f"One database of {d['realistic']} realistic and {d['hard']} hard scans built by two checkouts of "
+             "mfm, the two stores compared array for array (`tools/compare_stores.py`): the check of a change "
+             "that must change nothing." + (f" The run's note: {d['note']}." if d.get("note") else ""), ""]
+    lines += table(["build", "checkout", "its summary line"],
+                   [[k, v["checkout"], v["summary"]] for k, v in d["builds"].items()])
+    lines += ["", f"Identical: {d['identical']} ({d['compare']})" +
+              (f"; differences: {', '.join(map(str, d['differences']))}" if d["differences"] else "") + "."]
+    lines += source(["store_identity.json"], d["command"])
+    return lines
+
 
 SECTIONS = (registration, landmarks, robustness, scale, store_scale, build_bench, model, repair, template,
-            calibrate_own, colour_real, prior)
+            calibrate_own, colour_real, store_identity, prior)
 
 
 def benchmarks_md():
