@@ -78,6 +78,19 @@ def command(scan, store, out, units, prior, search, png, use_expression):
                         params=res.params)
     doc = fit_document(stem, res, model, prior, sc["why"], sc["scale"])
     doc["units"] = units
+    from pipeline.modelbuild._colour import fit_scan_colour   # lazy: only with a colour model
+
+    colour = fit_scan_colour(store, scan, units, res.face)      # None: no colour model
+    if colour is not None and "params" in colour:
+        write_ply(os.path.join(out, "reconstruction_colour.ply"), res.face / sc["scale"],
+                  model.faces, vertex_colors=np.round(colour["combined"] * 255).astype(np.uint8),
+                  comment=f"mfm fit of {stem}: the scan's colour where it is within 2 mm, the "
+                          "colour model's fit elsewhere")
+        np.savez_compressed(os.path.join(out, "colour.npz"), **colour)
+        doc["colour"] = {"space": colour["space"],
+                         "measured_share": float(colour["measured_valid"].mean())}
+    elif colour is not None:
+        doc["colour"] = {"reason": colour["reason"]}
     if joint is not None:
         write_ply(os.path.join(out, "neutral.ply"), joint.neutral / sc["scale"], model.faces,
                   comment=f"mfm fit of {stem}: the neutral face (identity only, the expression "

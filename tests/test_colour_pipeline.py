@@ -179,3 +179,31 @@ def test_colour_of_a_scan_registered_on_its_working_copy(tmp_path):
     assert valid.sum() >= 0.98 * np.asarray(root["scans/s1/resample/valid"][...]).sum()
     de = MC.delta_e(col[valid], s.truth["reference_colour"][valid])
     assert np.median(de) < 1.0 and np.percentile(de, 95) < 4.0
+
+
+def test_fit_writes_the_face_in_its_colours(built, tmp_path):
+    """`mfm fit` of a coloured scan with a colour model: the scan's colour at the fitted
+    face, the colour model fitted to it; its colour nearer the truth than the mean's."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    folder, res, truth = built
+    sid = "realistic-40-0001"
+    out = tmp_path / "fit"
+    mfm = str(Path(sys.executable).with_name("mfm"))
+    r = subprocess.run([mfm, "fit", str(folder / "scans" / f"{sid}.ply"), "--model",
+                        str(folder / "c.zarr"), "--out", str(out)], capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stderr
+    assert (out / "reconstruction_colour.ply").is_file()
+    with np.load(out / "colour.npz") as c:
+        model_col, measured = c["model"], c["measured_valid"]
+        assert c["params"].shape == (5, 5) and measured.mean() > 0.5
+    root = zarr.open_group(str(folder / "c.zarr"), mode="r")
+    model, space = load_colour_model(root)
+    t = truth[sid]["reference_colour"]
+    mean_err = np.median(MC.delta_e(MC.from_space(model.mean_face(), space), t))
+    assert np.median(MC.delta_e(model_col, t)) < 0.5 * mean_err
+    assert json.loads((out / "params.json").read_text())["colour"]["space"] == "lab"

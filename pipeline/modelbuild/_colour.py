@@ -312,3 +312,39 @@ def sample_store_colours(store, n, seed=0, sigma=1.0):
     W = pca.sample_parameters(m, n, np.random.default_rng([int(seed), 1])) * sigma
     cols = np.stack([MC.from_space(pca.reconstruct(m, w), space) for w in W])
     return np.round(cols * 255).astype(np.uint8), W
+
+
+def fit_scan_colour(store, scan_path, units, face_mm, max_distance=2.0, beta=1.0):
+    """The colour of a fitted or repaired face (``face_mm`` (V, 3), the scan's frame, mm)
+    from a scan file and a store's colour model: the scan's colour at the closest surface
+    point of every face vertex within ``max_distance`` mm
+    (``stages.registration.colour.colour_at_points``), the colour model fitted to it
+    (``stages.model.colour.fit_colour``).
+
+    Returns None (no colour model, or a scan without colour: then ``reason``) or a dict:
+    measured (V, 3) sRGB and measured_valid (V,), model (V, 3) sRGB (the model's colour on
+    every vertex), combined (V, 3) (measured where read, the model elsewhere), params
+    (c, K), space."""
+    from stages.errors import ScanError
+    from stages.registration.colour import colour_at_points
+
+    from ..io import read_colour, read_mesh
+
+    root = open_store(store, mode="r") if isinstance(store, (str, bytes)) or hasattr(
+        store, "__fspath__") else store
+    got = load_colour_model(root)
+    if got is None:
+        return None
+    m, space = got
+    try:
+        v, f = read_mesh(scan_path, units=units)
+        src = read_colour(scan_path, n_vertices=len(v))
+    except ScanError as exc:
+        return {"reason": f"{exc.reason}: {exc.message}"}
+    kw = (dict(vertex_colours=src.colours) if src.kind == "vertex"
+          else dict(uv=src.uv, image=src.image))
+    col, ok = colour_at_points(face_mm, v, f, max_distance, **kw)
+    W, model_col = MC.fit_colour(m, space, col, ok, beta)
+    combined = np.where(ok[:, None], col, model_col)
+    return {"measured": col, "measured_valid": ok, "model": model_col, "combined": combined,
+            "params": W, "space": space}

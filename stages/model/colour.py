@@ -154,3 +154,32 @@ def fill_missing(colour, valid, fill):
     colour = np.asarray(colour, np.float64)
     valid = np.asarray(valid, bool)
     return np.where(valid[:, None], colour, np.asarray(fill, np.float64))
+
+
+def fit_colour(model, space, srgb, valid, beta=1.0):
+    """The colour model's parameters and face colour for measured colours (DESIGN.md
+    §2.7, as repair's shape fit): W = (P_vᵀ P_v + β Σ⁻¹)⁻¹ P_vᵀ (c_v − φ_v) in the model's
+    colour space over the valid vertices, c = φ + P W blended.
+
+    Parameters
+    ----------
+    model : stages.model.pca.RegionalModel
+        The colour model (means/components in ``space`` units).
+    space : str
+    srgb : (V, 3) float
+        Measured sRGB colours (rows of invalid vertices ignored).
+    valid : (V,) bool
+    beta : float
+        Prior weight (space units², e.g. ΔE-like units² for ``lab``).
+
+    Returns
+    -------
+    W : (c, K) float
+    colour : (V, 3) float
+        sRGB in [0, 1]: the model's colour on every vertex.
+    """
+    from stages.model import pca
+
+    x = to_space(np.clip(np.asarray(srgb, np.float64), 0, 1), space)
+    W = pca.project_partial(model, x, np.asarray(valid, bool), beta)
+    return W, from_space(pca.reconstruct(model, W), space)

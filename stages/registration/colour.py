@@ -302,3 +302,34 @@ def colour(valid, corners, bary, matched=None, kind=None, *, vertex_colours=None
     n_unmatched = 0 if matched is None else int((~np.asarray(matched, bool) & valid).sum())
     return ColourResult(colour=out.astype(np.float32), valid=ok, gain=gain,
                         n_unmatched=n_unmatched, n_seam=n_seam)
+
+
+def colour_at_points(points, vertices, faces, max_distance=2.0, *, vertex_colours=None,
+                     uv=None, image=None):
+    """The scan's colour at its surface point closest to each of ``points`` (a fitted
+    face, mm, the scan's frame): colour (k, 3) sRGB and valid (k,) (closest point within
+    ``max_distance`` mm; farther points, e.g. a filled hole, get none).
+
+    ``vertices`` (n, 3) mm / ``faces`` (m, 3): the scan as read (``read_mesh``), whose
+    vertex order the colours or UVs follow. libigl's exact closest point."""
+    import igl                      # lazy: as stages.geometry.surface
+
+    p = np.ascontiguousarray(np.asarray(points, np.float64))
+    v = np.ascontiguousarray(np.asarray(vertices, np.float64))
+    f = np.ascontiguousarray(np.asarray(faces, np.int64))
+    d2, fi, cp = igl.point_mesh_squared_distance(p, v, f)
+    fi = np.asarray(fi, np.int64).ravel()
+    tri = v[f[fi]]
+    # barycentric coordinates of the closest points (least squares in the triangle's plane)
+    e1, e2, r = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], np.asarray(cp) - tri[:, 0]
+    d00, d01, d11 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
+    d20, d21 = (r * e1).sum(1), (r * e2).sum(1)
+    den = np.where(np.abs(d00 * d11 - d01 ** 2) > 1e-30, d00 * d11 - d01 ** 2, 1.0)
+    b1 = (d11 * d20 - d01 * d21) / den
+    b2 = (d00 * d21 - d01 * d20) / den
+    bary = np.clip(np.stack([1 - b1 - b2, b1, b2], 1), 0, 1)
+    bary /= np.maximum(bary.sum(1, keepdims=True), 1e-12)
+    near = np.sqrt(np.maximum(np.asarray(d2).ravel(), 0)) <= max_distance
+    res = colour(near, f[fi], bary, None, None, vertex_colours=vertex_colours, uv=uv,
+                 image=image)
+    return res.colour, res.valid
