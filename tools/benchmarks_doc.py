@@ -553,6 +553,7 @@ def summary_table():
     i5 = ev["c"].index(5)
     ig = ev["global"]["components"].index(25)
     rp = {p["profile"]: p for p in load("repair.json")["profiles"]}
+    si = load("store_identity.json")
     tpl = load("template.json")
     tp = tpl["ratio"]
     link = lambda t: f"[{t}](docs/benchmarks.md#{_anchor(t)})"              # noqa: E731
@@ -584,6 +585,9 @@ def summary_table():
         ["`mfm repair`, `mfm fit`", "surface RMS / aligned mean face: half, upper; fit of full scans",
          f"{num(rp['half']['ratio_mean'])}, {num(rp['upper']['ratio_mean'])}; {num(rp['realistic']['ratio_mean'])}",
          link("Fit and repair on defective scans")],
+        [f"the same database built by two checkouts ({si['realistic']} + {si['hard']} scans)",
+         "stores compared array for array", ("identical" if si["identical"] else "different") +
+         f" ({si['compare'].split(';')[0]})", link("Two checkouts, the same store")],
         [f"own template ({num(tpl['template']['n_vertices'])} vertices)", "inner-51 median / p95, × the built-in",
          f"{num(tp['inner51_median'])} / {num(tp['inner51_p95'])}", link("Your own template")],
     ]
