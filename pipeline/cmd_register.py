@@ -34,7 +34,11 @@ import time
 import click
 import numpy as np
 
+from pipeline.io import read_mesh, units_scale, write_ply
 from pipeline.options import reference_option, stage_options, stage_overrides, units_option
+from pipeline.reference import read_reference
+from stages.errors import InputError, ScanError
+from stages.registration.register import RegistrationParams, register
 from stages.template.reference import user_landmark_points
 
 
@@ -42,8 +46,6 @@ def write_outputs(out, reg, reference, scale, stem):
     """Write registered.ply, registration.npz and landmarks.csv into ``out``.
 
     ``scale`` converts the scan's units to mm (outputs in scan units are divided by it)."""
-    from pipeline.io import write_ply
-
     os.makedirs(out, exist_ok=True)
     write_ply(os.path.join(out, "registered.ply"), reg.registered / scale, reference.faces,
               comment=f"mfm registration of {stem}: reference topology, scan frame and units")
@@ -82,11 +84,6 @@ def command(scan, out, units, reference, **options):
     """Register one scan (PLY, OBJ, STL, OFF, GLB) to the reference topology.
 
     Writes OUT/registered.ply, OUT/registration.npz and OUT/landmarks.csv."""
-    from pipeline.io import read_mesh, units_scale
-    from pipeline.reference import read_reference
-    from stages.errors import InputError, ScanError
-    from stages.registration.register import RegistrationParams, register
-
     stem = os.path.splitext(os.path.basename(scan))[0]
     d = stage_overrides(options)
     try:
