@@ -24,12 +24,14 @@ import os
 import click
 import numpy as np
 
+from pipeline import store as st
 from pipeline.annotations import find_annotation, read_names, read_points
 from pipeline.io import read_mesh
 from pipeline.options import reference_option, units_option
 from pipeline.reference import read_reference, save_reference, store_reference
 from stages.template import calibrate as C
 from stages.errors import InputError, ScanError
+from stages.registration.register import register
 from stages.template.reference import surface_points, with_surface_landmarks, \
     with_user_landmarks
 
@@ -45,8 +47,6 @@ def _scans(pattern):
 
 def _from_store(store, sid):
     """(registered, valid, landmarks) of ``sid`` in a built store, or None."""
-    from pipeline import store as st
-
     root = store
     try:
         reg, _ = st.read_stage(root, sid, "resample", ("registered", "valid"))
@@ -57,8 +57,6 @@ def _from_store(store, sid):
 
 
 def _register(path, units, reference):
-    from stages.registration.register import register
-
     v, f = read_mesh(path, units=units)
     reg = register(v, f, reference)
     return reg.registered, reg.valid, reg.landmarks
@@ -83,9 +81,9 @@ def _check_units(path, points, registered, valid, faces):
 
 def plot_offsets(reference, new_points, path):
     """PNG: the reference (frontal), its landmarks and arrows to the calibrated ones."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib, only pictures
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: matplotlib, as above
 
     v = np.asarray(reference.vertices)
     old = reference.landmark_points
@@ -109,9 +107,9 @@ def plot_offsets(reference, new_points, path):
 def plot_points(reference, names, points, errors, path):
     """PNG: the user's own calibrated points on the reference (frontal), coloured by
     their leave-one-out error (median over the scans, mm), each with its name."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib, only pictures
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: matplotlib, as above
 
     v = np.asarray(reference.vertices)
     fig, ax = plt.subplots(figsize=(6, 7), dpi=110)
@@ -174,7 +172,7 @@ def command(pattern, ann_dir, names_file, own_points, out, store, units, referen
     """Calibrate the reference's landmarks on annotated scans; write REF.npz.
 
     Use the result with `--reference REF.npz` (or `reference: REF.npz` in the catalog)."""
-    from tqdm import tqdm
+    from tqdm import tqdm  # lazy: tqdm (0.1 s), only progress bars
 
     if not os.path.isdir(ann_dir):
         raise InputError(f"{ann_dir}: no such annotation folder")
@@ -196,7 +194,6 @@ def command(pattern, ann_dir, names_file, own_points, out, store, units, referen
                                                  point_names=row_names, own=own_points)
     root = None
     if store:
-        from pipeline import store as st
         root = st.open_store(store, mode="r")
     regs, skipped = {}, []
     for sid, path, _ in tqdm(todo, desc="calibrate: registrations", unit="scan",
