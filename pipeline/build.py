@@ -18,6 +18,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from data_synth import write_database
 from stages.errors import InputError, MfmError, ScanError
 
 from . import __version__ as code_version
@@ -28,6 +29,7 @@ from . import store as st
 from .catalog import find_scans
 from .metadata import read_metadata
 from .modelbuild import build_model
+from .modelbuild._expression import build_expression_model
 from .reference import reference_hash, task_reference
 from .report import apply_quality_flags, quality_task, report_path, write_report
 
@@ -417,7 +419,7 @@ def build_graph(ctx, scans, token, quality=False):
     is one dependency of every task (shipped once to each worker)."""
     if not scans:
         return {}
-    from dask import delayed  # lazy: `mfm status` imports this module, dask is slow to load
+    from dask import delayed  # lazy: dask, only a build's task graph (not an up-to-date build)
 
     context = delayed(ctx, traverse=False, name=f"context-{token}")
     tasks = {}
@@ -471,11 +473,6 @@ def prepare_database(catalog, echo=print):
     scans = find_scans(catalog)
     syn = catalog["database"].get("synthesize_if_missing")
     if not scans and syn:
-        try:  # lazy: only when the catalog asks for a synthetic database
-            from data_synth import write_database
-        except ImportError as exc:
-            raise InputError(f"no scans match {catalog['database']['scans']!r} and the "
-                             f"synthetic data generator is not available ({exc})")
         echo(f"mfm build: no scans at {catalog['database']['scans']}; writing {syn['n']} "
              f"synthetic {syn['profile']} scans to {syn['out']}")
         write_database(syn["out"], syn["n"], seed=syn["seed"], profile=syn["profile"],
@@ -579,7 +576,7 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
             # their subject's neutral, in model/expression
             res.expression_model = _step(
                 res, echo, "pipeline.modelbuild.build_expression_model",
-                _expression_model(), root, catalog, res.metadata, sorted(ok), runner.client,
+                build_expression_model, root, catalog, res.metadata, sorted(ok), runner.client,
                 ref, lambda m: echo(f"mfm build: {m}"), index)
             st.update_index(root, index)
         if not no_report:
@@ -591,14 +588,6 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
     res.flagged = sorted(s for s in ok if index.attrs(s).get("flags"))
     res.seconds = time.perf_counter() - t0
     return res
-
-
-def _expression_model():
-    """:func:`pipeline.modelbuild._expression.build_expression_model` (imported when a
-    model is built: a build with nothing to do never loads it)."""
-    from .modelbuild._expression import build_expression_model  # lazy: loads the reduction
-
-    return build_expression_model
 
 
 def _store_metadata(root, catalog, ids, index, echo):
