@@ -309,8 +309,10 @@ def build_part(n, profile, seed, workdir):
         kind = a["colour"].attrs.asdict().get("source")
         reg = sum(secs[s] for s in ("cleanup", "landmarks", "warp", "resample"))
         share.setdefault(kind, []).append(secs["colour"] / reg)
-    colour_bytes = sum(_du(os.path.join(store, "scans", sid, "colour")) for sid in res.ok)
-    colour_bytes += _du(os.path.join(store, "colour_model"))
+    scan_colour = sum(_du(os.path.join(store, "scans", sid, "colour")) for sid in res.ok)
+    scans_all = sum(_du(os.path.join(store, "scans", sid)) for sid in res.ok)
+    cmodel, smodel = _du(os.path.join(store, "colour_model")), _du(os.path.join(store, "model"))
+    colour_bytes = scan_colour + cmodel
     total = _du(store)
     return dict(
         n_scans=len(res.ok), failed=res.failed, partial=res.partial,
@@ -319,7 +321,9 @@ def build_part(n, profile, seed, workdir):
             k: dict(median=float(np.median(v)), max=float(np.max(v)), n=len(v))
             for k, v in share.items() if v},
         store_bytes=total, colour_bytes=colour_bytes,
-        store_growth=colour_bytes / max(total - colour_bytes, 1))
+        store_growth=colour_bytes / max(total - colour_bytes, 1),
+        per_scan_growth=scan_colour / max(scans_all - scan_colour, 1),
+        colour_model_bytes=cmodel, shape_model_bytes=smodel)
 
 
 def main():
@@ -350,6 +354,9 @@ def main():
             print(json.dumps(res["build"], indent=1), flush=True)
     if not a.skip_space:
         res["colour_space"] = space_part(a.train, a.test, a.seed)
+    if a.out and os.path.exists(a.out):           # a partial run updates its own parts
+        with open(a.out) as fh:
+            res = {**json.load(fh), **res}
     text = json.dumps(res, indent=1)
     print(text)
     if a.out:

@@ -107,9 +107,16 @@ class ColourResult:
 
 def _canonical(vertices):
     """Ids of the distinct positions of ``vertices`` (n, 3): (n,) int64."""
-    v = np.ascontiguousarray(np.asarray(vertices, np.float64))
-    _, inv = np.unique(v.view([("", v.dtype)] * 3).ravel(), return_inverse=True)
-    return inv.reshape(-1).astype(np.int64)
+    v = np.asarray(vertices, np.float64)
+    if not len(v):
+        return np.zeros(0, np.int64)
+    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0]))        # ~10x np.unique(axis=0)
+    sv = v[order]
+    new = np.ones(len(v), bool)
+    new[1:] = (sv[1:] != sv[:-1]).any(1)
+    ids = np.empty(len(v), np.int64)
+    ids[order] = np.cumsum(new) - 1
+    return ids
 
 
 def map_back(valid, triangle, barycentric, cleaned_faces, kept_vertex_ids, raw_vertices,
