@@ -5,6 +5,8 @@ import time
 
 import click
 
+import data_synth
+from data_synth.expressions import check_labels, write_expression_database
 from stages.errors import InputError
 
 PROFILE_NAMES = ("clean", "realistic", "hard", "partial", "half", "lower", "upper", "corrupt")
@@ -78,8 +80,6 @@ def command(out, n, seed, profile, points, colour, exposure, white_balance, shad
 
     Scans come from a virtual range scanner (a grid of rays cast at the posed ICT
     face/head/neck surface), so their topology is unrelated to the reference."""
-    import data_synth
-
     if profile not in PROFILE_NAMES:
         raise InputError(f"unknown profile {profile!r} (use one of {', '.join(PROFILE_NAMES)})")
     if n < 1:
@@ -128,8 +128,6 @@ def command(out, n, seed, profile, points, colour, exposure, white_balance, shad
 def _expression_database(out, subjects, expressions, seed, profile, points, cspec, preview,
                          workers, progress):
     """``mfm synth --subjects N``: :func:`data_synth.expressions.write_expression_database`."""
-    from data_synth.expressions import check_labels, write_expression_database  # lazy: as data_synth
-
     if subjects < 1:
         raise InputError(f"--subjects must be at least 1, got {subjects}")
     if cspec is not None or preview:
