@@ -11,12 +11,24 @@ smile offset of its subjects; ``--from SCAN`` adds the expression of another sca
 id of the store, a face on its template, or a scan file), found by the joint fit of
 identity + expression (:mod:`stages.applications._expression`).
 """
+import difflib
+import os
+
 import click
+import numpy as np
+
+from pipeline.appcli import (check_topology, draw_faces, load_model, prepare_scan,
+                             to_reference_frame)
+from pipeline.cmd_fit import fit_prepared_expression
+from pipeline.io import read_mesh, units_scale, write_ply
+from pipeline.modelbuild._expression import load_expression_model
+from pipeline.reference import builtin_reference, load_blendshapes
+from pipeline.store import open_store, read_stage
+from stages.applications import animate, apply_offset, expression_weights, fit_expression
+from stages.errors import InputError
 
 
 def _parse(specs):
-    from stages.errors import InputError
-
     out = []
     for s in specs:
         name, sep, w = s.partition("=")
@@ -51,13 +63,6 @@ def _parse(specs):
 def command(face, expressions, out, strip, frames, units, list_, store, source):
     """Apply ICT expression blendshapes to FACE (a face on the reference topology), or with
     --model the expressions learned from the store's scans (any template)."""
-    import numpy as np
-
-    from pipeline.io import read_mesh, units_scale, write_ply
-    from pipeline.reference import builtin_reference, load_blendshapes
-    from stages.applications import animate, expression_weights
-    from stages.errors import InputError
-
     if store is not None or source is not None:
         return _learned(face, expressions, out, strip, frames, units, list_, store, source)
     names, modes = load_blendshapes()
@@ -85,8 +90,6 @@ def command(face, expressions, out, strip, frames, units, list_, store, source):
     write_ply(out, moved / scale, tri, comment="mfm animate: " + " ".join(expressions))
     msg = f"{face}: {int(np.count_nonzero(w))} expression(s) applied -> {out}"
     if strip:
-        from pipeline.appcli import draw_faces, to_reference_frame
-
         ts = np.linspace(0.0, 1.0, frames)
         seq = np.stack([animate(v, ref.vertices, modes, t * w) for t in ts])
         seq = np.stack([to_reference_frame(x, ref.vertices) for x in seq])
@@ -102,12 +105,6 @@ MAX_WEIGHT = 3.0   # a learned expression's weight: 1 = its mean, within +-3 of 
 def _learned_weights(expr, specs):
     """{label: weight} of the learned model's labels (InputError: unknown, not finite,
     |w| > MAX_WEIGHT)."""
-    import difflib
-
-    import numpy as np
-
-    from stages.errors import InputError
-
     out = {}
     for name, w in _parse(specs):
         if name not in expr.labels:
@@ -124,17 +121,6 @@ def _learned_weights(expr, specs):
 
 def _source_offset(source, store, model, expr, reference, units):
     """The expression offset (V, 3) of SCAN (model frame) and a one-line description."""
-    import os
-
-    import numpy as np
-
-    from pipeline.appcli import prepare_scan
-    from pipeline.cmd_fit import fit_prepared_expression
-    from pipeline.io import read_mesh
-    from pipeline.store import open_store, read_stage
-    from stages.applications import fit_expression
-    from stages.errors import InputError
-
     if not os.path.exists(source):
         try:
             a, _ = read_stage(open_store(store, mode="r"), source, "resample",
@@ -154,14 +140,6 @@ def _source_offset(source, store, model, expr, reference, units):
 
 def _learned(face, expressions, out, strip, frames, units, list_, store, source):
     """``mfm animate --model STORE``: the store's learned expressions on its template."""
-    import numpy as np
-
-    from pipeline.appcli import check_topology, load_model
-    from pipeline.io import read_mesh, units_scale, write_ply
-    from pipeline.modelbuild._expression import load_expression_model
-    from stages.applications import apply_offset
-    from stages.errors import InputError
-
     if store is None:
         raise InputError("--from SCAN needs --model STORE (its expression model)")
     model = load_model(store)
@@ -204,8 +182,6 @@ def _learned(face, expressions, out, strip, frames, units, list_, store, source)
     write_ply(out, moved / scale, tri, comment="mfm animate (learned): " + "; ".join(what))
     msg = f"{face}: {', '.join(what)} applied -> {out}"
     if strip:
-        from pipeline.appcli import draw_faces, to_reference_frame
-
         ts = np.linspace(0.0, 1.0, frames)
         seq = np.stack([to_reference_frame(apply_offset(v, offset, frame, strength=t),
                                            reference.vertices) for t in ts])
