@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stages.errors import ScanError
-from stages.model.colour import linear_to_srgb, srgb_to_linear
+from stages.geometry.colour import linear_to_srgb, srgb_to_linear
 from stages.params import StageParams
 
 VERSION = "1"
