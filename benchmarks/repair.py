@@ -145,10 +145,19 @@ def size_models(store, sizes, cache):
     model = load_model(store)
     root = open_store(store, mode="r")
     info = model_info(root)
-    faces, _ = load_training_faces(root, list(info["scans_used"]), model=model,
-                                   beta=float((info.get("params") or {}).get("beta", 1.0)))
-    out = {}
-    for name in sizes:
+    faces, valid = load_training_faces(root, list(info["scans_used"]), model=model,
+                                       beta=float((info.get("params") or {}).get("beta", 1.0)))
+    # the catalog model's own error (priors that know it, 5x5+err / 5x5+nu): the residual
+    # variance per vertex, and the data weight from the discarded components' variances
+    from stages.applications._basis import effective_measurements, residual_variance
+
+    full = pca.fit_model(faces, model.region_names, model.vertex_ids, model.weights,
+                         model.faces, 64, 64)
+    c = model.n_components
+    out = {"_base": dict(error_var=residual_variance(model, faces, valid),
+                         nu=effective_measurements([v[c:] for v in full.variances])
+                         / model.n_vertices)}
+    for name in [x for x in sizes if not x.startswith("5x5")]:
         if name.startswith("g"):
             m = pca.global_model(faces, model.faces, int(name[1:]), 64)
         else:
@@ -157,6 +166,8 @@ def size_models(store, sizes, cache):
                               model.faces, c, 64)
         W = np.stack([pca.project(m, f) for f in faces])
         out[name] = (m, parameter_covariance(W))
+    for name in [x for x in sizes if x.startswith("5x5")]:
+        out[name] = {"dw": float(name.split("dw=")[1])} if "dw=" in name else {}
     os.makedirs(cache, exist_ok=True)
     with open(path, "wb") as fh:
         pickle.dump(out, fh)
@@ -192,6 +203,18 @@ def size_outputs(kind, scan, store, sizes_path, truth_ref):
         return keep_measured(res.face, res.measured, res.surface.foot, 8.0, max_points=1000)
 
     out = {}
+    base = sizes.pop("_base")
+    for name in [n for n in sizes if n.startswith("5x5")]:
+        # the catalog model with a prior that knows its error: +err the residual variance
+        # per vertex in the data term, +nu the data weight n_eff / V, dw=X a given weight
+        opt = sizes.pop(name)
+        P = SurfaceFitParams(data_weight=opt.get("dw", base["nu"] if "+nu" in name else
+                                                 SurfaceFitParams.data_weight))
+        t0 = time.process_time()
+        res = fit_scan(model, sc["vertices"], sc["faces"], start_pose(sc["registration"], mb),
+                       basis=mb, prior_cov=cov, params=P,
+                       model_error=base["error_var"] if "+err" in name else None)
+        out[name] = (output(res), time.process_time() - t0 + reg_s)
     for name, (big, big_cov) in sizes.items():
         bb = model_basis(big)
         for label, args in ((name, dict(basis=bb, prior_cov=big_cov)),
@@ -434,8 +457,8 @@ def summarise(kind, profile, rows):
     for name, d in s["sizes"].items():
         if name.startswith("true "):
             continue
-        base = s["sizes"].get(f"true {name}") if "@" not in name else \
-            {"ratio": s.get("ratio_true")}
+        base = {"ratio": s.get("ratio_true")} if "@" in name or name.startswith("5x5") \
+            else s["sizes"].get(f"true {name}")
         d["pose_penalty"] = (d["ratio"] / base["ratio"] if base and base.get("ratio")
                              and d["ratio"] else None)
     cpu = [r["cpu_s"] for r in done]
@@ -497,12 +520,14 @@ def print_sizes(summaries):
             if n.startswith("true ") or n not in s["sizes"]:
                 continue
             d, t = s["sizes"][n], s["sizes"].get(f"true {n}", {})
-            rt = s.get("ratio_true") if "@" in n else t.get("ratio")
+            rt = s.get("ratio_true") if "@" in n or n.startswith("5x5") else t.get("ratio")
             print(f"{'':<10}{n:<10}{_f(d['ratio'])}{_f(rt)}{_f(d.get('pose_penalty'), 6)}"
                   f"{d['placed']:>5}/{d['n']:<2}{_f(d['cpu_s'], p=1)}")
     print("model: 5x5 cmd = the command (catalog model); SIZE = that model (from the store's "
           "training faces) as the application model, in process; 5x5@SIZE = the 5x5 model "
-          "placed, its pose refined by SIZE (fit_scan pose_model); r_true: the same model "
+          "placed, its pose refined by SIZE (fit_scan pose_model); 5x5+err / +nu / dw=X: the 5x5 "
+          "model with its residual variance per vertex in the data term / the data weight "
+          "n_eff/V / data weight X; r_true: the same model "
           "held at the true pose (5x5@SIZE: the 5x5 one); pen = ratio / r_true; s/scan: CPU "
           "s per scan (registration included)")
 
@@ -531,7 +556,9 @@ def main(argv=None):
                          "penalty), 2 also only started there (r_tst)")
     ap.add_argument("--sizes", default="",
                     help="larger models built from the store's training faces, compared "
-                         "in process (comma-separated RxC or gN, e.g. 5x10,g50)")
+                         "in process (comma-separated RxC or gN, e.g. 5x10,g50), and the "
+                         "catalog model with a prior that knows its error (5x5+err, 5x5+nu, "
+                         "5x5+err+nu) or a given data weight (5x5dw=0.02)")
     ap.add_argument("--store", default=None,
                     help="use this built store as the model instead of building one")
     ap.add_argument("--model-only", action="store_true", help="build the model and stop")

@@ -621,3 +621,34 @@ def test_a_larger_pose_model_keeps_a_small_model_on_its_piece(model):
     other = A.ModelBasis(mb.mean[:3000], mb.basis[:9000], mb.prior_sd, mb.shape)
     with pytest.raises(InputError):                  # a pose model of another topology
         A.fit_scan(small, v, f, (pose, None), pose_model=(other, None))
+
+
+def test_residual_variance_is_what_the_model_leaves_of_its_training_faces(model, ict):
+    model = pca.global_model(ict_faces(ict, 12, seed=3), model.faces, 5, 11)   # one region
+    mb = A.model_basis(model)
+    rng = np.random.default_rng(5)
+    faces = np.stack([mb.mean + (mb.basis @ (mb.prior_sd * rng.standard_normal(len(mb.prior_sd))))
+                      .reshape(-1, 3) for _ in range(4)])
+    assert np.max(A.residual_variance(model, faces)) < 1e-12        # in the model's span
+    noisy = faces + rng.normal(0.0, 0.3, faces.shape)
+    valid = np.ones(faces.shape[:2], bool)
+    valid[:, :100] = False                          # measured in no face: the median
+    ev = A.residual_variance(model, noisy, valid)
+    assert abs(np.median(ev[100:]) - 0.09) < 0.01                                   # mm²
+    assert np.allclose(ev[:100], np.median(ev[100:]))
+
+
+def test_effective_measurements_counts_independent_directions():
+    assert A.effective_measurements([np.ones(7), np.ones(3)]) == pytest.approx(10.0)
+    assert A.effective_measurements([np.r_[100.0, 1e-3, 1e-3]]) == pytest.approx(1.0, abs=1e-3)
+
+
+def test_uniform_model_error_leaves_the_surface_fit_unchanged(model):
+    ms, truth, pose, z = _posed_model_face(model, 3)
+    scan = A.ScanSurface(truth + np.random.default_rng(1).normal(0, 0.3, truth.shape),
+                         model.faces)
+    plain = A.surface_fit(ms, scan, pose)
+    even = A.surface_fit(A.ModelSurface(A.model_basis(model), ms.L, model.faces,
+                                        np.full(len(truth), 0.4)), scan, pose)
+    assert np.allclose(plain.z, even.z, atol=1e-6) and np.allclose(plain.face, even.face,
+                                                                    atol=1e-6)

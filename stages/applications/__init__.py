@@ -15,7 +15,8 @@ joint fit, neutral face, transfer).
 from ._animate import animate, expression_weights
 from ._expression import (ExpressionFit, apply_offset, fit_expression, fit_scan_expression,
                           joint_basis, transfer)
-from ._basis import MIN_VALID, ModelBasis, model_basis, parameter_covariance, prior_root
+from ._basis import (MIN_VALID, ModelBasis, effective_measurements, model_basis,
+                     parameter_covariance, prior_root, residual_variance)
 from ._fit import FitResult, ScanFit, fit, fit_scan, plausible
 from ._pose import PoseSearchParams, search_pose
 from ._repair import (BETA_GRID, BETA_POSE_GRID, TRANSITIONS, RepairResult, choose_beta,
@@ -26,6 +27,7 @@ from ._surface import (Level, ModelSurface, ScanSurface, SurfaceFit, SurfaceFitP
                        robust_scale, surface_fit)
 
 __all__ = ["MIN_VALID", "ModelBasis", "model_basis", "parameter_covariance", "prior_root",
+           "residual_variance", "effective_measurements",
            "FitResult", "fit", "ScanFit", "fit_scan", "plausible", "PoseSearchParams",
            "search_pose", "Level", "ModelSurface", "ScanSurface", "SurfaceFit", "SurfaceFitParams",
            "robust_scale", "surface_fit", "BETA_GRID", "BETA_POSE_GRID", "TRANSITIONS", "RepairResult",

@@ -79,6 +79,42 @@ def parameter_covariance(W):
     X = X - X.mean(0)
     return X.T @ X / max(len(W) - 1, 1)
 
+def residual_variance(model, faces, valid=None):
+    """The variance (V,) mm² per vertex and coordinate that the truncated model cannot
+    explain (probabilistic PCA's residual σ², here per vertex): the mean over aligned,
+    complete training faces (N, V, 3) mm (model frame) of ‖x_i − g_i‖² / 3, g = the
+    face's projection W = [P_kᵀ(m_k − φ_k)] reconstructed (DESIGN.md §2.5 step 5), over
+    the faces where vertex i was measured (``valid`` (N, V) bool: a vertex filled by the
+    model itself has no residual); a vertex measured in none gets the median."""
+    faces = np.asarray(faces, float)
+    valid = np.ones(faces.shape[:2], bool) if valid is None else np.asarray(valid, bool)
+    acc = np.zeros(faces.shape[1])
+    for f, ok in zip(faces, valid):
+        d = np.sum((f - pca.reconstruct(model, pca.project(model, f))) ** 2, axis=1)
+        acc += np.where(ok, d, 0.0)
+    cnt = valid.sum(0)
+    out = np.divide(acc, 3.0 * cnt, out=np.full(len(acc), np.nan), where=cnt > 0)
+    return np.where(np.isfinite(out), out, np.nanmedian(out) if np.isfinite(out).any() else 0.0)
+
+
+def effective_measurements(residual_eigenvalues):
+    """A principled data weight ν of the surface fit (``SurfaceFitParams.data_weight``,
+    the effective independent measurements per used point): the residual the truncated
+    model leaves is correlated over the face, with n_eff = (Σλ)² / Σλ² independent
+    directions (the participation ratio of the discarded components' variances λ of
+    each region, summed over regions); ν = n_eff / V.
+
+    residual_eigenvalues : list of K (r_k,) float mm² (variances of components c+1 …)
+    Returns n_eff (float)."""
+    n = 0.0
+    for lam in residual_eigenvalues:
+        lam = np.asarray(lam, float)
+        lam = lam[lam > 0]
+        if len(lam):
+            n += float(lam.sum() ** 2 / np.sum(lam ** 2))
+    return n
+
+
 def _rows(vertex_ids):
     return (3 * np.asarray(vertex_ids)[:, None] + np.arange(3)).reshape(-1)
 

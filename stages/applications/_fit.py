@@ -178,7 +178,7 @@ POSE_MODEL_MIN_KEEP = 0.8     # least share of the placed fit's measured vertice
 
 
 def _fit_with_pose_model(model, v, f, start, mb, prior_cov, search, params, search_params,
-                         pose_model):
+                         pose_model, model_error=None):
     """:func:`fit_scan` with ``pose_model``: placed by ``model`` (start, search, ranking),
     the pose refined by the larger model from there (its levels with shape), and
     ``model``'s parameters fitted at that pose, held. The refined pose is kept only when
@@ -198,7 +198,7 @@ def _fit_with_pose_model(model, v, f, start, mb, prior_cov, search, params, sear
     refined = surface_fit(ms_big, scan, placed.pose, None, replace(params, levels=levels))
     if refined.measured.sum() < POSE_MODEL_MIN_KEEP * placed.measured.sum():
         return placed
-    ms = ModelSurface(mb, prior_root(mb, prior_cov), model.faces)
+    ms = ModelSurface(mb, prior_root(mb, prior_cov), model.faces, model_error)
     best = surface_fit(ms, scan, refined.pose, None, replace(params, fix_pose=True))
     return ScanFit(face=best.face, params=best.params, pose=best.pose, measured=best.measured,
                    surface=best, chosen=placed.chosen + " (pose by the pose model)",
@@ -206,7 +206,8 @@ def _fit_with_pose_model(model, v, f, start, mb, prior_cov, search, params, sear
 
 
 def fit_scan(model, scan_vertices, scan_faces, start=None, *, basis=None, prior_cov=None,
-             search="auto", params=None, search_params=None, pose_model=None):
+             search="auto", params=None, search_params=None, pose_model=None,
+             model_error=None):
     """Fit the model to a scan's surface: pose + 5×5 parameters (DESIGN.md §2.7 fit).
 
     The start is the landmark stage's pose (``start`` = (s, R, t) model -> scan, with
@@ -232,6 +233,11 @@ def fit_scan(model, scan_vertices, scan_faces, start=None, *, basis=None, prior_
         follow the piece's shape fits it better slid a few mm and turned (at the true
         pose the 5×5 model leaves a 0.6–1.2 mm residual on a 20–30% piece, slid
         0.45 mm); a model that can follow it leaves the pose where it is.
+    model_error : (V,) float, mm², optional
+        The variance ``model`` cannot explain per vertex (:class:`._surface.ModelSurface`
+        ``error_var``; :func:`._basis.residual_variance`): the data term leans on the
+        parts of the face the model follows. With ``pose_model`` it weighs the final
+        fit at the held pose.
     Returns
     -------
     ScanFit
@@ -248,8 +254,8 @@ def fit_scan(model, scan_vertices, scan_faces, start=None, *, basis=None, prior_
     mb = model_basis(model) if basis is None else basis
     if pose_model is not None:
         return _fit_with_pose_model(model, v, f, start, mb, prior_cov, search, params,
-                                    search_params, pose_model)
-    ms = ModelSurface(mb, prior_root(mb, prior_cov), model.faces)
+                                    search_params, pose_model, model_error)
+    ms = ModelSurface(mb, prior_root(mb, prior_cov), model.faces, model_error)
     scan = ScanSurface(v, f)
     hyps, ok_start = [], None
     if start is not None:

@@ -288,15 +288,23 @@ class ScanSurface:
 
 class ModelSurface:
     """The model as a posable surface: mean (V, 3), whitened basis A = B L (3V, m),
-    triangles, border (V,) bool. ``face(z)`` -> (V, 3) model frame."""
+    triangles, border (V,) bool. ``face(z)`` -> (V, 3) model frame.
 
-    def __init__(self, mb, L, triangles):
+    ``error_var`` (V,) mm², optional: the variance the truncated model cannot explain at
+    each vertex (probabilistic PCA's residual variance, per vertex: the training faces'
+    squared residual after projection, per coordinate). With it the data term weighs a
+    residual at vertex i by (σ₀² + e_i)⁻¹, normalised to mean 1 over the residuals of a
+    step (the robust scale σ keeps the overall level): the fit leans on the parts of a
+    face the model can follow (σ₀ = ``SurfaceFitParams.min_sigma_mm``, the scan noise)."""
+
+    def __init__(self, mb, L, triangles, error_var=None):
         self.mean = mb.mean
         self.L = L
         self.A = mb.basis @ L
         self.shape = mb.shape
         self.triangles = np.asarray(triangles, dtype=np.int64)
         self.border = boundary_vertices(self.triangles, len(self.mean))
+        self.error_var = None if error_var is None else np.asarray(error_var, float)
 
     def face(self, z):
         return self.mean + (self.A @ z).reshape(-1, 3)
@@ -367,6 +375,9 @@ def _linearize(ms, scan, A3, pose, z, model_ids, scan_ids, capture, params, shap
     # weight of the data does not depend on the level's subsampling
     wdir = np.r_[np.full(len(ia), V / len(model_ids)),
                  np.full(len(kb), V / max(len(scan_ids), 1))]
+    if ms.error_var is not None:            # the model's own error, per vertex
+        inv = 1.0 / (params.min_sigma_mm ** 2 + ms.error_var[ids])
+        wdir = wdir * (inv / inv.mean())
     c = q.mean(0)
     qc = q[ids] - c
     J = np.empty((len(ids), 7 + (m if shape else 0)))
