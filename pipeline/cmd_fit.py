@@ -29,6 +29,7 @@ from pipeline.appcli import (check_topology, draw_fit, fit_document, fit_prepare
                              load_prior, prepare_scan, prior_option, start_pose)
 from pipeline.cmd_register import write_outputs
 from pipeline.io import write_ply
+from pipeline.modelbuild._colour import fit_scan_colour
 from pipeline.modelbuild._expression import load_expression_model
 from pipeline.options import model_option, units_option
 from stages.applications import fit_scan_expression, joint_basis, model_basis
@@ -78,8 +79,6 @@ def command(scan, store, out, units, prior, search, png, use_expression):
                         params=res.params)
     doc = fit_document(stem, res, model, prior, sc["why"], sc["scale"])
     doc["units"] = units
-    from pipeline.modelbuild._colour import fit_scan_colour   # lazy: only with a colour model
-
     colour = fit_scan_colour(store, scan, units, res.face)      # None: no colour model
     if colour is not None and "params" in colour:
         write_ply(os.path.join(out, "reconstruction_colour.ply"), res.face / sc["scale"],
