@@ -92,6 +92,19 @@ def command(scan, store, out, units, prior, search, min_inlier_fraction, max_res
                registration_coverage=(float(sc["registration"].valid.mean())
                                       if sc["registration"] is not None else None))
     base = os.path.splitext(out)[0]
+    from pipeline.modelbuild._colour import fit_scan_colour   # lazy: only with a colour model
+
+    colour = fit_scan_colour(store, scan, units, vertices)     # None: no colour model
+    if colour is not None and "params" in colour:
+        write_ply(base + "_colour.ply", vertices / sc["scale"], model.faces,
+                  vertex_colors=np.round(colour["combined"] * 255).astype(np.uint8),
+                  comment=f"mfm repair of {stem}: the scan's colour where it is within 2 mm "
+                          "(a transition into) the colour model's fit elsewhere")
+        doc["colour"] = {"space": colour["space"],
+                         "measured_share": float(colour["measured_valid"].mean()),
+                         "file": os.path.basename(base) + "_colour.ply"}
+    elif colour is not None:
+        doc["colour"] = {"reason": colour["reason"]}
     with open(base + ".json", "w") as fh:
         json.dump(doc, fh, indent=1)
     if png:

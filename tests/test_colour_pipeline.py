@@ -207,3 +207,33 @@ def test_fit_writes_the_face_in_its_colours(built, tmp_path):
     mean_err = np.median(MC.delta_e(MC.from_space(model.mean_face(), space), t))
     assert np.median(MC.delta_e(model_col, t)) < 0.5 * mean_err
     assert json.loads((out / "params.json").read_text())["colour"]["space"] == "lab"
+
+
+def test_repair_colours_the_missing_part_from_the_model(built, tmp_path):
+    """`mfm repair` of a partial coloured scan (20-30% of the face): the measured colour
+    kept with a transition, the missing part's colour from the colour model, nearer the
+    truth there than the mean colour (issue 27: <= 0.8x)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from pipeline.io import read_colour
+
+    folder, res, truth = built
+    m = ds.write_database(tmp_path / "p", 1, seed=78, profile="partial", progress=False,
+                          colour="vertex")
+    t = ds.load_truth(tmp_path / "p" / m.truth[0])
+    out = tmp_path / "rep.ply"
+    mfm = str(Path(sys.executable).with_name("mfm"))
+    r = subprocess.run([mfm, "repair", str(tmp_path / "p" / m.file[0]), "--model",
+                        str(folder / "c.zarr"), "--out", str(out)], capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stderr
+    col = read_colour(tmp_path / "rep_colour.ply").colours
+    model, space = load_colour_model(zarr.open_group(str(folder / "c.zarr"), mode="r"))
+    mean = MC.from_space(model.mean_face(), space)
+    miss, tc = ~t["measured"], t["reference_colour"]
+    assert miss.mean() > 0.6
+    assert np.median(MC.delta_e(col[miss], tc[miss])) < \
+        0.8 * np.median(MC.delta_e(mean[miss], tc[miss]))
+    assert np.median(MC.delta_e(col[~miss], tc[~miss])) < 1.5        # measured colour kept

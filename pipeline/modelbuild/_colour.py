@@ -323,8 +323,9 @@ def fit_scan_colour(store, scan_path, units, face_mm, max_distance=2.0, beta=1.0
 
     Returns None (no colour model, or a scan without colour: then ``reason``) or a dict:
     measured (V, 3) sRGB and measured_valid (V,), model (V, 3) sRGB (the model's colour on
-    every vertex), combined (V, 3) (measured where read, the model elsewhere), params
-    (c, K), space."""
+    every vertex), combined (V, 3) (measured where read, the model elsewhere, with a
+    transition: ``stages.model.colour.blend_measured``), weight (V,) of the measured colour,
+    params (c, K), space."""
     from stages.errors import ScanError
     from stages.registration.colour import colour_at_points
 
@@ -345,6 +346,6 @@ def fit_scan_colour(store, scan_path, units, face_mm, max_distance=2.0, beta=1.0
           else dict(uv=src.uv, image=src.image))
     col, ok = colour_at_points(face_mm, v, f, max_distance, **kw)
     W, model_col = MC.fit_colour(m, space, col, ok, beta)
-    combined = np.where(ok[:, None], col, model_col)
+    combined, weight = MC.blend_measured(col, ok, model_col, m.faces)
     return {"measured": col, "measured_valid": ok, "model": model_col, "combined": combined,
-            "params": W, "space": space}
+            "weight": weight, "params": W, "space": space}
