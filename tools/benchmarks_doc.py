@@ -477,6 +477,56 @@ def calibrate_own():
     return lines
 
 
+def colour():
+    d = load("colour.json")
+    st, m, b, cs = d["stage"], d["model_from_registered_scans"], d["build"], d["colour_space"]
+    lines = ["## Colour", "",
+             "Colour error: CIEDE2000 ΔE between the colour read for a registered vertex and the true albedo "
+             "at its true place (DESIGN.md §4; below ~1 invisible, ~2 barely noticeable). Synthetic scans "
+             "with per-vertex colours or a texture (the same geometry); the floor is the colour read at "
+             "the true place of each reference vertex on the scan: the reading error without the "
+             "correspondence error.", ""]
+    lines += ["### The colour stage", "",
+              f"{st['n']} {st['profile']} scans (seed {st['seed']}) per kind, failures: {len(st['failures'])}.", ""]
+    rows = []
+    for kind in ("vertex", "texture"):
+        rows.append([kind, "all valid", trio(st[kind]), trio(st[kind + "_floor"]), num(st[kind]["n"]),
+                     num(st[kind]["coloured_share_of_valid"])])
+        for k, v in st[kind + "_by_resample_kind"].items():
+            rows.append([kind, k, trio(v), "", num(v["n"]), ""])
+    lines += table(["colours from", "vertices", "ΔE median / mean / p95", "floor median / mean / p95",
+                    "vertices", "coloured share of valid"], rows)
+    lines += ["", "Normalisation: the same scans re-synthesised plain, with per-scan exposure and white balance, "
+              "and with baked shading (lighting), each coloured with each normalisation on the same "
+              "registration, ΔE:", ""]
+    lines += table(["lighting / normalisation", "ΔE median / mean / p95"],
+                   [[k, trio(v)] for k, v in st["normalisation_on_vertex_scans"].items()])
+    c = st["cost_cpu_seconds_median"]
+    lines += ["", f"CPU seconds per scan (median): registration {num(c['register_cpu'])}, reading the colour "
+              f"{num(c['read_colour_cpu'])}, the colour stage {num(c['stage_cpu'], 3)}; reading + the stage against "
+              f"the registration, median over scans: {num(100 * c['colour_share_of_registration'], 0)}%.", ""]
+    lines += ["### The colour model", "",
+              f"Generalisation (held-out ΔE) of the colour model, {cs['n_components']} components per region: "
+              f"{cs['train']} training / {cs['test']} held-out identities' true albedo (exact correspondence), "
+              f"and {m['train']} / {m['test']} registered coloured scans; beside it the mean colour's ΔE.", ""]
+    rows = [[f"exact correspondence ({cs['train']} / {cs['test']})", sp, trio(v["generalisation"]),
+             trio(v["mean_colour"])] for sp, v in cs["spaces"].items()]
+    rows += [[f"registered scans ({m['train']} / {m['test']})", sp, trio(m[sp]["generalisation"]),
+              trio(m[sp]["mean_colour"])] for sp in ("lab", "linear") if sp in m]
+    lines += table(["faces", "colour space", "generalisation ΔE median / mean / p95",
+                    "mean colour ΔE median / mean / p95"], rows)
+    sh = b["colour_seconds_share_of_registration"]
+    lines += ["", f"A build of {b['n_scans']} scans ({len(b['failed'])} failed, {len(b['partial'])} with a colour "
+              f"failure, {b['colour_model_scans']} in the colour model): the colour stage's share of the "
+              "registration's seconds median " + ", ".join(f"{k} {num(100 * v['median'], 1)}%" for k, v in sh.items()) +
+              f"; the store grew by {num(100 * b['store_growth'], 1)}% ({num(b['colour_bytes'] / 1e6, 2)} MB of "
+              f"colour), the colour model {num(b['colour_model_bytes'] / 1e6, 2)} MB beside the shape model's "
+              f"{num(b['shape_model_bytes'] / 1e6, 2)} MB."]
+    lines += source(["colour.json"], "python benchmarks/colour.py --n 10 --model-n 40 --build-n 6 "
+                    "--out benchmarks/results/colour.json")
+    return lines
+
+
 def colour_real():
     d = load("colour_fran.json")
     lines = ["## Colour on a real textured scan", "",
@@ -506,7 +556,7 @@ def store_identity():
 
 
 SECTIONS = (registration, landmarks, robustness, scale, store_scale, build_bench, model, repair, template,
-            calibrate_own, colour_real, store_identity, prior)
+            calibrate_own, colour, colour_real, store_identity, prior)
 
 
 def benchmarks_md():
@@ -554,6 +604,7 @@ def summary_table():
     ig = ev["global"]["components"].index(25)
     rp = {p["profile"]: p for p in load("repair.json")["profiles"]}
     si = load("store_identity.json")
+    col = load("colour.json")
     tpl = load("template.json")
     tp = tpl["ratio"]
     link = lambda t: f"[{t}](docs/benchmarks.md#{_anchor(t)})"              # noqa: E731
@@ -585,6 +636,9 @@ def summary_table():
         ["`mfm repair`, `mfm fit`", "surface RMS / aligned mean face: half, upper; fit of full scans",
          f"{num(rp['half']['ratio_mean'])}, {num(rp['upper']['ratio_mean'])}; {num(rp['realistic']['ratio_mean'])}",
          link("Fit and repair on defective scans")],
+        [f"colour stage, {col['stage']['n']} realistic scans", "ΔE median / p95: per-vertex colours; texture",
+         f"{num(col['stage']['vertex']['median'])} / {num(col['stage']['vertex']['p95'])}; "
+         f"{num(col['stage']['texture']['median'])} / {num(col['stage']['texture']['p95'])}", link("Colour")],
         [f"the same database built by two checkouts ({si['realistic']} + {si['hard']} scans)",
          "stores compared array for array", ("identical" if si["identical"] else "different") +
          f" ({si['compare'].split(';')[0]})", link("Two checkouts, the same store")],
