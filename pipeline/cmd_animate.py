@@ -20,7 +20,7 @@ import numpy as np
 from pipeline.appcli import (check_topology, draw_faces, load_model, prepare_scan,
                              to_reference_frame)
 from pipeline.cmd_fit import fit_prepared_expression
-from pipeline.io import read_mesh, units_scale, write_ply
+from pipeline.io import read_mesh, units_scale, vertex_colours_u8, write_ply
 from pipeline.modelbuild._expression import load_expression_model
 from pipeline.reference import builtin_reference, load_blendshapes
 from pipeline.store import open_store, read_stage
@@ -87,7 +87,8 @@ def command(face, expressions, out, strip, frames, units, list_, store, source):
                          f"{len(f)} triangles (a face on your own template cannot be animated)")
     tri = f if len(f) else ref.faces
     moved = animate(v, ref.vertices, modes, w)
-    write_ply(out, moved / scale, tri, comment="mfm animate: " + " ".join(expressions))
+    write_ply(out, moved / scale, tri, vertex_colors=vertex_colours_u8(face, len(v)),
+              comment="mfm animate: " + " ".join(expressions))
     msg = f"{face}: {int(np.count_nonzero(w))} expression(s) applied -> {out}"
     if strip:
         ts = np.linspace(0.0, 1.0, frames)
@@ -179,7 +180,8 @@ def _learned(face, expressions, out, strip, frames, units, list_, store, source)
     frame = model.mean_face()
     moved = apply_offset(v, offset, frame)
     tri = f if len(f) else model.faces
-    write_ply(out, moved / scale, tri, comment="mfm animate (learned): " + "; ".join(what))
+    write_ply(out, moved / scale, tri, vertex_colors=vertex_colours_u8(face, len(v)),
+              comment="mfm animate (learned): " + "; ".join(what))
     msg = f"{face}: {', '.join(what)} applied -> {out}"
     if strip:
         ts = np.linspace(0.0, 1.0, frames)

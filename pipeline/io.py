@@ -797,3 +797,16 @@ def read_colour(path, n_vertices=None):
     img, bits, channels = read_image(texture, os.path.basename(texture))
     return _attach(loaded, ColourSource("texture", uv=uv, image=img, files={"texture": texture},
                                         bits=bits, channels=channels))
+
+
+def vertex_colours_u8(path, n_vertices):
+    """A mesh file's per-vertex colours as (n, 3) uint8 sRGB codes, or None (no per-vertex
+    colours, another vertex count, unreadable): for commands that rewrite a face and keep
+    its colour (``mfm animate``). Never raises."""
+    try:
+        src = read_colour(path, n_vertices=n_vertices)
+    except (ScanError, OSError, ValueError):
+        return None
+    if src.kind != "vertex" or src.colours is None or len(src.colours) != n_vertices:
+        return None
+    return np.round(np.clip(src.colours, 0, 1) * 255).astype(np.uint8)

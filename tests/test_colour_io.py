@@ -187,3 +187,24 @@ def test_glb_colour_0_and_base_colour_texture(tmp_path):
     src = read_colour(p, n_vertices=len(v))
     assert src.kind == "texture" and src.image.shape == (8, 8, 3)
     assert np.allclose(src.uv, v[:, :2] / 30.0, atol=1e-6)
+
+
+def test_animate_keeps_the_face_colour(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from pipeline.io import write_ply
+    from pipeline.reference import load_reference
+
+    ref = load_reference()
+    cols = RNG.integers(0, 256, (ref.n_vertices, 3)).astype(np.uint8)
+    face = tmp_path / "face.ply"
+    write_ply(face, ref.vertices, ref.faces, vertex_colors=cols)
+    out = tmp_path / "moved.ply"
+    mfm = str(Path(sys.executable).with_name("mfm"))
+    r = subprocess.run([mfm, "animate", str(face), "--expression", "jawOpen=0.5", "--out",
+                        str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert np.array_equal(np.round(read_colour(out).colours * 255).astype(np.uint8), cols)
+    assert np.abs(read_mesh(out)[0] - read_mesh(face)[0]).max() > 5      # the jaw moved
