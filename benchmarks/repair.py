@@ -5,7 +5,7 @@ Usage::
     python benchmarks/repair.py [--train 120] [--n 8] [--test-seed 1000] [--profiles partial,half,lower,upper,corrupt]
                                 [--fit-profiles realistic] [--cache /tmp/mfm-bench-repair]
                                 [--workers 2] [--samples 5000] [--oracle] [--out benchmarks/out]
-                                [--json PATH]
+                                [--true-pose 0|1|2] [--sizes 5x10,g50,...] [--json PATH]
 
 Model: ``mfm build`` (``pipeline.build``, catalog defaults: 5 regions × 5 components) of
 ``--train`` realistic synthetic scans (``mfm synth --seed 5``), built once and cached in
@@ -34,7 +34,21 @@ scanner saw, posed ICT vertices [0, 11248), the reverse figure on its face part 
 - CPU seconds per scan of the command (reading the store and the scan included);
 - with ``--oracle``, the model's floors (:func:`oracle_fills`): the ratio of the model
   fitted to the true positions of the measured reference vertices, and of all of them;
-- failures with their one-line reason.
+- failures with their one-line reason;
+- the same fit at the *true* pose (:func:`true_pose_output`; ``--true-pose 1``, the
+  default: held there, parameters only; 2: also only started there): ``r_true``, its
+  placed count and the **pose penalty** ``pen`` = ratio / r_true (DESIGN.md §4), per scan
+  (worst ``pen_mx``) and of the medians;
+- ``--sizes``: larger models built from the store's own training faces (the store keeps
+  the catalog's 5 components; :func:`size_models`) compared in process on the same scans
+  (:func:`size_outputs`): ``SIZE`` as the application model, ``5x5@SIZE`` (the 5×5 model
+  placed, its pose refined by ``SIZE``: ``fit_scan(pose_model=...)``), ``true SIZE`` held
+  at the true pose, and the 5×5 model with a prior that knows its error (``5x5+err``,
+  ``5x5+nu``, ``5x5dw=X``); a second table per profile and model.
+
+Example (issue 30)::
+
+    python benchmarks/repair.py --n 8 --sizes 5x10,g50
 
 Prints a table and one JSON line; writes OUT/repair.json (and ``--json`` if given).
 """
@@ -138,7 +152,7 @@ def size_models(store, sizes, cache):
     from stages.applications import parameter_covariance
     from stages.model import pca
 
-    key = hashlib.blake2b(f"{os.path.abspath(store)}|{sizes}".encode(), digest_size=6).hexdigest()
+    key = hashlib.blake2b(f"{os.path.abspath(store)}|{sizes}|2".encode(), digest_size=6).hexdigest()
     path = os.path.join(cache, f"sizes-{key}.pkl")
     if os.path.exists(path):
         return path
@@ -203,7 +217,7 @@ def size_outputs(kind, scan, store, sizes_path, truth_ref):
         return keep_measured(res.face, res.measured, res.surface.foot, 8.0, max_points=1000)
 
     out = {}
-    base = sizes.pop("_base")
+    base = sizes.pop("_base", {})
     for name in [n for n in sizes if n.startswith("5x5")]:
         # the catalog model with a prior that knows its error: +err the residual variance
         # per vertex in the data term, +nu the data weight n_eff / V, dw=X a given weight
