@@ -28,6 +28,7 @@ from pipeline.appcli import (check_topology, draw_fit, fit_document, fit_prepare
                              load_prior, partial_registration_params, prepare_scan,
                              prior_option)
 from pipeline.io import write_ply
+from pipeline.modelbuild._colour import fit_scan_colour
 from pipeline.options import model_option, units_option
 from stages.applications import keep_measured
 from stages.errors import InputError, ScanError
@@ -92,8 +93,6 @@ def command(scan, store, out, units, prior, search, min_inlier_fraction, max_res
                registration_coverage=(float(sc["registration"].valid.mean())
                                       if sc["registration"] is not None else None))
     base = os.path.splitext(out)[0]
-    from pipeline.modelbuild._colour import fit_scan_colour   # lazy: only with a colour model
-
     colour = fit_scan_colour(store, scan, units, vertices)     # None: no colour model
     if colour is not None and "params" in colour:
         write_ply(base + "_colour.ply", vertices / sc["scale"], model.faces,

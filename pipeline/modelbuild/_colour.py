@@ -18,11 +18,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stages.errors import ScanError
 from stages.model import colour as MC
 from stages.model import pca
+from stages.registration.colour import colour_at_points
 
 from ..fingerprint import hash_arrays, hash_params
-from ..io import write_ply
+from ..io import read_colour, read_mesh, write_ply
 from ..store import _jsonable, open_store, read_stage, stage_attrs
 from ._reduce import _Merge, _one_blas_thread, _reduce
 
@@ -326,11 +328,6 @@ def fit_scan_colour(store, scan_path, units, face_mm, max_distance=2.0, beta=1.0
     every vertex), combined (V, 3) (measured where read, the model elsewhere, with a
     transition: ``stages.model.colour.blend_measured``), weight (V,) of the measured colour,
     params (c, K), space."""
-    from stages.errors import ScanError
-    from stages.registration.colour import colour_at_points
-
-    from ..io import read_colour, read_mesh
-
     root = open_store(store, mode="r") if isinstance(store, (str, bytes)) or hasattr(
         store, "__fspath__") else store
     got = load_colour_model(root)
