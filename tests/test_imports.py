@@ -23,14 +23,6 @@ EXEMPT = {"pipeline/stagetable.py"}
 #: what a `# lazy:` reason of a deferred project / standard-library module must name: the
 #: heavy library it keeps out of a light command, or the import circle it breaks
 NAMED = HEAVY | {"numpy", "scipy", "asyncio", "circle"}
-#: deferred imports in files other developers were editing when the policy was applied
-#: (path -> the import statements, as ``ast.unparse`` writes them): to move to the top
-PENDING = {
-    "pipeline/cmd_repair.py": {"from pipeline.modelbuild._colour import fit_scan_colour"},
-    "pipeline/modelbuild/_colour.py": {"from stages.errors import ScanError",
-                                       "from stages.registration.colour import colour_at_points",
-                                       "from ..io import read_colour, read_mesh"},
-}
 
 
 def _deferred(path):
@@ -74,7 +66,7 @@ def test_deferred_imports_are_heavy_libraries_or_say_which_they_avoid():
     bad = []
     for rel, p in _files():
         for line, stmt, top, reason in _deferred(p):
-            if top in HEAVY or stmt in PENDING.get(rel, ()):
+            if top in HEAVY:
                 continue
             if reason is None or not _names_what_it_avoids(reason):
                 bad.append(f"{rel}:{line}: {stmt}" + (f"  # lazy: {reason}" if reason else ""))
