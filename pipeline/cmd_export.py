@@ -1,8 +1,9 @@
 """``mfm export``: registered faces or the model out of a build's store.
 
 ``--what registered`` writes ``<scan_id>.npz`` per finished scan with the keys of
-``mfm register``'s ``registration.npz`` (mm, scan frame), and ``<scan_id>.landmarks.csv``
-(the 68, then the user's own points of a calibrated reference, with their names). ``triangle`` +
+``mfm register``'s ``registration.npz`` (mm, scan frame); with a reference that carries
+the user's own points (``mfm calibrate``) also their ``user_landmarks`` /
+``user_landmark_names`` and ``<scan_id>.landmarks.csv`` (the 68, then the own points). ``triangle`` +
 ``barycentric`` locate each valid registered vertex on a mesh, which depends on how
 the scan was cleaned:
 
@@ -71,13 +72,12 @@ def registered_arrays(root, scan_id):
 
 
 def export_registered(root, out, progress=None):
-    """Write ``<out>/<scan_id>.npz`` (:func:`registered_arrays`) and
-    ``<out>/<scan_id>.landmarks.csv`` (as ``mfm register``'s landmarks.csv, mm) for
-    every finished (ok or flagged) scan; returns the ids written. With a reference of
-    ``mfm calibrate`` that carries the user's own points, each npz also has them as
-    ``user_landmarks`` (U,3) mm and ``user_landmark_names`` (U,), taken on the
-    registered face (each point's reference triangle + barycentric), and the CSV lists
-    them after the 68."""
+    """Write ``<out>/<scan_id>.npz`` (:func:`registered_arrays`) for every finished (ok
+    or flagged) scan; returns the ids written. With a reference of ``mfm calibrate``
+    that carries the user's own points, each npz also has them as ``user_landmarks``
+    (U,3) mm and ``user_landmark_names`` (U,), taken on the registered face (each
+    point's reference triangle + barycentric), and ``<out>/<scan_id>.landmarks.csv``
+    (as ``mfm register``'s landmarks.csv, mm) lists them after the 68."""
     table = scan_table(root)
     ids = table.loc[table["status"].isin(["ok", "flagged"]), "scan_id"].tolist()
     os.makedirs(out, exist_ok=True)
@@ -88,8 +88,8 @@ def export_registered(root, out, progress=None):
         names, own = user_landmark_points(ref, arrays["registered"])
         if len(names):
             arrays.update(user_landmarks=own, user_landmark_names=names)
-        write_landmarks_csv(os.path.join(out, f"{sid}.landmarks.csv"), ref.landmark_names,
-                            arrays["landmarks"], arrays["landmark_residual"], names, own)
+            write_landmarks_csv(os.path.join(out, f"{sid}.landmarks.csv"), ref.landmark_names,
+                                arrays["landmarks"], arrays["landmark_residual"], names, own)
         tmp = os.path.join(out, f".{sid}.{os.getpid()}.npz")
         np.savez_compressed(tmp, **arrays)
         os.replace(tmp, os.path.join(out, f"{sid}.npz"))
