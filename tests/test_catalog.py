@@ -78,6 +78,8 @@ def test_mfm_build_scans_in_an_empty_folder(tmp_path, monkeypatch):
     from pipeline.cli import cli
     from pipeline.io import write_ply
 
+    import pipeline.cmd_build  # noqa: F401  (its options made from the real table first)
+
     fakes = fake_adapters([])
     monkeypatch.setattr(stagetable, "STAGES", tuple(
         dataclasses.replace(s, run=fakes[s.name]) for s in stagetable.STAGES if s.name in fakes))
