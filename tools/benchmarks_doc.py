@@ -400,23 +400,28 @@ def repair():
              "oracle = the model fitted to the true positions of the measured vertices (the floor of this "
              "model on that data); full = fitted to the whole true face.", ""]
     hdr = ["command", "profile", "placed right", "surface RMS", "missing part RMS", "reverse RMS",
-           "aligned mean RMS", "TPS RMS", "ratio", "oracle ratio", "full-face ratio", "CPU s / scan"]
+           "aligned mean RMS", "TPS RMS", "ratio", "oracle ratio", "full-face ratio", "true-pose ratio",
+           "pose penalty", "CPU s / scan"]
     runs = (("repair.json", "OMP_NUM_THREADS=1 python benchmarks/repair.py --store STORE --n 8 --workers 2 "
              "--oracle --json benchmarks/results/repair.json (STORE: mfm build of 120 realistic scans, "
              "mfm synth --seed 5)"),
             ("repair_seed77.json", "OMP_NUM_THREADS=1 python benchmarks/repair.py --store STORE --test-seed 77 "
              "--n 6 --fit-profiles '' --json benchmarks/results/repair_seed77.json"),
-            ("repair_baseline.json", None))
+            ("repair_baseline.json", None), ("repair_pose.json", None), ("repair_prior.json", None))
     for f, command in runs:
         d = load(f)
         title = {"repair.json": "Held-out set (test seed 1000)", "repair_seed77.json": "A harder held-out set "
                  "(test seed 77: half scans with up to 80% of the face missing)",
-                 "repair_baseline.json": "The previous release on the same scans as `repair.json`"}[f]
+                 "repair_baseline.json": "The previous release on the same scans as `repair.json`",
+                 "repair_pose.json": "The pose penalty (issue 30): the same fit from the true pose",
+                 "repair_prior.json": "Priors that know the model's error (issue 30), 4 scans per profile: "
+                                      "the default model's rows"}[f]
         lines += [f"### {title}", ""]
         rows = [[p["command"], p["profile"], f"{p['placed']}/{p['n']}", num(p["out"]["rms_mm"]),
                  num(p["out"]["missing_rms_mm"]), num(p["out"]["reverse_rms_mm"]), num(p["mean"]["rms_mm"]),
                  num(p["tps"]["rms_mm"]), num(p["ratio_mean"]), num(p.get("ratio_floor_measured")),
-                 num(p.get("ratio_floor_full")), num(p["cpu_s_per_scan"], 1)] for p in d["profiles"]]
+                 num(p.get("ratio_floor_full")), num(p.get("ratio_true")), num(p.get("pose_penalty")),
+                 num(p["cpu_s_per_scan"], 1)] for p in d["profiles"]]
         lines += table(hdr, rows)
         mis = [m for p in d["profiles"] for m in p["misplaced"]]
         if mis:
@@ -424,6 +429,8 @@ def repair():
         if f == "repair_baseline.json":
             lines += ["", f"Code: {d['baseline']['code']}; store: {d['baseline']['store']}."]
             command = d["baseline"]["command"]
+        if command is None:                    # the run's own note names its command
+            command = d["note"]
         lines += source([f], command)
     return lines
 
