@@ -10,6 +10,8 @@ import os
 import numpy as np
 import pytest
 
+import pipeline.cmd_build  # noqa: F401  the commands' --<stage>-<parameter> options are made
+import pipeline.cmd_register  # noqa: F401  from the stage table at import: before any test stubs it
 from data_synth.face import data_path as synth_data_path
 from pipeline.reference import load_reference
 
