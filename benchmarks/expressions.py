@@ -28,8 +28,9 @@ Figures (JSON in benchmarks/results/expressions.json):
   pooled RMS (bar <= 0.6); the identity model's floor (its fit of the neutral scan).
 - transfer (held-out subjects): each label's mean offset (expression model of the train
   subjects) added to the subject's registered neutral face (``apply_offset``) vs the
-  unchanged neutral face, surface RMS against the subject's true expression surface
-  (mapped into that scan's frame by the truth poses); ratio (bar <= 0.5 for smile).
+  unchanged neutral face, surface RMS over the neutral registration's valid vertices
+  against the subject's true expression surface (mapped into that scan's frame by the
+  truth poses); ratio (bar <= 0.5 for smile).
 
 Run::
 
@@ -270,8 +271,12 @@ def transfer_figures(scans, held_subjects, expr, model, log):
             move = lambda p: p @ M[:3, :3].T + M[:3, 3]  # noqa: E731
             got = A.apply_offset(rn["registered"], expr.label_offset(lab), model.mean_face(),
                                  rn["valid"].astype(float))
+            # over the neutral registration's valid vertices (its fills are not a measured face)
+            off = ~rn["valid"]
+            got[off] = np.nan
+            base = np.where(off[:, None], np.nan, rn["registered"])
             e_t = _surface_rms(move(got), faces, rx["truth"]["surface_vertices"])[0]
-            e_0 = _surface_rms(move(rn["registered"]), faces, rx["truth"]["surface_vertices"])[0]
+            e_0 = _surface_rms(move(base), faces, rx["truth"]["surface_vertices"])[0]
             rows.append(dict(subject=subj, label=lab, transferred_rms_mm=e_t,
                              unchanged_rms_mm=e_0, ratio=e_t / e_0,
                              intensity=float(rx["truth"].get("intensity", np.nan))))
@@ -302,6 +307,8 @@ def main(argv=None):
     ap.add_argument("--holdout", type=float, default=1 / 3)
     ap.add_argument("--max-neutralise", type=int, default=None,
                     help="At most this many held-out expression scans surface-fitted.")
+    ap.add_argument("--parts", default="identity,transfer,neutralisation",
+                    help="Which parts after the registration figures (comma-separated).")
     ap.add_argument("--out", default=os.path.join(_HERE, "results", "expressions.json"))
     a = ap.parse_args(argv)
 
@@ -349,8 +356,10 @@ def main(argv=None):
     expr = EX.build_from_offsets(np.stack(D), np.stack(Vv), L, sorted(set(L)), stable, 10)
     log(f"expression model: {len(D)} offsets, labels {expr.labels}, variances "
         f"{np.round(expr.variances[:5], 1).tolist()}")
-    ident = identity_figures(scans, train, held, ref, regions, expr, model, log)
-    trans = transfer_figures(scans, held_s, expr, model, log)
+    parts = set(a.parts.split(","))
+    ident = (identity_figures(scans, train, held, ref, regions, expr, model, log)
+             if "identity" in parts else None)
+    trans = transfer_figures(scans, held_s, expr, model, log) if "transfer" in parts else None
     doc = dict(part=True, registration=reg, identity=ident, transfer=trans)
     _write(a.out, doc)
     held_fit = held
@@ -364,7 +373,8 @@ def main(argv=None):
         subj = {scans[s]["subject"] for s in ex}
         held_fit = sorted(set(ex) | {s for s in held if scans[s]["label"] == NEUTRAL
                                      and scans[s]["subject"] in subj})
-    neut = neutralisation_figures(scans, held_fit, model, prior_cov, expr, log)
+    neut = (neutralisation_figures(scans, held_fit, model, prior_cov, expr, log)
+            if "neutralisation" in parts else None)
     doc = dict(
         database=dict(db=a.db, store=a.store, scans=len(scans), subjects=len(subjects),
                       labels=labels, train_subjects=len(train_s), held_out_subjects=len(held_s),
@@ -377,7 +387,9 @@ def main(argv=None):
                               variances_mm2=expr.variances.tolist(), labels=list(expr.labels)),
         seconds=time.perf_counter() - t0)
     _write(a.out, doc)
-    log(f"neutralisation: median ratio {neut['median_ratio']:.3f}, pooled {neut['pooled_ratio']:.3f}")
+    if neut:
+        log(f"neutralisation: median ratio {neut['median_ratio']:.3f}, pooled "
+            f"{neut['pooled_ratio']:.3f}")
     log(f"-> {a.out} ({doc['seconds']:.0f} s)")
 
 
