@@ -196,6 +196,17 @@ def write_stage(root, scan_id, stage, arrays, attrs, fingerprint):
     grp.attrs.put(meta)                          # the commit marker, last
 
 
+def write_array(grp, name, a):
+    """One array into a Zarr group as a single chunk (replacing one of that name): the
+    model groups' writer (a stage's arrays go through :func:`write_stage`)."""
+    a = np.ascontiguousarray(np.asarray(a))
+    grp.create_array(name, shape=a.shape, dtype=a.dtype,
+                     chunks=tuple(max(1, n) for n in a.shape) if a.ndim else "auto",
+                     overwrite=True)
+    if a.size:
+        grp[name][...] = a
+
+
 def _encode_small(a):
     """A small array as JSON: ``{dtype, shape, data}`` (data: base64 of its C-order
     bytes, so every value, NaN included, and the dtype come back exactly)."""

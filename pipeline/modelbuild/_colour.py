@@ -25,7 +25,7 @@ from stages.registration.colour import colour_at_points
 
 from ..fingerprint import hash_arrays, hash_params
 from ..io import read_colour, read_mesh, write_ply
-from ..store import _jsonable, open_store, read_stage, stage_attrs
+from ..store import _jsonable, open_store, read_stage, stage_attrs, write_array
 from ._reduce import _Merge, _one_blas_thread, _reduce
 
 VERSION = "1"
@@ -173,27 +173,18 @@ def coloured_scans(root, scan_ids):
     return out
 
 
-def _write_array(grp, name, a):
-    a = np.ascontiguousarray(np.asarray(a))
-    grp.create_array(name, shape=a.shape, dtype=a.dtype,
-                     chunks=tuple(max(1, n) for n in a.shape) if a.ndim else "auto",
-                     overwrite=True)
-    if a.size:
-        grp[name][...] = a
-
-
 def write_colour_model(root, result, fingerprint):
     """The ``colour_model/`` group: arrays first, the commit marker last."""
     m = result["model"]
     grp = root.require_group(GROUP)
     grp.attrs.put({"committed": False})
-    _write_array(grp, "vertex_mean", result["mean"])
-    _write_array(grp, "vertex_coverage", result["coverage"])
+    write_array(grp, "vertex_mean", result["mean"])
+    write_array(grp, "vertex_coverage", result["coverage"])
     for k, name in enumerate(m.region_names):
         g = grp.require_group(f"regions/{name}")
-        _write_array(g, "mean", m.means[k])
-        _write_array(g, "components", m.components[k])
-        _write_array(g, "variances", m.variances[k])
+        write_array(g, "mean", m.means[k])
+        write_array(g, "components", m.components[k])
+        write_array(g, "variances", m.variances[k])
     grp.attrs.put(_jsonable({
         "space": result["params"]["space"], "c": result["params"]["components"],
         "params": result["params"], "region_names": [str(n) for n in m.region_names],

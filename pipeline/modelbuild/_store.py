@@ -11,7 +11,7 @@ from stages.template.regions import regions_from_reference
 from ..fingerprint import hash_arrays, hash_params
 from ..reference import store_reference
 from ..store import (_jsonable, open_store, scan_attrs, stage_fingerprint,
-                     update_scan_attrs)
+                     update_scan_attrs, write_array)
 from ._colour import build_colour_model
 from ._params import MODEL_FLAG, VERSION, model_params
 from ._reduce import StoreFaces, _prepared, reduce_model
@@ -48,31 +48,22 @@ def model_fingerprint(usable, params, regions):
                         "scans": sorted(usable)})
 
 
-def _write_array(grp, name, a):
-    a = np.ascontiguousarray(np.asarray(a))
-    grp.create_array(name, shape=a.shape, dtype=a.dtype,
-                     chunks=tuple(max(1, n) for n in a.shape) if a.ndim else "auto",
-                     overwrite=True)
-    if a.size:
-        grp[name][...] = a
-
-
 def write_model(root, result, fingerprint):
     """Write the ``model/`` group: arrays first, the commit marker last."""
     m = result["model"]
     grp = root.require_group("model")
     grp.attrs.put({"committed": False})
-    _write_array(grp, "weights", m.weights.astype(np.float64))
-    _write_array(grp, "faces", np.asarray(m.faces, dtype=np.int64))
-    _write_array(grp, "procrustes_mean", result["target"])
+    write_array(grp, "weights", m.weights.astype(np.float64))
+    write_array(grp, "faces", np.asarray(m.faces, dtype=np.int64))
+    write_array(grp, "procrustes_mean", result["target"])
     if result.get("prior_cov") is not None:     # joint prior of fit / repair / sample
-        _write_array(grp, "prior_cov", result["prior_cov"])
+        write_array(grp, "prior_cov", result["prior_cov"])
     for k, name in enumerate(m.region_names):
         g = grp.require_group(f"regions/{name}")
-        _write_array(g, "vertex_ids", m.vertex_ids[k])
-        _write_array(g, "mean", m.means[k])
-        _write_array(g, "components", m.components[k])
-        _write_array(g, "variances", m.variances[k])
+        write_array(g, "vertex_ids", m.vertex_ids[k])
+        write_array(g, "mean", m.means[k])
+        write_array(g, "components", m.components[k])
+        write_array(g, "variances", m.variances[k])
     p = result["params"]
     grp.attrs.put(_jsonable({
         "c": p["components"], "r": p["rank"], "chunk": p["chunk"], "params": p,
