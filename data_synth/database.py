@@ -448,6 +448,26 @@ def _write_one(args):
                 n_vertices=s.meta["n_vertices"], n_faces=s.meta["n_faces"])
 
 
+def run_jobs(fn, jobs, workers, bar, chunksize=4):
+    """``[fn(job) for job in jobs]`` in order, in ``workers`` spawned processes when
+    more than one (``bar``: a tqdm bar updated per job, closed at the end)."""
+    rows = []
+    if workers and workers > 1 and len(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+            for row in ex.map(fn, jobs, chunksize=chunksize):
+                rows.append(row)
+                bar.update()
+    else:
+        for job in jobs:
+            rows.append(fn(job))
+            bar.update()
+    bar.close()
+    return rows
+
+
 def write_database(out, n, seed=0, profile="realistic", progress=True, workers=1,
                    points=None, colour=None):
     """Write ``n`` synthetic scans with their truth and a manifest.
@@ -507,20 +527,7 @@ def write_database(out, n, seed=0, profile="realistic", progress=True, workers=1
     tty = bool(getattr(sys.stderr, "isatty", lambda: False)())
     bar = tqdm(total=len(jobs), desc=f"synth {profile}", unit="scan", file=sys.stderr,
                disable=not progress, dynamic_ncols=tty, mininterval=0.1 if tty else 5.0)
-    rows = []
-    if workers and workers > 1 and len(jobs) > 1:
-        from concurrent.futures import ProcessPoolExecutor
-        import multiprocessing as mp
-
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
-            for row in ex.map(_write_one, jobs, chunksize=4):
-                rows.append(row)
-                bar.update()
-    else:
-        for job in jobs:
-            rows.append(_write_one(job))
-            bar.update()
-    bar.close()
+    rows = run_jobs(_write_one, jobs, workers, bar, chunksize=4)
     manifest = pd.DataFrame(rows)
     manifest.to_csv(os.path.join(out, "manifest.csv"), index=False)
     return manifest

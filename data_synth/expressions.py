@@ -23,7 +23,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from .database import _profile, make_scan, save_npz
+from .database import _profile, make_scan, run_jobs, save_npz
 from .face import N_REF, N_EXPRESSION, apply_pose, load_ict, neutral_face
 from .ply import write_ply
 
@@ -157,20 +157,7 @@ def write_expression_database(out, subjects, expressions=DEFAULT_EXPRESSIONS, se
     jobs = [(out, int(seed), i, e, profile, points) for i in range(int(subjects)) for e in labels]
     bar = tqdm(total=len(jobs), desc=f"synth {profile} expressions", unit="scan",
                file=sys.stderr, disable=not progress, mininterval=5.0)
-    rows = []
-    if workers and workers > 1 and len(jobs) > 1:
-        from concurrent.futures import ProcessPoolExecutor
-        import multiprocessing as mp
-
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
-            for row in ex.map(_write_one, jobs, chunksize=2):
-                rows.append(row)
-                bar.update()
-    else:
-        for job in jobs:
-            rows.append(_write_one(job))
-            bar.update()
-    bar.close()
+    rows = run_jobs(_write_one, jobs, workers, bar, chunksize=2)
     manifest = pd.DataFrame(rows)
     manifest.to_csv(os.path.join(out, "manifest.csv"), index=False)
     manifest[["scan_id", "subject", "expression"]].to_csv(os.path.join(out, "metadata.csv"),
