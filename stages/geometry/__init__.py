@@ -5,5 +5,6 @@ Modules: ``mesh`` (face/vertex normals, boundaries, edge graphs), ``nearest``
 (k-d trees, pykdtree), ``rays`` (ray casting, Embree), ``surface`` (closest points
 on triangles, barycentric coordinates, point-to-surface distance), ``icp``
 (point-to-plane ICP: rigid, similarity, affine), ``procrustes`` (similarity
-Procrustes and its generalised form).
+Procrustes and its generalised form), ``colour`` (colour spaces and CIEDE2000: the
+colour primitives beside the geometric ones).
 """
