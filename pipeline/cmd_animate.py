@@ -41,6 +41,26 @@ def _parse(specs):
     return out
 
 
+
+def _need(face, out):
+    """InputError unless FACE and --out are given (the --list path needs neither)."""
+    if face is None:
+        raise InputError("FACE.ply is required (or use --list)")
+    if out is None:
+        raise InputError("--out OUT.ply is required")
+
+
+def _read_face_on(face, units, n_vertices, faces, need, why, hint):
+    """The face file's (vertices (V, 3) mm, faces) when it is on the topology of
+    ``n_vertices`` / ``faces`` (a vertex-only file passes); else one InputError line."""
+    v, f = read_mesh(face, units=units)
+    if len(v) != n_vertices or (len(f) and (f.shape != faces.shape
+                                            or not np.array_equal(f, faces))):
+        raise InputError(f"{face}: {need} ({n_vertices} vertices, {len(faces)} triangles"
+                         f"{': ' + why if why else ''}), not one with {len(v)} vertices and "
+                         f"{len(f)} triangles ({hint})")
+    return v, f
+
 @click.command(name="animate")
 @click.argument("face", required=False, type=click.Path(dir_okay=False))
 @click.option("--expression", "-e", "expressions", multiple=True, metavar="NAME=WEIGHT",
@@ -69,22 +89,16 @@ def command(face, expressions, out, strip, frames, units, list_, store, source):
     if list_:
         click.echo("\n".join(str(n) for n in names))
         return
-    if face is None:
-        raise InputError("FACE.ply is required (or use --list)")
-    if out is None:
-        raise InputError("--out OUT.ply is required")
+    _need(face, out)
     if not expressions:
         raise InputError("give at least one --expression NAME=WEIGHT (`mfm animate --list`)")
     w = expression_weights(names, _parse(expressions))
     ref = builtin_reference()           # the blendshapes are on the ICT topology
     scale = units_scale(units)
-    v, f = read_mesh(face, units=units)
-    if len(v) != ref.n_vertices or (len(f) and (f.shape != ref.faces.shape
-                                                or not np.array_equal(f, ref.faces))):
-        raise InputError(f"{face}: mfm animate needs a face on the ICT topology of the built-in "
-                         f"reference ({ref.n_vertices} vertices, {len(ref.faces)} triangles: the "
-                         f"blendshapes are defined on it), not one with {len(v)} vertices and "
-                         f"{len(f)} triangles (a face on your own template cannot be animated)")
+    v, f = _read_face_on(face, units, ref.n_vertices, ref.faces,
+                         "mfm animate needs a face on the ICT topology of the built-in "
+                         "reference", "the blendshapes are defined on it",
+                         "a face on your own template: use --model STORE")
     tri = f if len(f) else ref.faces
     moved = animate(v, ref.vertices, modes, w)
     write_ply(out, moved / scale, tri, vertex_colors=vertex_colours_u8(face, len(v)),
@@ -154,21 +168,14 @@ def _learned(face, expressions, out, strip, frames, units, list_, store, source)
         click.echo("\n".join(f"{lab} ({n} scans)" for lab, n in
                               zip(expr.labels, expr.label_counts)))
         return
-    if face is None:
-        raise InputError("FACE.ply is required (or use --list)")
-    if out is None:
-        raise InputError("--out OUT.ply is required")
+    _need(face, out)
     if not expressions and source is None:
         raise InputError("give --expression NAME=WEIGHT (`mfm animate --model STORE --list`) "
                          "or --from SCAN")
     weights = _learned_weights(expr, expressions)
     scale = units_scale(units)
-    v, f = read_mesh(face, units=units)
-    if len(v) != model.n_vertices or (len(f) and (f.shape != model.faces.shape
-                                                  or not np.array_equal(f, model.faces))):
-        raise InputError(f"{face}: a face on the store's template is needed "
-                         f"({model.n_vertices} vertices, {len(model.faces)} triangles), not one "
-                         f"with {len(v)} vertices and {len(f)} triangles (e.g. from mfm fit)")
+    v, f = _read_face_on(face, units, model.n_vertices, model.faces,
+                         "a face on the store's template is needed", None, "e.g. from mfm fit")
     offset = np.zeros((model.n_vertices, 3))
     for lab, w in weights.items():
         offset += w * expr.label_offset(lab)
