@@ -31,7 +31,8 @@ from .metadata import read_metadata
 from .modelbuild import build_model
 from .modelbuild._expression import build_expression_model
 from .reference import reference_hash, task_reference
-from .report import apply_quality_flags, quality_task, report_path, write_report
+from .report import (apply_colour_quality, apply_quality_flags, quality_task, report_path,
+                     write_report)
 
 
 # ----------------------------------------------------------------------------- context
@@ -578,6 +579,10 @@ def build(catalog, *, echo=print, progress=None, client=None, no_report=False,
                 res, echo, "pipeline.modelbuild.build_expression_model",
                 build_expression_model, root, catalog, res.metadata, sorted(ok), runner.client,
                 ref, lambda m: echo(f"mfm build: {m}"), index)
+            st.update_index(root, index)
+            # each scan's colour signals (after the colour model), read by the report
+            _step(res, echo, "pipeline.report.apply_colour_quality", apply_colour_quality,
+                  root, sorted(ok), index)
             st.update_index(root, index)
         if not no_report:
             # catalog quality.report, else beside the store (as mfm report); the

@@ -7,7 +7,7 @@ from stages.errors import InputError
 
 from .cmd_status import open_from
 from .reference import store_reference
-from .report import apply_quality_flags, report_path, write_report
+from .report import apply_colour_quality, apply_quality_flags, report_path, write_report
 from .store import list_scans, open_store
 
 
@@ -37,6 +37,7 @@ def command(catalog, store, out, flags):
     ref = store_reference(root)                     # the template the store was built with
     if flags:
         apply_quality_flags(root, cat, list_scans(root), reference=ref)
+        apply_colour_quality(root, list_scans(root))
     try:
         path = write_report(root, cat, out, reference=ref)
     except OSError as exc:

@@ -256,10 +256,13 @@ def test_quality_fingerprint_is_the_hash_of_its_fields():
 
     index = st.ScanIndex({"a": {"attrs": {}, "stages": {"cleanup": {"fingerprint": "c1"},
                                                         "warp": {"fingerprint": "w\"é"}}}})
-    for th in (QualityThresholds(), QualityThresholds(min_coverage=0.3)):
+    for th in (QualityThresholds(), QualityThresholds(min_coverage=0.3),
+               QualityThresholds(colour_max_z=9.0)):
         fps = {"cleanup": "c1", "landmarks": None, "warp": "w\"é", "resample": None}
         assert _qc.quality_fingerprint(None, "a", th, index) == B.fp.hash_params(
-            {"stages": fps, "thresholds": asdict(th), "version": _qc.QC_VERSION})
+            {"stages": fps, "thresholds": {k: v for k, v in asdict(th).items()
+                                           if not k.startswith("colour_")},  # the report's
+             "version": _qc.QC_VERSION})
 
 
 def test_status_text_is_the_pandas_layout():

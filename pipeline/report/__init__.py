@@ -12,8 +12,11 @@ Modules (private; every public name is importable from ``pipeline.report``):
 ``_schema`` (:data:`SCHEMA`, :func:`validate_table`), ``_qc`` (the QC step: thresholds,
 :func:`scan_quality`, :func:`quality_task` (a build's per-scan task on the cluster),
 :func:`apply_quality_flags` (the driver's pass: what the tasks did not compute)), ``_table`` (:func:`scan_rows`),
-``_figures`` (the PNGs), ``_html`` (:func:`write_report`, where it goes).
+``_figures`` (the PNGs), ``_html`` (:func:`write_report`, where it goes), ``_colour``
+(the colour columns and flags: :func:`colour_table`; :func:`apply_colour_quality`, the
+build's step after the colour model that stores each scan's colour signals).
 """
+from ._colour import apply_colour_quality, colour_table
 from ._figures import (draw_mesh, fig_failures, fig_histograms, fig_landmarks, fig_missing,
                        fig_model, fig_thumbnail)
 from ._html import (MAX_THUMBNAILS, REPORT_VERSION, default_report_path, report_fingerprint,
@@ -27,6 +30,7 @@ __all__ = [
     "STAGES", "STATUSES", "SCHEMA", "SchemaError", "validate_table",
     "QC_VERSION", "DEFAULT_OUTLIER_P", "thresholds", "outlier_threshold", "scan_quality",
     "quality_fingerprint", "quality_task", "apply_quality_flags", "scan_rows",
+    "apply_colour_quality", "colour_table",
     "draw_mesh", "fig_histograms", "fig_missing", "fig_landmarks", "fig_failures",
     "fig_model", "fig_thumbnail",
     "MAX_THUMBNAILS", "REPORT_VERSION", "report_fingerprint", "write_report", "default_report_path", "report_path", "report_outputs",

@@ -7,6 +7,7 @@ from collections import Counter
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from stages.model.colour import from_space
 from stages.model.pca import reconstruct
 
 
@@ -104,11 +105,23 @@ def raster_mesh(vertices, faces, colors, size=RASTER_PX, bounds=None):
     return image.reshape(h, w, 4), (lo[0], lo[0] + (w - 1) / scale, lo[1], lo[1] + (h - 1) / scale)
 
 
+def face_colours(vertex_colours, faces, base=(0.82, 0.82, 0.82)):
+    """(F, 3) flat colours of triangles from per-vertex sRGB colours (n, 3) in [0, 1]: the
+    mean of the three corners, ``base`` (grey) where a corner is uncoloured (NaN row)."""
+    c = np.asarray(vertex_colours, float)[np.asarray(faces, np.int64)]     # (F, 3, 3)
+    ok = np.isfinite(c).all(axis=(1, 2))
+    out = np.tile(np.asarray(base, float), (len(c), 1))
+    out[ok] = c[ok].mean(1)
+    return np.clip(out, 0, 1)
+
+
 def mesh_image(vertices, faces, values=None, cmap="viridis", vmin=None, vmax=None,
-               base=(0.82, 0.82, 0.82), size=RASTER_PX, bounds=None):
+               base=(0.82, 0.82, 0.82), size=RASTER_PX, bounds=None, vertex_colours=None):
     """The shaded raster of a mesh seen along -z (:func:`raster_mesh`), coloured by
-    per-vertex ``values`` when given, else ``base``. Returns (image (h, w, 4) RGBA, row 0
-    at the bottom; extent (x0, x1, y0, y1); a ScalarMappable of the colours or None)."""
+    per-vertex ``values`` when given, else by ``vertex_colours`` ((n, 3) sRGB in [0, 1],
+    NaN rows grey: :func:`face_colours`) when given, else ``base``. Returns (image
+    (h, w, 4) RGBA, row 0 at the bottom; extent (x0, x1, y0, y1); a ScalarMappable of
+    the colours or None)."""
     import matplotlib as mpl  # lazy: matplotlib (~1 s) only when drawing
 
     v = np.asarray(vertices, float)
@@ -116,6 +129,11 @@ def mesh_image(vertices, faces, values=None, cmap="viridis", vmin=None, vmax=Non
     f = f[np.isfinite(v[f]).all(axis=(1, 2))]
     shade = _shade(v, f)
     sm = None
+    if values is None and vertex_colours is not None:
+        # the scan's own colours, lit less steeply than the grey (they carry the detail)
+        rgb = face_colours(vertex_colours, f, base) * (0.45 + 0.55 * shade[:, None])
+        image, extent = raster_mesh(v, f, np.clip(rgb, 0, 1), size=size, bounds=bounds)
+        return image, extent, None
     if values is not None:
         val = np.asarray(values, float)[f].mean(1)
         norm = mpl.colors.Normalize(vmin=np.nanmin(val) if vmin is None else vmin,
@@ -131,10 +149,11 @@ def mesh_image(vertices, faces, values=None, cmap="viridis", vmin=None, vmax=Non
 
 
 def draw_mesh(ax, vertices, faces, values=None, cmap="viridis", vmin=None, vmax=None,
-              base=(0.82, 0.82, 0.82)):
+              base=(0.82, 0.82, 0.82), vertex_colours=None):
     """Draw a mesh seen along -z (x right, y up) on ``ax``: :func:`mesh_image` shown by
     one imshow. Returns a ScalarMappable or None."""
-    image, extent, sm = mesh_image(vertices, faces, values, cmap, vmin, vmax, base)
+    image, extent, sm = mesh_image(vertices, faces, values, cmap, vmin, vmax, base,
+                                   vertex_colours=vertex_colours)
     ax.imshow(image, extent=extent, origin="lower", interpolation="antialiased")
     ax.set_xlim(extent[0], extent[1])
     ax.set_ylim(extent[2], extent[3])
@@ -317,9 +336,12 @@ def _frontal(vertices, faces, landmarks, reference):
     return out, None
 
 
-def fig_thumbnail(vertices, faces, landmarks, reference, title, note=None):
+def fig_thumbnail(vertices, faces, landmarks, reference, title, note=None,
+                  vertex_colours=None):
     """A small render of a scan with its landmarks (red); points only when it has no
-    faces; the ``note`` (e.g. the failure message) when there is nothing to draw."""
+    faces; the ``note`` (e.g. the failure message) when there is nothing to draw.
+    ``vertex_colours``: (n, 3) sRGB in [0, 1] of the vertices (NaN rows: uncoloured,
+    grey), e.g. the colour stage's on the registered face."""
     fig = _figure(2.6, 2.9)
     ax = fig.subplots()
     if vertices is None or len(vertices) == 0:
@@ -340,8 +362,114 @@ def fig_thumbnail(vertices, faces, landmarks, reference, title, note=None):
         if len(f) > 60000:
             f = f[np.random.default_rng(0).choice(len(f), 60000, replace=False)]
         v, lm = _frontal(vertices, f, landmarks, reference)
-        draw_mesh(ax, v, f)
+        draw_mesh(ax, v, f, vertex_colours=vertex_colours)
         if lm is not None:
             ax.scatter(lm[:, 0], lm[:, 1], s=5, c="#d62728", zorder=3)
     ax.set_title("\n".join(textwrap.fill(t, 40) for t in title.split("\n")), fontsize=7)
     return _png(fig, dpi=72)
+
+
+def _mosaic(tiles, n_cols, title_px=22, gap=8):
+    """One white canvas of image tiles ((row, col, RGBA (h, w, 4) row 0 at the top,
+    title)), each centred in a cell of the largest tile's size: (canvas (H, W, 3),
+    [(x, y, title)] the titles' anchors, cell size (ch, cw))."""
+    th = max(t[2].shape[0] for t in tiles)
+    tw = max(t[2].shape[1] for t in tiles)
+    n_rows = max(t[0] for t in tiles) + 1
+    ch, cw = th + title_px + gap, tw + gap
+    canvas = np.ones((ch * n_rows, cw * n_cols, 3))
+    anchors = []
+    for i, j, img, title in tiles:
+        h, w = img.shape[:2]
+        y, x = i * ch + title_px + (th - h) // 2, j * cw + (tw - w) // 2
+        a = img[..., 3:]
+        canvas[y:y + h, x:x + w] = img[..., :3] * a + (1 - a)
+        anchors.append((j * cw + tw / 2, i * ch + title_px - 4, title))
+    return canvas, anchors, (ch, cw)
+
+
+def _show_mosaic(canvas, anchors, width_in, fontsize=8, dpi=70):
+    h, w = canvas.shape[:2]
+    fig = _figure(width_in, width_in * h / w)
+    ax = fig.add_axes([0.0, 0.0, 1.0, 1.0])
+    ax.imshow(canvas, interpolation="antialiased")
+    for x, y, text in anchors:
+        ax.text(x, y, text, ha="center", va="bottom", fontsize=fontsize)
+    ax.axis("off")
+    return _png(fig, dpi=dpi)
+
+
+def fig_colour_model(shape_model, colour_model, space, n_show=1, size=160):
+    """The colour modes: per region of the colour model, its first ``n_show``
+    component(s) at −3σ, the mean and +3σ, drawn in colour on the shape model's mean
+    face (one mosaic, one imshow). ``space``: the colour model's space."""
+    shape = shape_model.mean_face()
+    cm = colour_model
+    K, c = cm.n_regions, cm.n_components
+    W0 = np.zeros((c, K))
+    mean = from_space(reconstruct(cm, W0), space)
+    fin = shape[np.isfinite(shape).all(1)]
+    bounds = (fin[:, :2].min(0), fin[:, :2].max(0))
+
+    def tile(col):
+        return mesh_image(shape, shape_model.faces, vertex_colours=col, size=size,
+                          bounds=bounds)[0][::-1]
+
+    tiles, row = [], 0
+    mean_img = tile(mean)
+    for k in range(K):
+        for j in range(min(n_show, c)):
+            sd = float(np.sqrt(max(cm.variances[k][j], 0.0)))
+            if not sd > 0:
+                continue
+            name = f"{cm.region_names[k]} · PC{j + 1}"
+            for col, (sgn, lab) in enumerate(((-3, "−3σ"), (0, "mean"), (3, "+3σ"))):
+                if sgn == 0:
+                    tiles.append((row, col, mean_img, "mean"))
+                    continue
+                W = W0.copy()
+                W[j, k] = sgn * sd
+                tiles.append((row, col, tile(from_space(reconstruct(cm, W), space)),
+                              f"{name} {lab}"))
+            row += 1
+    if not tiles:
+        tiles = [(0, 1, mean_img, "mean colour (no variance)")]
+    canvas, anchors, _ = _mosaic(tiles, 3)
+    return _show_mosaic(canvas, anchors, 6.0)
+
+
+def fig_colour_scans(items, reference, n_cols=4, size=150):
+    """A mosaic of registered scans in their own colours: ``items`` (title, registered
+    (V, 3) mm, sRGB (V, 3) with NaN rows uncoloured (grey), landmarks (68, 3) or None),
+    drawn frontally on the reference's faces (one imshow)."""
+    tiles = []
+    for n, (title, v, col, lm) in enumerate(items):
+        fv, _ = _frontal(v, reference.faces, lm, reference)
+        img = mesh_image(fv, reference.faces, vertex_colours=col, size=size)[0][::-1]
+        tiles.append((n // n_cols, n % n_cols, img, title))
+    canvas, anchors, _ = _mosaic(tiles, min(n_cols, len(tiles)))
+    return _show_mosaic(canvas, anchors, 2.0 * min(n_cols, len(tiles)), fontsize=7)
+
+
+def fig_colour_scatter(df):
+    """The scans' mean colours: a* and b* against L* (each point in its own sRGB mean
+    colour; colour-flagged scans ringed in red)."""
+    d = df[df.colour_L.notna()]
+    fig = _figure(9, 3.2)
+    axes = fig.subplots(1, 2)
+    fig.subplots_adjust(wspace=0.3)
+    if not len(d):
+        return _png(fig)
+    sw = [c if isinstance(c, str) else "#bbbbbb" for c in d.colour_srgb]
+    bad = d.colour_flags.notna().to_numpy()
+    for ax, col in zip(axes, ("colour_a", "colour_b")):
+        x, y = d.colour_L.to_numpy(float), d[col].to_numpy(float)
+        ax.scatter(x, y, c=sw, s=26, edgecolors="#555555", linewidths=0.4, zorder=2)
+        if bad.any():
+            ax.scatter(x[bad], y[bad], s=90, facecolors="none", edgecolors="#e45756",
+                       linewidths=1.6, zorder=3)
+        ax.set_xlabel("mean L*")
+        ax.set_ylabel(f"mean {col[-1]}*")
+        ax.set_title(f"mean colour per scan: {col[-1]}* vs L* (red ring: colour flag)",
+                     fontsize=9)
+    return _png(fig)

@@ -20,15 +20,20 @@ from ..fingerprint import hash_params
 from ..io import read_mesh
 from ..modelbuild import load_model, model_info
 from ..reference import store_reference
-from ._figures import (fig_failures, fig_histograms, fig_landmarks, fig_missing, fig_model,
-                       fig_thumbnail)
+from stages.qc.colour import COLOUR_REASONS
+
+from ..modelbuild._colour import colour_model_info
+from ._colour import load_colour, thumbnail_colour
+from ._figures import (fig_colour_model, fig_colour_scans, fig_colour_scatter, fig_failures,
+                       fig_histograms, fig_landmarks, fig_missing, fig_model, fig_thumbnail)
 from ._qc import _committed, outlier_threshold, thresholds
 from ._schema import STATUSES, validate_table
 from ._table import scan_rows
 
 MAX_THUMBNAILS = 30     # at most this many thumbnails (failed and flagged scans)
 MAX_FIGURE_SCANS = 2000  # the missing-data and landmark pictures read at most this many scans
-REPORT_VERSION = "4"    # bump when what the report draws or writes changes
+MAX_COLOUR_SAMPLE = 8    # the colour section draws at most this many scans in their colours
+REPORT_VERSION = "5"    # bump when what the report draws or writes changes
 _FP_META = '<meta name="mfm-report-fingerprint" content="{}">'
 
 
@@ -43,18 +48,22 @@ function cmp(a,b){const x=a[S.sort],y=b[S.sort];if(x===null&&y===null)return 0;
 if(x===null)return 1;if(y===null)return -1;const r=(num(x)&&num(y))?x-y:String(x).localeCompare(String(y));
 return S.asc?r:-r}
 function view(){const q=S.q.toLowerCase(),c=D.columns,text=[c.indexOf('scan_id'),
-c.indexOf('status'),c.indexOf('reasons'),c.indexOf('message'),c.indexOf('failed_stage')];
+c.indexOf('status'),c.indexOf('reasons'),c.indexOf('message'),c.indexOf('failed_stage'),
+c.indexOf('colour_flags')].filter(i=>i>=0);
 let v=D.rows.filter(r=>(!S.status||r[1]===S.status)&&(!q||text.some(i=>r[i]!==null&&
 String(r[i]).toLowerCase().includes(q))));if(S.sort!==null)v=v.slice().sort(cmp);return v}
 function fmt(x,col){if(x===null)return '';if(!num(x))return x;if(col==='outlier_p')return x.toExponential(2);
-if(col==='worst_landmark')return String(Math.round(x));return String(Number(x.toPrecision(3)))}
+if(col==='worst_landmark')return String(Math.round(x));if(col==='colour_p')return x.toExponential(2);return String(Number(x.toPrecision(3)))}
 function cell(x,col){const td=document.createElement('td'),t=fmt(x,col);td.dataset.v=x===null?'':x;
 if(col==='message'&&t.length>60){td.className='msg';td.title=t;td.textContent=t.slice(0,57)+'\u2026'}
-else td.textContent=t;return td}
+else if(col==='colour_srgb'&&x!==null){const w=document.createElement('span');w.className='sw';
+w.style.background=x;td.append(w,t)}else td.textContent=t;return td}
 function render(){V=view();const n=V.length,pages=Math.max(1,Math.ceil(n/S.size));
 S.page=Math.min(Math.max(1,S.page),pages);const lo=(S.page-1)*S.size,hi=Math.min(n,lo+S.size);
 const tb=document.querySelector('#scans tbody'),f=document.createDocumentFragment();
-for(let k=lo;k<hi;k++){const r=V[k],tr=document.createElement('tr');tr.className=r[1];
+const cf=D.columns.indexOf('colour_flags');
+for(let k=lo;k<hi;k++){const r=V[k],tr=document.createElement('tr');tr.className=r[1]+
+(cf>=0&&r[cf]!==null?' colourflag':'');
 r.forEach((x,i)=>tr.appendChild(cell(x,D.columns[i])));f.appendChild(tr)}
 tb.replaceChildren(f);document.getElementById('pageinfo').textContent=
 (n?`rows ${lo+1}\u2013${hi} of ${n}`:'no rows')+(n<D.rows.length?` (filtered from ${D.rows.length})`:'')+
@@ -85,6 +94,8 @@ th[data-asc="0"]::after{content:" \\25BC"}
 tr.failed td{background:#fde2e1}td.msg{min-width:24em}tr.flagged td{background:#fff3d6}
 .figs img{max-width:100%;margin:6px}.thumbs img{margin:4px;border:1px solid #ddd}
 .controls{margin:8px 0}.controls *{margin-right:8px}
+span.sw{display:inline-block;width:14px;height:11px;border:1px solid #888;margin-right:4px;
+vertical-align:middle}tr.colourflag td:first-child{border-left:4px solid #b279a2}
 pre{background:#f6f6f6;padding:8px;font-size:11px;max-height:300px;overflow:auto}
 """
 
@@ -170,9 +181,21 @@ def _scan_mesh(root, sid):
 
 
 def thumbnail(root, scan_id, title, note, reference):
-    """PNG bytes of one failed or flagged scan's thumbnail (:func:`fig_thumbnail` of its
-    cleaned scan, else its file, with its landmarks). ``root``: the store's root group,
-    or its URL (a cluster task opens it: :func:`_thumbnail_task`)."""
+    """PNG bytes of one failed or flagged scan's thumbnail (:func:`fig_thumbnail`, with its
+    landmarks): a scan with a colour result is its registered face in its colours
+    (uncoloured vertices grey), any other its cleaned scan, else its file. ``root``: the
+    store's root group, or its URL (a cluster task opens it: :func:`_thumbnail_task`)."""
+    col = None
+    try:
+        col = thumbnail_colour(root, scan_id)
+    except Exception:
+        pass
+    if col is not None:
+        lm = None
+        if _committed(root, scan_id, "landmarks"):
+            lm = S.read_stage(root, scan_id, "landmarks", names=["landmarks"])[0]["landmarks"]
+        return fig_thumbnail(col[0], reference.faces, lm, reference, title, note,
+                             vertex_colours=col[1])
     v, f, lm = _scan_mesh(root, scan_id)
     return fig_thumbnail(v, f, lm, reference, title, note)
 
@@ -217,6 +240,7 @@ def report_fingerprint(root, catalog, index=None, scans=None):
         "rejected": attrs.get("rejected"), "store_scans": attrs.get("scans"),
         "reference": attrs.get("reference_hash"), "pending": pending,
         "model": (model_info(root) or {}).get("fingerprint"),
+        "colour_model": (colour_model_info(root) or {}).get("fingerprint"),
         "catalog": json.dumps(dict(catalog), sort_keys=True, default=str),
         "code": _code_version(root)})
 
@@ -308,28 +332,96 @@ def write_report(root, catalog, out_path, force=False, index=None, scans=None, c
         model_html = (f"<p>Built from {model.n_train} faces, {model.n_regions} regions × "
                       f"{model.n_components} components.</p>" + _img(fig_model(model), "model"))
 
+    colour = load_colour(root)
+    if model is not None and colour is not None:
+        model_html += (f"<h3>Colour model</h3><p>{colour[2].get('n_used')} coloured faces, "
+                       f"{colour[0].n_regions} regions × {colour[0].n_components} components "
+                       f"in {html.escape(str(colour[1]))}; each region's first component at "
+                       "−3σ, mean, +3σ on the mean shape.</p>" +
+                       _img(fig_colour_model(model, colour[0], colour[1]), "colour modes"))
+
     bad = df[df.status.isin(["failed", "flagged"])]
     rows = [(r.scan_id, f"{r.scan_id}\n{r.status}: {r.reasons}",
              r.message if isinstance(r.message, str) else None)
             for r in bad.head(MAX_THUMBNAILS).itertuples()]
+    cbad = df[df.colour_flags.notna() & ~df.scan_id.isin(bad.scan_id.head(MAX_THUMBNAILS))]
+    crows = [(r.scan_id, f"{r.scan_id}\ncolour: {r.colour_flags}", None)
+             for r in cbad.head(MAX_THUMBNAILS).itertuples()]
     url = catalog.get("store") if client is not None else None
     if isinstance(url, str) and url.startswith("memory://"):
         url = None          # a memory store lives in this process only
-    thumbs = _thumbnails(root, rows, ref, client, url, storage_options)
+    thumbs = _thumbnails(root, rows + crows, ref, client, url, storage_options)
+    colour_html = _colour_html(root, df, ref, thumbs[len(rows):], cbad)
     doc = report_html(df, catalog, th, key, figures=figs, model_html=model_html,
                       thumbnails=list(zip(bad.scan_id.head(MAX_THUMBNAILS), thumbs)),
-                      code=_code_version(root))
+                      code=_code_version(root), colour_html=colour_html)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")   # the HTML last, whole or not
     tmp.write_text(doc, encoding="utf-8")
     os.replace(tmp, out)
     return out
 
 
+def _colour_sample(df):
+    """Up to :data:`MAX_COLOUR_SAMPLE` coloured registered scans to draw in their colours:
+    the darkest, the median and the lightest mean L*, then evenly between (by id)."""
+    d = df[df.colour_L.notna() & df.colour_flags.isna()].sort_values(["colour_L", "scan_id"])
+    if len(d) <= MAX_COLOUR_SAMPLE:
+        return d
+    return d.iloc[np.unique(np.linspace(0, len(d) - 1, MAX_COLOUR_SAMPLE).round().astype(int))]
+
+
+def _colour_html(root, df, ref, flagged_thumbs, flagged):
+    """The report's colour section: how many scans have colour, their coverage, the mean
+    colours, a sample of scans drawn in their colours, the colour-flagged scans (their
+    thumbnails: ``flagged_thumbs``, PNG bytes of the rows of ``flagged``); '' when no
+    scan has a colour stage."""
+    if not df.colour_source.notna().any():
+        return ""
+    src = df.colour_source.dropna().value_counts()
+    cov = df.colour_coverage[df.colour_L.notna()]
+    rules = "".join(f"<li><b>{k}</b>: {html.escape(v)}</li>" for k, v in COLOUR_REASONS.items())
+    n_flag = int(df.colour_flags.notna().sum())
+    parts = [f"<p id=\"colour-counts\">Colour stage: " +
+             ", ".join(f"<b>{int(v)}</b> {html.escape(str(k))}" for k, v in src.items()) +
+             (f"; coverage of the coloured scans: median {cov.median():.3f}, lowest "
+              f"{cov.min():.3f}" if len(cov) else "") +
+             f"; <b>{n_flag}</b> colour flag(s) (not failures: the shape stays registered "
+             "and in the shape model).</p>",
+             f"<h3>Colour flag rules</h3><ul>{rules}</ul>"]
+    if len(cov):
+        parts.append(_img(fig_colour_scatter(df), "mean colours"))
+        items = []
+        for r in _colour_sample(df).itertuples():
+            col = thumbnail_colour(root, r.scan_id)
+            if col is None:
+                continue
+            lm = None
+            if _committed(root, r.scan_id, "landmarks"):
+                lm = S.read_stage(root, r.scan_id, "landmarks",
+                                  names=["landmarks"])[0]["landmarks"]
+            items.append((f"{r.scan_id}\nL* {r.colour_L:.0f}", col[0], col[1], lm))
+        if items:
+            parts.append("<p>Scans in their colours (darkest to lightest mean L*; "
+                         "uncoloured vertices grey):</p>" +
+                         _img(fig_colour_scans(items, ref), "colour sample"))
+    thumbs = "".join(_img(p, f"colour thumbnail {sid}")
+                     for sid, p in zip(flagged.scan_id, flagged_thumbs))
+    more = (f"<p>… and {n_flag - len(flagged_thumbs)} more (see the table's colour_flags).</p>"
+            if n_flag > len(flagged_thumbs) + int((df.colour_flags.notna() &
+                                                    df.status.isin(["failed", "flagged"])).sum())
+            else "")
+    parts.append(f"<h3>Colour-flagged scans</h3><div class=\"thumbs\" id=\"colour-thumbs\">"
+                 f"{thumbs or '<p>none (beyond the failed and flagged scans above)</p>'}</div>"
+                 f"{more}")
+    return "<h2>Colour</h2>" + "".join(parts)
+
+
 def report_html(df, catalog, th, fingerprint, figures=(), model_html="", thumbnails=(),
-                code="mfm"):
+                code="mfm", colour_html=""):
     """The report page (str) of the per-scan table ``df`` (columns of :data:`SCHEMA`):
     ``figures`` (name, PNG bytes), ``thumbnails`` (scan_id, PNG bytes; the failed and
-    flagged scans beyond them are counted, not drawn), the QC thresholds ``th``."""
+    flagged scans beyond them are counted, not drawn), the QC thresholds ``th``;
+    ``colour_html``: the colour section (:func:`_colour_html`)."""
     n_bad = int(df.status.isin(["failed", "flagged"]).sum())
     thumbs = [_img(png, f"thumbnail {sid}") for sid, png in thumbnails]
     more = (f"<p>… and {n_bad - len(thumbs)} more (see the table, status filter).</p>"
@@ -366,6 +458,7 @@ Total stage time {sum(times.values()):.1f} s. Code: {html.escape(code)}.</p>
 <h2>Pictures</h2><div class="figs">{''.join(_img(p, n) for n, p in figures)}</div>
 <h2>Model</h2>{model_html}
 <h2>Failed and flagged scans</h2><div class="thumbs">{''.join(thumbs) or '<p>none</p>'}</div>{more}
+{colour_html}
 <h2>Scans</h2><p>Click a column header to sort (again: reverse); filter by text or status;
 {len(df)} rows, one page at a time (also in the CSV and Parquet files beside this page).</p>
 <div style="overflow-x:auto">{_table_html(df)}</div>

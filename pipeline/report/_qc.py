@@ -86,7 +86,8 @@ def quality_fingerprint(root, scan_id, th, index=None):
     """Hash of what a scan's QC signals depend on: its stage fingerprints and the thresholds
     (read from ``index``, a :class:`pipeline.store.ScanIndex`, when given):
     ``hash_params({"stages": ..., "thresholds": asdict(th), "version": QC_VERSION})``, the
-    same string formatted directly (the QC step fingerprints every scan on each build)."""
+    same string formatted directly (the QC step fingerprints every scan on each build). The
+    colour thresholds (``colour_*``) are not in it: the colour flags are the report's."""
     get = index.fingerprint if index is not None else (lambda sid, s: S.stage_fingerprint(
         root, sid, s))
     fps = [get(scan_id, s) for s in _SORTED]
@@ -107,7 +108,8 @@ def _forms(th, _cache={}):
     key = repr(th)
     if key not in _cache:
         _cache.clear()
-        tail = (f',"thresholds":{canonical_json(asdict(th))},'
+        shape = {k: v for k, v in asdict(th).items() if not k.startswith("colour_")}
+        tail = (f',"thresholds":{canonical_json(shape)},'
                 f'"version":{canonical_json(QC_VERSION)}}}')
         head = ",".join(f'"{s}":%s' for s in _SORTED)
         _cache[key] = ('{"stages":{' + head + "}" + tail.replace("%", "%%"), tail)

@@ -8,6 +8,7 @@ from stages.qc.quality import flag_reasons
 from .. import stagetable
 from .. import store as S
 from ..status import scan_records
+from ._colour import COLUMNS as COLOUR_COLUMNS, colour_table
 from ._qc import quality_fingerprint, scan_quality, thresholds
 from ._schema import current_schema
 
@@ -24,7 +25,9 @@ def _num(v, lo=None):
 def scan_rows(root, catalog=None, index=None, scans=None):
     """The per-scan table (pandas.DataFrame, columns of :data:`SCHEMA`), one row per scan:
     the rows of :func:`pipeline.status.scan_records` joined with the QC signals and the
-    model's outlier score stored in each scan's attrs. A scan that failed after cleanup
+    model's outlier score stored in each scan's attrs, and the registered scans' colour
+    columns (:func:`pipeline.report._colour.colour_table`: coverage, mean colour, colour
+    model score, colour flags; read from their colour stage). A scan that failed after cleanup
     and has no up-to-date stored signals gets them computed here (not stored).
     Everything is read from ``index`` (default: :func:`pipeline.store.load_index`);
     ``scans``: the catalog's :func:`pipeline.catalog.find_scans` when the caller has it."""
@@ -71,6 +74,7 @@ def scan_rows(root, catalog=None, index=None, scans=None):
                    scale=_num(q.get("scale")),
                    outlier_chi2=_num(a.get("outlier_chi2")),
                    outlier_p=_num(a.get("outlier_p")))
+        row.update(dict.fromkeys(COLOUR_COLUMNS))
         for c in ("subject", "expression", "metadata"):
             row[c] = b.get(c) if isinstance(b.get(c), str) else None
         for s in optional:
@@ -81,6 +85,10 @@ def scan_rows(root, catalog=None, index=None, scans=None):
         row["seconds_total"] = float(sum(x for x in (row[f"seconds_{s}"] for s in stages)
                                          if x == x))
         rows.append(row)
+    colour = colour_table(root, index, [r["scan_id"] for r in rows
+                                        if r["status"] in ("ok", "flagged")], th)
+    for r in rows:
+        r.update(colour.get(r["scan_id"], {}))
     df = pd.DataFrame(rows, columns=list(schema))
     for col, rule in schema.items():
         df[col] = df[col].astype(object if rule["kind"] == "str" else float)

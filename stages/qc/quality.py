@@ -87,6 +87,21 @@ class QualityThresholds(StageParams):
         are tested.
     ray_samples : int
         Double-surface rays: at most this many points are tested.
+    colour_min_coverage : float
+        Colour flag ``colour_coverage`` (``stages.qc.colour``) when fewer than this share
+        of the valid registered vertices got a colour.
+    colour_grey_chroma : float
+        Colour flag ``colour_grey`` when the scan's median chroma C*ab is below this while
+        the other scans' median is at least twice it.
+    colour_max_z : float
+        Colour flag ``colour_outlier`` when the robust z-score of the scan's mean L*, a*
+        or b* over the database is above this.
+    colour_min_spread : float
+        Smallest robust standard deviation (CIELAB units) of the z-score.
+    colour_min_scans : int
+        The z-score needs at least this many coloured scans.
+    colour_outlier_p : float
+        Colour flag ``colour_model`` when the colour model's outlier p-value is below this.
     """
 
     min_coverage: float = 0.35
@@ -105,6 +120,12 @@ class QualityThresholds(StageParams):
     ray_max_angle: float = 45.0
     ray_frontal: float = 0.7
     ray_samples: int = 1500
+    colour_min_coverage: float = 0.5
+    colour_grey_chroma: float = 4.0
+    colour_max_z: float = 5.0
+    colour_min_spread: float = 1.5
+    colour_min_scans: int = 5
+    colour_outlier_p: float = 1e-6
 
     def __post_init__(self):
         for f in fields(self):
