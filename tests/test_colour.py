@@ -125,6 +125,64 @@ def test_stage_against_the_true_albedo(coloured_db, ref, kind):
         assert res.n_unmatched == 0 and res.n_seam == 0
 
 
+def _map_back_by_sorting(valid, tri, bary, cfaces, kept, raw, raw_faces):
+    """The look-up written plainly (np.unique of all positions, a dict of every scan
+    triangle's sorted position triple, the first one kept): what map_back must equal."""
+    _, canon = np.unique(raw, axis=0, return_inverse=True)
+    canon = canon.ravel()
+    first = {}
+    for i, t in enumerate(np.sort(canon[raw_faces], axis=1).tolist()):
+        first.setdefault(tuple(t), i)
+    V = len(valid)
+    corners, b, matched = np.full((V, 3), -1), np.zeros((V, 3)), np.zeros(V, bool)
+    for i in np.flatnonzero(valid & (tri >= 0)):
+        c = kept[cfaces[tri[i]]]
+        f = first.get(tuple(sorted(canon[c].tolist())))
+        matched[i] = f is not None
+        if f is None:
+            corners[i], b[i] = c, bary[i]
+            continue
+        corners[i] = raw_faces[f]
+        for q in range(3):
+            b[i, list(canon[raw_faces[f]]).index(canon[c[q]])] += bary[i, q]
+    return corners, b, matched
+
+
+def test_map_back_lookup_is_unchanged_on_a_textured_scan(coloured_db, ref, monkeypatch):
+    """The hashed candidate look-up equals the plain sort of every triangle on a
+    registered textured scan, with its seams, a scan triangle duplicated earlier in the
+    file (the first is taken), triangles cleanup made (not found) and a forced hash
+    collision (the exact fallback)."""
+    path, _ = coloured_db["texture"]
+    v, f = read_mesh(path)
+    reg = register(v, f, ref)
+    kept = cleanup(v, f, CleanupParams()).kept_vertex_ids
+    cf, tri = reg.cleaned_faces.copy(), reg.triangle.copy()
+    # three hit triangles replaced by ones no scan triangle has (cleanup-made)
+    hit = np.flatnonzero(reg.valid)[:3]
+    cf = np.vstack([cf, [[cf[t, 0], cf[t, 1], cf[(t + 7) % len(cf), 2]] for t in tri[hit]]])
+    tri[hit] = len(reg.cleaned_faces) + np.arange(3)
+    # a scan triangle of a hit vertex duplicated (rotated) at the top of the file
+    row = np.flatnonzero(reg.valid)[10]
+    dup = np.roll(RC.map_back(reg.valid, tri, reg.barycentric, cf, kept, v, f)[0][row], 1)
+    rf = np.vstack([dup[None], f])
+    args = (reg.valid, tri, reg.barycentric, cf, kept, v, rf)
+    want = _map_back_by_sorting(*args)
+    got = RC.map_back(*args)
+    for a, b in zip(got, want):
+        assert np.array_equal(a, b) if a.dtype != float else np.allclose(a, b, atol=1e-15)
+    assert (~got[2] & reg.valid).sum() == 3 and got[2].sum() > 1000
+    assert list(got[0][row]) == list(dup)                # the first of the two
+    crossed = (got[0] != RC.map_back(*args, match=False)[0]).any(1)
+    assert crossed.sum() > 5                             # seams: the lookup took other corners
+    src = read_colour(path, n_vertices=len(v))
+    assert np.array_equal(RC.colour(reg.valid, *got, uv=src.uv, image=src.image).colour,
+                          RC.colour(reg.valid, *want, uv=src.uv, image=src.image).colour)
+    monkeypatch.setattr(RC, "_MIX", np.zeros(3, np.uint64))     # every key collides
+    for a, b in zip(RC.map_back(*args), got):
+        assert np.array_equal(a, b)
+
+
 def test_gain_normalisation_removes_the_exposure(coloured_db, ref):
     path, truth = coloured_db["vertex"]
     epath, etruth = coloured_db["exposed"]

@@ -105,18 +105,114 @@ class ColourResult:
         return float(self.valid.mean())
 
 
+_MIX = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], np.uint64)
+
+
 def _canonical(vertices):
-    """Ids of the distinct positions of ``vertices`` (n, 3): (n,) int64."""
+    """Ids of the distinct positions of ``vertices`` (n, 3): (n,) int64, numbered in
+    the order of a sort of the positions.
+
+    One uint64 key per vertex (the three coordinates' bit patterns mixed, -0.0 as 0.0)
+    sorted once (~2x a lexsort of the three columns); a collision of two different
+    positions (checked, never silent) falls back to the lexsort. Equal positions get
+    equal ids exactly as with ``np.unique(vertices, axis=0)``."""
     v = np.asarray(vertices, np.float64)
     if not len(v):
         return np.zeros(0, np.int64)
-    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0]))        # ~10x np.unique(axis=0)
-    sv = v[order]
+    key = _hash(v)
+    order = np.argsort(key)
+    sk, sv = key[order], v[order]
+    same_key = sk[1:] == sk[:-1]
+    same_pos = (sv[1:] == sv[:-1]).all(1)
+    if not np.array_equal(same_key, same_pos):
+        # a collision: equal keys of different positions (or, impossibly, equal positions
+        # not adjacent): the exact lexsort of the three columns
+        order = np.lexsort((v[:, 2], v[:, 1], v[:, 0]))
+        sv = v[order]
+        same_pos = (sv[1:] == sv[:-1]).all(1)
     new = np.ones(len(v), bool)
-    new[1:] = (sv[1:] != sv[:-1]).any(1)
+    new[1:] = ~same_pos
     ids = np.empty(len(v), np.int64)
     ids[order] = np.cumsum(new) - 1
     return ids
+
+
+def _sorted3(a):
+    """Each row of a (k, 3) int array sorted ascending (min, middle, max): (k, 3)."""
+    lo, hi = a.min(axis=1), a.max(axis=1)
+    return np.stack([lo, a.sum(axis=1) - lo - hi, hi], axis=1)
+
+
+def _hash(vertices):
+    """One uint64 key per position of ``vertices`` (n, 3) (the coordinates' bit patterns
+    mixed, -0.0 as 0.0): equal positions, equal keys; (n,) uint64."""
+    bits = np.ascontiguousarray(np.asarray(vertices, np.float64) + 0.0).view(np.uint64)
+    with np.errstate(over="ignore"):
+        key = (bits * _MIX).sum(axis=1, dtype=np.uint64)
+        key ^= key >> np.uint64(31)
+    return key
+
+
+def _candidates(raw_vertices, raw_faces, corners):
+    """The scan-file triangles that can equal a looked-up one, and position ids.
+
+    Only a triangle all of whose corners lie at positions of the looked-up corners
+    ``corners`` (k, 3) can match: those positions are found by hashing all n vertices
+    (O(n)) and searching their keys among the k corners' (no sort of the n vertices or
+    the m triangles). Returns (ids (n,) int64: the position id of each candidate vertex,
+    -1 elsewhere; sub (m',) the candidate triangles, ascending), or None when two
+    different positions share a key (then the caller falls back to the exact sort)."""
+    v = np.asarray(raw_vertices, np.float64)
+    key = _hash(v)
+    mark = np.zeros(len(v), bool)
+    mark[np.asarray(corners, np.int64).ravel()] = True
+    qv = np.flatnonzero(mark)                                  # the looked-up vertices
+    qkey, first = np.unique(key[qv], return_index=True)
+    # a bucket table (the keys' top 20 bits) leaves only a few vertices to search
+    bucket = (key >> np.uint64(44)).astype(np.int64)
+    occupied = np.zeros(1 << 20, bool)
+    occupied[bucket[qv]] = True
+    maybe = np.flatnonzero(occupied[bucket])
+    pos = np.minimum(np.searchsorted(qkey, key[maybe]), len(qkey) - 1)
+    hit = qkey[pos] == key[maybe]
+    maybe, pos = maybe[hit], pos[hit]
+    rep = qv[first]                                            # a looked-up vertex per key
+    if not (v[maybe] == v[rep[pos]]).all():
+        return None
+    ids = np.full(len(v), -1, np.int64)
+    ids[maybe] = pos
+    cand = ids >= 0
+    f = raw_faces
+    sub = np.flatnonzero(cand[f[:, 0]] & cand[f[:, 1]] & cand[f[:, 2]])
+    return ids, sub
+
+
+def _lookup(tri, query):
+    """For each row of ``query`` (k, 3) position ids, the first row of ``tri`` (m, 3)
+    with the same set of ids, or -1: (k,) int64. Sorted triples as one int64 key; the
+    k query keys sorted, the m triangles' searched among them (O(m log k))."""
+    face = np.full(len(query), -1, np.int64)
+    if not len(tri) or not len(query):
+        return face
+    rf, qf = _sorted3(tri), _sorted3(query)
+    N = int(max(rf.max(), qf.max())) + 1
+    if N < 2_000_000:
+        key_raw = (rf[:, 0] * N + rf[:, 1]) * N + rf[:, 2]
+        key_q = (qf[:, 0] * N + qf[:, 1]) * N + qf[:, 2]
+        uq, inv = np.unique(key_q, return_inverse=True)
+        pos = np.minimum(np.searchsorted(uq, key_raw), len(uq) - 1)
+        hit = np.flatnonzero(uq[pos] == key_raw)               # ascending triangle ids
+        first = np.full(len(uq), -1, np.int64)
+        keys, at = np.unique(pos[hit], return_index=True)      # the first triangle of a key
+        first[keys] = hit[at]
+        return first[np.ravel(inv)]
+    want = {tuple(r) for r in qf.tolist()}      # keys beyond int64: a dict of the needed ones
+    table = {}
+    for i, r in enumerate(rf.tolist()):
+        t = tuple(r)
+        if t in want and t not in table:
+            table[t] = i
+    return np.array([table.get(tuple(r), -1) for r in qf.tolist()], np.int64)
 
 
 def map_back(valid, triangle, barycentric, cleaned_faces, kept_vertex_ids, raw_vertices,
@@ -147,6 +243,11 @@ def map_back(valid, triangle, barycentric, cleaned_faces, kept_vertex_ids, raw_v
         Barycentric coordinates in that corner order.
     matched : (V,) bool
         The triangle was found among the scan file's own (or ``match`` is False).
+
+    The look-up: every triangle as the sorted triple of its corners' position ids, one
+    int64 key per triple (:func:`_lookup`), among the scan-file triangles whose corners
+    all lie at looked-up positions (:func:`_candidates`); a triple held by several
+    scan-file triangles takes the first.
     """
     valid = np.asarray(valid, bool) & (np.asarray(triangle) >= 0)
     V = len(valid)
@@ -163,29 +264,15 @@ def map_back(valid, triangle, barycentric, cleaned_faces, kept_vertex_ids, raw_v
         corners[rows], bary[rows] = c, b
         return corners, bary, matched
     raw_faces = np.asarray(raw_faces, np.int64)
-    canon = _canonical(raw_vertices)
-    N = int(canon.max()) + 1
-    rf = np.sort(canon[raw_faces], axis=1)
+    got = _candidates(raw_vertices, raw_faces, c)
+    if got is None:                             # a hash collision: every triangle, exactly
+        canon, sub = _canonical(raw_vertices), np.arange(len(raw_faces))
+    else:
+        canon, sub = got
+    face = _lookup(canon[raw_faces[sub]], canon[c])
+    face = np.where(face >= 0, sub[np.maximum(face, 0)], -1)
     cc = canon[c]
-    qf = np.sort(cc, axis=1)
-    if N < 2_000_000:
-        key_raw = (rf[:, 0] * N + rf[:, 1]) * N + rf[:, 2]
-        key_q = (qf[:, 0] * N + qf[:, 1]) * N + qf[:, 2]
-        order = np.argsort(key_raw, kind="stable")
-        pos = np.searchsorted(key_raw[order], key_q)
-        pos = np.minimum(pos, len(order) - 1)
-        found = key_raw[order][pos] == key_q
-        face = order[pos]
-    else:                                       # keys beyond int64: a dict of the needed faces
-        want = {tuple(r) for r in qf.tolist()}
-        table = {}
-        for i, r in enumerate(rf.tolist()):
-            t = tuple(r)
-            if t in want and t not in table:
-                table[t] = i
-        face = np.array([table.get(tuple(r), -1) for r in qf.tolist()], np.int64)
-        found = face >= 0
-        face = np.maximum(face, 0)
+    found = face >= 0
     out_c, out_b = c.copy(), b.copy()
     f = face[found]
     rc = raw_faces[f]                                          # (k', 3) raw corners
@@ -295,8 +382,9 @@ def colour(valid, corners, bary, matched=None, kind=None, *, vertex_colours=None
     else:
         t = np.asarray(uv, np.float64)[c]                      # (k, 3, 2)
         if matched is not None:
-            spread = np.ptp(t, axis=1).max(1)
-            seam = ~np.asarray(matched, bool)[rows] & (spread > params.max_uv_spread)
+            seam = ~np.asarray(matched, bool)[rows]
+            if seam.any():                      # the UV spread of the unmatched triangles
+                seam[seam] = np.ptp(t[seam], axis=1).max(1) > params.max_uv_spread
             n_seam = int(seam.sum())
             if n_seam:
                 ok[rows[seam]] = False
