@@ -25,12 +25,16 @@ Part 3 (``--model-n N``): the colour model from N registered coloured scans, 10 
 Part 4 (``--build-n N``): a real build of N per-vertex + N textured scans: the colour
 task's seconds against the registration's, and the store's growth.
 
+Part 5 (``--fitrep TRAIN FIT REPAIR``): the colour of ``mfm fit`` on FIT held-out full
+scans and of ``mfm repair`` on REPAIR held-out partial scans (the real commands, in
+process), against the true albedo, over the mean colour's error (:func:`fitrep_part`).
+
 Part 2, the colour space: regional PCA (the shape model's regions, 5 components)
 of the true albedo of ``--train`` identities in linear RGB, CIELAB and sRGB;
 generalisation = median ΔE of reconstructing ``--test`` held-out identities,
 beside the mean colour's.
 
-    python benchmarks/colour.py --n 10 --model-n 40 --build-n 6 \
+    python benchmarks/colour.py --n 10 --model-n 40 --build-n 6 --fitrep 40 10 12 \
         --out benchmarks/results/colour.json
 """
 import os
@@ -326,6 +330,156 @@ def build_part(n, profile, seed, workdir):
         colour_model_bytes=cmodel, shape_model_bytes=smodel)
 
 
+def _train_store(n, profile, seed, cache):
+    """The store of a real build (``pipeline.build.build``, catalog defaults, colour stage
+    on, synchronous) of ``n`` synthetic scans with per-vertex colours (database ``seed``);
+    cached in ``cache``/colour-train-<n>-<seed> (a ``.complete`` stamp)."""
+    from pipeline.build import build
+    from pipeline.catalog import load_catalog
+
+    folder = os.path.join(cache, f"colour-train-{profile}-{n}-{seed}")
+    store = os.path.join(folder, "store.zarr")
+    if os.path.exists(os.path.join(folder, ".complete")):
+        return store
+    os.makedirs(folder, exist_ok=True)
+    db = os.path.join(folder, "train")
+    if not os.path.exists(os.path.join(db, "manifest.csv")):
+        data_synth.write_database(db, n, seed=seed, profile=profile, progress=False,
+                                  colour="vertex")
+    cat = os.path.join(folder, "catalog.yaml")
+    with open(cat, "w") as fh:
+        fh.write(f"database: {{scans: '{db}/scans'}}\nstore: '{store}'\n"
+                 "scheduler: {kind: synchronous}\n")
+    res = build(load_catalog(cat), echo=lambda m: None, progress=False, no_report=True)
+    if not (res.model or {}).get("colour", {}).get("n_used"):
+        raise SystemExit(f"the training build made no colour model: {res.model}")
+    open(os.path.join(folder, ".complete"), "w").close()
+    return store
+
+
+def _held_out(cache, profile, n, seed, colour):
+    folder = os.path.join(cache, f"colour-test-{profile}-{colour}-{n}-{seed}")
+    if not os.path.exists(os.path.join(folder, "manifest.csv")):
+        data_synth.write_database(folder, n, seed=seed, profile=profile, progress=False,
+                                  colour=colour)
+    man = __import__("pandas").read_csv(os.path.join(folder, "manifest.csv"))
+    return [(os.path.join(folder, r.file), os.path.join(folder, r.truth))
+            for _, r in man.iterrows()]
+
+
+def run_fit_colour(scan, store, work):
+    """``mfm fit SCAN --model STORE --out WORK/<stem>_fit`` in this process (the CLI's own
+    command: registration, shape fit, colour fit); its coloured reconstruction's vertex
+    colours (V, 3) sRGB in [0, 1] (``reconstruction_colour.ply``) and params.json."""
+    from pipeline.cmd_fit import command
+
+    stem = os.path.splitext(os.path.basename(scan))[0]
+    out = os.path.join(work, stem + "_fit")
+    command.main([scan, "--model", store, "--out", out], standalone_mode=False)
+    with open(os.path.join(out, "params.json")) as fh:
+        doc = json.load(fh)
+    return read_colour(os.path.join(out, "reconstruction_colour.ply")).colours, doc
+
+
+def run_repair_colour(scan, store, work):
+    """``mfm repair SCAN --model STORE --out WORK/<stem>.ply`` in this process; the colours
+    of ``<stem>_colour.ply`` (V, 3) sRGB in [0, 1] and ``<stem>.json``."""
+    from pipeline.cmd_repair import command
+
+    stem = os.path.splitext(os.path.basename(scan))[0]
+    out = os.path.join(work, stem + ".ply")
+    command.main([scan, "--model", store, "--out", out], standalone_mode=False)
+    with open(os.path.join(work, stem + ".json")) as fh:
+        doc = json.load(fh)
+    return read_colour(os.path.join(work, stem + "_colour.ply")).colours, doc
+
+
+def fitrep_part(n_train, n_fit, n_repair, seed, cache):
+    """``mfm fit`` / ``mfm repair`` colour on held-out scans (issue 27 bars): a colour model
+    from a build of ``n_train`` coloured realistic scans; ``n_fit`` held-out full realistic
+    scans (half per-vertex PLY, half textured OBJ) through the real ``mfm fit``, ``n_repair``
+    held-out partial scans (``data_synth`` profiles partial / half / lower / upper, 70-80%
+    of the face cut away) through the real ``mfm repair``. Output vertex i is reference
+    vertex i, so the figure is ΔE (CIEDE2000, sRGB) of the output's vertex colours against
+    ``reference_colour``: median over all vertices (fit) or over the part the scan does
+    not measure (``~measured``, repair), divided by the same median of the colour model's
+    mean colour; per scan and the median of the per-scan ratios (bars: fit <= 0.5,
+    repair <= 0.8)."""
+    import zarr
+
+    from pipeline.modelbuild._colour import load_colour_model
+    from stages.errors import MfmError
+
+    store = _train_store(n_train, "realistic", seed + 10, cache)
+    model, space = load_colour_model(zarr.open_group(store, mode="r"))
+    mean = MC.from_space(model.mean_face(), space)
+    work = tempfile.mkdtemp(dir=cache)
+    jobs = []
+    half = n_fit // 2
+    for i, (colour, n) in enumerate((("vertex", n_fit - half), ("texture", half))):
+        jobs += [("fit", "realistic", colour, s, t)        # other identities per kind
+                 for s, t in _held_out(cache, "realistic", n, seed + 20 + i, colour)]
+    from data_synth.defects import CUT_REGIONS as profiles
+    per = -(-n_repair // len(profiles))
+    for i, prof in enumerate(profiles):
+        jobs += [("repair", prof, "vertex", s, t)
+                 for s, t in _held_out(cache, prof, per, seed + 30 + i, "vertex")]
+    rows = {"fit": [], "repair": []}
+    for kind, prof, colour, scan, tpath in jobs:
+        t = np.load(tpath)
+        tc, measured = t["reference_colour"], np.asarray(t["measured"], bool)
+        row = dict(scan=os.path.basename(scan), profile=prof, colour=colour)
+        t0 = time.process_time()
+        try:
+            col, doc = (run_fit_colour if kind == "fit" else run_repair_colour)(scan, store,
+                                                                                 work)
+        except (MfmError, FileNotFoundError) as exc:
+            row["error"] = f"{type(exc).__name__}: {exc}"
+            rows[kind].append(row)
+            print(f"{kind} {row['scan']}: {row['error']}", flush=True)
+            continue
+        row["cpu_s"] = time.process_time() - t0
+        part = np.ones(len(tc), bool) if kind == "fit" else ~measured
+        de = MC.delta_e(col[part], tc[part])
+        dm = MC.delta_e(mean[part], tc[part])
+        row.update(n_vertices=int(part.sum()), measured_share=float(measured.mean()),
+                   colour_measured_share=doc.get("colour", {}).get("measured_share"),
+                   de_median=float(np.median(de)), mean_colour_de_median=float(np.median(dm)),
+                   de_p95=float(np.percentile(de, 95)))
+        row["ratio"] = row["de_median"] / max(row["mean_colour_de_median"], 1e-9)
+        if kind == "repair":
+            kept = MC.delta_e(col[measured], tc[measured])
+            row["measured_part_de_median"] = float(np.median(kept)) if len(kept) else None
+        elif (~measured).any():                 # fit: beside it, the part the scan lacks
+            row["unmeasured_ratio"] = float(np.median(MC.delta_e(col[~measured],
+                                                                 tc[~measured]))
+                                            / max(np.median(dm[~measured[part]]), 1e-9))
+        rows[kind].append(row)
+        print(f"{kind} {prof:9s} {colour:7s} {row['scan']}: dE {row['de_median']:.2f} vs mean "
+              f"{row['mean_colour_de_median']:.2f} -> ratio {row['ratio']:.3f} "
+              f"({row['cpu_s']:.1f} s)", flush=True)
+    out = dict(train=n_train, space=space, components=int(model.n_components),
+               bars={"fit": 0.5, "repair": 0.8})
+    for kind, rr in rows.items():
+        ok = [r for r in rr if "ratio" in r]
+        out[kind] = dict(
+            n=len(rr), n_failed=len(rr) - len(ok),
+            median_ratio=float(np.median([r["ratio"] for r in ok])) if ok else None,
+            max_ratio=float(np.max([r["ratio"] for r in ok])) if ok else None,
+            median_de=float(np.median([r["de_median"] for r in ok])) if ok else None,
+            median_mean_colour_de=float(np.median([r["mean_colour_de_median"] for r in ok]))
+            if ok else None,
+            median_unmeasured_ratio=float(np.median([r["unmeasured_ratio"] for r in ok]))
+            if ok and all("unmeasured_ratio" in r for r in ok) else None,
+            scans=rr)
+        if ok:
+            out[kind]["met"] = bool(out[kind]["median_ratio"] <= out["bars"][kind])
+            print(f"{kind}: median ratio {out[kind]['median_ratio']:.3f} (max "
+                  f"{out[kind]['max_ratio']:.3f}) over {len(ok)}/{len(rr)} scans, bar "
+                  f"{out['bars'][kind]}", flush=True)
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=10)
@@ -339,6 +493,12 @@ def main():
     ap.add_argument("--build-n", type=int, default=0,
                     help="also a real build of this many per-vertex + textured scans: the "
                          "colour task's share of the registration time, the store's growth")
+    ap.add_argument("--fitrep", type=int, nargs=3, metavar=("TRAIN", "FIT", "REPAIR"),
+                    default=None, help="also mfm fit / mfm repair colour on held-out scans: "
+                    "a colour model of TRAIN coloured scans, FIT full and REPAIR partial "
+                    "held-out scans (e.g. 40 10 12)")
+    ap.add_argument("--cache", default=os.path.join(tempfile.gettempdir(), "mfm-bench-colour"),
+                    help="cache of --fitrep's training store and held-out scans")
     ap.add_argument("--skip-stage", action="store_true")
     ap.add_argument("--skip-space", action="store_true")
     ap.add_argument("--out", default=None)
@@ -352,6 +512,9 @@ def main():
         if a.build_n:
             res["build"] = build_part(a.build_n, a.profile, a.seed, tmp)
             print(json.dumps(res["build"], indent=1), flush=True)
+        if a.fitrep:
+            os.makedirs(a.cache, exist_ok=True)
+            res["fit_repair"] = fitrep_part(*a.fitrep, a.seed, a.cache)
     if not a.skip_space:
         res["colour_space"] = space_part(a.train, a.test, a.seed)
     if a.out and os.path.exists(a.out):           # a partial run updates its own parts

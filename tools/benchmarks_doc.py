@@ -525,12 +525,32 @@ def colour():
     sh = b["colour_seconds_share_of_registration"]
     lines += ["", f"A build of {b['n_scans']} scans ({len(b['failed'])} failed, {len(b['partial'])} with a colour "
               f"failure, {b['colour_model_scans']} in the colour model): the colour stage's share of the "
-              "registration's seconds median " + ", ".join(f"{k} {num(100 * v['median'], 1)}%" for k, v in sh.items()) +
+              "registration's seconds median " + ", ".join(f"{k} {num(100 * v['median'], 1)}% (max {num(100 * v['max'], 1)}%)"
+                                                for k, v in sh.items()) +
               f"; the store grew by {num(100 * b['store_growth'], 1)}% ({num(b['colour_bytes'] / 1e6, 2)} MB of "
               f"colour), the colour model {num(b['colour_model_bytes'] / 1e6, 2)} MB beside the shape model's "
               f"{num(b['shape_model_bytes'] / 1e6, 2)} MB."]
+    fr = d.get("fit_repair")
+    if fr:
+        lines += ["", "### `mfm fit` and `mfm repair` in colour", "",
+                  f"A colour model ({fr['space']}, {fr['components']} components per region) from a build of "
+                  f"{fr['train']} coloured realistic scans; held-out scans through the real commands: "
+                  "`mfm fit` on full realistic scans (half per-vertex PLY, half textured OBJ), ΔE over all "
+                  "reference vertices; `mfm repair` on partial scans (partial / half / lower / upper), ΔE "
+                  "over the part the scan does not measure. Ratio = the output's median ΔE / the mean "
+                  "colour's, per scan; median (max) over scans; bars "
+                  f"fit ≤ {fr['bars']['fit']}, repair ≤ {fr['bars']['repair']}.", ""]
+        rows = [[f"`mfm {k}`", f"{fr[k]['n'] - fr[k]['n_failed']} / {fr[k]['n']}",
+                 num(fr[k]["median_de"]), num(fr[k]["median_mean_colour_de"]),
+                 f"{num(fr[k]['median_ratio'], 3)} ({num(fr[k]['max_ratio'], 3)})",
+                 "yes" if fr[k].get("met") else "no"] for k in ("fit", "repair")]
+        lines += table(["command", "scans done", "ΔE median (median of scans)", "mean colour's ΔE",
+                        "ratio median (max)", "bar met"], rows)
+        if fr["fit"].get("median_unmeasured_ratio") is not None:
+            lines += ["", "`mfm fit` on the part the full scans do not measure (the model's colour): ratio "
+                      f"median {num(fr['fit']['median_unmeasured_ratio'], 3)}."]
     lines += source(["colour.json"], "python benchmarks/colour.py --n 10 --model-n 40 --build-n 6 "
-                    "--out benchmarks/results/colour.json")
+                    "--fitrep 40 10 12 --out benchmarks/results/colour.json")
     return lines
 
 
@@ -646,6 +666,9 @@ def summary_table():
         [f"colour stage, {col['stage']['n']} realistic scans", "ΔE median / p95: per-vertex colours; texture",
          f"{num(col['stage']['vertex']['median'])} / {num(col['stage']['vertex']['p95'])}; "
          f"{num(col['stage']['texture']['median'])} / {num(col['stage']['texture']['p95'])}", link("Colour")],
+        ["`mfm fit` / `mfm repair` colour, held-out scans", "ΔE / the mean colour's: fit; repair's missing part",
+         f"{num(col['fit_repair']['fit']['median_ratio'])}; {num(col['fit_repair']['repair']['median_ratio'])}",
+         link("`mfm fit` and `mfm repair` in colour")],
         [f"the same database built by two checkouts ({si['realistic']} + {si['hard']} scans)",
          "stores compared array for array", ("identical" if si["identical"] else "different") +
          f" ({si['compare'].split(';')[0]})", link("Two checkouts, the same store")],
