@@ -8,6 +8,7 @@ from stages.errors import InputError
 
 from .cmd_status import open_from
 from .modelbuild import evaluate_store, plot_evaluation
+from .modelbuild._colour_evaluate import evaluate_colour_store
 
 
 @click.command("evaluate")
@@ -33,9 +34,17 @@ def command(catalog, store, as_json, png, out, c_max, test_fraction, samples):
     The held-out faces influence nothing used to evaluate them: the Procrustes mean, the
     missing-vertex fills and both models are refitted on the training split (the stored
     model, fitted on all scans, only gives the regions and parameters); G is measured on
-    each held-out face's valid vertices, the same for the regional and global model."""
+    each held-out face's valid vertices, the same for the regional and global model.
+
+    With a colour model (DESIGN.md §2.8) also its C(c), G(c) and S(c), G and S in ΔE
+    (CIEDE2000 on sRGB), the colour model refitted on the coloured scans' training split,
+    G beside the mean colour's error (JSON: ``colour``)."""
     _, root = open_from(catalog, store)
     res = evaluate_store(root, c_max=c_max, test_fraction=test_fraction, n_samples=samples)
+    colour = evaluate_colour_store(root, c_max=c_max, test_fraction=test_fraction,
+                                   n_samples=samples)
+    if colour is not None:
+        res["colour"] = colour
     text = json.dumps(res, indent=1)
     for path, write in ((out, lambda p: open(p, "w").write(text)),
                         (png, lambda p: plot_evaluation(res, p))):
@@ -57,4 +66,22 @@ def command(catalog, store, as_json, png, out, c_max, test_fraction, samples):
     rs, gs = r["surface"], g["surface"]
     click.echo(f"surface error (point to surface, DESIGN.md §4) at c = {rs['c']}: G reg "
                f"{rs['G']:.3f} mm, glob {gs['G']:.3f} mm; S reg {rs['S']:.3f} mm, glob {gs['S']:.3f} mm")
+    _echo_colour(colour)
     return 0
+
+
+def _echo_colour(colour):
+    """The colour model's C, G, S table (or why there is none)."""
+    if colour is None:
+        return
+    if "reason" in colour:
+        click.echo(f"colour model: not evaluated ({colour['reason']})")
+        return
+    click.echo(f"colour model ({colour['space']}): {colour['n_train']} training / "
+               f"{colour['n_test']} held-out coloured faces; G, S in ΔE (CIEDE2000); mean "
+               f"colour's G {colour['mean_colour_G']:.2f} (median "
+               f"{colour['mean_colour_G_median']:.2f})")
+    click.echo(f"{'c':>3} | {'C':>6} | {'G dE':>6} {'G med':>6} | {'S dE':>6}")
+    for i, c in enumerate(colour["c"]):
+        click.echo(f"{c:>3} | {colour['C'][i]:6.3f} | {colour['G'][i]:6.2f} "
+                   f"{colour['G_median'][i]:6.2f} | {colour['S'][i]:6.2f}")

@@ -237,3 +237,30 @@ def test_repair_colours_the_missing_part_from_the_model(built, tmp_path):
     assert np.median(MC.delta_e(col[miss], tc[miss])) < \
         0.8 * np.median(MC.delta_e(mean[miss], tc[miss]))
     assert np.median(MC.delta_e(col[~miss], tc[~miss])) < 1.5        # measured colour kept
+
+
+def test_evaluate_reports_the_colour_model_in_delta_e(built):
+    """`mfm evaluate --json` of a store with a colour model: the colour model's C, G, S
+    beside the shape figures, G (ΔE) of the held-out coloured face below the mean colour's,
+    C non-decreasing; the text output has its table."""
+    import json
+
+    from click.testing import CliRunner
+
+    from pipeline.cmd_evaluate import command
+
+    folder, res, truth = built
+    r = CliRunner().invoke(command, ["--store", str(folder / "c.zarr"), "--json",
+                                     "--max-components", "3", "--samples", "5"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.output)
+    col = doc["colour"]
+    assert "G" in doc["regional"] and col["space"] == "lab" and col["c"] == [1, 2, 3]
+    assert col["n_train"] >= 3 and col["n_test"] >= 1
+    assert not set(col["split"]["test"]) & set(col["split"]["train"])
+    assert np.all(np.diff(col["C"]) >= 0) and 0 < col["C"][0] <= col["C"][-1] <= 1
+    assert max(col["G"]) < col["mean_colour_G"]
+    assert all(s > 0 for s in col["S"])
+    text = CliRunner().invoke(command, ["--store", str(folder / "c.zarr"),
+                                        "--max-components", "2", "--samples", "3"])
+    assert text.exit_code == 0 and "colour model (lab)" in text.output

@@ -75,3 +75,71 @@ def blend_measured(measured, valid, model_colour, faces, rings=4):
     w = np.where(valid, w, 0.0)
     lab = w[:, None] * srgb_to_lab(measured) + (1 - w[:, None]) * srgb_to_lab(model_colour)
     return np.clip(lab_to_srgb(lab), 0, 1), w
+
+
+# ----------------------------------------------------------------------------- model quality
+
+def colour_compactness(model, train, c_max):
+    """C(c) of a colour model, c = 1..c_max (DESIGN.md §4, as shape's
+    ``stages.model.model_quality.compactness``): the variance its first c components
+    per region keep over the training colours' total variance (in the model's colour
+    space), pooled over the regions weighted by their total variance.
+
+    model : RegionalModel (colour units); train : (N, V, 3) training colours in the
+    model's space (complete: filled). Returns (c_max,) float in [0, 1], non-decreasing."""
+    from stages.model import pca
+    from stages.model.model_quality import compactness
+
+    X = np.asarray(train, np.float64)
+    tot = [float(np.sum(R.var(axis=0, ddof=1))) for R in pca.region_data(X, model.vertex_ids)]
+    Ck = np.stack([compactness(v, t, c_max) for v, t in zip(model.variances, tot)], axis=1)
+    return (Ck * np.asarray(tot)).sum(axis=1) / max(sum(tot), 1e-300)
+
+
+def colour_generalisation(model, space, srgb, valid, c_values=(5,), beta=1e-9):
+    """G(c) in ΔE: the held-out colours reconstructed with c components per region
+    (``project_partial`` on each face's coloured vertices, β ≈ 0 as shape's G), mean
+    CIEDE2000 (sRGB) over its coloured vertices, mean over faces; beside it the mean
+    colour's same figure.
+
+    srgb : (M, V, 3) held-out colours (sRGB in [0, 1]); valid : (M, V) bool.
+    Returns dict: G (len(c),), G_median (len(c),) the median ΔE of all coloured
+    vertices, mean_colour (the mean colour's G), mean_colour_median."""
+    from stages.model import pca
+
+    srgb = np.asarray(srgb, np.float64)
+    valid = np.asarray(valid, bool)
+    X = to_space(np.clip(srgb, 0, 1), space)
+    mean = np.clip(from_space(model.mean_face(), space), 0, 1)
+    G, Gm = np.zeros(len(c_values)), np.zeros(len(c_values))
+    for j, c in enumerate(c_values):
+        m = pca.truncate(model, c)
+        de = [delta_e(np.clip(from_space(pca.reconstruct(m, pca.project_partial(
+            m, x, ok, beta)), space), 0, 1)[ok], s[ok]) for x, s, ok in zip(X, srgb, valid)]
+        G[j] = np.mean([d.mean() for d in de])
+        Gm[j] = np.median(np.concatenate(de))
+    dm = [delta_e(mean[ok], s[ok]) for s, ok in zip(srgb, valid)]
+    return {"G": G, "G_median": Gm, "mean_colour": float(np.mean([d.mean() for d in dm])),
+            "mean_colour_median": float(np.median(np.concatenate(dm)))}
+
+
+def colour_specificity(model, space, train_srgb, c_values=(5,), n_samples=100, seed=0):
+    """S(c) in ΔE: random colours of the model (c components per region, W ~ N(0, σ²))
+    against the nearest training colour (nearest by the model space's Euclidean
+    distance, the cheap stand-in), mean CIEDE2000 over the vertices, mean over samples.
+
+    train_srgb : (N, V, 3) training colours (complete, sRGB). Returns (len(c),) float."""
+    from stages.model import pca
+
+    T = np.clip(np.asarray(train_srgb, np.float64), 0, 1)
+    TX = to_space(T, space)
+    S = np.zeros(len(c_values))
+    for j, c in enumerate(c_values):
+        m = pca.truncate(model, c)
+        out = []
+        for W in pca.sample_parameters(m, n_samples, np.random.default_rng(seed)):
+            g = pca.reconstruct(m, W)
+            near = int(np.argmin(np.sum((TX - g[None]) ** 2, axis=(1, 2))))
+            out.append(delta_e(np.clip(from_space(g, space), 0, 1), T[near]).mean())
+        S[j] = np.mean(out)
+    return S
