@@ -264,3 +264,44 @@ def test_evaluate_reports_the_colour_model_in_delta_e(built):
     text = CliRunner().invoke(command, ["--store", str(folder / "c.zarr"),
                                         "--max-components", "2", "--samples", "3"])
     assert text.exit_code == 0 and "colour model (lab)" in text.output
+
+
+def test_catalog_colour_options_change_the_colour_model_only(built, tmp_path):
+    """`model: colour: {space, components}` in the catalog: the colour model rebuilt in
+    that space with that many components, the shape model bit-identical; bad options
+    are one InputError naming the key."""
+    from stages.errors import InputError
+
+    folder, res, truth = built
+    shutil.copytree(folder / "c.zarr", tmp_path / "o.zarr")
+    cat = tmp_path / "o.yaml"
+    cat.write_text(f"database: {{scans: '{folder}/scans'}}\nstore: '{tmp_path / 'o.zarr'}'\n"
+                   "scheduler: {kind: synchronous}\n"
+                   "model: {colour: {space: linear_rgb, components: 3}}\n")
+    res2 = build(load_catalog(str(cat)), echo=lambda m: None, progress=False, no_report=True)
+    assert res2.ok == res.ok and res2.model["colour"]["n_used"] == 4
+    a, b = (zarr.open_group(str(p), mode="r") for p in (folder / "c.zarr", tmp_path / "o.zarr"))
+    ia, ib = a["colour_model"].attrs.asdict(), b["colour_model"].attrs.asdict()
+    assert (ia["space"], ia["c"], ib["space"], ib["c"]) == ("lab", 5, "linear", 3)
+    for r in a["colour_model/regions"].group_keys():
+        assert a[f"colour_model/regions/{r}/components"].shape[1] == 5
+        assert b[f"colour_model/regions/{r}/components"].shape[1] == 3
+    model, space = load_colour_model(b)
+    assert space == "linear" and model.n_components == 3
+    t = truth["realistic-40-0001"]["reference_colour"]
+    assert np.median(MC.delta_e(MC.from_space(model.mean_face(), space), t)) < 15
+    arrays = [n for n, _ in a["model"].arrays()] + [
+        f"regions/{r}/{n}" for r in a["model/regions"].group_keys()
+        for n, _ in a[f"model/regions/{r}"].arrays()]
+    assert len(arrays) >= 20
+    for n in arrays:
+        assert np.array_equal(a["model"][n][...], b["model"][n][...]), n
+    assert a["model"].attrs["fingerprint"] == b["model"].attrs["fingerprint"]
+    for bad, key in (("{space: hsv}", "model.colour.space"),
+                     ("{components: 0}", "model.colour.components"),
+                     ("{colours: 3}", "model.colour: unknown key(s) colours"),
+                     ("[lab]", "model.colour must be a mapping")):
+        cat.write_text(f"database: {{scans: '{folder}/scans'}}\nstore: '{tmp_path}/x.zarr'\n"
+                       f"model: {{colour: {bad}}}\n")
+        with pytest.raises(InputError, match=key.replace("(", r"\(").replace(")", r"\)")):
+            load_catalog(str(cat))

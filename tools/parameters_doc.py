@@ -38,6 +38,7 @@ def render():
     sys.path.insert(0, os.path.join(HERE, ".."))
     from pipeline import stagetable
     from pipeline.modelbuild import ModelParams
+    from pipeline.modelbuild._colour_params import ColourModelParams
     from stages.qc.quality import QualityThresholds
 
     lines = ["# Parameters", "",
@@ -61,6 +62,9 @@ def render():
                           f"Catalog `stages: {s.name}:`; `{s.params.split(':')[0]}`.")
     lines += _section("`model` (ModelParams)", "model.", ModelParams,
                       "Catalog `model:`; `pipeline/modelbuild`.")
+    lines += _section("`model.colour` (ColourModelParams)", "model.colour.", ColourModelParams,
+                      "Catalog `model: colour:`; `pipeline/modelbuild/_colour_params.py` "
+                      "([colour.md](colour.md)).")
     lines += _section("`quality` (QualityThresholds)", "quality.", QualityThresholds,
                       "Catalog `quality:` (and `report`: the report's path); "
                       "`stages/qc/quality.py`.")

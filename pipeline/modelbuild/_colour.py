@@ -14,7 +14,6 @@ first pass from the mean colour, later passes from the previous colour model
 """
 import functools
 import os
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -26,29 +25,12 @@ from stages.registration.colour import colour_at_points
 from ..fingerprint import hash_arrays, hash_params
 from ..io import read_colour, read_mesh, write_ply
 from ..store import _jsonable, open_store, read_stage, stage_attrs, write_array
+from ._colour_params import SPACE_NAMES, ColourModelParams, colour_model_params  # noqa: F401
 from ._reduce import _Merge, _one_blas_thread, _reduce
 
 VERSION = "1"
 GROUP = "colour_model"
 STAGE = "colour"
-
-
-@dataclass(frozen=True)
-class ColourModelParams:
-    """space: ``lab`` | ``linear`` | ``srgb``; components c per region; rank r of the
-    summaries; fill_rounds (>= 1); beta: prior weight of the model fill (space units²);
-    min_scans: fewer coloured scans -> no colour model; chunk: scans per task."""
-
-    space: str = "lab"
-    components: int = 5
-    rank: int = 64
-    fill_rounds: int = 2
-    beta: float = 1.0
-    min_scans: int = 3
-    chunk: int = 32
-
-    def to_dict(self):
-        return dict(self.__dict__)
 
 
 class StoreColours:

@@ -5,6 +5,8 @@ from dataclasses import dataclass, fields
 from stages.errors import InputError
 from stages.params import StageParams
 
+from ._colour_params import colour_model_params
+
 VERSION = "2"   # 2: model/prior_cov (the joint prior of fit, repair, sample)
 MODEL_FLAG = "model_outlier"
 
@@ -99,7 +101,10 @@ def as_model_params(params=None):
 def model_params(catalog):
     """:class:`ModelParams` of the catalog's ``model:`` section (InputError if bad)."""
     sec = dict((catalog or {}).get("model") or {})
-    known = [f.name for f in fields(ModelParams)]
+    if "colour" in sec:             # the colour model's own mapping (._colour_params)
+        colour_model_params(catalog)
+        sec.pop("colour")
+    known = [f.name for f in fields(ModelParams)] + ["colour"]
     bad = set(sec) - set(known)
     if bad:
         raise InputError(f"catalog model: unknown key(s) {', '.join(sorted(bad))} "

@@ -13,6 +13,7 @@ from ..reference import store_reference
 from ..store import (_jsonable, open_store, scan_attrs, stage_fingerprint,
                      update_scan_attrs, write_array)
 from ._colour import build_colour_model
+from ._colour_params import colour_model_params
 from ._params import MODEL_FLAG, VERSION, model_params
 from ._reduce import StoreFaces, _prepared, reduce_model
 
@@ -120,7 +121,7 @@ def build_model(root, catalog, scan_ids, client=None, reference=None, log=None, 
                              "flagged": old.get("flagged", []), "c": old.get("c"),
                              "r": old.get("r")},
                             root, old.get("scans_used") or [], regions, reference, client, url,
-                            log)
+                            log, catalog)
     ids = [sid for sid, _ in usable]
     result = reduce_model(StoreFaces(root, url), ids, regions, reference, params, client, log)
     write_model(root, result, fp)
@@ -128,15 +129,17 @@ def build_model(root, catalog, scan_ids, client=None, reference=None, log=None, 
     return _with_colour({"skipped": False, "fingerprint": fp, "n_used": len(result["used"]),
                          "flagged": result["flagged"], "c": params.components,
                          "r": params.rank},
-                        root, result["used"], regions, reference, client, url, log)
+                        root, result["used"], regions, reference, client, url, log, catalog)
 
 
-def _with_colour(out, root, used, regions, reference, client, url, log):
+def _with_colour(out, root, used, regions, reference, client, url, log, catalog=None):
     """The colour model beside the (finished) shape model, over its scans that have
     colour (``_colour``): ``out["colour"]``. Built after the shape model and from its
-    own group, it cannot change the shape model."""
+    own group, it cannot change the shape model. Its options: the catalog's
+    ``model: colour:`` (``._colour_params``)."""
     out["colour"] = build_colour_model(root, list(used), regions, reference.faces,
-                                       client=client, url=url, log=log)
+                                       colour_model_params(catalog), client=client, url=url,
+                                       log=log)
     return out
 
 
