@@ -388,15 +388,27 @@ def _mosaic(tiles, n_cols, title_px=22, gap=8):
     return canvas, anchors, (ch, cw)
 
 
-def _show_mosaic(canvas, anchors, width_in, fontsize=8, dpi=70):
-    h, w = canvas.shape[:2]
-    fig = _figure(width_in, width_in * h / w)
-    ax = fig.add_axes([0.0, 0.0, 1.0, 1.0])
-    ax.imshow(canvas, interpolation="antialiased")
+def _show_mosaic(canvas, anchors, fontsize=11):
+    """PNG bytes of a :func:`_mosaic` canvas with its titles, written by Pillow (no
+    matplotlib figure: its layout and savefig cost more than the drawing)."""
+    from PIL import Image, ImageDraw, ImageFont  # lazy: Pillow only when drawing
+
+    img = Image.fromarray(np.round(np.clip(canvas, 0, 1) * 255).astype(np.uint8))
+    draw = ImageDraw.Draw(img)
+    from matplotlib import get_data_path  # lazy: matplotlib's DejaVu font (σ, −)
+
+    try:
+        font = ImageFont.truetype(f"{get_data_path()}/fonts/ttf/DejaVuSans.ttf", fontsize)
+    except OSError:             # no FreeType: Pillow's bitmap font
+        font = ImageFont.load_default()
     for x, y, text in anchors:
-        ax.text(x, y, text, ha="center", va="bottom", fontsize=fontsize)
-    ax.axis("off")
-    return _png(fig, dpi=dpi)
+        lines = text.split("\n")
+        for k, line in enumerate(lines):
+            draw.text((x, y - (len(lines) - 1 - k) * (fontsize + 2)), line, fill=(30, 30, 30),
+                      font=font, anchor="ms")
+    buf = io.BytesIO()
+    img.save(buf, format="PNG", optimize=False)
+    return buf.getvalue()
 
 
 def fig_colour_model(shape_model, colour_model, space, n_show=1, size=160):
@@ -435,20 +447,30 @@ def fig_colour_model(shape_model, colour_model, space, n_show=1, size=160):
     if not tiles:
         tiles = [(0, 1, mean_img, "mean colour (no variance)")]
     canvas, anchors, _ = _mosaic(tiles, 3)
-    return _show_mosaic(canvas, anchors, 6.0)
+    return _show_mosaic(canvas, anchors)
+
+
+def _frontal_registered(vertices, reference):
+    """A registered face (V, 3) (the reference's vertices in a scan's frame) rotated to
+    the reference's frontal view: the rotation of the reference's vertices onto it."""
+    v = np.asarray(vertices, float)
+    ok = np.flatnonzero(np.isfinite(v).all(1))[::4]
+    p, q = reference.vertices[ok], v[ok]
+    R, _ = Rotation.align_vectors(p - p.mean(0), q - q.mean(0))
+    return R.apply(v - q.mean(0))
 
 
 def fig_colour_scans(items, reference, n_cols=4, size=150):
     """A mosaic of registered scans in their own colours: ``items`` (title, registered
-    (V, 3) mm, sRGB (V, 3) with NaN rows uncoloured (grey), landmarks (68, 3) or None),
-    drawn frontally on the reference's faces (one imshow)."""
+    (V, 3) mm in the scan's frame, sRGB (V, 3) with NaN rows uncoloured (grey)), drawn
+    frontally on the reference's faces (one PNG)."""
     tiles = []
-    for n, (title, v, col, lm) in enumerate(items):
-        fv, _ = _frontal(v, reference.faces, lm, reference)
+    for n, (title, v, col) in enumerate(items):
+        fv = _frontal_registered(v, reference)
         img = mesh_image(fv, reference.faces, vertex_colours=col, size=size)[0][::-1]
         tiles.append((n // n_cols, n % n_cols, img, title))
-    canvas, anchors, _ = _mosaic(tiles, min(n_cols, len(tiles)))
-    return _show_mosaic(canvas, anchors, 2.0 * min(n_cols, len(tiles)), fontsize=7)
+    canvas, anchors, _ = _mosaic(tiles, min(n_cols, len(tiles)), title_px=30)
+    return _show_mosaic(canvas, anchors, fontsize=10)
 
 
 def fig_colour_scatter(df):

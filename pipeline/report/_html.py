@@ -393,13 +393,8 @@ def _colour_html(root, df, ref, flagged_thumbs, flagged):
         items = []
         for r in _colour_sample(df).itertuples():
             col = thumbnail_colour(root, r.scan_id)
-            if col is None:
-                continue
-            lm = None
-            if _committed(root, r.scan_id, "landmarks"):
-                lm = S.read_stage(root, r.scan_id, "landmarks",
-                                  names=["landmarks"])[0]["landmarks"]
-            items.append((f"{r.scan_id}\nL* {r.colour_L:.0f}", col[0], col[1], lm))
+            if col is not None:
+                items.append((f"{r.scan_id}\nL* {r.colour_L:.0f}", col[0], col[1]))
         if items:
             parts.append("<p>Scans in their colours (darkest to lightest mean L*; "
                          "uncoloured vertices grey):</p>" +

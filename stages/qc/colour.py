@@ -8,7 +8,7 @@ per-vertex chroma C*ab = √(a*² + b*²). Over the database (:func:`colour_flag
 - ``colour_grey``: the scan's chroma is near zero while the other scans' median is not
   (a greyscale image or texture in a coloured database);
 - ``colour_outlier``: the scan's mean colour is far from the database's on one of L*,
-  a*, b*, by a robust z-score z_c = |x_c − med_c| / max(1.4826 MAD_c, s_min) (skin
+  a*, b* (or its chroma C*: a colourful non-skin image), by a robust z-score z_c = |x_c − med_c| / max(1.4826 MAD_c, s_min) (skin
   tone spreads L* widely and a*, b* little: one z per channel, not one ΔE);
 - ``colour_model``: the colour model's outlier p-value (:func:`colour_whitened`,
   the shape model's χ²-type test of ``stages.model.model_quality`` on the whitened
@@ -27,8 +27,9 @@ from stages.model.pca import project_partial, whitened
 COLOUR_REASONS = {
     "colour_grey": "the scan's colours have (almost) no chroma (median C*ab below "
                    "colour_grey_chroma) while the other scans' have: a greyscale image?",
-    "colour_outlier": "the scan's mean colour is far from the database's on L*, a* or b* "
-                      "(robust z-score above colour_max_z): a wrong texture or exposure?",
+    "colour_outlier": "the scan's mean colour is far from the database's on L*, a*, b* or "
+                      "its chroma C* (robust z-score above colour_max_z): a wrong texture, "
+                      "swapped channels?",
     "colour_model": "the colour model's outlier p-value of the scan's colours is below "
                     "colour_outlier_p: colours in the wrong places (a wrong texture or UVs?)",
     "colour_coverage": "fewer than colour_min_coverage of the valid registered vertices "
@@ -117,7 +118,8 @@ def colour_flags(signals, thresholds, model_p=None):
     -------
     reasons : list of list of str, ``"code: detail"`` per broken rule (codes of
     :data:`COLOUR_REASONS`)
-    z : (N,) float, the largest robust z-score of the mean colour's L*, a*, b* (NaN
+    z : (N,) float, the largest robust z-score of the mean colour's L*, a*, b* and the
+    median chroma C* (NaN
     without colour or when fewer than ``colour_min_scans`` scans have colour)
     """
     t = thresholds
@@ -127,16 +129,16 @@ def colour_flags(signals, thresholds, model_p=None):
         return np.array([float(s[k]) if s and isinstance(s.get(k), (int, float)) else np.nan
                          for s in signals])
 
-    lab = np.stack([g("colour_L"), g("colour_a"), g("colour_b")], axis=1)
-    lab[~has] = np.nan
     chroma, cover = g("colour_chroma"), g("colour_coverage")
+    lab = np.stack([g("colour_L"), g("colour_a"), g("colour_b"), chroma], axis=1)
+    lab[~has] = np.nan
     z = np.full(N, np.nan)
-    zc = np.full((N, 3), np.nan)
+    zc = np.full((N, 4), np.nan)
     if has.sum() >= t.colour_min_scans:
         zc = robust_z(lab, t.colour_min_spread)
         z = np.nanmax(np.where(np.isfinite(zc), zc, -np.inf), axis=1)
         z[~has] = np.nan
-    med = np.nanmedian(lab[has], axis=0) if has.any() else np.full(3, np.nan)
+    med = np.nanmedian(lab[has], axis=0) if has.any() else np.full(4, np.nan)
     reasons = [[] for _ in range(N)]
     for i in np.flatnonzero(has):
         others = chroma[has & (np.arange(N) != i)]
@@ -146,7 +148,7 @@ def colour_flags(signals, thresholds, model_p=None):
                               f"{np.median(others):.1f})")
         if z[i] > t.colour_max_z:
             c = int(np.argmax(zc[i]))
-            reasons[i].append(f"colour_outlier: {'Lab'[c]}* {lab[i, c]:.1f} vs median "
+            reasons[i].append(f"colour_outlier: {'LabC'[c]}* {lab[i, c]:.1f} vs median "
                               f"{med[c]:.1f}, z {z[i]:.1f}")
         if model_p is not None and np.isfinite(model_p[i]) and model_p[i] < t.colour_outlier_p:
             reasons[i].append(f"colour_model: p={model_p[i]:.1e}")
