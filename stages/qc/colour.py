@@ -140,12 +140,15 @@ def colour_flags(signals, thresholds, model_p=None):
         z[~has] = np.nan
     med = np.nanmedian(lab[has], axis=0) if has.any() else np.full(4, np.nan)
     reasons = [[] for _ in range(N)]
+    big = has.sum() > 50          # one scan moves the median by one rank: the median of all
+    med_all = float(np.median(chroma[has])) if has.any() else np.nan
     for i in np.flatnonzero(has):
-        others = chroma[has & (np.arange(N) != i)]
+        others = chroma[has] if big else chroma[has & (np.arange(N) != i)]
+        m_o = med_all if big else (float(np.median(others)) if len(others) else np.nan)
         if (len(others) >= 2 and chroma[i] < t.colour_grey_chroma
-                and np.median(others) >= 2 * t.colour_grey_chroma):
+                and m_o >= 2 * t.colour_grey_chroma):
             reasons[i].append(f"colour_grey: chroma {chroma[i]:.1f} (others' median "
-                              f"{np.median(others):.1f})")
+                              f"{m_o:.1f})")
         if z[i] > t.colour_max_z:
             c = int(np.argmax(zc[i]))
             reasons[i].append(f"colour_outlier: {'LabC'[c]}* {lab[i, c]:.1f} vs median "
