@@ -315,6 +315,7 @@ stages: {{}}
 model:
   components: 5        # c, principal components per region (the 5x5 parameter matrix)
   # rank: 64           # r, rank kept by the incremental SVD summaries (r >> c)
+  # application: {{kind: global, components: 50}}  # what mfm fit / repair use: global | regional | none
 
 quality: {{}}
   # min_coverage: 0.35   # a scan with less of the face found is flagged (kept out of the model)

@@ -18,6 +18,13 @@ identity and expression are fitted together (:func:`stages.applications.fit_scan
 reconstruction.ply is the face with its expression, DIR/neutral.ply the same face without
 it (identity only, the same pose), params.json's ``expression`` the coefficients and the
 weight of each named expression; ``--no-expression`` fits the identity model alone.
+
+With the store's application model (``model/application``, catalog ``model:
+application:``; :mod:`pipeline.appmodel`) the face is fitted with it (or, ``role: pose``,
+its pose refined by it); params.json's ``parameter_matrix`` stays the c × K descriptor
+(the projection of the fitted face) and ``application_model`` holds the larger model's
+own parameters. ``--descriptor-only`` fits the descriptor model alone. The joint
+identity + expression fit uses the descriptor model.
 """
 import json
 import os
@@ -27,6 +34,7 @@ import numpy as np
 
 from pipeline.appcli import (check_topology, draw_fit, fit_document, fit_prepared, load_model,
                              load_prior, prepare_scan, prior_option, start_pose)
+from pipeline.appmodel import fit_application, load_application
 from pipeline.cmd_register import write_outputs
 from pipeline.io import write_ply
 from pipeline.modelbuild._colour import fit_scan_colour
@@ -53,7 +61,10 @@ from stages.errors import ScanError
               help="With the store's expression model (built from scans with metadata): fit "
                    "identity and expression together and also write DIR/neutral.ply, the face "
                    "without its expression (identity only).")
-def command(scan, store, out, units, prior, search, png, use_expression):
+@click.option("--descriptor-only", is_flag=True,
+              help="Fit the c x K descriptor model alone, not the store's application model "
+                   "(catalog model: application:).")
+def command(scan, store, out, units, prior, search, png, use_expression, descriptor_only):
     """Fit the model's pose and parameters to the surface of SCAN and write the face."""
     model = load_model(store)
     reference = check_topology(model, store)
@@ -62,10 +73,13 @@ def command(scan, store, out, units, prior, search, png, use_expression):
     out = out or f"{stem}_fit"
     prior_cov, prior = load_prior(prior, store, model)
     expr = _expression_model(store) if use_expression else None
-    joint = None
+    joint, app_doc = None, None
+    app = None if descriptor_only or expr is not None else load_application(store, model)
     if expr is not None:
         joint = fit_prepared_expression(model, expr, sc, prior_cov=prior_cov, search=search)
         res = joint.fit
+    elif app is not None:
+        res, app_doc = fit_application(model, app, sc, prior_cov=prior_cov, search=search)
     else:
         res = fit_prepared(model, sc, prior_cov=prior_cov, search=search)
     os.makedirs(out, exist_ok=True)
@@ -79,6 +93,7 @@ def command(scan, store, out, units, prior, search, png, use_expression):
                         params=res.params)
     doc = fit_document(stem, res, model, prior, sc["why"], sc["scale"])
     doc["units"] = units
+    doc["application_model"] = app_doc
     colour = fit_scan_colour(store, scan, units, res.face)      # None: no colour model
     if colour is not None and "params" in colour:
         write_ply(os.path.join(out, "reconstruction_colour.ply"), res.face / sc["scale"],

@@ -17,6 +17,12 @@ share of the scan used, χ² and p, hypotheses with the chosen one and the runne
 the filled vertices) and, with ``--png``, OUT.png (the scan, the result, its distance
 to the scan). A scan with no face, or with less than 5% of a face, exits with status 2
 and one line naming the scan and the reason.
+
+With the store's application model (``model/application``, catalog ``model:
+application:``; :mod:`pipeline.appmodel`) the face is fitted with it (or, ``role: pose``,
+its pose refined by it); OUT.json's ``parameter_matrix`` stays the c × K descriptor (the
+projection of the fitted face), ``application_model`` the larger model's own parameters;
+``--descriptor-only`` fits the descriptor model alone.
 """
 import json
 import os
@@ -27,6 +33,7 @@ import numpy as np
 from pipeline.appcli import (check_topology, draw_fit, fit_document, fit_prepared, load_model,
                              load_prior, partial_registration_params, prepare_scan,
                              prior_option)
+from pipeline.appmodel import fit_application, load_application
 from pipeline.io import write_ply
 from pipeline.modelbuild._colour import fit_scan_colour
 from pipeline.options import model_option, units_option
@@ -58,8 +65,11 @@ from stages.errors import InputError, ScanError
               help="Output the model face alone (the measured part does not keep its geometry).")
 @click.option("--png", is_flag=True, help="Also write OUT.png: the scan, the result and its "
                                           "distance to the scan.")
+@click.option("--descriptor-only", is_flag=True,
+              help="Fit the c x K descriptor model alone, not the store's application model "
+                   "(catalog model: application:).")
 def command(scan, store, out, units, prior, search, min_inlier_fraction, max_residual,
-            transition_mm, full_scan_checks, model_only, png):
+            transition_mm, full_scan_checks, model_only, png, descriptor_only):
     """Repair SCAN from what it measures of the face with the model and write the whole face."""
     if not (0 <= min_inlier_fraction <= 1):
         raise InputError(f"--min-inlier-fraction must be in [0, 1], got {min_inlier_fraction}")
@@ -77,7 +87,12 @@ def command(scan, store, out, units, prior, search, min_inlier_fraction, max_res
     if full_scan_checks and sc["registration"] is None:
         raise ScanError("register", "failed", f"registration failed with the full-scan checks: "
                         f"{sc['why']}", stem)
-    res = fit_prepared(model, sc, prior_cov=prior_cov, search=search)
+    app = None if descriptor_only else load_application(store, model)
+    app_doc = None
+    if app is not None:
+        res, app_doc = fit_application(model, app, sc, prior_cov=prior_cov, search=search)
+    else:
+        res = fit_prepared(model, sc, prior_cov=prior_cov, search=search)
     vertices = res.face if model_only else keep_measured(res.face, res.measured,
                                                          res.surface.foot, transition_mm,
                                                          max_points=1000)
@@ -90,6 +105,7 @@ def command(scan, store, out, units, prior, search, min_inlier_fraction, max_res
     doc.update(units=units, transition="model face only" if model_only else
                f"measured geometry kept, Gaussian-process transition {transition_mm:g} mm",
                registration_params="full-scan defaults" if full_scan_checks else "partial scan",
+               application_model=app_doc,
                registration_coverage=(float(sc["registration"].valid.mean())
                                       if sc["registration"] is not None else None))
     base = os.path.splitext(out)[0]

@@ -38,6 +38,7 @@ def render():
     sys.path.insert(0, os.path.join(HERE, ".."))
     from pipeline import stagetable
     from pipeline.modelbuild import ModelParams
+    from pipeline.modelbuild._params import ApplicationModelParams
     from pipeline.modelbuild._colour_params import ColourModelParams
     from stages.qc.quality import QualityThresholds
 
@@ -62,6 +63,11 @@ def render():
                           f"Catalog `stages: {s.name}:`; `{s.params.split(':')[0]}`.")
     lines += _section("`model` (ModelParams)", "model.", ModelParams,
                       "Catalog `model:`; `pipeline/modelbuild`.")
+    lines += _section("`model.application` (ApplicationModelParams)", "model.application.",
+                      ApplicationModelParams,
+                      "Catalog `model: application:`; `pipeline/modelbuild/_application.py`: "
+                      "the larger model `mfm fit` / `mfm repair` use beside the c × K "
+                      "descriptor (`--descriptor-only`: the descriptor alone).")
     lines += _section("`model.colour` (ColourModelParams)", "model.colour.", ColourModelParams,
                       "Catalog `model: colour:`; `pipeline/modelbuild/_colour_params.py` "
                       "([colour.md](colour.md)).")

@@ -1,5 +1,5 @@
-"""The model build's parameters (catalog ``model:``): one frozen dataclass, validated
-in one place."""
+"""The model build's parameters (catalog ``model:``, and its ``application:`` mapping):
+frozen dataclasses, validated in one place."""
 from dataclasses import dataclass, fields
 
 from stages.errors import InputError
@@ -10,6 +10,8 @@ from ._colour_params import colour_model_params
 VERSION = "2"   # 2: model/prior_cov (the joint prior of fit, repair, sample)
 MODEL_FLAG = "model_outlier"
 
+APPLICATION_KINDS = ("global", "regional", "none")
+APPLICATION_ROLES = ("application", "pose")
 _INT_FIELDS = ("components", "rank", "chunk", "procrustes_rounds", "fill_rounds", "min_scans")
 _FLOAT_FIELDS = ("beta", "outlier_p", "outlier_max_fraction")
 
@@ -98,18 +100,88 @@ def as_model_params(params=None):
     return ModelParams.from_dict(params)
 
 
+@dataclass(frozen=True)
+class ApplicationModelParams(StageParams):
+    """Parameters of the application model (catalog ``model: application:``).
+
+    Attributes
+    ----------
+    kind : str
+        ``global`` (one region, the whole face), ``regional`` (the catalog's regions and
+        blending) or ``none`` (fit and repair use the descriptor model alone).
+    components : int
+        N, components of the application model (per region for ``regional``); >= 1 and
+        at most ``model.rank`` (not given: 50, or the rank when it is smaller); a store
+        with n < N + 1 training faces keeps n − 1.
+    role : str
+        How ``mfm fit`` / ``mfm repair`` use it: ``application`` (the face is fitted
+        with it; the descriptor is the projection of the fitted face) or ``pose`` (the
+        descriptor model is fitted, its pose refined by the application model).
+    """
+
+    kind: str = "global"
+    components: int = 50
+    role: str = "application"
+
+    def __post_init__(self):
+        if self.kind not in APPLICATION_KINDS:
+            raise ValueError("model.application.kind must be one of "
+                             f"{', '.join(APPLICATION_KINDS)}, not {self.kind!r}")
+        c = self.components
+        if isinstance(c, bool) or not isinstance(c, int) or c < 1:
+            raise ValueError(f"model.application.components must be an integer >= 1, "
+                             f"not {c!r}")
+        if self.role not in APPLICATION_ROLES:
+            raise ValueError("model.application.role must be one of "
+                             f"{', '.join(APPLICATION_ROLES)}, not {self.role!r}")
+
+
+def application_params(catalog, rank=None):
+    """:class:`ApplicationModelParams` of the catalog's ``model: application:`` (InputError,
+    one line, when it is not a mapping, has an unknown key or a bad value, or asks for
+    more components than ``rank``)."""
+    sec = ((catalog or {}).get("model") or {}).get("application")
+    if sec is None:
+        sec = {}
+    if not isinstance(sec, dict):
+        raise InputError("catalog model.application must be a mapping (kind, components, "
+                         f"role), not {sec!r}")
+    known = [f.name for f in fields(ApplicationModelParams)]
+    bad = set(sec) - set(known)
+    if bad:
+        raise InputError(f"catalog model.application: unknown key(s) {', '.join(sorted(bad))} "
+                         f"(known: {', '.join(known)})")
+    sec = dict(sec)
+    if rank is not None and "components" not in sec:
+        sec["components"] = min(ApplicationModelParams.components, int(rank))
+    try:
+        p = ApplicationModelParams(**sec)
+    except ValueError as exc:
+        raise InputError(f"catalog {exc}")
+    if rank is not None and p.kind != "none" and p.components > rank:
+        raise InputError(f"catalog model.application.components ({p.components}) must be <= "
+                         f"model.rank ({rank}): the summaries keep rank {rank}")
+    return p
+
+
 def model_params(catalog):
-    """:class:`ModelParams` of the catalog's ``model:`` section (InputError if bad)."""
+    """:class:`ModelParams` of the catalog's ``model:`` section (InputError if bad; its
+    ``application:`` mapping is :func:`application_params`', validated here too)."""
     sec = dict((catalog or {}).get("model") or {})
     if "colour" in sec:             # the colour model's own mapping (._colour_params)
         colour_model_params(catalog)
         sec.pop("colour")
-    known = [f.name for f in fields(ModelParams)] + ["colour"]
+    has_app = "application" in sec
+    sec.pop("application", None)
+    known = [f.name for f in fields(ModelParams)] + ["colour"] + ["application"]
     bad = set(sec) - set(known)
     if bad:
         raise InputError(f"catalog model: unknown key(s) {', '.join(sorted(bad))} "
                          f"(known: {', '.join(known)})")
     try:
-        return ModelParams(**sec)
+        p = ModelParams(**sec)
     except ValueError as exc:
         raise InputError(f"catalog {exc}")
+    if has_app:
+        application_params(catalog, p.rank)
+    return p

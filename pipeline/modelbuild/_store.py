@@ -12,6 +12,7 @@ from ..fingerprint import hash_arrays, hash_params
 from ..reference import store_reference
 from ..store import (_jsonable, open_store, scan_attrs, stage_fingerprint,
                      update_scan_attrs, write_array)
+from ._application import build_application_model
 from ._colour import build_colour_model
 from ._colour_params import colour_model_params
 from ._params import MODEL_FLAG, VERSION, model_params
@@ -117,19 +118,23 @@ def build_model(root, catalog, scan_ids, client=None, reference=None, log=None, 
     if url is not None and "://" in str(url) and str(url).startswith("memory://"):
         url = None
     if old and old.get("fingerprint") == fp:
-        return _with_colour({"skipped": True, "fingerprint": fp, "n_used": old.get("n_used"),
-                             "flagged": old.get("flagged", []), "c": old.get("c"),
-                             "r": old.get("r")},
-                            root, old.get("scans_used") or [], regions, reference, client, url,
-                            log, catalog)
+        out = {"skipped": True, "fingerprint": fp, "n_used": old.get("n_used"),
+               "flagged": old.get("flagged", []), "c": old.get("c"), "r": old.get("r")}
+        used = old.get("scans_used") or []
+        out["application"] = build_application_model(root, catalog, used, load_model(root),
+                                                      regions, reference, client, url, log)
+        return _with_colour(out, root, used, regions, reference, client, url, log, catalog)
     ids = [sid for sid, _ in usable]
     result = reduce_model(StoreFaces(root, url), ids, regions, reference, params, client, log)
     write_model(root, result, fp)
     _update_flags(root, result, ids)
-    return _with_colour({"skipped": False, "fingerprint": fp, "n_used": len(result["used"]),
-                         "flagged": result["flagged"], "c": params.components,
-                         "r": params.rank},
-                        root, result["used"], regions, reference, client, url, log, catalog)
+    out = {"skipped": False, "fingerprint": fp, "n_used": len(result["used"]),
+           "flagged": result["flagged"], "c": params.components, "r": params.rank}
+    # the application model beside the descriptor (``model/application``, issue 30)
+    out["application"] = build_application_model(root, catalog, result["used"],
+                                                  result["model"], regions, reference, client,
+                                                  url, log)
+    return _with_colour(out, root, result["used"], regions, reference, client, url, log, catalog)
 
 
 def _with_colour(out, root, used, regions, reference, client, url, log, catalog=None):
