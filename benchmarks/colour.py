@@ -277,7 +277,7 @@ def _du(path):
     return total
 
 
-def build_part(n, profile, seed, workdir):
+def build_part(n, profile, seed, workdir, scheduler="synchronous"):
     """Cost in a real build (``pipeline.build.build``, synchronous, model on): n per-vertex
     + n textured scans; per scan the colour task's seconds against the four registration
     stages' (the stage attrs' ``seconds``, wall), and the store's bytes of the colour
@@ -299,20 +299,24 @@ def build_part(n, profile, seed, workdir):
             shutil.copy(os.path.join(d, "scans", f), scans)
     store = os.path.join(folder, "s.zarr")
     cat = os.path.join(folder, "catalog.yaml")
+    sched = ("{kind: synchronous}" if scheduler == "synchronous"
+             else f"{{kind: {scheduler}, workers: 2}}")
     with open(cat, "w") as fh:
-        fh.write(f"database: {{scans: '{scans}'}}\nstore: '{store}'\n"
-                 "scheduler: {kind: synchronous}\n")
+        fh.write(f"database: {{scans: '{scans}'}}\nstore: '{store}'\nscheduler: {sched}\n")
     res = build(load_catalog(cat), echo=lambda m: None, progress=False, no_report=True)
     root = zarr.open_group(store, mode="r")
     share = {"vertex": [], "texture": []}
+    apart = {"vertex": [], "texture": []}        # the colour task in another process than cleanup
     for sid in res.ok:
         a = root[f"scans/{sid}"]
-        secs = {st: a[st].attrs.asdict().get("seconds", np.nan) for st in a.group_keys()}
+        attrs = {st: a[st].attrs.asdict() for st in a.group_keys()}
+        secs = {st: v.get("seconds", np.nan) for st, v in attrs.items()}
         if "colour" not in secs:
             continue
-        kind = a["colour"].attrs.asdict().get("source")
+        kind = attrs["colour"].get("source")
         reg = sum(secs[s] for s in ("cleanup", "landmarks", "warp", "resample"))
         share.setdefault(kind, []).append(secs["colour"] / reg)
+        apart.setdefault(kind, []).append(attrs["colour"].get("pid") != attrs["cleanup"].get("pid"))
     scan_colour = sum(_du(os.path.join(store, "scans", sid, "colour")) for sid in res.ok)
     scans_all = sum(_du(os.path.join(store, "scans", sid)) for sid in res.ok)
     cmodel, smodel = _du(os.path.join(store, "colour_model")), _du(os.path.join(store, "model"))
@@ -321,8 +325,12 @@ def build_part(n, profile, seed, workdir):
     return dict(
         n_scans=len(res.ok), failed=res.failed, partial=res.partial,
         colour_model_scans=(res.model or {}).get("colour", {}).get("n_used"),
+        scheduler=scheduler,
         colour_seconds_share_of_registration={
-            k: dict(median=float(np.median(v)), max=float(np.max(v)), n=len(v))
+            k: dict(median=float(np.median(v)), max=float(np.max(v)), n=len(v),
+                    in_another_process_than_cleanup=int(np.sum(apart[k])),
+                    max_same_process=float(np.max(np.asarray(v)[~np.asarray(apart[k])]))
+                    if not np.all(apart[k]) else None)
             for k, v in share.items() if v},
         store_bytes=total, colour_bytes=colour_bytes,
         store_growth=colour_bytes / max(total - colour_bytes, 1),
@@ -493,6 +501,10 @@ def main():
     ap.add_argument("--build-n", type=int, default=0,
                     help="also a real build of this many per-vertex + textured scans: the "
                          "colour task's share of the registration time, the store's growth")
+    ap.add_argument("--build-scheduler", default="synchronous",
+                    choices=("synchronous", "distributed"),
+                    help="--build-n's scheduler (distributed: a local cluster of 2 workers; "
+                         "results under build_distributed)")
     ap.add_argument("--fitrep", type=int, nargs=3, metavar=("TRAIN", "FIT", "REPAIR"),
                     default=None, help="also mfm fit / mfm repair colour on held-out scans: "
                     "a colour model of TRAIN coloured scans, FIT full and REPAIR partial "
@@ -510,8 +522,9 @@ def main():
         if a.model_n:
             res["model_from_registered_scans"] = model_part(a.model_n, a.profile, a.seed, tmp)
         if a.build_n:
-            res["build"] = build_part(a.build_n, a.profile, a.seed, tmp)
-            print(json.dumps(res["build"], indent=1), flush=True)
+            key = "build" if a.build_scheduler == "synchronous" else f"build_{a.build_scheduler}"
+            res[key] = build_part(a.build_n, a.profile, a.seed, tmp, a.build_scheduler)
+            print(json.dumps(res[key], indent=1), flush=True)
         if a.fitrep:
             os.makedirs(a.cache, exist_ok=True)
             res["fit_repair"] = fitrep_part(*a.fitrep, a.seed, a.cache)

@@ -530,6 +530,15 @@ def colour():
               f"; the store grew by {num(100 * b['store_growth'], 1)}% ({num(b['colour_bytes'] / 1e6, 2)} MB of "
               f"colour), the colour model {num(b['colour_model_bytes'] / 1e6, 2)} MB beside the shape model's "
               f"{num(b['shape_model_bytes'] / 1e6, 2)} MB."]
+    bd = d.get("build_distributed")
+    if bd:
+        lines += ["", f"The same build on a local Dask cluster of 2 workers (`--build-scheduler distributed`): "
+                  "the colour stage's share median " + ", ".join(
+                      f"{k} {num(100 * v['median'], 1)}% (max {num(100 * v['max'], 1)}%; "
+                      f"{v['in_another_process_than_cleanup']} of {v['n']} in another worker than cleanup's)"
+                      for k, v in bd["colour_seconds_share_of_registration"].items()) +
+                  ". A textured scan coloured in another worker than cleanup's parses its OBJ again "
+                  "(the in-process cache of the parse misses): that is the max."]
     fr = d.get("fit_repair")
     if fr:
         lines += ["", "### `mfm fit` and `mfm repair` in colour", "",
@@ -550,7 +559,8 @@ def colour():
             lines += ["", "`mfm fit` on the part the full scans do not measure (the model's colour): ratio "
                       f"median {num(fr['fit']['median_unmeasured_ratio'], 3)}."]
     lines += source(["colour.json"], "python benchmarks/colour.py --n 10 --model-n 40 --build-n 6 "
-                    "--fitrep 40 10 12 --out benchmarks/results/colour.json")
+                    "--fitrep 40 10 12 --out benchmarks/results/colour.json; the same with --skip-stage "
+                    "--skip-space --build-n 6 --build-scheduler distributed")
     return lines
 
 
