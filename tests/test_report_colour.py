@@ -191,3 +191,30 @@ def test_colour_flags_on_a_population():
     assert few[3] and all(r.startswith("colour_grey") for r in few[3]) and not any(few[:3])
     assert np.allclose(robust_z(np.array([[1.0], [2.0], [3.0], [np.nan]]), 0.1)[:3, 0],
                        [1 / 1.4826, 0, 1 / 1.4826])
+
+
+CHROMIUM = "/usr/bin/chromium"
+
+
+@pytest.mark.skipif(not __import__("os").path.exists(CHROMIUM), reason=f"{CHROMIUM} absent")
+def test_swatches_and_colour_flags_in_chromium(store, tmp_path):
+    """The page's script draws each coloured row's swatch in its mean colour and marks the
+    colour-flagged rows (their status stays ok)."""
+    import re
+    import subprocess
+
+    _, root, _ = store
+    out = write_report(root, {"quality": {}}, tmp_path / "b.html")
+    df = pd.read_csv(out.with_suffix(".csv")).set_index("scan_id")
+    flags = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+             "--disable-background-networking", "--disable-component-update", "--disable-sync",
+             f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom", out.as_uri()]
+    dom = subprocess.run(flags, capture_output=True, text=True, timeout=120).stdout
+    rows = re.findall(r'<tr class="(\w+)"( data-colour="flag")?><td data-v="([^"]*)"', dom)
+    assert {sid for _, f, sid in rows if f} == {GREY, TINT}
+    assert {c for c, _, _ in rows} == {"ok"}
+    swatches = re.findall(r'<span class="sw" style="background: rgb\((\d+), (\d+), (\d+)\);">'
+                          r"</span>(#[0-9a-f]{6})", dom)
+    assert len(swatches) == df.colour_srgb.notna().sum() == N_OK + 2
+    for *rgb, hexa in swatches:
+        assert hexa == "#" + "".join(f"{int(c):02x}" for c in rgb)

@@ -62,8 +62,8 @@ function render(){V=view();const n=V.length,pages=Math.max(1,Math.ceil(n/S.size)
 S.page=Math.min(Math.max(1,S.page),pages);const lo=(S.page-1)*S.size,hi=Math.min(n,lo+S.size);
 const tb=document.querySelector('#scans tbody'),f=document.createDocumentFragment();
 const cf=D.columns.indexOf('colour_flags');
-for(let k=lo;k<hi;k++){const r=V[k],tr=document.createElement('tr');tr.className=r[1]+
-(cf>=0&&r[cf]!==null?' colourflag':'');
+for(let k=lo;k<hi;k++){const r=V[k],tr=document.createElement('tr');tr.className=r[1];
+if(cf>=0&&r[cf]!==null)tr.dataset.colour='flag';
 r.forEach((x,i)=>tr.appendChild(cell(x,D.columns[i])));f.appendChild(tr)}
 tb.replaceChildren(f);document.getElementById('pageinfo').textContent=
 (n?`rows ${lo+1}\u2013${hi} of ${n}`:'no rows')+(n<D.rows.length?` (filtered from ${D.rows.length})`:'')+
@@ -95,7 +95,7 @@ tr.failed td{background:#fde2e1}td.msg{min-width:24em}tr.flagged td{background:#
 .figs img{max-width:100%;margin:6px}.thumbs img{margin:4px;border:1px solid #ddd}
 .controls{margin:8px 0}.controls *{margin-right:8px}
 span.sw{display:inline-block;width:14px;height:11px;border:1px solid #888;margin-right:4px;
-vertical-align:middle}tr.colourflag td:first-child{border-left:4px solid #b279a2}
+vertical-align:middle}tr[data-colour] td:first-child{border-left:4px solid #b279a2}
 pre{background:#f6f6f6;padding:8px;font-size:11px;max-height:300px;overflow:auto}
 """
 
@@ -286,6 +286,9 @@ def write_report(root, catalog, out_path, force=False, index=None, scans=None, c
     ``force``: that check reads only the index and a few attrs (no table, no pandas).
     The missing-data and landmark pictures: at most :data:`MAX_FIGURE_SCANS` registered
     scans (a fixed random subset, said in their titles).
+    With colour stages: the colour columns and flags (:func:`pipeline.report.colour_table`),
+    a colour section (mean colours, :data:`MAX_COLOUR_SAMPLE` scans in their colours, the
+    first :data:`MAX_THUMBNAILS` colour-flagged scans) and, with a colour model, its modes.
     Thumbnails: the first :data:`MAX_THUMBNAILS` failed and flagged scans, drawn on the
     Dask cluster of ``client`` when given (the store opened there at the catalog's
     ``store`` URL, with ``storage_options``), else here.
