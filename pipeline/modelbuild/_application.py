@@ -8,7 +8,7 @@ same training faces — ``global`` (one region, the whole face, N components) or
 ``regional`` (the catalog's regions with N components each) — built by one more pass of
 the build's tree reduction (the incremental PCA summaries at the build's rank r, over
 the same aligned faces, missing vertices filled by the descriptor model as the build
-fills them) and stored in ``model/application`` with its own fingerprint (the
+fills them, each face moved into the descriptor's correspondence first: ``resurface``) and stored in ``model/application`` with its own fingerprint (the
 descriptor model's fingerprint and these parameters). ``mfm fit`` / ``mfm repair`` fit
 it (``role: application``: its pose and parameters, the descriptor then the projection
 W = [P_kᵀ(m_k − φ_k)] of the fitted face) or refine the descriptor fit's pose with it
@@ -18,17 +18,16 @@ import functools
 
 import numpy as np
 
-from stages.applications import parameter_covariance
+from stages.applications import model_basis, parameter_covariance, resurface
 from stages.model import pca
 
 from ..fingerprint import hash_params
 from ..store import _jsonable, write_array
 from ._params import application_params, model_params
-from ._reduce import (StoreFaces, _bag, _compute, _Merge, _one_blas_thread, _pca_task,
-                      _prepared, _reduce)
+from ._reduce import StoreFaces, _bag, _compute, _Merge, _one_blas_thread, _prepared, _reduce
 
 GROUP = "model/application"
-VERSION = "1"
+VERSION = "2"   # 2: resurface along the model normals
 
 
 def _layout(params, regions, n_vertices):
@@ -38,10 +37,26 @@ def _layout(params, regions, n_vertices):
     return np.asarray(regions.names), list(regions.vertex_ids), np.asarray(regions.weights)
 
 
+def _faces(ids, load, target, model, beta, surface):
+    """The training faces of the application model: aligned and filled as the build does
+    (``_prepared``), then, with ``surface`` = (descriptor ModelBasis, triangles), moved
+    into the descriptor's correspondence (:func:`stages.applications.resurface`)."""
+    A, valid = _prepared(load, ids, target, model, beta)
+    if surface is None:
+        return A
+    mb, tri = surface
+    return np.stack([resurface(mb, f, v, tri, beta)[0] for f, v in zip(A, valid)])
+
+
 @_one_blas_thread
-def _project_task(ids, load, target, model, beta, app):
-    A, _ = _prepared(load, ids, target, model, beta)
-    return [pca.project(app, f) for f in A]
+def _summary_task(ids, load, target, model, beta, surface, vertex_ids, rank):
+    return pca.summarize_regions(_faces(ids, load, target, model, beta, surface), vertex_ids,
+                                 rank)
+
+
+@_one_blas_thread
+def _project_task(ids, load, target, model, beta, surface, app):
+    return [pca.project(app, f) for f in _faces(ids, load, target, model, beta, surface)]
 
 
 def reduce_application(load, ids, target, descriptor, beta, params, regions, faces, rank,
@@ -53,14 +68,19 @@ def reduce_application(load, ids, target, descriptor, beta, params, regions, fac
     NK) mm² of the training faces' parameters, or None with fewer than NK + 1 faces)."""
     names, vids, weights = _layout(params, regions, len(target))
     chunks = [ids[i:i + chunk] for i in range(0, len(ids), chunk)]
-    task = functools.partial(_pca_task, load=load, target=target, model=descriptor, beta=beta,
-                             vertex_ids=vids, rank=rank, exclude=frozenset())
+    surface = (model_basis(descriptor), np.asarray(faces)) if params.resurface else None
+    task = functools.partial(_summary_task, load=load, target=target, model=descriptor,
+                             beta=beta, surface=surface, vertex_ids=vids, rank=rank)
     summ = _reduce(chunks, task, _Merge(rank), client, partitions)
     n_comp = max(1, min(params.components, len(ids) - 1))
     app = pca.model_from_summaries(summ, names, vids, weights, faces, n_comp)
-    W = _compute(_bag(chunks).map(_project_task, load, target, descriptor, beta, app).flatten(),
-                 client)
-    cov = parameter_covariance(np.stack(W)) if len(W) > n_comp * len(names) else None
+    if len(ids) <= n_comp * len(names):
+        return app, None
+    if len(names) == 1:     # one region: the training faces' parameters are its PCA's own
+        return app, np.diag(app.variances[0])
+    W = _compute(_bag(chunks).map(_project_task, load, target, descriptor, beta, surface,
+                                  app).flatten(), client)
+    cov = parameter_covariance(np.stack(W))
     return app, cov
 
 
@@ -121,7 +141,7 @@ def build_application_model(root, catalog, used, descriptor, regions, reference,
         write_array(g, "components", app.components[k])
         write_array(g, "variances", app.variances[k])
     grp.attrs.put(_jsonable({
-        "kind": p.kind, "role": p.role, "components": int(app.n_components),
+        "kind": p.kind, "role": p.role, "resurface": p.resurface, "components": int(app.n_components),
         "region_names": [str(n) for n in app.region_names], "n_used": len(used),
         "rank": mp.rank, "descriptor_fingerprint": info["fingerprint"], "version": VERSION,
         "fingerprint": fp, "committed": True}))

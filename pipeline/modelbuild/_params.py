@@ -117,11 +117,20 @@ class ApplicationModelParams(StageParams):
         How ``mfm fit`` / ``mfm repair`` use it: ``application`` (the face is fitted
         with it; the descriptor is the projection of the fitted face) or ``pose`` (the
         descriptor model is fitted, its pose refined by the application model).
+    resurface : bool
+        Move each training face into the descriptor model's correspondence first
+        (:func:`stages.applications.resurface`: the model's point-to-plane fit to the
+        face's surface, each vertex then moved along its normal onto the surface, the
+        residual tail left out). Off by default: on held-out scans it lowers the
+        true-pose ratio of full fits (0.55 -> 0.46) and halves (0.50 -> 0.46) but not
+        the commands' own (partial 0.59 -> 0.76, full fit 0.37 -> 0.40; issue 30,
+        benchmarks/results/repair_control.json).
     """
 
     kind: str = "global"
     components: int = 50
     role: str = "application"
+    resurface: bool = False
 
     def __post_init__(self):
         if self.kind not in APPLICATION_KINDS:
@@ -131,6 +140,9 @@ class ApplicationModelParams(StageParams):
         if isinstance(c, bool) or not isinstance(c, int) or c < 1:
             raise ValueError(f"model.application.components must be an integer >= 1, "
                              f"not {c!r}")
+        if not isinstance(self.resurface, bool):
+            raise ValueError(f"model.application.resurface must be true or false, "
+                             f"not {self.resurface!r}")
         if self.role not in APPLICATION_ROLES:
             raise ValueError("model.application.role must be one of "
                              f"{', '.join(APPLICATION_ROLES)}, not {self.role!r}")

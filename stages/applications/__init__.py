@@ -17,7 +17,7 @@ from ._expression import (ExpressionFit, apply_offset, fit_expression, fit_scan_
                           joint_basis, transfer)
 from ._basis import (MIN_VALID, ModelBasis, effective_measurements, model_basis,
                      parameter_covariance, prior_root, residual_variance)
-from ._fit import FitResult, ScanFit, fit, fit_scan, plausible
+from ._fit import FitResult, ScanFit, fit, fit_scan, plausible, resurface
 from ._pose import PoseSearchParams, search_pose
 from ._repair import (BETA_GRID, BETA_POSE_GRID, TRANSITIONS, RepairResult, choose_beta,
                       choose_beta_posed, fit_partial, keep_measured, repair, repair_scan, residual_field,
@@ -28,7 +28,7 @@ from ._surface import (Level, ModelSurface, ScanSurface, SurfaceFit, SurfaceFitP
 
 __all__ = ["MIN_VALID", "ModelBasis", "model_basis", "parameter_covariance", "prior_root",
            "residual_variance", "effective_measurements",
-           "FitResult", "fit", "ScanFit", "fit_scan", "plausible", "PoseSearchParams",
+           "FitResult", "fit", "ScanFit", "fit_scan", "plausible", "resurface", "PoseSearchParams",
            "search_pose", "Level", "ModelSurface", "ScanSurface", "SurfaceFit", "SurfaceFitParams",
            "robust_scale", "surface_fit", "BETA_GRID", "BETA_POSE_GRID", "TRANSITIONS", "RepairResult",
            "choose_beta", "choose_beta_posed", "fit_partial", "keep_measured", "repair", "repair_scan",

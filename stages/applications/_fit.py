@@ -9,7 +9,7 @@ import numpy as np
 from stages.model import pca
 from stages.errors import InputError, ScanError
 from stages.geometry.icp import rotation_from_vector
-from stages.geometry.mesh import face_normals
+from stages.geometry.mesh import face_normals, vertex_normals
 from stages.geometry.procrustes import apply_similarity, invert_similarity, similarity_procrustes
 
 from ._basis import ModelBasis, _check_face, model_basis, prior_root
@@ -297,3 +297,47 @@ def fit_scan(model, scan_vertices, scan_faces, start=None, *, basis=None, prior_
                    surface=best, chosen=hyps[0]["name"],
                    hypotheses=[_summary(h["name"], h["fit"], h["score"], h["parts"]) for h in hyps],
                    plausible_start=ok_start)
+
+
+# ---------------------------------------------------------------------------
+# a training face in the model's correspondence (the application model's build)
+
+def resurface(mb, face, valid, triangles, beta=1.0, trim=3.0, trim_min_mm=1.0, rounds=2):
+    """A registered face moved into the correspondence of a model: the point-to-plane fit
+    of the model g = φ + B w to the face's valid vertices m_i along the model's normals
+    n_i (of the mean face, then of the last fit: a noisy face's own normals are not
+    trusted), w = argmin Σ_i (n_iᵀ(φ_i + B_i w − m_i))² + β ‖w / σ‖², residuals beyond
+    max(``trim`` · 1.4826 MAD, ``trim_min_mm``) left out, ``rounds`` times; then each kept
+    vertex is the model face's vertex moved along n_i onto the face's tangent plane,
+    g_i + n_i n_iᵀ(m_i − g_i), every other vertex the model face g_i.
+
+    A registration slides along the surface (1.5 mm median, 8 mm at p99 on realistic
+    scans) and has a heavy tail along the normal (p99 2.7 mm): the slide is free for a
+    point-to-plane fit but, with the fills of the missing vertices, costs a larger model
+    much of what it can explain (benchmarks/repair.py --control). The scan says where
+    the surface is, not which point of it is vertex i.
+
+    mb : ModelBasis (the descriptor model, model frame); face : (V, 3) mm aligned to the
+    model frame; valid : (V,) bool; triangles : (F, 3) int.
+    Returns (V, 3) mm and kept (V,) bool."""
+    face = np.asarray(face, float)
+    ids = np.flatnonzero(np.asarray(valid, bool) & np.isfinite(face).all(1))
+    B3 = mb.basis.reshape(len(face), 3, -1)[ids]
+    prior = beta / np.maximum(mb.prior_sd ** 2, 1e-12)
+    g = mb.mean
+    keep = np.ones(len(ids), bool)
+    for _ in range(max(rounds, 1)):     # fit, trim the residuals beyond the robust bound
+        n = vertex_normals(g, triangles)[ids]
+        M = np.einsum("na,nam->nm", n, B3)
+        rhs = np.einsum("na,na->n", n, face[ids] - mb.mean[ids])
+        w = np.linalg.solve(M[keep].T @ M[keep] + np.diag(prior), M[keep].T @ rhs[keep])
+        res = rhs - M @ w
+        keep = np.abs(res) <= max(trim * 1.4826 * np.median(np.abs(res[keep])), trim_min_mm)
+        g = mb.mean + (mb.basis @ w).reshape(-1, 3)
+    n = vertex_normals(g, triangles)
+    out = g.copy()
+    k = ids[keep]
+    out[k] = g[k] + n[k] * np.einsum("na,na->n", n[k], face[k] - g[k])[:, None]
+    kept = np.zeros(len(face), bool)
+    kept[k] = True
+    return out, kept
