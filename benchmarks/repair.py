@@ -5,7 +5,8 @@ Usage::
     python benchmarks/repair.py [--train 120] [--n 8] [--test-seed 1000] [--profiles partial,half,lower,upper,corrupt]
                                 [--fit-profiles realistic] [--cache /tmp/mfm-bench-repair]
                                 [--workers 2] [--samples 5000] [--oracle] [--out benchmarks/out]
-                                [--true-pose 0|1|2] [--sizes 5x10,g50,...] [--json PATH]
+                                [--true-pose 0|1|2] [--sizes 5x10,g50,...] [--control] [--descriptor]
+                                [--store STORE] [--json PATH]
 
 Model: ``mfm build`` (``pipeline.build``, catalog defaults: 5 regions × 5 components) of
 ``--train`` realistic synthetic scans (``mfm synth --seed 5``), built once and cached in
@@ -15,7 +16,10 @@ Held-out scans: ``--n`` scans of each defect profile (``data_synth`` ``partial``
 go through ``mfm repair SCAN --model STORE --out OUT.ply``, and ``--n`` full ``realistic``
 scans through ``mfm fit SCAN --model STORE --out DIR`` (DIR/reconstruction.ply), called
 in-process the way the CLI runs them (:func:`run_repair`, :func:`run_fit`: the thin
-adapters to update when the commands change).
+adapters to update when the commands change). The commands fit the store's application
+model (``model/application``, catalog ``model: application:``, default global 50) when
+it holds one; ``--descriptor`` also runs them with ``--descriptor-only`` (the 5×5 model
+alone, the default before issue 30: ``cmd5``).
 
 Per profile (DESIGN.md §4; ``stages.geometry.surface.surface_error`` against the true surface the
 scanner saw, posed ICT vertices [0, 11248), the reverse figure on its face part [0, 6706)):
@@ -46,9 +50,16 @@ scanner saw, posed ICT vertices [0, 11248), the reverse figure on its face part 
   at the true pose, and the 5×5 model with a prior that knows its error (``5x5+err``,
   ``5x5+nu``, ``5x5dw=X``); a second table per profile and model.
 
+- ``--control`` (issue 30 item 4): the descriptor and application models built by the
+  same code from the TRUE reference vertices of the same training scans
+  (:func:`truth_models`), and every model (mfm's and the truth's) held at the true pose
+  on the same scans: per profile the ratio of each, and mfm / truth (the loss in the
+  built model); a third table.
+
 Example (issue 30)::
 
     python benchmarks/repair.py --n 8 --sizes 5x10,g50
+    python benchmarks/repair.py --n 8 --control --descriptor --oracle
 
 Prints a table and one JSON line; writes OUT/repair.json (and ``--json`` if given).
 """
@@ -78,61 +89,140 @@ MFM = str(Path(sys.executable).with_name("mfm"))
 
 # ---------------------------------------------------------------- the commands (adapters)
 
-def run_repair(scan, store, work):
-    """``mfm repair SCAN --model STORE --out WORK/<stem>.ply`` in this process; the
+def run_repair(scan, store, work, *extra):
+    """``mfm repair SCAN --model STORE --out WORK/<stem>.ply [extra]`` in this process; the
     repaired face (V, 3) mm in the scan frame. Raises the command's MfmError."""
     from pipeline.cmd_repair import command
     from pipeline.io import read_mesh
 
-    out = os.path.join(work, Path(scan).stem + ".ply")
-    command.main([os.fspath(scan), "--model", store, "--out", out], standalone_mode=False)
+    out = os.path.join(work, Path(scan).stem + "".join(extra) + ".ply")
+    command.main([os.fspath(scan), "--model", store, "--out", out, *extra],
+                 standalone_mode=False)
     return read_mesh(out)[0]
 
 
-def run_fit(scan, store, work):
-    """``mfm fit SCAN --model STORE --out WORK/<stem>_fit`` in this process; the
+def run_fit(scan, store, work, *extra):
+    """``mfm fit SCAN --model STORE --out WORK/<stem>_fit [extra]`` in this process; the
     reconstruction (V, 3) mm in the scan frame. Raises the command's MfmError."""
     from pipeline.cmd_fit import command
     from pipeline.io import read_mesh
 
-    out = os.path.join(work, Path(scan).stem + "_fit")
-    command.main([os.fspath(scan), "--model", store, "--out", out], standalone_mode=False)
+    out = os.path.join(work, Path(scan).stem + "".join(extra) + "_fit")
+    command.main([os.fspath(scan), "--model", store, "--out", out, *extra],
+                 standalone_mode=False)
     return read_mesh(os.path.join(out, "reconstruction.ply"))[0]
 
 
 COMMANDS = {"repair": run_repair, "fit": run_fit}
 
 
-def true_pose_output(kind, scan, store, truth_ref, fixed=True):
+_MODELS = {}
+
+
+def store_models(store, control=None):
+    """The models of a run, loaded once per process: ``5x5`` (the store's descriptor),
+    ``app`` (its application model, when stored) and, with ``control`` (the pickle of
+    :func:`truth_models`), ``truth 5x5`` / ``truth app``: {name: (model, basis, prior)}."""
+    key = (store, control)
+    if key not in _MODELS:
+        import pickle
+
+        from pipeline.appcli import joint_prior
+        from pipeline.appmodel import load_application
+        from pipeline.modelbuild import load_model
+        from stages.applications import model_basis
+
+        model = load_model(store)
+        out = {"5x5": (model, model_basis(model), joint_prior(store, model))}
+        app = load_application(store, model)
+        if app is not None:
+            out["app"] = (app.model, app.basis, app.prior_cov)
+        if control:
+            with open(control, "rb") as fh:
+                for name, (m, cov) in pickle.load(fh).items():
+                    out[f"truth {name}"] = (m, model_basis(m), cov)
+        _MODELS[key] = out
+    return _MODELS[key]
+
+
+def true_pose_output(kind, scan, models, truth_ref, fixed=True):
     """The command's surface fit at the *true* pose (an oracle, not a method): the scan
     read and cleaned as the command does (``mfm repair``: the partial-scan cleanup),
-    :func:`stages.applications.fit_scan` at the similarity that takes the model mean onto
-    the true positions of all reference vertices (model -> scan; the model frame is the
-    one the training faces were Procrustes-aligned to), held there (``fixed``: only the
-    parameters are fitted, ``SurfaceFitParams.fix_pose``) or only started there, no pose
-    search, and for ``repair`` the measured part kept as the command keeps it. The pose
-    penalty of a profile is its ratio with the command's own pose / the held one's.
-    Returns (V, 3) mm in the scan frame."""
-    from pipeline.appcli import joint_prior, partial_registration_params
+    :func:`stages.applications.fit_scan` of ``models`` = (model, basis, prior_cov) at the
+    similarity that takes the model mean onto the true positions of all reference vertices
+    (model -> scan; the model frame is the one the training faces were Procrustes-aligned
+    to), held there (``fixed``: only the parameters are fitted,
+    ``SurfaceFitParams.fix_pose``) or only started there, no pose search, and for
+    ``repair`` the measured part kept as the command keeps it. The pose penalty of a
+    profile is its ratio with the command's own pose / the held one's. Returns (V, 3) mm
+    in the scan frame."""
+    from pipeline.appcli import partial_registration_params
     from pipeline.io import read_mesh
-    from pipeline.modelbuild import load_model
-    from stages.applications import SurfaceFitParams, fit_scan, keep_measured, model_basis
+    from stages.applications import SurfaceFitParams, fit_scan, keep_measured
     from stages.geometry.procrustes import similarity_procrustes
     from stages.registration.cleanup import cleanup
     from stages.registration.register import RegistrationParams
 
-    model = load_model(store)
-    mb = model_basis(model)
+    model, mb, cov = models
     params = partial_registration_params() if kind == "repair" else RegistrationParams()
     v, f = read_mesh(scan)
     cl = cleanup(v, f, params.cleanup)
     pose = similarity_procrustes(mb.mean, truth_ref)
-    res = fit_scan(model, cl.vertices, cl.faces, (pose, None), basis=mb,
-                   prior_cov=joint_prior(store, model), search="never",
-                   params=SurfaceFitParams(fix_pose=fixed))
+    res = fit_scan(model, cl.vertices, cl.faces, (pose, None), basis=mb, prior_cov=cov,
+                   search="never", params=SurfaceFitParams(fix_pose=fixed))
     if kind == "fit":
         return res.face
     return keep_measured(res.face, res.measured, res.surface.foot, 8.0, max_points=1000)
+
+
+# ---------------------------------------------------------------- the control (item 4)
+
+def truth_models(store, cache):
+    """The control of issue 30 item 4: the descriptor and application models built by the
+    same code (``pipeline.modelbuild.build_from_arrays``, the store's model parameters, QC
+    off: the same scans the store's model used) from the TRUE reference vertices of the
+    same training scans (their truth npz beside the store: ``train/truth/<id>.npz``), so
+    the registration (its error along and across the surface, its holes and their fills)
+    is the only difference. Pickled once per store in ``cache``; returns its path:
+    {``5x5``: (model, prior_cov), ``app``: (model, prior_cov)}."""
+    import pickle
+
+    from data_synth import load_truth
+    from pipeline.modelbuild import ArrayFaces, build_from_arrays, model_info
+    from pipeline.modelbuild._application import application_info, reduce_application
+    from pipeline.modelbuild._params import ApplicationModelParams
+    from pipeline.reference import store_reference
+    from pipeline.store import open_store
+    from stages.template.regions import regions_from_reference
+
+    root = open_store(store, mode="r")
+    a = application_info(root)
+    key = hashlib.blake2b(f"{os.path.abspath(store)}|truth|{(a or {}).get('fingerprint')}"
+                          .encode(), digest_size=6).hexdigest()
+    path = os.path.join(cache, f"truth-{key}.pkl")
+    if os.path.exists(path):
+        return path
+    info = model_info(root)
+    ids = list(info["scans_used"])
+    folder = os.path.join(os.path.dirname(os.path.abspath(store)), "train", "truth")
+    X = np.stack([load_truth(os.path.join(folder, f"{sid}.npz"))["reference_vertices"]
+                  for sid in ids]).astype(np.float64)
+    ref = store_reference(store)
+    regions = regions_from_reference(ref)
+    params = dict(info["params"], qc=False)
+    res = build_from_arrays(X, None, regions, ref, params)
+    out = {"5x5": (res["model"], res["prior_cov"])}
+    if a is not None:
+        p = ApplicationModelParams(kind=a["kind"], components=int(a["components"]),
+                                   role=a.get("role", "application"),
+                                   resurface=bool(a.get("resurface", False)))
+        out["app"] = reduce_application(ArrayFaces(X), list(range(len(X))), res["target"],
+                                        res["model"], float(params["beta"]), p, regions,
+                                        ref.faces, int(params["rank"]))
+    os.makedirs(cache, exist_ok=True)
+    with open(path, "wb") as fh:
+        pickle.dump(out, fh)
+    return path
 
 
 # ---------------------------------------------------------------- model sizes (--sizes)
@@ -315,19 +405,16 @@ def naive_fills(mean_face, ref_vertices, truth_ref, measured, seed):
     return mean, tps
 
 
-def oracle_fills(store, truth_ref, measured):
+def oracle_fills(models, truth_ref, measured):
     """The model's floors on a scan, from the truth (not a method: what no fit of this
     model can beat): the joint-prior fit (``stages.applications.repair``, pose and
-    parameters, β by cross-validation) to the *true* positions of the measured reference
-    vertices (``measured``: the best use of what the scan holds, with the true
-    correspondence), and to all of them (``full``: the model's own limit). (V, 3) mm each."""
-    from pipeline.appcli import joint_prior
-    from pipeline.modelbuild import load_model
-    from stages.applications import model_basis, repair
+    parameters, β by cross-validation) of ``models`` = (model, basis, prior_cov) to the
+    *true* positions of the measured reference vertices (``measured``: the best use of
+    what the scan holds, with the true correspondence), and to all of them (``full``: the
+    model's own limit). (V, 3) mm each."""
+    from stages.applications import repair
 
-    model = load_model(store)
-    mb = model_basis(model)
-    cov = joint_prior(store, model)
+    model, mb, cov = models
     out = {}
     for name, valid in (("measured", measured), ("full", np.ones(len(measured), bool))):
         out[name] = repair(model, truth_ref, valid, keep_measured=False, prior_cov=cov,
@@ -338,11 +425,10 @@ def oracle_fills(store, truth_ref, measured):
 def one_scan(job):
     """Run the command on one scan and measure its output and the naive fills."""
     (kind, scan, truth_path, store, work, samples, index, a_reverse_fills, oracle, true_pose,
-     sizes_path) = job
+     sizes_path, control, descriptor) = job
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     from data_synth import load_truth
-    from pipeline.modelbuild import load_model
     from pipeline.reference import load_reference
     from stages.errors import MfmError
     from stages.geometry.surface import surface_error
@@ -354,7 +440,9 @@ def one_scan(job):
     figure = dict(mask=~measured, n_face=len(ref.vertices),
                   true_reference=t["reference_vertices"], n_samples=samples, seed=index)
     sv, sf = t["surface_vertices"], t["surface_faces"]
-    model = load_model(store)
+    models = store_models(store, control)
+    model = models["5x5"][0]
+    cmd_models = models.get("app", models["5x5"])        # what the command fits
     mean_face = model.mean_face() if callable(model.mean_face) else model.mean_face
     if measured.sum() >= 4:
         mean, tps = naive_fills(np.asarray(mean_face, np.float64), ref.vertices,
@@ -362,17 +450,33 @@ def one_scan(job):
         row["mean"] = surface_error(mean, ref.faces, sv, sf, reverse=a_reverse_fills, **figure)
         row["tps"] = surface_error(tps, ref.faces, sv, sf, reverse=a_reverse_fills, **figure)
         if oracle:
-            for name, face in oracle_fills(store, t["reference_vertices"], measured).items():
+            for name, face in oracle_fills(cmd_models, t["reference_vertices"],
+                                           measured).items():
                 row[f"floor_{name}"] = surface_error(face, ref.faces, sv, sf, reverse=False,
                                                      **figure)
     for key, fixed in (("true", True), ("true_start", False))[:true_pose]:
         t0 = time.process_time()
         try:
-            face = true_pose_output(kind, scan, store, t["reference_vertices"], fixed)
+            face = true_pose_output(kind, scan, cmd_models, t["reference_vertices"], fixed)
             row[f"{key}_cpu_s"] = time.process_time() - t0
             row[key] = surface_error(face, ref.faces, sv, sf, reverse=False, **figure)
         except MfmError as exc:
             row[f"{key}_error"] = f"{type(exc).__name__}: {exc}"
+    # the control (--control): every model held at the true pose, mfm's and the truth's
+    for name in [n for n in models if control]:
+        try:
+            face = true_pose_output(kind, scan, models[name], t["reference_vertices"], True)
+            row[f"ctl {name}"] = surface_error(face, ref.faces, sv, sf, reverse=False, **figure)
+        except MfmError as exc:
+            row[f"ctl {name} error"] = f"{type(exc).__name__}: {exc}"
+    if descriptor:       # the command with the descriptor model alone (today's default)
+        t0 = time.process_time()
+        try:
+            out5 = COMMANDS[kind](scan, store, work, "--descriptor-only")
+            row["cmd5"] = dict(surface_error(out5, ref.faces, sv, sf, reverse=False, **figure),
+                               cpu_s=time.process_time() - t0)
+        except MfmError as exc:
+            row["cmd5_error"] = f"{type(exc).__name__}: {exc}"
     if sizes_path:
         try:
             for name, (face, cpu) in size_outputs(kind, scan, store, sizes_path,
@@ -477,6 +581,20 @@ def summarise(kind, profile, rows):
                              and d["ratio"] else None)
     cpu = [r["cpu_s"] for r in done]
     s["cpu_s_per_scan"] = float(np.median(cpu)) if cpu else None
+    # the control (--control): each model held at the true pose, mfm's vs the truth's
+    names = sorted({k[4:] for r in rows for k in r if k.startswith("ctl ")
+                    and not k.endswith(" error")})
+    s["control"] = {}
+    for name in names:
+        q = [r[f"ctl {name}"]["rms_mm"] / r["mean"]["rms_mm"] for r in rows
+             if f"ctl {name}" in r and r["mean"]["rms_mm"]]
+        s["control"][name] = float(np.median(q)) if q else None
+    c5 = [r for r in rows if "cmd5" in r and r["mean"]["rms_mm"]]
+    if c5:          # --descriptor: the command with the descriptor model alone
+        s["ratio_cmd5"] = float(np.median([r["cmd5"]["rms_mm"] / r["mean"]["rms_mm"]
+                                           for r in c5]))
+        s["cmd5_placed"] = sum(r["cmd5"]["vertex_median_mm"] <= PLACED_MM for r in c5)
+        s["cmd5_cpu_s"] = float(np.median([r["cmd5"]["cpu_s"] for r in c5]))
     return s
 
 
@@ -546,6 +664,29 @@ def print_sizes(summaries):
           "s per scan (registration included)")
 
 
+def print_control(summaries):
+    if not any(s.get("control") or "ratio_cmd5" in s for s in summaries):
+        return
+    print(f"\n{'profile':<10}{'ratio':>7}{'cmd5':>7}{'app':>7}{'app_T':>7}{'a/T':>6}"
+          f"{'5x5':>7}{'5x5_T':>7}{'5/T':>6}{'floor':>7}{'f_full':>7}")
+    for s in summaries:
+        c = s.get("control", {})
+
+        def rel(a, b):
+            return a / b if a and b else None
+        print(f"{s['profile']:<10}{_f(s['ratio_mean'])}{_f(s.get('ratio_cmd5'))}"
+              f"{_f(c.get('app'))}{_f(c.get('truth app'))}"
+              f"{_f(rel(c.get('app'), c.get('truth app')), 6)}{_f(c.get('5x5'))}"
+              f"{_f(c.get('truth 5x5'))}{_f(rel(c.get('5x5'), c.get('truth 5x5')), 6)}"
+              f"{_f(s.get('ratio_floor_measured'))}{_f(s.get('ratio_floor_full'))}")
+    print("ratio: the command (the store's application model); cmd5: the command with "
+          "--descriptor-only (--descriptor); app / 5x5: mfm's application / descriptor "
+          "model held at the true pose; _T: the same model built from the TRUE reference "
+          "vertices of the same training scans (--control); a/T, 5/T: mfm / truth (the loss "
+          "in the built model); floor / f_full (--oracle): the command's model fitted to "
+          "the true positions of the measured / all reference vertices")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train", type=int, default=120)
@@ -573,6 +714,11 @@ def main(argv=None):
                          "in process (comma-separated RxC or gN, e.g. 5x10,g50), and the "
                          "catalog model with a prior that knows its error (5x5+err, 5x5+nu, "
                          "5x5+err+nu) or a given data weight (5x5dw=0.02)")
+    ap.add_argument("--control", action="store_true",
+                    help="also the models built from the TRUE reference vertices of the same "
+                         "training scans, every model held at the true pose (issue 30 item 4)")
+    ap.add_argument("--descriptor", action="store_true",
+                    help="also the command with --descriptor-only (the descriptor model alone)")
     ap.add_argument("--store", default=None,
                     help="use this built store as the model instead of building one")
     ap.add_argument("--model-only", action="store_true", help="build the model and stop")
@@ -593,6 +739,7 @@ def main(argv=None):
     work = tempfile.mkdtemp(prefix="mfm-bench-repair-")
     sizes = [x.strip() for x in a.sizes.split(",") if x.strip()]
     sizes_path = size_models(store, sizes, a.cache) if sizes else None
+    control = truth_models(store, a.cache) if a.control else None
     for kind, profile in plan:
         folder = ensure_scans(a.cache, profile, a.n, a.test_seed)
         import pandas as pd
@@ -601,7 +748,7 @@ def main(argv=None):
         for i, r in man.iterrows():
             jobs.append((kind, os.path.join(folder, r.file), os.path.join(folder, r.truth),
                          store, work, a.samples, int(i), a.reverse_fills, a.oracle,
-                         a.true_pose, sizes_path))
+                         a.true_pose, sizes_path, control, a.descriptor))
             keys.append((kind, profile))
     t0 = time.perf_counter()
     if a.workers > 1:
@@ -621,6 +768,7 @@ def main(argv=None):
           f"profile; {report['seconds']:.0f} s")
     print_table(summaries)
     print_sizes(summaries)
+    print_control(summaries)
     doc = json.dumps(report, default=float)
     for path in [os.path.join(a.out, "repair.json")] + ([a.json] if a.json else []):
         with open(path, "w") as fh:
