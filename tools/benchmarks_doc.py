@@ -407,7 +407,8 @@ def repair():
              "mfm synth --seed 5)"),
             ("repair_seed77.json", "OMP_NUM_THREADS=1 python benchmarks/repair.py --store STORE --test-seed 77 "
              "--n 6 --fit-profiles '' --json benchmarks/results/repair_seed77.json"),
-            ("repair_baseline.json", None), ("repair_pose.json", None), ("repair_prior.json", None))
+            ("repair_baseline.json", None), ("repair_pose.json", None), ("repair_prior.json", None),
+            ("repair_control.json", None))
     for f, command in runs:
         d = load(f)
         title = {"repair.json": "Held-out set (test seed 1000)", "repair_seed77.json": "A harder held-out set "
@@ -415,7 +416,9 @@ def repair():
                  "repair_baseline.json": "The previous release on the same scans as `repair.json`",
                  "repair_pose.json": "The pose penalty (issue 30): the same fit from the true pose",
                  "repair_prior.json": "Priors that know the model's error (issue 30), 4 scans per profile: "
-                                      "the default model's rows"}[f]
+                                      "the default model's rows",
+                 "repair_control.json": "The application model (issue 30, the default since): the commands "
+                                        "fit the store's global 50-component model; the control"}[f]
         lines += [f"### {title}", ""]
         rows = [[p["command"], p["profile"], f"{p['placed']}/{p['n']}", num(p["out"]["rms_mm"]),
                  num(p["out"]["missing_rms_mm"]), num(p["out"]["reverse_rms_mm"]), num(p["mean"]["rms_mm"]),
@@ -426,6 +429,23 @@ def repair():
         mis = [m for p in d["profiles"] for m in p["misplaced"]]
         if mis:
             lines += ["", "Not placed right: " + "; ".join(mis) + "."]
+        if f == "repair_control.json":
+            lines += ["", "The same scans: the commands with `--descriptor-only` (the 5×5 model alone, the "
+                      "default before), and every model held at the true pose, built from mfm's registrations "
+                      "and from the TRUE reference vertices of the same training scans (`--control`; mfm / "
+                      "truth = the loss in the built model).", ""]
+            lines += table(["profile", "ratio (application model)", "ratio (5×5 alone)", "CPU s (5×5 alone)",
+                            "true pose: global 50 (mfm)", "global 50 (truth)", "mfm / truth",
+                            "5×5 (mfm)", "5×5 (truth)", "mfm / truth", "oracle ratio"],
+                           [[p["profile"], num(p["ratio_mean"]), num(p.get("ratio_cmd5")),
+                             num(p.get("cmd5_cpu_s"), 1), num(p["control"].get("app")),
+                             num(p["control"].get("truth app")),
+                             num(p["control"]["app"] / p["control"]["truth app"])
+                             if p["control"].get("truth app") else "—",
+                             num(p["control"].get("5x5")), num(p["control"].get("truth 5x5")),
+                             num(p["control"]["5x5"] / p["control"]["truth 5x5"])
+                             if p["control"].get("truth 5x5") else "—",
+                             num(p.get("ratio_floor_measured"))] for p in d["profiles"]])
         if f == "repair_baseline.json":
             lines += ["", f"Code: {d['baseline']['code']}; store: {d['baseline']['store']}."]
             command = d["baseline"]["command"]
@@ -639,7 +659,7 @@ def summary_table():
     ev = load("evaluate_realistic200.json")
     i5 = ev["c"].index(5)
     ig = ev["global"]["components"].index(25)
-    rp = {p["profile"]: p for p in load("repair.json")["profiles"]}
+    rp = {p["profile"]: p for p in load("repair_control.json")["profiles"]}
     si = load("store_identity.json")
     col = load("colour.json")
     tpl = load("template.json")
