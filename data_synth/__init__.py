@@ -21,7 +21,9 @@ chin and neck missing; ``upper`` eyes, brows, forehead and scalp missing
 wrongly (smooth bumps up to 8 mm along the ray plus 1.5 mm noise), 20% (random
 discs) error-free. The truth says which reference vertices are measured correctly
 (``measured``) and carries the true surface (``surface_vertices`` and
-``surface_faces``).
+``surface_faces``). ``turned``: a realistic scan with the face turned up to +-60
+degrees yaw and +-25 degrees pitch and roll from the scanner. ``beyond``: a realistic
+scan of a face outside the ICT model's span (:mod:`data_synth.population`).
 
 Colour (``make_scan(..., colour=...)``, ``write_database(..., colour=...)``): a
 per-identity albedo (:mod:`data_synth.albedo`) recorded as per-vertex PLY colours

@@ -18,6 +18,7 @@ from . import albedo as A
 from . import defects as D
 from .ply import write_ply
 from .face import N_REF, apply_pose, load_ict, neutral_face, pose_matrix
+from .population import beyond_face, population_rng
 from .scanner import range_scan
 
 COVER_DISTANCE = 1.5   # mm: a reference vertex is covered when scan surface is this close
@@ -53,6 +54,7 @@ class Profile:
     corrupt_height: float = 8.0        # largest smooth bump along the ray, mm
     corrupt_noise: float = 1.5         # extra range noise sigma on the corrupted part, mm
     corrupt_bumps: tuple = (20, 30)    # number of bumps, inclusive range
+    population: str = "ict"            # 'ict' or 'beyond' (data_synth.population)
 
 
 PROFILES = {
@@ -73,6 +75,11 @@ PROFILES = {
 for _name in D.CUT_REGIONS:
     PROFILES[_name] = replace(PROFILES["realistic"], name=_name, cut=_name)
 PROFILES["corrupt"] = replace(PROFILES["realistic"], name="corrupt", corrupt=0.8)
+# hard poses (issue 29): the realistic scan with the face turned up to +-60 degrees yaw and
+# +-25 degrees pitch and roll from the scanner (the far cheek and side of the nose unseen)
+PROFILES["turned"] = replace(PROFILES["realistic"], name="turned", yaw=60, pitch=25, roll=25)
+# other populations (issue 29): realistic scans of faces beyond the ICT model's span
+PROFILES["beyond"] = replace(PROFILES["realistic"], name="beyond", population="beyond")
 del _name
 
 COLOUR_KINDS = ("vertex", "texture")
@@ -231,7 +238,11 @@ def make_scan(seed: int, profile: str = "realistic", colour=None, identity=None,
     scale = 1.0 + (rng.uniform(-spec.scale, spec.scale) if spec.scale else 0.0)
     t = rng.uniform(-spec.translation, spec.translation, 3) if spec.translation else np.zeros(3)
     pose = pose_matrix(yaw, pitch, roll, scale, t)
-    neutral = neutral_face(identity, expression)
+    population = None
+    if spec.population == "beyond":       # its own random stream: nothing else changes
+        neutral, population = beyond_face(identity, expression, population_rng(seed))
+    else:
+        neutral = neutral_face(identity, expression)
     posed = apply_pose(pose, neutral)
     viewpoint = t + [rng.uniform(-20, 20), rng.uniform(-20, 20), rng.uniform(700, 900)]
 
@@ -240,7 +251,7 @@ def make_scan(seed: int, profile: str = "realistic", colour=None, identity=None,
     lateral = float(np.median(raw.ranges) * raw.spacing)
     nearest_src = src_faces[raw.triangle, raw.barycentric.argmax(1)]
     face_hit = nearest_src < N_REF
-    record = []
+    record = [] if population is None else [dict(kind="population", **population)]
     remove = np.zeros(n, bool)
     corrupted_ref = np.zeros(N_REF, bool)
 

@@ -9,7 +9,8 @@ import data_synth
 from data_synth.expressions import check_labels, write_expression_database
 from stages.errors import InputError
 
-PROFILE_NAMES = ("clean", "realistic", "hard", "partial", "half", "lower", "upper", "corrupt")
+PROFILE_NAMES = ("clean", "realistic", "hard", "turned", "beyond", "partial", "half", "lower",
+                 "upper", "corrupt")
 
 
 def _check_out(out):
@@ -35,7 +36,9 @@ def _check_out(out):
 @click.option("--profile", default="realistic", show_default=True,
               help="clean (frontal, noise only) | realistic (~35k points, holes, drop-outs, "
                    "spikes, fragments, pose, mild expressions) | hard (large pose, scale, "
-                   "up to 30% of the face missing, heavy spikes) | defect profiles, realistic "
+                   "up to 30% of the face missing, heavy spikes) | turned (realistic, the face turned "
+                   "up to 60 degrees yaw, 25 pitch and roll) | beyond (realistic scans of faces outside "
+                   "the ICT model's span: extreme, mixed, scaled, deformed) | defect profiles, realistic "
                    "plus: partial (20-30% of the face kept), half, lower, upper (one side, mouth "
                    "and chin, or eyes and forehead missing), corrupt (80% of the face wrong).")
 @click.option("--points", type=int, default=None,

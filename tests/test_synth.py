@@ -381,3 +381,36 @@ def test_points_makes_denser_scans_of_the_same_face(tmp_path):
     assert b"target_points=90000" in (tmp_path / "d" / dense.file[0]).read_bytes()[:400]
     with pytest.raises(ValueError, match="points"):
         ds.write_database(tmp_path / "e", 1, points=50)
+
+
+def test_turned_and_beyond_profiles():
+    """``turned``: the realistic scan with the face turned up to 60 degrees of yaw (25
+    pitch, roll); ``beyond``: a face outside the ICT model's span. Projected on the 100
+    ICT identity modes (least squares, in the neutral frame), a realistic face without
+    expression is explained to ~0 mm, a beyond face leaves millimetres; its truth
+    still follows its surface (landmarks = its reference vertices' ICT ids)."""
+    from data_synth import make_scan
+    from data_synth.database import PROFILES
+
+    assert (PROFILES["turned"].yaw, PROFILES["turned"].pitch, PROFILES["turned"].roll) == \
+        (60, 25, 25)
+    ict = load_ict()
+    modes = ict["identity_modes"].reshape(100, -1, 3)[:, :6706].reshape(100, -1)
+    gram = modes @ modes.T
+
+    def unexplained(scan):
+        pose = scan.truth["pose"]
+        s = np.cbrt(np.linalg.det(pose[:3, :3]))
+        x = (scan.truth["reference_vertices"] - pose[:3, 3]) @ pose[:3, :3] / s ** 2
+        d = (x - ict["neutral"][:6706]).ravel()
+        w = np.linalg.solve(gram, modes @ d)
+        return float(np.sqrt(np.mean((d - modes.T @ w).reshape(-1, 3) ** 2) * 3))
+
+    neutral = np.zeros(53)
+    real, beyond = make_scan(3, "realistic", expression=neutral), \
+        make_scan(3, "beyond", expression=neutral)
+    assert unexplained(real) < 0.05
+    assert unexplained(beyond) > 1.0
+    assert np.array_equal(beyond.truth["landmarks"],
+                          beyond.truth["reference_vertices"][ict["landmarks"]])
+    assert "population" in beyond.truth["defects"]
