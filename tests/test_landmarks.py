@@ -125,9 +125,15 @@ def test_part_of_a_face_is_too_little_data_not_a_non_face(ref, ict):
 
 
 def test_head_with_its_face_cut_away_is_too_little_data(ref):
-    """A realistic head scan with all of the face but a chin patch removed: every start
-    fails, and the error that says why is the plausible fit's (too little data), not
-    an implausible start's (scaled to a bound)."""
+    """A realistic head scan with all of the face but a chin patch removed is never
+    registered. With the start search's yaws and pitches to +-45/+-20 (landmarks v11)
+    every start failed in the landmark stage, the error the plausible fit's (too
+    little data), not an implausible start's (scaled to a bound); with yaws to +-67.5
+    and pitches to +-30 (v12, for faces turned 60 degrees from the scanner) a start
+    lays the reference, shrunk to 0.83, ~140 mm off on what is left of the head, and
+    the resample stage fails it (``poor_fit``, the warped scan 2 mm off)."""
+    from stages.registration.register import register
+
     from scipy.spatial import cKDTree
 
     from data_synth import make_scan
@@ -141,8 +147,9 @@ def test_head_with_its_face_cut_away_is_too_little_data(ref):
     keep = (d >= 3.0) | np.isin(nearest, keep_ref)
     cl = cleanup(sc.vertices, sc.faces[keep[sc.faces].all(1)])
     with pytest.raises(ScanError) as e:
-        find_landmarks(cl.vertices, cl.faces, ref)
-    assert e.value.reason == "too_little_data", e.value.message
+        register(cl.vertices, cl.faces, ref)
+    assert (e.value.stage, e.value.reason) in {("landmarks", "too_little_data"),
+                                               ("resample", "poor_fit")}, e.value
 
 
 def test_random_mesh_and_plane_are_not_faces(ref):
@@ -378,3 +385,45 @@ def test_wide_search_skips_starts_that_repeat_a_fitted_one():
     assert len(distinct_starts(cands, fitted, pts, 0.0)) == len(cands)
     with pytest.raises(ValueError, match="same_start_mm"):
         LandmarkParams(same_start_mm=-1.0)
+
+
+def test_free_space_fraction_counts_points_in_front_of_the_surface(ref):
+    """``_free_space_fraction``: the reference itself as the scan, seen along its mean
+    normal: its own vertices lie on the surface (~0); the same vertices 10 mm towards
+    the scanner float in free space (every one facing the scanner: the fraction is
+    the facing share), 10 mm behind it they are only hidden (0)."""
+    from stages.geometry.rays import RayScene
+    from stages.registration.landmarks._start import _free_space_fraction
+
+    target = icp.build_target(ref.vertices, ref.faces)
+    scene = RayScene(ref.vertices, ref.faces)
+    view = target.normals.mean(0)
+    view /= np.linalg.norm(view)
+    pts, nrm = ref.vertices[::5], ref.normals[::5]
+    facing = float(np.mean(nrm @ view > 0.3))
+    assert facing > 0.5
+    assert _free_space_fraction(pts, nrm, target, scene, 5.0) < 0.01
+    assert _free_space_fraction(pts + 10.0 * view, nrm, target, scene, 5.0) > 0.9 * facing
+    assert _free_space_fraction(pts - 10.0 * view, nrm, target, scene, 5.0) < 0.01
+    with pytest.raises(ValueError, match="free_space_weight"):
+        LandmarkParams(free_space_weight=-1.0)
+
+
+def test_face_turned_sixty_degrees_from_the_scanner(ref):
+    """turned-30-0058 of `mfm synth --profile turned --seed 30` (yaw 57°, pitch 17°: the
+    far cheek and the far side of the nose unseen): with the start search's yaws and
+    pitches up to +-45/+-20 (landmarks v11) no start came near the face and every fit
+    shrank the reference onto the cheek (`not_a_face`, scaled 0.70); the turned-face
+    search (yaws to +-67.5, pitches to +-30) finds it, inner-51 within 3 mm (median),
+    and without it the scan still fails."""
+    from data_synth import make_scan
+    from data_synth.database import scan_seed
+    from stages.registration.cleanup import cleanup
+
+    sc = make_scan(scan_seed(30, 58), "turned")
+    assert abs(sc.meta["pose"]["yaw"]) > 55
+    cl = cleanup(sc.vertices, sc.faces)
+    r = find_landmarks(cl.vertices, cl.faces, ref)
+    assert np.median(np.linalg.norm(r.landmarks - sc.truth["landmarks"], axis=1)[17:]) < 3.0
+    with pytest.raises(ScanError):
+        find_landmarks(cl.vertices, cl.faces, ref, LandmarkParams(turned_search=False))

@@ -11,7 +11,14 @@ The reference (with landmarks p_1..p_68) is moved onto the cleaned scan by
    ``max_restarts``); when none is plausible, or the first plausible one explains
    the scan poorly (two-sided score below ``doubt_score``), every start is ranked
    and ``wide_restarts`` more are fitted (those that repeat a start already fitted,
-   within ``same_start_mm``, skipped), keeping the best two-sided fit;
+   within ``same_start_mm``, skipped), keeping the best two-sided fit; the score
+   counts the reference points that float in the scanner's free space (more than
+   ``free_space_mm`` in front of the scan surface along the line of sight) as
+   ``free_space_weight`` misfits each: a face shrunk onto the cheek of a turned
+   head fits as many points as the right pose, but floats its nose in front;
+   a poor (two-sided score below ``turned_score``) or failed answer sends a second
+   search with the yaws and pitches of a face turned far from the scanner
+   (``turned_search``), the better answer kept;
 3. a **local affine** ICP ``T_a,i`` per landmark patch, each blended with its
    neighbours' by patch support (:mod:`._local`).
 
@@ -21,7 +28,11 @@ normal-angle and scan-boundary rejection (:mod:`stages.geometry.icp`); in the lo
 the nearest in (position, ``local_normal_weight`` x normal). The parameters are
 documented field by field in :class:`LandmarkParams`.
 """
+import dataclasses
+
 import numpy as np
+
+from stages.errors import ScanError
 
 from ._common import STAGE, _check_inputs
 from ._global import choose_fit, doubtful, fit_starts, wide_search
@@ -32,7 +43,7 @@ from ._start import best_per_group, rank_starts, scan_frame, scan_side_test, sta
 
 __all__ = ["find_landmarks", "LandmarkParams", "LandmarkResult", "VERSION", "STAGE"]
 
-VERSION = "11"   # 11: the wide search skips starts that repeat a fitted one (same_start_mm)
+VERSION = "12"   # 12: a turned-face start search when doubted; free space in the score
 
 
 def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
@@ -71,17 +82,17 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     rn = np.asarray(reference.normals, float)
     scan = scan_frame(v, f, rv, p)                          # size (units), view direction
     frame, S = reference_data(reference, p)                 # cached per reference
-    starts = start_poses(scan, rv, rn, frame, S, p)         # 0. start search
     scan_side = scan_side_test(scan, reference, p)
-    order = best_per_group(starts, p)
-    ranked = rank_starts(starts, order, rv, rn, S, p, scan_side)
-    fits, errors = fit_starts(ranked[:1 + p.max_restarts], rv, rn, S, p, scan_side,
-                              first_only=not p.restart_best)   # 1-2, next starts if implausible
-    wide = doubtful(fits, errors, p)
-    if wide:                                  # the next hypotheses: every start, ranked
-        fits, errors = wide_search(starts, order, ranked, fits, errors, rv, rn, S, p,
-                                   scan_side)
-    fit = choose_fit(fits, errors, p, wide)
+    fit, error = _global_search(scan, rv, rn, frame, S, p, scan_side)   # 0.-2.
+    if p.turned_search and (fit is None or fit.score < p.turned_score):
+        # 0b. a poor or failed answer: the face may be turned far from the scanner
+        fit2, error2 = _global_search(scan, rv, rn, frame, S, _turned(p), scan_side)
+        if fit2 is not None and (fit is None or fit2.score > fit.score):
+            fit = fit2
+        elif fit is None and error.reason != "too_little_data":
+            error = error2
+    if fit is None:
+        raise error
     loc = local_stage(fit.rigid, fit.global_, fit.target, rv, rn, reference, S, p)   # 3.
     Tl, q, res, frac_l = loc.local, loc.landmarks, loc.residual, loc.inlier_fraction
     if p.blend_sigma > 0:                                   # 3b. support-weighted blending
@@ -91,4 +102,30 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         landmarks=q, residual=res, confidence=conf, rigid=fit.rigid, affine=fit.affine,
         local=Tl, local_used=loc.used, rms=fit.rms, inlier_fraction=fit.inlier_fraction,
         inner_inlier_fraction=fit.inner_inlier_fraction, scale=fit.scale,
-        n_iterations=dict(rigid=fit.n_rigid, affine=fit.n_affine, local=loc.n_iterations))
+        n_iterations=dict(rigid=fit.n_rigid, affine=fit.n_affine, local=loc.n_iterations),
+        free_space_fraction=fit.free_space_fraction)
+
+
+def _global_search(scan, rv, rn, frame, S, p, scan_side):
+    """Stages 0-2: start search, ranking, the global fits (the wide search when the
+    first answer is doubted). Returns (GlobalFit, None) or (None, ScanError)."""
+    starts = start_poses(scan, rv, rn, frame, S, p)
+    order = best_per_group(starts, p)
+    ranked = rank_starts(starts, order, rv, rn, S, p, scan_side)
+    fits, errors = fit_starts(ranked[:1 + p.max_restarts], rv, rn, S, p, scan_side,
+                              first_only=not p.restart_best)   # 1-2, next starts if implausible
+    wide = doubtful(fits, errors, p)
+    if wide:                                  # the next hypotheses: every start, ranked
+        fits, errors = wide_search(starts, order, ranked, fits, errors, rv, rn, S, p,
+                                   scan_side)
+    try:
+        return choose_fit(fits, errors, p, wide), None
+    except ScanError as e:
+        return None, e
+
+
+def _turned(p):
+    """The parameters of the turned-face start search (``turned_yaws``,
+    ``turned_pitches``, ``turned_keep``)."""
+    return dataclasses.replace(p, init_yaws=p.turned_yaws, init_pitches=p.turned_pitches,
+                               coarse_keep=p.turned_keep)

@@ -55,6 +55,10 @@ class GlobalFit:
         (:func:`stages.registration.landmarks._start._scan_side_fraction`).
     target : stages.geometry.icp.Target
         The scan target (normal orientation) of the start.
+    free_space_fraction, free_space_weight : float
+        Fraction of the global sample moved by G in the scanner's free space
+        (more than ``free_space_mm`` in front of the scan surface), and its weight
+        in :attr:`score`.
     """
 
     rigid: np.ndarray
@@ -68,11 +72,15 @@ class GlobalFit:
     scale: float
     side_fraction: float
     target: object
+    free_space_fraction: float = 0.0
+    free_space_weight: float = 0.0
 
     @property
     def score(self):
-        """Two-sided score: reference inlier fraction x scan side fraction."""
-        return self.inlier_fraction * self.side_fraction
+        """Two-sided score: (reference inlier fraction - ``free_space_weight`` x
+        free-space fraction) x scan side fraction."""
+        return (self.inlier_fraction - self.free_space_weight * self.free_space_fraction) * \
+            self.side_fraction
 
 
 def fit_starts(ranked, rv, rn, S, p, scan_side, first_only):
@@ -84,9 +92,12 @@ def fit_starts(ranked, rv, rn, S, p, scan_side, first_only):
                 trim=p.trim)
     errors, fits = [], []
     for _, T0, tg in ranked:
+        def side(T, tg=tg):
+            return scan_side(T, tg)
+
+        side.free_space = lambda x, xn, tg=tg: scan_side.free_space(x, xn, tg)
         try:
-            fits.append(_global_stages(rv, rn, gsel, inner, tg, T0, p, opts,
-                                       lambda T, tg=tg: scan_side(T, tg)))
+            fits.append(_global_stages(rv, rn, gsel, inner, tg, T0, p, opts, side))
             if first_only:
                 break
         except ScanError as e:
@@ -186,9 +197,14 @@ def _global_stages(rv, rn, gsel, inner, target, T0, p, opts, scan_side):
     T_a = G @ np.linalg.inv(T_r)
     frac, inner_frac, rms = _plausibility(rv, rn, gsel, inner, target, G, T_a, scale, p,
                                           scan_side)
+    free = (scan_side.free_space(icp.apply_transform(G, rv[gsel]),
+                                 icp.transform_normals(G, rn[gsel]))
+            if p.free_space_weight > 0 else 0.0)
     return GlobalFit(rigid=T_r, affine=T_a, global_=G, n_rigid=rig.n_iterations,
                      n_affine=it_aff, inlier_fraction=frac, inner_inlier_fraction=inner_frac,
-                     rms=rms, scale=scale, side_fraction=scan_side(G), target=target)
+                     rms=rms, scale=scale, side_fraction=scan_side(G), target=target,
+                     free_space_fraction=free,
+                     free_space_weight=p.free_space_weight)
 
 
 def _plausibility(rv, rn, gsel, inner, target, G, T_a, scale, p, scan_side):

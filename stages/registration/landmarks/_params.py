@@ -36,6 +36,21 @@ class LandmarkParams(StageParams):
     init_pitches : tuple of float
         Tilts of the face about its horizontal axis tried for every roll and yaw
         (degrees).
+    turned_search : bool
+        When the answer of the start search and global fits has a two-sided score
+        below ``turned_score`` or none is plausible, search again with
+        ``turned_yaws`` x ``turned_pitches`` and ``turned_keep`` starts (a face
+        turned up to 60 degrees from the scanner) and keep the better answer.
+    turned_score : float
+        Two-sided score below which the turned-face search runs (0-1; right fits
+        of realistic scans score 0.05-0.43, median 0.35; fits on the cheek of a
+        turned head 0.03-0.12).
+    turned_yaws : tuple of float
+        The turned-face search's yaws (degrees).
+    turned_pitches : tuple of float
+        The turned-face search's pitches (degrees).
+    turned_keep : int
+        The turned-face search's ``coarse_keep``.
     both_orientations : bool
         Try both orientations of the scan's normals when the sign is ambiguous
         (see ``orientation_margin``); otherwise only the outward one.
@@ -98,6 +113,15 @@ class LandmarkParams(StageParams):
         Rank starts by the reference inlier fraction times the fraction of the scan
         under the moved reference that it explains (a face shrunk onto a forehead
         fits one way only); False: the reference side alone.
+    free_space_mm : float
+        A moved reference point facing the scanner more than this far in front of
+        the scan surface along the line of sight lies in the scanner's free space
+        (mm).
+    free_space_weight : float
+        Each global-sample point in free space counts as this many misfits in the
+        two-sided score that chooses among plausible fits (0 = off): a face
+        shrunk onto a cheek or slid onto the forehead floats its nose or brows
+        where the scanner saw through.
     rank_stride : int
         Every ``rank_stride``-th scan vertex is used for the scan side of the ranking.
     rank_footprint : float
@@ -258,6 +282,11 @@ class LandmarkParams(StageParams):
     pca_roll_spread: float = 25.0
     init_yaws: tuple = (-45.0, -22.5, 0.0, 22.5, 45.0)
     init_pitches: tuple = (-20.0, 0.0, 20.0)
+    turned_search: bool = True
+    turned_score: float = 0.15
+    turned_yaws: tuple = (-67.5, -45.0, -22.5, 0.0, 22.5, 45.0, 67.5)
+    turned_pitches: tuple = (-30.0, 0.0, 30.0)
+    turned_keep: int = 72
     both_orientations: bool = True
     orientation_margin: float = 0.01
     voxel: float = 6.0
@@ -280,6 +309,8 @@ class LandmarkParams(StageParams):
     init_eps: float = 0.5
     refine_eps: float = 0.0
     rank_two_sided: bool = True
+    free_space_mm: float = 5.0
+    free_space_weight: float = 3.0
     rank_stride: int = 8
     rank_footprint: float = 8.0
     init_point_weight: float = 0.0
@@ -332,15 +363,14 @@ class LandmarkParams(StageParams):
     affine_points: int = 1000
     seed: int = 0
 
-    _TUPLES = ("init_yaws", "init_pitches", "depth_offsets", "scale_range", "pre_patch_radii",
-               "init_scale_range",
-               "size_ratio_range")
-    _POSITIVE = ("voxel", "rank_footprint", "grid_step", "grid_extent", "init_max_distance",
-                 "max_distance", "min_cutoff", "k_median", "tol", "patch_radius",
+    _TUPLES = ("init_yaws", "init_pitches", "turned_yaws", "turned_pitches", "depth_offsets",
+               "scale_range", "pre_patch_radii", "init_scale_range", "size_ratio_range")
+    _POSITIVE = ("voxel", "rank_footprint", "free_space_mm", "grid_step", "grid_extent",
+                 "init_max_distance", "max_distance", "min_cutoff", "k_median", "tol", "patch_radius",
                  "local_max_distance", "local_max_shift", "residual_cap",
                  "face_inlier_distance", "max_rms", "max_stretch")
-    _COUNTS = ("init_rolls", "coarse_points", "coarse_keep", "init_points", "init_keep",
-               "refine_points", "global_points", "patch_points", "coarse_cap", "affine_points",
+    _COUNTS = ("init_rolls", "coarse_points", "coarse_keep", "turned_keep", "init_points",
+               "init_keep", "refine_points", "global_points", "patch_points", "coarse_cap", "affine_points",
                "init_stride", "rank_stride")
 
     def __post_init__(self):
@@ -387,10 +417,14 @@ class LandmarkParams(StageParams):
                 or self.wide_restarts < 0:
             raise ValueError("LandmarkParams.wide_restarts must be an integer >= 0, "
                              f"got {self.wide_restarts!r}")
+        if not (isinstance(self.free_space_weight, (int, float))
+                and np.isfinite(self.free_space_weight) and self.free_space_weight >= 0):
+            raise ValueError("LandmarkParams.free_space_weight must be a number >= 0, "
+                             f"got {self.free_space_weight!r}")
         if not (np.isfinite(self.same_start_mm) and self.same_start_mm >= 0):
             raise ValueError(f"LandmarkParams.same_start_mm must be >= 0, got {self.same_start_mm!r}")
         for name in ("trim", "min_inlier_fraction", "inner_fraction", "min_side_fraction",
-                     "doubt_score"):
+                     "doubt_score", "turned_score"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"LandmarkParams.{name} must be in [0, 1]")
         for name in ("scale_range", "size_ratio_range"):
@@ -432,6 +466,9 @@ class LandmarkResult:
         Scale of T_r.
     n_iterations : dict
         Iterations per stage.
+    free_space_fraction : float
+        Fraction of the global sample moved by T_a T_r lying in the scanner's
+        free space (``free_space_mm`` in front of the scan surface).
     """
 
     landmarks: np.ndarray
@@ -446,3 +483,4 @@ class LandmarkResult:
     inner_inlier_fraction: float
     scale: float
     n_iterations: dict
+    free_space_fraction: float = 0.0

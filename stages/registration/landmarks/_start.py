@@ -22,6 +22,7 @@ import numpy as np
 from stages.geometry import icp
 from stages.geometry.mesh import boundary_vertices
 from stages.geometry.nearest import KDTree
+from stages.geometry.rays import RayScene
 
 from ._common import _fail, _rotation_between, _vector_area
 
@@ -181,7 +182,9 @@ def best_per_group(starts, p):
 def scan_side_test(scan, reference, p):
     """``scan_side(T, target)``: the fraction of the scan (every ``rank_stride``-th
     vertex off the boundary) under the reference moved by T that it explains
-    (:func:`_scan_side_fraction`)."""
+    (:func:`_scan_side_fraction`); ``scan_side.free_space(points, normals, target)``: the
+    fraction of moved reference points in the scanner's free space
+    (:func:`_free_space_fraction`)."""
     rn = np.asarray(reference.normals, float)
     side = np.arange(0, len(scan.vertices), p.rank_stride)
     side = side[~scan.target.boundary[side]]
@@ -192,6 +195,14 @@ def scan_side_test(scan, reference, p):
     def scan_side(T, tg):
         return _scan_side_fraction(T, side_pts, tg.normals[side], ref_tree, rn, ref_rim, p)
 
+    scene = []                             # the scan's ray scene, built on first use
+
+    def free_space(points, normals, tg):
+        if not scene:
+            scene.append(RayScene(scan.vertices, scan.faces))
+        return _free_space_fraction(points, normals, tg, scene[0], p.free_space_mm)
+
+    scan_side.free_space = free_space
     return scan_side
 
 
@@ -406,6 +417,26 @@ def _batched_icp(Ts, src, src_n, target, n_iter, p, score_mask=None, scale=None,
     s = np.cbrt(np.abs(np.linalg.det(Ts[:, :3, :3])))
     score[(s < p.scale_range[0]) | (s > p.scale_range[1])] = -1.0
     return Ts, score
+
+
+def _free_space_fraction(points, normals, target, scene, depth_mm, facing=0.3):
+    """Fraction of ``points`` (k, 3) (the moved reference, mm; unit ``normals``) that
+    face the scanner and lie more than ``depth_mm`` in front of the scan surface
+    along the line of sight: where the scanner saw through to the surface behind,
+    so nothing can be (the view direction: the target's mean normal, i.e. the
+    scan's vector area up to the normals' orientation). A reference point without
+    scan data, or behind the surface, is only unexplained; one facing the scanner
+    (normal . view > ``facing``: not a grazing or back side, whose line of sight
+    the surface itself may block) in free space contradicts the measurement (a
+    face shrunk onto a cheek floats its nose there). ``scene``: the scan's
+    :class:`stages.geometry.rays.RayScene`."""
+    if len(points) == 0:
+        return 0.0
+    view = target.normals.mean(0)
+    view = view / max(np.linalg.norm(view), 1e-12)
+    front = normals @ view > facing
+    _, t = scene.first_hits_t(points[front], np.broadcast_to(-view, points[front].shape))
+    return float(np.sum(np.isfinite(t) & (t > depth_mm)) / len(points))
 
 
 def _lcp(T, src, src_n, target, p):
