@@ -2,7 +2,7 @@
 
     OMP_NUM_THREADS=1 python benchmarks/calibrate.py [--n 50] [--calibrate 10] [--seed 0]
                                                      [--store STORE --db DB] [--json OUT]
-                                                     [--own-scheme]
+                                                     [--own-scheme] [--profile beyond]
 
 A simulated annotation convention: every truth landmark moved along the true face
 surface by a fixed offset of 1–4 mm (the same place on every face: the offset is
@@ -223,6 +223,9 @@ def main(argv=None):
     ap.add_argument("--db", default="/tmp/mfm-bench-calibrate/db", help="synthetic database")
     ap.add_argument("--store", default=None, help="reuse the registrations of a built store")
     ap.add_argument("--json", default=None, help="also write the JSON here")
+    ap.add_argument("--profile", default="realistic",
+                    help="mfm synth profile of the database (default realistic; beyond: faces "
+                         "outside the ICT model's span, issue 29 item 4)")
     ap.add_argument("--own-scheme", action="store_true",
                     help="the user's own 22-point scheme against the 68 (issue 29 item 2)")
     args = ap.parse_args(argv)
@@ -230,12 +233,13 @@ def main(argv=None):
     ref = load_reference()
     if not glob.glob(os.path.join(args.db, "scans", "*.ply")):
         from data_synth import write_database
-        write_database(args.db, args.n, seed=args.seed, profile="realistic", progress=True,
+        write_database(args.db, args.n, seed=args.seed, profile=args.profile, progress=True,
                        workers=2)
     ids = sorted(os.path.splitext(os.path.basename(p))[0]
                  for p in glob.glob(os.path.join(args.db, "scans", "*.ply")))[:args.n]
     t0 = time.perf_counter()
     regs = _registrations(args, ids, ref)
+    failed = [s for s in ids if s not in regs]
     ids = [s for s in ids if s in regs]
     if args.own_scheme:
         doc = own_scheme_main(args, ref, ids, regs)
@@ -286,16 +290,20 @@ def main(argv=None):
     for name, e in rows.items():
         g = C.group_errors(e)
         inner = e[:, 17:]
+        per_scan = np.nanmedian(inner, axis=1)
         vals = dict(inner51_median=g["inner51"], inner51_p95=float(np.nanpercentile(inner, 95)),
                     **{k: g[k] for k in C.GROUPS})
-        summary[name] = vals
-        print(f"{name:34s}" + "".join(f"{v:16.2f}" for v in vals.values()))
+        summary[name] = dict(vals, worst_scan_inner51_median=float(per_scan.max()),
+                             scans_over_3mm=int((per_scan > 3.0).sum()),
+                             worst_scan=test[int(per_scan.argmax())])
+        print(f"{name:34s}" + "".join(f"{v:16.2f}" for v in vals.values())
+              + f"   worst scan {per_scan.max():.2f} mm, {int((per_scan > 3.0).sum())} above 3 mm")
     gap = summary["calibrated, landmark stage"]["inner51_median"] - \
         summary["builtin vs unshifted truth"]["inner51_median"]
     print(f"landmark stage after calibration minus before (unshifted): {gap:+.3f} mm "
           f"(bar: within 0.15 mm); {t_stage:.2f} s per test scan; {time.perf_counter() - t0:.0f} s")
-    doc = dict(n_calibrate=len(train), n_test=len(test), seed=args.seed,
-               convention_seed=args.convention_seed,
+    doc = dict(profile=args.profile, n_calibrate=len(train), n_test=len(test), seed=args.seed,
+               failed_registrations=failed, convention_seed=args.convention_seed,
                offset_mm=dict(min=float(offset.min()), median=float(np.median(offset)),
                               max=float(offset.max())),
                calibrated_from_convention_median_mm=float(np.median(moved)),

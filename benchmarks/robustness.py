@@ -56,11 +56,14 @@ def registration_key():
     return hashlib.blake2b(text.encode(), digest_size=6).hexdigest()
 
 
+PROFILE = os.environ.get("MFM_ROBUSTNESS_PROFILE", "realistic")   # set by --profile (workers)
+
+
 def _scan(seed, index):
     from data_synth import make_scan
     from data_synth.database import scan_id, scan_seed
 
-    return scan_id("realistic", seed, index), make_scan(scan_seed(seed, index), "realistic")
+    return scan_id(PROFILE, seed, index), make_scan(scan_seed(seed, index), PROFILE)
 
 
 def _one(args):
@@ -69,7 +72,7 @@ def _one(args):
     seed, index, cache = args
     from data_synth.database import scan_id
 
-    sid = scan_id("realistic", seed, index)
+    sid = scan_id(PROFILE, seed, index)
     path = os.path.join(cache, f"{sid}.json")
     if os.path.exists(path):
         with open(path) as fh:
@@ -79,7 +82,7 @@ def _one(args):
     from stages.registration.register import register
 
     _, scan = _scan(seed, index)
-    out = dict(scan=sid, seed=seed, index=index, ok=True)
+    out = dict(scan=sid, seed=seed, index=index, ok=True, pose=scan.meta["pose"])
     t0 = time.process_time()
     try:
         reg = register(scan.vertices, scan.faces, load_reference())
@@ -180,11 +183,28 @@ def summarize(rows, seeds, n):
         failures=[{k: r[k] for k in ("scan", "stage", "reason", "message")} for r in fails],
         silent=[{k: r[k] for k in ("scan", "lm51_median")} for r in silent],
         median_t_over_1_05=[{k: r[k] for k in ("scan", "median_t", "lm51_median")}
-                            for r in ok if r["median_t"] > 1.05])
+                            for r in ok if r["median_t"] > 1.05],
+        by_yaw=_by_yaw(rows))
+
+
+YAW_BINS = (0, 15, 30, 45, 60)   # degrees: |yaw| bins of the per-pose figures
+
+
+def _by_yaw(rows):
+    """Per |yaw| bin: scans, failed, silently bad, inner-51 median of the registered."""
+    out = []
+    for lo, hi in zip(YAW_BINS[:-1], YAW_BINS[1:]):
+        sel = [r for r in rows if "pose" in r and lo <= abs(r["pose"]["yaw"]) < hi]
+        ok = [r["lm51_median"] for r in sel if r["ok"]]
+        out.append(dict(yaw=f"{lo}-{hi}", scans=len(sel), failed=sum(not r["ok"] for r in sel),
+                        silent_bad=sum(r["ok"] and r["lm51_median"] > SILENT_MM for r in sel),
+                        lm51_median=float(np.median(ok)) if ok else None,
+                        lm51_max=float(np.max(ok)) if ok else None))
+    return out
 
 
 def table(s):
-    lines = [f"{s['scans']} realistic scans (seeds {s['seeds']}, {s['n_per_seed']} each): "
+    lines = [f"{s['scans']} {PROFILE} scans (seeds {s['seeds']}, {s['n_per_seed']} each): "
              f"{s['failed']} failed ({s['failures_per_1000']:.1f} per 1,000), "
              f"{s['silent_bad']} registered with inner-51 median > {SILENT_MM:g} mm",
              f"  inner-51 median per scan: median {s['lm51_median_of_scans']['median']:.2f}, "
@@ -192,6 +212,11 @@ def table(s):
              f"{s['lm51_median_of_scans']['max']:.2f} mm; CPU per scan median "
              f"{s['cpu_s']['median']:.2f} s, p95 {s['cpu_s']['p95']:.2f}, max "
              f"{s['cpu_s']['max']:.2f}"]
+    for b in s["by_yaw"]:
+        if b["scans"]:
+            lines.append(f"  |yaw| {b['yaw']:>5} deg: {b['scans']:4d} scans, {b['failed']} failed, "
+                         f"{b['silent_bad']} bad, inner-51 median {b['lm51_median'] or 0:.2f} "
+                         f"(max {b['lm51_max'] or 0:.2f}) mm")
     for f in s["failures"]:
         lines.append(f"  failed {f['scan']}: {f['stage']} [{f['reason']}] {f['message']}")
     for f in s["silent"]:
@@ -214,7 +239,12 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(HERE, "out"),
                     help="folder for the pictures of the failures")
     ap.add_argument("--json", default=None, help="also write the JSON summary here")
+    ap.add_argument("--profile", default="realistic",
+                    help="mfm synth profile of the scans (default realistic; turned: up to "
+                         "60 degrees yaw, 25 pitch and roll)")
     a = ap.parse_args(argv)
+    global PROFILE
+    PROFILE = os.environ["MFM_ROBUSTNESS_PROFILE"] = a.profile   # spawned workers read it
     cache = os.path.join(a.cache, registration_key())
     os.makedirs(cache, exist_ok=True)
     os.makedirs(a.out, exist_ok=True)

@@ -157,6 +157,64 @@ def robustness():
     return lines
 
 
+def hard_poses():
+    lines = ["## Hard poses and other populations (issue 29)", "",
+             "Faces turned far from the scanner (`mfm synth --profile turned`: the realistic scan "
+             "with yaw up to ±60°, pitch and roll up to ±25°) and realistic scans of seeds 3, 21, 41, "
+             "registered by landmarks v11 and v12 (the free-space term and the turned-face search): "
+             "failures (each with its reason), registrations above 5 mm inner-51 median (silent "
+             "bad), the inner-51 median per scan (mm).", ""]
+    rows = []
+    for f in ("robustness_turned_v11.json", "robustness_turned.json",
+              "robustness_realistic150_v11.json", "robustness_realistic150_v12.json"):
+        d = load(f)
+        m = d["lm51_median_of_scans"]
+        right = d["scans"] - d["failed"] - d["silent_bad"]
+        rows.append([f, d["scans"], d["failed"], d["silent_bad"],
+                     f"{right} ({100.0 * right / d['scans']:.1f}%)",
+                     trio(m, keys=("median", "p95", "max"))])
+    lines += table(["file", "scans", "failed", "silent bad (> 5 mm)", "registered right",
+                    "inner-51 median per scan: median / p95 / worst"], rows)
+    d = load("robustness_turned.json")
+    lines += ["", "Turned scans by |yaw| (landmarks v12):", ""]
+    lines += table(["|yaw| (deg)", "scans", "failed", "silent bad", "inner-51 median / worst"],
+                   [[b["yaw"], b["scans"], b["failed"], b["silent_bad"],
+                     f"{num(b['lm51_median'])} / {num(b['lm51_max'])}"] for b in d["by_yaw"]])
+    lines += ["", "CPU of the landmark stage, its variants interleaved on the same scans "
+              "(`benchmarks/landmarks_cost.py`):", ""]
+    rows = []
+    for f in ("landmarks_cost_realistic.json", "landmarks_cost_turned.json"):
+        c = load(f)
+        for k, v in c["variants"].items():
+            rows.append([f"{c['profile']} ({c['n']})", k, num(v["cpu_median_s"]),
+                         num(v["cpu_mean_s"]), num(v["ratio_to_v11"]), v["failed"],
+                         num(v["inner51_median_mm"])])
+    lines += table(["scans", "variant", "CPU s median", "CPU s mean", "total / v11", "failed",
+                    "inner-51 median (mm)"], rows)
+    b = load("calibrate_beyond.json")
+    lines += ["", f"Other populations (`mfm synth --profile beyond`: faces outside the ICT model's "
+              f"span, seed {b['seed']}): {len(b['failed_registrations'])} failed registrations; "
+              f"calibrated on {b['n_calibrate']} scans, {b['n_test']} held out; inner-51 against the "
+              "simulated annotation convention (mm):", ""]
+    rows = [[k, num(v["inner51_median"]), num(v["inner51_p95"]), num(v["worst_scan_inner51_median"]),
+             v["scans_over_3mm"]] + [num(v[g]) for g in ("brows", "eyes", "nose", "mouth", "jaw")]
+            for k, v in b["figures"].items()]
+    lines += table(["landmarks", "inner-51 median", "p95", "worst scan's median", "scans above 3 mm",
+                    "brows", "eyes", "nose", "mouth", "jaw"], rows)
+    lines += source(["robustness_turned.json"], "OMP_NUM_THREADS=1 python benchmarks/robustness.py "
+                    "--profile turned --seeds 29 30 31 --n 100 --json benchmarks/results/robustness_turned.json")[:-1]
+    lines += source(["robustness_realistic150_v12.json"], "OMP_NUM_THREADS=1 python benchmarks/robustness.py "
+                    "--seeds 3 21 41 --n 50 --json benchmarks/results/robustness_realistic150_v12.json "
+                    "(the v11 files: the same at commit 43fcf78)")[:-1]
+    lines += source(["landmarks_cost_realistic.json", "landmarks_cost_turned.json"],
+                    "OMP_NUM_THREADS=1 python benchmarks/landmarks_cost.py [--profile turned --seed 29] "
+                    "--n 24 --json ...")[:-1]
+    lines += source(["calibrate_beyond.json"], "OMP_NUM_THREADS=1 python benchmarks/calibrate.py "
+                    "--profile beyond --n 40 --calibrate 10 --seed 29 --db DB "
+                    "--json benchmarks/results/calibrate_beyond.json")
+    return lines
+
+
 def _size(r):
     return r["target_points"] if r.get("target_points") is not None else r["level"]
 
@@ -612,7 +670,7 @@ def store_identity():
     return lines
 
 
-SECTIONS = (registration, landmarks, robustness, scale, store_scale, build_bench, model, repair, template,
+SECTIONS = (registration, landmarks, robustness, hard_poses, scale, store_scale, build_bench, model, repair, template,
             calibrate_own, colour, colour_real, store_identity, prior)
 
 
