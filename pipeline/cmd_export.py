@@ -103,7 +103,8 @@ def export_registered(root, out, progress=None):
 @click.option("--store", "store", metavar="PATH_OR_URL", help="The build's Zarr store.")
 @click.option("--what", type=click.Choice(["registered", "model"]), required=True,
               help="registered: one <scan_id>.npz per finished scan; model: model.npz and "
-                   "PLY meshes of the mean and modes.")
+                   "PLY meshes of the mean and modes (and the colour and expression models, "
+                   "when the store has them).")
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False),
               help="Output folder (created).")
 def command(catalog, store, what, out):

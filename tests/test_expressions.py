@@ -405,3 +405,23 @@ def test_cli_fit_writes_the_neutral_face(both_store, tmp_path, capsys):
     code, out, err = _run(capsys, "fit", path, "--model", both_store, "--out", tmp_path / "g",
                           "--no-expression")
     assert code in (0, None) and not (tmp_path / "g" / "neutral.ply").exists()
+
+
+def test_cli_export_writes_the_expression_model(both_store, models, tmp_path, capsys):
+    """`mfm export --what model` on a store with an expression model: its arrays round
+    trip, and expression_smile.ply is the mean face moved by the smile's mean offset."""
+    from pipeline.io import read_mesh
+    from pipeline.modelbuild._expression import load_expression_model
+
+    code, out, err = _run(capsys, "export", "--store", both_store, "--what", "model",
+                          "--out", tmp_path / "m")
+    assert code in (0, None), err
+    em = load_expression_model(both_store)
+    d = np.load(tmp_path / "m" / "expression_model.npz")
+    np.testing.assert_array_equal(d["components"], em.components)
+    assert tuple(d["labels"]) == em.labels
+    mean, _ = read_mesh(str(tmp_path / "m" / "mean.ply"))
+    smile, _ = read_mesh(str(tmp_path / "m" / "expression_smile.ply"))
+    np.testing.assert_allclose(smile - mean, em.label_offset("smile"), atol=1e-3)
+    assert np.abs(em.label_offset("smile")).max() > 1.0
+    assert (tmp_path / "m" / "expression_pc1_plus3sd.ply").exists()

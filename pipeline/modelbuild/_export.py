@@ -7,6 +7,7 @@ from stages.model import pca
 
 from ..io import write_ply
 from ._colour import export_colour_model, load_colour_model, mean_colour_u8
+from ._expression import export_expression_model
 from ._store import load_model
 
 
@@ -17,7 +18,9 @@ def export_model(root, out_dir):
     ``vertex_ids_<name>``, ``mean_<name>`` (V_k, 3), ``components_<name>`` (3V_k, c),
     ``variances_<name>`` (c,), plus ``mean_face`` (V, 3). With a colour model
     (``colour_model/``) every PLY carries the mean colour, and its own files are written
-    too (``_colour.export_colour_model``). Returns the written paths."""
+    too (``_colour.export_colour_model``); with an expression model (``model/expression``)
+    its arrays and faces too (``_expression.export_expression_model``). Returns the
+    written paths."""
     m = load_model(root)
     cm = load_colour_model(root)
     rgb = None if cm is None else mean_colour_u8(*cm)
@@ -41,4 +44,5 @@ def export_model(root, out_dir):
                 W[j, k] = sign * np.sqrt(m.variances[k][j])
                 paths.append(os.path.join(out_dir, f"{name}_pc{j + 1}_{tag}.ply"))
                 write_ply(paths[-1], pca.reconstruct(m, W), m.faces, vertex_colors=rgb)
-    return paths + export_colour_model(root, out_dir, m.mean_face(), m.faces)
+    return (paths + export_colour_model(root, out_dir, m.mean_face(), m.faces)
+            + export_expression_model(root, out_dir, m.mean_face(), m.faces))

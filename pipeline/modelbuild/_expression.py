@@ -238,3 +238,35 @@ def build_expression_model(root, catalog, metadata, scan_ids, client=None, refer
     say(f"expression model: {len(pairs)} offsets of {summary['subjects']} subjects "
         f"({', '.join(labels)}), {model.n_components} components")
     return {"skipped": False, **summary}
+
+
+def export_expression_model(root, out_dir, mean_face, faces, n_modes=5):
+    """Write the store's expression model for ``mfm export --what model`` (nothing when
+    there is none): ``expression_model.npz`` (``components`` (3V, m), ``variances``
+    (m,) mm², ``labels`` (L,), ``label_means`` (L, V, 3) mm, ``label_counts`` (L,),
+    ``stable`` (V,) bool, ``n_train``; a face with expression is x = identity + E e,
+    model frame), ``expression_<label>.ply`` (the mean face with each named mean
+    offset) and ``expression_pc<j>_plus3sd.ply`` / ``_minus3sd`` (the mean face +- 3
+    sigma_j e_j, the first ``n_modes`` components). Returns the written paths."""
+    import os
+
+    from ..io import write_ply
+
+    em = load_expression_model(root)
+    if em is None:
+        return []
+    paths = [os.path.join(out_dir, "expression_model.npz")]
+    np.savez_compressed(paths[0], components=em.components, variances=em.variances,
+                        labels=np.asarray(em.labels), label_means=em.label_means,
+                        label_counts=em.label_counts, stable=em.stable,
+                        n_train=np.int64(em.n_train))
+    for label in em.labels:
+        paths.append(os.path.join(out_dir, f"expression_{label}.ply"))
+        write_ply(paths[-1], mean_face + em.label_offset(label), faces)
+    for j in range(min(n_modes, em.n_components)):
+        e = np.zeros(em.n_components)
+        for sign, tag in ((3.0, "plus3sd"), (-3.0, "minus3sd")):
+            e[j] = sign * np.sqrt(em.variances[j])
+            paths.append(os.path.join(out_dir, f"expression_pc{j + 1}_{tag}.ply"))
+            write_ply(paths[-1], mean_face + em.offset(e), faces)
+    return paths
