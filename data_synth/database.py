@@ -18,7 +18,7 @@ from . import albedo as A
 from . import defects as D
 from .ply import write_ply
 from .face import N_REF, apply_pose, load_ict, neutral_face, pose_matrix
-from .population import beyond_face, population_rng
+from .population import KINDS, beyond_face, population_rng
 from .scanner import range_scan
 
 COVER_DISTANCE = 1.5   # mm: a reference vertex is covered when scan surface is this close
@@ -54,7 +54,7 @@ class Profile:
     corrupt_height: float = 8.0        # largest smooth bump along the ray, mm
     corrupt_noise: float = 1.5         # extra range noise sigma on the corrupted part, mm
     corrupt_bumps: tuple = (20, 30)    # number of bumps, inclusive range
-    population: str = "ict"            # 'ict' or 'beyond' (data_synth.population)
+    population: str = "ict"            # 'ict', 'beyond' or 'beyond:KIND+KIND' (data_synth.population)
 
 
 PROFILES = {
@@ -80,6 +80,10 @@ PROFILES["corrupt"] = replace(PROFILES["realistic"], name="corrupt", corrupt=0.8
 PROFILES["turned"] = replace(PROFILES["realistic"], name="turned", yaw=60, pitch=25, roll=25)
 # other populations (issue 29): realistic scans of faces beyond the ICT model's span
 PROFILES["beyond"] = replace(PROFILES["realistic"], name="beyond", population="beyond")
+for _kind in KINDS:       # one deformation each (benchmarks/calibrate.py --profile beyond-scaled)
+    PROFILES[f"beyond-{_kind}"] = replace(PROFILES["beyond"], name=f"beyond-{_kind}",
+                                          population=f"beyond:{_kind}")
+del _kind
 del _name
 
 COLOUR_KINDS = ("vertex", "texture")
@@ -239,8 +243,10 @@ def make_scan(seed: int, profile: str = "realistic", colour=None, identity=None,
     t = rng.uniform(-spec.translation, spec.translation, 3) if spec.translation else np.zeros(3)
     pose = pose_matrix(yaw, pitch, roll, scale, t)
     population = None
-    if spec.population == "beyond":       # its own random stream: nothing else changes
-        neutral, population = beyond_face(identity, expression, population_rng(seed))
+    if spec.population.startswith("beyond"):   # its own random stream: nothing else changes
+        kinds = spec.population.partition(":")[2]
+        neutral, population = beyond_face(identity, expression, population_rng(seed),
+                                          **({"kinds": tuple(kinds.split("+"))} if kinds else {}))
     else:
         neutral = neutral_face(identity, expression)
     posed = apply_pose(pose, neutral)

@@ -414,3 +414,9 @@ def test_turned_and_beyond_profiles():
     assert np.array_equal(beyond.truth["landmarks"],
                           beyond.truth["reference_vertices"][ict["landmarks"]])
     assert "population" in beyond.truth["defects"]
+    # one deformation at a time: the others' draws unchanged, each one outside the span
+    bumps = make_scan(3, "beyond-bumps", expression=neutral)
+    assert 0.05 < unexplained(bumps) < unexplained(beyond)
+    from data_synth.population import beyond_face, population_rng
+    with pytest.raises(ValueError, match="unknown population kind"):
+        beyond_face(np.zeros(100), None, population_rng(0), kinds=("huge",))
