@@ -201,6 +201,23 @@ def hard_poses():
             for k, v in b["figures"].items()]
     lines += table(["landmarks", "inner-51 median", "p95", "worst scan's median", "scans above 3 mm",
                     "brows", "eyes", "nose", "mouth", "jaw"], rows)
+    rows = []
+    for kind in ("extreme", "mixed", "scaled", "bumps"):
+        k = load(f"calibrate_beyond_{kind}.json")
+        v = k["figures"]["calibrated, landmark stage"]
+        rows.append([f"beyond-{kind}", f"{k['n_test']} (+{len(k['failed_registrations'])} failed)",
+                     num(k["figures"]["builtin vs shifted truth (raw)"]["inner51_median"]),
+                     num(v["inner51_median"]), num(v["inner51_p95"]),
+                     num(v["worst_scan_inner51_median"]), v["scans_over_3mm"]])
+    lines += ["", "One deformation at a time (`--profile beyond-KIND --n 24`, calibrated on 10; "
+              "inner-51 against the simulated convention, mm; the calibrated landmark stage):", ""]
+    lines += table(["profile", "held-out scans", "built-in reference, inner-51 median", "calibrated median",
+                    "p95", "worst scan", "scans above 3 mm"], rows)
+    r = load("robustness_beyond_extreme.json")
+    lines += ["", f"Registered silently wrong among {r['scans']} beyond-extreme scans "
+              f"(`benchmarks/robustness.py --profile beyond-extreme --seeds 29 --n 24`): "
+              f"{r['silent_bad']} (" + ", ".join(f"{x['scan']} {num(x['lm51_median'], 1)} mm"
+                                                 for x in r["silent"]) + f"); {r['failed']} failed."]
     lines += source(["robustness_turned.json"], "OMP_NUM_THREADS=1 python benchmarks/robustness.py "
                     "--profile turned --seeds 29 30 31 --n 100 --json benchmarks/results/robustness_turned.json")[:-1]
     lines += source(["robustness_realistic150_v12.json"], "OMP_NUM_THREADS=1 python benchmarks/robustness.py "
