@@ -12,6 +12,7 @@ neutral and an expression scan: no expression model (an old one is marked not
 committed, so fit and animate do not use a model of other scans).
 """
 import functools
+import os
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -21,6 +22,7 @@ from stages.model import pca
 from stages.template.regions import regions_from_reference
 
 from ..fingerprint import hash_arrays, hash_params
+from ..io import write_ply
 from ..reference import store_reference
 from ..store import _jsonable, open_store, read_stage
 from ._reduce import _one_blas_thread, _reduce
@@ -248,10 +250,6 @@ def export_expression_model(root, out_dir, mean_face, faces, n_modes=5):
     model frame), ``expression_<label>.ply`` (the mean face with each named mean
     offset) and ``expression_pc<j>_plus3sd.ply`` / ``_minus3sd`` (the mean face +- 3
     sigma_j e_j, the first ``n_modes`` components). Returns the written paths."""
-    import os
-
-    from ..io import write_ply
-
     em = load_expression_model(root)
     if em is None:
         return []
