@@ -23,6 +23,7 @@ from stages.model import pca
 
 from ..fingerprint import hash_params
 from ..store import _jsonable, write_array
+from ._model_group import read_regions, write_regions
 from ._params import application_params, model_params
 from ._reduce import StoreFaces, _bag, _compute, _Merge, _one_blas_thread, _prepared, _reduce
 
@@ -129,17 +130,11 @@ def build_application_model(root, catalog, used, descriptor, regions, reference,
                                   mp.partitions, mp.chunk)
     grp = root.require_group(GROUP)
     grp.attrs.put({"committed": False})
-    write_array(grp, "weights", app.weights.astype(np.float64))
+    write_regions(grp, app)
     if cov is not None:
         write_array(grp, "prior_cov", cov)
     elif "prior_cov" in grp:
         del grp["prior_cov"]
-    for k, name in enumerate(app.region_names):
-        g = grp.require_group(f"regions/{name}")
-        write_array(g, "vertex_ids", app.vertex_ids[k])
-        write_array(g, "mean", app.means[k])
-        write_array(g, "components", app.components[k])
-        write_array(g, "variances", app.variances[k])
     grp.attrs.put(_jsonable({
         "kind": p.kind, "role": p.role, "resurface": p.resurface, "components": int(app.n_components),
         "region_names": [str(n) for n in app.region_names], "n_used": len(used),
@@ -168,17 +163,8 @@ def load_application_model(root, faces):
     if a is None:
         return None
     g = root[GROUP]
-    names = [str(n) for n in a["region_names"]]
-    ids, means, comps, variances = [], [], [], []
-    for name in names:
-        r = g[f"regions/{name}"]
-        ids.append(np.asarray(r["vertex_ids"][...], dtype=np.int64))
-        means.append(np.asarray(r["mean"][...], dtype=np.float64))
-        comps.append(np.asarray(r["components"][...], dtype=np.float64))
-        variances.append(np.asarray(r["variances"][...], dtype=np.float64))
-    weights = np.asarray(g["weights"][...], dtype=np.float64)
-    model = pca.RegionalModel(np.asarray(names), ids, weights, means, comps, variances,
-                              np.asarray(faces, dtype=np.int64), weights.shape[0],
-                              int(a.get("n_used", 0)))
+    weights = g["weights"]
+    model = read_regions(g, [str(n) for n in a["region_names"]], faces, weights.shape[0],
+                         a.get("n_used", 0))
     cov = np.asarray(g["prior_cov"][...], dtype=np.float64) if "prior_cov" in g else None
     return model, cov, a

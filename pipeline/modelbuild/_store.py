@@ -4,7 +4,6 @@ import os
 
 import numpy as np
 
-from stages.model import pca
 from stages.errors import InputError
 from stages.template.regions import regions_from_reference
 
@@ -15,6 +14,7 @@ from ..store import (_jsonable, open_store, scan_attrs, stage_fingerprint,
 from ._application import build_application_model
 from ._colour import build_colour_model
 from ._colour_params import colour_model_params
+from ._model_group import read_regions, write_regions
 from ._params import MODEL_FLAG, VERSION, model_params
 from ._reduce import StoreFaces, _prepared, reduce_model
 
@@ -55,17 +55,11 @@ def write_model(root, result, fingerprint):
     m = result["model"]
     grp = root.require_group("model")
     grp.attrs.put({"committed": False})
-    write_array(grp, "weights", m.weights.astype(np.float64))
+    write_regions(grp, m)
     write_array(grp, "faces", np.asarray(m.faces, dtype=np.int64))
     write_array(grp, "procrustes_mean", result["target"])
     if result.get("prior_cov") is not None:     # joint prior of fit / repair / sample
         write_array(grp, "prior_cov", result["prior_cov"])
-    for k, name in enumerate(m.region_names):
-        g = grp.require_group(f"regions/{name}")
-        write_array(g, "vertex_ids", m.vertex_ids[k])
-        write_array(g, "mean", m.means[k])
-        write_array(g, "components", m.components[k])
-        write_array(g, "variances", m.variances[k])
     p = result["params"]
     grp.attrs.put(_jsonable({
         "c": p["components"], "r": p["rank"], "chunk": p["chunk"], "params": p,
@@ -173,20 +167,10 @@ def load_model(store_url_or_root):
         raise InputError("the store holds no complete model (run `mfm build` first)")
     try:
         g = root["model"]
-        names = [str(n) for n in a["region_names"]]
-        ids, means, comps, variances = [], [], [], []
-        for name in names:
-            r = g[f"regions/{name}"]
-            ids.append(np.asarray(r["vertex_ids"][...], dtype=np.int64))
-            means.append(np.asarray(r["mean"][...], dtype=np.float64))
-            comps.append(np.asarray(r["components"][...], dtype=np.float64))
-            variances.append(np.asarray(r["variances"][...], dtype=np.float64))
-        weights = np.asarray(g["weights"][...], dtype=np.float64)
-        faces = np.asarray(g["faces"][...], dtype=np.int64)
+        return read_regions(g, [str(n) for n in a["region_names"]], g["faces"][...],
+                            a["n_vertices"], a.get("n_used", 0))
     except KeyError as exc:
         raise InputError(f"the store's model is incomplete (missing {exc}); rebuild it")
-    return pca.RegionalModel(np.asarray(names), ids, weights, means, comps, variances, faces,
-                             int(a["n_vertices"]), int(a.get("n_used", 0)))
 
 
 def model_info(store_url_or_root):
