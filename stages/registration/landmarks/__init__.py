@@ -39,7 +39,7 @@ from ._global import choose_fit, doubtful, fit_starts, wide_search
 from ._local import blend, local_stage
 from ._params import LandmarkParams, LandmarkResult
 from ._samples import reference_data
-from ._start import best_per_group, rank_starts, scan_frame, scan_side_test, start_poses
+from ._start import ScanSide, best_per_group, rank_starts, scan_frame, start_poses
 
 __all__ = ["find_landmarks", "LandmarkParams", "LandmarkResult", "VERSION", "STAGE"]
 
@@ -82,7 +82,7 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     rn = np.asarray(reference.normals, float)
     scan = scan_frame(v, f, rv, p)                          # size (units), view direction
     frame, S = reference_data(reference, p)                 # cached per reference
-    scan_side = scan_side_test(scan, reference, p)
+    scan_side = ScanSide(scan, reference, p)
     fit, error = _global_search(scan, rv, rn, frame, S, p, scan_side)   # 0.-2.
     if p.turned_search and (fit is None or fit.score < p.turned_score):
         # 0b. a poor or failed answer: the face may be turned far from the scanner

@@ -92,12 +92,8 @@ def fit_starts(ranked, rv, rn, S, p, scan_side, first_only):
                 trim=p.trim)
     errors, fits = [], []
     for _, T0, tg in ranked:
-        def side(T, tg=tg):
-            return scan_side(T, tg)
-
-        side.free_space = lambda x, xn, tg=tg: scan_side.free_space(x, xn, tg)
         try:
-            fits.append(_global_stages(rv, rn, gsel, inner, tg, T0, p, opts, side))
+            fits.append(_global_stages(rv, rn, gsel, inner, tg, T0, p, opts, scan_side.on(tg)))
             if first_only:
                 break
         except ScanError as e:
@@ -174,7 +170,8 @@ def choose_fit(fits, errors, p, wide):
 def _global_stages(rv, rn, gsel, inner, target, T0, p, opts, scan_side):
     """Stages 1-2 (similarity ICP T_r, regularised affine ICP T_a) from ``T0`` and the
     plausibility checks; returns :class:`GlobalFit` or raises ScanError
-    (``not_a_face``/``too_little_data``). ``scan_side(T)``: the fraction of the scan
+    (``not_a_face``/``too_little_data``). ``scan_side``: the scan side bound to
+    ``target`` (:meth:`ScanSide.on`); ``scan_side(T)`` is the fraction of the scan
     under the reference moved by T that it explains."""
     # 1. rigid (similarity) ICP -------------------------------------------------------
     rig = icp.icp(rv[gsel], rn[gsel], target, T0, model=p.rigid_model,

@@ -179,31 +179,49 @@ def best_per_group(starts, p):
     return order
 
 
-def scan_side_test(scan, reference, p):
-    """``scan_side(T, target)``: the fraction of the scan (every ``rank_stride``-th
-    vertex off the boundary) under the reference moved by T that it explains
-    (:func:`_scan_side_fraction`); ``scan_side.free_space(points, normals, target)``: the
-    fraction of moved reference points in the scanner's free space
-    (:func:`_free_space_fraction`)."""
-    rn = np.asarray(reference.normals, float)
-    side = np.arange(0, len(scan.vertices), p.rank_stride)
-    side = side[~scan.target.boundary[side]]
-    side_pts = scan.vertices[side]
-    ref_tree = reference.derived("kdtree", lambda r: KDTree(r.vertices))
-    ref_rim = reference.derived("rim", lambda r: boundary_vertices(r.faces, len(r.vertices)))
+class ScanSide:
+    """The scan's side of the two-sided score: ``scan_side(T, target)`` is the fraction
+    of the scan (every ``rank_stride``-th vertex off the boundary) under the reference
+    moved by T that it explains (:func:`_scan_side_fraction`);
+    ``scan_side.free_space(points, normals, target)`` the fraction of moved reference
+    points in the scanner's free space (:func:`_free_space_fraction`; the scan's ray
+    scene is built on first use). ``on(target)``: both bound to one target."""
 
-    def scan_side(T, tg):
-        return _scan_side_fraction(T, side_pts, tg.normals[side], ref_tree, rn, ref_rim, p)
+    def __init__(self, scan, reference, p):
+        self._scan, self._p = scan, p
+        self._rn = np.asarray(reference.normals, float)
+        side = np.arange(0, len(scan.vertices), p.rank_stride)
+        self._side = side[~scan.target.boundary[side]]
+        self._side_pts = scan.vertices[self._side]
+        self._ref_tree = reference.derived("kdtree", lambda r: KDTree(r.vertices))
+        self._ref_rim = reference.derived("rim",
+                                          lambda r: boundary_vertices(r.faces, len(r.vertices)))
+        self._scene = None
 
-    scene = []                             # the scan's ray scene, built on first use
+    def __call__(self, T, tg):
+        return _scan_side_fraction(T, self._side_pts, tg.normals[self._side], self._ref_tree,
+                                   self._rn, self._ref_rim, self._p)
 
-    def free_space(points, normals, tg):
-        if not scene:
-            scene.append(RayScene(scan.vertices, scan.faces))
-        return _free_space_fraction(points, normals, tg, scene[0], p.free_space_mm)
+    def free_space(self, points, normals, tg):
+        if self._scene is None:
+            self._scene = RayScene(self._scan.vertices, self._scan.faces)
+        return _free_space_fraction(points, normals, tg, self._scene, self._p.free_space_mm)
 
-    scan_side.free_space = free_space
-    return scan_side
+    def on(self, tg):
+        return _OnTarget(self, tg)
+
+
+class _OnTarget:
+    """A :class:`ScanSide` bound to one target: ``(T)`` and ``free_space(points, normals)``."""
+
+    def __init__(self, scan_side, tg):
+        self._s, self._tg = scan_side, tg
+
+    def __call__(self, T):
+        return self._s(T, self._tg)
+
+    def free_space(self, points, normals):
+        return self._s.free_space(points, normals, self._tg)
 
 
 def rank_starts(starts, order, rv, rn, S, p, scan_side):
