@@ -244,9 +244,9 @@ def make_scan(seed: int, profile: str = "realistic", colour=None, identity=None,
     pose = pose_matrix(yaw, pitch, roll, scale, t)
     population = None
     if spec.population.startswith("beyond"):   # its own random stream: nothing else changes
-        kinds = spec.population.partition(":")[2]
+        kinds = tuple(k for k in spec.population.partition(":")[2].split("+") if k) or KINDS
         neutral, population = beyond_face(identity, expression, population_rng(seed),
-                                          **({"kinds": tuple(kinds.split("+"))} if kinds else {}))
+                                          kinds=kinds)
     else:
         neutral = neutral_face(identity, expression)
     posed = apply_pose(pose, neutral)
