@@ -6,8 +6,9 @@
 
 Variants: ``v11`` (start search yaws +-45, pitches +-20, 48 starts, no free-space term,
 no turned-face search: landmarks v11's defaults), ``wide grid`` (the turned-face grid
-for every scan: yaws +-67.5, pitches +-30, 72 starts), ``default`` (v12: the v11 grid,
-the free-space term, the turned-face search only when the answer is doubted). Each scan
+for every scan: yaws +-67.5, pitches +-30, 72 starts), ``v12`` (the v11 grid,
+the free-space term, the turned-face search only when the answer is doubted; no
+expression prior), ``default`` (v13: v12 with the expression prior). Each scan
 is cleaned once; the variants run on it in turn (the order rotated per scan), timed by
 ``time.process_time``; the inner-51 median against the synthetic truth beside.
 """
@@ -29,10 +30,12 @@ def variants():
     from stages.registration.landmarks import LandmarkParams
 
     d = LandmarkParams()
-    return {"v11": LandmarkParams(turned_search=False, free_space_weight=0.0),
+    return {"v11": LandmarkParams(turned_search=False, free_space_weight=0.0,
+                                  expression_iterations=0),
             "wide grid": LandmarkParams(turned_search=False, init_yaws=d.turned_yaws,
                                         init_pitches=d.turned_pitches,
-                                        coarse_keep=d.turned_keep),
+                                        coarse_keep=d.turned_keep, expression_iterations=0),
+            "v12": LandmarkParams(expression_iterations=0),
             "default": d}
 
 

@@ -34,7 +34,9 @@ def load_reference():
 def builtin_reference():
     """The shipped reference template as a :class:`stages.template.reference.Reference`.
 
-    Region weights (``regions.npz``, when present) go to ``extras``."""
+    Region weights (``regions.npz``, when present) and the ICT expression blendshapes
+    (``expression_modes`` (53, V, 3) mm: the landmark stage's expression prior) go to
+    ``extras``."""
     with data_path("reference.npz").open("rb") as fh:
         d = np.load(fh)
         ref = dict(vertices=d["vertices"], faces=d["faces"].astype(np.int64),
@@ -46,6 +48,7 @@ def builtin_reference():
         with regions.open("rb") as fh:
             r = np.load(fh, allow_pickle=False)
             extras = {k: r[k] for k in r.files}
+    extras["expression_modes"] = load_blendshapes()[1]
     for a in ref.values():
         a.setflags(write=False)
     return Reference(**ref, extras=extras)

@@ -45,7 +45,11 @@ def _check_result(r, ref):
     assert r.local.shape == (68, 4, 4) and r.rigid.shape == r.affine.shape == (4, 4)
     assert ((r.confidence >= 0) & (r.confidence <= 1)).all()
     assert (r.residual >= 0).all() and np.isfinite(r.landmarks).all()
-    # q_i = T_a,i T_a T_r p_i (DESIGN.md 2.2)
+    # q_i = T_a,i T_a T_r p_i (DESIGN.md 2.2), p_i on the reference deformed by the
+    # expression prior's weights (stage 2b; none: the reference itself)
+    if len(r.expression_weights):
+        from stages.registration.landmarks._expression import deformed_reference
+        ref = deformed_reference(ref, ref.extras["expression_modes"], r.expression_weights)
     P = np.c_[ref.landmark_points, np.ones(68)]
     q = np.einsum("lij,lj->li", r.local @ (r.affine @ r.rigid), P)[:, :3]
     assert np.allclose(q, r.landmarks, atol=1e-6)
@@ -328,6 +332,7 @@ def test_open_jaw_is_followed(ref):
     """The reference with ICT's jawOpen at 0.3 (a 12 mm gap between the inner lips) as a
     scan: the lower lip's landmarks follow it (the patches are geodesic and the local
     stage keeps its far matches); with the k x median rejection inside the patches
+    (and the expression prior off, which would open the reference)
     they stay shut, about 11 mm off."""
     from pipeline.reference import load_blendshapes
 
@@ -337,7 +342,8 @@ def test_open_jaw_is_followed(ref):
     assert np.linalg.norm(truth[62] - truth[66]) > 10.0
     err = np.linalg.norm(find_landmarks(v, ref.faces, ref).landmarks - truth, axis=1)
     assert err[55:60].max() < 2.5 and err[64:68].max() < 2.5, err[55:68]
-    shut = find_landmarks(v, ref.faces, ref, LandmarkParams(local_k_median=3.0))
+    shut = find_landmarks(v, ref.faces, ref, LandmarkParams(local_k_median=3.0,
+                                                            expression_iterations=0))
     assert np.linalg.norm(shut.landmarks - truth, axis=1)[55:60].max() > 8.0
 
 

@@ -19,8 +19,13 @@ The reference (with landmarks p_1..p_68) is moved onto the cleaned scan by
    a poor (two-sided score below ``turned_score``) or failed answer sends a second
    search with the yaws and pitches of a face turned far from the scanner
    (``turned_search``), the better answer kept;
+2b. with a reference that has expression blendshapes (``extras["expression_modes"]``:
+   the ICT ones of the built-in template), an **expression prior**: bounded weights
+   w of the blendshapes fitted to the scan, the affine refitted on the reference
+   deformed by them, the weights again (``expression_rounds``; :mod:`._expression`);
+   the landmarks p_i become the deformed reference's, ``p_i + Σ w_j D_j,i``;
 3. a **local affine** ICP ``T_a,i`` per landmark patch, each blended with its
-   neighbours' by patch support (:mod:`._local`).
+   neighbours' by patch support (:mod:`._local`), from the (deformed) reference.
 
 Then ``q_i = T_a,i · T_a · T_r · p_i``. Correspondences (reference -> scan
 nearest vertex) are point-to-plane with distance (multiple of the median),
@@ -35,7 +40,9 @@ import numpy as np
 from stages.errors import ScanError
 
 from ._common import STAGE, _check_inputs
-from ._global import choose_fit, doubtful, fit_starts, wide_search
+from ._expression import (deformed_reference, expression_sample, fit_expression,
+                          reference_modes, refit_affine)
+from ._global import _affine_sample, choose_fit, doubtful, fit_starts, wide_search
 from ._local import blend, local_stage
 from ._params import LandmarkParams, LandmarkResult
 from ._samples import reference_data
@@ -43,7 +50,7 @@ from ._start import ScanSide, best_per_group, rank_starts, scan_frame, start_pos
 
 __all__ = ["find_landmarks", "LandmarkParams", "LandmarkResult", "VERSION", "STAGE"]
 
-VERSION = "12"   # 12: a turned-face start search when doubted; free space in the score
+VERSION = "13"   # 13: the reference's expression blendshapes as a prior before the local stage
 
 
 def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
@@ -56,14 +63,17 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     faces : (m, 3) int
         Its triangles.
     reference : stages.template.reference.Reference
-        The annotated reference (vertices, normals, landmarks, mm).
+        The annotated reference (vertices, normals, landmarks, mm); with
+        ``extras["expression_modes"]`` (E, V, 3) blendshape displacements (mm) the
+        expression prior (stage 2b) runs.
     params : LandmarkParams
 
     Returns
     -------
     LandmarkResult
-        ``q_i = T_a,i · T_a · T_r · p_i`` (DESIGN.md §2.2) with residuals,
-        confidences and every transform.
+        ``q_i = T_a,i · T_a · T_r · p_i`` (DESIGN.md §2.2; p_i of the reference
+        deformed by ``expression_weights`` when the prior ran) with residuals,
+        confidences and every transform (``affine``: the refitted one).
 
     Raises
     ------
@@ -83,6 +93,7 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
     scan = scan_frame(v, f, rv, p)                          # size (units), view direction
     frame, S = reference_data(reference, p)                 # cached per reference
     scan_side = ScanSide(scan, reference, p)
+    modes = reference_modes(reference)                      # None: no expression prior
     fit, error = _global_search(scan, rv, rn, frame, S, p, scan_side)   # 0.-2.
     if p.turned_search and (fit is None or fit.score < p.turned_score):
         # 0b. a poor or failed answer: the face may be turned far from the scanner
@@ -93,17 +104,22 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
             error = error2
     if fit is None:
         raise error
-    loc = local_stage(fit.rigid, fit.global_, fit.target, rv, rn, reference, S, p)   # 3.
+    ref_l, weights, G = reference, (), fit.global_
+    if modes is not None and p.expression_iterations > 0:   # 2b. the expression prior
+        ref_l, weights, G = _expression_prior(fit, reference, modes, S, p)
+        rv, rn = ref_l.vertices, ref_l.normals
+    loc = local_stage(fit.rigid, G, fit.target, rv, rn, ref_l, S, p)   # 3.
     Tl, q, res, frac_l = loc.local, loc.landmarks, loc.residual, loc.inlier_fraction
     if p.blend_sigma > 0:                                   # 3b. support-weighted blending
-        Tl, q, res, frac_l = blend(loc, fit.target, reference, S["geodesic"], p)
+        Tl, q, res, frac_l = blend(loc, fit.target, ref_l, S["geodesic"], p)
     conf = np.clip(frac_l * (1.0 - res / p.residual_cap), 0.0, 1.0)
     return LandmarkResult(
-        landmarks=q, residual=res, confidence=conf, rigid=fit.rigid, affine=fit.affine,
+        landmarks=q, residual=res, confidence=conf, rigid=fit.rigid,
+        affine=G @ np.linalg.inv(fit.rigid),
         local=Tl, local_used=loc.used, rms=fit.rms, inlier_fraction=fit.inlier_fraction,
         inner_inlier_fraction=fit.inner_inlier_fraction, scale=fit.scale,
         n_iterations=dict(rigid=fit.n_rigid, affine=fit.n_affine, local=loc.n_iterations),
-        free_space_fraction=fit.free_space_fraction)
+        free_space_fraction=fit.free_space_fraction, expression_weights=weights)
 
 
 def _global_search(scan, rv, rn, frame, S, p, scan_side):
@@ -122,6 +138,24 @@ def _global_search(scan, rv, rn, frame, S, p, scan_side):
         return choose_fit(fits, errors, p, wide), None
     except ScanError as e:
         return None, e
+
+
+def _expression_prior(fit, reference, modes, S, p):
+    """Stage 2b: the blendshape weights w fitted at G = T_a T_r, then
+    (``expression_rounds`` > 1) the affine stage again on the reference deformed by
+    them and the weights again, and so on. Returns (the deformed reference, w as a
+    tuple, G)."""
+    sel = reference.derived(("landmarks.expression", p.seed, p.expression_points),
+                            lambda r: expression_sample(r, p))
+    G, ref_l = fit.global_, reference
+    asel = (_affine_sample(len(reference.vertices), S["inner"], p)
+            if p.affine_inner_fraction >= 0 else S["gsel"])    # as in the affine stage
+    for r in range(p.expression_rounds):
+        if r:
+            G = refit_affine(fit.rigid, fit.target, ref_l, asel, p)
+        w = fit_expression(G, fit.target, reference, modes, sel, p)
+        ref_l = deformed_reference(reference, modes, w)
+    return ref_l, tuple(float(x) for x in w), G
 
 
 def _turned(p):

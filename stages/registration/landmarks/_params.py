@@ -273,6 +273,23 @@ class LandmarkParams(StageParams):
         own random stream (< 0: reuse the global sample).
     affine_points : int
         Number of reference points of the affine stage.
+    expression_iterations : int
+        Steps of each fit of the expression prior's blendshape weights (stage 2b, a
+        reference with blendshapes ``extras["expression_modes"]`` only): closest
+        points, then bounded linear least squares for the weights in [0, 1]; the
+        local stage starts from the reference deformed by them (0 = the prior off).
+    expression_rounds : int
+        Fits of the blendshape weights; before each after the first, the affine
+        stage runs again on the reference deformed by the last weights (a smile
+        biases the affine fitted on the neutral reference).
+    expression_regularization : float
+        Ridge weight on the blendshape weights, per matched point (mm²).
+    expression_point_weight : float
+        Weight of a point-to-point term beside the point-to-plane one in the
+        expression fit (dimensionless).
+    expression_points : int
+        Number of reference vertices (from their own random stream, ``seed + 2``)
+        on which the blendshape weights are fitted.
     seed : int
         Seed of the random stream from which the reference samples are drawn.
     """
@@ -361,6 +378,11 @@ class LandmarkParams(StageParams):
     blend_self: float = 1.0
     affine_inner_fraction: float = 1.0
     affine_points: int = 1000
+    expression_iterations: int = 4
+    expression_rounds: int = 2
+    expression_regularization: float = 0.3
+    expression_point_weight: float = 0.0
+    expression_points: int = 1500
     seed: int = 0
 
     _TUPLES = ("init_yaws", "init_pitches", "turned_yaws", "turned_pitches", "depth_offsets",
@@ -371,7 +393,8 @@ class LandmarkParams(StageParams):
                  "face_inlier_distance", "max_rms", "max_stretch")
     _COUNTS = ("init_rolls", "coarse_points", "coarse_keep", "turned_keep", "init_points",
                "init_keep", "refine_points", "global_points", "patch_points", "coarse_cap", "affine_points",
-               "init_stride", "rank_stride")
+               "init_stride", "rank_stride", "expression_points",
+               "expression_rounds")
 
     def __post_init__(self):
         for name in self._TUPLES:
@@ -391,14 +414,15 @@ class LandmarkParams(StageParams):
             if isinstance(val, bool) or int(val) != val or val < 1:
                 raise ValueError(f"LandmarkParams.{name} must be an integer >= 1, got {val!r}")
         for name in ("init_iterations", "refine_iterations", "rigid_iterations",
-                     "affine_iterations", "local_iterations"):
+                     "affine_iterations", "local_iterations", "expression_iterations"):
             val = getattr(self, name)
             if isinstance(val, bool) or int(val) != val or not 0 <= val <= 1000:
                 raise ValueError(f"LandmarkParams.{name} must be an integer in [0, 1000], "
                                  f"got {val!r}")
         for name in ("local_regularization", "local_point_weight", "local_normal_weight",
                      "affine_regularization",
-                     "affine_point_weight", "local_k_median", "init_eps", "refine_eps"):
+                     "affine_point_weight", "local_k_median", "init_eps", "refine_eps",
+                     "expression_regularization", "expression_point_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"LandmarkParams.{name} must be >= 0")
         if not (np.isfinite(self.blend_sigma) and self.blend_sigma >= 0):
@@ -469,6 +493,9 @@ class LandmarkResult:
     free_space_fraction : float
         Fraction of the global sample moved by T_a T_r lying in the scanner's
         free space (``free_space_mm`` in front of the scan surface).
+    expression_weights : tuple of float
+        The blendshape weights of the expression prior (one per mode of the
+        reference's ``extras["expression_modes"]``; empty without them), 0-1.
     """
 
     landmarks: np.ndarray
@@ -484,3 +511,4 @@ class LandmarkResult:
     scale: float
     n_iterations: dict
     free_space_fraction: float = 0.0
+    expression_weights: tuple = ()
