@@ -21,11 +21,15 @@ Figures (JSON in benchmarks/results/expressions.json):
   neutral face); generalisation to the held-out subjects' neutral scans: G (mean per-vertex
   error of the projection fit, after similarity alignment) and the surface RMS of the
   reconstruction against the true surface; ratios to (a) (bar within 5%).
-- neutralisation (held-out expression scans): the surface fit of identity + expression
+- neutralisation (held-out expression scans), per identity model (``--identity-models``:
+  the 5x5 descriptor model and the application model, global 50 capped at n - 1 as
+  ``mfm build`` makes it by default): the surface fit of identity + expression
   (``fit_scan_expression``, landmark start) vs the identity-only surface fit (``fit_scan``)
-  of the same scan; surface RMS of the neutral face (identity part) against the true
-  neutral surface; ratio joint / identity-only per scan, its median and the ratio of the
-  pooled RMS (bar <= 0.6); the identity model's floor (its fit of the neutral scan).
+  of the same scan with the SAME identity model; surface RMS of the neutral face (identity
+  part) against the true neutral surface; ratio joint / identity-only per scan, its median
+  and the ratio of the pooled RMS (bar <= 0.6); the identity model's floor (its fit of the
+  subject's neutral scan) and the bound floor / identity-only (what an exact removal of the
+  expression would reach); the RMS over the vertices the scan measures beside it.
 - transfer (held-out subjects): each label's mean offset (expression model of the train
   subjects) added to the subject's registered neutral face (``apply_offset``) vs the
   unchanged neutral face, surface RMS over the neutral registration's valid vertices
@@ -127,13 +131,14 @@ def registration_figures(scans):
                                                          model_flags.items() if lab != NEUTRAL))
 
 
-def _surface_rms(out_vertices, faces, truth_surface):
+def _surface_rms(out_vertices, faces, truth_surface, mask=None):
+    """(RMS mm of the output vertices to the true surface, RMS over ``mask`` or None)."""
     from data_synth.face import N_REF, load_ict
     from stages.geometry.surface import surface_error
 
     e = surface_error(out_vertices, faces, truth_surface, load_ict()["faces"], n_face=N_REF,
-                      reverse=False)
-    return e["rms_mm"], None
+                      mask=mask, reverse=False)
+    return e["rms_mm"], (e["missing_rms_mm"] if mask is not None else None)
 
 
 def identity_figures(scans, train, held, ref, regions, expr, model_a, log):
@@ -194,12 +199,31 @@ def _neutralised(rec, f):
     return rec["registered"] - s * f.offset @ R.T
 
 
-def neutralisation_figures(scans, held, model, prior_cov, expr, log):
+def _rms_of(values):
+    return float(np.sqrt(np.mean(np.square(values)))) if len(values) else None
+
+
+def _neutralise_one(scans, held, model, prior_cov, expr, log, name):
+    """The neutralisation figures of one identity model (``model`` with ``prior_cov``):
+    identity-only and joint surface fits of the held-out expression scans, the identity
+    fit of each subject's neutral scan (the floor), per scan and summarised."""
     from pipeline.appcli import start_pose
     from stages import applications as A
 
     mb_ = A.model_basis(model)
     jb, _ = A.joint_basis(model, expr, mb_)
+    floor = {}
+    for s in held:          # the identity model's own fit of the subject's neutral scan
+        r = scans[s]
+        if r["label"] != NEUTRAL or r["failure"]:
+            continue
+        v, f = r["cleaned"]
+
+        class _Reg:
+            registered, valid = r["registered"], r["valid"]
+        fit = A.fit_scan(model, v, f, start_pose(_Reg, mb_), basis=mb_, prior_cov=prior_cov)
+        floor[r["subject"]] = _surface_rms(fit.face, model.faces,
+                                           r["truth"]["surface_vertices"])[0]
     rows = []
     for s in held:
         r = scans[s]
@@ -214,37 +238,72 @@ def neutralisation_figures(scans, held, model, prior_cov, expr, log):
         joint = A.fit_scan_expression(model, expr, v, f, start_pose(_Reg, jb), basis=mb_,
                                       prior_cov=prior_cov)
         tn = r["truth"]["neutral_surface_vertices"]
-        e_i = _surface_rms(ident.face, model.faces, tn)[0]
-        e_j = _surface_rms(joint.neutral, model.faces, tn)[0]
+        seen = joint.fit.measured            # the face the scan measures (the joint fit's inliers)
+        e_i, e_i_seen = _surface_rms(ident.face, model.faces, tn, seen)
+        e_j, e_j_seen = _surface_rms(joint.neutral, model.faces, tn, seen)
+        fl = floor.get(r["subject"])
+        # how much the expression changes the surface: the true expression face against the
+        # true neutral surface (the most an identity-only fit can lose to it, in quadrature)
+        d_x = _surface_rms(r["truth"]["reference_vertices"], model.faces, tn)[0]
         rows.append(dict(scan=s, label=r["label"], identity_only_rms_mm=e_i, joint_rms_mm=e_j,
-                         ratio=e_j / e_i, cpu_s=time.process_time() - t0))
-        log(f"neutralise {s}: identity-only {e_i:.3f} mm, joint {e_j:.3f} mm "
-            f"(ratio {e_j / e_i:.3f})")
-    floor = []
-    for s in held:
-        r = scans[s]
-        if r["label"] != NEUTRAL or r["failure"]:
-            continue
-        v, f = r["cleaned"]
-
-        class _Reg:
-            registered, valid = r["registered"], r["valid"]
-        fit = A.fit_scan(model, v, f, start_pose(_Reg, mb_), basis=mb_, prior_cov=prior_cov)
-        floor.append(_surface_rms(fit.face, model.faces, r["truth"]["surface_vertices"])[0])
+                         ratio=e_j / e_i, floor_rms_mm=fl, true_expression_surface_rms_mm=d_x,
+                         bound_ratio=None if fl is None else fl / e_i,
+                         measured_share=float(seen.mean()),
+                         identity_only_measured_rms_mm=e_i_seen, joint_measured_rms_mm=e_j_seen,
+                         offset_rms_mm=float(np.sqrt(np.mean(np.sum(joint.offset ** 2, 1)))),
+                         cpu_s=time.process_time() - t0))
+        log(f"neutralise [{name}] {s}: identity-only {e_i:.3f} mm, joint {e_j:.3f} mm "
+            f"(ratio {e_j / e_i:.3f}; floor {fl if fl is None else round(fl, 3)})")
     by = {}
     for row in rows:
         by.setdefault(row["label"], []).append(row)
-    summary = {lab: dict(median_ratio=float(np.median([x["ratio"] for x in v])),
-                         identity_only_rms_mm=float(np.sqrt(np.mean([x["identity_only_rms_mm"] ** 2
-                                                                     for x in v]))),
-                         joint_rms_mm=float(np.sqrt(np.mean([x["joint_rms_mm"] ** 2 for x in v]))),
-                         n=len(v)) for lab, v in sorted(by.items())}
-    pooled_i = np.sqrt(np.mean([x["identity_only_rms_mm"] ** 2 for x in rows]))
-    pooled_j = np.sqrt(np.mean([x["joint_rms_mm"] ** 2 for x in rows]))
-    return dict(by_label=summary, median_ratio=float(np.median([x["ratio"] for x in rows])),
-                pooled_ratio=float(pooled_j / pooled_i), bar_ratio=0.6,
-                floor_identity_fit_of_neutral_scan_rms_mm=float(np.sqrt(np.mean(np.square(floor))))
-                if floor else None, per_scan=rows)
+
+    def summary(v):
+        bounds = [x["bound_ratio"] for x in v if x["bound_ratio"] is not None]
+        return dict(median_ratio=float(np.median([x["ratio"] for x in v])),
+                    median_bound_ratio=float(np.median(bounds)) if bounds else None,
+                    median_true_expression_surface_rms_mm=float(np.median(
+                        [x["true_expression_surface_rms_mm"] for x in v])),
+                    identity_only_rms_mm=_rms_of([x["identity_only_rms_mm"] for x in v]),
+                    joint_rms_mm=_rms_of([x["joint_rms_mm"] for x in v]),
+                    identity_only_measured_rms_mm=_rms_of([x["identity_only_measured_rms_mm"]
+                                                           for x in v]),
+                    joint_measured_rms_mm=_rms_of([x["joint_measured_rms_mm"] for x in v]),
+                    n=len(v))
+    out = summary(rows)
+    out.update(by_label={lab: summary(v) for lab, v in sorted(by.items())},
+               pooled_ratio=float(out["joint_rms_mm"] / out["identity_only_rms_mm"]),
+               identity_model=dict(regions=int(model.n_regions), components=int(model.n_components),
+                                   n_train=int(model.n_train)),
+               floor_identity_fit_of_neutral_scan_rms_mm=_rms_of(list(floor.values())),
+               per_scan=rows)
+    log(f"neutralisation [{name}]: median ratio {out['median_ratio']:.3f} (bound "
+        f"{out['median_bound_ratio']}), pooled {out['pooled_ratio']:.3f}, floor "
+        f"{out['floor_identity_fit_of_neutral_scan_rms_mm']:.3f} mm")
+    return out
+
+
+def neutralisation_figures(scans, held, identity_models, expr, log):
+    """:func:`_neutralise_one` for each identity model ``{name: (model, prior_cov)}``: the
+    ratio compares the joint fit with the identity-only fit of the SAME identity model."""
+    models = {name: _neutralise_one(scans, held, m, cov, expr, log, name)
+              for name, (m, cov) in identity_models.items()}
+    return dict(
+        bar_ratio=0.6, models=models,
+        note="per identity model (5x5 = the c x K descriptor model mfm build makes; global_N "
+             "= the application model, catalog model.application default global 50 capped at "
+             "n - 1 training faces): ratio = surface RMS of the joint fit's neutral face "
+             "(identity part) / the identity-only fit's face, both against the true neutral "
+             "surface, over the whole face (6706 vertices). floor = the same identity model's "
+             "fit of the subject's own neutral scan; bound_ratio = floor / identity-only: the "
+             "ratio a joint fit would reach if it removed the expression exactly and fitted "
+             "the identity as well as on the neutral scan (noisy: another scan of the subject, other "
+             "defects). true_expression_surface_rms_mm: the true expression face against the "
+             "true neutral surface, what the expression changes on the surface: with floor f "
+             "and change d the identity-only fit is at most sqrt(f^2 + d^2), so a joint ratio "
+             "<= 0.6 needs f <= 0.75 d. *_measured_rms_mm: over the "
+             "vertices the joint fit measures on the scan (the rest is the model's "
+             "extrapolation); offset_rms_mm: RMS of the fitted expression offset E e")
 
 
 def transfer_figures(scans, held_subjects, expr, model, log):
@@ -293,6 +352,24 @@ def transfer_figures(scans, held_subjects, expr, model, log):
     return dict(by_label=summary, bar_ratio_smile=0.5, per_pair=rows)
 
 
+def application_model(res, train_neutral, scans, regions, ref):
+    """The application model of the train subjects' neutral scans as ``mfm build`` makes it
+    (``reduce_application`` with the catalog default ``model.application``: global, 50
+    components capped at n - 1), beside the descriptor build ``res``. Returns (model,
+    prior_cov)."""
+    from pipeline.modelbuild import ArrayFaces
+    from pipeline.modelbuild._application import reduce_application
+    from pipeline.modelbuild._params import application_params
+
+    p = dict(res["params"])
+    used = [train_neutral[i] for i in res["used"]]          # without the build's QC outliers
+    F = np.stack([scans[s]["registered"] for s in used])
+    V = np.stack([scans[s]["valid"] for s in used])
+    return reduce_application(ArrayFaces(F, V), list(range(len(F))), res["target"], res["model"],
+                              float(p["beta"]), application_params({}, int(p["rank"])), regions,
+                              ref.faces, int(p["rank"]))
+
+
 def _write(path, doc):
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as fh:
@@ -309,6 +386,10 @@ def main(argv=None):
                     help="At most this many held-out expression scans surface-fitted.")
     ap.add_argument("--parts", default="identity,transfer,neutralisation",
                     help="Which parts after the registration figures (comma-separated).")
+    ap.add_argument("--identity-models", default="5x5,application",
+                    help="Identity models of the neutralisation (comma-separated): 5x5 (the "
+                         "descriptor model) and/or application (global, the catalog default "
+                         "model.application).")
     ap.add_argument("--out", default=os.path.join(_HERE, "results", "expressions.json"))
     a = ap.parse_args(argv)
 
@@ -373,23 +454,36 @@ def main(argv=None):
         subj = {scans[s]["subject"] for s in ex}
         held_fit = sorted(set(ex) | {s for s in held if scans[s]["label"] == NEUTRAL
                                      and scans[s]["subject"] in subj})
-    neut = (neutralisation_figures(scans, held_fit, model, prior_cov, expr, log)
-            if "neutralisation" in parts else None)
+    neut = None
+    if "neutralisation" in parts:
+        idm = {}
+        for name in a.identity_models.split(","):
+            if name == "5x5":
+                idm[f"{model.n_components}x{model.n_regions}"] = (model, prior_cov)
+            elif name == "application":
+                app, app_cov = application_model(res_a, tr_n, scans, regions, ref)
+                idm[f"global_{app.n_components}"] = (app, app_cov)
+            else:
+                raise SystemExit(f"--identity-models: unknown {name!r} (5x5, application)")
+        neut = neutralisation_figures(scans, held_fit, idm, expr, log)
     doc = dict(
         database=dict(db=a.db, store=a.store, scans=len(scans), subjects=len(subjects),
                       labels=labels, train_subjects=len(train_s), held_out_subjects=len(held_s),
                       note="the bar's size is 40 subjects x 4 expressions; this run: "
                            f"{len(subjects)} subjects x {len(labels)} labels (neutral + "
-                           f"{len(labels) - 1} expressions), smaller for CPU time on the shared "
-                           "2-core machine"),
+                           f"{len(labels) - 1} expressions); neutralisation on "
+                           f"{sum(scans[s]['label'] != NEUTRAL for s in held_fit)} held-out "
+                           "expression scans"),
         registration=reg, identity=ident, neutralisation=neut, transfer=trans,
         expression_model=dict(offsets=len(D), components=expr.n_components,
-                              variances_mm2=expr.variances.tolist(), labels=list(expr.labels)),
+                              variances_mm2=expr.variances.tolist(), labels=list(expr.labels),
+                              note="variances_mm2: the mean square of each coefficient e_j, "
+                                   "the coefficient of an orthonormal component of the whole "
+                                   "(3V,) offset: per vertex sigma_j / sqrt(V) (V = "
+                                   f"{expr.n_vertices}), e.g. the first "
+                                   f"{np.sqrt(expr.variances[0] / expr.n_vertices):.2f} mm"),
         seconds=time.perf_counter() - t0)
     _write(a.out, doc)
-    if neut:
-        log(f"neutralisation: median ratio {neut['median_ratio']:.3f}, pooled "
-            f"{neut['pooled_ratio']:.3f}")
     log(f"-> {a.out} ({doc['seconds']:.0f} s)")
 
 
