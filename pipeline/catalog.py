@@ -311,6 +311,7 @@ stages: {{}}
   # resample:
   #   method: paper                  # paper | refined (smooth non-rigid ICP before casting)
   #   max_residual: 1.3              # mm, median |t| above this fails the scan (poor_fit)
+  #   max_bend: 8.0                  # mm, bent beyond an affine map + a squashed patch: wrong_place
 
 model:
   components: 5        # c, principal components per region (the 5x5 parameter matrix)

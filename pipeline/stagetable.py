@@ -200,7 +200,8 @@ def _run_resample(ctx, scan_id, path, inputs):
         w["vertices"], c["vertices"], c["faces"], ctx.ref(), ctx.params["resample"],
         lambda pts: apply_tps(inverse, pts), scan=read_scan(ctx, path) if dense else None,
         scan_to_work=c["scan_to_work"] if dense else None,
-        tolerance_mm=ctx.params["cleanup"].scan_tolerance_mm)
+        tolerance_mm=ctx.params["cleanup"].scan_tolerance_mm,
+        local=inputs["landmarks"].get("local"))
     arrays, attrs = _split(res)
     if on is not None:
         arrays.update(registered=on.points, triangle=on.triangle, barycentric=on.barycentric,
@@ -285,6 +286,7 @@ STAGES = (
     Stage("resample", "stages.registration.resample:ResampleParams",
           "stages.registration.resample", _run_resample,
           reads={"cleanup": ("vertices", "faces", "scan_to_work?"),
+                 "landmarks": ("local?",),
                  "warp": ("vertices", "inverse_centers", "inverse_weights", "inverse_affine")},
           summary="each reference vertex's normal cast into the warped scan; triangle + "
                   "barycentric kept, mapped back into the scan"),

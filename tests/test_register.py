@@ -185,3 +185,29 @@ def test_every_stage_option_has_help():
     assert len(specs) == sum(len(dataclasses.fields(s.param_class())) for s in stagetable.STAGES)
     for decl, stage, name, default, what, kw in specs:
         assert what != name and len(what.split()) >= 4, (decl, what)
+
+
+def test_a_face_laid_upside_down_on_a_forehead_is_never_registered_silently(ref):
+    """beyond-extreme-29-0000 (mfm synth --profile beyond-extreme --seed 29): an extreme face
+    whose landmarks the landmark stage puts upside down on the forehead, ~93 mm from the
+    truth, while the warped scan lies ~1 mm (median) off the reference, under the poor_fit
+    limit. The registration either fails with a reason or lands on the face (the synthetic
+    truth, evaluation only); with the place check off it is registered silently wrong."""
+    import dataclasses
+
+    from data_synth.database import make_scan, scan_seed
+    from stages.errors import ScanError
+
+    sc = make_scan(scan_seed(29, 0), "beyond-extreme")
+
+    def error(params):
+        r = register(sc.vertices, sc.faces, ref, params)
+        return float(np.median(np.linalg.norm(r.landmarks - sc.truth["landmarks"], axis=1)[17:]))
+
+    try:
+        assert error(RegistrationParams()) < 5.0
+    except ScanError as e:
+        assert (e.stage, e.reason) == ("resample", "wrong_place"), e
+    off = RegistrationParams(resample=dataclasses.replace(RegistrationParams().resample,
+                                                          max_bend=0.0))
+    assert error(off) > 30.0   # what the check prevents (if this fails, choose another scan)

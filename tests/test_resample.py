@@ -133,3 +133,48 @@ def test_triangles_far_from_the_reference_are_left_out_but_ids_stay(ref, method)
     np.testing.assert_allclose(r.registered, ref.vertices, atol=1e-9)
     rebuilt = np.einsum("ij,ijk->ik", r.barycentric, v[f[r.triangle]])
     np.testing.assert_allclose(rebuilt, r.registered, atol=1e-9)
+
+
+def test_placement_measures_the_bend_beyond_an_affine_map_and_the_squash(ref):
+    """placement(): an affine copy is not bent; a 15 mm bump over the nose is bent by about
+    its height (95th percentile over the face); the squash is the smallest singular value
+    of the local maps."""
+    from stages.registration.resample import placement
+
+    rng = np.random.default_rng(1)
+    A = np.eye(3) + rng.normal(scale=0.05, size=(3, 3))
+    scan = ref.vertices @ A.T + np.array([5.0, -30.0, 200.0])
+    bend, squash = placement(scan, ref.vertices)
+    assert bend < 1e-6 and squash == 1.0
+    nose = ref.vertices[ref.landmarks[30]]
+    d2 = ((ref.vertices - nose) ** 2).sum(1)
+    bumped = ref.vertices + 15.0 * np.exp(-d2 / (2 * 25.0 ** 2))[:, None] * ref.normals
+    bend, _ = placement(scan, bumped)
+    assert 8.0 < bend < 15.0
+    local = np.tile(np.eye(4), (68, 1, 1))
+    local[30, :3, :3] = np.diag([1.1, 0.3, 0.9])
+    assert placement(scan, ref.vertices, local)[1] == pytest.approx(0.3)
+
+
+def test_a_bent_scan_with_a_squashed_patch_is_in_the_wrong_place(ref):
+    """resample(): the place check fails a registration only when both of its symptoms are
+    there (the warped scan bent beyond max_bend, a landmark patch squashed below
+    min_patch_scale), and never without the landmark stage's local maps or with max_bend 0."""
+    from stages.geometry.mesh import vertex_normals
+
+    v, f = _subdivided(ref)
+    nose = ref.vertices[ref.landmarks[30]]
+    d2 = ((v - nose) ** 2).sum(1)
+    n = vertex_normals(v, f)
+    scan = v - 14.0 * np.exp(-d2 / (2 * 22.0 ** 2))[:, None] * n    # a flat forehead, say
+    squashed = np.tile(np.eye(4), (68, 1, 1))
+    squashed[33, :3, :3] = np.diag([1.0, 0.25, 1.0])
+    params = ResampleParams()
+    with pytest.raises(ScanError) as e:
+        resample(v, f, scan, ref, params, local=squashed)
+    assert (e.value.stage, e.value.reason) == ("resample", "wrong_place")
+    assert "wrong part of the scan" in e.value.message
+    resample(v, f, scan, ref, params, local=np.tile(np.eye(4), (68, 1, 1)))   # not squashed
+    resample(v, f, scan, ref, params)                                         # no local maps
+    resample(v, f, scan, ref, ResampleParams(max_bend=0.0), local=squashed)   # check off
+    resample(v, f, v, ref, params, local=squashed)                            # not bent

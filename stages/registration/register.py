@@ -158,7 +158,7 @@ class Registration:
 
 
 def resample_onto_scan(warped, cleaned_vertices, cleaned_faces, reference, params, fill,
-                       scan=None, scan_to_work=None, tolerance_mm=0.5):
+                       scan=None, scan_to_work=None, tolerance_mm=0.5, local=None):
     """The resampling of a warped, cleaned scan (DESIGN.md §2.4), put back onto the full
     scan when it was cleaned as its working copy (:func:`stages.registration.workcopy.onto_scan`).
 
@@ -180,6 +180,9 @@ def resample_onto_scan(warped, cleaned_vertices, cleaned_faces, reference, param
         Cleanup's map of a working copy (None: the cleaned scan is the scan).
     tolerance_mm : float
         Cleanup's ``scan_tolerance_mm``.
+    local : (L, 4, 4) float or None
+        The landmark stage's local affine maps, for the place check
+        (:func:`stages.registration.resample.placement`).
 
     Returns
     -------
@@ -194,7 +197,8 @@ def resample_onto_scan(warped, cleaned_vertices, cleaned_faces, reference, param
     ScanError
         ``resample``/``degenerate`` when a registered vertex is not finite.
     """
-    rs = resample(warped, cleaned_faces, cleaned_vertices, reference, params, fill=fill)
+    rs = resample(warped, cleaned_faces, cleaned_vertices, reference, params, fill=fill,
+                  local=local)
     registered, on = rs.registered, None
     if scan_to_work is not None:
         vertices, faces = scan
@@ -250,7 +254,7 @@ def register(vertices, faces, reference, params=RegistrationParams()):
     rs, on, registered = resample_onto_scan(
         wr.vertices, cl.vertices, cl.faces, reference, params.resample, wr.to_scan,
         scan=(vertices, faces), scan_to_work=getattr(cl, "scan_to_work", None),
-        tolerance_mm=params.cleanup.scan_tolerance_mm)
+        tolerance_mm=params.cleanup.scan_tolerance_mm, local=getattr(lm, "local", None))
     lap("resample")
     L = len(q)
     local = np.asarray(getattr(lm, "local", np.tile(np.eye(4), (L, 1, 1))), dtype=np.float64)

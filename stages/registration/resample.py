@@ -24,6 +24,16 @@ opposes the scan's) takes the opposing surface within ``backface_distance``.
 Everything farther is missing. A warp that does not lay the scan on the
 reference (median |t| above ``max_residual``) fails the scan (``poor_fit``).
 
+Not in the paper, a check of the place (``max_bend``, ``min_patch_scale``;
+:func:`placement`): landmarks put on the wrong part of a head (the reference's
+face laid upside down on a forehead, or shrunk onto a cheek) can still pass
+``poor_fit``, because the thin-plate spline bends the scan under the landmarks
+into a face-like shape. Two symptoms of that bending agree only there: the warp
+moves the registered surface by more than ``max_bend`` mm (95th percentile)
+beyond the best affine map from the scan to the reference, and the landmark
+stage had to squash some landmark patch's local affine map to less than
+``min_patch_scale`` of its size. Together they fail the scan (``wrong_place``).
+
 ``method="refined"`` (not in the paper) first moves the reference towards the
 warped scan by a few rounds of smooth non-rigid ICP — a Gaussian radial-basis
 displacement field on farthest-point reference nodes, fitted by ridge-regularised
@@ -42,7 +52,7 @@ from stages.geometry.rays import RayScene
 from stages.geometry.surface import closest_on_triangles
 from stages.params import StageParams
 
-VERSION = "6"   # 6: the rims' closest points by geometry.surface.closest_on_triangles
+VERSION = "7"   # 7: the place check (wrong_place); 6: the rims' closest points by geometry.surface.closest_on_triangles
 
 METHODS = ("paper", "refined")
 
@@ -71,6 +81,16 @@ class ResampleParams(StageParams):
         When the median |t| of the ray hits exceeds this (mm), the warped scan
         does not lie on the reference (wrong landmarks, not a face): the scan
         fails with ``poor_fit``. 0 disables the check.
+    max_bend : float
+        The place check (:func:`placement`): the largest 95th percentile (mm) of the
+        warp's displacement of the registered surface beyond the best affine map from
+        the scan to the reference, when a landmark patch is also squashed below
+        ``min_patch_scale``; both beyond their limits fail the scan with
+        ``wrong_place``. 0 disables the check.
+    min_patch_scale : float
+        The smallest singular value of a landmark patch's local affine map (the
+        landmark stage's ``local``) that the place check accepts as a face's own
+        shape.
     method : str
         ``paper`` (rays from the reference itself) or ``refined`` (rays from the
         reference after a smooth non-rigid ICP onto the warped scan).
@@ -91,6 +111,8 @@ class ResampleParams(StageParams):
     border_distance: float = 3.0
     backface_distance: float = 2.0
     max_residual: float = 1.3
+    max_bend: float = 8.0
+    min_patch_scale: float = 0.4
     method: str = "paper"
     refine_iterations: int = 4
     refine_nodes: int = 200
@@ -109,6 +131,8 @@ class ResampleParams(StageParams):
             raise ValueError("ResampleParams.refine_iterations must be >= 0 and refine_nodes >= 4")
         if self.max_residual < 0:
             raise ValueError(f"ResampleParams.max_residual must be >= 0, got {self.max_residual!r}")
+        if self.max_bend < 0 or not (0 <= self.min_patch_scale <= 1):
+            raise ValueError("ResampleParams.max_bend must be >= 0 and min_patch_scale in [0, 1]")
         if self.border_distance < 0 or self.backface_distance < 0:
             raise ValueError("ResampleParams.border_distance and backface_distance must be >= 0")
         if not (self.refine_sigma > 0 and self.refine_smooth >= 0 and self.refine_max_distance > 0):
@@ -502,9 +526,64 @@ def refine_reference(reference_vertices, reference_normals, scan_vertices, scan_
     return full, np.asarray(reference_normals, np.float64)
 
 
+# ----------------------------------------------------------------------------- the place check
+
+def placement(scan_points, reference_points, local=None):
+    """How far a registration had to bend the scan, and squash the reference, to fit.
+
+    Parameters
+    ----------
+    scan_points : (k, 3) float
+        Registered vertices in the scan's frame (mm).
+    reference_points : (k, 3) float
+        The same points of the scan's surface after the warp (reference frame), mm.
+    local : (L, 4, 4) float, optional
+        The landmark stage's local affine maps T_a,i (relative to the global fit).
+
+    Returns
+    -------
+    bend : float
+        95th percentile (mm, reference frame) of | A s + b − p | over the points,
+        (A, b) the least-squares affine map from ``scan_points`` to
+        ``reference_points``: the thin-plate spline's non-affine part.
+    patch_scale : float
+        The smallest singular value of the local maps' 3×3 parts (1 when ``local``
+        is None): how far a landmark patch was squashed.
+    """
+    S = np.asarray(scan_points, dtype=np.float64)
+    P = np.asarray(reference_points, dtype=np.float64)
+    if len(S) < 4:
+        return 0.0, 1.0
+    Sh = np.c_[S, np.ones(len(S))]
+    A, *_ = np.linalg.lstsq(Sh, P, rcond=None)
+    bend = float(np.percentile(np.linalg.norm(Sh @ A - P, axis=1), 95))
+    if local is None:
+        return bend, 1.0
+    M = np.asarray(local, dtype=np.float64)[:, :3, :3]
+    return bend, float(np.linalg.svd(M, compute_uv=False).min())
+
+
+def _check_place(warped, vertices, faces, tri, bary, local, params):
+    """The place check of :func:`resample` on its first cast (``tri`` (V,) int into
+    ``faces``, -1 missing; ``bary`` (V, 3)): raises ScanError ``wrong_place``."""
+    found = tri >= 0
+    if local is None or params.max_bend <= 0 or found.sum() < 4:
+        return
+    corners = faces[tri[found]]
+    bend, squash = placement(np.einsum("ij,ijk->ik", bary[found], vertices[corners]),
+                             np.einsum("ij,ijk->ik", bary[found], warped[corners]), local)
+    if bend > params.max_bend and squash < params.min_patch_scale:
+        raise ScanError("resample", "wrong_place",
+                        f"the landmarks lie on the wrong part of the scan: laying it on the "
+                        f"reference bends it {bend:.1f} mm beyond an affine map (allowed "
+                        f"{params.max_bend:g} mm) and squashes a landmark patch to "
+                        f"{squash:.2f} of its size (allowed {params.min_patch_scale:g})")
+
+
 # ----------------------------------------------------------------------------- the stage
 
-def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(), fill=None):
+def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(), fill=None,
+             local=None):
     """Resample the scan in the reference topology (DESIGN.md §2.4).
 
     Parameters
@@ -523,6 +602,9 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
         of the warped frame to the scan frame (``WarpResult.to_scan``), applied
         to the ray origins of the missing vertices (the reference, or the
         refined reference). NaN if not given.
+    local : (L, 4, 4) float, optional
+        The landmark stage's local affine maps, for the place check
+        (:func:`placement`); None skips it.
 
     Returns
     -------
@@ -533,7 +615,9 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
     ScanError
         Stage ``resample``: ``no_faces`` (nothing to hit), ``too_little_data``
         (fewer than 5% of the reference vertices found a hit), ``poor_fit``
-        (median ray distance above ``max_residual``).
+        (median ray distance above ``max_residual``), ``wrong_place`` (the place
+        check: bent beyond ``max_bend`` with a patch squashed below
+        ``min_patch_scale``).
     """
     W = np.asarray(warped_vertices, dtype=np.float64)
     S = np.asarray(vertices, dtype=np.float64)
@@ -601,6 +685,7 @@ def resample(warped_vertices, faces, vertices, reference, params=ResampleParams(
     origins, dirs = ref_v, ref_n
     tri, bary, t, kind = cast(origins, dirs)
     check(tri, t, kind)   # judged on the reference itself, before any refinement
+    _check_place(W, S, F, tri, bary, local, params)
     if params.method == "refined" and params.refine_iterations > 0:
         origins, dirs = refine_reference(ref_v, ref_n, W, Fall, params, tree=tree)
         tri, bary, t, kind = cast(origins, dirs)
