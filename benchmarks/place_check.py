@@ -165,7 +165,10 @@ def main(argv=None):
                      f"error {row['error']:.1f} mm, median |t| {row['median_t']:.2f}, "
                      f"bend {row['bend']:.1f} mm, squash {row['squash']:.2f}"), flush=True)
     s = summarize(rows)
+    from stages.registration import landmarks, resample
+
     s["sets"], s["expr_scans"] = a.sets, len(a.expr_scans)
+    s["versions"] = {"landmarks": landmarks.VERSION, "resample": resample.VERSION}
     print(json.dumps({k: v for k, v in s.items() if k != "rows"}, indent=1))
     if a.json:
         with open(a.json, "w") as fh:

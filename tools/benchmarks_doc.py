@@ -218,6 +218,23 @@ def hard_poses():
               f"(`benchmarks/robustness.py --profile beyond-extreme --seeds 29 --n 24`): "
               f"{r['silent_bad']} (" + ", ".join(f"{x['scan']} {num(x['lm51_median'], 1)} mm"
                                                  for x in r["silent"]) + f"); {r['failed']} failed."]
+    pc = load("place_check.json")
+    lim = pc["limits"]
+    lines += ["", f"The resample stage's place check (`wrong_place`: bent more than {num(lim['max_bend'], 1)} mm "
+              f"beyond an affine map and a landmark patch squashed below {num(lim['min_patch_scale'], 2)}; "
+              f"landmarks v{pc['versions']['landmarks']}, resample v{pc['versions']['resample']}) beside "
+              f"`poor_fit` (median \\|t\\| above {num(lim['max_residual'], 1)} mm), on {pc['scans']} scans "
+              f"({', '.join(pc['sets'])} and {pc['expr_scans']} open-mouth and smiling scans); wrong = "
+              "inner-51 median above 30 mm (another part of the head), off = 5-30 mm, right = below 5 mm:", ""]
+    lines += table(["class", "scans", "fail poor_fit", "fail wrong_place", "registered"],
+                   [[c, v["scans"], v["poor_fit"], v["wrong_place"], v["passed"]]
+                    for c, v in pc["by_class"].items()])
+    rb, rs = pc["right_bend_mm"], pc["right_squash"]
+    lines += ["", f"Wrong registrations that only the place check fails: "
+              f"{', '.join(pc['wrong_caught_only_by_place']) or 'none'}. Right registrations: bend "
+              f"median {num(rb['median'])} / p95 {num(rb['p95'])} / max {num(rb['max'])} mm, squash min "
+              f"{num(rs['min'])} / p5 {num(rs['p5'])}; lost to the place check: "
+              f"{len(pc['right_lost_to_place'])}."]
     lines += source(["robustness_turned.json"], "OMP_NUM_THREADS=1 python benchmarks/robustness.py "
                     "--profile turned --seeds 29 30 31 --n 100 --json benchmarks/results/robustness_turned.json")[:-1]
     lines += source(["robustness_realistic150_v12.json"], "OMP_NUM_THREADS=1 python benchmarks/robustness.py "
@@ -226,6 +243,7 @@ def hard_poses():
     lines += source(["landmarks_cost_realistic.json", "landmarks_cost_turned.json"],
                     "OMP_NUM_THREADS=1 python benchmarks/landmarks_cost.py [--profile turned --seed 29] "
                     "--n 24 --json ...")[:-1]
+    lines += source(["place_check.json"], pc["command"])[:-1]
     lines += source(["calibrate_beyond.json"], "OMP_NUM_THREADS=1 python benchmarks/calibrate.py "
                     "--profile beyond --n 40 --calibrate 10 --seed 29 --db DB "
                     "--json benchmarks/results/calibrate_beyond.json")
