@@ -13,7 +13,7 @@ from stages.geometry.mesh import face_normals, vertex_normals
 from stages.geometry.procrustes import apply_similarity, invert_similarity, similarity_procrustes
 
 from ._basis import ModelBasis, _check_face, model_basis, prior_root
-from ._pose import PoseSearchParams, hypothesis_score, search_pose
+from ._pose import PoseSearchParams, hypothesis_score, rank_starts, search_pose
 from ._repair import repair
 from ._surface import ModelSurface, ScanSurface, SurfaceFitParams, surface_fit
 
@@ -92,6 +92,7 @@ MAX_SIGMA_MM = 1.0           # robust inlier scale above which the face does not
 MIN_INLIER_SHARE = 0.8       # least share of inlier residuals of a face that sits on its scan
 LANDMARK_MARGIN = 0.03       # share of the score any other hypothesis must gain over the landmark pose
 MIN_FACE_SHARE = 0.05        # least share of the face a scan must measure
+DOUBT_P = 1e-3               # a plausible landmark start with a χ² p below this is searched beside
 
 
 @dataclass(frozen=True, eq=False)
@@ -149,6 +150,19 @@ def start_turns(ms, pose, turn_deg):
             out.append((f"landmarks turned {'+' if sign > 0 else '-'}{turn_deg:g} deg about {axis}",
                         (s, Rd @ R, Rd @ (t - c) + c), None))
     return out
+
+
+def start_shifts(pose, shift_mm):
+    """Starts (name, (s, R, t), None) beside a landmark pose (s, R, t) model -> scan: the
+    model moved by ±``shift_mm`` along its frame's x axis (the face's left-right), for a
+    piece of a face that fits closely in more than one place (one side of a face matched
+    to the middle or to the other side). x -> s R (x + d) + t."""
+    if shift_mm <= 0:
+        return []
+    s, R, t = pose
+    return [(f"landmarks shifted {sign * shift_mm:+g} mm sideways",
+             (s, R, t + s * (R @ np.array([sign * shift_mm, 0.0, 0.0]))), None)
+            for sign in (1.0, -1.0)]
 
 
 def _summary(name, fit, score, parts):
@@ -213,7 +227,7 @@ def fit_scan(model, scan_vertices, scan_faces, start=None, *, basis=None, prior_
     The start is the landmark stage's pose (``start`` = (s, R, t) model -> scan, with
     optional whitened parameters: ``((s, R, t), z)``); the surface fit
     (:func:`._surface.surface_fit`) refines it, and when there is none, or its result
-    is implausible (:func:`plausible`), or ``search='always'``, the model-based pose
+    is implausible (:func:`plausible`) or doubtful (χ² p < DOUBT_P), or ``search='always'``, the model-based pose
     search (:func:`._pose.search_pose`) adds hypotheses from the scan's shape; all are
     ranked by :func:`._pose.hypothesis_score`.
 
@@ -268,10 +282,20 @@ def fit_scan(model, scan_vertices, scan_faces, start=None, *, basis=None, prior_
                                         params.scale_sd)
         hyps.append(dict(name="landmarks", fit=sf, score=float(score), parts=parts))
         ok_start = plausible(sf)
-    if search == "always" or (search == "auto" and not ok_start):
+        # a plausible start that is unusual under the prior is searched beside (it keeps
+        # its margin): a half face the landmark stage took for a whole face turned 21 deg
+        # and shifted 33 mm fitted at σ 0.93 mm, p 2.6e-4 (the faces placed right on the
+        # repair benchmark: p >= 0.03 with the global-50 application model)
+        doubtful = ok_start and sf.p < DOUBT_P
+    if search == "always" or (search == "auto" and (not ok_start or doubtful)):
         turned = [] if start is None else start_turns(ms, start[0], search_params.turn_deg)
         hyps += search_pose(ms, scan, search_params, params, extra=turned,
                             known=[h["fit"].face for h in hyps])
+    elif search == "auto" and hyps[0]["fit"].measured.mean() < search_params.piece_share:
+        # a piece of a face: the landmark pose moved sideways, ranked with it
+        hyps += rank_starts(ms, scan, start_shifts(start[0], search_params.piece_shift_mm),
+                            search_params, params, known=[hyps[0]["fit"].face])
+    if len(hyps) > 1:
         # ranked by score: it holds the prior (χ², log-scale); plausibility only decides
         # whether to search (a strict χ² cut would drop a right but unusual face). The
         # landmark stage's pose is evidence of its own: any other hypothesis (searched, or

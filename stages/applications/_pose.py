@@ -50,6 +50,12 @@ class PoseSearchParams:
     distinct_mm : float     hypotheses whose posed mean faces differ by less (RMS) are one
     turn_deg : float        a doubtful landmark start also tried turned by ± this about each
                             axis (:func:`._fit.start_turns`; 0 = not)
+    piece_share : float     a plausible landmark fit that measures less of the face holds a
+                            piece of it, which can fit closely in more than one place
+    piece_shift_mm : float  such a start also tried moved by ± this along the face's
+                            left-right axis (:func:`._fit.start_shifts`; 0 = not): a half
+                            face the landmark stage took for a whole face turned 21° and
+                            moved 33 mm fitted plausibly 20 mm off
     """
 
     n_anchors: int = 24
@@ -68,6 +74,8 @@ class PoseSearchParams:
     rank_sigma_mm: float = 0.5
     distinct_mm: float = 8.0
     turn_deg: float = 30.0
+    piece_share: float = 0.5
+    piece_shift_mm: float = 30.0
 
 
 def _farthest_points(points, k, seed=0):
@@ -189,7 +197,6 @@ def search_pose(ms, scan, params=PoseSearchParams(), fit_params=SurfaceFitParams
     if len(usable) < 10:
         usable = np.arange(len(sv))
     sub = usable[rng.choice(len(usable), min(params.search_points, len(usable)), replace=False)]
-    score_ids = usable[rng.choice(len(usable), min(3000, len(usable)), replace=False)]
     mean = ms.mean
     mn = vertex_normals(mean, ms.triangles)
     interior = np.flatnonzero(~ms.border)
@@ -256,6 +263,22 @@ def search_pose(ms, scan, params=PoseSearchParams(), fit_params=SurfaceFitParams
         if len(chosen) >= params.n_refine:
             break
     starts = [(f"search {i + 1}", p, None) for i, (_, _, p) in enumerate(chosen)]
+    return rank_starts(ms, scan, list(extra) + starts, params, fit_params, known)
+
+
+def rank_starts(ms, scan, starts, params=PoseSearchParams(), fit_params=SurfaceFitParams(),
+                known=()):
+    """Starts (name, (s, R, t), z or None) refined coarse to fine and ranked by
+    :func:`hypothesis_score`: every start through the surface fit's first level, those that
+    land within ``distinct_mm`` (RMS) of an earlier one or of a ``known`` face (V, 3) are
+    dropped, the rest through the first ``quick_levels``, the best ``n_full`` through the
+    rest. Returns list of dict (best first): name, fit (SurfaceFit), score, parts."""
+    rng = np.random.default_rng(fit_params.seed)
+    usable = np.flatnonzero(~scan.border)
+    if len(usable) < 10:
+        usable = np.arange(len(scan.vertices))
+    rng.choice(len(usable), min(params.search_points, len(usable)), replace=False)   # search's
+    score_ids = usable[rng.choice(len(usable), min(3000, len(usable)), replace=False)]
 
     def refined(name, pose, z, levels):
         fit = surface_fit(ms, scan, pose, z, replace(fit_params, levels=levels))
@@ -268,7 +291,7 @@ def search_pose(ms, scan, params=PoseSearchParams(), fit_params=SurfaceFitParams
     # through the first levels, the best ones through the rest (coarse to fine)
     quick, rest = fit_params.levels[:params.quick_levels], fit_params.levels[params.quick_levels:]
     kept, faces = [], [np.asarray(f) for f in known]
-    for name, pose, z in list(extra) + starts:
+    for name, pose, z in starts:
         pose, z, _ = refine(ms, scan, pose, z, replace(fit_params, levels=quick[:1]))
         face = _pose_face(ms, pose, z)
         if all(np.sqrt(np.mean(np.sum((face - f) ** 2, 1))) > params.distinct_mm for f in faces):

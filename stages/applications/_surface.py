@@ -23,7 +23,11 @@ over point-to-plane residuals in both directions:
 against a uniform outlier density on [−c, c] (c the capture distance of the level);
 σ and the inlier share are estimated from the residuals themselves by EM
 (:func:`robust_scale`), so a scan of which only 20% is right still pins σ to the right
-part. ν is the effective number of independent measurements of a direction (the
+part. A scan whose noise differs from place to place (a large part of it much rougher
+than the rest: :class:`ScanSurface` ``noise``) has each residual's σ scaled by its scan
+vertex's local noise relative to the scan's clean level, (nᵢ / n₀)^p
+(``SurfaceFitParams.noise_power``): a rough part of the scan (a part measured wrongly)
+weighs little, whatever its bumps. ν is the effective number of independent measurements of a direction (the
 residuals of neighbouring vertices are correlated; ``SurfaceFitParams.data_weight``).
 The fit runs coarse to fine: few points and a wide capture distance first (pose only),
 then more points, the shape parameters, and a tighter capture distance.
@@ -40,6 +44,11 @@ from stages.geometry.nearest import KDTree
 
 ORIENTATION_CONFIDENCE = 0.2   # |o| of :func:`outward_orientation` that fixes a scan's winding
 ORIENTATION_RADIUS_MM = 30.0   # its neighbourhood (the scale of a face's parts)
+NOISE_NEIGHBOURS = 8           # scan vertices whose plane gives a vertex's local noise
+NOISE_CLEAN_QUANTILE = 10      # percentile of the local noise taken as the scan's clean level n0
+NOISY_FACTOR = 3.0             # a vertex is rough when its local noise exceeds this x n0
+NOISE_FLOOR_MM = 0.08          # least n0: on a mesh cleaner than a scanner (a noise-free model
+                               # face, 2.5 mm vertex spacing) the local plane's RMS is curvature
 
 
 @dataclass(frozen=True)
@@ -81,6 +90,12 @@ class SurfaceFitParams:
     seed : int                  the random subset of scan points
     fix_pose : bool             keep the start pose, fit the parameters only (an oracle
                                 pose in benchmarks: the pose penalty, DESIGN.md §4)
+    noise_power : float         p of the per-residual scale (nᵢ / n₀)^p on a scan with
+                                heterogeneous noise (module docstring; 0 = off)
+    noisy_share : float         least share of rough scan vertices (local noise > NOISY_FACTOR
+                                n₀) that makes the noise heterogeneous (the scans measured
+                                wrongly over 80% of the face: 0.34-0.46; every other defect
+                                profile: 0.01-0.14)
     """
 
     levels: tuple = DEFAULT_LEVELS
@@ -91,6 +106,8 @@ class SurfaceFitParams:
     normal_cos: float = 0.5
     seed: int = 0
     fix_pose: bool = False
+    noise_power: float = 3.0
+    noisy_share: float = 0.25
 
 
 @dataclass(frozen=True, eq=False)
@@ -264,13 +281,30 @@ def outward_orientation(vertices, normals, radius_mm=ORIENTATION_RADIUS_MM, n_po
     return int(np.sign(o)) if abs(o) >= confident else 0
 
 
+def local_noise(vertices, k=NOISE_NEIGHBOURS):
+    """Local noise (n,) mm of a scan's vertices (n, 3) mm: the RMS distance of each vertex's
+    k nearest neighbours from their least-squares plane (√ of the smallest eigenvalue of
+    their covariance), then the median of that over the same neighbours (one spike does not
+    make its neighbours rough). On the synthetic scans: 0.12 mm median where the range
+    noise is 0.2 mm, 0.54 where 1.5 mm more is added (the profile measured wrongly)."""
+    v = np.asarray(vertices, float)
+    k = int(min(k, len(v)))
+    _, nb = cKDTree(v).query(v, k=k)
+    X = v[nb] - v[nb].mean(1, keepdims=True)
+    lam = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", X, X) / k)[:, 0]
+    return np.median(np.sqrt(np.maximum(lam, 0.0))[nb], axis=1)
+
+
 class ScanSurface:
     """A scan indexed for :func:`surface_fit`: vertices (n, 3) mm, faces (m, 3) int.
 
     Attributes: vertices, normals (n, 3) (smoothed; outward when ``oriented``), oriented
     (bool: :func:`outward_orientation` was clear, so the pose search can tell a model
-    placed inside out: :mod:`._pose`), border (n,) bool, tree (KDTree). The fit itself
-    only checks that matched normals are parallel (a noisy scan's normals are unsure)."""
+    placed inside out: :mod:`._pose`), border (n,) bool, tree (KDTree), noise (n,) mm
+    (:func:`local_noise`), noise_ratio (n,) = max(noise / n₀, 1) with n₀ the scan's clean
+    level (its NOISE_CLEAN_QUANTILE-th percentile, at least NOISE_FLOOR_MM), noisy_share (share of vertices with
+    noise > NOISY_FACTOR n₀). The fit itself only checks that matched normals are
+    parallel (a noisy scan's normals are unsure)."""
 
     def __init__(self, vertices, faces, smooth_passes=2):
         self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
@@ -284,6 +318,10 @@ class ScanSurface:
         used[f.ravel()] = True
         self.border = boundary_vertices(f, len(self.vertices)) | ~used
         self.tree = KDTree(self.vertices)
+        self.noise = local_noise(self.vertices)
+        n0 = max(float(np.percentile(self.noise, NOISE_CLEAN_QUANTILE)), NOISE_FLOOR_MM)
+        self.noise_ratio = np.maximum(self.noise / n0, 1.0)
+        self.noisy_share = float(np.mean(self.noise_ratio > NOISY_FACTOR))
 
 
 class ModelSurface:
@@ -321,14 +359,14 @@ def _correspondences(ms, scan, q, nq, model_ids, scan_ids, cap, normal_cos, rigi
     ``rigid`` = (KDTree of the unposed face, pose): q is that face posed, so direction B
     queries the scan points moved into the model frame instead of a tree of q (the same
     nearest vertices: a similarity keeps distance order).
-    Returns (ia, pa, na), (kb, pb, nb): model vertex ids, scan points and the plane
-    normal of each residual r = nᵀ(q_i − p)."""
+    Returns (ia, pa, na, ja), (kb, pb, nb, jb): model vertex ids, scan points, the plane
+    normal of each residual r = nᵀ(q_i − p) and the scan vertex ids."""
     d, j = scan.tree.query(q[model_ids], distance_upper_bound=cap)
     ok = np.isfinite(d)
     j = np.where(ok, j, 0)
     ok &= ~scan.border[j]
     ok &= np.abs(np.einsum("ij,ij->i", scan.normals[j], nq[model_ids])) > normal_cos
-    A = (model_ids[ok], scan.vertices[j[ok]], nq[model_ids[ok]])
+    A = (model_ids[ok], scan.vertices[j[ok]], nq[model_ids[ok]], j[ok])
     p = scan.vertices[scan_ids]
     if rigid is None:
         d, k = KDTree(q).query(p, distance_upper_bound=cap)
@@ -339,8 +377,18 @@ def _correspondences(ms, scan, q, nq, model_ids, scan_ids, cap, normal_cos, rigi
     k = np.where(ok, k, 0)
     ok &= ~ms.border[k]
     ok &= np.abs(np.einsum("ij,ij->i", scan.normals[scan_ids], nq[k])) > normal_cos
-    B = (k[ok], p[ok], nq[k[ok]])
+    B = (k[ok], p[ok], nq[k[ok]], np.asarray(scan_ids)[ok])
     return A, B
+
+
+def noise_scale(scan, scan_ids, params):
+    """The per-residual σ scale (nᵢ / n₀)^p (k,) of the residuals at scan vertices
+    ``scan_ids`` (k,), or None when the scan's noise is homogeneous (noisy_share below
+    ``params.noisy_share``) or ``params.noise_power`` is 0 (module docstring)."""
+    ratio = getattr(scan, "noise_ratio", None)
+    if ratio is None or params.noise_power <= 0 or scan.noisy_share < params.noisy_share:
+        return None
+    return ratio[scan_ids] ** params.noise_power
 
 
 def _linearize(ms, scan, A3, pose, z, model_ids, scan_ids, capture, params, shape,
@@ -362,19 +410,24 @@ def _linearize(ms, scan, A3, pose, z, model_ids, scan_ids, capture, params, shap
         q = s * fixed[0] @ R.T + t
         nq = fixed[1] @ R.T
         rigid = (fixed[2], pose)
-    (ia, pa, na), (kb, pb, nb) = _correspondences(ms, scan, q, nq, model_ids, scan_ids,
-                                                  capture, params.normal_cos, rigid)
+    (ia, pa, na, ja), (kb, pb, nb, jb) = _correspondences(ms, scan, q, nq, model_ids,
+                                                          scan_ids, capture, params.normal_cos,
+                                                          rigid)
     ids = np.r_[ia, kb]
     nrm = np.r_[na, nb]
     r = np.einsum("ij,ij->i", nrm, q[ids] - np.r_[pa, pb])
     out = dict(q=q, nq=nq, ia=ia, kb=kb, ids=ids, r=r, na=na)
     if len(r) < 12:
         return out
-    sigma, rho, pi = robust_scale(r, max(capture, params.outlier_range_mm), params.min_sigma_mm)
+    scale = noise_scale(scan, np.r_[ja, jb], params)
+    sigma, rho, pi = robust_scale(r if scale is None else r / scale,
+                                  max(capture, params.outlier_range_mm), params.min_sigma_mm)
     # ν / n_d: a direction's weight per used point is ν V / (points queried), so the
     # weight of the data does not depend on the level's subsampling
     wdir = np.r_[np.full(len(ia), V / len(model_ids)),
                  np.full(len(kb), V / max(len(scan_ids), 1))]
+    if scale is not None:                   # heterogeneous scan noise: σᵢ = σ (nᵢ / n₀)^p
+        wdir = wdir / scale ** 2
     if ms.error_var is not None:            # the model's own error, per vertex
         inv = 1.0 / (params.min_sigma_mm ** 2 + ms.error_var[ids])
         wdir = wdir * (inv / inv.mean())
