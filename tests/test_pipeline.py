@@ -525,3 +525,26 @@ def test_worker_log_filters_are_narrow():
     core = DropMessages(NOISE["distributed.core"])
     assert not core.filter(rec("distributed.core", "Event loop was unresponsive in %s for %.2fs"))
     assert core.filter(rec("distributed.core", "Connection to %s has been closed."))
+
+
+def test_a_build_fails_a_registration_in_the_wrong_place_with_its_reason(tmp_path):
+    """The stage table's resample task runs the place check with the landmark stage's
+    stored local maps (as `register` does): beyond-extreme-29-0000, whose landmarks land
+    upside down on the forehead, is a failure named ``wrong_place`` in the store (or, if the
+    landmark stage ever finds its face, a scan that registers)."""
+    from data_synth.database import scan_seed
+
+    sc = make_scan(scan_seed(29, 0), "beyond-extreme")
+    os.makedirs(tmp_path / "scans")
+    write_ply(tmp_path / "scans" / "upside.ply", sc.vertices, sc.faces)
+    cat = write_catalog(tmp_path, tmp_path / "scans" / "*.ply", tmp_path / "s.zarr",
+                        kind="synchronous", workers=1)
+    run(cat)
+    root = st.open_store(tmp_path / "s.zarr", mode="r")
+    failure = st.scan_failure(root, "upside")
+    if failure is None:        # registered: it must then be on the face
+        arrays, _ = st.read_stage(root, "upside", "landmarks")
+        err = np.linalg.norm(arrays["landmarks"] - sc.truth["landmarks"], axis=1)[17:]
+        assert np.median(err) < 5.0
+    else:
+        assert (failure["stage"], failure["reason"]) == ("resample", "wrong_place"), failure
