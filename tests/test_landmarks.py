@@ -47,10 +47,12 @@ def _check_result(r, ref):
     assert (r.residual >= 0).all() and np.isfinite(r.landmarks).all()
     # q_i = T_a,i T_a T_r p_i (DESIGN.md 2.2), p_i on the reference deformed by the
     # expression prior's weights (stage 2b; none: the reference itself)
-    if len(r.expression_weights):
-        from stages.registration.landmarks._expression import deformed_reference
-        ref = deformed_reference(ref, ref.extras["expression_modes"], r.expression_weights)
-    P = np.c_[ref.landmark_points, np.ones(68)]
+    p = ref.landmark_points if r.reference_landmarks is None else r.reference_landmarks
+    if len(r.expression_weights):             # the prior moved them, by at most its offsets
+        d = np.linalg.norm(r.reference_landmarks - ref.landmark_points, axis=1)
+        off = np.tensordot(r.expression_weights, ref.extras["expression_modes"], axes=1)
+        assert (d <= np.linalg.norm(off[ref.landmarks], axis=1) + 1e-6).all()
+    P = np.c_[p, np.ones(68)]
     q = np.einsum("lij,lj->li", r.local @ (r.affine @ r.rigid), P)[:, :3]
     assert np.allclose(q, r.landmarks, atol=1e-6)
 

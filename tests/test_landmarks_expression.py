@@ -66,7 +66,7 @@ def smile_scans():
 
 def test_smile_mouth_corners_with_the_prior(ref, smile_scans):
     """With the ICT blendshapes of the built-in reference the mouth corners of a smile
-    land within 5 mm of the truth (each corner of 2 scans; about 1.5-4.5 mm), their
+    land within 5 mm of the truth (each corner of 2 scans), their
     mean error below 0.4 x that of the same stage without the prior, which leaves them
     9-14 mm off (the local patches cannot follow corners pulled back along the
     cheek); the inner-51 median improves too."""

@@ -23,7 +23,8 @@ The reference (with landmarks p_1..p_68) is moved onto the cleaned scan by
    the ICT ones of the built-in template), an **expression prior**: bounded weights
    w of the blendshapes fitted to the scan, the affine refitted on the reference
    deformed by them, the weights again (``expression_rounds``; :mod:`._expression`);
-   the landmarks p_i become the deformed reference's, ``p_i + Σ w_j D_j,i``;
+   the landmarks p_i become those of the deformed reference (each vertex offset
+   shortened by ``expression_shrink``);
 3. a **local affine** ICP ``T_a,i`` per landmark patch, each blended with its
    neighbours' by patch support (:mod:`._local`), from the (deformed) reference.
 
@@ -119,7 +120,8 @@ def find_landmarks(vertices, faces, reference, params=LandmarkParams()):
         local=Tl, local_used=loc.used, rms=fit.rms, inlier_fraction=fit.inlier_fraction,
         inner_inlier_fraction=fit.inner_inlier_fraction, scale=fit.scale,
         n_iterations=dict(rigid=fit.n_rigid, affine=fit.n_affine, local=loc.n_iterations),
-        free_space_fraction=fit.free_space_fraction, expression_weights=weights)
+        free_space_fraction=fit.free_space_fraction, expression_weights=weights,
+        reference_landmarks=ref_l.landmark_points if weights else None)
 
 
 def _global_search(scan, rv, rn, frame, S, p, scan_side):
@@ -143,8 +145,8 @@ def _global_search(scan, rv, rn, frame, S, p, scan_side):
 def _expression_prior(fit, reference, modes, S, p):
     """Stage 2b: the blendshape weights w fitted at G = T_a T_r, then
     (``expression_rounds`` > 1) the affine stage again on the reference deformed by
-    them and the weights again, and so on. Returns (the deformed reference, w as a
-    tuple, G)."""
+    them and the weights again, and so on. Returns (the reference deformed by w with
+    every vertex offset shortened by ``expression_shrink``, w as a tuple, G)."""
     sel = reference.derived(("landmarks.expression", p.seed, p.expression_points),
                             lambda r: expression_sample(r, p))
     G, ref_l = fit.global_, reference
@@ -155,6 +157,8 @@ def _expression_prior(fit, reference, modes, S, p):
             G = refit_affine(fit.rigid, fit.target, ref_l, asel, p)
         w = fit_expression(G, fit.target, reference, modes, sel, p)
         ref_l = deformed_reference(reference, modes, w)
+    if p.expression_shrink > 0:      # the local stage's reference: small offsets dropped
+        ref_l = deformed_reference(reference, modes, w, p.expression_shrink)
     return ref_l, tuple(float(x) for x in w), G
 
 

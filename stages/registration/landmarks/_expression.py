@@ -116,10 +116,18 @@ def fit_expression(G, target, reference, modes, sel, p):
     return w
 
 
-def deformed_reference(reference, modes, w):
+def deformed_reference(reference, modes, w, shrink=0.0):
     """The reference with its blendshapes applied (``p + Σ w_j D_j``; normals recomputed,
-    landmarks as surface points move with it; the same faces, landmark ids, names)."""
-    verts = np.asarray(reference.vertices, float) + np.tensordot(w, modes, axes=1)
+    landmarks as surface points move with it; the same faces, landmark ids, names).
+
+    ``shrink`` (mm): each vertex's displacement d is shortened to max(|d| - shrink, 0)
+    (soft threshold): the small displacements by which the blendshapes also fit the
+    scan's identity vanish, an expression's large ones stay."""
+    d = np.tensordot(w, modes, axes=1)
+    if shrink > 0:
+        n = np.linalg.norm(d, axis=1, keepdims=True)
+        d = d * (np.maximum(n - shrink, 0.0) / np.maximum(n, 1e-12))
+    verts = np.asarray(reference.vertices, float) + d
     return dataclasses.replace(reference, vertices=verts,
                                normals=vertex_normals(verts, reference.faces))
 

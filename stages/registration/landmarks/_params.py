@@ -284,6 +284,12 @@ class LandmarkParams(StageParams):
         biases the affine fitted on the neutral reference).
     expression_regularization : float
         Ridge weight on the blendshape weights, per matched point (mm²).
+    expression_shrink : float
+        The local stage starts from the reference deformed by the fitted weights
+        with every vertex offset d shortened to max(|d| - shrink, 0) (mm): the
+        blendshapes also fit some of a neutral face's identity (offsets of 1-2 mm
+        round the mouth, which moved its landmarks off), an expression moves the
+        mouth corners and lips 5-20 mm (0 = the full deformation).
     expression_point_weight : float
         Weight of a point-to-point term beside the point-to-plane one in the
         expression fit (dimensionless).
@@ -380,7 +386,8 @@ class LandmarkParams(StageParams):
     affine_points: int = 1000
     expression_iterations: int = 4
     expression_rounds: int = 2
-    expression_regularization: float = 0.3
+    expression_regularization: float = 0.1
+    expression_shrink: float = 1.5
     expression_point_weight: float = 0.0
     expression_points: int = 1500
     seed: int = 0
@@ -422,7 +429,8 @@ class LandmarkParams(StageParams):
         for name in ("local_regularization", "local_point_weight", "local_normal_weight",
                      "affine_regularization",
                      "affine_point_weight", "local_k_median", "init_eps", "refine_eps",
-                     "expression_regularization", "expression_point_weight"):
+                     "expression_regularization", "expression_point_weight",
+                     "expression_shrink"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"LandmarkParams.{name} must be >= 0")
         if not (np.isfinite(self.blend_sigma) and self.blend_sigma >= 0):
@@ -496,6 +504,9 @@ class LandmarkResult:
     expression_weights : tuple of float
         The blendshape weights of the expression prior (one per mode of the
         reference's ``extras["expression_modes"]``; empty without them), 0-1.
+    reference_landmarks : (68, 3) float or None
+        The p_i of ``q_i = T_a,i T_a T_r p_i`` when the expression prior ran: the
+        landmarks of the deformed reference (mm); None: the reference's own.
     """
 
     landmarks: np.ndarray
@@ -512,3 +523,4 @@ class LandmarkResult:
     n_iterations: dict
     free_space_fraction: float = 0.0
     expression_weights: tuple = ()
+    reference_landmarks: np.ndarray = None
