@@ -24,17 +24,21 @@ application:``; :mod:`pipeline.appmodel`) the face is fitted with it (or, ``role
 its pose refined by it); params.json's ``parameter_matrix`` stays the c × K descriptor
 (the projection of the fitted face) and ``application_model`` holds the larger model's
 own parameters. ``--descriptor-only`` fits the descriptor model alone. The joint
-identity + expression fit uses the descriptor model.
+identity + expression fit takes the application model (``role: application``) as its
+identity part, under its prior; ``parameter_matrix`` is then the descriptor of the neutral
+face (the projection of the identity part) and ``application_model`` its parameters
+(``role: pose`` or ``--descriptor-only``: the descriptor model is the identity part).
 """
 import json
 import os
+from dataclasses import replace
 
 import click
 import numpy as np
 
 from pipeline.appcli import (check_topology, draw_fit, fit_document, fit_prepared, load_model,
                              load_prior, prepare_scan, prior_option, start_pose)
-from pipeline.appmodel import fit_application, load_application
+from pipeline.appmodel import descriptor_params, fit_application, load_application
 from pipeline.cmd_register import write_outputs
 from pipeline.io import write_ply
 from pipeline.modelbuild._colour import fit_scan_colour
@@ -74,10 +78,11 @@ def command(scan, store, out, units, prior, search, png, use_expression, descrip
     prior_cov, prior = load_prior(prior, store, model)
     expr = _expression_model(store) if use_expression else None
     joint, app_doc = None, None
-    app = None if descriptor_only or expr is not None else load_application(store, model)
+    app = None if descriptor_only else load_application(store, model)
     if expr is not None:
-        joint = fit_prepared_expression(model, expr, sc, prior_cov=prior_cov, search=search)
-        res = joint.fit
+        joint = fit_prepared_expression(model, expr, sc, prior_cov=prior_cov, search=search,
+                                        app=app)
+        res, app_doc = joint.fit, _joint_application_document(app, joint)
     elif app is not None:
         res, app_doc = fit_application(model, app, sc, prior_cov=prior_cov, search=search)
     else:
@@ -131,18 +136,45 @@ def _expression_model(store):
     return load_expression_model(store)
 
 
-def fit_prepared_expression(model, expr, sc, prior_cov=None, search="auto"):
+def _joint_identity(model, app, prior_cov):
+    """(identity model, its ModelBasis, its prior) of the joint fit: the application model
+    ``app`` with its own prior when its role is ``application``, else the descriptor."""
+    if app is not None and app.role == "application":
+        return app.model, app.basis, app.prior_cov
+    return model, model_basis(model), prior_cov
+
+
+def fit_prepared_expression(model, expr, sc, prior_cov=None, search="auto", app=None):
     """:func:`stages.applications.fit_scan_expression` of a scan read by
     :func:`pipeline.appcli.prepare_scan`, started from its registration (the pose of the
-    model mean on it); a ScanError names the scan."""
-    mb = model_basis(model)
-    jb, _ = joint_basis(model, expr, mb)
+    model mean on it); a ScanError names the scan. With ``app``
+    (:class:`pipeline.appmodel.ApplicationModel`, role ``application``) the identity part
+    is the application model: the ExpressionFit's ``params`` are its own, its ScanFit's
+    ``params`` the descriptor of the neutral face (:func:`pipeline.appmodel.descriptor_params`)."""
+    ident, mb, cov = _joint_identity(model, app, prior_cov)
+    jb, _ = joint_basis(ident, expr, mb)
     try:
-        return fit_scan_expression(model, expr, sc["vertices"], sc["faces"],
-                                   start_pose(sc["registration"], jb), prior_cov=prior_cov,
-                                   search=search, basis=mb)
+        f = fit_scan_expression(ident, expr, sc["vertices"], sc["faces"],
+                                start_pose(sc["registration"], jb), prior_cov=cov,
+                                search=search, basis=mb)
     except ScanError as exc:
         raise exc.with_scan(sc["stem"])
+    if ident is model:
+        return f
+    return replace(f, fit=replace(f.fit, params=descriptor_params(model, ident, f.params)))
+
+
+def _joint_application_document(app, joint):
+    """params.json's ``application_model`` of a joint fit (None: the descriptor was its
+    identity part)."""
+    if app is None or app.role != "application":
+        return None
+    return {"kind": app.kind, "role": app.role, "components": app.components,
+            "regions": [str(n) for n in app.model.region_names],
+            "parameter_matrix": np.asarray(joint.params).tolist(),
+            "parameter_matrix_layout": "rows = components, columns = regions (mm)",
+            "descriptor": "parameter_matrix above: the projection W = P_k^T (m_k - phi_k) of "
+                          "the neutral face (the identity part) onto the descriptor model"}
 
 
 def expression_document(expr, joint):

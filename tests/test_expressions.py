@@ -268,6 +268,7 @@ def models(builtin_ref):
     res = mb.build_from_arrays(np.stack([r["neutral"][0] for r in train]), None,
                                regions_from_reference(builtin_ref), builtin_ref,
                                {"chunk": 30, "fill_rounds": 1, "qc": False})
+    res["train_neutral"] = np.stack([r["neutral"][0] for r in train])
     D, _, L, stable = _offsets(train[:20], builtin_ref, labels)
     expr = EX.build_from_offsets(D, np.ones(D.shape[:2], bool), L, labels, stable, 10)
     return res, expr, _subjects(3, ("neutral",) + labels, seed=7)
@@ -405,6 +406,70 @@ def test_cli_fit_writes_the_neutral_face(both_store, tmp_path, capsys):
     code, out, err = _run(capsys, "fit", path, "--model", both_store, "--out", tmp_path / "g",
                           "--no-expression")
     assert code in (0, None) and not (tmp_path / "g" / "neutral.ply").exists()
+
+
+@pytest.fixture(scope="module")
+def app_store(models, builtin_ref, tmp_path_factory):
+    """A store with the identity, expression and application models: the application
+    model (global, 29 components) built by ``mfm build``'s code from the 30 training
+    neutral faces written as their registrations."""
+    from pipeline import modelbuild as mb
+    from pipeline.modelbuild._application import build_application_model
+    from pipeline.modelbuild._expression import ExpressionModelParams, write_expression_model
+    from pipeline.store import open_store, write_stage
+    from stages.template.regions import regions_from_reference
+
+    res, expr, _ = models
+    path = str(tmp_path_factory.mktemp("expr_app") / "mfm.zarr")
+    root = open_store(path, mode="w")
+    ids = [f"t{i:02d}" for i in range(len(res["train_neutral"]))]
+    for sid, face in zip(ids, res["train_neutral"]):
+        write_stage(root, sid, "resample", {"registered": face, "valid": np.ones(N_REF, bool)},
+                    {"version": "test"}, fingerprint=f"fp-{sid}")
+    mb.write_model(root, dict(res, used=ids), "test")
+    write_expression_model(root, expr, [("n", "x", "smile", "p")], ExpressionModelParams(), "t")
+    out = build_application_model(root, {}, ids, res["model"], regions_from_reference(builtin_ref),
+                                  builtin_ref)
+    assert out["kind"] == "global" and out["components"] == 29
+    return path
+
+
+def test_cli_fit_joint_with_the_application_model(app_store, tmp_path, capsys):
+    """The joint fit takes the store's application model as its identity part: its
+    parameters in params.json, the descriptor the projection of the neutral face; the
+    neutral face is the identity part (no open mouth)."""
+    import json
+
+    from pipeline.io import read_mesh, write_ply
+
+    sc = dx.make_expression_scan(4, 1, "open", "clean")
+    path = tmp_path / "open.ply"
+    write_ply(str(path), sc.vertices, sc.faces)
+    tn, tx = sc.truth["neutral_vertices"], sc.truth["reference_vertices"]
+    err = {}
+    for name, extra in (("app", []), ("descriptor", ["--descriptor-only"])):
+        code, out, e = _run(capsys, "fit", path, "--model", app_store, "--out", tmp_path / name,
+                            *extra)
+        assert code in (0, None), e
+        doc = json.load(open(tmp_path / name / "params.json"))
+        neutral, _ = read_mesh(str(tmp_path / name / "neutral.ply"))
+        recon, _ = read_mesh(str(tmp_path / name / "reconstruction.ply"))
+        assert _rms(recon, tx) < _rms(recon, tn) and _rms(neutral, tn) < _rms(neutral, tx)
+        assert doc["expression"]["offset_rms_mm"] > 1.0 and len(doc["parameter_matrix"]) == 5
+        err[name] = (_rms(neutral, tn), _rms(recon, tx), doc)
+    app = err["app"][2]["application_model"]
+    assert err["descriptor"][2]["application_model"] is None
+    assert app["kind"] == "global" and np.shape(app["parameter_matrix"]) == (29, 1)
+    # the descriptor is the projection of the identity part (the neutral face, model frame)
+    from pipeline.appcli import load_model
+    from pipeline.appmodel import load_application
+    from stages.model import pca
+
+    model = load_model(app_store)
+    am = load_application(app_store, model).model
+    W = pca.project(model, pca.reconstruct(am, np.asarray(app["parameter_matrix"])))
+    assert np.allclose(W, err["app"][2]["parameter_matrix"], atol=1e-6)
+    assert not np.allclose(W, err["descriptor"][2]["parameter_matrix"], atol=1e-2)
 
 
 def test_cli_export_writes_the_expression_model(both_store, models, tmp_path, capsys):
