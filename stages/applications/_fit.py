@@ -227,9 +227,13 @@ def fit_scan(model, scan_vertices, scan_faces, start=None, *, basis=None, prior_
     The start is the landmark stage's pose (``start`` = (s, R, t) model -> scan, with
     optional whitened parameters: ``((s, R, t), z)``); the surface fit
     (:func:`._surface.surface_fit`) refines it, and when there is none, or its result
-    is implausible (:func:`plausible`) or doubtful (χ² p < DOUBT_P), or ``search='always'``, the model-based pose
-    search (:func:`._pose.search_pose`) adds hypotheses from the scan's shape; all are
-    ranked by :func:`._pose.hypothesis_score`.
+    is implausible (:func:`plausible`) or doubtful (χ² p < DOUBT_P), or ``search='always'``,
+    the model-based pose search (:func:`._pose.search_pose`) adds hypotheses from the
+    scan's shape; else, when the start's fit measures less than
+    ``search_params.piece_share`` of the face (a piece, which can fit closely in more than
+    one place), the start moved sideways (:func:`start_shifts`) is tried beside it. All are
+    ranked by :func:`._pose.hypothesis_score`; the landmark pose wins unless beaten by
+    LANDMARK_MARGIN.
 
     Parameters
     ----------
