@@ -166,7 +166,8 @@ def hard_poses():
              "bad), the inner-51 median per scan (mm).", ""]
     rows = []
     for f in ("robustness_turned_v11.json", "robustness_turned.json",
-              "robustness_realistic150_v11.json", "robustness_realistic150_v12.json"):
+              "robustness_realistic150_v11.json", "robustness_realistic150_v12.json",
+              "robustness_realistic150_v13.json"):
         d = load(f)
         m = d["lm51_median_of_scans"]
         right = d["scans"] - d["failed"] - d["silent_bad"]
