@@ -308,6 +308,8 @@ stages: {{}}
   # cleanup:
   #   size_range_mm: [100.0, 800.0]  # plausible face-scan extent; outside -> `units` failure
   #   max_vertices: 50000            # denser scans register on a decimated working copy
+  # landmarks:
+  #   expression_iterations: 4       # 0: no expression prior (neutral-only databases: faster, ~3% closer)
   # resample:
   #   method: paper                  # paper | refined (smooth non-rigid ICP before casting)
   #   max_residual: 1.3              # mm, median |t| above this fails the scan (poor_fit)

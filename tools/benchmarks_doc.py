@@ -161,11 +161,12 @@ def hard_poses():
     lines = ["## Hard poses and other populations (issue 29)", "",
              "Faces turned far from the scanner (`mfm synth --profile turned`: the realistic scan "
              "with yaw up to ±60°, pitch and roll up to ±25°) and realistic scans of seeds 3, 21, 41, "
-             "registered by landmarks v11 and v12 (the free-space term and the turned-face search): "
+             "registered by landmarks v11, v12 (the free-space term and the turned-face search) and "
+             "v13 (the expression prior; `robustness_turned.json` is v12): "
              "failures (each with its reason), registrations above 5 mm inner-51 median (silent "
              "bad), the inner-51 median per scan (mm).", ""]
     rows = []
-    for f in ("robustness_turned_v11.json", "robustness_turned.json",
+    for f in ("robustness_turned_v11.json", "robustness_turned.json", "robustness_turned_v13.json",
               "robustness_realistic150_v11.json", "robustness_realistic150_v12.json",
               "robustness_realistic150_v13.json"):
         d = load(f)
@@ -176,8 +177,8 @@ def hard_poses():
                      trio(m, keys=("median", "p95", "max"))])
     lines += table(["file", "scans", "failed", "silent bad (> 5 mm)", "registered right",
                     "inner-51 median per scan: median / p95 / worst"], rows)
-    d = load("robustness_turned.json")
-    lines += ["", "Turned scans by |yaw| (landmarks v12):", ""]
+    d = load("robustness_turned_v13.json")
+    lines += ["", "Turned scans by |yaw| (landmarks v13):", ""]
     lines += table(["|yaw| (deg)", "scans", "failed", "silent bad", "inner-51 median / worst"],
                    [[b["yaw"], b["scans"], b["failed"], b["silent_bad"],
                      f"{num(b['lm51_median'])} / {num(b['lm51_max'])}"] for b in d["by_yaw"]])
@@ -236,8 +237,10 @@ def hard_poses():
               f"median {num(rb['median'])} / p95 {num(rb['p95'])} / max {num(rb['max'])} mm, squash min "
               f"{num(rs['min'])} / p5 {num(rs['p5'])}; lost to the place check: "
               f"{len(pc['right_lost_to_place'])}."]
-    lines += source(["robustness_turned.json"], "OMP_NUM_THREADS=1 python benchmarks/robustness.py "
-                    "--profile turned --seeds 29 30 31 --n 100 --json benchmarks/results/robustness_turned.json")[:-1]
+    lines += source(["robustness_turned.json", "robustness_turned_v13.json"],
+                    "OMP_NUM_THREADS=1 python benchmarks/robustness.py "
+                    "--profile turned --seeds 29 30 31 --n 100 --json benchmarks/results/robustness_turned[_v13].json "
+                    "(v12 at commit aae4b27, v13 at 606419a)")[:-1]
     lines += source(["robustness_realistic150_v12.json"], "OMP_NUM_THREADS=1 python benchmarks/robustness.py "
                     "--seeds 3 21 41 --n 50 --json benchmarks/results/robustness_realistic150_v12.json "
                     "(the v11 files: the same at commit 43fcf78)")[:-1]
