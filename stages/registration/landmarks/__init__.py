@@ -153,12 +153,12 @@ def _expression_prior(fit, reference, modes, S, p):
     asel = (_affine_sample(len(reference.vertices), S["inner"], p)
             if p.affine_inner_fraction >= 0 else S["gsel"])    # as in the affine stage
     for r in range(p.expression_rounds):
-        if r:
-            G = refit_affine(fit.rigid, fit.target, ref_l, asel, p)
+        if r:                        # the affine again, on the last round's full deformation
+            G = refit_affine(fit.rigid, fit.target,
+                             deformed_reference(reference, modes, w), asel, p)
         w = fit_expression(G, fit.target, reference, modes, sel, p)
-        ref_l = deformed_reference(reference, modes, w)
-    if p.expression_shrink > 0:      # the local stage's reference: small offsets dropped
-        ref_l = deformed_reference(reference, modes, w, p.expression_shrink)
+    # the local stage's reference (with expression_shrink: small offsets dropped)
+    ref_l = deformed_reference(reference, modes, w, p.expression_shrink)
     return ref_l, tuple(float(x) for x in w), G
 
 
